@@ -1,0 +1,44 @@
+# One command per developer task. `make run` and `make test` are the two a
+# newcomer needs; both create the virtual environment on first use.
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+CONFIG ?= config/default.toml
+
+.PHONY: setup run test test-all bench lint browser clean
+
+$(STAMP): pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+# Chromium for the dashboard's browser test (Debian's package; Playwright drives it).
+browser:
+	@command -v chromium >/dev/null 2>&1 || { \
+	  echo "installing Debian's chromium for the browser test"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
+	  || echo "chromium could not be installed: the browser test will be skipped"; }
+
+# The main job on the embedded default: simulator -> live worker -> SQLite + Parquet under var/, API on 127.0.0.1:8000.
+run: setup
+	$(BIN)/deci run --config $(CONFIG)
+
+test: setup browser
+	$(BIN)/python -m pytest
+
+# Long runs (a simulated year, large corpora) as well.
+test-all: setup browser
+	$(BIN)/python -m pytest --run-slow
+
+bench: setup
+	$(BIN)/python -m tests.benchmarks
+
+lint: setup
+	$(BIN)/ruff check service ingest tests
+
+clean:
+	rm -rf $(VENV) var .pytest_cache

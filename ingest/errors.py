@@ -1,0 +1,56 @@
+"""The one exception tree of the project.
+
+::
+
+    DeciError                  base of every error we raise on purpose
+    ├── InputError             bad data or arguments given to a function (also a ValueError)
+    ├── ConfigError            a setting is unknown, mistyped or inconsistent
+    ├── SourceError            a feed or file cannot be opened or read
+    └── NotFound               a named thing (area, minute, ...) does not exist
+
+``service`` maps this tree onto its single HTTP error shape; nothing below the
+service layer raises HTTP errors. Each class carries the HTTP status the API
+answers with.
+"""
+
+from __future__ import annotations
+
+
+class DeciError(Exception):
+    """Base of every error the project raises on purpose."""
+
+    status: int = 500
+    code: str = "internal_error"
+
+    def __init__(self, message: str, *, details: dict | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        self.details = details or {}
+
+
+class InputError(DeciError, ValueError):
+    """Bad data or arguments: the message names the parameter and the fix."""
+
+    status = 422
+    code = "invalid_input"
+
+
+class ConfigError(DeciError):
+    """A setting is unknown, mistyped or inconsistent."""
+
+    status = 500
+    code = "config_error"
+
+
+class SourceError(DeciError):
+    """A feed or file cannot be opened or read."""
+
+    status = 503
+    code = "source_error"
+
+
+class NotFound(DeciError):
+    """A named thing does not exist."""
+
+    status = 404
+    code = "not_found"

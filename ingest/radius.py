@@ -1,0 +1,192 @@
+"""The search radius of each ship in one snapshot (METHOD.md §4, thesis Eq. 25-26).
+
+.. math::
+
+    c_{m,i} = \\text{coeff} \\sqrt{\\frac{v_i \\, t_i \\, L_i}{d_{\\min,i}}}, \\qquad
+    r_i = c_{m,i} \\sqrt{\\lambda_{\\max}}
+
+with the speed ``v`` in degrees per second, the report interval ``t`` in
+seconds, the length ``L`` in degrees, the distance to the nearest other ship
+``d_min`` in degrees (floored at ``deg(min_distance_m)``), and ``lambda_max``
+the largest eigenvalue of the sample covariance (divisor ``n - 1``) of all
+``n`` positions of the snapshot. Everything is in degrees, so ``r`` is too.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from ingest.errors import InputError
+from ingest.units import EARTH_RADIUS_M, knots_to_degrees_per_s, metres_to_degrees
+
+FloatArray = npt.NDArray[np.float64]
+
+
+class RadiusTerms(NamedTuple):
+    """The parts of Eq. 25-26 for one snapshot, all ``(n,)`` except ``lambda_max``."""
+
+    radius_deg: FloatArray
+    """Search radius ``r_i`` in degrees (0 for stationary or unknown ships)."""
+    d_min_deg: FloatArray
+    """Distance to the nearest other ship, floored, in degrees (NaN when ``n < 2``)."""
+    c_m: FloatArray
+    """The factor ``c_m,i`` (0 where the radius is 0)."""
+    lambda_max: float
+    """Largest eigenvalue of the positions' sample covariance, in degrees squared."""
+
+
+def _column(name: str, value: npt.ArrayLike, n: int) -> FloatArray:
+    arr = np.asarray(value, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise InputError(
+            f"{name} must have shape ({n},) like x_deg, got {arr.shape}",
+            details={"parameter": name},
+        )
+    return arr
+
+
+def largest_eigenvalue(x: FloatArray, y: FloatArray) -> float:
+    """Largest eigenvalue of the 2x2 sample covariance (divisor ``n - 1``) of ``(x, y)``.
+
+    Computed on centred coordinates in closed form. Returns 0.0 for ``n < 2``.
+
+    Examples
+    --------
+    >>> largest_eigenvalue(np.array([0.0, 2.0]), np.array([0.0, 0.0]))
+    2.0
+    """
+    n = x.shape[0]
+    if n < 2:
+        return 0.0
+    dx = x - x.mean()
+    dy = y - y.mean()
+    sxx = float(dx @ dx) / (n - 1)
+    syy = float(dy @ dy) / (n - 1)
+    sxy = float(dx @ dy) / (n - 1)
+    half_trace = 0.5 * (sxx + syy)
+    return half_trace + float(np.hypot(0.5 * (sxx - syy), sxy))
+
+
+def nearest_other_distance(x: FloatArray, y: FloatArray) -> FloatArray:
+    """Distance from each point to the nearest *other* point (NaN when ``n < 2``)."""
+    n = x.shape[0]
+    if n < 2:
+        return np.full(n, np.nan)
+    xy = np.column_stack((x, y))
+    if n <= 64:
+        d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
+        np.fill_diagonal(d2, np.inf)
+        return np.sqrt(d2.min(axis=1))
+    dist, _ = cKDTree(xy).query(xy, k=2)
+    return dist[:, 1]
+
+
+def radius_terms(
+    x_deg: npt.ArrayLike,
+    y_deg: npt.ArrayLike,
+    sog_knots: npt.ArrayLike,
+    interval_s: npt.ArrayLike,
+    length_m: npt.ArrayLike,
+    *,
+    coeff: float = 1000.0,
+    min_distance_m: float = 1.0,
+    earth_radius_m: float = EARTH_RADIUS_M,
+) -> RadiusTerms:
+    """Compute ``r_i`` with its intermediate terms; see :func:`search_radii`."""
+    x = np.asarray(x_deg, dtype=np.float64)
+    if x.ndim != 1:
+        raise InputError(f"x_deg must be 1-D, got shape {x.shape}", details={"parameter": "x_deg"})
+    n = x.shape[0]
+    y = _column("y_deg", y_deg, n)
+    sog = _column("sog_knots", sog_knots, n)
+    t = _column("interval_s", interval_s, n)
+    length = _column("length_m", length_m, n)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise InputError(
+            "x_deg and y_deg must be finite: drop or repair ships without a position first",
+            details={"parameter": "x_deg/y_deg"},
+        )
+    if not np.isfinite(coeff) or coeff < 0:
+        raise InputError(f"coeff must be a finite number >= 0, got {coeff}", details={"parameter": "coeff"})
+    if not np.isfinite(min_distance_m) or min_distance_m <= 0:
+        raise InputError(
+            f"min_distance_m must be a finite number > 0, got {min_distance_m}",
+            details={"parameter": "min_distance_m"},
+        )
+
+    zeros = np.zeros(n)
+    if n < 2:
+        return RadiusTerms(zeros, np.full(n, np.nan), zeros.copy(), 0.0)
+
+    lam = largest_eigenvalue(x, y)
+    d_min = np.maximum(
+        nearest_other_distance(x, y), metres_to_degrees(min_distance_m, earth_radius_m=earth_radius_m)
+    )
+    speed_deg_s = knots_to_degrees_per_s(sog, earth_radius_m=earth_radius_m)
+    length_deg = metres_to_degrees(length, earth_radius_m=earth_radius_m)
+    # Unknown (NaN), zero or negative speed, interval or length: the ship gets r = 0.
+    known = (
+        np.isfinite(speed_deg_s) & (speed_deg_s > 0)
+        & np.isfinite(t) & (t > 0)
+        & np.isfinite(length_deg) & (length_deg > 0)
+    )
+    c_m = np.zeros(n)
+    c_m[known] = coeff * np.sqrt(speed_deg_s[known] * t[known] * length_deg[known] / d_min[known])
+    radius = c_m * np.sqrt(lam)
+    return RadiusTerms(radius, d_min, c_m, lam)
+
+
+def search_radii(
+    x_deg: npt.ArrayLike,
+    y_deg: npt.ArrayLike,
+    sog_knots: npt.ArrayLike,
+    interval_s: npt.ArrayLike,
+    length_m: npt.ArrayLike,
+    *,
+    coeff: float = 1000.0,
+    min_distance_m: float = 1.0,
+) -> FloatArray:
+    """Search radius of every ship of one snapshot, in degrees (Eq. 25-26).
+
+    Parameters
+    ----------
+    x_deg, y_deg : array_like, shape (n,)
+        Positions in degrees (``lon``, ``lat`` in ``degrees`` mode; projected
+        metres expressed in degrees in ``local`` mode). Must be finite.
+    sog_knots : array_like, shape (n,)
+        Speed over ground in knots; NaN means unknown.
+    interval_s : array_like, shape (n,)
+        Mean report interval in seconds (METHOD.md §5); NaN means unknown.
+    length_m : array_like, shape (n,)
+        Ship length (AIS ``to_bow + to_stern``) in metres; NaN or 0 means unknown.
+    coeff : float, optional
+        The heuristic factor of Eq. 26, default 1000.
+    min_distance_m : float, optional
+        Floor of ``d_min`` in metres, default 1, so two ships reported at one
+        spot do not give an infinite radius.
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        ``r_i`` in degrees. ``0`` where speed, interval or length is zero or
+        unknown, and for every ship when ``n < 2``.
+
+    Examples
+    --------
+    Two ships 0.01 degrees apart, one moving at 10 kn, 185 m long, reporting every 10 s:
+
+    >>> r = search_radii([15.6, 15.61], [38.0, 38.0], [10.0, 0.0], [10.0, 10.0], [185.0, 50.0])
+    >>> r[1]
+    0.0
+    >>> bool(r[0] > 0)
+    True
+    """
+    return radius_terms(
+        x_deg, y_deg, sog_knots, interval_s, length_m, coeff=coeff, min_distance_m=min_distance_m
+    ).radius_deg

@@ -1,0 +1,69 @@
+"""Units of METHOD.md §3: metres and knots expressed in degrees (Eq. 24).
+
+The Earth is a sphere of radius ``EARTH_RADIUS_M``; one degree of longitude is
+taken equal to one degree of latitude (the thesis's small-area approximation).
+
+Examples
+--------
+>>> round(metres_to_degrees(111_194.92664455873), 9)
+1.0
+>>> round(knots_to_degrees_per_s(1.0) * 3600 / metres_to_degrees(1852.0), 12)
+1.0
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numpy.typing as npt
+
+EARTH_RADIUS_M: float = 6_371_000.0
+"""Mean Earth radius in metres (METHOD.md §9)."""
+
+METRES_PER_NAUTICAL_MILE: float = 1852.0
+SECONDS_PER_HOUR: float = 3600.0
+
+ArrayLike = float | npt.ArrayLike
+
+
+def metres_to_degrees(length_m: ArrayLike, *, earth_radius_m: float = EARTH_RADIUS_M):
+    """Convert a length in metres to degrees of arc, ``L / R * 180 / pi`` (Eq. 24).
+
+    Parameters
+    ----------
+    length_m : float or array_like
+        Length in metres. NaN stays NaN.
+    earth_radius_m : float, optional
+        Sphere radius in metres, default 6 371 000.
+
+    Returns
+    -------
+    float or ndarray
+        The same length in degrees.
+    """
+    factor = 180.0 / (math.pi * earth_radius_m)
+    if np.isscalar(length_m):
+        return float(length_m) * factor
+    return np.asarray(length_m, dtype=np.float64) * factor
+
+
+def degrees_to_metres(angle_deg: ArrayLike, *, earth_radius_m: float = EARTH_RADIUS_M):
+    """Inverse of :func:`metres_to_degrees`."""
+    factor = math.pi * earth_radius_m / 180.0
+    if np.isscalar(angle_deg):
+        return float(angle_deg) * factor
+    return np.asarray(angle_deg, dtype=np.float64) * factor
+
+
+def knots_to_metres_per_s(speed_knots: ArrayLike):
+    """Convert knots to metres per second (1 kn = 1852 m / 3600 s)."""
+    factor = METRES_PER_NAUTICAL_MILE / SECONDS_PER_HOUR
+    if np.isscalar(speed_knots):
+        return float(speed_knots) * factor
+    return np.asarray(speed_knots, dtype=np.float64) * factor
+
+
+def knots_to_degrees_per_s(speed_knots: ArrayLike, *, earth_radius_m: float = EARTH_RADIUS_M):
+    """Convert a speed over ground in knots to degrees per second, ``deg(sog * 1852 / 3600)``."""
+    return metres_to_degrees(knots_to_metres_per_s(speed_knots), earth_radius_m=earth_radius_m)

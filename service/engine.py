@@ -1,0 +1,509 @@
+"""The DECI engine: differential entropy of each point's neighbourhood (METHOD.md §1-2).
+
+For a 2-D point cloud where point ``i`` has its own search radius ``r_i``:
+
+* ``N_i = {j : ||p_j - p_i|| <= r_i}`` (inclusive, ``i`` included), ``k_i = |N_i|``;
+* ``Σ_i`` is the sample covariance (divisor ``k - 1``) of ``N_i``;
+* with ``C = (2 π e)^2``: ``h_i = 0`` if ``r_i <= 0`` or ``k_i = 1``;
+  ``h_i = ½ log1p(C (Σxx + Σyy)^2)`` if ``k_i = 2`` (Eq. 22);
+  ``h_i = ½ log1p(C max(det Σ_i, 0))`` if ``k_i >= 3`` (Eq. 23);
+* ``deci_i = 1 / h_i`` if ``h_i > 0`` else ``0``; ``DECI = mean(deci)`` over all points;
+* ``n = 0`` has no index: :attr:`DeciResult.index` is ``None``.
+
+Entropies are in nats (natural logarithm). The log-scale index is
+``ln_deci = ln(DECI)`` when ``DECI > 0``, else ``0`` (thesis footnote 9).
+
+Numerics
+--------
+Every neighbourhood's moments are summed over the offsets ``p_j - p_i`` from
+the point itself, never over raw coordinates: for degree-valued positions near
+38° the subtraction of two nearby coordinates is exact, and the covariance is
+formed from numbers of the size of the neighbourhood, so ships a few metres
+apart keep all their digits. ``log1p`` keeps the tiny ``C det Σ`` (1e-10 to
+1e-18 in degree units) that ``log(1 + x)`` would round to zero.
+
+Layout of the computation
+-------------------------
+Small snapshots (the thesis's 20-40 ships a minute) are stacked by size into
+``(B, n, n)`` blocks and processed with blocked dense arithmetic: pairwise
+offsets, one mask, five masked sums. Large snapshots are processed row block by
+row block; when their radii are small against the cloud, candidate pairs come
+from :class:`scipy.spatial.cKDTree` instead. :func:`compute_deci` and
+:func:`compute_deci_batch` run the same kernels on each snapshot, so the batch
+form gives bit-identical results.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from ingest.errors import InputError
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+ENTROPY_CONSTANT: float = (2.0 * math.pi * math.e) ** 2
+"""``C = (2 π e)^2``, the 2-D normal-entropy constant of Eq. 17."""
+
+SMALL_SNAPSHOT_MAX: int = 256
+"""Snapshots up to this size go through the stacked ``(B, n, n)`` kernel."""
+
+BLOCK_ELEMENTS: int = 1 << 18
+"""Pair elements per dense block: small enough to stay in cache."""
+
+
+@dataclass(frozen=True)
+class DeciResult:
+    """DECI of one point cloud.
+
+    Attributes
+    ----------
+    index : float or None
+        The cloud's DECI (mean of ``values``); ``None`` for an empty cloud,
+        which has no index.
+    values : ndarray, shape (n,)
+        Per-point ``deci_i = 1 / h_i`` (0 where ``h_i = 0``).
+    entropy : ndarray, shape (n,)
+        Per-point differential entropy ``h_i`` in nats.
+    neighbours : ndarray of int64, shape (n,)
+        Per-point neighbourhood size ``k_i`` (the point itself included).
+    """
+
+    index: float | None
+    values: FloatArray
+    entropy: FloatArray
+    neighbours: IntArray
+
+    @property
+    def n(self) -> int:
+        """Number of points."""
+        return int(self.values.shape[0])
+
+    @property
+    def ln_index(self) -> float | None:
+        """``ln(DECI)`` if ``DECI > 0``, ``0`` if ``DECI == 0``, ``None`` for an empty cloud."""
+        return None if self.index is None else ln_deci(self.index)
+
+
+@dataclass(frozen=True)
+class BatchResult:
+    """DECI of many snapshots computed in one call.
+
+    Attributes
+    ----------
+    keys : ndarray, shape (m,)
+        The distinct snapshot keys, sorted.
+    index : ndarray, shape (m,)
+        DECI of each snapshot, aligned with ``keys``.
+    n : ndarray of int64, shape (m,)
+        Number of points of each snapshot.
+    values, entropy, neighbours : ndarray, shape (N,)
+        Per-point ``deci``, ``h`` and ``k``, in the order of the input rows.
+    """
+
+    keys: np.ndarray
+    index: FloatArray
+    n: IntArray
+    values: FloatArray
+    entropy: FloatArray
+    neighbours: IntArray
+
+    @property
+    def ln_index(self) -> FloatArray:
+        """``ln(DECI)`` per snapshot, 0 where DECI is 0."""
+        return ln_deci_array(self.index)
+
+
+def ln_deci(index: float) -> float:
+    """Log-scale DECI: ``ln(index)`` if ``index > 0`` else ``0`` (thesis footnote 9).
+
+    Examples
+    --------
+    >>> ln_deci(0.0)
+    0.0
+    >>> round(ln_deci(math.e ** 3), 12)
+    3.0
+    """
+    return math.log(index) if index > 0 else 0.0
+
+
+def ln_deci_array(index: npt.ArrayLike) -> FloatArray:
+    """Vectorised :func:`ln_deci`."""
+    arr = np.asarray(index, dtype=np.float64)
+    out = np.zeros_like(arr)
+    positive = arr > 0
+    np.log(arr, out=out, where=positive)
+    return out
+
+
+# --------------------------------------------------------------------------- validation
+
+
+def _check_points(points: npt.ArrayLike, name: str = "points") -> FloatArray:
+    arr = np.asarray(points, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != 2:
+        raise InputError(
+            f"{name} must be an (n, 2) array of x, y; got shape {arr.shape}"
+            + (" (3-D points are not supported: pass x and y only)" if arr.ndim == 2 and arr.shape[1] == 3 else ""),
+            details={"parameter": name, "shape": list(arr.shape)},
+        )
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
+        raise InputError(
+            f"{name} must be finite; {bad} row(s) hold NaN or infinity",
+            details={"parameter": name, "bad_rows": bad},
+        )
+    return np.ascontiguousarray(arr)
+
+
+def _check_radii(radii: npt.ArrayLike, n: int, name: str = "radii") -> FloatArray:
+    arr = np.asarray(radii, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise InputError(
+            f"{name} must be a scalar or have shape ({n},), got {arr.shape}",
+            details={"parameter": name, "shape": list(arr.shape)},
+        )
+    if np.any(np.isnan(arr)):
+        raise InputError(
+            f"{name} must not be NaN (use 0 for 'no neighbourhood', inf for 'all points')",
+            details={"parameter": name},
+        )
+    if np.any(arr < 0):
+        raise InputError(f"{name} must be >= 0", details={"parameter": name})
+    return arr
+
+
+# --------------------------------------------------------------------------- the formula
+
+
+def entropy_from_moments(
+    k: IntArray,
+    sx: FloatArray,
+    sy: FloatArray,
+    sxx: FloatArray,
+    syy: FloatArray,
+    sxy: FloatArray,
+    radius: FloatArray,
+) -> FloatArray:
+    """Per-point ``h`` (nats) from neighbourhood moments of offsets ``p_j - p_i``.
+
+    Parameters
+    ----------
+    k : ndarray of int
+        Neighbourhood sizes.
+    sx, sy, sxx, syy, sxy : ndarray
+        Sums over the neighbourhood of ``dx``, ``dy``, ``dx²``, ``dy²`` and
+        ``dx·dy`` where ``(dx, dy) = p_j - p_i``.
+    radius : ndarray
+        Search radii; ``h = 0`` where ``radius <= 0``.
+
+    Returns
+    -------
+    ndarray
+        ``h`` per Eq. 21-23 with the sample covariance (divisor ``k - 1``).
+    """
+    kf = k.astype(np.float64)
+    h = np.zeros(k.shape, dtype=np.float64)
+    live = (k >= 2) & (radius > 0)
+    if not np.any(live):
+        return h
+    kl = kf[live]
+    mx = sx[live] / kl
+    my = sy[live] / kl
+    cxx = (sxx[live] - sx[live] * mx) / (kl - 1.0)
+    cyy = (syy[live] - sy[live] * my) / (kl - 1.0)
+    cxy = (sxy[live] - sx[live] * my) / (kl - 1.0)
+    two = k[live] == 2
+    trace = cxx + cyy
+    det = np.maximum(cxx * cyy - cxy * cxy, 0.0)
+    arg = np.where(two, trace * trace, det)
+    h[live] = 0.5 * np.log1p(ENTROPY_CONSTANT * arg)
+    return h
+
+
+def deci_from_entropy(h: FloatArray) -> FloatArray:
+    """``deci = 1 / h`` where ``h > 0``, else ``0`` (Eq. 20)."""
+    out = np.zeros_like(h)
+    np.divide(1.0, h, out=out, where=h > 0)
+    return out
+
+
+# --------------------------------------------------------------------------- kernels
+
+
+def _moments_stacked(x: FloatArray, y: FloatArray, r2: FloatArray):
+    """Moments for a stack of equal-size snapshots ``x, y, r2`` of shape ``(B, n)``.
+
+    Returns six ``(B, n)`` arrays ``k, sx, sy, sxx, syy, sxy``; row ``i`` of
+    snapshot ``b`` sums over ``j`` with ``|p_j - p_i|² <= r2_i``.
+    """
+    dx = x[:, None, :] - x[:, :, None]
+    dy = y[:, None, :] - y[:, :, None]
+    d2 = dx * dx
+    d2 += dy * dy
+    mask = d2 <= r2[:, :, None]
+    k = np.count_nonzero(mask, axis=2).astype(np.int64)
+    m = mask.astype(np.float64)
+    dxm = dx * m
+    dym = dy * m
+    sx = dxm.sum(axis=2)
+    sy = dym.sum(axis=2)
+    sxx = np.einsum("bij,bij->bi", dxm, dx)
+    syy = np.einsum("bij,bij->bi", dym, dy)
+    sxy = np.einsum("bij,bij->bi", dxm, dy)
+    return k, sx, sy, sxx, syy, sxy
+
+
+def _moments_rows(x: FloatArray, y: FloatArray, r2: FloatArray, rows: IntArray):
+    """Dense moments of the given rows of one large snapshot, block by block."""
+    n = x.shape[0]
+    out = [np.zeros(rows.shape[0], dtype=np.int64)] + [np.zeros(rows.shape[0]) for _ in range(5)]
+    step = max(1, BLOCK_ELEMENTS // max(n, 1))
+    for start in range(0, rows.shape[0], step):
+        sel = rows[start : start + step]
+        dx = x[None, :] - x[sel, None]
+        dy = y[None, :] - y[sel, None]
+        d2 = dx * dx
+        d2 += dy * dy
+        mask = d2 <= r2[sel, None]
+        m = mask.astype(np.float64)
+        dxm = dx * m
+        dym = dy * m
+        block = slice(start, start + sel.shape[0])
+        out[0][block] = np.count_nonzero(mask, axis=1)
+        out[1][block] = dxm.sum(axis=1)
+        out[2][block] = dym.sum(axis=1)
+        out[3][block] = np.einsum("ij,ij->i", dxm, dx)
+        out[4][block] = np.einsum("ij,ij->i", dym, dy)
+        out[5][block] = np.einsum("ij,ij->i", dxm, dy)
+    return tuple(out)
+
+
+def _moments_sparse(x: FloatArray, y: FloatArray, r: FloatArray, rows: IntArray, tree: cKDTree):
+    """Moments of the given rows from cKDTree candidate pairs (finite radii only)."""
+    r_max = float(r[rows].max()) * (1.0 + 1e-9)
+    pairs = tree.sparse_distance_matrix(tree, r_max, output_type="ndarray")
+    i = pairs["i"].astype(np.int64)
+    j = pairs["j"].astype(np.int64)
+    wanted = np.zeros(x.shape[0], dtype=bool)
+    wanted[rows] = True
+    dx = x[j] - x[i]
+    dy = y[j] - y[i]
+    keep = wanted[i] & (dx * dx + dy * dy <= r[i] * r[i])
+    i, dx, dy = i[keep], dx[keep], dy[keep]
+    n = x.shape[0]
+    k = np.bincount(i, minlength=n).astype(np.int64)
+    sx = np.bincount(i, weights=dx, minlength=n)
+    sy = np.bincount(i, weights=dy, minlength=n)
+    sxx = np.bincount(i, weights=dx * dx, minlength=n)
+    syy = np.bincount(i, weights=dy * dy, minlength=n)
+    sxy = np.bincount(i, weights=dx * dy, minlength=n)
+    return k[rows], sx[rows], sy[rows], sxx[rows], syy[rows], sxy[rows]
+
+
+def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray):
+    """Moments of one large snapshot: dense blocks, or KD-tree pairs when radii are small."""
+    n = x.shape[0]
+    r2 = r * r
+    finite = np.flatnonzero(np.isfinite(r))
+    infinite = np.flatnonzero(~np.isfinite(r))
+    k = np.zeros(n, dtype=np.int64)
+    sums = [np.zeros(n) for _ in range(5)]
+
+    use_sparse = False
+    tree = None
+    if finite.size:
+        xy = np.column_stack((x, y))
+        tree = cKDTree(xy)
+        r_max = float(r[finite].max())
+        # Pairs within the largest finite radius, counted in C: the KD path pays
+        # off when they are a small part of the n² the dense path touches.
+        use_sparse = tree.count_neighbors(tree, r_max) < 0.1 * n * n
+    groups = []
+    if finite.size:
+        groups.append((finite, use_sparse))
+    if infinite.size:
+        groups.append((infinite, False))
+    for rows, sparse in groups:
+        res = _moments_sparse(x, y, r, rows, tree) if sparse else _moments_rows(x, y, r2, rows)
+        k[rows] = res[0]
+        for s, v in zip(sums, res[1:], strict=True):
+            s[rows] = v
+    return (k, *sums)
+
+
+def _finish(k, sx, sy, sxx, syy, sxy, r):
+    h = entropy_from_moments(k, sx, sy, sxx, syy, sxy, r)
+    return h, deci_from_entropy(h)
+
+
+def _mean(values: FloatArray) -> float:
+    # The same summation as the batch form (np.add.reduceat), so both agree bit for bit.
+    return float(np.add.reduceat(values, [0])[0]) / values.shape[0]
+
+
+# --------------------------------------------------------------------------- public API
+
+
+def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
+    """DECI of one 2-D point cloud with per-point search radii.
+
+    Parameters
+    ----------
+    points : array_like, shape (n, 2)
+        Finite x, y coordinates (degrees for AIS snapshots; any length unit
+        otherwise, the radii in the same unit).
+    radii : float or array_like, shape (n,)
+        Search radius of each point (a scalar applies to all). ``inf`` means
+        every point; ``0`` gives ``h = 0``. Must not be NaN or negative.
+
+    Returns
+    -------
+    DeciResult
+        ``index`` (DECI, ``None`` when ``n = 0``), and per point ``values``
+        (deci), ``entropy`` (h, nats) and ``neighbours`` (k).
+
+    Raises
+    ------
+    InputError
+        (a ``ValueError``) for a non-``(n, 2)`` or non-finite ``points``, or
+        NaN, negative or mis-shaped ``radii``.
+
+    Examples
+    --------
+    Three points, two of them within reach of each other:
+
+    >>> res = compute_deci([[0.0, 0.0], [1.0, 0.0], [10.0, 0.0]], 2.0)
+    >>> res.neighbours.tolist()
+    [2, 2, 1]
+    >>> h = 0.5 * math.log1p(ENTROPY_CONSTANT * 0.5 ** 2)   # trace of Σ is 0.5
+    >>> bool(np.isclose(res.entropy[0], h)), res.values[2]
+    (True, np.float64(0.0))
+    >>> bool(np.isclose(res.index, 2 / h / 3))
+    True
+
+    An empty cloud has no index:
+
+    >>> compute_deci(np.empty((0, 2)), 1.0).index is None
+    True
+    """
+    pts = _check_points(points)
+    n = pts.shape[0]
+    r = _check_radii(radii, n)
+    if n == 0:
+        empty = np.zeros(0)
+        return DeciResult(None, empty, empty.copy(), np.zeros(0, dtype=np.int64))
+    x = pts[:, 0].copy()
+    y = pts[:, 1].copy()
+    if n <= SMALL_SNAPSHOT_MAX:
+        moments = [m[0] for m in _moments_stacked(x[None, :], y[None, :], (r * r)[None, :])]
+    else:
+        moments = list(_moments_large(x, y, r))
+    h, values = _finish(*moments, r)
+    return DeciResult(_mean(values), values, h, moments[0])
+
+
+def compute_deci_batch(
+    keys: npt.ArrayLike, x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike
+) -> BatchResult:
+    """DECI of many snapshots at once from columnar input.
+
+    Rows sharing a key form one snapshot (one area and minute). Each snapshot
+    gets exactly (bit for bit) what :func:`compute_deci` gives for it.
+
+    Parameters
+    ----------
+    keys : array_like, shape (N,)
+        Snapshot key of each row (for example int64 minute numbers, or a
+        combined area/minute code). Any sortable dtype.
+    x, y : array_like, shape (N,)
+        Finite coordinates.
+    radius : array_like, shape (N,)
+        Per-row search radius (``inf`` allowed; not NaN, not negative).
+
+    Returns
+    -------
+    BatchResult
+        Sorted distinct ``keys`` with their ``index`` (DECI) and ``n``, and
+        per-row ``values``, ``entropy`` and ``neighbours`` in input order.
+
+    Examples
+    --------
+    >>> res = compute_deci_batch([7, 7, 3], [0.0, 1.0, 5.0], [0.0, 0.0, 5.0], [2.0, 2.0, 2.0])
+    >>> res.keys.tolist(), res.n.tolist(), res.index[0]
+    ([3, 7], [1, 2], np.float64(0.0))
+    """
+    keys_arr = np.asarray(keys)
+    if keys_arr.ndim != 1:
+        raise InputError(f"keys must be 1-D, got shape {keys_arr.shape}", details={"parameter": "keys"})
+    total = keys_arr.shape[0]
+    pts = _check_points(
+        np.column_stack((np.asarray(x, dtype=np.float64).reshape(-1), np.asarray(y, dtype=np.float64).reshape(-1)))
+        if np.asarray(x).shape == (total,) and np.asarray(y).shape == (total,)
+        else _shape_error(total, x, y),
+        name="x/y",
+    )
+    r_all = _check_radii(radius, total, name="radius")
+
+    values = np.zeros(total)
+    entropy = np.zeros(total)
+    neighbours = np.zeros(total, dtype=np.int64)
+    if total == 0:
+        return BatchResult(keys_arr[:0], np.zeros(0), np.zeros(0, dtype=np.int64), values, entropy, neighbours)
+
+    order = np.argsort(keys_arr, kind="stable")
+    sorted_keys = keys_arr[order]
+    boundary = np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1
+    starts = np.concatenate(([0], boundary)).astype(np.int64)
+    sizes = np.diff(np.concatenate((starts, [total]))).astype(np.int64)
+    xs = pts[order, 0]
+    ys = pts[order, 1]
+    rs = r_all[order]
+    r2s = rs * rs
+    v_sorted = np.zeros(total)
+    h_sorted = np.zeros(total)
+    k_sorted = np.zeros(total, dtype=np.int64)
+
+    for size in np.unique(sizes):
+        size = int(size)
+        group_starts = starts[sizes == size]
+        if size <= SMALL_SNAPSHOT_MAX:
+            per_block = max(1, BLOCK_ELEMENTS // (size * size))
+            for b in range(0, group_starts.shape[0], per_block):
+                idx = group_starts[b : b + per_block, None] + np.arange(size)
+                k, sx, sy, sxx, syy, sxy = _moments_stacked(xs[idx], ys[idx], r2s[idx])
+                flat = idx.reshape(-1)
+                rr = rs[flat]
+                h, v = _finish(k.reshape(-1), sx.reshape(-1), sy.reshape(-1), sxx.reshape(-1),
+                               syy.reshape(-1), sxy.reshape(-1), rr)
+                h_sorted[flat] = h
+                v_sorted[flat] = v
+                k_sorted[flat] = k.reshape(-1)
+        else:
+            for s in group_starts:
+                sl = slice(int(s), int(s) + size)
+                moments = _moments_large(xs[sl], ys[sl], rs[sl])
+                h, v = _finish(*moments, rs[sl])
+                h_sorted[sl] = h
+                v_sorted[sl] = v
+                k_sorted[sl] = moments[0]
+
+    index = np.add.reduceat(v_sorted, starts) / sizes
+    values[order] = v_sorted
+    entropy[order] = h_sorted
+    neighbours[order] = k_sorted
+    return BatchResult(sorted_keys[starts], index, sizes, values, entropy, neighbours)
+
+
+def _shape_error(total: int, x: npt.ArrayLike, y: npt.ArrayLike):
+    raise InputError(
+        f"x and y must have shape ({total},) like keys, got {np.asarray(x).shape} and {np.asarray(y).shape}",
+        details={"parameter": "x/y"},
+    )

@@ -1,0 +1,332 @@
+"""One typed settings object for every program of the project.
+
+``load_settings(path)`` reads a TOML file (``config/default.toml`` when no
+path is given), applies environment overrides named
+``DECI_<SECTION>__<KEY>`` (for example ``DECI_STORE__DATABASE_URL``), and
+validates the result. Unknown keys, wrong types and inconsistent values stop
+start-up with a :class:`~ingest.errors.ConfigError` whose message names the
+key and says how to fix it.
+
+Paths in the file (``store.data_dir``, an area's ``geojson``, a
+``sqlite:///`` database path) are kept as written; :meth:`Settings.resolve`
+makes relative data paths absolute against the working directory and area
+files against the config file's directory.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import os
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from ingest.errors import ConfigError
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = PROJECT_ROOT / "config" / "default.toml"
+ENV_PREFIX = "DECI_"
+
+CoordMode = Literal["degrees", "local"]
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EngineSettings(_Section):
+    coeff: float = Field(1000.0, ge=0)
+    coord_mode: CoordMode = "degrees"
+    earth_radius_m: float = Field(6_371_000.0, gt=0)
+
+
+class SnapshotSettings(_Section):
+    minute_s: int = Field(60, ge=60, le=60)
+    hold_s: float = Field(0.0, ge=0)
+    interval_window_s: float = Field(600.0, gt=0)
+    max_gap_s: float = Field(600.0, gt=0)
+    dedup_window_s: float = Field(10.0, ge=0)
+    min_distance_m: float = Field(1.0, gt=0)
+    default_length_m: float = Field(0.0, ge=0)
+
+
+class ColumnMapping(_Section):
+    """Generic export: our field name = the file's column name."""
+
+    time: str | None = None
+    mmsi: str | None = None
+    lat: str | None = None
+    lon: str | None = None
+    sog_knots: str | None = None
+    cog_deg: str | None = None
+    heading_deg: str | None = None
+    length_m: str | None = None
+    ship_class: str | None = None
+
+
+class IngestSettings(_Section):
+    fragment_expiry_s: float = Field(10.0, gt=0)
+    lateness_s: float = Field(5.0, ge=0)
+    rejects_file: str = ""
+    reconnect_min_s: float = Field(0.5, gt=0)
+    reconnect_max_s: float = Field(30.0, gt=0)
+    silence_timeout_s: float = Field(60.0, gt=0)
+    columns: ColumnMapping = ColumnMapping()
+
+
+class StoreSettings(_Section):
+    data_dir: str = "var"
+    database_url: str = "sqlite:///var/deci.sqlite"
+    write_ships: bool = True
+
+
+class ApiSettings(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    api_keys: tuple[str, ...] = ()
+    cors_origins: tuple[str, ...] = ()
+    default_page_size: int = Field(1440, gt=0)
+    max_page_size: int = Field(10000, gt=0)
+    max_request_bytes: int = Field(65536, gt=0)
+    live_fresh_s: float = Field(180.0, gt=0)
+    stream_poll_s: float = Field(1.0, gt=0)
+
+    @field_validator("api_keys")
+    @classmethod
+    def _hex_digests(cls, keys: tuple[str, ...]) -> tuple[str, ...]:
+        for key in keys:
+            if len(key) != 64 or any(c not in "0123456789abcdef" for c in key.lower()):
+                raise ValueError(
+                    "api_keys holds SHA-256 hex digests, not tokens: store "
+                    "`python -c \"import hashlib,sys; print(hashlib.sha256(sys.argv[1].encode()).hexdigest())\" TOKEN`"
+                )
+        return tuple(k.lower() for k in keys)
+
+    @model_validator(mode="after")
+    def _pages(self) -> ApiSettings:
+        if self.default_page_size > self.max_page_size:
+            raise ValueError("default_page_size must not exceed max_page_size")
+        return self
+
+
+class DashboardSettings(_Section):
+    tile_url: str = ""
+
+
+class SimulateSettings(_Section):
+    ships: int = Field(30, ge=1)
+    seed: int = 1
+    speed: float = Field(1.0, ge=0)
+
+
+class AreaSettings(_Section):
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$")
+    bbox: tuple[float, float, float, float] | None = None
+    geojson: str | None = None
+    timezone: str = "UTC"
+    coord_mode: CoordMode | None = None
+
+    @field_validator("timezone")
+    @classmethod
+    def _known_zone(cls, tz: str) -> str:
+        try:
+            ZoneInfo(tz)
+        except (ZoneInfoNotFoundError, ValueError):
+            raise ValueError(f"unknown time zone {tz!r}: use an IANA name such as 'Europe/Rome' or 'UTC'") from None
+        return tz
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> AreaSettings:
+        if (self.bbox is None) == (self.geojson is None):
+            raise ValueError("give exactly one of bbox = [lon_min, lat_min, lon_max, lat_max] or geojson = 'file'")
+        if self.bbox is not None:
+            lon0, lat0, lon1, lat1 = self.bbox
+            if not (-180 <= lon0 < lon1 <= 180 and -90 <= lat0 < lat1 <= 90):
+                raise ValueError("bbox must be [lon_min, lat_min, lon_max, lat_max] with min < max, in degrees")
+        return self
+
+
+class Settings(_Section):
+    """Every setting of the service; see ``config/default.toml`` for each key's meaning."""
+
+    engine: EngineSettings = EngineSettings()
+    snapshot: SnapshotSettings = SnapshotSettings()
+    ingest: IngestSettings = IngestSettings()
+    store: StoreSettings = StoreSettings()
+    api: ApiSettings = ApiSettings()
+    dashboard: DashboardSettings = DashboardSettings()
+    simulate: SimulateSettings = SimulateSettings()
+    areas: tuple[AreaSettings, ...] = ()
+    config_path: str | None = None
+    """Where the settings were read from (set by :func:`load_settings`)."""
+
+    @model_validator(mode="after")
+    def _unique_areas(self) -> Settings:
+        names = [a.name for a in self.areas]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"area names must be unique; repeated: {', '.join(dupes)}")
+        return self
+
+    # ------------------------------------------------------------------ helpers
+
+    def area(self, name: str) -> AreaSettings:
+        """The area called ``name``; :class:`ConfigError` listing the known ones otherwise."""
+        for a in self.areas:
+            if a.name == name:
+                return a
+        known = ", ".join(a.name for a in self.areas) or "(none configured)"
+        raise ConfigError(f"unknown area {name!r}; configured areas: {known}", details={"area": name})
+
+    def coord_mode_of(self, area: AreaSettings) -> str:
+        """The coordinate mode used for ``area`` (its own, else ``engine.coord_mode``)."""
+        return area.coord_mode or self.engine.coord_mode
+
+    @property
+    def config_dir(self) -> Path:
+        return Path(self.config_path).resolve().parent if self.config_path else DEFAULT_CONFIG.parent
+
+    def geojson_path(self, area: AreaSettings) -> Path | None:
+        """Absolute path of an area's GeoJSON file (relative to the config file)."""
+        if area.geojson is None:
+            return None
+        p = Path(area.geojson)
+        return p if p.is_absolute() else self.config_dir / p
+
+    @property
+    def data_dir(self) -> Path:
+        return Path(self.store.data_dir).resolve()
+
+    @property
+    def parquet_dir(self) -> Path:
+        return self.data_dir / "parquet"
+
+    def with_overrides(self, **sections: dict[str, Any]) -> Settings:
+        """A copy with some keys replaced, validated like a file: ``with_overrides(store={...})``."""
+        data = self.model_dump()
+        for section, values in sections.items():
+            if section == "areas":
+                data["areas"] = values
+            else:
+                data.setdefault(section, {}).update(values)
+        return _validate(data, source="overrides")
+
+
+def _parse_env_value(raw: str) -> Any:
+    """Environment values: TOML literals when they parse (numbers, booleans, arrays), else strings."""
+    try:
+        return tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        if "," in raw and not raw.strip().startswith(("sqlite", "postgres", "http")):
+            return [part.strip() for part in raw.split(",") if part.strip()]
+        return raw
+
+
+def _apply_env(data: dict[str, Any], environ: dict[str, str]) -> None:
+    for name, raw in environ.items():
+        if not name.startswith(ENV_PREFIX) or "__" not in name:
+            continue
+        section, _, key = name[len(ENV_PREFIX) :].lower().partition("__")
+        if section == "areas":
+            raise ConfigError(f"{name}: areas cannot be set from the environment; edit the config file")
+        if section not in Settings.model_fields or section == "config_path":
+            raise ConfigError(
+                f"{name}: unknown section {section!r}; sections are "
+                + ", ".join(s for s in Settings.model_fields if s not in ("areas", "config_path")),
+            )
+        value = _parse_env_value(raw)
+        if key in ("api_keys", "cors_origins") and isinstance(value, str):
+            value = [value]
+        data.setdefault(section, {})
+        if not isinstance(data[section], dict):
+            raise ConfigError(f"{name}: [{section}] is not a table in the config file")
+        data[section][key] = value
+
+
+def _hint_for(loc: tuple[Any, ...], kind: str) -> str:
+    path = [str(p) for p in loc if not isinstance(p, int)]
+    if kind == "extra_forbidden" and path:
+        model: Any = Settings
+        for part in path[:-1]:
+            field = model.model_fields.get(part) if hasattr(model, "model_fields") else None
+            if field is None:
+                break
+            ann = field.annotation
+            model = getattr(ann, "__args__", (ann,))[0] if part == "areas" else ann
+        known = list(getattr(model, "model_fields", {}))
+        close = difflib.get_close_matches(path[-1], known, n=1)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        return f"{hint}known keys here: {', '.join(k for k in known if k != 'config_path')}; remove or rename it"
+    if kind in ("float_parsing", "int_parsing", "bool_parsing", "int_from_float"):
+        return "write numbers and booleans without quotes (port = 8000, write_ships = true)"
+    return ""
+
+
+def _validate(data: dict[str, Any], *, source: str) -> Settings:
+    try:
+        return Settings.model_validate(data)
+    except ValidationError as exc:
+        lines = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in err["loc"])
+            hint = _hint_for(tuple(err["loc"]), err["type"])
+            msg = err["msg"].removeprefix("Value error, ")
+            lines.append(f"  {loc}: {msg}" + (f" ({hint})" if hint else ""))
+        raise ConfigError(
+            f"invalid configuration in {source}:\n" + "\n".join(lines),
+            details={"errors": [{"loc": list(map(str, e["loc"])), "msg": e["msg"]} for e in exc.errors()]},
+        ) from None
+
+
+def load_settings(path: str | os.PathLike[str] | None = None, *, environ: dict[str, str] | None = None) -> Settings:
+    """Read, override from the environment and validate the configuration.
+
+    Parameters
+    ----------
+    path : path-like, optional
+        A TOML file; ``config/default.toml`` when omitted (or when the
+        environment variable ``DECI_CONFIG`` names another file).
+    environ : dict, optional
+        Environment to read overrides from (``os.environ`` by default).
+
+    Raises
+    ------
+    ConfigError
+        When the file is missing or not TOML, or a key is unknown or invalid;
+        the message names the key and the fix.
+    """
+    env = dict(os.environ if environ is None else environ)
+    chosen = Path(path) if path is not None else Path(env.get("DECI_CONFIG", DEFAULT_CONFIG))
+    try:
+        text = chosen.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ConfigError(
+            f"config file {chosen} not found: pass --config PATH, or copy config/default.toml and edit it"
+        ) from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{chosen} is not valid TOML: {exc}") from None
+    if "config_path" in data:
+        raise ConfigError(f"{chosen}: 'config_path' is set by the loader, remove it from the file")
+    _apply_env(data, env)
+    data["config_path"] = str(chosen.resolve())
+    settings = _validate(data, source=str(chosen))
+    for area in settings.areas:
+        gj = settings.geojson_path(area)
+        if gj is not None and not gj.is_file():
+            raise ConfigError(
+                f"area {area.name!r}: geojson file {gj} not found (paths are relative to the config file)"
+            )
+    return settings
+
+
+def settings_as_json(settings: Settings) -> str:
+    """The effective settings as JSON (API keys redacted), for logs and ``--print-config``."""
+    data = settings.model_dump()
+    data["api"]["api_keys"] = [f"{k[:8]}…" for k in data["api"]["api_keys"]]
+    return json.dumps(data, indent=2, default=str)
