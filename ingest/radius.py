@@ -51,6 +51,52 @@ def _column(name: str, value: npt.ArrayLike, n: int) -> FloatArray:
     return arr
 
 
+DENSE_MAX: int = 64
+"""Snapshots up to this many ships get ``d_min`` from dense pairwise distances; larger ones from a k-d tree."""
+
+BLOCK_ELEMENTS: int = 1 << 20
+"""Pair elements per stacked dense block (bounds the memory of the batch form)."""
+
+
+def _row_sums(a: FloatArray) -> FloatArray:
+    """Sums of the rows of a ``(B, n)`` array, added left to right.
+
+    A fixed summation order, independent of ``B``, so one snapshot alone and
+    the same snapshot in a stack give bit-identical sums.
+    """
+    acc = a[:, 0].copy()
+    for j in range(1, a.shape[1]):
+        acc += a[:, j]
+    return acc
+
+
+def _largest_eigenvalue_stacked(x: FloatArray, y: FloatArray) -> FloatArray:
+    """:func:`largest_eigenvalue` of each row of ``(B, n)`` arrays, ``n >= 2``."""
+    n = x.shape[1]
+    dx = x - (_row_sums(x) / n)[:, None]
+    dy = y - (_row_sums(y) / n)[:, None]
+    sxx = _row_sums(dx * dx) / (n - 1)
+    syy = _row_sums(dy * dy) / (n - 1)
+    sxy = _row_sums(dx * dy) / (n - 1)
+    half_trace = 0.5 * (sxx + syy)
+    return half_trace + np.hypot(0.5 * (sxx - syy), sxy)
+
+
+def _nearest_stacked(x: FloatArray, y: FloatArray) -> FloatArray:
+    """Nearest-other distances for each row of ``(B, n)`` arrays, ``2 <= n <= DENSE_MAX``."""
+    n = x.shape[1]
+    d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2
+    diag = np.arange(n)
+    d2[:, diag, diag] = np.inf
+    return np.sqrt(d2.min(axis=2))
+
+
+def _nearest_tree(x: FloatArray, y: FloatArray) -> FloatArray:
+    xy = np.column_stack((x, y))
+    dist, _ = cKDTree(xy).query(xy, k=2)
+    return np.asarray(dist[:, 1], dtype=np.float64)
+
+
 def largest_eigenvalue(x: FloatArray, y: FloatArray) -> float:
     """Largest eigenvalue of the 2x2 sample covariance (divisor ``n - 1``) of ``(x, y)``.
 
@@ -64,13 +110,9 @@ def largest_eigenvalue(x: FloatArray, y: FloatArray) -> float:
     n = x.shape[0]
     if n < 2:
         return 0.0
-    dx = x - x.mean()
-    dy = y - y.mean()
-    sxx = float(dx @ dx) / (n - 1)
-    syy = float(dy @ dy) / (n - 1)
-    sxy = float(dx @ dy) / (n - 1)
-    half_trace = 0.5 * (sxx + syy)
-    return half_trace + float(np.hypot(0.5 * (sxx - syy), sxy))
+    x2 = np.asarray(x, dtype=np.float64)[None, :]
+    y2 = np.asarray(y, dtype=np.float64)[None, :]
+    return float(_largest_eigenvalue_stacked(x2, y2)[0])
 
 
 def nearest_other_distance(x: FloatArray, y: FloatArray) -> FloatArray:
@@ -78,13 +120,36 @@ def nearest_other_distance(x: FloatArray, y: FloatArray) -> FloatArray:
     n = x.shape[0]
     if n < 2:
         return np.full(n, np.nan)
-    xy = np.column_stack((x, y))
-    if n <= 64:
-        d2 = (x[:, None] - x[None, :]) ** 2 + (y[:, None] - y[None, :]) ** 2
-        np.fill_diagonal(d2, np.inf)
-        return np.sqrt(d2.min(axis=1))
-    dist, _ = cKDTree(xy).query(xy, k=2)
-    return dist[:, 1]
+    if n <= DENSE_MAX:
+        return _nearest_stacked(np.asarray(x, dtype=np.float64)[None, :], np.asarray(y, dtype=np.float64)[None, :])[0]
+    return _nearest_tree(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
+
+
+def _check_params(coeff: float, min_distance_m: float) -> None:
+    if not np.isfinite(coeff) or coeff < 0:
+        raise InputError(f"coeff must be a finite number >= 0, got {coeff}", details={"parameter": "coeff"})
+    if not np.isfinite(min_distance_m) or min_distance_m <= 0:
+        raise InputError(
+            f"min_distance_m must be a finite number > 0, got {min_distance_m}",
+            details={"parameter": "min_distance_m"},
+        )
+
+
+def _c_m(
+    sog: FloatArray, t: FloatArray, length: FloatArray, d_min: FloatArray, coeff: float, earth_radius_m: float
+) -> FloatArray:
+    """``c_m`` of Eq. 26, 0 where speed, interval or length is unknown or not positive."""
+    speed_deg_s = knots_to_degrees_per_s(sog, earth_radius_m=earth_radius_m)
+    length_deg = metres_to_degrees(length, earth_radius_m=earth_radius_m)
+    known = (
+        np.isfinite(speed_deg_s) & (speed_deg_s > 0)
+        & np.isfinite(t) & (t > 0)
+        & np.isfinite(length_deg) & (length_deg > 0)
+        & np.isfinite(d_min)
+    )
+    c_m = np.zeros(sog.shape[0])
+    c_m[known] = coeff * np.sqrt(speed_deg_s[known] * t[known] * length_deg[known] / d_min[known])
+    return c_m
 
 
 def radius_terms(
@@ -112,13 +177,7 @@ def radius_terms(
             "x_deg and y_deg must be finite: drop or repair ships without a position first",
             details={"parameter": "x_deg/y_deg"},
         )
-    if not np.isfinite(coeff) or coeff < 0:
-        raise InputError(f"coeff must be a finite number >= 0, got {coeff}", details={"parameter": "coeff"})
-    if not np.isfinite(min_distance_m) or min_distance_m <= 0:
-        raise InputError(
-            f"min_distance_m must be a finite number > 0, got {min_distance_m}",
-            details={"parameter": "min_distance_m"},
-        )
+    _check_params(coeff, min_distance_m)
 
     zeros = np.zeros(n)
     if n < 2:
@@ -128,16 +187,8 @@ def radius_terms(
     d_min = np.maximum(
         nearest_other_distance(x, y), metres_to_degrees(min_distance_m, earth_radius_m=earth_radius_m)
     )
-    speed_deg_s = knots_to_degrees_per_s(sog, earth_radius_m=earth_radius_m)
-    length_deg = metres_to_degrees(length, earth_radius_m=earth_radius_m)
     # Unknown (NaN), zero or negative speed, interval or length: the ship gets r = 0.
-    known = (
-        np.isfinite(speed_deg_s) & (speed_deg_s > 0)
-        & np.isfinite(t) & (t > 0)
-        & np.isfinite(length_deg) & (length_deg > 0)
-    )
-    c_m = np.zeros(n)
-    c_m[known] = coeff * np.sqrt(speed_deg_s[known] * t[known] * length_deg[known] / d_min[known])
+    c_m = _c_m(sog, t, length, d_min, coeff, earth_radius_m)
     radius = c_m * np.sqrt(lam)
     return RadiusTerms(radius, d_min, c_m, lam)
 
@@ -182,7 +233,7 @@ def search_radii(
     Two ships 0.01 degrees apart, one moving at 10 kn, 185 m long, reporting every 10 s:
 
     >>> r = search_radii([15.6, 15.61], [38.0, 38.0], [10.0, 0.0], [10.0, 10.0], [185.0, 50.0])
-    >>> r[1]
+    >>> float(r[1])
     0.0
     >>> bool(r[0] > 0)
     True
@@ -190,3 +241,100 @@ def search_radii(
     return radius_terms(
         x_deg, y_deg, sog_knots, interval_s, length_m, coeff=coeff, min_distance_m=min_distance_m
     ).radius_deg
+
+
+class BatchRadiusTerms(NamedTuple):
+    """:class:`RadiusTerms` of many snapshots at once, every field ``(N,)`` in input row order."""
+
+    radius_deg: FloatArray
+    d_min_deg: FloatArray
+    c_m: FloatArray
+    lambda_max: FloatArray
+    """The row's snapshot ``lambda_max`` (0 for a snapshot of one ship)."""
+
+
+def radius_terms_batch(
+    keys: npt.ArrayLike,
+    x_deg: npt.ArrayLike,
+    y_deg: npt.ArrayLike,
+    sog_knots: npt.ArrayLike,
+    interval_s: npt.ArrayLike,
+    length_m: npt.ArrayLike,
+    *,
+    coeff: float = 1000.0,
+    min_distance_m: float = 1.0,
+    earth_radius_m: float = EARTH_RADIUS_M,
+) -> BatchRadiusTerms:
+    """:func:`radius_terms` of many snapshots in one call.
+
+    Parameters
+    ----------
+    keys : array_like, shape (N,)
+        Snapshot id of each row (any sortable values; rows of one snapshot
+        need not be adjacent). Within a snapshot the rows keep their input
+        order, which fixes the order of the sums.
+    x_deg, y_deg, sog_knots, interval_s, length_m : array_like, shape (N,)
+        As for :func:`search_radii`.
+    coeff, min_distance_m, earth_radius_m : float, optional
+        As for :func:`radius_terms`.
+
+    Returns
+    -------
+    BatchRadiusTerms
+        Per row. Bit-identical to :func:`radius_terms` called on each
+        snapshot's rows in the same order: both run the same kernels
+        (fixed-order row sums for ``lambda_max``; dense pairwise distances
+        up to ``DENSE_MAX`` ships, a k-d tree above).
+
+    Notes
+    -----
+    Snapshots are grouped by size; each size is one stacked ``(B, n)``
+    computation (dense ``(B, n, n)`` blocks of at most ``BLOCK_ELEMENTS``
+    for ``d_min``), so the Python loop runs over distinct sizes, never over
+    snapshots, except for the k-d tree of snapshots above ``DENSE_MAX``.
+    """
+    x = np.asarray(x_deg, dtype=np.float64)
+    if x.ndim != 1:
+        raise InputError(f"x_deg must be 1-D, got shape {x.shape}", details={"parameter": "x_deg"})
+    n = x.shape[0]
+    k = np.asarray(keys)
+    if k.shape != (n,):
+        raise InputError(f"keys must have shape ({n},) like x_deg, got {k.shape}", details={"parameter": "keys"})
+    y = _column("y_deg", y_deg, n)
+    sog = _column("sog_knots", sog_knots, n)
+    t = _column("interval_s", interval_s, n)
+    length = _column("length_m", length_m, n)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise InputError(
+            "x_deg and y_deg must be finite: drop or repair ships without a position first",
+            details={"parameter": "x_deg/y_deg"},
+        )
+    _check_params(coeff, min_distance_m)
+
+    lam = np.zeros(n)
+    d_raw = np.full(n, np.nan)
+    if n:
+        order = np.argsort(k, kind="stable")
+        ks = k[order]
+        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
+        sizes = np.diff(np.r_[starts, n])
+        xs, ys = x[order], y[order]
+        for size in np.unique(sizes):
+            if size < 2:
+                continue
+            g = starts[sizes == size]
+            rows = g[:, None] + np.arange(size)[None, :]  # (B, size) positions in sorted order
+            gx, gy = xs[rows], ys[rows]
+            lam[order[rows]] = _largest_eigenvalue_stacked(gx, gy)[:, None]
+            if size <= DENSE_MAX:
+                step = max(1, BLOCK_ELEMENTS // (size * size))
+                for b0 in range(0, rows.shape[0], step):
+                    blk = slice(b0, b0 + step)
+                    d_raw[order[rows[blk]]] = _nearest_stacked(gx[blk], gy[blk])
+            else:
+                for r_idx in rows:
+                    d_raw[order[r_idx]] = _nearest_tree(xs[r_idx], ys[r_idx])
+    d_min = np.maximum(d_raw, metres_to_degrees(min_distance_m, earth_radius_m=earth_radius_m))
+    c_m = _c_m(sog, t, length, d_min, coeff, earth_radius_m)
+    radius = c_m * np.sqrt(lam)
+    return BatchRadiusTerms(radius, d_min, c_m, lam)
