@@ -222,10 +222,34 @@ def entropy_from_moments(
     cxy = (sxy[live] - sx[live] * my) / (kl - 1.0)
     two = k[live] == 2
     trace = cxx + cyy
-    det = np.maximum(cxx * cyy - cxy * cxy, 0.0)
+    det = _resolved_det(kl, sxx[live], syy[live], cxx, cyy, cxy)
     arg = np.where(two, trace * trace, det)
     h[live] = 0.5 * np.log1p(ENTROPY_CONSTANT * arg)
     return h
+
+
+def _resolved_det(kl, sxx, syy, cxx, cyy, cxy):
+    """``det Σ``, or 0 where it is not larger than its own rounding-error bound.
+
+    The moments are sums of ``k`` rounded products, so ``cxx``, ``cyy`` and
+    ``cxy`` each carry an absolute error of at most about ``γ sxx / (k - 1)``,
+    ``γ syy / (k - 1)`` and ``γ sqrt(sxx syy) / (k - 1)`` with
+    ``γ = 2 (k + 4) ε`` (``ε`` the double-precision unit roundoff, with a
+    factor 2 to spare). The error of ``cxx cyy - cxy²`` is then at most
+    ``cyy Exx + cxx Eyy + 2 |cxy| Exy``. A determinant below that bound cannot
+    be told from zero at double precision: such a neighbourhood is collinear
+    as far as the data can say (two ships at one spot plus a third, for
+    example, whose exact determinant is 0 but whose rounded one is ±1e-35),
+    and METHOD.md §1 gives collinear neighbourhoods ``h = 0``. Without this,
+    rounding noise of 1e-19 would become a deci of 1e18.
+    """
+    gamma = 2.0 * (kl + 4.0) * np.finfo(np.float64).eps / (kl - 1.0)
+    exx = gamma * sxx
+    eyy = gamma * syy
+    exy = gamma * np.sqrt(sxx * syy)
+    det = cxx * cyy - cxy * cxy
+    bound = np.abs(cyy) * exx + np.abs(cxx) * eyy + 2.0 * np.abs(cxy) * exy
+    return np.where(det > bound, det, 0.0)
 
 
 def deci_from_entropy(h: FloatArray) -> FloatArray:
