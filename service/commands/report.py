@@ -1,17 +1,90 @@
-"""`deci report`: not built yet."""
+"""`deci report`: the monthly (or yearly) report of one area: JSON, CSV, charts and an HTML page."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 
 from service.commands._common import add_config
 
+DEFAULT_OUT = "reports/{area}/{period}"
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("report", help="(not built yet)", description="(not built yet)")
+    p = sub.add_parser(
+        "report",
+        help="monthly/yearly report of an area (JSON, CSV, PNG/SVG charts, HTML)",
+        description=(
+            "Write the report of one area for a calendar month (or a year) in the area's time zone: "
+            "report.json and report.csv (Table 10 row, the 24 hour-of-day means, busiest and quietest "
+            "hours and days, minutes covered, ship counts, ingest quality), charts as PNG and SVG "
+            "(hour-of-day profile against the previous months, ln DECI and ships at each hour, the "
+            "distribution of per-minute ln DECI) and a self-contained report.html. Re-running "
+            "overwrites the same files with the same content. Exits with status 3 when the period "
+            "has no stored minute."
+        ),
+    )
     add_config(p)
+    p.add_argument("--area", required=True, metavar="NAME", help="a configured area")
+    when = p.add_mutually_exclusive_group(required=True)
+    when.add_argument(
+        "--month",
+        metavar="YYYY-MM",
+        help="the month to report, or 'previous' for the month before the current one (in the area's time zone)",
+    )
+    when.add_argument("--year", metavar="YYYY", help="report the twelve months of a year")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        default=DEFAULT_OUT,
+        help=f"output directory; {{area}} and {{period}} are filled in (default: {DEFAULT_OUT})",
+    )
+    p.add_argument(
+        "--api",
+        metavar="URL",
+        default=None,
+        help="take the aggregates from a running DECI API at this base URL (e.g. http://127.0.0.1:8000) "
+        "instead of reading the store; the bearer token, if any, from $DECI_API_TOKEN",
+    )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise SystemExit("deci report: not built yet")
+    import os
+    from datetime import UTC, datetime
+
+    from service import reports
+    from service.commands._common import load
+
+    settings = load(args)
+    area = settings.area(args.area)
+    if args.year:
+        period = reports.Period.year(args.year)
+    elif args.month.strip().lower() == "previous":
+        period = reports.Period.previous_month(datetime.now(UTC), area.timezone)
+    else:
+        period = reports.Period.month(args.month.strip())
+
+    if args.api:
+        import httpx
+
+        token = os.environ.get("DECI_API_TOKEN")
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        with httpx.Client(base_url=args.api.rstrip("/"), headers=headers, timeout=60.0) as client:
+            data = reports.data_from_api(client, area.name, period, settings=settings)
+    else:
+        data = reports.data_from_store(settings, area.name, period)
+
+    out = reports.output_dir(args.out, area=area.name, period=period)
+    try:
+        summary = reports.write_report(data, out)
+    except reports.NoData as exc:
+        print(f"deci report: no data: {exc.message}", file=sys.stderr)
+        return 3
+    tot = summary["total"]
+    print(
+        f"deci report: {area.name} {period.label}: {tot['minutes']} minutes, mean ln DECI {tot['mean']:.4f} "
+        f"-> {out}/report.html",
+        file=sys.stderr,
+    )
+    return 0
