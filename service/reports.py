@@ -419,6 +419,59 @@ def _add_store_extras(data: ReportData, settings: Any, rows_period: dict | None)
         data.ingest = summarise_ingest(stats)
 
 
+# --------------------------------------------------------------------------- the SQL aggregates as a source
+
+
+def data_from_aggregates(settings: Any, area: str, period: Period) -> ReportData:
+    """A report's data from :mod:`service.aggregates` (the SQL the API runs) on the store.
+
+    The per-minute rows of the period are read too, for the distribution,
+    ship counts and daily means.
+    """
+    import sqlalchemy as sa
+
+    from service import aggregates
+
+    a = settings.area(area)
+    start, end = period.utc_bounds(a.timezone)
+    rows = read_store_rows(settings, area, start, end)
+    minutes = _minutes_frame(rows["minutes"])
+    months = period.comparison_months() + period.months
+    engine = sa.create_engine(settings.store.database_url)
+    try:
+        with engine.connect() as conn:
+            if not sa.inspect(conn).has_table("minutes"):
+                monthly, hourly, points = [], [], []
+            else:
+                monthly = [m.as_dict() for m in aggregates.monthly(
+                    conn, area, start_month=period.first_month, end_month=period.last_month)]
+                hourly = [h.as_dict() for h in aggregates.hourly(
+                    conn, area, start_month=months[0], end_month=months[-1])]
+                dates = sorted(set(_local(minutes["minute"], a.timezone).dt.strftime("%Y-%m-%d"))) if len(minutes) else []
+                points = [
+                    {"date": d, **p.as_dict()} for d in dates for p in aggregates.daily(conn, area, d)
+                ]
+    finally:
+        engine.dispose()
+    hour_points = pd.DataFrame(points, columns=["date", "hour", "minute", "ln_deci", "n_ships"])
+    if not hour_points.empty:
+        hour_points["minute"] = pd.to_datetime(hour_points["minute"], utc=True)
+    data = ReportData(
+        area=area,
+        timezone=a.timezone,
+        coord_mode=settings.coord_mode_of(a),
+        period=period,
+        monthly=_typed(pd.DataFrame(monthly, columns=["month", "max", "min", "mean", "minutes"]), {"minutes": "int64"}),
+        hourly=_typed(pd.DataFrame(hourly, columns=["month", "hour", "mean", "minutes"]),
+                      {"hour": "int64", "minutes": "int64"}),
+        hour_points=_typed(hour_points, {"hour": "int64", "n_ships": "int64"}),
+        minutes=minutes,
+        source="sql",
+    )
+    _add_store_extras(data, settings, rows_period=rows)
+    return data
+
+
 # --------------------------------------------------------------------------- the API as a source
 
 

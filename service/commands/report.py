@@ -46,6 +46,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="take the aggregates from a running DECI API at this base URL (e.g. http://127.0.0.1:8000) "
         "instead of reading the store; the bearer token, if any, from $DECI_API_TOKEN",
     )
+    p.add_argument(
+        "--method",
+        choices=("sql", "pandas"),
+        default="sql",
+        help="sql: the aggregates the API serves, computed in the database (default); "
+        "pandas: read the stored minutes and aggregate them here (a cross-check)",
+    )
     p.set_defaults(func=run)
 
 
@@ -72,8 +79,10 @@ def run(args: argparse.Namespace) -> int:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         with httpx.Client(base_url=args.api.rstrip("/"), headers=headers, timeout=60.0) as client:
             data = reports.data_from_api(client, area.name, period, settings=settings)
-    else:
+    elif args.method == "pandas":
         data = reports.data_from_store(settings, area.name, period)
+    else:
+        data = reports.data_from_aggregates(settings, area.name, period)
 
     out = reports.output_dir(args.out, area=area.name, period=period)
     try:
