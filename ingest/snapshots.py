@@ -297,7 +297,7 @@ def build_snapshots(
         "d_min_deg": terms.d_min_deg,
         "radius_deg": terms.radius_deg,
     })
-    frame = frame.astype(SNAPSHOT_COLUMNS, copy=False)
+    frame = frame.astype(SNAPSHOT_COLUMNS)
     frame.attrs["coord_modes"] = {a.name: a.coord_mode for a in areas}
     return frame
 
