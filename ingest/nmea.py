@@ -1,0 +1,946 @@
+"""NMEA 0183 AIVDM/AIVDO lines to position and static records (METHOD.md §5–6).
+
+Framing, time and validation are ours; the bits are pyais's: every payload is
+decoded with ``pyais.messages.MSG_CLASS[type].from_vector`` (the same
+decoder ``pyais.decode`` ends in), never with a bit decoder of our own.
+
+One line, in order:
+
+1. blank lines are skipped and not counted (they carry nothing; ``lines``
+   counts only the others);
+2. a leading epoch (``1452468552.938 !AIVDM,...``, seconds or milliseconds
+   by magnitude, see :func:`epoch_to_ms`);
+3. an NMEA 4 tag block (``\\s:src,c:1234567890*hh\\``): its checksum must
+   hold and every field be ``key:value`` (else ``bad_tag_block``); ``c:`` is
+   the time, ``s:`` the source station; grouping fields (``g:``, ``1G2:``) are
+   accepted and not used, reassembly goes by the sentence's own fields; a tag
+   block with no sentence after it is a ``malformed_sentence``;
+4. the sentence: ``$PGHP,1,...`` (Gatehouse) gives the time of the next AIS
+   sentence (a multipart message takes its first fragment's time); ``!xxVDM``
+   / ``!xxVDO`` with any talker (``AI``, ``AB``, ``BS``, ``SA``, ``--``, ...)
+   is AIS; everything else (GPS sentences, ``$PFOO``, comments, text) is
+   ``not_ais``. The checksum covers the characters between the delimiter and
+   ``*``; whatever follows its two hex digits (USCG/AISHub fields such as
+   ``,s1234,d-100,T12.3,1357134218``, or the literal text ``\\x0d\\x0a``) is
+   ignored.
+
+The time of a report is, in this order, the tag block's ``c:``, the leading
+epoch, the last ``$PGHP`` line (used once), the trailing USCG/AISHub unix
+time (only with ``trailing_epoch=True``: METHOD.md §6 does not list it, and
+in the USCG format it is the logger's receive time, often on a different
+clock from the station's; off by default), the receive time a live source
+passes to :meth:`NmeaDecoder.feed`, else none.
+
+Multipart messages are reassembled per (source, talker, channel, sequence id):
+fragments must come in order (1, 2, ...); a fragment that does not continue
+its key's pending message, the pending message it interrupts, and pending
+messages older than ``fragment_expiry_s`` of feed time (or still pending at
+:meth:`NmeaDecoder.finish`) are ``orphan_fragment`` rejects, one per
+fragment. Input without any time cannot expire fragments by time: they wait
+for a fragment 1 on the same key or the end of input.
+
+Duplicates (METHOD.md §5): the same payload (hence the same MMSI) within
+``dedup_window_s`` of its first reception is one report, at the first
+reception's time; talker and channel do not matter. Messages without a time
+are never deduplicated (there is no window to compare against).
+
+Classes: ``A`` for types 1, 2, 3, 5 and 27 (27 is the long-range broadcast of
+Class A and Class B "SO" sets; it carries no class bit, and 27 reports are
+taken as A, whose nominal intervals METHOD.md §5 then applies), ``B`` for 18,
+19 and 24. Type 27 sends SOG in whole knots (63 = not available) and COG in
+whole degrees (511 = not available); both are mapped to NaN before
+:func:`ingest.records.check_position`.
+
+Static records: ``length_m = to_bow + to_stern``, NaN when that is 0 or a
+part is not sent; ``ship_type`` 0 ("not available") is NaN; an empty name is
+``None``. Type 24 parts A (name) and B (type, dimensions) are merged per
+MMSI: each part gives a static record with what is known so far.
+"""
+
+from __future__ import annotations
+
+import bz2
+import calendar
+import gzip
+import io
+import json
+import math
+import sys
+import zipfile
+from collections import Counter
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from functools import reduce
+from operator import xor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from pyais.bit_vector import bit_vector
+from pyais.messages import MSG_CLASS
+
+from ingest.errors import InputError, SourceError
+from ingest.records import MMSI_MAX, MMSI_MIN, Reason, RejectCounter, check_position
+from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS
+
+__all__ = [
+    "DecodeResult",
+    "DecodeStats",
+    "NmeaDecoder",
+    "decode_paths",
+    "epoch_to_ms",
+    "iter_lines",
+    "line_time_ms",
+    "record_to_json",
+]
+
+EPOCH_MS_THRESHOLD = 100_000_000_000
+"""An epoch at or above this is in milliseconds (1e11 s is the year 5138; 1e11 ms is 1973)."""
+
+POSITION_TYPES = frozenset({1, 2, 3, 18, 19, 27})
+STATIC_TYPES = frozenset({5, 19, 24})
+CLASS_OF_TYPE = {1: "A", 2: "A", 3: "A", 5: "A", 27: "A", 18: "B", 19: "B", 24: "B"}
+MAX_FRAGMENTS = 9
+TYPE27_SOG_NOT_AVAILABLE = 63
+TYPE27_COG_NOT_AVAILABLE = 511
+
+_HEX = {f"{i:02X}": i for i in range(256)} | {f"{i:02x}": i for i in range(256)}
+_SMALL = {str(i): i for i in range(10)}
+_VDM = frozenset({"VDM", "VDO"})
+_NAN = math.nan
+
+MINUTE_STATS_COLUMNS = {
+    "minute_ms": "int64",
+    "messages": "int64",
+    "positions": "int64",
+    "statics": "int64",
+    "duplicates": "int64",
+    "rejected": "int64",
+    "rejects_json": "object",
+}
+
+
+def epoch_to_ms(value: float) -> int:
+    """Unix time in seconds or milliseconds (chosen by magnitude) to integer milliseconds.
+
+    Parameters
+    ----------
+    value : float
+        Seconds (with any fraction) when below :data:`EPOCH_MS_THRESHOLD`,
+        else milliseconds.
+
+    Returns
+    -------
+    int
+        Unix milliseconds, rounded to the nearest millisecond.
+
+    Examples
+    --------
+    >>> epoch_to_ms(1452468552.938), epoch_to_ms(1354719387000)
+    (1452468552938, 1354719387000)
+    """
+    if value >= EPOCH_MS_THRESHOLD:
+        return int(round(value))
+    return int(round(value * 1000.0))
+
+
+def _parse_tag_block(text: str) -> tuple[bool, int | None, str | None]:
+    """``(ok, c_ms, source)`` of the inside of a tag block (between the backslashes)."""
+    star = text.rfind("*")
+    if star < 0:
+        return False, None, None
+    want = _HEX.get(text[star + 1 :])
+    body = text[:star]
+    try:
+        raw = body.encode("ascii")
+    except UnicodeEncodeError:
+        return False, None, None
+    if want is None or reduce(xor, raw, 0) != want or not body:
+        return False, None, None
+    c_ms: int | None = None
+    source: str | None = None
+    for item in body.split(","):
+        key, sep, value = item.partition(":")
+        if not sep or not key or not value:
+            return False, None, None
+        if key == "c":
+            try:
+                number = float(value)
+            except ValueError:
+                return False, None, None
+            if not math.isfinite(number) or number < 0:
+                return False, None, None
+            c_ms = epoch_to_ms(number)
+        elif key == "s":
+            source = value
+    return True, c_ms, source
+
+
+def _split_epoch(s: str) -> tuple[int | None, str]:
+    """``(time_ms, rest)`` of a line starting with a digit; ``time_ms`` None when it is not an epoch."""
+    parts = s.split(None, 1)
+    if len(parts) != 2:
+        return None, s
+    try:
+        number = float(parts[0])
+    except ValueError:
+        return None, s
+    if not math.isfinite(number) or number < 0:
+        return None, s
+    return epoch_to_ms(number), parts[1]
+
+
+def line_time_ms(line: str) -> int | None:
+    """The time a single line carries itself: its tag block ``c:``, else its leading epoch.
+
+    ``$PGHP`` lines, trailing USCG fields and receive times are not looked
+    at (they belong to a stream, not a line). Never raises.
+
+    Examples
+    --------
+    >>> line_time_ms("1452468552.938 !AIVDM,1,1,,B,14Wtnn002SGLde:BbrBmdTLF0Vql,0*6E")
+    1452468552938
+    >>> line_time_ms("!AIVDM,1,1,,B,14Wtnn002SGLde:BbrBmdTLF0Vql,0*6E") is None
+    True
+    """
+    try:
+        s = line.strip()
+        epoch_ms = None
+        if s[:1].isdigit():
+            epoch_ms, s = _split_epoch(s)
+        if s[:1] == "\\":
+            end = s.find("\\", 1)
+            if end > 0:
+                ok, c_ms, _ = _parse_tag_block(s[1:end])
+                if ok and c_ms is not None:
+                    return c_ms
+        return epoch_ms
+    except Exception:  # a helper for replay pacing: bad input just has no time
+        return None
+
+
+def _pghp_ms(fields: list[str]) -> int:
+    """Unix ms of ``$PGHP,1,yyyy,m,d,h,m,s,ms,...`` fields (ValueError when malformed)."""
+    y, mo, d, h, mi, sec, ms = (int(v) for v in fields[2:9])
+    datetime(y, mo, d, h, mi, sec, tzinfo=UTC)  # range check: raises ValueError
+    if not 0 <= ms <= 999:
+        raise ValueError("millisecond out of range")
+    return calendar.timegm((y, mo, d, h, mi, sec, 0, 0, 0)) * 1000 + ms
+
+
+def _trailing_epoch_ms(tail: str) -> int | None:
+    """The last comma field after the checksum when it is a unix time (USCG/AISHub)."""
+    last = tail.rsplit(",", 1)[-1].strip()
+    if last.isdigit() and 9 <= len(last) <= 13:
+        return epoch_to_ms(float(last))
+    return None
+
+
+def _iso(time_ms: int | None) -> str | None:
+    if time_ms is None:
+        return None
+    return (
+        datetime.fromtimestamp(time_ms / 1000.0, tz=UTC)
+        .isoformat(timespec="milliseconds")
+        .replace("+00:00", "Z")
+    )
+
+
+def _num(value: float) -> float | None:
+    return None if value != value else value  # NaN -> None
+
+
+@dataclass(frozen=True)
+class DecodeStats:
+    """Counts of one decoder's input.
+
+    ``messages`` counts complete AIS messages (after checksums and
+    reassembly; duplicates, ignored types and content rejects included);
+    ``positions``/``statics`` the records made; ``untimed`` those of them
+    without a time (kept as records with ``records=True``, else rejected as
+    ``no_time``); ``ignored`` the messages of other types by type;
+    ``rejected`` every reject by reason.
+    """
+
+    lines: int = 0
+    messages: int = 0
+    positions: int = 0
+    statics: int = 0
+    duplicates: int = 0
+    untimed: int = 0
+    ignored: dict[int, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        """The ``deci decode --stats`` JSON object."""
+        return {
+            "lines": self.lines,
+            "messages": self.messages,
+            "positions": self.positions,
+            "statics": self.statics,
+            "duplicates": self.duplicates,
+            "untimed": self.untimed,
+            "ignored": {str(k): v for k, v in sorted(self.ignored.items())},
+            "rejected": dict(sorted(self.rejected.items())),
+        }
+
+
+class _Pending:
+    """A multipart message waiting for its next fragment."""
+
+    __slots__ = ("count", "next", "parts", "raws", "time_ms", "seen_ms")
+
+    def __init__(
+        self, count: int, payload: str, raw: str, time_ms: int | None, seen_ms: int | None
+    ) -> None:
+        self.count = count
+        self.next = 2
+        self.parts = [payload]
+        self.raws = [raw]
+        self.time_ms = time_ms
+        self.seen_ms = seen_ms
+
+
+class NmeaDecoder:
+    """Streaming decoder of NMEA AIS lines into position and static records.
+
+    Parameters
+    ----------
+    dedup_window_s : float
+        Same payload within this many seconds of its first reception = one report.
+    fragment_expiry_s : float
+        Pending multipart fragments older than this (feed time) are orphans.
+    rejects : RejectCounter, optional
+        Where rejects are counted (and kept, when it has a file); a private
+        one otherwise.
+    source : str
+        Name of the input, written with every kept reject and part of the
+        multipart key.
+    records : bool
+        Also keep every record as a ``deci decode`` JSON object for
+        :meth:`take_records`, untimed ones included (then they are counted
+        as ``untimed``, not rejected). Off, an untimed record is a
+        ``no_time`` reject.
+    trailing_epoch : bool
+        Take the unix time after the checksum (USCG/AISHub) as a time source
+        (after ``$PGHP``, before the receive time). Off by default.
+
+    Notes
+    -----
+    :meth:`feed` never raises on bad input: every line that gives no record
+    is counted by reason. Rejects of a line without its own time go to the
+    minute of the latest time seen on the feed in :meth:`take_minute_stats`
+    (before any time is seen they are in the counts only).
+    """
+
+    def __init__(
+        self,
+        *,
+        dedup_window_s: float = 10.0,
+        fragment_expiry_s: float = 10.0,
+        rejects: RejectCounter | None = None,
+        source: str = "",
+        records: bool = False,
+        trailing_epoch: bool = False,
+    ) -> None:
+        if not dedup_window_s >= 0:
+            raise InputError(f"dedup_window_s must be >= 0 seconds, got {dedup_window_s!r}")
+        if not fragment_expiry_s > 0:
+            raise InputError(f"fragment_expiry_s must be > 0 seconds, got {fragment_expiry_s!r}")
+        self.dedup_window_ms = int(round(dedup_window_s * 1000))
+        self.fragment_expiry_ms = int(round(fragment_expiry_s * 1000))
+        self.rejects = rejects if rejects is not None else RejectCounter()
+        self.source = source
+        self.keep_records = records
+        self.trailing_epoch = trailing_epoch
+
+        self._pending: dict[tuple, _Pending] = {}
+        self._pghp_ms: int | None = None
+        self._latest_ms: int | None = None
+        self._next_expiry_ms: int | None = None
+        self._seen: dict[str, int] = {}
+        self._seen_old: dict[str, int] = {}
+        self._seen_since_ms: int | None = None
+        self._type24: dict[int, list] = {}
+
+        self._lines = 0
+        self._messages = 0
+        self._positions = 0
+        self._statics = 0
+        self._duplicates = 0
+        self._untimed = 0
+        self._ignored: Counter[int] = Counter()
+        self._rejected: Counter[str] = Counter()
+        # per minute: [messages, positions, statics, duplicates, rejected, Counter(reason)]
+        self._minutes: dict[int, list] = {}
+        self._minute_key = -1
+        self._minute_row: list = []
+
+        self._p_cols: tuple[list, ...] = tuple([] for _ in POSITION_COLUMNS)
+        self._s_cols: tuple[list, ...] = tuple([] for _ in STATIC_COLUMNS)
+        self._records: list[tuple] = []
+
+    # ------------------------------------------------------------------ counts
+
+    def _minute(self, time_ms: int) -> list:
+        key = time_ms // 60_000
+        if key != self._minute_key:
+            row = self._minutes.get(key)
+            if row is None:
+                row = self._minutes[key] = [0, 0, 0, 0, 0, Counter()]
+            self._minute_key = key
+            self._minute_row = row
+        return self._minute_row
+
+    def _reject(self, reason: Reason, raw: Any, time_ms: int | None) -> None:
+        self.rejects.add(reason, raw, source=self.source)
+        self._rejected[reason] += 1
+        when = time_ms if time_ms is not None else self._latest_ms
+        if when is not None:
+            row = self._minute(when)
+            row[4] += 1
+            row[5][str(reason)] += 1
+
+    # ------------------------------------------------------------------ framing
+
+    def feed(self, line: str, receive_time_ms: int | None = None) -> None:
+        """Take one line; never raises on bad input (it is counted by reason)."""
+        try:
+            self._feed(line, receive_time_ms)
+        except Exception:  # last line of defence: a worker must never die on a line
+            self._reject(Reason.MALFORMED_SENTENCE, line, None)
+
+    def _feed(self, line: str, receive_time_ms: int | None) -> None:
+        s = line.strip()
+        if not s:
+            return
+        self._lines += 1
+        c = s[0]
+        epoch_ms = None
+        tag_ms = None
+        tag_source = None
+        if c != "!":
+            if c.isdigit():
+                epoch_ms, s = _split_epoch(s)
+                if epoch_ms is None:
+                    self._reject(Reason.NOT_AIS, line, None)
+                    return
+                c = s[0]
+            if c == "\\":
+                end = s.find("\\", 1)
+                if end < 0:
+                    self._reject(Reason.BAD_TAG_BLOCK, line, epoch_ms)
+                    return
+                ok, tag_ms, tag_source = _parse_tag_block(s[1:end])
+                if not ok:
+                    self._reject(Reason.BAD_TAG_BLOCK, line, epoch_ms)
+                    return
+                s = s[end + 1 :].strip()
+                if not s:
+                    self._reject(
+                        Reason.MALFORMED_SENTENCE, line, tag_ms if tag_ms is not None else epoch_ms
+                    )
+                    return
+                c = s[0]
+            if c != "!" and c != "$":
+                self._reject(Reason.NOT_AIS, line, epoch_ms)
+                return
+
+        star = s.find("*")
+        if star < 0:
+            kind = s[3:6]
+            reason = (
+                Reason.MALFORMED_SENTENCE if kind in _VDM or s[1:5] == "PGHP" else Reason.NOT_AIS
+            )
+            self._reject(reason, line, tag_ms if tag_ms is not None else epoch_ms)
+            return
+        body = s[1:star]
+        fields = body.split(",")
+        head = fields[0]
+        time_ms = tag_ms if tag_ms is not None else epoch_ms
+        if head[2:] not in _VDM or len(head) != 5:
+            if head == "PGHP" and len(fields) > 1 and fields[1] == "1":
+                self._gatehouse(line, body, fields, s[star + 1 : star + 3], time_ms)
+            else:
+                self._reject(Reason.NOT_AIS, line, time_ms)
+            return
+
+        if time_ms is None:
+            if self._pghp_ms is not None:
+                time_ms = self._pghp_ms
+                self._pghp_ms = None
+            elif self.trailing_epoch and len(s) > star + 3:
+                time_ms = _trailing_epoch_ms(s[star + 3 :])
+            if time_ms is None:
+                time_ms = receive_time_ms
+        elif self._pghp_ms is not None:
+            self._pghp_ms = None
+
+        want = _HEX.get(s[star + 1 : star + 3])
+        try:
+            raw = body.encode("ascii")
+        except UnicodeEncodeError:
+            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+            return
+        if want is None:
+            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+            return
+        if reduce(xor, raw, 0) != want:
+            self._reject(Reason.BAD_CHECKSUM, line, time_ms)
+            return
+
+        if len(fields) != 7:
+            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+            return
+        _, n_str, i_str, seq, channel, payload, fill_str = fields
+        count = _SMALL.get(n_str)
+        number = _SMALL.get(i_str)
+        fill = _SMALL.get(fill_str)
+        if (
+            count is None
+            or number is None
+            or fill is None
+            or not 1 <= number <= count
+            or fill > 5
+            or not payload
+        ):
+            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+            return
+
+        if time_ms is not None:
+            latest = self._latest_ms
+            if latest is None or time_ms > latest:
+                self._latest_ms = time_ms
+                if self._pending and (
+                    self._next_expiry_ms is None or time_ms >= self._next_expiry_ms
+                ):
+                    self._expire(time_ms)
+
+        if count == 1:
+            self._message(payload, fill, time_ms, line)
+            return
+
+        key = (head[:2], channel, seq)
+        pending = self._pending
+        if number == 1:
+            old = pending.get(key)
+            if old is not None:
+                self._orphan(old)
+            pending[key] = _Pending(
+                count, payload, line, time_ms, time_ms if time_ms is not None else self._latest_ms
+            )
+            if self._next_expiry_ms is None and self._latest_ms is not None:
+                self._next_expiry_ms = self._latest_ms + self.fragment_expiry_ms
+            return
+        p = pending.get(key)
+        if p is None or p.count != count or p.next != number:
+            if p is not None:
+                del pending[key]
+                self._orphan(p)
+            self._reject(Reason.ORPHAN_FRAGMENT, line, time_ms)
+            return
+        p.parts.append(payload)
+        p.raws.append(line)
+        p.next += 1
+        if p.time_ms is None:
+            p.time_ms = time_ms
+        if number == count:
+            del pending[key]
+            self._message("".join(p.parts), fill, p.time_ms, "\n".join(p.raws))
+
+    def _gatehouse(
+        self, line: str, body: str, fields: list[str], hh: str, time_ms: int | None
+    ) -> None:
+        want = _HEX.get(hh)
+        try:
+            raw = body.encode("ascii")
+        except UnicodeEncodeError:
+            raw = None
+        if want is None or raw is None:
+            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+            return
+        if reduce(xor, raw, 0) != want:
+            self._reject(Reason.BAD_CHECKSUM, line, time_ms)
+            return
+        try:
+            self._pghp_ms = _pghp_ms(fields)
+        except (ValueError, TypeError, OverflowError):
+            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+
+    def _orphan(self, p: _Pending) -> None:
+        for raw in p.raws:
+            self._reject(Reason.ORPHAN_FRAGMENT, raw, p.time_ms)
+
+    def _expire(self, now_ms: int) -> None:
+        """Drop pending messages first seen more than ``fragment_expiry_ms`` before ``now_ms``."""
+        limit = now_ms - self.fragment_expiry_ms
+        oldest = None
+        for key, p in list(self._pending.items()):
+            if p.seen_ms is None:
+                continue
+            if p.seen_ms < limit:
+                del self._pending[key]
+                self._orphan(p)
+            elif oldest is None or p.seen_ms < oldest:
+                oldest = p.seen_ms
+        self._next_expiry_ms = None if oldest is None else oldest + self.fragment_expiry_ms + 1
+
+    def finish(self) -> None:
+        """End of input: every pending fragment is an orphan."""
+        for p in self._pending.values():
+            self._orphan(p)
+        self._pending.clear()
+        self._next_expiry_ms = None
+        self._pghp_ms = None
+
+    # ------------------------------------------------------------------ messages
+
+    def _message(self, payload: str, fill: int, time_ms: int | None, raw: str) -> None:
+        self._messages += 1
+        row = None
+        if time_ms is not None:
+            row = self._minute(time_ms)
+            row[0] += 1
+            # duplicates: generations of dedup_window_ms keep the memo bounded
+            since = self._seen_since_ms
+            if since is None or time_ms - since > self.dedup_window_ms:
+                self._seen_old = self._seen
+                self._seen = {}
+                self._seen_since_ms = time_ms
+            first = self._seen.get(payload)
+            if first is None:
+                first = self._seen_old.get(payload)
+            if first is not None and abs(time_ms - first) <= self.dedup_window_ms:
+                self._duplicates += 1
+                row[3] += 1
+                return
+            self._seen[payload] = time_ms
+
+        try:
+            bv = bit_vector(payload.encode("ascii"), fill)
+            ais_id = bv.get(0, 6)
+            msg = MSG_CLASS[ais_id].from_vector(bv)
+        except Exception:  # pyais raises many kinds on corrupt payloads
+            self._reject(Reason.DECODE_ERROR, raw, time_ms)
+            return
+
+        if ais_id in CLASS_OF_TYPE:
+            mmsi = msg.mmsi
+            if ais_id in POSITION_TYPES:
+                self._position(msg, ais_id, mmsi, time_ms, raw, row)
+            if ais_id in STATIC_TYPES:
+                self._static(msg, ais_id, mmsi, time_ms, raw, row)
+        else:
+            self._ignored[ais_id] += 1
+
+    def _position(
+        self, msg: Any, ais_id: int, mmsi: Any, time_ms: int | None, raw: str, row: list | None
+    ) -> None:
+        if mmsi is None:
+            self._reject(Reason.BAD_MMSI, raw, time_ms)
+            return
+        if ais_id == 27:
+            sog = msg.speed
+            cog = msg.course
+            if sog == TYPE27_SOG_NOT_AVAILABLE:
+                sog = None
+            if cog == TYPE27_COG_NOT_AVAILABLE:
+                cog = None
+            reason, lat, lon, sog_f, cog_f, hdg_f = check_position(
+                mmsi, msg.lat, msg.lon, sog, cog, None
+            )
+        else:
+            reason, lat, lon, sog_f, cog_f, hdg_f = check_position(
+                mmsi, msg.lat, msg.lon, msg.speed, msg.course, msg.heading
+            )
+        if reason is not None:
+            self._reject(reason, raw, time_ms)
+            return
+        status = msg.status if ais_id != 18 and ais_id != 19 else None
+        nav = -1 if status is None else int(status)
+        ship_class = CLASS_OF_TYPE[ais_id]
+        self._positions += 1
+        if self.keep_records:
+            self._records.append(
+                ("position", time_ms, mmsi, ais_id, lat, lon, sog_f, cog_f, hdg_f, nav, ship_class)
+            )
+        if time_ms is None:
+            self._untimed += 1
+            if not self.keep_records:
+                self._reject(Reason.NO_TIME, raw, None)
+            return
+        row[1] += 1
+        cols = self._p_cols
+        cols[0].append(time_ms)
+        cols[1].append(mmsi)
+        cols[2].append(ais_id)
+        cols[3].append(lat)
+        cols[4].append(lon)
+        cols[5].append(sog_f)
+        cols[6].append(cog_f)
+        cols[7].append(hdg_f)
+        cols[8].append(nav)
+        cols[9].append(ship_class)
+
+    def _static(
+        self, msg: Any, ais_id: int, mmsi: Any, time_ms: int | None, raw: str, row: list | None
+    ) -> None:
+        if mmsi is None or not MMSI_MIN <= mmsi <= MMSI_MAX:
+            if ais_id != 19:  # a type 19 with a bad MMSI was counted once, as a position
+                self._reject(Reason.BAD_MMSI, raw, time_ms)
+            return
+        if ais_id == 24:
+            known = self._type24.get(mmsi)
+            if known is None:
+                known = self._type24[mmsi] = [None, _NAN, _NAN, _NAN, _NAN, _NAN]
+            if msg.partno == 0:
+                known[0] = (msg.shipname or "").strip() or None
+            else:
+                known[1] = _ship_type(getattr(msg, "ship_type", None))
+                if hasattr(msg, "to_bow"):
+                    known[2:6] = [
+                        _dim(msg.to_bow),
+                        _dim(msg.to_stern),
+                        _dim(msg.to_port),
+                        _dim(msg.to_starboard),
+                    ]
+            name, ship_type, bow, stern, port, stbd = known
+        else:
+            name = (msg.shipname or "").strip() or None
+            ship_type = _ship_type(msg.ship_type)
+            bow, stern, port, stbd = (
+                _dim(msg.to_bow),
+                _dim(msg.to_stern),
+                _dim(msg.to_port),
+                _dim(msg.to_starboard),
+            )
+        length = bow + stern
+        if not length > 0:
+            length = _NAN
+        ship_class = CLASS_OF_TYPE[ais_id]
+        self._statics += 1
+        if self.keep_records:
+            self._records.append(
+                (
+                    "static",
+                    time_ms,
+                    mmsi,
+                    ais_id,
+                    ship_class,
+                    name,
+                    ship_type,
+                    bow,
+                    stern,
+                    port,
+                    stbd,
+                    length,
+                )
+            )
+        if time_ms is None:
+            self._untimed += 1
+            if not self.keep_records:
+                self._reject(Reason.NO_TIME, raw, None)
+            return
+        row[2] += 1
+        for col, value in zip(
+            self._s_cols,
+            (time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length),
+            strict=True,
+        ):
+            col.append(value)
+
+    # ------------------------------------------------------------------ output
+
+    def take_positions(self) -> pd.DataFrame:
+        """Valid timed position reports since the last call (``POSITION_COLUMNS``)."""
+        frame = _frame(self._p_cols, POSITION_COLUMNS)
+        self._p_cols = tuple([] for _ in POSITION_COLUMNS)
+        return frame
+
+    def take_statics(self) -> pd.DataFrame:
+        """Timed static reports since the last call (``STATIC_COLUMNS``)."""
+        frame = _frame(self._s_cols, STATIC_COLUMNS)
+        self._s_cols = tuple([] for _ in STATIC_COLUMNS)
+        return frame
+
+    def take_records(self) -> list[dict[str, Any]]:
+        """Every record since the last call as a ``deci decode`` JSON object (needs ``records=True``)."""
+        if not self.keep_records:
+            raise InputError(
+                "take_records needs NmeaDecoder(records=True): records are not kept otherwise"
+            )
+        out = [_record_dict(r) for r in self._records]
+        self._records = []
+        return out
+
+    @property
+    def stats(self) -> DecodeStats:
+        """Counts so far (rejects are this decoder's, by reason)."""
+        return DecodeStats(
+            lines=self._lines,
+            messages=self._messages,
+            positions=self._positions,
+            statics=self._statics,
+            duplicates=self._duplicates,
+            untimed=self._untimed,
+            ignored=dict(self._ignored),
+            rejected={str(k): v for k, v in self._rejected.items()},
+        )
+
+    def take_minute_stats(self) -> pd.DataFrame:
+        """Counts per UTC minute of report time since the last call (``MINUTE_STATS_COLUMNS``)."""
+        rows = sorted(self._minutes.items())
+        self._minutes = {}
+        self._minute_key = -1
+        frame = pd.DataFrame(
+            {
+                "minute_ms": [k * 60_000 for k, _ in rows],
+                "messages": [r[0] for _, r in rows],
+                "positions": [r[1] for _, r in rows],
+                "statics": [r[2] for _, r in rows],
+                "duplicates": [r[3] for _, r in rows],
+                "rejected": [r[4] for _, r in rows],
+                "rejects_json": [json.dumps(dict(sorted(r[5].items()))) for _, r in rows],
+            }
+        )
+        return frame.astype(MINUTE_STATS_COLUMNS)
+
+
+def _ship_type(value: Any) -> float:
+    if value is None:
+        return _NAN
+    v = int(value)
+    return _NAN if v == 0 else float(v)
+
+
+def _dim(value: Any) -> float:
+    return _NAN if value is None else float(value)
+
+
+def _frame(cols: tuple[list, ...], columns: dict[str, str]) -> pd.DataFrame:
+    data = {}
+    for (name, dtype), values in zip(columns.items(), cols, strict=True):
+        data[name] = (
+            pd.Series(values, dtype=dtype) if dtype == "object" else np.asarray(values, dtype=dtype)
+        )
+    return pd.DataFrame(data)
+
+
+_RECORD_KEYS = (
+    "kind", "mmsi", "msg_type", "time", "lat", "lon", "sog_knots", "cog_deg", "heading_deg", "nav_status",
+    "ship_class", "name", "ship_type", "to_bow_m", "to_stern_m", "to_port_m", "to_starboard_m", "length_m",
+)  # fmt: skip
+
+
+def _record_dict(r: tuple) -> dict[str, Any]:
+    out = dict.fromkeys(_RECORD_KEYS)
+    out["kind"] = r[0]
+    out["time"] = _iso(r[1])
+    out["mmsi"] = r[2]
+    out["msg_type"] = r[3]
+    if r[0] == "position":
+        _, _, _, _, lat, lon, sog, cog, hdg, nav, ship_class = r
+        out.update(
+            lat=lat, lon=lon, sog_knots=_num(sog), cog_deg=_num(cog), heading_deg=_num(hdg),
+            nav_status=None if nav < 0 else nav, ship_class=ship_class,
+        )  # fmt: skip
+    else:
+        _, _, _, _, ship_class, name, ship_type, bow, stern, port, stbd, length = r
+        out.update(
+            ship_class=ship_class, name=name,
+            ship_type=None if ship_type != ship_type else int(ship_type),
+            to_bow_m=_num(bow), to_stern_m=_num(stern), to_port_m=_num(port), to_starboard_m=_num(stbd),
+            length_m=_num(length),
+        )  # fmt: skip
+    return out
+
+
+def record_to_json(record: dict[str, Any]) -> str:
+    """One ``deci decode`` output line (no NaN: unknowns are already null)."""
+    return json.dumps(record, separators=(",", ":"), allow_nan=False)
+
+
+# ---------------------------------------------------------------------- files
+
+
+def _open_text(data: io.BufferedIOBase) -> io.TextIOWrapper:
+    return io.TextIOWrapper(data, encoding="ascii", errors="replace", newline=None)
+
+
+def iter_lines(path: str | Path) -> Iterator[str]:
+    """Lines of a file (``.gz``, ``.bz2``, ``.zip`` opened transparently), a directory
+    (its files in name order, recursively) or ``-`` (stdin).
+
+    Bytes that are not ASCII become U+FFFD, so such a line is rejected, not raised.
+    Raises :class:`SourceError` when a path cannot be opened.
+    """
+    if str(path) == "-":
+        yield from _open_text(sys.stdin.buffer)
+        return
+    p = Path(path)
+    if p.is_dir():
+        for child in sorted(p.rglob("*")):
+            if child.is_file():
+                yield from iter_lines(child)
+        return
+    try:
+        name = p.name.lower()
+        if name.endswith(".gz"):
+            stream = _open_text(gzip.open(p, "rb"))
+        elif name.endswith(".bz2"):
+            stream = _open_text(bz2.open(p, "rb"))
+        elif name.endswith(".zip"):
+            with zipfile.ZipFile(p) as archive:
+                for member in sorted(archive.namelist()):
+                    if member.endswith("/"):
+                        continue
+                    with archive.open(member) as raw:
+                        yield from _open_text(raw)  # type: ignore[arg-type]
+            return
+        else:
+            stream = p.open("r", encoding="ascii", errors="replace", newline=None)
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise SourceError(
+            f"cannot read {str(p)!r}: {exc}; check the path (PATH may be a file, a directory or -)"
+        ) from exc
+    try:
+        with stream:
+            yield from stream
+    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+        raise SourceError(
+            f"cannot read {str(p)!r}: {exc}; the file is damaged or not in the format its name says"
+        ) from exc
+
+
+@dataclass
+class DecodeResult:
+    """What :func:`decode_paths` returns."""
+
+    positions: pd.DataFrame
+    statics: pd.DataFrame
+    records: list[dict[str, Any]]
+    stats: DecodeStats
+    minute_stats: pd.DataFrame
+
+
+def decode_paths(paths: Iterable[str | Path], **kw: Any) -> DecodeResult:
+    """Decode files in the given order (directories in name order) into frames, records and counts.
+
+    Keyword arguments go to :class:`NmeaDecoder` (``records`` defaults to True here).
+    """
+    kw.setdefault("records", True)
+    decoder = NmeaDecoder(**kw)
+    for path in paths:
+        feed = decoder.feed
+        for line in iter_lines(path):
+            feed(line)
+    decoder.finish()
+    return DecodeResult(
+        positions=decoder.take_positions(),
+        statics=decoder.take_statics(),
+        records=decoder.take_records() if decoder.keep_records else [],
+        stats=decoder.stats,
+        minute_stats=decoder.take_minute_stats(),
+    )
