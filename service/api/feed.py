@@ -1,0 +1,265 @@
+"""The live per-minute feed: it follows the store, and the worker may also push.
+
+The worker may run in another process or on another machine, so the feed's
+source of truth is the ``minutes`` table. A :class:`FeedHub` (one per app)
+polls each area's newest minute every ``api.stream_poll_s`` seconds (an index
+look-up) and wakes the clients of that area when it moves. A worker running in
+the same process may call :func:`publish` right after it writes a minute: the
+clients wake at once and the pushed row is sent even before the store shows it.
+
+Each client keeps the last minute it was sent and asks only for minutes after
+it, so every minute goes out exactly once and in time order; a client that
+resumes with ``Last-Event-ID`` (SSE) or ``?after=`` (WebSocket) is first
+served every stored minute after that one, in batches, then follows live.
+A minute written later than a newer one (a backfill filling an old gap) is not
+sent by the live feed: ``/minutes`` has it.
+
+Every loop is bounded: clients end when the hub stops (server shutdown,
+:meth:`FeedHub.stop` / :meth:`FeedHub.stop_threadsafe`), and between minutes
+they wake every ``keepalive_s`` to send a keep-alive.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import threading
+import weakref
+from collections import deque
+from collections.abc import AsyncIterator, Mapping
+from datetime import UTC, datetime, timedelta
+from typing import Any
+
+import anyio
+from sqlalchemy import Engine, func, select
+
+from service import metrics
+from service.api import db
+from service.api.params import utc
+from service.store.schema import minutes
+
+log = logging.getLogger(__name__)
+
+KEEPALIVE_S = 15.0
+CATCH_UP_BATCH = 1000
+RECENT_PUSHED = 256
+
+_HUBS: weakref.WeakSet[FeedHub] = weakref.WeakSet()
+_HUBS_LOCK = threading.Lock()
+
+
+def live_dict(area: str, row: Mapping[str, Any], *, now: datetime | None = None) -> dict[str, Any]:
+    """The ``/live`` JSON object of one minute row (without ``ships``)."""
+    minute = utc(row["minute"])
+    now = now or datetime.now(UTC)
+    return {
+        "area": area,
+        "minute": minute.isoformat(),
+        "deci": float(row["deci"]),
+        "ln_deci": float(row["ln_deci"]),
+        "n_ships": int(row["n_ships"]),
+        "n_moving": int(row["n_moving"]),
+        "coord_mode": str(row.get("coord_mode") or ""),
+        "age_s": round((now - minute - timedelta(seconds=60)).total_seconds(), 3),
+    }
+
+
+def sse_event(area: str, row: Mapping[str, Any]) -> str:
+    """One SSE ``minute`` event: ``id`` = the minute, ``data`` = the ``/live`` JSON."""
+    payload = live_dict(area, row)
+    return f"id: {payload['minute']}\nevent: minute\ndata: {json.dumps(payload)}\n\n"
+
+
+def publish(area: str, minute_row: Mapping[str, Any]) -> None:
+    """Push a just-written minute to every live feed of this process (thread-safe).
+
+    Parameters
+    ----------
+    area : str
+        The area's name.
+    minute_row : mapping
+        At least ``minute`` (aware UTC datetime), ``deci``, ``ln_deci``,
+        ``n_ships``, ``n_moving``; ``coord_mode`` optional.
+    """
+    with _HUBS_LOCK:
+        hubs = list(_HUBS)
+    for hub in hubs:
+        hub.publish(area, minute_row)
+
+
+class FeedHub:
+    """Wakes the feed clients of each area when its newest stored minute moves."""
+
+    def __init__(
+        self,
+        engine: Engine,
+        areas: list[str],
+        *,
+        poll_s: float,
+        keepalive_s: float = KEEPALIVE_S,
+    ) -> None:
+        self.engine = engine
+        self.areas = list(areas)
+        self.poll_s = poll_s
+        self.keepalive_s = keepalive_s
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._events: dict[str, asyncio.Event] = {}
+        self._newest: dict[str, datetime | None] = {}
+        self._pushed: dict[str, deque[dict[str, Any]]] = {a: deque(maxlen=RECENT_PUSHED) for a in self.areas}
+        self._stop: asyncio.Event | None = None
+        self._task: asyncio.Task[None] | None = None
+        self.clients = 0
+
+    # ------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        self._loop = asyncio.get_running_loop()
+        self._stop = asyncio.Event()
+        self._events = {a: asyncio.Event() for a in self.areas}
+        self._task = asyncio.create_task(self._poll(), name="deci-feed-poll")
+        with _HUBS_LOCK:
+            _HUBS.add(self)
+
+    async def stop(self) -> None:
+        with _HUBS_LOCK:
+            _HUBS.discard(self)
+        if self._stop is not None:
+            self._stop.set()
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+
+    def stop_threadsafe(self) -> None:
+        """Stop every client from any thread (a signal handler, uvicorn's exit hook)."""
+        loop, stop = self._loop, self._stop
+        if loop is not None and stop is not None and not loop.is_closed():
+            loop.call_soon_threadsafe(stop.set)
+
+    @property
+    def stopped(self) -> bool:
+        return self._stop is None or self._stop.is_set()
+
+    # ------------------------------------------------------------ producers
+
+    def publish(self, area: str, minute_row: Mapping[str, Any]) -> None:
+        if area not in self._pushed or self._loop is None or self._loop.is_closed():
+            return
+        row = dict(minute_row)
+        row["minute"] = utc(row["minute"])
+
+        def _push() -> None:
+            self._pushed[area].append(row)
+            self._wake(area)
+
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is self._loop:
+            _push()
+        else:
+            self._loop.call_soon_threadsafe(_push)
+
+    def _wake(self, area: str) -> None:
+        old = self._events.get(area)
+        self._events[area] = asyncio.Event()
+        if old is not None:
+            old.set()
+
+    async def _poll(self) -> None:
+        assert self._stop is not None
+        while not self._stop.is_set():
+            try:
+                newest = await anyio.to_thread.run_sync(self._newest_minutes)
+            except Exception as exc:  # the store may be briefly unavailable: keep polling
+                log.warning("live feed: store poll failed: %s", exc)
+                newest = {}
+            for area, minute in newest.items():
+                if minute is not None and minute != self._newest.get(area):
+                    self._newest[area] = minute
+                    self._wake(area)
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._stop.wait(), timeout=self.poll_s)
+
+    def _newest_minutes(self) -> dict[str, datetime | None]:
+        c = minutes.c
+        out: dict[str, datetime | None] = {}
+        with self.engine.connect() as conn:
+            for area in self.areas:
+                value = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
+                out[area] = utc(value) if value is not None else None
+        return out
+
+    # ------------------------------------------------------------ consumers
+
+    async def follow(self, area: str, after: datetime | None) -> AsyncIterator[dict[str, Any] | None]:
+        """Minute rows of ``area`` after ``after`` in order, then live ones; ``None`` = keep-alive.
+
+        With ``after=None`` the newest stored minute comes first. Ends when the
+        hub stops.
+        """
+        assert self._stop is not None, "FeedHub.start() first"
+        stop = self._stop
+        if after is None:
+            latest = await anyio.to_thread.run_sync(db.latest_minute, self.engine, area)
+            if latest is not None:
+                latest["minute"] = utc(latest["minute"])
+                after = latest["minute"] - timedelta(microseconds=1)
+        last = utc(after) if after is not None else None
+        self.clients += 1
+        metrics.FEED_CLIENTS.inc()
+        try:
+            while not stop.is_set():
+                woken = self._events[area]
+                rows = await anyio.to_thread.run_sync(self._after, area, last)
+                full = len(rows) >= CATCH_UP_BATCH
+                if not full:
+                    rows = self._merge_pushed(area, last, rows)
+                for row in rows:
+                    if stop.is_set():
+                        return
+                    last = row["minute"]
+                    metrics.feed_lag(area, (datetime.now(UTC) - last).total_seconds() - 60.0)
+                    yield row
+                if full:
+                    continue
+                if not rows:
+                    waiter = asyncio.ensure_future(woken.wait())
+                    stopper = asyncio.ensure_future(stop.wait())
+                    try:
+                        done, _ = await asyncio.wait(
+                            {waiter, stopper}, timeout=self.keepalive_s, return_when=asyncio.FIRST_COMPLETED
+                        )
+                    finally:
+                        waiter.cancel()
+                        stopper.cancel()
+                    if not done:
+                        yield None
+        finally:
+            self.clients -= 1
+            metrics.FEED_CLIENTS.dec()
+
+    def _after(self, area: str, last: datetime | None) -> list[dict[str, Any]]:
+        c = minutes.c
+        stmt = select(*(c[k] for k in db.MINUTE_COLUMNS), c.coord_mode).where(c.area == area)
+        if last is not None:
+            stmt = stmt.where(c.minute > last)
+        stmt = stmt.order_by(c.minute).limit(CATCH_UP_BATCH)
+        with self.engine.connect() as conn:
+            rows = [dict(r) for r in conn.execute(stmt).mappings()]
+        for r in rows:
+            r["minute"] = utc(r["minute"])
+        return rows
+
+    def _merge_pushed(self, area: str, last: datetime | None, rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        pushed = [r for r in self._pushed[area] if last is None or r["minute"] > last]
+        if not pushed:
+            return rows
+        by_minute = {r["minute"]: r for r in pushed}
+        by_minute.update({r["minute"]: r for r in rows})  # the stored row wins
+        return [by_minute[m] for m in sorted(by_minute)]
+

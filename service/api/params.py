@@ -1,0 +1,104 @@
+"""Parsing and formatting of the API's time parameters.
+
+Times in: ISO 8601, with an offset (``2026-03-01T12:00:00+01:00``, ``...Z``)
+or without (then UTC); a bare date means its midnight UTC. Times out: ISO 8601
+in UTC with an explicit ``+00:00``. Months are ``YYYY-MM``, dates
+``YYYY-MM-DD``, both in the area's time zone. Every failure is an
+:class:`~ingest.errors.InputError` (422) naming the parameter.
+"""
+
+from __future__ import annotations
+
+import base64
+import binascii
+import re
+from datetime import UTC, date, datetime
+
+from ingest.errors import InputError
+from service.api.errors import invalid_parameter
+
+_MONTH = re.compile(r"^(\d{4})-(\d{2})$")
+
+
+def parse_time(name: str, raw: str | None) -> datetime | None:
+    """An ISO 8601 time as an aware UTC datetime (``None`` stays ``None``)."""
+    if raw is None or raw == "":
+        return None
+    text = raw.strip()
+    try:
+        value = datetime.fromisoformat(text)
+    except ValueError:
+        raise invalid_parameter(
+            name, f"{raw!r} is not an ISO 8601 time; write e.g. 2026-03-01T12:00:00Z or 2026-03-01T13:00:00+01:00"
+        ) from None
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=UTC)
+    return value.astimezone(UTC)
+
+
+def parse_minute(name: str, raw: str) -> datetime:
+    """A minute's name: an ISO 8601 time on a whole minute (seconds 0)."""
+    value = parse_time(name, raw)
+    if value is None:
+        raise invalid_parameter(name, "a minute is required, e.g. 2026-03-01T12:00:00Z")
+    if value.second or value.microsecond:
+        raise invalid_parameter(name, f"{raw!r} is not the start of a minute; give seconds 00")
+    return value
+
+
+def parse_month(name: str, raw: str | None) -> str | None:
+    """A month ``YYYY-MM`` (an ISO date or time is accepted and its UTC month taken)."""
+    if raw is None or raw == "":
+        return None
+    m = _MONTH.match(raw.strip())
+    if m:
+        if not 1 <= int(m.group(2)) <= 12:
+            raise invalid_parameter(name, f"{raw!r}: month must be 01-12")
+        return raw.strip()
+    value = parse_time(name, raw)
+    assert value is not None
+    return f"{value.year:04d}-{value.month:02d}"
+
+
+def parse_date(name: str, raw: str) -> str:
+    """A calendar date ``YYYY-MM-DD``."""
+    try:
+        return date.fromisoformat(raw.strip()).isoformat()
+    except ValueError:
+        raise invalid_parameter(name, f"{raw!r} is not a date; write YYYY-MM-DD, e.g. 2026-03-01") from None
+
+
+def check_order(start_name: str, start: object | None, end_name: str, end: object | None) -> None:
+    """``end`` must not come before ``start``."""
+    if start is not None and end is not None and end < start:  # type: ignore[operator]
+        raise invalid_parameter(end_name, f"{end} is before {start_name} {start}; swap them")
+
+
+def utc(value: datetime) -> datetime:
+    """A stored time as aware UTC (SQLite hands back naive UTC datetimes)."""
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+def iso(value: datetime | None) -> str | None:
+    """ISO 8601 in UTC with an explicit offset: ``2026-03-01T12:00:00+00:00``."""
+    return None if value is None else utc(value).isoformat()
+
+
+def encode_cursor(minute: datetime) -> str:
+    """An opaque page cursor naming the last minute of a page."""
+    return base64.urlsafe_b64encode(f"m1:{utc(minute).isoformat()}".encode()).decode().rstrip("=")
+
+
+def decode_cursor(raw: str | None) -> datetime | None:
+    if not raw:
+        return None
+    try:
+        text = base64.urlsafe_b64decode(raw + "=" * (-len(raw) % 4)).decode()
+        if not text.startswith("m1:"):
+            raise ValueError(text)
+        return utc(datetime.fromisoformat(text[3:]))
+    except (ValueError, binascii.Error, UnicodeDecodeError):
+        raise InputError(
+            "cursor: not a cursor of this API; pass the next_cursor of the previous page unchanged",
+            details={"parameter": "cursor"},
+        ) from None

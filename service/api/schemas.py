@@ -1,0 +1,169 @@
+"""Response models of the API (they are also its OpenAPI documentation).
+
+Times are ISO 8601 strings in UTC with an explicit ``+00:00`` offset; a
+minute is named by its start. ``ln_deci`` is ``ln(DECI)`` (natural log), or
+``0`` when ``DECI`` is ``0`` (METHOD.md §2).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Time = str
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ErrorOut(_Model):
+    """The one error shape of every 4xx/5xx answer."""
+
+    status: int = Field(description="HTTP status, repeated in the body")
+    code: str = Field(description="machine-readable reason, e.g. not_found, invalid_parameter, unauthorized")
+    message: str = Field(description="what went wrong and how to fix it; names the parameter at fault")
+    details: dict[str, Any] = Field(description="extra facts, e.g. {'parameter': 'start'}")
+
+
+class AreaOut(_Model):
+    name: str = Field(description="area name, as in the config")
+    timezone: str = Field(description="IANA time zone used for monthly / hourly / daily binning")
+    coord_mode: Literal["degrees", "local"] = Field(description="coordinate mode of the area's engine input")
+    geometry: dict[str, Any] = Field(description="GeoJSON geometry of the area (Polygon or MultiPolygon), lon/lat")
+    first_minute: Time | None = Field(description="first stored minute (null when none)")
+    last_minute: Time | None = Field(description="last stored minute (null when none)")
+
+
+class MinuteOut(_Model):
+    minute: Time = Field(description="start of the minute, UTC")
+    deci: float = Field(description="DECI of the minute (mean of the ships' 1/h; 0 when every h is 0)")
+    ln_deci: float = Field(description="ln(DECI), 0 when DECI is 0")
+    n_ships: int = Field(description="ships in the snapshot")
+    n_moving: int = Field(description="ships with a search radius > 0")
+
+
+class ShipOut(_Model):
+    mmsi: int
+    lon: float = Field(description="longitude, degrees")
+    lat: float = Field(description="latitude, degrees")
+    x_deg: float = Field(description="engine x coordinate, degrees (coord_mode)")
+    y_deg: float = Field(description="engine y coordinate, degrees (coord_mode)")
+    sog_knots: float | None = Field(description="speed over ground, knots (null: not available)")
+    ship_class: str | None = Field(description="AIS class A or B")
+    length_m: float | None = Field(description="length (to_bow + to_stern), metres; null: unknown")
+    interval_s: float | None = Field(description="mean report interval t, seconds (METHOD.md §5)")
+    d_min_deg: float | None = Field(description="distance to the nearest other ship, degrees (floored)")
+    radius_deg: float = Field(description="search radius r, degrees (0: not moving or unknown)")
+    k: int = Field(description="neighbourhood size")
+    entropy: float = Field(description="differential entropy h of the neighbourhood, nats")
+    deci: float = Field(description="the ship's 1/h (0 when h is 0)")
+
+
+class LiveOut(_Model):
+    area: str
+    minute: Time = Field(description="the latest closed (stored) minute, UTC")
+    deci: float
+    ln_deci: float
+    n_ships: int
+    n_moving: int
+    coord_mode: str
+    age_s: float = Field(description="seconds since the minute closed (now - (minute + 60 s))")
+    ships: list[ShipOut] | None = Field(None, description="per-ship rows, with ?ships=true only")
+
+
+class MinutesPage(_Model):
+    area: str
+    items: list[MinuteOut] = Field(description="minutes in time order")
+    next_cursor: str | None = Field(description="pass as ?cursor= for the next page; null on the last page")
+
+
+class ShipFeature(_Model):
+    type: Literal["Feature"] = "Feature"
+    geometry: dict[str, Any] = Field(description="GeoJSON Point [lon, lat]")
+    properties: dict[str, Any] = Field(
+        description="mmsi, sog_knots, ship_class, length_m, interval_s, d_min_deg, radius_deg, k, entropy (h), "
+        "deci, x_deg, y_deg"
+    )
+
+
+class ShipCollection(_Model):
+    type: Literal["FeatureCollection"] = "FeatureCollection"
+    features: list[ShipFeature]
+
+
+class SnapshotOut(_Model):
+    area: str
+    minute: Time
+    deci: float
+    ln_deci: float
+    n_ships: int
+    n_moving: int
+    coord_mode: str
+    ships: ShipCollection = Field(description="the ships of the minute as GeoJSON points (thesis Figure 21)")
+
+
+class MonthOut(_Model):
+    month: str = Field(description="YYYY-MM in the area's time zone")
+    max: float = Field(description="log: max ln_deci; linear: ln(max DECI)")
+    min: float = Field(description="log: min ln_deci; linear: ln(min DECI)")
+    mean: float = Field(description="log: mean ln_deci; linear: ln(mean DECI)")
+    minutes: int = Field(description="stored minutes in the month (minutes with no ship have no row)")
+    mean_deci: float = Field(description="mean DECI (linear), on both scales")
+
+
+class MonthlyOut(_Model):
+    area: str
+    timezone: str
+    scale: Literal["log", "linear"] = Field(
+        description="log: statistics of ln_deci (thesis Table 10); linear: ln of the statistics of DECI"
+    )
+    items: list[MonthOut]
+
+
+class HourOut(_Model):
+    month: str = Field(description="YYYY-MM in the area's time zone")
+    hour: int = Field(ge=0, le=23, description="hour of day 0-23 in the area's time zone")
+    mean: float = Field(description="log: mean ln_deci; linear: ln(mean DECI)")
+    minutes: int = Field(description="stored minutes in the cell")
+    mean_deci: float = Field(description="mean DECI (linear), on both scales")
+
+
+class HourlyOut(_Model):
+    area: str
+    timezone: str
+    scale: Literal["log", "linear"]
+    items: list[HourOut] = Field(description="by month, then hour; cells with no minute are absent")
+
+
+class DayHourOut(_Model):
+    hour: int = Field(ge=0, le=23, description="hour of day in the area's time zone")
+    minute: Time = Field(description="the first stored minute of that hour, UTC")
+    ln_deci: float
+    deci: float
+    n_ships: int
+    n_moving: int
+
+
+class DailyOut(_Model):
+    area: str
+    timezone: str
+    date: str = Field(description="YYYY-MM-DD in the area's time zone")
+    items: list[DayHourOut] = Field(description="hours with at least one stored minute, in order")
+
+
+class HealthOut(_Model):
+    status: Literal["ok"] = "ok"
+
+
+class ReadyAreaOut(_Model):
+    last_minute: Time | None
+    age_s: float | None
+    fresh: bool
+
+
+class ReadyOut(_Model):
+    status: Literal["ready"] = "ready"
+    store: Literal["ok"] = "ok"
+    areas: dict[str, ReadyAreaOut]

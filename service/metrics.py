@@ -1,0 +1,188 @@
+"""Prometheus metrics of the service (``GET /metrics``).
+
+Two kinds of figures:
+
+* counted in this process: HTTP requests and latencies (the API middleware),
+  and, when the worker runs in the same process, minutes computed, ingest
+  messages and rejects by reason (the worker calls :func:`minute_computed`,
+  :func:`ingest_counted`); the live feed sets its lag (:func:`feed_lag`);
+* read from the store at scrape time, for a worker that runs elsewhere:
+  :class:`StoreCollector` sums the ``ingest_stats`` of the last hour
+  (``deci_store_ingest_*_last_hour``, rejects by reason) and gives each
+  area's newest minute and its age.
+
+Everything is registered on :data:`REGISTRY` (not the process-global default
+registry), exposed by :func:`render`.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections import Counter as _Counter
+from collections.abc import Iterator, Mapping
+from datetime import UTC, datetime, timedelta
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.registry import Collector
+from sqlalchemy import Engine, func, select
+
+from service.store.schema import ingest_stats, minutes
+
+log = logging.getLogger(__name__)
+
+REGISTRY = CollectorRegistry(auto_describe=True)
+CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+
+HTTP_REQUESTS = Counter(
+    "deci_http_requests",
+    "HTTP requests answered, by method, route template and status",
+    ["method", "route", "status"],
+    registry=REGISTRY,
+)
+HTTP_LATENCY = Histogram(
+    "deci_http_request_duration_seconds",
+    "Time to answer an HTTP request (to the end of the body; streams excluded)",
+    ["method", "route"],
+    buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0),
+    registry=REGISTRY,
+)
+MINUTES_COMPUTED = Counter(
+    "deci_minutes_computed", "Minutes computed by the worker in this process", ["area"], registry=REGISTRY
+)
+INGEST_MESSAGES = Counter(
+    "deci_ingest_messages", "Input messages (lines or rows) read by the worker in this process", ["source"],
+    registry=REGISTRY,
+)
+INGEST_POSITIONS = Counter(
+    "deci_ingest_positions", "Valid position reports read by the worker in this process", ["source"],
+    registry=REGISTRY,
+)
+INGEST_REJECTS = Counter(
+    "deci_ingest_rejects", "Rejected input by reason (ingest.records.Reason), in this process", ["reason"],
+    registry=REGISTRY,
+)
+FEED_LAG = Gauge(
+    "deci_feed_lag_seconds",
+    "Live feed: seconds from the newest minute's close to its delivery by the feed",
+    ["area"],
+    registry=REGISTRY,
+)
+FEED_CLIENTS = Gauge("deci_feed_clients", "Open SSE / WebSocket feed connections", registry=REGISTRY)
+
+
+def minute_computed(area: str, n: int = 1) -> None:
+    """The worker computed ``n`` minutes of ``area``."""
+    MINUTES_COMPUTED.labels(area=area).inc(n)
+
+
+def ingest_counted(source: str, *, messages: int, positions: int, rejects: Mapping[str, int]) -> None:
+    """The worker read ``messages`` inputs from ``source``, ``positions`` valid, and these rejects."""
+    INGEST_MESSAGES.labels(source=source).inc(messages)
+    INGEST_POSITIONS.labels(source=source).inc(positions)
+    for reason, n in rejects.items():
+        if n:
+            INGEST_REJECTS.labels(reason=str(reason)).inc(n)
+
+
+def feed_lag(area: str, lag_s: float) -> None:
+    FEED_LAG.labels(area=area).set(lag_s)
+
+
+def http_observed(method: str, route: str, status: int, duration_s: float) -> None:
+    HTTP_REQUESTS.labels(method=method, route=route, status=str(status)).inc()
+    HTTP_LATENCY.labels(method=method, route=route).observe(duration_s)
+
+
+class StoreCollector(Collector):
+    """Figures read from the store at scrape time (a worker in another process)."""
+
+    def __init__(self, engine: Engine, *, window_s: float = 3600.0) -> None:
+        self.engine = engine
+        self.window_s = window_s
+
+    def describe(self) -> Iterator[GaugeMetricFamily]:
+        return iter(())
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        now = datetime.now(UTC)
+        try:
+            yield from self._collect(now)
+        except Exception as exc:  # a scrape must not fail because the store is down
+            log.warning("metrics: store unreadable: %s", exc)
+            up = GaugeMetricFamily("deci_store_up", "1 when the store answered the scrape")
+            up.add_metric([], 0)
+            yield up
+
+    def _collect(self, now: datetime) -> Iterator[GaugeMetricFamily]:
+        since = now - timedelta(seconds=self.window_s)
+        s = ingest_stats.c
+        m = minutes.c
+        with self.engine.connect() as conn:
+            totals = conn.execute(
+                select(s.source, func.sum(s.messages), func.sum(s.positions), func.sum(s.rejected))
+                .where(s.minute >= since)
+                .group_by(s.source)
+            ).all()
+            reject_rows = conn.execute(select(s.rejects_json).where(s.minute >= since, s.rejected > 0)).scalars()
+            reasons: _Counter[str] = _Counter()
+            for text in reject_rows:
+                try:
+                    reasons.update({str(k): int(v) for k, v in json.loads(text).items()})
+                except (ValueError, TypeError, AttributeError):
+                    reasons["unreadable_rejects_json"] += 1
+            newest = conn.execute(select(m.area, func.max(m.minute)).group_by(m.area)).all()
+        up = GaugeMetricFamily("deci_store_up", "1 when the store answered the scrape")
+        up.add_metric([], 1)
+        yield up
+        msgs = GaugeMetricFamily("deci_store_ingest_messages_last_hour", "ingest_stats messages, last hour",
+                                 labels=["source"])
+        pos = GaugeMetricFamily("deci_store_ingest_positions_last_hour", "ingest_stats positions, last hour",
+                                labels=["source"])
+        rej = GaugeMetricFamily("deci_store_ingest_rejected_last_hour", "ingest_stats rejected, last hour",
+                                labels=["source"])
+        for source, n_msg, n_pos, n_rej in totals:
+            msgs.add_metric([source], float(n_msg or 0))
+            pos.add_metric([source], float(n_pos or 0))
+            rej.add_metric([source], float(n_rej or 0))
+        yield msgs
+        yield pos
+        yield rej
+        by_reason = GaugeMetricFamily("deci_store_ingest_rejects_last_hour", "ingest_stats rejects by reason, last hour",
+                                      labels=["reason"])
+        for reason, n in sorted(reasons.items()):
+            by_reason.add_metric([reason], float(n))
+        yield by_reason
+        last = GaugeMetricFamily("deci_store_last_minute_timestamp_seconds", "newest stored minute (unix s)",
+                                 labels=["area"])
+        age = GaugeMetricFamily("deci_store_last_minute_age_seconds", "now - close of the newest stored minute",
+                                labels=["area"])
+        for area, minute in newest:
+            t = minute.replace(tzinfo=UTC) if minute.tzinfo is None else minute
+            last.add_metric([area], t.timestamp())
+            age.add_metric([area], max(0.0, now.timestamp() - t.timestamp() - 60.0))
+        yield last
+        yield age
+
+
+_store_collectors: dict[int, StoreCollector] = {}
+
+
+def attach_store(engine: Engine) -> StoreCollector:
+    """Register (once per engine) a :class:`StoreCollector` on :data:`REGISTRY`."""
+    key = id(engine)
+    if key not in _store_collectors:
+        for old in list(_store_collectors.values()):
+            REGISTRY.unregister(old)
+        _store_collectors.clear()
+        coll = StoreCollector(engine)
+        REGISTRY.register(coll)
+        _store_collectors[key] = coll
+    return _store_collectors[key]
+
+
+def render() -> bytes:
+    """The Prometheus text exposition of :data:`REGISTRY`."""
+    return generate_latest(REGISTRY)
+
