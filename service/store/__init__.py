@@ -1,0 +1,302 @@
+"""The store: one interface, two backends written together.
+
+:class:`Store` writes every per-minute result (and per-ship detail) to a
+Parquet dataset under ``<data_dir>/parquet`` (:mod:`service.store.parquet`)
+and to the SQL tables of :mod:`service.store.schema` (:mod:`service.store.sql`;
+SQLite by default, PostgreSQL by URL). Ingest counters and run checkpoints
+live in SQL only.
+
+Writes are idempotent upserts by key: writing the same rows again gives the
+same rows, and a later write of a key replaces the earlier one, in both
+backends. Parquet is written first, then SQL in one transaction, so whatever
+the API reads from SQL is also in Parquet; a crash between the two is
+repaired by writing the same input again.
+
+>>> from service.store import Store                              # doctest: +SKIP
+>>> with Store.open(data_dir="var", database_url="sqlite:///var/deci.sqlite",
+...                 area_timezones={"messina": "Europe/Rome"}) as store:
+...     store.write(minutes_frame, ships_frame)
+...     store.read_minutes("messina", start, end)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from datetime import datetime
+from typing import Literal
+from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
+
+import numpy as np
+import pandas as pd
+
+from ingest.errors import ConfigError, InputError
+from service.store.parquet import ParquetStore
+from service.store.schema import (
+    MINUTE_COLUMNS,
+    MINUTE_INPUT_COLUMNS,
+    SCHEMA_VERSION,
+    SHIP_COLUMNS,
+    STATS_COLUMNS,
+    utc_timestamp,
+)
+from service.store.sql import SqlStore
+
+__all__ = ["SCHEMA_VERSION", "Store", "local_time_columns", "open_store"]
+
+Source = Literal["sql", "parquet"]
+
+
+class Store:
+    """Parquet dataset and SQL database behind one interface (see the module docstring).
+
+    Use :meth:`Store.open` or :func:`open_store`; close with :meth:`close` or
+    a ``with`` block.
+    """
+
+    def __init__(self, parquet: ParquetStore, sql: SqlStore, *, write_ships: bool, area_timezones: dict[str, str]) -> None:
+        self.parquet = parquet
+        self.sql = sql
+        self.write_ships = write_ships
+        self.area_timezones = dict(area_timezones)
+
+    @classmethod
+    def open(
+        cls,
+        *,
+        data_dir: str | os.PathLike[str],
+        database_url: str,
+        write_ships: bool = True,
+        area_timezones: dict[str, str],
+        create: bool = True,
+    ) -> Store:
+        """Open (and, with ``create``, make) both backends.
+
+        Parameters
+        ----------
+        data_dir : path-like
+            The data folder; the Parquet dataset is ``<data_dir>/parquet``.
+        database_url : str
+            SQLAlchemy URL (``sqlite:///...`` or ``postgresql+psycopg://...``).
+        write_ships : bool
+            Store the per-ship rows given to :meth:`write` (else they are ignored).
+        area_timezones : dict
+            ``{area: IANA time zone}`` of every area that will be written; the
+            local month, date and hour of each minute are derived from it.
+        create : bool
+            Create a missing dataset or database.
+
+        Raises
+        ------
+        ConfigError
+            A time zone is unknown, the URL is unsupported, or a backend holds
+            another schema version (the message says what to do).
+        """
+        for area, tz in area_timezones.items():
+            try:
+                ZoneInfo(tz)
+            except (ZoneInfoNotFoundError, ValueError):
+                raise ConfigError(f"area {area!r}: unknown time zone {tz!r}; use an IANA name such as 'Europe/Rome'") from None
+        parquet = ParquetStore(os.path.join(os.fspath(data_dir), "parquet"), create=create)
+        sql = SqlStore(database_url, create=create)
+        return cls(parquet, sql, write_ships=write_ships, area_timezones=area_timezones)
+
+    # ------------------------------------------------------------------ writes
+
+    def write(
+        self,
+        minutes: pd.DataFrame,
+        ships: pd.DataFrame | None = None,
+        stats: pd.DataFrame | None = None,
+    ) -> None:
+        """Upsert per-minute results, per-ship rows and ingest counters.
+
+        Parameters
+        ----------
+        minutes : DataFrame
+            ``MINUTE_INPUT_COLUMNS``: area, minute (``datetime64[ns, UTC]``),
+            deci, ln_deci, n_ships, n_moving, coord_mode. The store adds
+            local_month, local_date and local_hour from the area's time zone.
+        ships : DataFrame, optional
+            ``SHIP_COLUMNS`` (the snapshot columns plus k, entropy, deci);
+            ignored when the store was opened with ``write_ships=False``.
+        stats : DataFrame, optional
+            ``STATS_COLUMNS``; ``rejects_json`` may hold dicts (stored as JSON).
+
+        Raises
+        ------
+        InputError
+            A column is missing or of the wrong kind, an area has no
+            configured time zone, or a column that must be known holds NaN.
+            Nothing is written then.
+        """
+        minute_rows = self._prepare_minutes(minutes)
+        ship_rows = _conform(ships, SHIP_COLUMNS, "ships") if ships is not None and self.write_ships else None
+        stat_rows = _prepare_stats(stats) if stats is not None else None
+        for frame, name in ((minute_rows, "minutes"), (ship_rows, "ships")):
+            if frame is not None and not frame.empty:
+                self.parquet.write(name, frame)
+        self.sql.write({"minutes": minute_rows, "ships": ship_rows, "ingest_stats": stat_rows})
+
+    def _prepare_minutes(self, minutes: pd.DataFrame) -> pd.DataFrame:
+        frame = _conform(minutes, MINUTE_INPUT_COLUMNS, "minutes")
+        unknown = sorted(set(frame["area"].unique()) - set(self.area_timezones))
+        if unknown:
+            raise InputError(
+                f"minutes.area: no time zone configured for {', '.join(map(str, unknown))}; "
+                "add the area to [[areas]] in the config (or to area_timezones)",
+                details={"areas": unknown},
+            )
+        local = local_time_columns(frame["area"], frame["minute"], self.area_timezones)
+        return pd.concat([frame, local], axis=1)
+
+    # ------------------------------------------------------------------ reads
+
+    def read_minutes(
+        self,
+        area: str,
+        start: datetime | None = None,
+        end: datetime | None = None,
+        source: Source = "sql",
+    ) -> pd.DataFrame:
+        """Per-minute rows of ``area`` with ``start <= minute < end``, sorted by minute (``MINUTE_COLUMNS``)."""
+        if source == "parquet":
+            return self.parquet.read("minutes", area, start, end)
+        return self.sql.read("minutes", where={"area": area}, start=start, end=end)
+
+    def read_ships(
+        self,
+        area: str,
+        minute: datetime | None = None,
+        *,
+        start: datetime | None = None,
+        end: datetime | None = None,
+        source: Source = "sql",
+    ) -> pd.DataFrame:
+        """Per-ship rows of one minute (or of ``start <= minute < end``), sorted by (minute, mmsi)."""
+        if minute is not None:
+            start = utc_timestamp(minute)
+            end = start + pd.Timedelta(microseconds=1)
+        if source == "parquet":
+            return self.parquet.read("ships", area, start, end)
+        return self.sql.read("ships", where={"area": area}, start=start, end=end)
+
+    def read_stats(
+        self,
+        source_name: str | None = None,
+        start: datetime | None = None,
+        end: datetime | None = None,
+    ) -> pd.DataFrame:
+        """Ingest counters (of one input when ``source_name`` is given), sorted by (source, minute)."""
+        where = {"source": source_name} if source_name is not None else None
+        return self.sql.read("ingest_stats", where=where, start=start, end=end)
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict]:
+        """The last checkpoint (UTC) and state of a run in an area; ``(None, {})`` when it never ran."""
+        return self.sql.get_checkpoint(run_id, area)
+
+    def set_checkpoint(self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict) -> None:
+        """Record how far a run got (``kind``: ``backfill`` or ``live``); ``state`` is stored as JSON."""
+        if kind not in ("backfill", "live"):
+            raise InputError(f"kind: {kind!r} is not a run kind; use 'backfill' or 'live'")
+        self.sql.set_checkpoint(run_id, kind, area, checkpoint, state)
+
+    # ------------------------------------------------------------------ lifetime
+
+    def close(self) -> None:
+        self.sql.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def open_store(settings, *, create: bool = True) -> Store:
+    """:meth:`Store.open` from a :class:`service.settings.Settings` (``[store]`` and ``[[areas]]``)."""
+    return Store.open(
+        data_dir=settings.data_dir,
+        database_url=settings.store.database_url,
+        write_ships=settings.store.write_ships,
+        area_timezones={a.name: a.timezone for a in settings.areas},
+        create=create,
+    )
+
+
+def local_time_columns(area: pd.Series, minute: pd.Series, area_timezones: dict[str, str]) -> pd.DataFrame:
+    """``local_month`` (YYYY-MM), ``local_date`` (YYYY-MM-DD) and ``local_hour`` (0-23) of each minute.
+
+    Parameters
+    ----------
+    area : Series of str
+        Area of each row; every one must be a key of ``area_timezones``.
+    minute : Series of datetime64[ns, UTC]
+        Start of each minute.
+    area_timezones : dict
+        ``{area: IANA time zone}``.
+
+    Returns
+    -------
+    DataFrame
+        Three columns aligned with the inputs' index. Strings are built once
+        per distinct local date, not per row.
+    """
+    n = len(minute)
+    ymd = np.zeros(n, dtype=np.int64)
+    hour = np.zeros(n, dtype=np.int64)
+    area_values = area.to_numpy(dtype=object)
+    utc = pd.DatetimeIndex(minute.astype("datetime64[ns, UTC]"))
+    for name in pd.unique(area_values):
+        rows = np.flatnonzero(area_values == name)
+        local = utc[rows].tz_convert(area_timezones[name])
+        ymd[rows] = local.year.to_numpy() * 10_000 + local.month.to_numpy() * 100 + local.day.to_numpy()
+        hour[rows] = local.hour.to_numpy()
+    codes, uniques = pd.factorize(ymd)
+    dates = np.array([f"{d // 10_000:04d}-{d // 100 % 100:02d}-{d % 100:02d}" for d in uniques], dtype=object)
+    local_date = dates[codes] if n else np.array([], dtype=object)
+    months = np.array([d[:7] for d in dates], dtype=object)
+    local_month = months[codes] if n else np.array([], dtype=object)
+    return pd.DataFrame(
+        {"local_month": local_month, "local_date": local_date, "local_hour": hour},
+        index=minute.index,
+    ).astype({"local_month": object, "local_date": object, "local_hour": MINUTE_COLUMNS["local_hour"]})
+
+
+def _conform(frame: pd.DataFrame, columns: dict[str, str], name: str) -> pd.DataFrame:
+    """Select and cast ``columns``; InputError names what is missing or uncastable."""
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise InputError(f"{name}: missing columns {', '.join(missing)}; give every column of {name}")
+    out = {}
+    for col, dtype in columns.items():
+        values = frame[col]
+        try:
+            if dtype.startswith("datetime64"):
+                if not isinstance(values.dtype, pd.DatetimeTZDtype):
+                    raise TypeError("naive or non-datetime values")
+                out[col] = values.dt.tz_convert("UTC").astype(dtype)
+            elif dtype == "int64":
+                if values.isna().any() or not (
+                    pd.api.types.is_integer_dtype(values) or pd.api.types.is_bool_dtype(values)
+                ):
+                    raise TypeError(f"{values.dtype} with nulls or fractions")
+                out[col] = values.astype(np.int64)
+            elif dtype == "float64":
+                out[col] = values.astype(np.float64)
+            else:
+                out[col] = values.astype(object).where(values.notna(), None)
+        except (TypeError, ValueError) as exc:
+            raise InputError(f"{name}.{col}: cannot be stored as {dtype} ({exc}); fix the producer") from None
+    return pd.DataFrame(out).reset_index(drop=True)
+
+
+def _prepare_stats(stats: pd.DataFrame) -> pd.DataFrame:
+    frame = stats.copy()
+    if "rejects_json" in frame.columns:
+        frame["rejects_json"] = [
+            v if isinstance(v, str) else json.dumps(v or {}, sort_keys=True) for v in frame["rejects_json"]
+        ]
+    return _conform(frame, STATS_COLUMNS, "stats")

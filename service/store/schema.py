@@ -5,9 +5,31 @@ dataset share these columns. Times are timezone-aware UTC; a minute is named
 by its start. ``local_month``, ``local_date`` and ``local_hour`` are the
 minute in its area's time zone, stored so that monthly, hour-of-day and daily
 aggregates group in plain SQL on any database.
+
+Times in SQL: every time column is :class:`UTCDateTime`. On PostgreSQL that is
+``timestamptz``; on SQLite it is the text ``YYYY-MM-DD HH:MM:SS.ffffff`` in UTC
+(SQLAlchemy's own SQLite format, fixed width, so ``=``, ``<`` and ``ORDER BY``
+compare times correctly in plain SQL too). Through SQLAlchemy a value reads
+back as a timezone-aware UTC ``datetime``; a naive ``datetime`` given as a
+parameter is taken as UTC.
+
+NaN and nulls: a float column that may be null (``sog_knots``, ``length_m``,
+``interval_s``, ``d_min_deg``) stores NaN as SQL ``NULL`` and reads it back as
+NaN; ``+inf``/``-inf`` are stored as they are (``radius_deg`` may be ``inf``).
+A NaN in a ``nullable=False`` float column is refused on write
+(:class:`~ingest.errors.InputError`). Null strings (``ship_class``) are
+``NULL`` and read back as ``None``.
+
+``MINUTE_COLUMNS``, ``SHIP_COLUMNS`` and ``STATS_COLUMNS`` are the pandas
+dtypes of the frames the store reads back (the Parquet schemas in
+:mod:`service.store.parquet` hold the same columns).
 """
 
 from __future__ import annotations
+
+from datetime import UTC, datetime
+
+import pandas as pd
 
 from sqlalchemy import (
     BigInteger,
@@ -21,10 +43,49 @@ from sqlalchemy import (
     String,
     Table,
     Text,
+    TypeDecorator,
 )
+
+from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 
 SCHEMA_VERSION = 1
 """Bumped on every change of the tables below; a store of another version is refused."""
+
+
+
+class UTCDateTime(TypeDecorator):
+    """A timezone-aware UTC ``datetime`` on every database (see the module docstring)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            value = value.replace(tzinfo=UTC)
+        value = value.astimezone(UTC)
+        # SQLite keeps the text of the naive UTC time; PostgreSQL gets the aware value.
+        return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
+
+    def process_result_value(self, value: datetime | None, dialect) -> datetime | None:
+        if value is None:
+            return None
+        if value.tzinfo is None:
+            return value.replace(tzinfo=UTC)
+        return value.astimezone(UTC)
+
+
+def utc_timestamp(value: datetime | pd.Timestamp | str | None) -> pd.Timestamp | None:
+    """``value`` as a UTC ``pandas.Timestamp`` (naive values are taken as UTC); ``None`` stays ``None``."""
+    if value is None:
+        return None
+    ts = pd.Timestamp(value)
+    return ts.tz_localize("UTC") if ts.tzinfo is None else ts.tz_convert("UTC")
+
+
+SQLITE_TIME_FORMAT = "%Y-%m-%d %H:%M:%S.%f"
+"""How SQLite stores a UTC time (the text SQLAlchemy's SQLite ``DateTime`` writes)."""
 
 metadata = MetaData()
 
@@ -32,7 +93,7 @@ minutes = Table(
     "minutes",
     metadata,
     Column("area", String(64), primary_key=True),
-    Column("minute", DateTime(timezone=True), primary_key=True),
+    Column("minute", UTCDateTime(), primary_key=True),
     Column("deci", Float, nullable=False),
     Column("ln_deci", Float, nullable=False),
     Column("n_ships", Integer, nullable=False),
@@ -49,7 +110,7 @@ ships = Table(
     "ships",
     metadata,
     Column("area", String(64), primary_key=True),
-    Column("minute", DateTime(timezone=True), primary_key=True),
+    Column("minute", UTCDateTime(), primary_key=True),
     Column("mmsi", BigInteger, primary_key=True),
     Column("lon", Float, nullable=False),
     Column("lat", Float, nullable=False),
@@ -70,7 +131,7 @@ ingest_stats = Table(
     "ingest_stats",
     metadata,
     Column("source", String(255), primary_key=True),   # the input: a file name, or live:<url>
-    Column("minute", DateTime(timezone=True), primary_key=True),
+    Column("minute", UTCDateTime(), primary_key=True),
     Column("messages", Integer, nullable=False),
     Column("positions", Integer, nullable=False),
     Column("statics", Integer, nullable=False),
@@ -86,9 +147,9 @@ runs = Table(
     Column("run_id", String(64), primary_key=True),   # a backfill's input fingerprint, or live:<source>
     Column("kind", String(16), nullable=False),       # backfill | live
     Column("area", String(64), primary_key=True),
-    Column("checkpoint", DateTime(timezone=True)),    # last minute (live) or month end (backfill) fully written
+    Column("checkpoint", UTCDateTime()),    # last minute (live) or month end (backfill) fully written
     Column("state", Text, nullable=False),            # JSON: finished months, counters
-    Column("updated_at", DateTime(timezone=True), nullable=False),
+    Column("updated_at", UTCDateTime(), nullable=False),
 )
 
 meta = Table(
@@ -97,3 +158,48 @@ meta = Table(
     Column("key", String(64), primary_key=True),
     Column("value", Text, nullable=False),
 )
+
+
+# ---------------------------------------------------------------- frame dtypes
+
+MINUTE_INPUT_COLUMNS: dict[str, str] = {
+    "area": "object",
+    "minute": "datetime64[ns, UTC]",
+    "deci": "float64",
+    "ln_deci": "float64",
+    "n_ships": "int64",
+    "n_moving": "int64",
+    "coord_mode": "object",
+}
+"""The per-minute frame given to ``Store.write`` (the engine's output)."""
+
+MINUTE_COLUMNS: dict[str, str] = {
+    **MINUTE_INPUT_COLUMNS,
+    "local_month": "object",   # YYYY-MM in the area's time zone
+    "local_date": "object",    # YYYY-MM-DD
+    "local_hour": "int64",     # 0-23
+}
+"""The stored per-minute rows: the input plus the store's local-time columns."""
+
+SHIP_COLUMNS: dict[str, str] = {**SNAPSHOT_COLUMNS, **RESULT_COLUMNS}
+"""The stored per-ship rows: a snapshot's columns plus the engine's ``k``, ``entropy``, ``deci``."""
+
+STATS_COLUMNS: dict[str, str] = {
+    "source": "object",
+    "minute": "datetime64[ns, UTC]",
+    "messages": "int64",
+    "positions": "int64",
+    "statics": "int64",
+    "duplicates": "int64",
+    "late": "int64",
+    "rejected": "int64",
+    "rejects_json": "object",  # JSON object {"reason": count}
+}
+"""The stored ingest counters, one row per (source, minute)."""
+
+KEYS: dict[str, tuple[str, ...]] = {
+    "minutes": ("area", "minute"),
+    "ships": ("area", "minute", "mmsi"),
+    "ingest_stats": ("source", "minute"),
+}
+"""The primary key of each bulk table (upserts replace by it)."""

@@ -1,0 +1,302 @@
+"""The Parquet half of the store: per-minute and per-ship rows as files.
+
+Layout (hive style, readable by ``pyarrow.dataset.dataset(path, partitioning="hive")``)::
+
+    <root>/_deci_meta.json                                  {"schema_version": N}
+    <root>/minutes/area=<area>/month=<YYYY-MM>/<YYYY-MM-DD>.parquet
+    <root>/ships/area=<area>/month=<YYYY-MM>/<YYYY-MM-DD>.parquet
+
+``month`` and the file's day are the UTC month and day of the rows' minutes
+(the local-time columns are inside the files). One file holds one area's UTC
+day, sorted by key, one row per key. The ``area`` column is also stored in
+the file, so a single file describes itself.
+
+Writes are atomic and idempotent: the rows for a day are merged with the
+day's file by key (a new row replaces an old one with the same key), written
+to a hidden temporary file in the same folder, flushed to disk and moved over
+the old file with :func:`os.replace`. A reader opens either the old or the new
+file, never a partial one, and files are never deleted, so a listed file can
+always be opened. Writers of one (table, area) are serialised by an advisory
+file lock, so two processes never lose each other's rows.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import os
+import uuid
+from collections.abc import Iterator
+from datetime import datetime
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from ingest.errors import ConfigError
+from service.store.schema import KEYS, MINUTE_COLUMNS, SCHEMA_VERSION, SHIP_COLUMNS, utc_timestamp
+
+_TS = pa.timestamp("us", tz="UTC")
+
+MINUTES_SCHEMA = pa.schema(
+    [
+        pa.field("area", pa.string(), nullable=False),
+        pa.field("minute", _TS, nullable=False),
+        pa.field("deci", pa.float64(), nullable=False),
+        pa.field("ln_deci", pa.float64(), nullable=False),
+        pa.field("n_ships", pa.int64(), nullable=False),
+        pa.field("n_moving", pa.int64(), nullable=False),
+        pa.field("coord_mode", pa.string(), nullable=False),
+        pa.field("local_month", pa.string(), nullable=False),
+        pa.field("local_date", pa.string(), nullable=False),
+        pa.field("local_hour", pa.int64(), nullable=False),
+    ]
+)
+"""The per-minute file schema (the columns of the SQL ``minutes`` table)."""
+
+SHIPS_SCHEMA = pa.schema(
+    [
+        pa.field("area", pa.string(), nullable=False),
+        pa.field("minute", _TS, nullable=False),
+        pa.field("mmsi", pa.int64(), nullable=False),
+        pa.field("lon", pa.float64(), nullable=False),
+        pa.field("lat", pa.float64(), nullable=False),
+        pa.field("x_deg", pa.float64(), nullable=False),
+        pa.field("y_deg", pa.float64(), nullable=False),
+        pa.field("sog_knots", pa.float64()),       # NaN = unknown
+        pa.field("ship_class", pa.string()),       # null = unknown
+        pa.field("length_m", pa.float64()),
+        pa.field("interval_s", pa.float64()),
+        pa.field("d_min_deg", pa.float64()),
+        pa.field("radius_deg", pa.float64(), nullable=False),
+        pa.field("k", pa.int64(), nullable=False),
+        pa.field("entropy", pa.float64(), nullable=False),
+        pa.field("deci", pa.float64(), nullable=False),
+    ]
+)
+"""The per-ship file schema (the columns of the SQL ``ships`` table)."""
+
+SCHEMAS: dict[str, pa.Schema] = {"minutes": MINUTES_SCHEMA, "ships": SHIPS_SCHEMA}
+DTYPES: dict[str, dict[str, str]] = {"minutes": MINUTE_COLUMNS, "ships": SHIP_COLUMNS}
+
+_DAY_NS = 86_400 * 10**9
+_META = "_deci_meta.json"
+
+
+class ParquetStore:
+    """Per-minute and per-ship rows under one folder (see the module docstring).
+
+    Parameters
+    ----------
+    root : path-like
+        The dataset folder (``<data_dir>/parquet``); created when ``create``.
+    create : bool
+        Create the folder and its version file when they do not exist.
+    compression : str
+        Parquet codec of the files.
+
+    Raises
+    ------
+    ConfigError
+        When the folder holds a dataset of another schema version, or is
+        missing and ``create`` is false.
+    """
+
+    def __init__(self, root: str | os.PathLike[str], *, create: bool = True, compression: str = "zstd") -> None:
+        self.root = Path(root)
+        self.compression = compression
+        self._check_version(create)
+
+    # ------------------------------------------------------------------ version
+
+    def _check_version(self, create: bool) -> None:
+        meta = self.root / _META
+        if meta.is_file():
+            try:
+                found = json.loads(meta.read_text(encoding="utf-8")).get("schema_version")
+            except (ValueError, AttributeError):
+                found = None
+            if found != SCHEMA_VERSION:
+                raise ConfigError(
+                    f"Parquet dataset {self.root} has schema version {found!r}, this program needs "
+                    f"{SCHEMA_VERSION}: set store.data_dir to a new empty folder (it is created on start), "
+                    f"or migrate the dataset to version {SCHEMA_VERSION}",
+                    details={"found": found, "expected": SCHEMA_VERSION},
+                )
+            return
+        if not create:
+            raise ConfigError(f"no DECI Parquet dataset at {self.root}: check store.data_dir, or open with create=True")
+        if self.root.is_dir() and any(p.name in SCHEMAS for p in self.root.iterdir()):
+            raise ConfigError(
+                f"Parquet dataset {self.root} has no {_META}: it is not a DECI dataset of version "
+                f"{SCHEMA_VERSION}; set store.data_dir to a new empty folder"
+            )
+        self.root.mkdir(parents=True, exist_ok=True)
+        _atomic_write_bytes(meta, json.dumps({"schema_version": SCHEMA_VERSION}).encode())
+
+    # ------------------------------------------------------------------ writes
+
+    def write(self, table: str, frame: pd.DataFrame) -> None:
+        """Upsert the rows of ``frame`` (columns of ``table``) into their day files.
+
+        Parameters
+        ----------
+        table : {"minutes", "ships"}
+        frame : DataFrame
+            Rows with the stored columns (see ``DTYPES[table]``), any order,
+            any number of areas and days; a later row with the same key wins.
+        """
+        if frame.empty:
+            return
+        schema = SCHEMAS[table]
+        minute_ns = _utc_ns(frame["minute"])
+        day = minute_ns // _DAY_NS
+        area_codes, areas = pd.factorize(frame["area"], sort=True)
+        group = area_codes.astype(np.int64) * (day.max() + 1) + day
+        order = np.argsort(group, kind="stable")
+        bounds = np.flatnonzero(np.diff(group[order])) + 1
+        pieces = np.split(order, bounds)
+        by_area: dict[int, list[np.ndarray]] = {}
+        for rows in pieces:
+            by_area.setdefault(int(area_codes[rows[0]]), []).append(rows)
+        data = pa.Table.from_pandas(frame[list(schema.names)], schema=schema, preserve_index=False)
+        for code, groups in by_area.items():
+            area = str(areas[code])
+            with self._lock(table, area):
+                for rows in groups:
+                    day_start = pd.Timestamp(int(day[rows[0]]) * _DAY_NS, tz="UTC")
+                    self._merge_day(table, self._day_path(table, area, day_start), data.take(rows))
+
+    def _merge_day(self, table: str, path: Path, new: pa.Table) -> None:
+        if path.exists():
+            new = pa.concat_tables([pq.read_table(path, schema=SCHEMAS[table]), new])
+        merged = new.take(_last_per_key(new, KEYS[table]))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
+        try:
+            with open(tmp, "wb") as fh:
+                pq.write_table(merged, fh, compression=self.compression)
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+    @contextlib.contextmanager
+    def _lock(self, table: str, area: str) -> Iterator[None]:
+        locks = self.root / ".locks"
+        locks.mkdir(exist_ok=True)
+        with open(locks / f"{table}-{area}.lock", "a+b") as fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+    def _day_path(self, table: str, area: str, day_start: pd.Timestamp) -> Path:
+        return self.root / table / f"area={area}" / f"month={day_start:%Y-%m}" / f"{day_start:%Y-%m-%d}.parquet"
+
+    # ------------------------------------------------------------------ reads
+
+    def read(
+        self,
+        table: str,
+        area: str,
+        start: datetime | None = None,
+        end: datetime | None = None,
+    ) -> pd.DataFrame:
+        """Rows of one area with ``start <= minute < end`` (either bound optional), sorted by key."""
+        lo, hi = utc_timestamp(start), utc_timestamp(end)
+        tables = []
+        for path in self._files(table, area, lo, hi):
+            try:
+                tables.append(pq.read_table(path, schema=SCHEMAS[table]))
+            except FileNotFoundError:  # never deleted by us; a folder removed by hand
+                continue
+        if not tables:
+            return _to_frame(SCHEMAS[table].empty_table(), table)
+        data = pa.concat_tables(tables)
+        minute = data["minute"].cast(pa.int64()).to_numpy()
+        keep = np.ones(len(minute), dtype=bool)
+        if lo is not None:
+            keep &= minute >= lo.value // 1000
+        if hi is not None:
+            keep &= minute < hi.value // 1000
+        if not keep.all():
+            data = data.filter(pa.array(keep))
+        return _to_frame(data, table)
+
+    def _files(self, table: str, area: str, lo: pd.Timestamp | None, hi: pd.Timestamp | None) -> list[Path]:
+        base = self.root / table / f"area={area}"
+        if not base.is_dir():
+            return []
+        lo_day = None if lo is None else f"{lo:%Y-%m-%d}"
+        hi_day = None if hi is None else f"{hi:%Y-%m-%d}"
+        out = []
+        for month_dir in sorted(base.glob("month=*")):
+            month = month_dir.name.removeprefix("month=")
+            if (lo_day and month < lo_day[:7]) or (hi_day and month > hi_day[:7]):
+                continue
+            for path in sorted(month_dir.glob("[0-9]*.parquet")):
+                name = path.stem
+                if (lo_day and name < lo_day) or (hi_day and name > hi_day):
+                    continue
+                out.append(path)
+        return out
+
+
+def _to_frame(data: pa.Table, table: str) -> pd.DataFrame:
+    frame = data.to_pandas(types_mapper=None, timestamp_as_object=False)
+    frame["minute"] = frame["minute"].astype("datetime64[ns, UTC]")
+    for name, dtype in DTYPES[table].items():
+        if dtype == "object":
+            frame[name] = frame[name].astype(object).where(frame[name].notna(), None)
+        elif str(frame[name].dtype) != dtype:
+            frame[name] = frame[name].astype(dtype)
+    return frame.reset_index(drop=True)
+
+
+def _utc_ns(minute: pd.Series) -> np.ndarray:
+    """Unix nanoseconds of a ``datetime64[ns, UTC]`` column."""
+    return minute.astype("datetime64[ns, UTC]").array.asi8
+
+
+def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:
+    """Row positions that keep the last row of each key, in key order."""
+    n = data.num_rows
+    cols = []
+    for name in key:
+        col = data[name]
+        if pa.types.is_timestamp(col.type):
+            cols.append(col.cast(pa.int64()).to_numpy())
+        elif pa.types.is_integer(col.type):
+            cols.append(col.to_numpy())
+        else:  # strings: codes in sorted order
+            cols.append(pd.factorize(col.to_numpy(zero_copy_only=False), sort=True)[0])
+    position = np.arange(n)
+    order = np.lexsort([position, *reversed(cols)])
+    last = np.ones(n, dtype=bool)
+    if n > 1:
+        same_as_next = np.ones(n - 1, dtype=bool)
+        for c in cols:
+            sc = c[order]
+            same_as_next &= sc[1:] == sc[:-1]
+        last[:-1] = ~same_as_next
+    return order[last]
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()

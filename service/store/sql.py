@@ -1,0 +1,346 @@
+"""The SQL half of the store: SQLAlchemy 2, SQLite by default, PostgreSQL by URL.
+
+SQLite runs in WAL mode with ``synchronous=NORMAL`` and a busy timeout, so
+readers never wait for the writer and never see ``database is locked``; every
+write takes the write lock up front (``BEGIN IMMEDIATE``), so a writer never
+has to upgrade a read snapshot (which the busy timeout cannot help with).
+PostgreSQL is reached with ``postgresql+psycopg://`` URLs (psycopg 3), its
+session time zone set to UTC.
+
+Bulk writes are upserts: the dialect's ``INSERT ... ON CONFLICT (key) DO
+UPDATE`` compiled once per table and run through the driver's
+``executemany`` in batches, all tables of one :meth:`SqlStore.write` in one
+transaction (a reader sees all of a write or none of it). The values are
+converted column by column (times formatted once per distinct minute), not by
+SQLAlchemy's per-row type processing.
+
+Versioned schema: ``deci_meta`` holds ``schema_version``. A fresh database is
+created; a database of another version (or with our tables but no version)
+is refused with a :class:`~ingest.errors.ConfigError` that says what to do.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Iterator, Sequence
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from sqlalchemy import Engine, Table, create_engine, event, inspect, select
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.engine import Connection, make_url
+
+from ingest.errors import ConfigError, InputError
+from service.store import schema
+from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, utc_timestamp
+
+BATCH_ROWS = 50_000
+"""Rows per ``executemany`` call."""
+
+BUSY_TIMEOUT_MS = 60_000
+"""How long a SQLite connection waits for a lock before giving up."""
+
+_TABLES: dict[str, Table] = {"minutes": schema.minutes, "ships": schema.ships, "ingest_stats": schema.ingest_stats}
+_DTYPES: dict[str, dict[str, str]] = {
+    "minutes": schema.MINUTE_COLUMNS,
+    "ships": schema.SHIP_COLUMNS,
+    "ingest_stats": schema.STATS_COLUMNS,
+}
+_PG_ADVISORY_KEY = 0x0DEC1  # serialises schema creation between processes on PostgreSQL
+
+
+class SqlStore:
+    """The SQL tables of :mod:`service.store.schema` behind one engine.
+
+    Parameters
+    ----------
+    url : str
+        SQLAlchemy URL: ``sqlite:///path.sqlite`` (the folder is created) or
+        ``postgresql+psycopg://user:pass@host:port/db``.
+    create : bool
+        Create the tables in a database that has none.
+
+    Raises
+    ------
+    ConfigError
+        When the URL is not SQLite or PostgreSQL, or the database holds
+        another schema version.
+    """
+
+    def __init__(self, url: str, *, create: bool = True) -> None:
+        parsed = make_url(url)
+        self.url = url
+        self.dialect = parsed.get_backend_name()
+        if self.dialect == "sqlite":
+            database = parsed.database or ""
+            if database in ("", ":memory:") or database.startswith("file:"):
+                raise ConfigError(
+                    f"store.database_url {url!r}: give a SQLite file (sqlite:///var/deci.sqlite); "
+                    "an in-memory database cannot be shared by the worker and the API"
+                )
+            Path(database).parent.mkdir(parents=True, exist_ok=True)
+            self.engine = create_engine(url, connect_args={"timeout": BUSY_TIMEOUT_MS / 1000})
+            _sqlite_events(self.engine)
+            self._insert = sqlite.insert
+        elif self.dialect == "postgresql":
+            if parsed.get_driver_name() != "psycopg":
+                raise ConfigError(f"store.database_url {url!r}: use the psycopg 3 driver, postgresql+psycopg://...")
+            self.engine = create_engine(url, connect_args={"options": "-c TimeZone=UTC"}, pool_pre_ping=True)
+            self._insert = postgresql.insert
+        else:
+            raise ConfigError(
+                f"store.database_url {url!r}: only sqlite:/// and postgresql+psycopg:// are supported"
+            )
+        self._upserts = {name: self._compile_upsert(table) for name, table in _TABLES.items()}
+        self._check_schema(create)
+
+    # ------------------------------------------------------------------ schema
+
+    def _writer(self) -> Connection:
+        """A connection whose transactions take the write lock at once (SQLite)."""
+        return self.engine.connect().execution_options(sqlite_begin="IMMEDIATE")
+
+    def _check_schema(self, create: bool) -> None:
+        safe_url = make_url(self.url).render_as_string(hide_password=True)
+        with self._writer() as conn, conn.begin():
+            if self.dialect == "postgresql":
+                conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({_PG_ADVISORY_KEY})")
+            names = set(inspect(conn).get_table_names())
+            ours = {t.name for t in schema.metadata.sorted_tables}
+            if schema.meta.name in names:
+                row = conn.execute(
+                    select(schema.meta.c.value).where(schema.meta.c.key == "schema_version")
+                ).first()
+                found = None if row is None else row[0]
+                if found != str(SCHEMA_VERSION):
+                    raise ConfigError(
+                        f"database {safe_url} holds DECI store schema version {found}, this program needs "
+                        f"version {SCHEMA_VERSION}: point store.database_url at a new empty database "
+                        f"(it is created on start), or migrate this one to version {SCHEMA_VERSION}",
+                        details={"found": found, "expected": SCHEMA_VERSION},
+                    )
+                return
+            if names & ours:
+                raise ConfigError(
+                    f"database {safe_url} has tables {', '.join(sorted(names & ours))} but no deci_meta "
+                    f"schema version: it is not a DECI store of version {SCHEMA_VERSION}; point "
+                    "store.database_url at a new empty database, or migrate this one"
+                )
+            if not create:
+                raise ConfigError(f"database {safe_url} has no DECI store: open it with create=True to make one")
+            schema.metadata.create_all(conn)
+            conn.execute(schema.meta.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
+
+    def schema_version(self) -> int:
+        """The version recorded in ``deci_meta``."""
+        with self.engine.connect() as conn:
+            value = conn.execute(select(schema.meta.c.value).where(schema.meta.c.key == "schema_version")).scalar_one()
+        return int(value)
+
+    # ------------------------------------------------------------------ writes
+
+    def _compile_upsert(self, table: Table) -> tuple[str, list[str]]:
+        stmt = self._insert(table)
+        key = [c.name for c in table.primary_key.columns]
+        stmt = stmt.on_conflict_do_update(
+            index_elements=key,
+            set_={c.name: stmt.excluded[c.name] for c in table.columns if not c.primary_key},
+        )
+        if self.dialect == "postgresql":
+            compiled = stmt.compile(dialect=postgresql.psycopg.dialect(paramstyle="format"))
+        else:
+            compiled = stmt.compile(dialect=self.engine.dialect)
+        return str(compiled), list(compiled.positiontup or [])
+
+    def write(self, frames: dict[str, pd.DataFrame]) -> None:
+        """Upsert frames (``{"minutes": df, "ships": df, "ingest_stats": df}``) in one transaction.
+
+        Each frame has the stored columns of its table (``schema.MINUTE_COLUMNS``
+        etc.); a later row with the same key replaces an earlier one.
+
+        Raises
+        ------
+        InputError
+            When a column that must not be null holds NaN or null.
+        """
+        work = [(name, frame) for name, frame in frames.items() if frame is not None and not frame.empty]
+        if not work:
+            return
+        prepared = [(self._upserts[name], _TABLES[name], frame) for name, frame in work]
+        for (_, columns), table, frame in prepared:  # refuse bad frames before any row is written
+            _check_not_null(table, frame, columns)
+        with self._writer() as conn, conn.begin():
+            for (sql, columns), table, frame in prepared:
+                for rows in self._row_batches(table, frame, columns):
+                    conn.exec_driver_sql(sql, rows)
+
+    def _row_batches(self, table: Table, frame: pd.DataFrame, columns: Sequence[str]) -> Iterator[list[tuple]]:
+        converted = [self._column_values(table.c[name], frame[name]) for name in columns]
+        n = len(frame)
+        for lo in range(0, n, BATCH_ROWS):
+            hi = min(lo + BATCH_ROWS, n)
+            yield list(zip(*(col[lo:hi].tolist() for col in converted), strict=True))
+
+    def _column_values(self, column, series: pd.Series) -> np.ndarray:
+        """One column as an array of driver values (None for SQL NULL)."""
+        if isinstance(column.type, schema.UTCDateTime):
+            return self._time_values(series)
+        python_type = column.type.python_type
+        if python_type is float:
+            values = series.to_numpy(dtype=np.float64)
+            nan = np.isnan(values)
+            if nan.any():
+                out = values.astype(object)
+                out[nan] = None
+                return out
+            return values
+        if python_type is int:
+            return series.to_numpy(dtype=np.int64)
+        values = series.to_numpy(dtype=object, copy=True)
+        values[pd.isna(values)] = None
+        return values
+
+    def _time_values(self, series: pd.Series) -> np.ndarray:
+        codes, uniques = pd.factorize(series.astype("datetime64[ns, UTC]"))
+        if self.dialect == "sqlite":  # SQLITE_TIME_FORMAT, built by numpy
+            iso = np.datetime_as_string(pd.DatetimeIndex(uniques).tz_localize(None).to_numpy("datetime64[us]"), unit="us")
+            texts = np.array([t.replace("T", " ") for t in iso.tolist()], dtype=object)
+        else:
+            texts = np.asarray(pd.DatetimeIndex(uniques).to_pydatetime(), dtype=object)
+        return texts[codes]
+
+    # ------------------------------------------------------------------ reads
+
+    def read(
+        self,
+        table: str,
+        *,
+        where: dict[str, Any] | None = None,
+        start: datetime | None = None,
+        end: datetime | None = None,
+    ) -> pd.DataFrame:
+        """Rows of ``table`` with ``column == value`` for each of ``where`` and
+        ``start <= minute < end``, sorted by key, with the dtypes of ``schema``."""
+        t = _TABLES[table]
+        dtypes = _DTYPES[table]
+        clauses, params = [], {}
+        for i, (name, value) in enumerate((where or {}).items()):
+            clauses.append(f"{t.c[name].name} = {self._ph(f'w{i}')}")
+            params[f"w{i}"] = self._time_param(value) if name == "minute" else value
+        if start is not None:
+            clauses.append(f"minute >= {self._ph('lo')}")
+            params["lo"] = self._time_param(start)
+        if end is not None:
+            clauses.append(f"minute < {self._ph('hi')}")
+            params["hi"] = self._time_param(end)
+        sql = f"SELECT {', '.join(dtypes)} FROM {t.name}"
+        if clauses:
+            sql += " WHERE " + " AND ".join(clauses)
+        sql += " ORDER BY " + ", ".join(KEYS[table])
+        with self.engine.connect() as conn, conn.begin():
+            cursor = conn.connection.dbapi_connection.cursor()
+            try:
+                cursor.execute(sql, params)
+                rows = cursor.fetchall()
+            finally:
+                cursor.close()
+        return _frame(rows, dtypes)
+
+    def _ph(self, name: str) -> str:
+        return f":{name}" if self.dialect == "sqlite" else f"%({name})s"
+
+    def _time_param(self, value: datetime | pd.Timestamp | str) -> str | datetime:
+        ts = utc_timestamp(value)
+        return ts.strftime(SQLITE_TIME_FORMAT) if self.dialect == "sqlite" else ts.to_pydatetime()
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict]:
+        runs = schema.runs
+        with self.engine.connect() as conn:
+            row = conn.execute(
+                select(runs.c.checkpoint, runs.c.state).where(runs.c.run_id == run_id, runs.c.area == area)
+            ).first()
+        if row is None:
+            return None, {}
+        return row.checkpoint, json.loads(row.state)
+
+    def set_checkpoint(self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict) -> None:
+        runs = schema.runs
+        values = {
+            "run_id": run_id,
+            "kind": kind,
+            "area": area,
+            "checkpoint": None if checkpoint is None else utc_timestamp(checkpoint).to_pydatetime(),
+            "state": json.dumps(state, sort_keys=True, default=str),
+            "updated_at": datetime.now(UTC),
+        }
+        stmt = self._insert(runs).values(**values)
+        stmt = stmt.on_conflict_do_update(
+            index_elements=["run_id", "area"],
+            set_={k: stmt.excluded[k] for k in ("kind", "checkpoint", "state", "updated_at")},
+        )
+        with self._writer() as conn, conn.begin():
+            conn.execute(stmt)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+
+def _sqlite_events(engine: Engine) -> None:
+    @event.listens_for(engine, "connect")
+    def _on_connect(dbapi_conn, _record) -> None:
+        dbapi_conn.isolation_level = None  # the driver stays out; transactions begin below
+        cur = dbapi_conn.cursor()
+        cur.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+        mode = cur.execute("PRAGMA journal_mode").fetchone()[0]
+        if mode != "wal":
+            cur.execute("PRAGMA journal_mode = WAL")
+        cur.execute("PRAGMA synchronous = NORMAL")
+        cur.execute("PRAGMA foreign_keys = ON")
+        cur.close()
+
+    @event.listens_for(engine, "begin")
+    def _on_begin(conn: Connection) -> None:
+        mode = conn.get_execution_options().get("sqlite_begin", "DEFERRED")
+        conn.exec_driver_sql(f"BEGIN {mode}")
+
+
+def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -> None:
+    missing = [c for c in columns if c not in frame.columns]
+    if missing:
+        raise InputError(f"{table.name}: missing columns {', '.join(missing)}; give every column of the table")
+    for name in columns:
+        col = table.c[name]
+        if col.nullable:
+            continue
+        bad = int(frame[name].isna().sum())
+        if bad:
+            raise InputError(
+                f"{table.name}.{name}: {bad} row(s) hold NaN or null, which this column does not allow; "
+                "fix the producer (only sog_knots, ship_class, length_m, interval_s, d_min_deg may be unknown)",
+                details={"table": table.name, "column": name, "rows": bad},
+            )
+
+
+def _frame(rows: list, dtypes: dict[str, str]) -> pd.DataFrame:
+    names = list(dtypes)
+    if rows:
+        cols = list(zip(*rows, strict=True))
+    else:
+        cols = [()] * len(names)
+    data = {}
+    for name, values in zip(names, cols, strict=True):
+        dtype = dtypes[name]
+        if dtype.startswith("datetime64"):
+            data[name] = pd.to_datetime(pd.Series(values, dtype=object), utc=True, format="ISO8601").astype(dtype)
+        elif dtype == "float64":
+            data[name] = pd.Series(np.array(values, dtype=np.float64))  # NULL (None) -> NaN
+        elif dtype == "int64":
+            data[name] = pd.Series(np.array(values, dtype=np.int64))
+        else:
+            data[name] = pd.Series(values, dtype=object)
+    return pd.DataFrame(data, columns=names)
