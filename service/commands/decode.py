@@ -1,17 +1,98 @@
-"""`deci decode`: not built yet."""
+"""`deci decode`: NMEA AIS files to JSON lines, with reject counts by reason."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import sys
 
 from service.commands._common import add_config
 
+DESCRIPTION = """\
+Decode NMEA 0183 AIS sentences (!AIVDM/!AIVDO, any talker; NMEA 4 tag blocks,
+Gatehouse $PGHP lines, leading epochs, trailing USCG/AISHub fields) and print
+every position (types 1, 2, 3, 18, 19, 27) and static (5, 19, 24) record as one
+JSON object per line, with the keys kind, mmsi, msg_type, time (ISO 8601 UTC or
+null when the input carries no time), lat, lon, sog_knots, cog_deg,
+heading_deg, nav_status, ship_class, name, ship_type, to_bow_m, to_stern_m,
+to_port_m, to_starboard_m, length_m (null where unknown or "not available").
+Duplicates (same payload within snapshot.dedup_window_s of its first
+reception) are printed once. Every line that gives no record is counted by
+reason; --stats writes the counts, --keep-rejects the lines themselves.
+"""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("decode", help="(not built yet)", description="(not built yet)")
+    p = sub.add_parser(
+        "decode",
+        help="decode NMEA AIS files to JSON lines (and count rejects by reason)",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "paths",
+        nargs="+",
+        metavar="PATH",
+        help="NMEA file (.gz, .bz2, .zip read transparently), directory (files in name order) or - for stdin",
+    )
+    p.add_argument(
+        "--stats",
+        metavar="FILE",
+        default=None,
+        help='write the counts as JSON: {"messages", "positions", "statics", "duplicates", "ignored": '
+        '{type: n}, "untimed", "rejected": {reason: n}} (- for stderr)',
+    )
+    p.add_argument(
+        "--keep-rejects",
+        metavar="FILE",
+        default=None,
+        help="append every rejected line with its reason (JSON lines); default: ingest.rejects_file, if set",
+    )
+    p.add_argument(
+        "--trailing-epoch",
+        action="store_true",
+        help="take the unix time after the checksum (USCG/AISHub ',1357134218') as the report time "
+        "when the line has no tag block, leading epoch or $PGHP",
+    )
     add_config(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise SystemExit("deci decode: not built yet")
+    from ingest.nmea import NmeaDecoder, iter_lines, record_to_json
+    from ingest.records import RejectCounter
+    from service.commands._common import load
+
+    settings = load(args)
+    rejects_path = args.keep_rejects or settings.ingest.rejects_file or None
+    out = sys.stdout
+    with RejectCounter(rejects_path) as rejects:
+        decoder = NmeaDecoder(
+            dedup_window_s=settings.snapshot.dedup_window_s,
+            fragment_expiry_s=settings.ingest.fragment_expiry_s,
+            rejects=rejects,
+            records=True,
+            trailing_epoch=args.trailing_epoch,
+        )
+        for path in args.paths:
+            decoder.source = str(path)
+            for n, line in enumerate(iter_lines(path), 1):
+                decoder.feed(line)
+                if n % 4096 == 0:
+                    _write(out, decoder.take_records(), record_to_json)
+        decoder.finish()
+        _write(out, decoder.take_records(), record_to_json)
+        out.flush()
+    if args.stats:
+        text = json.dumps(decoder.stats.as_dict(), indent=2) + "\n"
+        if args.stats == "-":
+            sys.stderr.write(text)
+        else:
+            with open(args.stats, "w", encoding="utf-8") as fh:
+                fh.write(text)
+    return 0
+
+
+def _write(out, records: list[dict], to_json) -> None:
+    if records:
+        out.write("".join(to_json(r) + "\n" for r in records))
