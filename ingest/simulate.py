@@ -58,6 +58,8 @@ STATIC_INTERVAL_S = 360.0
 """Message 5 / 24 repetition interval (ITU-R M.1371: every 6 minutes)."""
 INTERVAL_JITTER = 0.02
 """Relative jitter of every report interval (uniform, ±)."""
+CLASS_B_SHARE = 0.25
+"""Share of class B among the ships in transit (replacements keep the class)."""
 
 _METRES_PER_DEG_LAT = 111_194.92664455873  # sphere of 6 371 km
 _MS_PER_KNOT = 1852.0 / 3600.0
@@ -389,11 +391,9 @@ class _Traffic:
             self._add(self._stationary("A", "anchored", t, already_there=True), t)
         for _ in range(n_moored):
             self._add(self._stationary("B" if rng.random() < 0.4 else "A", "moored", t, already_there=True), t)
-        for _ in range(n_transit):
-            self._add(self._transit(self._transit_class(), t, already_inside=True), t)
-
-    def _transit_class(self) -> str:
-        return "B" if self.rng.random() < 0.2 else "A"
+        n_class_b = round(n_transit * CLASS_B_SHARE)
+        for i in range(n_transit):
+            self._add(self._transit("B" if i < n_class_b else "A", t, already_inside=True), t)
 
     def _add(self, ship: _Ship, t_ms: int) -> None:
         """Schedule a new ship's first position report and first static report."""
@@ -579,8 +579,8 @@ class _Traffic:
                 continue
             if kind == _SPAWN:
                 ship_kind, ship_class = payload  # type: ignore[misc]
-                if ship_kind == "transit":
-                    new = self._transit(self._transit_class(), t_ms, already_inside=False)
+                if ship_kind == "transit":   # a ship of the same class replaces it: the mix stays
+                    new = self._transit(ship_class, t_ms, already_inside=False)
                 else:
                     new = self._stationary(ship_class, ship_kind, t_ms, already_there=False)
                 self._add(new, t_ms)
