@@ -1,0 +1,512 @@
+"""Historical AIS exports (CSV, Parquet, compressed) into position and static frames (METHOD.md §5-6).
+
+Known formats, recognised by their header (:func:`detect_format`):
+
+``noaa``
+    NOAA MarineCadastre: ``MMSI,BaseDateTime,LAT,LON,SOG,COG,Heading,
+    VesselName,IMO,CallSign,VesselType,Status,Length,Width,Draft,Cargo,
+    TransceiverClass``.
+``noaa_snake``
+    the newer MarineCadastre header: ``mmsi,base_date_time,latitude,longitude,
+    sog,cog,heading,vessel_name,imo,call_sign,vessel_type,status,length,width,
+    draft,cargo,transceiver``.
+``dma``
+    Danish Maritime Authority: ``# Timestamp,Type of mobile,MMSI,Latitude,
+    Longitude,Navigational status,ROT,SOG,COG,Heading,...,Length,...`` with
+    day-first times (``08/02/2018 00:00:00``) and text navigational status.
+``solent``
+    decoded positions ``Time,MMSI,Latitude_degrees,Longitude_degrees,
+    COG_degrees,SOG_knots``.
+``plain``
+    ``timestamp,mmsi,lat,lon,sog,cog,heading,...`` (optionally ``status``).
+
+Anything else is read with a column mapping ``{our_field: file_column}``
+(fields ``time, mmsi, lat, lon, sog_knots, cog_deg, heading_deg, length_m,
+ship_class``, and optionally ``nav_status, name, ship_type``), the
+``[ingest.columns]`` table of the config.
+
+Files may be ``.csv``, ``.parquet``, ``.csv.gz``, ``.csv.bz2`` or ``.zip``
+(every CSV member, in name order). :func:`iter_export` reads a block at a time
+(bounded memory); :func:`read_export` reads everything.
+
+Rules
+-----
+* Every data row is a position, a duplicate, or a counted reject: a row with
+  the wrong number of fields or a non-numeric value in a numeric column is
+  ``malformed_row``, an empty or unparseable time ``bad_time``, the rest as
+  :func:`ingest.records.validate_position_frame` says.
+* Times without a zone are UTC. A numeric time column (generic mapping) is
+  unix seconds, or unix ms when above 1e11.
+* Duplicates: rows with the same MMSI, time and position (METHOD.md §5); the
+  first is kept and the others counted. In block reading, a duplicate is
+  found within its block and against the previous block.
+* Class: ``TransceiverClass``/``transceiver``/``Type of mobile`` (``A``,
+  ``B``, ``Class A``, ``Class B``); empty, ``Undefined`` or a file without a
+  class column means Class A. Rows of other kinds of station (base station,
+  AtoN, SAR aircraft, ...) are not vessels: they are counted as
+  ``not_a_vessel`` and kept out, as their NMEA messages (types 4, 21, 9) are.
+* Statics: a clean row with a length (``Length`` > 0) gives a static record
+  (``msg_type`` 0, only ``length_m``, ``name`` and ``ship_type`` known); a
+  ship's repeated identical static values are emitted once per block.
+"""
+
+from __future__ import annotations
+
+import bz2
+import csv
+import gzip
+import zipfile
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pacsv
+import pyarrow.parquet as pq
+
+from ingest.errors import InputError, SourceError
+from ingest.records import Reason, RejectCounter, validate_position_frame
+from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
+
+FIELDS = ("time", "mmsi", "lat", "lon", "sog_knots", "cog_deg", "heading_deg", "length_m", "ship_class",
+          "nav_status", "name", "ship_type")
+REQUIRED_FIELDS = ("time", "mmsi", "lat", "lon")
+NOT_A_VESSEL = "not_a_vessel"
+"""Reject reason for rows of base stations, AtoN, SAR aircraft (not in :class:`Reason` yet)."""
+
+NULL_STRINGS = ["", "None", "NULL", "null", "NaN", "nan", "NA", "N/A"]
+DEFAULT_BLOCK_BYTES = 32 << 20
+
+
+@dataclass(frozen=True)
+class ExportFormat:
+    """A known export layout: our field -> the file's column, and how to read its times."""
+
+    name: str
+    columns: Mapping[str, str]
+    time_format: str | None = "ISO8601"   # a pandas format, or None for "number or ISO"
+    nav_status_text: bool = False
+
+
+FORMATS: dict[str, ExportFormat] = {
+    "noaa": ExportFormat("noaa", {
+        "time": "BaseDateTime", "mmsi": "MMSI", "lat": "LAT", "lon": "LON", "sog_knots": "SOG",
+        "cog_deg": "COG", "heading_deg": "Heading", "length_m": "Length", "ship_class": "TransceiverClass",
+        "nav_status": "Status", "name": "VesselName", "ship_type": "VesselType"}),
+    "noaa_snake": ExportFormat("noaa_snake", {
+        "time": "base_date_time", "mmsi": "mmsi", "lat": "latitude", "lon": "longitude", "sog_knots": "sog",
+        "cog_deg": "cog", "heading_deg": "heading", "length_m": "length", "ship_class": "transceiver",
+        "nav_status": "status", "name": "vessel_name", "ship_type": "vessel_type"}),
+    "dma": ExportFormat("dma", {
+        "time": "# Timestamp", "mmsi": "MMSI", "lat": "Latitude", "lon": "Longitude", "sog_knots": "SOG",
+        "cog_deg": "COG", "heading_deg": "Heading", "length_m": "Length", "ship_class": "Type of mobile",
+        "nav_status": "Navigational status", "name": "Name", "ship_type": "Ship type"},
+        time_format="%d/%m/%Y %H:%M:%S", nav_status_text=True),
+    "solent": ExportFormat("solent", {
+        "time": "Time", "mmsi": "MMSI", "lat": "Latitude_degrees", "lon": "Longitude_degrees",
+        "sog_knots": "SOG_knots", "cog_deg": "COG_degrees"}),
+    "plain": ExportFormat("plain", {
+        "time": "timestamp", "mmsi": "mmsi", "lat": "lat", "lon": "lon", "sog_knots": "sog", "cog_deg": "cog",
+        "heading_deg": "heading", "nav_status": "status", "length_m": "length"}, time_format=None),
+}
+
+# DMA "Navigational status" text -> ITU-R M.1371 code (matched case-insensitively)
+DMA_NAV_STATUS: dict[str, int] = {
+    "under way using engine": 0, "at anchor": 1, "not under command": 2, "restricted maneuverability": 3,
+    "restricted manoeuverability": 3, "restricted manoeuvrability": 3, "constrained by her draught": 4,
+    "moored": 5, "aground": 6, "engaged in fishing": 7, "under way sailing": 8,
+    "reserved for future amendment [hsc]": 9, "reserved for future amendment [wig]": 10,
+    "power-driven vessel towing astern": 11, "power-driven vessel pushing ahead or towing alongside": 12,
+    "reserved for future use": 13, "ais-sart": 14, "unknown value": 15,
+}
+CLASS_VALUES = {"a": "A", "class a": "A", "b": "B", "class b": "B", "undefined": "A", "unknown": "A"}
+
+
+@dataclass
+class ExportResult:
+    """What one read gave.
+
+    Attributes
+    ----------
+    positions : DataFrame
+        ``POSITION_COLUMNS``, valid, duplicates removed, in file order.
+    statics : DataFrame
+        ``STATIC_COLUMNS`` from the length column.
+    rows : int
+        Data rows read (header excluded), malformed ones included.
+    duplicates : int
+        Rows dropped as duplicates (same MMSI, time, position).
+    rejected : int
+        Rows rejected (counted by reason in the :class:`RejectCounter`).
+    format : str
+        The detected format's name, or ``"mapping"``.
+    """
+
+    positions: pd.DataFrame
+    statics: pd.DataFrame
+    rows: int = 0
+    duplicates: int = 0
+    rejected: int = 0
+    format: str = ""
+
+
+# --------------------------------------------------------------------------- format detection
+
+
+def detect_format(header: list[str]) -> ExportFormat | None:
+    """The known format whose columns the header holds (None when no known format matches)."""
+    names = {h.strip() for h in header}
+    for fmt in FORMATS.values():
+        if all(fmt.columns[f] in names for f in REQUIRED_FIELDS):
+            return fmt
+    return None
+
+
+def _mapping_format(columns: Mapping[str, Any]) -> ExportFormat:
+    mapping = {k: str(v) for k, v in columns.items() if v}
+    unknown = sorted(set(mapping) - set(FIELDS))
+    if unknown:
+        raise InputError(
+            f"columns: unknown field(s) {', '.join(unknown)}; fields are {', '.join(FIELDS)}",
+            details={"parameter": "columns"},
+        )
+    missing = [f for f in REQUIRED_FIELDS if f not in mapping]
+    if missing:
+        raise InputError(
+            f"columns: the mapping needs {', '.join(missing)} (our field = the file's column name)",
+            details={"parameter": "columns"},
+        )
+    return ExportFormat("mapping", mapping, time_format=None)
+
+
+def _choose_format(header: list[str], columns: Mapping[str, Any] | None, where: str) -> ExportFormat:
+    if columns and any(columns.values()):
+        fmt = _mapping_format(columns)
+    else:
+        found = detect_format(header)
+        if found is None:
+            raise InputError(
+                f"{where}: unknown export header ({', '.join(header[:8])}{', ...' if len(header) > 8 else ''}); "
+                "give a column mapping ([ingest.columns] time = ..., mmsi = ..., lat = ..., lon = ...)",
+                details={"parameter": "columns"},
+            )
+        fmt = found
+    absent = [c for f, c in fmt.columns.items() if f in REQUIRED_FIELDS and c not in {h.strip() for h in header}]
+    if absent:
+        raise InputError(f"{where}: column(s) {', '.join(absent)} not in the file's header",
+                         details={"parameter": "columns"})
+    return fmt
+
+
+# --------------------------------------------------------------------------- normalisation
+
+
+def _numeric(raw: pd.Series) -> tuple[np.ndarray, np.ndarray]:
+    """Floats (NaN where empty) and a mask of present-but-not-numeric values."""
+    if pd.api.types.is_numeric_dtype(raw.dtype) and not pd.api.types.is_bool_dtype(raw.dtype):
+        return raw.to_numpy(dtype=np.float64, na_value=np.nan), np.zeros(len(raw), dtype=bool)
+    num = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
+    present = raw.notna().to_numpy()
+    return num, present & np.isnan(num) & ~raw.astype(str).str.strip().str.lower().isin(
+        [s.lower() for s in NULL_STRINGS]).to_numpy()
+
+
+def _times_ms(raw: pd.Series, time_format: str | None) -> np.ndarray:
+    """Unix ms as float, NaN where empty or unparseable; zone-less times are UTC."""
+    if pd.api.types.is_datetime64_any_dtype(raw.dtype):
+        return _ms_of(pd.to_datetime(raw, utc=True))
+    if time_format is None:
+        num, _bad = _numeric(raw)
+        if raw.notna().any() and np.all(np.isfinite(num[raw.notna().to_numpy()])):
+            return np.where(num > 1e11, num, num * 1000.0).round()
+        time_format = "ISO8601"
+    return _ms_of(pd.to_datetime(raw, format=time_format, utc=True, errors="coerce"))
+
+
+def _ms_of(ts: pd.Series) -> np.ndarray:
+    """Unix ms (float, exact below 2**53) of a UTC datetime Series, NaN where NaT."""
+    missing = ts.isna().to_numpy()
+    ms = (pd.DatetimeIndex(ts).as_unit("ns").asi8 // 1_000_000).astype(np.float64)
+    ms[missing] = np.nan
+    return ms
+
+
+def _nav_status(raw: pd.Series | None, n: int, text: bool) -> tuple[np.ndarray, np.ndarray]:
+    if raw is None:
+        return np.full(n, -1, dtype=np.int16), np.zeros(n, dtype=bool)
+    if text:
+        codes = raw.astype(str).str.strip().str.lower().map(DMA_NAV_STATUS)
+        return codes.fillna(-1).to_numpy(dtype=np.int16), np.zeros(n, dtype=bool)
+    num, bad = _numeric(raw)
+    ok = np.isfinite(num) & (num >= 0) & (num <= 15) & (num == np.floor(num))
+    return np.where(ok, num, -1).astype(np.int16), bad
+
+
+def _ship_class(raw: pd.Series | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Class "A"/"B" per row and a mask of rows that are not vessels."""
+    if raw is None:
+        return np.full(n, "A", dtype=object), np.zeros(n, dtype=bool)
+    key = raw.astype(str).str.strip().str.lower()
+    mapped = key.map(CLASS_VALUES)
+    empty = raw.isna().to_numpy() | key.isin([s.lower() for s in NULL_STRINGS]).to_numpy()
+    not_vessel = mapped.isna().to_numpy() & ~empty
+    return mapped.fillna("A").to_numpy(dtype=object), not_vessel
+
+
+class _Normaliser:
+    """Turns raw column frames into positions/statics, counting rejects and duplicates."""
+
+    def __init__(self, fmt: ExportFormat, rejects: RejectCounter, source: str) -> None:
+        self.fmt = fmt
+        self.rejects = rejects
+        self.source = source
+        self._prev_keys: pd.DataFrame | None = None
+
+    def __call__(self, raw: pd.DataFrame) -> ExportResult:
+        fmt, n = self.fmt, len(raw)
+        cols = {f: raw[c] for f, c in fmt.columns.items() if c in raw.columns}
+        malformed = np.zeros(n, dtype=bool)
+        nums: dict[str, np.ndarray] = {}
+        for f in ("mmsi", "lat", "lon", "sog_knots", "cog_deg", "heading_deg", "length_m", "ship_type"):
+            if f in cols:
+                nums[f], bad = _numeric(cols[f])
+                if f != "ship_type":  # a text ship type ("Cargo", "Undefined") is only unknown
+                    malformed |= bad
+            else:
+                nums[f] = np.full(n, np.nan)
+        nav, bad_nav = _nav_status(cols.get("nav_status"), n, fmt.nav_status_text)
+        malformed |= bad_nav
+        cls, not_vessel = _ship_class(cols.get("ship_class"), n)
+        time_ms = _times_ms(cols["time"], fmt.time_format)
+
+        frame = pd.DataFrame({
+            "time_ms": time_ms, "mmsi": nums["mmsi"], "msg_type": np.zeros(n, dtype=np.int16),
+            "lat": nums["lat"], "lon": nums["lon"], "sog_knots": nums["sog_knots"], "cog_deg": nums["cog_deg"],
+            "heading_deg": nums["heading_deg"], "nav_status": nav, "ship_class": cls,
+            "length_m": nums["length_m"], "ship_type": nums["ship_type"],
+            "name": cols["name"].to_numpy(dtype=object) if "name" in cols else np.full(n, None, dtype=object),
+        }, index=raw.index)
+        pre = np.full(n, "", dtype=object)
+        pre[not_vessel] = NOT_A_VESSEL
+        pre[malformed] = str(Reason.MALFORMED_ROW)
+        first_pass = pre == ""
+        clean, reasons = validate_position_frame(frame.loc[first_pass])
+        all_reasons = pd.concat([pd.Series(pre[~first_pass], index=raw.index[~first_pass], dtype=object), reasons])
+        if not all_reasons.empty:
+            all_reasons = all_reasons.sort_index()
+            self.rejects.add_frame(all_reasons, raw.loc[all_reasons.index], source=self.source)
+
+        # duplicates: same MMSI, time and position; first kept
+        keys = clean[["mmsi", "time_ms", "lat", "lon"]]
+        dup = keys.duplicated(keep="first").to_numpy()
+        if self._prev_keys is not None and len(self._prev_keys) and len(keys):
+            seen = keys.merge(self._prev_keys.drop_duplicates(), how="left", indicator=True)["_merge"]
+            dup |= (seen == "both").to_numpy()
+        self._prev_keys = keys.reset_index(drop=True)
+        clean = clean.loc[~dup]
+        positions = clean[list(POSITION_COLUMNS)].astype(POSITION_COLUMNS).reset_index(drop=True)
+        statics = self._statics(clean)
+        return ExportResult(positions, statics, n, int(dup.sum()), int(len(all_reasons)), fmt.name)
+
+    @staticmethod
+    def _statics(clean: pd.DataFrame) -> pd.DataFrame:
+        length = clean["length_m"].to_numpy(dtype=np.float64)
+        has = np.isfinite(length) & (length > 0)
+        if not np.any(has):
+            return empty_frame(STATIC_COLUMNS)
+        s = clean.loc[has, ["time_ms", "mmsi", "ship_class", "name", "ship_type", "length_m"]]
+        s = s.sort_values(["mmsi", "time_ms"], kind="stable")
+        vals = s[["mmsi", "length_m", "ship_type"]].to_numpy(dtype=np.float64)
+        name = s["name"].astype(object).where(s["name"].notna(), None).to_numpy(dtype=object)
+        same = np.zeros(len(s), dtype=bool)
+        if len(s) > 1:
+            eq = (vals[1:] == vals[:-1]) | (np.isnan(vals[1:]) & np.isnan(vals[:-1]))
+            same[1:] = eq.all(axis=1) & (name[1:] == name[:-1])
+        s = s.loc[~same]
+        out = pd.DataFrame({
+            "time_ms": s["time_ms"].to_numpy(dtype=np.int64), "mmsi": s["mmsi"].to_numpy(dtype=np.int64),
+            "msg_type": np.zeros(len(s), dtype=np.int16), "ship_class": s["ship_class"].to_numpy(dtype=object),
+            "name": s["name"].astype(object).where(s["name"].notna(), None).to_numpy(dtype=object),
+            "ship_type": s["ship_type"].to_numpy(dtype=np.float64),
+            "to_bow_m": np.nan, "to_stern_m": np.nan, "to_port_m": np.nan, "to_starboard_m": np.nan,
+            "length_m": s["length_m"].to_numpy(dtype=np.float64),
+        })
+        return out.astype(STATIC_COLUMNS)
+
+
+# --------------------------------------------------------------------------- file access
+
+
+def _open_streams(path: Path) -> Iterator[tuple[str, IO[bytes]]]:
+    """(name, binary stream) of each CSV inside ``path`` (decompressing as its suffix says)."""
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".zip":
+            with zipfile.ZipFile(path) as zf:
+                members = sorted(m for m in zf.namelist() if m.lower().endswith((".csv", ".txt")))
+                if not members:
+                    raise SourceError(f"{path}: the zip archive holds no .csv file")
+                for m in members:
+                    with zf.open(m) as fh:
+                        yield f"{path}!{m}", fh
+        elif suffix == ".gz":
+            with gzip.open(path, "rb") as fh:
+                yield str(path), fh
+        elif suffix == ".bz2":
+            with bz2.open(path, "rb") as fh:
+                yield str(path), fh
+        else:
+            with path.open("rb") as fh:
+                yield str(path), fh
+    except (OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise SourceError(f"cannot read {path}: {exc}") from exc
+
+
+def _header(stream: IO[bytes]) -> tuple[list[str], bytes]:
+    """The header's column names and the header line's bytes (the stream is left after it)."""
+    line = stream.readline()
+    if not line:
+        return [], b""
+    text = line.decode("utf-8-sig").rstrip("\r\n")
+    return next(csv.reader([text])), line
+
+
+def _csv_blocks(stream: IO[bytes], header: list[str], block_bytes: int,
+                on_invalid: Any) -> Iterator[pd.DataFrame]:
+    names = [h.strip() or f"_column{i}" for i, h in enumerate(header)]
+    reader = pacsv.open_csv(
+        stream,
+        read_options=pacsv.ReadOptions(column_names=names, block_size=block_bytes),
+        parse_options=pacsv.ParseOptions(invalid_row_handler=on_invalid),
+        convert_options=pacsv.ConvertOptions(
+            column_types={c: pa.string() for c in names}, null_values=NULL_STRINGS, strings_can_be_null=True),
+    )
+    for batch in reader:
+        yield batch.to_pandas()
+
+
+def iter_export(
+    path: str | Path,
+    *,
+    columns: Mapping[str, Any] | None = None,
+    rejects: RejectCounter | None = None,
+    source: str | None = None,
+    block_bytes: int = DEFAULT_BLOCK_BYTES,
+) -> Iterator[ExportResult]:
+    """Read an export a block at a time (about ``block_bytes`` of text each); see :func:`read_export`."""
+    p = Path(path)
+    if not p.exists():
+        raise SourceError(f"export file {p} not found")
+    counter = rejects if rejects is not None else RejectCounter()
+    if p.suffix.lower() == ".parquet":
+        yield from _iter_parquet(p, columns, counter, source or str(p), block_bytes)
+        return
+    for name, stream in _open_streams(p):
+        src = source or name
+        header, _line = _header(stream)
+        if not header:
+            continue
+        fmt = _choose_format(header, columns, name)
+        norm = _Normaliser(fmt, counter, src)
+        invalid: list[str] = []
+
+        def on_invalid(row: pacsv.InvalidRow, _acc: list[str] = invalid) -> str:
+            _acc.append(row.text)
+            return "skip"
+
+        for block in _csv_blocks(stream, header, block_bytes, on_invalid):
+            result = norm(block)
+            if invalid:
+                for text in invalid:
+                    counter.add(Reason.MALFORMED_ROW, text, source=src)
+                result.rows += len(invalid)
+                result.rejected += len(invalid)
+                invalid.clear()
+            yield result
+        if invalid:  # malformed rows after the last block
+            for text in invalid:
+                counter.add(Reason.MALFORMED_ROW, text, source=src)
+            yield ExportResult(empty_frame(POSITION_COLUMNS), empty_frame(STATIC_COLUMNS), len(invalid), 0,
+                               len(invalid), fmt.name)
+            invalid.clear()
+
+
+def _iter_parquet(p: Path, columns: Mapping[str, Any] | None, counter: RejectCounter, src: str,
+                  block_bytes: int) -> Iterator[ExportResult]:
+    try:
+        pf = pq.ParquetFile(p)
+    except (OSError, pa.ArrowInvalid) as exc:
+        raise SourceError(f"cannot read {p} as Parquet: {exc}") from exc
+    header = pf.schema_arrow.names
+    fmt = _choose_format(header, columns, str(p))
+    wanted = [c for c in fmt.columns.values() if c in header]
+    norm = _Normaliser(fmt, counter, src)
+    batch_rows = max(1024, block_bytes // 100)
+    for batch in pf.iter_batches(batch_size=batch_rows, columns=wanted):
+        yield norm(batch.to_pandas())
+
+
+def read_export(
+    path: str | Path,
+    *,
+    columns: Mapping[str, Any] | None = None,
+    rejects: RejectCounter | None = None,
+    source: str | None = None,
+) -> ExportResult:
+    """Read a whole export into position and static frames.
+
+    Parameters
+    ----------
+    path : path-like
+        ``.csv``, ``.parquet``, ``.csv.gz``, ``.csv.bz2`` or ``.zip``.
+    columns : mapping, optional
+        ``{our_field: file_column}`` for a generic export (``None`` values
+        ignored, so ``settings.ingest.columns`` can be passed as a dict);
+        without it the header must be a known format.
+    rejects : RejectCounter, optional
+        Where rejected rows are counted (and kept, when it has a file).
+    source : str, optional
+        Label of the rows in the rejects file (default: the path).
+
+    Returns
+    -------
+    ExportResult
+
+    Raises
+    ------
+    SourceError
+        The file is missing or unreadable.
+    InputError
+        The header is not a known format and no mapping was given.
+    """
+    parts = list(iter_export(path, columns=columns, rejects=rejects, source=source))
+    if not parts:
+        return ExportResult(empty_frame(POSITION_COLUMNS), empty_frame(STATIC_COLUMNS))
+    positions = pd.concat([r.positions for r in parts], ignore_index=True)
+    statics = pd.concat([r.statics for r in parts], ignore_index=True)
+    return ExportResult(
+        positions.astype(POSITION_COLUMNS), statics.astype(STATIC_COLUMNS),
+        sum(r.rows for r in parts), sum(r.duplicates for r in parts), sum(r.rejected for r in parts),
+        parts[0].format,
+    )
+
+
+def sniff_header(path: str | Path) -> list[str]:
+    """The header row of a CSV export (first CSV of a zip), for format checks."""
+    p = Path(path)
+    if p.suffix.lower() == ".parquet":
+        return list(pq.ParquetFile(p).schema_arrow.names)
+    for _name, stream in _open_streams(p):
+        header, _ = _header(stream)
+        return header
+    return []
+
+
+__all__ = [
+    "FORMATS", "ExportFormat", "ExportResult", "detect_format", "iter_export", "read_export", "sniff_header",
+    "NOT_A_VESSEL",
+]
+
