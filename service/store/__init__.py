@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from datetime import datetime
 from typing import Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
@@ -54,7 +55,14 @@ class Store:
     a ``with`` block.
     """
 
-    def __init__(self, parquet: ParquetStore, sql: SqlStore, *, write_ships: bool, area_timezones: dict[str, str]) -> None:
+    def __init__(
+        self,
+        parquet: ParquetStore,
+        sql: SqlStore,
+        *,
+        write_ships: bool,
+        area_timezones: dict[str, str],
+    ) -> None:
         self.parquet = parquet
         self.sql = sql
         self.write_ships = write_ships
@@ -96,7 +104,9 @@ class Store:
             try:
                 ZoneInfo(tz)
             except (ZoneInfoNotFoundError, ValueError):
-                raise ConfigError(f"area {area!r}: unknown time zone {tz!r}; use an IANA name such as 'Europe/Rome'") from None
+                raise ConfigError(
+                    f"area {area!r}: unknown time zone {tz!r}; use an IANA name such as 'Europe/Rome'"
+                ) from None
         parquet = ParquetStore(os.path.join(os.fspath(data_dir), "parquet"), create=create)
         sql = SqlStore(database_url, create=create)
         return cls(parquet, sql, write_ships=write_ships, area_timezones=area_timezones)
@@ -131,14 +141,23 @@ class Store:
             Nothing is written then.
         """
         minute_rows = self._prepare_minutes(minutes)
-        ship_rows = _conform(ships, SHIP_COLUMNS, "ships") if ships is not None and self.write_ships else None
+        if ships is not None:
+            _check_area_names(ships, "ships")
+        ship_rows = (
+            _conform(ships, SHIP_COLUMNS, "ships")
+            if ships is not None and self.write_ships
+            else None
+        )
         stat_rows = _prepare_stats(stats) if stats is not None else None
+        frames = {"minutes": minute_rows, "ships": ship_rows, "ingest_stats": stat_rows}
+        self.sql.validate(frames)  # before either backend writes anything
         for frame, name in ((minute_rows, "minutes"), (ship_rows, "ships")):
             if frame is not None and not frame.empty:
                 self.parquet.write(name, frame)
-        self.sql.write({"minutes": minute_rows, "ships": ship_rows, "ingest_stats": stat_rows})
+        self.sql.write(frames)
 
     def _prepare_minutes(self, minutes: pd.DataFrame) -> pd.DataFrame:
+        _check_area_names(minutes, "minutes")
         frame = _conform(minutes, MINUTE_INPUT_COLUMNS, "minutes")
         unknown = sorted(set(frame["area"].unique()) - set(self.area_timezones))
         if unknown:
@@ -197,7 +216,9 @@ class Store:
         """The last checkpoint (UTC) and state of a run in an area; ``(None, {})`` when it never ran."""
         return self.sql.get_checkpoint(run_id, area)
 
-    def set_checkpoint(self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict) -> None:
+    def set_checkpoint(
+        self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict
+    ) -> None:
         """Record how far a run got (``kind``: ``backfill`` or ``live``); ``state`` is stored as JSON."""
         if kind not in ("backfill", "live"):
             raise InputError(f"kind: {kind!r} is not a run kind; use 'backfill' or 'live'")
@@ -226,7 +247,9 @@ def open_store(settings, *, create: bool = True) -> Store:
     )
 
 
-def local_time_columns(area: pd.Series, minute: pd.Series, area_timezones: dict[str, str]) -> pd.DataFrame:
+def local_time_columns(
+    area: pd.Series, minute: pd.Series, area_timezones: dict[str, str]
+) -> pd.DataFrame:
     """``local_month`` (YYYY-MM), ``local_date`` (YYYY-MM-DD) and ``local_hour`` (0-23) of each minute.
 
     Parameters
@@ -252,24 +275,54 @@ def local_time_columns(area: pd.Series, minute: pd.Series, area_timezones: dict[
     for name in pd.unique(area_values):
         rows = np.flatnonzero(area_values == name)
         local = utc[rows].tz_convert(area_timezones[name])
-        ymd[rows] = local.year.to_numpy() * 10_000 + local.month.to_numpy() * 100 + local.day.to_numpy()
+        ymd[rows] = (
+            local.year.to_numpy() * 10_000 + local.month.to_numpy() * 100 + local.day.to_numpy()
+        )
         hour[rows] = local.hour.to_numpy()
     codes, uniques = pd.factorize(ymd)
-    dates = np.array([f"{d // 10_000:04d}-{d // 100 % 100:02d}-{d % 100:02d}" for d in uniques], dtype=object)
+    dates = np.array(
+        [f"{d // 10_000:04d}-{d // 100 % 100:02d}-{d % 100:02d}" for d in uniques], dtype=object
+    )
     local_date = dates[codes] if n else np.array([], dtype=object)
     months = np.array([d[:7] for d in dates], dtype=object)
     local_month = months[codes] if n else np.array([], dtype=object)
     return pd.DataFrame(
         {"local_month": local_month, "local_date": local_date, "local_hour": hour},
         index=minute.index,
-    ).astype({"local_month": object, "local_date": object, "local_hour": MINUTE_COLUMNS["local_hour"]})
+    ).astype(
+        {"local_month": object, "local_date": object, "local_hour": MINUTE_COLUMNS["local_hour"]}
+    )
+
+
+AREA_NAME = re.compile(r"^[a-z0-9][a-z0-9_-]*$")
+"""An area name (as in the settings): it names a folder of the Parquet dataset."""
+
+
+def _check_area_names(frame: pd.DataFrame, name: str) -> None:
+    if "area" not in frame.columns:
+        raise InputError(f"{name}: missing column area; give every column of {name}")
+    bad = sorted(
+        {
+            str(a)
+            for a in pd.unique(frame["area"])
+            if not (isinstance(a, str) and AREA_NAME.match(a))
+        }
+    )
+    if bad:
+        raise InputError(
+            f"{name}.area: invalid area name(s) {', '.join(map(repr, bad))}; "
+            "use lower-case letters, digits, '_' and '-' (as in [[areas]] name)",
+            details={"areas": bad},
+        )
 
 
 def _conform(frame: pd.DataFrame, columns: dict[str, str], name: str) -> pd.DataFrame:
     """Select and cast ``columns``; InputError names what is missing or uncastable."""
     missing = [c for c in columns if c not in frame.columns]
     if missing:
-        raise InputError(f"{name}: missing columns {', '.join(missing)}; give every column of {name}")
+        raise InputError(
+            f"{name}: missing columns {', '.join(missing)}; give every column of {name}"
+        )
     out = {}
     for col, dtype in columns.items():
         values = frame[col]
@@ -289,7 +342,9 @@ def _conform(frame: pd.DataFrame, columns: dict[str, str], name: str) -> pd.Data
             else:
                 out[col] = values.astype(object).where(values.notna(), None)
         except (TypeError, ValueError) as exc:
-            raise InputError(f"{name}.{col}: cannot be stored as {dtype} ({exc}); fix the producer") from None
+            raise InputError(
+                f"{name}.{col}: cannot be stored as {dtype} ({exc}); fix the producer"
+            ) from None
     return pd.DataFrame(out).reset_index(drop=True)
 
 
@@ -297,6 +352,7 @@ def _prepare_stats(stats: pd.DataFrame) -> pd.DataFrame:
     frame = stats.copy()
     if "rejects_json" in frame.columns:
         frame["rejects_json"] = [
-            v if isinstance(v, str) else json.dumps(v or {}, sort_keys=True) for v in frame["rejects_json"]
+            v if isinstance(v, str) else json.dumps(v or {}, sort_keys=True)
+            for v in frame["rejects_json"]
         ]
     return _conform(frame, STATS_COLUMNS, "stats")

@@ -66,8 +66,8 @@ SHIPS_SCHEMA = pa.schema(
         pa.field("lat", pa.float64(), nullable=False),
         pa.field("x_deg", pa.float64(), nullable=False),
         pa.field("y_deg", pa.float64(), nullable=False),
-        pa.field("sog_knots", pa.float64()),       # NaN = unknown
-        pa.field("ship_class", pa.string()),       # null = unknown
+        pa.field("sog_knots", pa.float64()),  # NaN = unknown
+        pa.field("ship_class", pa.string()),  # null = unknown
         pa.field("length_m", pa.float64()),
         pa.field("interval_s", pa.float64()),
         pa.field("d_min_deg", pa.float64()),
@@ -105,7 +105,9 @@ class ParquetStore:
         missing and ``create`` is false.
     """
 
-    def __init__(self, root: str | os.PathLike[str], *, create: bool = True, compression: str = "zstd") -> None:
+    def __init__(
+        self, root: str | os.PathLike[str], *, create: bool = True, compression: str = "zstd"
+    ) -> None:
         self.root = Path(root)
         self.compression = compression
         self._check_version(create)
@@ -128,7 +130,9 @@ class ParquetStore:
                 )
             return
         if not create:
-            raise ConfigError(f"no DECI Parquet dataset at {self.root}: check store.data_dir, or open with create=True")
+            raise ConfigError(
+                f"no DECI Parquet dataset at {self.root}: check store.data_dir, or open with create=True"
+            )
         if self.root.is_dir() and any(p.name in SCHEMAS for p in self.root.iterdir()):
             raise ConfigError(
                 f"Parquet dataset {self.root} has no {_META}: it is not a DECI dataset of version "
@@ -198,7 +202,13 @@ class ParquetStore:
                 fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
 
     def _day_path(self, table: str, area: str, day_start: pd.Timestamp) -> Path:
-        return self.root / table / f"area={area}" / f"month={day_start:%Y-%m}" / f"{day_start:%Y-%m-%d}.parquet"
+        return (
+            self.root
+            / table
+            / f"area={area}"
+            / f"month={day_start:%Y-%m}"
+            / f"{day_start:%Y-%m-%d}.parquet"
+        )
 
     # ------------------------------------------------------------------ reads
 
@@ -230,7 +240,9 @@ class ParquetStore:
             data = data.filter(pa.array(keep))
         return _to_frame(data, table)
 
-    def _files(self, table: str, area: str, lo: pd.Timestamp | None, hi: pd.Timestamp | None) -> list[Path]:
+    def _files(
+        self, table: str, area: str, lo: pd.Timestamp | None, hi: pd.Timestamp | None
+    ) -> list[Path]:
         base = self.root / table / f"area={area}"
         if not base.is_dir():
             return []

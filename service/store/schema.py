@@ -30,7 +30,6 @@ from __future__ import annotations
 from datetime import UTC, datetime
 
 import pandas as pd
-
 from sqlalchemy import (
     BigInteger,
     Column,
@@ -50,7 +49,6 @@ from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 
 SCHEMA_VERSION = 1
 """Bumped on every change of the tables below; a store of another version is refused."""
-
 
 
 class UTCDateTime(TypeDecorator):
@@ -99,8 +97,8 @@ minutes = Table(
     Column("n_ships", Integer, nullable=False),
     Column("n_moving", Integer, nullable=False),
     Column("coord_mode", String(16), nullable=False),
-    Column("local_month", String(7), nullable=False),   # YYYY-MM in the area's time zone
-    Column("local_date", String(10), nullable=False),   # YYYY-MM-DD in the area's time zone
+    Column("local_month", String(7), nullable=False),  # YYYY-MM in the area's time zone
+    Column("local_date", String(10), nullable=False),  # YYYY-MM-DD in the area's time zone
     Column("local_hour", SmallInteger, nullable=False),  # 0-23 in the area's time zone
     Index("ix_minutes_area_month", "area", "local_month"),
     Index("ix_minutes_area_date", "area", "local_date"),
@@ -130,7 +128,7 @@ ships = Table(
 ingest_stats = Table(
     "ingest_stats",
     metadata,
-    Column("source", String(255), primary_key=True),   # the input: a file name, or live:<url>
+    Column("source", String(255), primary_key=True),  # the input: a file name, or live:<url>
     Column("minute", UTCDateTime(), primary_key=True),
     Column("messages", Integer, nullable=False),
     Column("positions", Integer, nullable=False),
@@ -138,17 +136,19 @@ ingest_stats = Table(
     Column("duplicates", Integer, nullable=False),
     Column("late", Integer, nullable=False),
     Column("rejected", Integer, nullable=False),
-    Column("rejects_json", Text, nullable=False),     # {"reason": count, ...}
+    Column("rejects_json", Text, nullable=False),  # {"reason": count, ...}
 )
 
 runs = Table(
     "runs",
     metadata,
-    Column("run_id", String(64), primary_key=True),   # a backfill's input fingerprint, or live:<source>
-    Column("kind", String(16), nullable=False),       # backfill | live
+    Column(
+        "run_id", String(64), primary_key=True
+    ),  # a backfill's input fingerprint, or live:<source>
+    Column("kind", String(16), nullable=False),  # backfill | live
     Column("area", String(64), primary_key=True),
-    Column("checkpoint", UTCDateTime()),    # last minute (live) or month end (backfill) fully written
-    Column("state", Text, nullable=False),            # JSON: finished months, counters
+    Column("checkpoint", UTCDateTime()),  # last minute (live) or month end (backfill) fully written
+    Column("state", Text, nullable=False),  # JSON: finished months, counters
     Column("updated_at", UTCDateTime(), nullable=False),
 )
 
@@ -175,9 +175,9 @@ MINUTE_INPUT_COLUMNS: dict[str, str] = {
 
 MINUTE_COLUMNS: dict[str, str] = {
     **MINUTE_INPUT_COLUMNS,
-    "local_month": "object",   # YYYY-MM in the area's time zone
-    "local_date": "object",    # YYYY-MM-DD
-    "local_hour": "int64",     # 0-23
+    "local_month": "object",  # YYYY-MM in the area's time zone
+    "local_date": "object",  # YYYY-MM-DD
+    "local_hour": "int64",  # 0-23
 }
 """The stored per-minute rows: the input plus the store's local-time columns."""
 

@@ -43,7 +43,11 @@ BATCH_ROWS = 50_000
 BUSY_TIMEOUT_MS = 60_000
 """How long a SQLite connection waits for a lock before giving up."""
 
-_TABLES: dict[str, Table] = {"minutes": schema.minutes, "ships": schema.ships, "ingest_stats": schema.ingest_stats}
+_TABLES: dict[str, Table] = {
+    "minutes": schema.minutes,
+    "ships": schema.ships,
+    "ingest_stats": schema.ingest_stats,
+}
 _DTYPES: dict[str, dict[str, str]] = {
     "minutes": schema.MINUTE_COLUMNS,
     "ships": schema.SHIP_COLUMNS,
@@ -87,8 +91,12 @@ class SqlStore:
             self._insert = sqlite.insert
         elif self.dialect == "postgresql":
             if parsed.get_driver_name() != "psycopg":
-                raise ConfigError(f"store.database_url {url!r}: use the psycopg 3 driver, postgresql+psycopg://...")
-            self.engine = create_engine(url, connect_args={"options": "-c TimeZone=UTC"}, pool_pre_ping=True)
+                raise ConfigError(
+                    f"store.database_url {url!r}: use the psycopg 3 driver, postgresql+psycopg://..."
+                )
+            self.engine = create_engine(
+                url, connect_args={"options": "-c TimeZone=UTC"}, pool_pre_ping=True
+            )
             self._insert = postgresql.insert
         else:
             raise ConfigError(
@@ -130,14 +138,20 @@ class SqlStore:
                     "store.database_url at a new empty database, or migrate this one"
                 )
             if not create:
-                raise ConfigError(f"database {safe_url} has no DECI store: open it with create=True to make one")
+                raise ConfigError(
+                    f"database {safe_url} has no DECI store: open it with create=True to make one"
+                )
             schema.metadata.create_all(conn)
-            conn.execute(schema.meta.insert().values(key="schema_version", value=str(SCHEMA_VERSION)))
+            conn.execute(
+                schema.meta.insert().values(key="schema_version", value=str(SCHEMA_VERSION))
+            )
 
     def schema_version(self) -> int:
         """The version recorded in ``deci_meta``."""
         with self.engine.connect() as conn:
-            value = conn.execute(select(schema.meta.c.value).where(schema.meta.c.key == "schema_version")).scalar_one()
+            value = conn.execute(
+                select(schema.meta.c.value).where(schema.meta.c.key == "schema_version")
+            ).scalar_one()
         return int(value)
 
     # ------------------------------------------------------------------ writes
@@ -166,18 +180,33 @@ class SqlStore:
         InputError
             When a column that must not be null holds NaN or null.
         """
-        work = [(name, frame) for name, frame in frames.items() if frame is not None and not frame.empty]
+        work = [
+            (name, frame) for name, frame in frames.items() if frame is not None and not frame.empty
+        ]
         if not work:
             return
+        self.validate(dict(work))
         prepared = [(self._upserts[name], _TABLES[name], frame) for name, frame in work]
-        for (_, columns), table, frame in prepared:  # refuse bad frames before any row is written
-            _check_not_null(table, frame, columns)
         with self._writer() as conn, conn.begin():
             for (sql, columns), table, frame in prepared:
                 for rows in self._row_batches(table, frame, columns):
                     conn.exec_driver_sql(sql, rows)
 
-    def _row_batches(self, table: Table, frame: pd.DataFrame, columns: Sequence[str]) -> Iterator[list[tuple]]:
+    def validate(self, frames: dict[str, pd.DataFrame | None]) -> None:
+        """Refuse frames with a missing column, or NaN/null where the table forbids it.
+
+        Raises
+        ------
+        InputError
+            Naming the table, the column and the number of bad rows.
+        """
+        for name, frame in frames.items():
+            if frame is not None and not frame.empty:
+                _check_not_null(_TABLES[name], frame, self._upserts[name][1])
+
+    def _row_batches(
+        self, table: Table, frame: pd.DataFrame, columns: Sequence[str]
+    ) -> Iterator[list[tuple]]:
         converted = [self._column_values(table.c[name], frame[name]) for name in columns]
         n = len(frame)
         for lo in range(0, n, BATCH_ROWS):
@@ -206,7 +235,9 @@ class SqlStore:
     def _time_values(self, series: pd.Series) -> np.ndarray:
         codes, uniques = pd.factorize(series.astype("datetime64[ns, UTC]"))
         if self.dialect == "sqlite":  # SQLITE_TIME_FORMAT, built by numpy
-            iso = np.datetime_as_string(pd.DatetimeIndex(uniques).tz_localize(None).to_numpy("datetime64[us]"), unit="us")
+            iso = np.datetime_as_string(
+                pd.DatetimeIndex(uniques).tz_localize(None).to_numpy("datetime64[us]"), unit="us"
+            )
             texts = np.array([t.replace("T", " ") for t in iso.tolist()], dtype=object)
         else:
             texts = np.asarray(pd.DatetimeIndex(uniques).to_pydatetime(), dtype=object)
@@ -262,13 +293,17 @@ class SqlStore:
         runs = schema.runs
         with self.engine.connect() as conn:
             row = conn.execute(
-                select(runs.c.checkpoint, runs.c.state).where(runs.c.run_id == run_id, runs.c.area == area)
+                select(runs.c.checkpoint, runs.c.state).where(
+                    runs.c.run_id == run_id, runs.c.area == area
+                )
             ).first()
         if row is None:
             return None, {}
         return row.checkpoint, json.loads(row.state)
 
-    def set_checkpoint(self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict) -> None:
+    def set_checkpoint(
+        self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict
+    ) -> None:
         runs = schema.runs
         values = {
             "run_id": run_id,
@@ -312,7 +347,9 @@ def _sqlite_events(engine: Engine) -> None:
 def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -> None:
     missing = [c for c in columns if c not in frame.columns]
     if missing:
-        raise InputError(f"{table.name}: missing columns {', '.join(missing)}; give every column of the table")
+        raise InputError(
+            f"{table.name}: missing columns {', '.join(missing)}; give every column of the table"
+        )
     for name in columns:
         col = table.c[name]
         if col.nullable:
@@ -336,7 +373,9 @@ def _frame(rows: list, dtypes: dict[str, str]) -> pd.DataFrame:
     for name, values in zip(names, cols, strict=True):
         dtype = dtypes[name]
         if dtype.startswith("datetime64"):
-            data[name] = pd.to_datetime(pd.Series(values, dtype=object), utc=True, format="ISO8601").astype(dtype)
+            data[name] = pd.to_datetime(
+                pd.Series(values, dtype=object), utc=True, format="ISO8601"
+            ).astype(dtype)
         elif dtype == "float64":
             data[name] = pd.Series(np.array(values, dtype=np.float64))  # NULL (None) -> NaN
         elif dtype == "int64":
