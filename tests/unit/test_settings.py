@@ -1,0 +1,165 @@
+"""service.settings: the shipped config, environment overrides, unknown keys and type errors."""
+
+from __future__ import annotations
+
+import re
+import tomllib
+
+import pytest
+
+from ingest.errors import ConfigError
+from service.settings import DEFAULT_CONFIG, Settings, load_settings
+
+# METHOD.md §9, row by row: (section, key) in config/default.toml -> the default.
+# The covariance divisor (k - 1) is fixed by the method and has no key.
+METHOD_DEFAULTS = {
+    ("engine", "earth_radius_m"): 6_371_000.0,
+    ("engine", "coeff"): 1000.0,
+    ("engine", "coord_mode"): "degrees",
+    ("snapshot", "minute_s"): 60,
+    ("snapshot", "hold_s"): 0,
+    ("snapshot", "interval_window_s"): 600,
+    ("snapshot", "max_gap_s"): 600,
+    ("snapshot", "dedup_window_s"): 10,
+    ("snapshot", "min_distance_m"): 1.0,
+}
+
+
+def _write(tmp_path, text: str):
+    path = tmp_path / "deci.toml"
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_shipped_config_holds_every_method_default():
+    raw = tomllib.loads(DEFAULT_CONFIG.read_text(encoding="utf-8"))
+    settings = load_settings(environ={})
+    for (section, key), want in METHOD_DEFAULTS.items():
+        assert raw[section][key] == want, (section, key)
+        assert getattr(getattr(settings, section), key) == want, (section, key)
+    assert settings.snapshot.default_length_m == 0.0  # ARCHITECTURE.md: 0 = off
+    assert settings.config_path == str(DEFAULT_CONFIG.resolve())
+
+
+def test_shipped_config_comments_every_key():
+    # Every key of the [section] tables carries its own comment; the [[areas]] entries are
+    # described together by the comment block above them.
+    table = ""
+    for number, line in enumerate(DEFAULT_CONFIG.read_text(encoding="utf-8").splitlines(), 1):
+        stripped = line.strip()
+        if stripped.startswith("["):
+            table = stripped
+            continue
+        if not stripped or stripped.startswith("#") or table == "[[areas]]":
+            continue
+        assert "=" in stripped and "#" in stripped, f"line {number} has no comment: {line!r}"
+
+
+def test_code_defaults_agree_with_the_shipped_file():
+    # A settings object built without any file has the same engine and snapshot values.
+    loaded = load_settings(environ={})
+    assert Settings().engine == loaded.engine
+    assert Settings().snapshot == loaded.snapshot
+
+
+def test_shipped_config_names_the_thesis_area():
+    messina = load_settings(environ={}).area("messina")
+    assert messina.bbox == (15.45, 37.90, 15.80, 38.35)
+    assert messina.timezone == "Europe/Rome"
+    with pytest.raises(ConfigError, match="unknown area 'atlantis'.*messina"):
+        load_settings(environ={}).area("atlantis")
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "suggestion"),
+    [
+        ("[engine]\ncoef = 3\n", "engine.coef", "did you mean 'coeff'"),
+        ("[enigne]\ncoeff = 3\n", "enigne", "did you mean 'engine'"),
+        ("[snapshot]\nhold = 30\n", "snapshot.hold", "did you mean 'hold_s'"),
+        ("[[areas]]\nname = 'x'\nbbox = [0, 0, 1, 1]\ntz = 'UTC'\n", "areas.0.tz", "remove or rename it"),
+    ],
+)
+def test_unknown_keys_are_rejected_with_the_key_and_the_fix(tmp_path, text, key, suggestion):
+    with pytest.raises(ConfigError) as info:
+        load_settings(_write(tmp_path, text), environ={})
+    message = info.value.message
+    assert key in message
+    assert suggestion in message
+    assert "remove or rename it" in message
+
+
+def test_unknown_key_from_the_environment_is_rejected(tmp_path):
+    with pytest.raises(ConfigError) as info:
+        load_settings(environ={"DECI_ENGINE__COEF": "5"})
+    assert "engine.coef" in info.value.message
+    assert "did you mean 'coeff'" in info.value.message
+    with pytest.raises(ConfigError, match="DECI_NOPE__X: unknown section 'nope'; sections are engine"):
+        load_settings(environ={"DECI_NOPE__X": "1"})
+    with pytest.raises(ConfigError, match="DECI_AREAS__NAME: areas cannot be set from the environment"):
+        load_settings(environ={"DECI_AREAS__NAME": "x"})
+
+
+def test_environment_overrides_each_type():
+    env = {
+        "DECI_ENGINE__COEFF": "500",
+        "DECI_ENGINE__COORD_MODE": "local",
+        "DECI_SNAPSHOT__HOLD_S": "30",
+        "DECI_API__PORT": "9001",
+        "DECI_STORE__WRITE_SHIPS": "false",
+        "DECI_STORE__DATABASE_URL": "sqlite:///elsewhere.sqlite",
+        "DECI_API__CORS_ORIGINS": '["https://a.example", "https://b.example"]',  # a TOML array
+        "UNRELATED": "ignored",
+        "DECI_CONFIGURE": "no double underscore: not an override",
+    }
+    s = load_settings(environ=env)
+    assert s.engine.coeff == 500.0
+    assert s.engine.coord_mode == "local"
+    assert s.snapshot.hold_s == 30.0
+    assert s.api.port == 9001
+    assert s.store.write_ships is False
+    assert s.store.database_url == "sqlite:///elsewhere.sqlite"
+    assert s.api.cors_origins == ("https://a.example", "https://b.example")
+    # Untouched keys keep the file's values.
+    assert s.snapshot.max_gap_s == 600
+
+
+def test_environment_overrides_a_given_file(tmp_path):
+    path = _write(tmp_path, "[engine]\ncoeff = 10.0\n")
+    assert load_settings(path, environ={}).engine.coeff == 10.0
+    assert load_settings(path, environ={"DECI_ENGINE__COEFF": "20"}).engine.coeff == 20.0
+    # DECI_CONFIG picks the file when no path is given.
+    assert load_settings(environ={"DECI_CONFIG": str(path)}).engine.coeff == 10.0
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "fix"),
+    [
+        ('[api]\nport = "eighty"\n', "api.port", "without quotes"),
+        ('[store]\nwrite_ships = "maybe"\n', "store.write_ships", "without quotes"),
+        ("[engine]\ncoeff = [1, 2]\n", "engine.coeff", "valid number"),
+        ('[engine]\ncoord_mode = "metres"\n', "engine.coord_mode", "'degrees' or 'local'"),
+        ("[snapshot]\nhold_s = -1\n", "snapshot.hold_s", "greater than or equal to 0"),
+        ("[snapshot]\nminute_s = 30\n", "snapshot.minute_s", "greater than or equal to 60"),
+        ("[[areas]]\nname = 'x'\nbbox = [1, 0, 0, 1]\n", "areas.0", "min < max"),
+        ("[[areas]]\nname = 'x'\nbbox = [0, 0, 1, 1]\ntimezone = 'Mars/Olympus'\n", "areas.0.timezone",
+         "IANA name"),
+    ],
+)
+def test_type_and_value_errors_name_the_key(tmp_path, text, key, fix):
+    with pytest.raises(ConfigError) as info:
+        load_settings(_write(tmp_path, text), environ={})
+    assert key in info.value.message
+    assert fix in info.value.message
+    assert str(tmp_path) in info.value.message  # and the file
+
+
+def test_environment_type_error_names_the_key():
+    with pytest.raises(ConfigError, match=re.escape("engine.coeff")):
+        load_settings(environ={"DECI_ENGINE__COEFF": "lots"})
+
+
+def test_missing_and_broken_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found: pass --config PATH"):
+        load_settings(tmp_path / "absent.toml", environ={})
+    with pytest.raises(ConfigError, match="is not valid TOML"):
+        load_settings(_write(tmp_path, "[engine\n"), environ={})
