@@ -1,0 +1,34 @@
+# DECI service image: the `deci` command with the API, the live worker and the report job.
+# Build from the project root:  docker build -f docker/Dockerfile -t deci .
+FROM python:3.11-slim
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    MPLBACKEND=Agg \
+    MPLCONFIGDIR=/tmp/matplotlib \
+    DECI_CONFIG=/srv/deci/config/default.toml
+
+WORKDIR /srv/deci
+
+# Dependencies first (cached while only the code changes), then the project itself.
+COPY pyproject.toml README.md ./
+COPY ingest ./ingest
+COPY service ./service
+RUN pip install .
+
+# Settings and area files; the store (SQLite + Parquet, store.data_dir = "var") and reports live in volumes.
+COPY config ./config
+RUN useradd --system --uid 10001 --home-dir /srv/deci deci \
+    && mkdir -p /srv/deci/var /srv/deci/reports \
+    && chown -R deci:deci /srv/deci/var /srv/deci/reports
+USER deci
+VOLUME ["/srv/deci/var", "/srv/deci/reports"]
+
+EXPOSE 8000
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
+    CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/api/v1/healthz', timeout=4).status == 200 else 1)"
+
+# In a container the API must listen on every interface; set API keys (DECI_API__API_KEYS) for that.
+CMD ["deci", "serve", "--host", "0.0.0.0", "--port", "8000"]
