@@ -242,22 +242,19 @@ class FileSource(Source):
         self.path = Path(path)
         self.name = str(self.path)
         self.files = list_files(self.path)
-        # open the first file now, so that a bad one fails at open time, not mid-iteration
-        self._first: BinaryIO | None = _open_binary(self.files[0])
+        # try the first file now, so that an unreadable one fails at open time, not mid-iteration
+        _open_binary(self.files[0]).close()
 
     def _lines(self) -> Iterator[Line]:
-        for i, f in enumerate(self.files):
+        for f in self.files:
             if self._stop.is_set():
                 return
-            if i == 0 and self._first is not None:
-                stream, self._first = self._first, None
-            else:
-                try:
-                    stream = _open_binary(f)
-                except SourceError as exc:
-                    self.counters.read_errors += 1
-                    log.warning("%s; skipping it", exc.message)
-                    continue
+            try:
+                stream = _open_binary(f)
+            except SourceError as exc:
+                self.counters.read_errors += 1
+                log.warning("%s; skipping it", exc.message)
+                continue
             self.counters.files += 1
             with stream:
                 yield from self._read_stream(stream, f)
@@ -282,12 +279,6 @@ class FileSource(Source):
         except (OSError, EOFError, lzma.LZMAError) as exc:
             counters.read_errors += 1
             log.warning("input file %s broke while being read (%s); going on with the next file", path, exc)
-
-    def close(self) -> None:
-        super().close()
-        if self._first is not None:
-            self._first.close()
-            self._first = None
 
 
 class StdinSource(Source):
@@ -360,13 +351,17 @@ class TailSource(Source):
         self.poll_s = float(poll_s)
         if self.path.is_dir():
             raise SourceError(f"tail:{self.path} is a directory: tail follows one growing file")
-        self._file = _open_binary_plain(self.path)
-        if not from_start:
-            self._file.seek(0, os.SEEK_END)
+        with _open_binary_plain(self.path) as f:   # fail now when it cannot be read
+            # where following starts: the end as the file is now (tail -f), or its start
+            self._start_offset = 0 if from_start else f.seek(0, os.SEEK_END)
 
     def _lines(self) -> Iterator[Line]:
         buffer = bytearray()
-        f = self._file
+        f = _open_binary_plain(self.path)
+        if f.seek(0, os.SEEK_END) >= self._start_offset:
+            f.seek(self._start_offset)
+        else:  # truncated since the source was opened
+            f.seek(0)
         self.counters.files += 1
         try:
             while not self._stop.is_set():
@@ -377,7 +372,7 @@ class TailSource(Source):
                 if self._rotated(f):
                     yield from self._flush(buffer, now_ms())
                     f.close()
-                    f = self._file = _open_binary_plain(self.path)
+                    f = _open_binary_plain(self.path)
                     self.counters.files += 1
                     continue
                 self._stop.wait(self.poll_s)
@@ -392,10 +387,6 @@ class TailSource(Source):
             return False  # being rotated: keep the old one until the new one appears
         own = os.fstat(f.fileno())
         return (st.st_ino, st.st_dev) != (own.st_ino, own.st_dev) or st.st_size < f.tell()
-
-    def close(self) -> None:
-        super().close()
-        self._file.close()
 
 
 def _open_binary_plain(path: Path) -> BinaryIO:
