@@ -256,6 +256,10 @@ def _num(value: float) -> float | None:
 class DecodeStats:
     """Counts of one decoder's input.
 
+    Every non-blank line is one of: a framing reject (``not_ais``,
+    ``bad_checksum``, ``bad_tag_block``, ``malformed_sentence``), a ``$PGHP``
+    time line (``time_lines``), a fragment of a complete message
+    (``fragments``) or an ``orphan_fragment``, so ``lines`` is their sum.
     ``messages`` counts complete AIS messages (after checksums and
     reassembly; duplicates, ignored types and content rejects included);
     ``positions``/``statics`` the records made; ``untimed`` those of them
@@ -265,6 +269,8 @@ class DecodeStats:
     """
 
     lines: int = 0
+    time_lines: int = 0
+    fragments: int = 0
     messages: int = 0
     positions: int = 0
     statics: int = 0
@@ -277,6 +283,8 @@ class DecodeStats:
         """The ``deci decode --stats`` JSON object."""
         return {
             "lines": self.lines,
+            "time_lines": self.time_lines,
+            "fragments": self.fragments,
             "messages": self.messages,
             "positions": self.positions,
             "statics": self.statics,
@@ -366,6 +374,8 @@ class NmeaDecoder:
         self._type24: dict[int, list] = {}
 
         self._lines = 0
+        self._time_lines = 0
+        self._fragments = 0
         self._messages = 0
         self._positions = 0
         self._statics = 0
@@ -519,6 +529,7 @@ class NmeaDecoder:
                     self._expire(time_ms)
 
         if count == 1:
+            self._fragments += 1
             self._message(payload, fill, time_ms, line)
             return
 
@@ -548,6 +559,7 @@ class NmeaDecoder:
             p.time_ms = time_ms
         if number == count:
             del pending[key]
+            self._fragments += count
             self._message("".join(p.parts), fill, p.time_ms, "\n".join(p.raws))
 
     def _gatehouse(
@@ -568,6 +580,8 @@ class NmeaDecoder:
             self._pghp_ms = _pghp_ms(fields)
         except (ValueError, TypeError, OverflowError):
             self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+            return
+        self._time_lines += 1
 
     def _orphan(self, p: _Pending) -> None:
         for raw in p.raws:
@@ -780,6 +794,8 @@ class NmeaDecoder:
         """Counts so far (rejects are this decoder's, by reason)."""
         return DecodeStats(
             lines=self._lines,
+            time_lines=self._time_lines,
+            fragments=self._fragments,
             messages=self._messages,
             positions=self._positions,
             statics=self._statics,
