@@ -11,7 +11,8 @@ errors onto that shape. Anything else becomes a bare 500 ``internal_error``
 whose traceback goes to the log, never to the client.
 
 Errors the API adds to the tree live here: :class:`PayloadTooLarge`,
-:class:`Unauthorized`, :class:`Forbidden`, :class:`NotReady`.
+:class:`Unauthorized`, :class:`Forbidden`, :class:`NotReady`,
+:class:`InvalidParameter`.
 """
 
 from __future__ import annotations
@@ -73,9 +74,15 @@ class NotReady(DeciError):
     code = "not_ready"
 
 
-def invalid_parameter(name: str, message: str, **details: Any) -> InputError:
-    """An :class:`InputError` naming the query or path parameter ``name``."""
-    return InputError(f"{name}: {message}", details={"parameter": name, **details})
+class InvalidParameter(InputError):
+    """A query, path or header parameter is invalid (422); ``details.parameter`` names it."""
+
+    code = "invalid_parameter"
+
+
+def invalid_parameter(name: str, message: str, **details: Any) -> InvalidParameter:
+    """An :class:`InvalidParameter` naming the query or path parameter ``name``."""
+    return InvalidParameter(f"{name}: {message}", details={"parameter": name, **details})
 
 
 def error_body(status: int, code: str, message: str, details: dict[str, Any] | None = None) -> dict[str, Any]:

@@ -14,7 +14,6 @@ import binascii
 import re
 from datetime import UTC, date, datetime
 
-from ingest.errors import InputError
 from service.api.errors import invalid_parameter
 
 _MONTH = re.compile(r"^(\d{4})-(\d{2})$")
@@ -98,7 +97,6 @@ def decode_cursor(raw: str | None) -> datetime | None:
             raise ValueError(text)
         return utc(datetime.fromisoformat(text[3:]))
     except (ValueError, binascii.Error, UnicodeDecodeError):
-        raise InputError(
-            "cursor: not a cursor of this API; pass the next_cursor of the previous page unchanged",
-            details={"parameter": "cursor"},
+        raise invalid_parameter(
+            "cursor", "not a cursor of this API; pass the next_cursor of the previous page unchanged"
         ) from None

@@ -55,7 +55,7 @@ class ShipOut(_Model):
     length_m: float | None = Field(description="length (to_bow + to_stern), metres; null: unknown")
     interval_s: float | None = Field(description="mean report interval t, seconds (METHOD.md §5)")
     d_min_deg: float | None = Field(description="distance to the nearest other ship, degrees (floored)")
-    radius_deg: float = Field(description="search radius r, degrees (0: not moving or unknown)")
+    radius_deg: float | None = Field(description="search radius r, degrees (0: not moving or unknown; null: infinite)")
     k: int = Field(description="neighbourhood size")
     entropy: float = Field(description="differential entropy h of the neighbourhood, nats")
     deci: float = Field(description="the ship's 1/h (0 when h is 0)")

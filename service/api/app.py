@@ -1,0 +1,179 @@
+"""The FastAPI application: ``create_app(settings)``.
+
+Layout of the URL space:
+
+* ``/api/v1/...``: the resources (areas, live, minutes, aggregates, feed);
+* ``/healthz``, ``/readyz``, ``/metrics``: operations, at the root only;
+* ``/docs``, ``/redoc``, ``/openapi.json``: the OpenAPI description;
+* ``/``: the dashboard's static page, when ``service/dashboard/static/index.html`` exists.
+
+Middleware, outermost first: CORS (``api.cors_origins``), request metrics,
+then :class:`~service.api.auth.GuardMiddleware` (API keys or loopback-only,
+request body limit). Errors of every kind leave in the one JSON shape of
+:mod:`service.api.errors`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
+from fastapi.openapi.utils import get_openapi
+from fastapi.staticfiles import StaticFiles
+from sqlalchemy import Engine
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service import metrics
+from service.api.auth import GuardMiddleware, log_access_mode
+from service.api.context import ApiContext
+from service.api.db import ResultCache, StoreVersion, make_engine
+from service.api.errors import install_error_handlers
+from service.api.feed import KEEPALIVE_S, FeedHub
+from service.api.routes import aggregates, areas, health, minutes, stream
+from service.settings import Settings
+
+log = logging.getLogger(__name__)
+
+API_PREFIX = "/api/v1"
+DASHBOARD_DIR = Path(__file__).resolve().parents[1] / "dashboard" / "static"
+_UNTIMED_SUFFIXES = ("/stream", "/ws")
+
+
+class MetricsMiddleware:
+    """Counts every HTTP request by route template and status, and times it (streams are not timed)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = time.perf_counter()
+        status = 500
+
+        async def send_status(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            template = (
+                getattr(scope.get("effective_route_context"), "path", None)
+                or getattr(scope.get("route"), "path", None)
+                or "unmatched"
+            )
+            elapsed = time.perf_counter() - started
+            if template.endswith(_UNTIMED_SUFFIXES):
+                metrics.HTTP_REQUESTS.labels(method=scope["method"], route=template, status=str(status)).inc()
+            else:
+                metrics.http_observed(scope["method"], template, status, elapsed)
+
+
+def create_app(
+    settings: Settings,
+    *,
+    engine: Engine | None = None,
+    keepalive_s: float = KEEPALIVE_S,
+    dashboard_dir: Path | None = None,
+) -> FastAPI:
+    """The API over the store named by ``settings.store.database_url``.
+
+    Parameters
+    ----------
+    settings : Settings
+        The service's settings (areas, ``[api]``, ``[store]``).
+    engine : sqlalchemy.Engine, optional
+        Read from this engine instead of opening ``store.database_url``
+        (the caller then owns it).
+    keepalive_s : float
+        Seconds between keep-alive comments of an idle live feed.
+    dashboard_dir : Path, optional
+        Static dashboard folder (default ``service/dashboard/static``); mounted
+        at ``/`` when it holds ``index.html``.
+    """
+    own_engine = engine is None
+    engine = engine if engine is not None else make_engine(settings.store.database_url)
+    version = StoreVersion(engine, refresh_s=settings.api.stream_poll_s)
+    hub = FeedHub(engine, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
+                  keepalive_s=keepalive_s)
+    ctx = ApiContext(settings=settings, engine=engine, version=version, cache=ResultCache(version), hub=hub)
+    metrics.attach_store(engine)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        log_access_mode(settings.api.api_keys)
+        await hub.start()
+        try:
+            yield
+        finally:
+            await hub.stop()
+            version.close()
+            if own_engine:
+                engine.dispose()
+
+    app = FastAPI(
+        title="DECI API",
+        version="1",
+        summary="Per-minute maritime congestion and risk (DECI) from AIS: live feed, series and aggregates.",
+        description=(
+            "Times are ISO 8601; parameters without an offset are UTC; responses carry +00:00. "
+            "A minute is named by its start. Errors: `{status, code, message, details}`. "
+            "Send `Authorization: Bearer <token>` when API keys are configured."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.deci = ctx
+    install_error_handlers(app)
+    for module in (areas, minutes, aggregates, stream):
+        app.include_router(module.router, prefix=API_PREFIX)
+    app.include_router(health.router)
+
+    app.add_middleware(
+        GuardMiddleware, api_keys=settings.api.api_keys, max_request_bytes=settings.api.max_request_bytes
+    )
+    app.add_middleware(MetricsMiddleware)
+    if settings.api.cors_origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=list(settings.api.cors_origins),
+            allow_methods=["GET", "HEAD", "OPTIONS"],
+            allow_headers=["Authorization", "Last-Event-ID", "Content-Type"],
+            max_age=600,
+        )
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]
+
+    static = dashboard_dir or DASHBOARD_DIR
+    if (static / "index.html").is_file():
+        app.mount("/", StaticFiles(directory=static, html=True), name="dashboard")
+    return app
+
+
+def _openapi(app: FastAPI) -> dict[str, Any]:
+    """The OpenAPI document, with the bearer scheme on every route but ``/healthz``."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(
+        title=app.title, version=app.version, summary=app.summary, description=app.description, routes=app.routes
+    )
+    schema.setdefault("components", {}).setdefault("securitySchemes", {})["bearer"] = {
+        "type": "http",
+        "scheme": "bearer",
+        "description": "an API key; its SHA-256 hex digest is in api.api_keys",
+    }
+    for path, ops in schema.get("paths", {}).items():
+        if path == "/healthz":
+            continue
+        for op in ops.values():
+            op["security"] = [{"bearer": []}]
+    app.openapi_schema = schema
+    return schema

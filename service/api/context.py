@@ -1,0 +1,70 @@
+"""What every route needs: settings, the store's engine, the result cache, the feed hub."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Any
+
+from fastapi import Path, Request
+from sqlalchemy import Engine
+
+from ingest.errors import NotFound
+from service.api.db import ResultCache, StoreVersion
+from service.api.feed import FeedHub
+from service.settings import AreaSettings, Settings
+
+
+@dataclass
+class ApiContext:
+    settings: Settings
+    engine: Engine
+    version: StoreVersion
+    cache: ResultCache
+    hub: FeedHub
+    _areas: dict[str, AreaSettings] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self._areas = {a.name: a for a in self.settings.areas}
+
+    def area(self, name: str) -> AreaSettings:
+        """The configured area ``name``; 404 listing the known ones otherwise."""
+        found = self._areas.get(name)
+        if found is None:
+            known = ", ".join(self._areas) or "(none configured)"
+            raise NotFound(f"unknown area {name!r}; configured areas: {known}", details={"area": name})
+        return found
+
+    @cached_property
+    def geometries(self) -> dict[str, dict[str, Any]]:
+        return {a.name: area_geometry(self.settings, a) for a in self.settings.areas}
+
+
+def area_geometry(settings: Settings, area: AreaSettings) -> dict[str, Any]:
+    """An area's GeoJSON geometry (Polygon or MultiPolygon, lon/lat)."""
+    try:
+        from ingest.areas import areas_from_config
+    except ImportError:  # pragma: no cover - ingest.areas is part of the project
+        areas_from_config = None
+    if areas_from_config is not None:
+        built = areas_from_config(
+            [area.model_dump()], settings.config_dir, settings.engine.coord_mode,
+            earth_radius_m=settings.engine.earth_radius_m,
+        )[0]
+        return built.geometry_geojson()["geometry"]
+    if area.bbox is not None:
+        lon0, lat0, lon1, lat1 = area.bbox
+        ring = [[lon0, lat0], [lon1, lat0], [lon1, lat1], [lon0, lat1], [lon0, lat0]]
+        return {"type": "Polygon", "coordinates": [ring]}
+    doc = json.loads(settings.geojson_path(area).read_text(encoding="utf-8"))  # type: ignore[union-attr]
+    if doc.get("type") == "FeatureCollection":
+        doc = doc["features"][0]
+    return doc.get("geometry", doc) if doc.get("type") == "Feature" else doc
+
+
+def get_context(request: Request) -> ApiContext:
+    return request.app.state.deci
+
+
+AREA_PATH = Path(description="area name, as configured (GET /api/v1/areas lists them)", examples=["messina"])

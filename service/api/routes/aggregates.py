@@ -1,0 +1,117 @@
+"""Aggregates of METHOD.md §8: ``/monthly`` (Table 10), ``/hourly`` (Figure 20), ``/daily`` (Figure 22).
+
+Computed in SQL by :mod:`service.aggregates` and cached until the store is
+written again (:class:`service.api.db.ResultCache`).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fastapi import Depends, Query
+
+from service import aggregates
+from service.api.context import AREA_PATH, ApiContext, get_context
+from service.api.errors import invalid_parameter
+from service.api.params import check_order, iso, parse_date, parse_month
+from service.api.routes import api_router
+from service.api.schemas import DailyOut, DayHourOut, HourlyOut, HourOut, MonthlyOut, MonthOut
+
+router = api_router()
+
+SCALE_Q = Query(
+    "log",
+    description="log: statistics of the per-minute ln_deci (the thesis's); linear: ln of the statistics of DECI "
+    "(ln(0) = 0). A mean of logs and a log of means differ.",
+)
+MONTH_START_Q = Query(None, description="first month YYYY-MM, inclusive, in the area's time zone (an ISO date or "
+                      "time is accepted and its month taken)")
+MONTH_END_Q = Query(None, description="last month YYYY-MM, inclusive")
+
+
+@router.get(
+    "/areas/{area}/monthly",
+    response_model=MonthlyOut,
+    summary="Monthly max, min, mean (Table 10)",
+    description="Per calendar month of the area's time zone: max, min and mean of ln_deci over the stored "
+    "minutes, and how many minutes were covered. Months without minutes are absent.",
+    tags=["aggregates"],
+)
+def monthly(
+    area: str = AREA_PATH,
+    start: str | None = MONTH_START_Q,
+    end: str | None = MONTH_END_Q,
+    scale: Literal["log", "linear"] = SCALE_Q,
+    ctx: ApiContext = Depends(get_context),
+) -> MonthlyOut:
+    a = ctx.area(area)
+    m0, m1 = parse_month("start", start), parse_month("end", end)
+    check_order("start", m0, "end", m1)
+
+    def compute() -> MonthlyOut:
+        with ctx.engine.connect() as conn:
+            rows = aggregates.monthly(conn, area, start_month=m0, end_month=m1, scale=scale)
+        return MonthlyOut(area=area, timezone=a.timezone, scale=scale,
+                          items=[MonthOut(**r.as_dict()) for r in rows])
+
+    return ctx.cache.get(("monthly", area, m0, m1, scale), compute)
+
+
+@router.get(
+    "/areas/{area}/hourly",
+    response_model=HourlyOut,
+    summary="Mean by hour of day (Figure 20)",
+    description="Mean ln_deci for each hour 0-23 of the area's time zone, for one month (`month`) or each "
+    "month of `start`..`end` (all months when none is given), with the minutes covered per cell.",
+    tags=["aggregates"],
+)
+def hourly(
+    area: str = AREA_PATH,
+    month: str | None = Query(None, description="one month YYYY-MM (not with start/end)"),
+    start: str | None = MONTH_START_Q,
+    end: str | None = MONTH_END_Q,
+    scale: Literal["log", "linear"] = SCALE_Q,
+    ctx: ApiContext = Depends(get_context),
+) -> HourlyOut:
+    a = ctx.area(area)
+    if month is not None and (start is not None or end is not None):
+        raise invalid_parameter("month", "give either month or start/end, not both")
+    if month is not None:
+        m0 = m1 = parse_month("month", month)
+    else:
+        m0, m1 = parse_month("start", start), parse_month("end", end)
+        check_order("start", m0, "end", m1)
+
+    def compute() -> HourlyOut:
+        with ctx.engine.connect() as conn:
+            rows = aggregates.hourly(conn, area, start_month=m0, end_month=m1, scale=scale)
+        return HourlyOut(area=area, timezone=a.timezone, scale=scale,
+                         items=[HourOut(**r.as_dict()) for r in rows])
+
+    return ctx.cache.get(("hourly", area, m0, m1, scale), compute)
+
+
+@router.get(
+    "/areas/{area}/daily",
+    response_model=DailyOut,
+    summary="One day, hour by hour (Figure 22)",
+    description="For each hour of one date of the area's time zone: ln_deci and n_ships at the first minute of "
+    "that hour that has a row. Hours without minutes are absent; on the night clocks go back the repeated "
+    "hour's first minute is the earlier one.",
+    tags=["aggregates"],
+)
+def daily(
+    area: str = AREA_PATH,
+    date: str = Query(description="YYYY-MM-DD in the area's time zone", examples=["2026-03-01"]),
+    ctx: ApiContext = Depends(get_context),
+) -> DailyOut:
+    a = ctx.area(area)
+    day = parse_date("date", date)
+
+    def compute() -> DailyOut:
+        with ctx.engine.connect() as conn:
+            rows = aggregates.daily(conn, area, day)
+        items = [DayHourOut(**{**r.as_dict(), "minute": iso(r.minute)}) for r in rows]  # type: ignore[arg-type]
+        return DailyOut(area=area, timezone=a.timezone, date=day, items=items)
+
+    return ctx.cache.get(("daily", area, day), compute)

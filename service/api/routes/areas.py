@@ -1,0 +1,39 @@
+"""``GET /api/v1/areas``: the configured areas and the span of their stored minutes."""
+
+from __future__ import annotations
+
+from fastapi import Depends
+
+from service.api.context import ApiContext, get_context
+from service.api.db import area_span
+from service.api.params import iso
+from service.api.routes import api_router
+from service.api.schemas import AreaOut
+
+router = api_router()
+
+
+@router.get(
+    "/areas",
+    response_model=list[AreaOut],
+    summary="Configured areas",
+    description="Every configured sea area: name, time zone, coordinate mode, GeoJSON geometry, and the first "
+    "and last stored minute (null when the store holds none).",
+    tags=["areas"],
+)
+def list_areas(ctx: ApiContext = Depends(get_context)) -> list[AreaOut]:
+    spans = ctx.cache.get(("span",), lambda: area_span(ctx.engine))
+    out = []
+    for a in ctx.settings.areas:
+        lo, hi = spans.get(a.name, (None, None))
+        out.append(
+            AreaOut(
+                name=a.name,
+                timezone=a.timezone,
+                coord_mode=ctx.settings.coord_mode_of(a),  # type: ignore[arg-type]
+                geometry=ctx.geometries[a.name],
+                first_minute=iso(lo),
+                last_minute=iso(hi),
+            )
+        )
+    return out

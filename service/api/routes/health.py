@@ -1,0 +1,67 @@
+"""``/healthz`` (process up), ``/readyz`` (store reachable, live feed fresh), ``/metrics`` (Prometheus)."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+from fastapi import APIRouter, Depends
+from fastapi.responses import Response
+from sqlalchemy import text
+
+from service import metrics
+from service.api.context import ApiContext, get_context
+from service.api.db import area_span
+from service.api.errors import NotReady
+from service.api.params import iso, utc
+from service.api.schemas import ErrorOut, HealthOut, ReadyAreaOut, ReadyOut
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/healthz", response_model=HealthOut, summary="Process up",
+            description="Always 200 while the process serves requests; needs no API key.")
+def healthz() -> HealthOut:
+    return HealthOut()
+
+
+@router.get(
+    "/readyz",
+    response_model=ReadyOut,
+    summary="Store reachable and live feed fresh",
+    description="200 when the store answers and at least one area's newest minute closed less than "
+    "api.live_fresh_s seconds ago; otherwise 503 (code not_ready) with the same facts in details.",
+    responses={503: {"model": ErrorOut, "description": "store unreachable or no area fresh"}},
+)
+def readyz(ctx: ApiContext = Depends(get_context)) -> ReadyOut:
+    try:
+        with ctx.engine.connect() as conn:
+            conn.execute(text("SELECT 1"))
+        spans = area_span(ctx.engine)
+    except Exception as exc:
+        raise NotReady(f"store unreachable: {type(exc).__name__}", details={"store": "error"}) from None
+    now = datetime.now(UTC)
+    areas = {}
+    for a in ctx.settings.areas:
+        last = spans.get(a.name, (None, None))[1]
+        age = None if last is None else (now - utc(last)).total_seconds() - 60.0
+        fresh = age is not None and age <= ctx.settings.api.live_fresh_s
+        areas[a.name] = ReadyAreaOut(last_minute=iso(last), age_s=age, fresh=fresh)
+    if not any(r.fresh for r in areas.values()):
+        raise NotReady(
+            f"live feed stale: no area has a minute closed within api.live_fresh_s = "
+            f"{ctx.settings.api.live_fresh_s:g} s",
+            details={"store": "ok", "areas": {k: v.model_dump() for k, v in areas.items()}},
+        )
+    return ReadyOut(areas=areas)
+
+
+@router.get(
+    "/metrics",
+    summary="Prometheus metrics",
+    description="Request counts and latencies, minutes computed and ingest figures counted in this process, "
+    "ingest_stats of the last hour read from the store, feed lag and clients.",
+    response_class=Response,
+    responses={200: {"content": {"text/plain": {}}}},
+)
+def prometheus() -> Response:
+    return Response(metrics.render(), media_type=metrics.CONTENT_TYPE)

@@ -1,0 +1,160 @@
+"""Per-minute resources: ``/live``, ``/minutes`` (paged, JSON or CSV), ``/minutes/{minute}``."""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Iterator
+from typing import Literal
+
+from fastapi import Depends, Path, Query
+from fastapi.responses import StreamingResponse
+
+from ingest.errors import NotFound
+from service.api import db
+from service.api.context import AREA_PATH, ApiContext, get_context
+from service.api.errors import invalid_parameter
+from service.api.feed import live_dict
+from service.api.params import check_order, decode_cursor, encode_cursor, iso, parse_minute, parse_time, utc
+from service.api.routes import api_router
+from service.api.schemas import LiveOut, MinuteOut, MinutesPage, ShipCollection, ShipFeature, ShipOut, SnapshotOut
+
+router = api_router()
+
+START_Q = Query(None, description="first minute, inclusive: ISO 8601 (no offset = UTC), e.g. 2026-03-01T00:00:00Z")
+END_Q = Query(None, description="end, exclusive: ISO 8601 (no offset = UTC)")
+
+
+def _clean(value: object) -> object:
+    """NaN (unknown) and infinities become null in JSON."""
+    return None if isinstance(value, float) and not math.isfinite(value) else value
+
+
+def _ship(row: dict) -> dict:
+    return {k: _clean(v) for k, v in row.items()}
+
+
+@router.get(
+    "/areas/{area}/live",
+    response_model=LiveOut,
+    response_model_exclude_none=True,
+    summary="Latest closed minute",
+    description="The newest stored minute of the area: deci, ln_deci, n_ships, n_moving and age_s, the seconds "
+    "since the minute closed. `?ships=true` adds the per-ship rows. 404 when the area has no minute yet.",
+    tags=["minutes"],
+)
+def live(
+    area: str = AREA_PATH,
+    ships: bool = Query(False, description="add the per-ship rows of the minute"),
+    ctx: ApiContext = Depends(get_context),
+) -> LiveOut:
+    ctx.area(area)
+    row = db.latest_minute(ctx.engine, area)
+    if row is None:
+        raise NotFound(f"area {area!r} has no stored minute yet", details={"area": area})
+    out = live_dict(area, row)
+    if ships:
+        out["ships"] = [ShipOut(**_ship(s)) for s in db.minute_ships(ctx.engine, area, row["minute"])]
+    return LiveOut(**out)
+
+
+@router.get(
+    "/areas/{area}/minutes",
+    response_model=MinutesPage,
+    summary="Per-minute series",
+    description="Stored minutes in [start, end), in time order, one page at a time: pass `next_cursor` back as "
+    "`cursor` for the next page (null on the last). `?format=csv` streams the whole range as CSV "
+    "(minute,deci,ln_deci,n_ships,n_moving) instead, up to `limit` rows when given.",
+    tags=["minutes"],
+    responses={200: {"content": {"text/csv": {}}, "description": "JSON page, or CSV with ?format=csv"}},
+)
+def list_minutes(
+    area: str = AREA_PATH,
+    start: str | None = START_Q,
+    end: str | None = END_Q,
+    limit: int | None = Query(None, description="page size: 1..api.max_page_size (default api.default_page_size)"),
+    cursor: str | None = Query(None, description="next_cursor of the previous page (opaque)"),
+    format: Literal["json", "csv"] = Query("json", description="json (paged) or csv (streamed)"),
+    ctx: ApiContext = Depends(get_context),
+):
+    ctx.area(area)
+    t0, t1 = parse_time("start", start), parse_time("end", end)
+    check_order("start", t0, "end", t1)
+    after = decode_cursor(cursor)
+    api = ctx.settings.api
+    if limit is not None and not 1 <= limit <= api.max_page_size:
+        raise invalid_parameter("limit", f"{limit} is out of range; give 1..{api.max_page_size} (api.max_page_size)")
+    if format == "csv":
+        rows = db.iter_minutes(ctx.engine, area, start=t0, end=t1, after=after, chunk=api.max_page_size, limit=limit)
+        return StreamingResponse(
+            _csv(rows),
+            media_type="text/csv; charset=utf-8",
+            headers={"Content-Disposition": f'attachment; filename="{area}-minutes.csv"'},
+        )
+    size = limit or api.default_page_size
+    rows = db.minutes_page(ctx.engine, area, start=t0, end=t1, after=after, limit=size + 1)
+    more = len(rows) > size
+    rows = rows[:size]
+    items = [
+        MinuteOut(minute=iso(m), deci=d, ln_deci=ln, n_ships=ns, n_moving=nm)  # type: ignore[arg-type]
+        for m, d, ln, ns, nm in rows
+    ]
+    return MinutesPage(area=area, items=items, next_cursor=encode_cursor(rows[-1][0]) if more else None)
+
+
+def _csv(rows: Iterator[tuple]) -> Iterator[str]:
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(db.MINUTE_COLUMNS)
+    n = 0
+    for m, d, ln, ns, nm in rows:
+        writer.writerow((utc(m).isoformat(), repr(float(d)), repr(float(ln)), ns, nm))
+        n += 1
+        if n % 1000 == 0:
+            yield buf.getvalue()
+            buf.seek(0)
+            buf.truncate()
+    yield buf.getvalue()
+
+
+@router.get(
+    "/areas/{area}/minutes/{minute}",
+    response_model=SnapshotOut,
+    summary="One minute in full",
+    description="One stored minute with its ships as a GeoJSON FeatureCollection of points (position, sog, "
+    "length, interval, d_min, radius, k, entropy h, deci): the thesis's Figure 21. `minute` is the minute's "
+    "start in ISO 8601 (no offset = UTC; URL-encode '+' as %2B).",
+    tags=["minutes"],
+)
+def snapshot(
+    area: str = AREA_PATH,
+    minute: str = Path(description="the minute's start, ISO 8601, e.g. 2026-03-01T12:00:00Z", examples=["2026-03-01T12:00:00Z"]),
+    ctx: ApiContext = Depends(get_context),
+) -> SnapshotOut:
+    ctx.area(area)
+    at = parse_minute("minute", minute)
+    row = db.one_minute(ctx.engine, area, at)
+    if row is None:
+        raise NotFound(f"area {area!r} has no stored minute {at.isoformat()}", details={"area": area,
+                                                                                     "minute": at.isoformat()})
+    features = []
+    for s in db.minute_ships(ctx.engine, area, at):
+        s = _ship(s)
+        features.append(
+            ShipFeature(
+                geometry={"type": "Point", "coordinates": [s["lon"], s["lat"]]},
+                properties={k: v for k, v in s.items() if k not in ("lon", "lat")},
+            )
+        )
+    live_row = live_dict(area, row)
+    return SnapshotOut(
+        area=area,
+        minute=live_row["minute"],
+        deci=live_row["deci"],
+        ln_deci=live_row["ln_deci"],
+        n_ships=live_row["n_ships"],
+        n_moving=live_row["n_moving"],
+        coord_mode=live_row["coord_mode"],
+        ships=ShipCollection(features=features),
+    )

@@ -1,0 +1,112 @@
+"""The live feed over HTTP: ``/areas/{area}/stream`` (Server-Sent Events) and ``/areas/{area}/ws``.
+
+SSE: one event per closed minute, ``id: <minute ISO>``, ``event: minute``,
+``data: <the /live JSON>``; keep-alive comments (``: keep-alive``) between
+minutes. A client reconnecting with ``Last-Event-ID`` (or giving ``?after=``)
+first gets every stored minute after that one. WebSocket: the same JSON
+objects as text messages, resuming with ``?after=``.
+"""
+
+from __future__ import annotations
+
+import json
+from contextlib import aclosing
+from collections.abc import AsyncIterator
+from datetime import datetime
+
+import anyio
+from fastapi import Depends, Header, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi.responses import StreamingResponse
+
+from service.api.context import AREA_PATH, ApiContext, get_context
+from service.api.feed import live_dict, sse_event
+from service.api.params import parse_time
+from service.api.routes import api_router
+
+router = api_router()
+
+AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every stored minute after it comes first")
+
+
+@router.get(
+    "/areas/{area}/stream",
+    summary="Live feed (Server-Sent Events)",
+    description="One `minute` event per closed minute, id = the minute (ISO 8601), data = the /live JSON. "
+    "Reconnect with Last-Event-ID (or ?after=) to get the minutes missed; without either, the newest stored "
+    "minute comes first. Browsers' EventSource cannot send headers: use ?access_token= when keys are set.",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}},
+    tags=["feed"],
+)
+async def stream(
+    request: Request,
+    area: str = AREA_PATH,
+    after: str | None = AFTER_Q,
+    last_event_id: str | None = Header(None, alias="Last-Event-ID", description="the id of the last event seen"),
+    ctx: ApiContext = Depends(get_context),
+) -> StreamingResponse:
+    ctx.area(area)
+    resume: datetime | None = (
+        parse_time("Last-Event-ID", last_event_id) if last_event_id else parse_time("after", after)
+    )
+    hub = ctx.hub
+
+    async def events() -> AsyncIterator[str]:
+        yield f"retry: {int(max(1.0, ctx.settings.api.stream_poll_s) * 1000)}\n\n"
+        async with aclosing(hub.follow(area, resume)) as rows:
+            async for row in rows:
+                if row is None:
+                    yield ": keep-alive\n\n"
+                else:
+                    yield sse_event(area, row)
+
+    return StreamingResponse(
+        events(),
+        media_type="text/event-stream",
+        headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"},
+    )
+
+
+@router.websocket("/areas/{area}/ws", name="live feed (WebSocket)")
+async def websocket_feed(
+    websocket: WebSocket,
+    area: str,
+    after: str | None = None,
+    ctx: ApiContext = Depends(get_context),
+) -> None:
+    """The SSE feed's twin: one text message (the /live JSON) per closed minute; ``?after=ISO`` resumes."""
+    from ingest.errors import DeciError
+
+    try:
+        ctx.area(area)
+        resume = parse_time("after", after)
+    except DeciError as exc:
+        await websocket.close(code=1008, reason=exc.message[:120])
+        return
+    await websocket.accept()
+    hub = ctx.hub
+    async with anyio.create_task_group() as tg:
+
+        async def watch_disconnect() -> None:
+            try:
+                while True:
+                    message = await websocket.receive()
+                    if message["type"] == "websocket.disconnect":
+                        break
+            finally:
+                tg.cancel_scope.cancel()
+
+        tg.start_soon(watch_disconnect)
+        try:
+            async with aclosing(hub.follow(area, resume)) as rows:
+                async for row in rows:
+                    if row is not None:
+                        await websocket.send_text(json.dumps(live_dict(area, row)))
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        tg.cancel_scope.cancel()
+    if websocket.client_state.name == "CONNECTED":
+        try:
+            await websocket.close(code=1001)
+        except RuntimeError:
+            pass
