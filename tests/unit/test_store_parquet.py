@@ -1,0 +1,126 @@
+"""The Parquet dataset: layout, explicit schema, idempotent merges, atomic replacement, version file."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as ds
+import pyarrow.parquet as pq
+import pytest
+
+from ingest.errors import ConfigError
+from service.store.parquet import MINUTES_SCHEMA, SHIPS_SCHEMA, ParquetStore
+from service.store.schema import SCHEMA_VERSION
+from tests.unit.test_store_roundtrip import minutes_frame, open_store, ships_frame
+
+
+def _files(root) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+
+def test_layout_is_area_month_day_and_hive_readable(tmp_path):
+    frame = minutes_frame("messina", "2018-01-31 23:00", 120)  # two UTC days, two months
+    with open_store(tmp_path) as s:
+        s.write(frame, ships_frame("messina", frame["minute"], 2))
+    root = tmp_path / "parquet"
+    data = [f for f in _files(root) if not f.startswith(".locks")]
+    assert data == [
+        "_deci_meta.json",
+        "minutes/area=messina/month=2018-01/2018-01-31.parquet",
+        "minutes/area=messina/month=2018-02/2018-02-01.parquet",
+        "ships/area=messina/month=2018-01/2018-01-31.parquet",
+        "ships/area=messina/month=2018-02/2018-02-01.parquet",
+    ]
+    assert json.loads((root / "_deci_meta.json").read_text()) == {"schema_version": SCHEMA_VERSION}
+    table = ds.dataset(root / "minutes", partitioning="hive").to_table()
+    assert table.num_rows == 120
+    assert set(table["area"].to_pylist()) == {"messina"}
+    assert sorted(set(table["month"].to_pylist())) == ["2018-01", "2018-02"]
+
+
+def test_files_carry_the_explicit_schema(tmp_path):
+    frame = minutes_frame("solent", "2018-06-01", 10)
+    with open_store(tmp_path) as s:
+        s.write(frame, ships_frame("solent", frame["minute"], 3))
+    day = tmp_path / "parquet" / "minutes" / "area=solent" / "month=2018-06" / "2018-06-01.parquet"
+    schema = pq.read_schema(day)
+    assert schema.remove_metadata().equals(MINUTES_SCHEMA)
+    assert schema.field("minute").type == pa.timestamp("us", tz="UTC")
+    assert not schema.field("deci").nullable
+    ships = pq.read_schema(str(day).replace("/minutes/", "/ships/"))
+    assert ships.remove_metadata().equals(SHIPS_SCHEMA)
+    assert ships.field("sog_knots").nullable and ships.field("mmsi").type == pa.int64()
+
+
+def test_rewrite_is_idempotent_and_later_rows_replace(tmp_path):
+    store = ParquetStore(tmp_path / "pq")
+    with open_store(tmp_path) as s:  # for the local-time columns of a stored frame
+        rows = s._prepare_minutes(minutes_frame("messina", "2018-01-01 23:00", 120, seed=1))
+    store.write("minutes", rows)
+    once = store.read("minutes", "messina")
+    store.write("minutes", rows)
+    pd.testing.assert_frame_equal(store.read("minutes", "messina"), once)
+    changed = rows.iloc[50:70].assign(deci=rows["deci"].iloc[50:70] + 1000.0)
+    store.write("minutes", changed)
+    after = store.read("minutes", "messina")
+    assert len(after) == 120
+    assert np.array_equal(after["deci"].to_numpy()[50:70], rows["deci"].to_numpy()[50:70] + 1000.0)
+    assert np.array_equal(after["deci"].to_numpy()[:50], rows["deci"].to_numpy()[:50])
+    # duplicates inside one write: the last row of a key wins
+    doubled = pd.concat([rows.iloc[:3], rows.iloc[:3].assign(n_ships=999)], ignore_index=True)
+    store.write("minutes", doubled)
+    assert store.read("minutes", "messina")["n_ships"].iloc[:3].tolist() == [999, 999, 999]
+
+
+def test_no_temporary_files_are_left_and_old_inode_stays_readable(tmp_path):
+    store = ParquetStore(tmp_path / "pq")
+    with open_store(tmp_path) as s:
+        rows = s._prepare_minutes(minutes_frame("messina", "2018-01-01", 30))
+    store.write("minutes", rows.iloc[:10])
+    path = tmp_path / "pq" / "minutes" / "area=messina" / "month=2018-01" / "2018-01-01.parquet"
+    with open(path, "rb") as held:  # a reader holding the old file while the writer replaces it
+        store.write("minutes", rows)
+        old = pq.read_table(held)
+    assert old.num_rows == 10  # the reader's file was replaced, never rewritten in place
+    assert pq.read_table(path).num_rows == 30
+    leftovers = [p.name for p in (tmp_path / "pq").rglob("*.tmp")]
+    assert leftovers == []
+
+
+def test_a_failed_write_leaves_the_old_file_and_no_temporary(tmp_path):
+    store = ParquetStore(tmp_path / "pq")
+    with open_store(tmp_path) as s:
+        rows = s._prepare_minutes(minutes_frame("messina", "2018-01-01", 5))
+    store.write("minutes", rows)
+    before = store.read("minutes", "messina")
+    bad = rows.assign(n_ships=-(2**40)).astype({"n_ships": "float64"})
+    bad.loc[0, "n_ships"] = 0.5  # not an integer: the Arrow conversion refuses it
+    with pytest.raises((pa.ArrowInvalid, ValueError, TypeError)):
+        store.write("minutes", bad)
+    pd.testing.assert_frame_equal(store.read("minutes", "messina"), before)
+    assert list((tmp_path / "pq").rglob("*.tmp")) == []
+
+
+def test_another_schema_version_is_refused(tmp_path):
+    ParquetStore(tmp_path / "pq")
+    (tmp_path / "pq" / "_deci_meta.json").write_text(
+        json.dumps({"schema_version": SCHEMA_VERSION + 1})
+    )
+    with pytest.raises(ConfigError, match=r"schema version .*needs.*new empty folder.*migrate"):
+        ParquetStore(tmp_path / "pq")
+
+
+def test_a_foreign_dataset_without_version_is_refused(tmp_path):
+    (tmp_path / "pq" / "minutes").mkdir(parents=True)
+    with pytest.raises(ConfigError, match="not a DECI dataset"):
+        ParquetStore(tmp_path / "pq")
+
+
+def test_create_false_on_a_missing_dataset_is_refused(tmp_path):
+    with pytest.raises(ConfigError, match="no DECI Parquet dataset"):
+        ParquetStore(tmp_path / "absent", create=False)
+    assert not os.path.exists(tmp_path / "absent")
