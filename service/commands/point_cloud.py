@@ -74,8 +74,14 @@ def run(args: argparse.Namespace) -> int:
         points = frame[[args.x_column, args.y_column]].to_numpy(dtype=np.float64)
     except ValueError as exc:
         raise InputError(f"{args.file}: x and y must be numbers ({exc})") from None
+    _require_finite(args.file, f"{args.x_column}/{args.y_column}", np.isfinite(points).all(axis=1))
     if args.radius_column:
-        sweeps = [("column", frame[args.radius_column].to_numpy(dtype=np.float64))]
+        try:
+            column = frame[args.radius_column].to_numpy(dtype=np.float64)
+        except ValueError as exc:
+            raise InputError(f"{args.file}: --radius-column {args.radius_column!r} must hold numbers ({exc})") from None
+        _require_finite(args.file, f"radius column {args.radius_column!r}", ~np.isnan(column) & (column >= 0), ">= 0 or inf")
+        sweeps = [("column", column)]
     else:
         sweeps = [(r, r) for r in parse_radii(args.radius)]
 
@@ -87,12 +93,31 @@ def run(args: argparse.Namespace) -> int:
     for label, radii in sweeps:
         res = compute_deci(points, radii)
         if args.per_point:
-            rr = np.broadcast_to(np.asarray(radii, dtype=np.float64), (res.n,)).tolist()
-            rows = zip(points.tolist(), rr, res.neighbours.tolist(), res.entropy.tolist(), res.values.tolist(), strict=True)
-            for (x, y), r, k, h, d in rows:
-                out.write(f"{r!r},{x!r},{y!r},{k},{h!r},{d!r}\n")
+            table = pd.DataFrame(
+                {
+                    "radius": np.broadcast_to(np.asarray(radii, dtype=np.float64), (res.n,)),
+                    "x": points[:, 0],
+                    "y": points[:, 1],
+                    "k": res.neighbours,
+                    "h": res.entropy,
+                    "deci": res.values,
+                }
+            )
+            table.to_csv(out, header=False, index=False, lineterminator="\n")  # floats round-trip
         else:
             index = "" if res.index is None else repr(res.index)
             ln = "" if res.ln_index is None else repr(res.ln_index)
             out.write(f"{label},{index},{ln},{res.n}\n")
     return 0
+
+
+def _require_finite(file: str, what: str, ok, expected: str = "finite numbers") -> None:
+    """InputError naming the CSV data rows (1 = first row after the header) that fail ``ok``."""
+    import numpy as np
+
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        shown = ", ".join(str(int(i) + 1) for i in bad[:5]) + (", ..." if bad.size > 5 else "")
+        raise InputError(
+            f"{file}: {what} must be {expected}; {bad.size} row(s) are not (data rows {shown}): fix or drop them"
+        )
