@@ -41,6 +41,13 @@ def metres_to_degrees(length_m: ArrayLike, *, earth_radius_m: float = EARTH_RADI
     -------
     float or ndarray
         The same length in degrees.
+
+    Examples
+    --------
+    >>> f"{metres_to_degrees(1.0):.6e}"
+    '8.993216e-06'
+    >>> metres_to_degrees([0.0, 111_194.92664455873]).round(12).tolist()
+    [0.0, 1.0]
     """
     factor = 180.0 / (math.pi * earth_radius_m)
     if np.isscalar(length_m):
@@ -65,5 +72,27 @@ def knots_to_metres_per_s(speed_knots: ArrayLike):
 
 
 def knots_to_degrees_per_s(speed_knots: ArrayLike, *, earth_radius_m: float = EARTH_RADIUS_M):
-    """Convert a speed over ground in knots to degrees per second, ``deg(sog * 1852 / 3600)``."""
+    """Convert a speed over ground in knots to degrees per second, ``deg(sog * 1852 / 3600)``.
+
+    Parameters
+    ----------
+    speed_knots : float or array_like
+        Speed over ground in knots. NaN (unknown) stays NaN.
+    earth_radius_m : float, optional
+        Sphere radius in metres, default 6 371 000.
+
+    Returns
+    -------
+    float or ndarray
+        The speed in degrees of arc per second.
+
+    Examples
+    --------
+    10 kn is 5.144 m/s, or 4.627e-5 degrees per second:
+
+    >>> f"{knots_to_degrees_per_s(10.0):.4e}"
+    '4.6265e-05'
+    >>> knots_to_degrees_per_s([0.0, float("nan")]).tolist()
+    [0.0, nan]
+    """
     return metres_to_degrees(knots_to_metres_per_s(speed_knots), earth_radius_m=earth_radius_m)
