@@ -527,7 +527,6 @@ class UdpSource(Source):
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
-            self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             self._sock.bind((host, int(port)))
         except OSError as exc:
             self._sock.close()
