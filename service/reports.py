@@ -389,22 +389,33 @@ def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) ->
     return {"minutes": minutes, "ships": ships, "ingest_stats": stats}
 
 
-def data_from_store(settings: Any, area: str, period: Period) -> ReportData:
-    """A report's data from the store's rows, aggregated with pandas (:func:`data_from_rows`)."""
+def data_from_store(settings: Any, area: str, period: Period, *, source: str = "sql") -> ReportData:
+    """A report's data from the store's rows, aggregated here with pandas (:func:`data_from_rows`).
+
+    Parameters
+    ----------
+    source : {"sql", "parquet"}
+        Which backend of :class:`service.store.Store` to read the rows from.
+    """
+    from service.store import open_store
+
     a = settings.area(area)
     months = period.months + period.comparison_months()
     start, end = period.utc_bounds(a.timezone, months=months)
-    rows = read_store_rows(settings, area, start, end)
-    minutes = rows["minutes"]
-    data = data_from_rows(
-        minutes if minutes is not None else pd.DataFrame(columns=MINUTE_COLUMNS),
+    p_start, p_end = period.utc_bounds(a.timezone)
+    with open_store(settings, create=False) as store:
+        minutes = store.read_minutes(area, start, end, source=source)
+        ships = store.read_ships(area, start=p_start, end=p_end, source=source)
+        stats = store.read_stats(start=p_start, end=p_end)
+    return data_from_rows(
+        minutes,
         area=area,
         timezone=a.timezone,
         period=period,
         coord_mode=settings.coord_mode_of(a),
+        ships=ships if len(ships) else None,
+        ingest_stats=stats,
     )
-    _add_store_extras(data, settings, rows_period=None)
-    return data
 
 
 def _add_store_extras(data: ReportData, settings: Any, rows_period: dict | None) -> None:
