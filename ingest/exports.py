@@ -304,7 +304,7 @@ class _Normaliser:
         dup = keys.duplicated(keep="first").to_numpy()
         if self._prev_keys is not None and len(self._prev_keys) and len(keys):
             seen = keys.merge(self._prev_keys.drop_duplicates(), how="left", indicator=True)["_merge"]
-            dup |= (seen == "both").to_numpy()
+            dup = dup | (seen == "both").to_numpy()
         self._prev_keys = keys.reset_index(drop=True)
         clean = clean.loc[~dup]
         positions = clean[list(POSITION_COLUMNS)].astype(POSITION_COLUMNS).reset_index(drop=True)
