@@ -68,7 +68,7 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_status)
         finally:
             template = (
-                getattr(scope.get("effective_route_context"), "path", None)
+                getattr((scope.get("fastapi") or {}).get("effective_route_context"), "path", None)
                 or getattr(scope.get("route"), "path", None)
                 or "unmatched"
             )

@@ -38,7 +38,7 @@ def _ship(row: dict) -> dict:
 @router.get(
     "/areas/{area}/live",
     response_model=LiveOut,
-    response_model_exclude_none=True,
+    response_model_exclude_unset=True,
     summary="Latest closed minute",
     description="The newest stored minute of the area: deci, ln_deci, n_ships, n_moving and age_s, the seconds "
     "since the minute closed. `?ships=true` adds the per-ship rows. 404 when the area has no minute yet.",
