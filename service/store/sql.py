@@ -103,7 +103,11 @@ class SqlStore:
                 f"store.database_url {url!r}: only sqlite:/// and postgresql+psycopg:// are supported"
             )
         self._upserts = {name: self._compile_upsert(table) for name, table in _TABLES.items()}
-        self._check_schema(create)
+        try:
+            self._check_schema(create)
+        except BaseException:
+            self.engine.dispose()
+            raise
 
     # ------------------------------------------------------------------ schema
 
