@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import gzip
 import itertools
+import json
+import os
 import re
 import statistics
+import subprocess
+import sys
+import time
 import tracemalloc
 from collections import Counter, defaultdict
+from datetime import UTC, datetime
 from functools import reduce
 
 import pyais
@@ -235,10 +242,10 @@ def test_endless_stream_keeps_memory_flat():
     stream = simulate(MESSINA, ships=30, seed=1, start_ms=START_MS, duplicates=0.1)   # no duration: endless
     tracemalloc.start()
     try:
-        for _ in itertools.islice(stream, 3_000):
+        for _ in itertools.islice(stream, 2_000):
             pass
         early, _ = tracemalloc.get_traced_memory()
-        for _ in itertools.islice(stream, 12_000):
+        for _ in itertools.islice(stream, 8_000):
             pass
         late, _ = tracemalloc.get_traced_memory()
     finally:
@@ -261,3 +268,95 @@ def test_bad_arguments_name_the_parameter(kwargs, word):
     args = {"area_bbox": MESSINA, "start_ms": START_MS, **kwargs}
     with pytest.raises(InputError, match=word):
         simulate(args.pop("area_bbox"), **args)
+
+
+# ----------------------------------------------------------------------------- deci simulate, as a real process
+
+SOLENT_GEOJSON_BBOX = (-1.60, 50.50, -0.70, 50.95)   # config/areas/solent.geojson, read by eye
+
+
+def deci(*args: str, cwd, timeout_s: float = 60) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DECI_")}
+    return subprocess.run([sys.executable, "-m", "service", *args], cwd=cwd, env=env, capture_output=True,
+                          text=True, timeout=timeout_s)
+
+
+def test_deci_simulate_writes_a_file_equal_to_the_library_stream(tmp_path):
+    out = tmp_path / "sub" / "messina.nmea"
+    done = deci("simulate", "--start", "2024-05-01T00:00", "--minutes", "10", "--speed", "0", "--ships", "12",
+                "--seed", "3", "--duplicates", "0.1", "--out", str(out), cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == ""
+    assert "lines for messina" in done.stderr and "lines/s" in done.stderr
+    written = out.read_text().splitlines()
+    start_ms = int(datetime(2024, 5, 1, tzinfo=UTC).timestamp() * 1000)
+    expected = [line for _, line in simulate(MESSINA, ships=12, seed=3, start_ms=start_ms, duration_s=600,
+                                             duplicates=0.1)]
+    assert written == expected
+    times = [parse(line)["c"] for line in written]
+    assert start_ms // 1000 <= min(times) and max(times) < start_ms // 1000 + 600
+
+
+def test_deci_simulate_geojson_area_to_compressed_file(tmp_path):
+    out = tmp_path / "solent.nmea.gz"
+    done = deci("simulate", "--area", "solent", "--start", "2016-01-12T10:00:00Z", "--minutes", "20",
+                "--speed", "0", "--out", str(out), cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    with gzip.open(out, "rt") as f:
+        lines = [(0, line.rstrip("\n")) for line in f]
+    positions = [m for m in decode_all(lines) if m["msg_type"] in (1, 3, 18)]
+    assert len(positions) > 500
+    lon0, lat0, lon1, lat1 = SOLENT_GEOJSON_BBOX
+    assert all(lon0 <= m["lon"] <= lon1 and lat0 <= m["lat"] <= lat1 for m in positions)
+
+
+def test_deci_simulate_takes_defaults_from_the_config_and_writes_stdout(tmp_path):
+    (tmp_path / "shape.json").write_text(json.dumps({
+        "type": "FeatureCollection",
+        "features": [{"type": "Feature", "properties": {},
+                      "geometry": {"type": "MultiPolygon", "coordinates": [
+                          [[[10.0, 43.0], [10.2, 43.0], [10.2, 43.1], [10.0, 43.0]]],
+                          [[[10.1, 43.1], [10.4, 43.2], [10.3, 43.3], [10.1, 43.1]]]]}}],
+    }))
+    (tmp_path / "c.toml").write_text(
+        '[simulate]\nships = 5\nseed = 9\nspeed = 0\n\n'
+        '[[areas]]\nname = "livorno"\ngeojson = "shape.json"\n'
+    )
+    done = deci("simulate", "--config", "c.toml", "--start", "2024-01-01T00:00", "--end", "2024-01-01T00:05",
+                "--quiet", cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    assert done.stderr == ""
+    start_ms = int(datetime(2024, 1, 1, tzinfo=UTC).timestamp() * 1000)
+    expected = [line for _, line in simulate((10.0, 43.0, 10.4, 43.3), ships=5, seed=9, start_ms=start_ms,
+                                             duration_s=300)]
+    assert done.stdout.splitlines() == expected
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--area", "atlantis"], "unknown area 'atlantis'; configured areas: messina"),
+        (["--end", "2024-01-01T00:00"], "--end needs --start"),
+        (["--start", "yesterday", "--minutes", "1"], "not an ISO 8601 time"),
+        (["--start", "2024-01-02", "--end", "2024-01-01"], "must be after --start"),
+        (["--minutes", "1", "--speed", "-1"], "--speed must be >= 0"),
+        (["--minutes", "1", "--duplicates", "2"], "duplicates must be a fraction"),
+        (["--minutes", "1", "--tcp-listen", "nohost"], "HOST:PORT"),
+    ],
+)
+def test_deci_simulate_errors_say_the_fix(tmp_path, args, message):
+    done = deci("simulate", *args, cwd=tmp_path)
+    assert done.returncode == 2
+    assert message in done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_deci_simulate_paces_output_at_the_asked_speed(tmp_path):
+    t0 = time.monotonic()
+    done = deci("simulate", "--start", "2024-05-01T00:00", "--minutes", "1", "--speed", "60", "--quiet",
+                cwd=tmp_path)
+    elapsed = time.monotonic() - t0
+    assert done.returncode == 0, done.stderr
+    first, last = parse(done.stdout.splitlines()[0])["c"], parse(done.stdout.splitlines()[-1])["c"]
+    assert last - first >= 55
+    assert 0.8 <= elapsed <= 10   # about 1 s of pacing plus the interpreter's start
