@@ -13,7 +13,7 @@
   OpenAPI pages (``/docs``, ``/redoc``, ``/openapi.json``). Open:
   ``/healthz`` and the dashboard's static files.
 * Request bodies over ``api.max_request_bytes`` -> 413, by
-  ``Content-Length`` or while a chunked body is read.
+  ``Content-Length``, or by reading a chunked body up front.
 """
 
 from __future__ import annotations
@@ -76,6 +76,24 @@ def _bearer(scope: Scope) -> str | None:
     return None
 
 
+def _header(scope: Scope, wanted: bytes) -> bytes | None:
+    for name, value in scope.get("headers", ()):
+        if name == wanted:
+            return value
+    return None
+
+
+def _replay(messages: list[Message], receive: Receive) -> Receive:
+    pending = list(messages)
+
+    async def replay_receive() -> Message:
+        if pending:
+            return pending.pop(0)
+        return await receive()
+
+    return replay_receive
+
+
 def _content_length(scope: Scope) -> int | None:
     for name, value in scope.get("headers", ()):
         if name == b"content-length":
@@ -108,8 +126,29 @@ class GuardMiddleware:
             if length is not None and length > self.max_request_bytes:
                 await self._deny(scope, send, 413, "payload_too_large", self._too_large_message())
                 return
-            receive = self._limited(receive)
+            if length is None and _header(scope, b"transfer-encoding"):
+                buffered = await self._read_body(receive)
+                if buffered is None:
+                    await self._deny(scope, send, 413, "payload_too_large", self._too_large_message())
+                    return
+                receive = _replay(buffered, receive)
+            else:
+                receive = self._limited(receive)
         await self.app(scope, receive, send)
+
+    async def _read_body(self, receive: Receive) -> list[Message] | None:
+        """A chunked body read up front (it is small by contract); ``None`` when over the limit."""
+        messages, seen = [], 0
+        while True:
+            message = await receive()
+            messages.append(message)
+            if message["type"] != "http.request":
+                return messages
+            seen += len(message.get("body", b""))
+            if seen > self.max_request_bytes:
+                return None
+            if not message.get("more_body", False):
+                return messages
 
     def _too_large_message(self) -> str:
         return f"request body over api.max_request_bytes = {self.max_request_bytes} bytes; send less"

@@ -1,0 +1,121 @@
+"""Every error path answers in the one shape (assert_api_error): 404, 405, 413, 422, 500, 503."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+import pytest
+from starlette.testclient import TestClient
+
+from service.api.app import create_app
+from service.settings import load_settings
+from tests.api_helpers import assert_api_error, fill_store, simulated_minutes
+
+AREA = "messina"
+
+
+@pytest.fixture(scope="module")
+def settings(tmp_path_factory):
+    url = f"sqlite:///{tmp_path_factory.mktemp('err') / 'deci.sqlite'}"
+    frame = simulated_minutes(AREA, datetime(2026, 3, 1, tzinfo=UTC), datetime(2026, 3, 2, tzinfo=UTC))
+    fill_store(url, frame, {AREA: "Europe/Rome"}).dispose()
+    return load_settings().with_overrides(store={"database_url": url}, api={"max_request_bytes": 1000})
+
+
+@pytest.fixture(scope="module")
+def client(settings):
+    with TestClient(create_app(settings), client=("127.0.0.1", 40001)) as c:
+        yield c
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["live", "minutes", "minutes/2026-03-01T00:00:00Z", "monthly", "hourly", "daily?date=2026-03-01", "stream"],
+)
+def test_unknown_area_is_404_on_every_area_route(client, path):
+    body = assert_api_error(client.get(f"/api/v1/areas/atlantis/{path}"), 404, "not_found")
+    assert "atlantis" in body["message"] and "messina" in body["message"]  # names the known ones
+
+
+def test_unknown_minute_and_empty_area_are_404(client):
+    assert_api_error(client.get(f"/api/v1/areas/{AREA}/minutes/2027-01-01T00:00:00Z"), 404, "not_found")
+    body = assert_api_error(client.get("/api/v1/areas/solent/live"), 404, "not_found")
+    assert "no stored minute" in body["message"]
+
+
+def test_unknown_path_and_method(client):
+    assert_api_error(client.get("/api/v1/nothing"), 404, "not_found")
+    assert_api_error(client.post("/api/v1/areas", content=b"{}"), 405, "method_not_allowed")
+
+
+@pytest.mark.parametrize(
+    ("path", "params", "parameter"),
+    [
+        ("minutes", {"start": "yesterday"}, "start"),
+        ("minutes", {"end": "2026-13-01"}, "end"),
+        ("minutes", {"start": "2026-03-02", "end": "2026-03-01"}, "end"),
+        ("minutes", {"limit": "0"}, "limit"),
+        ("minutes", {"limit": "10001"}, "limit"),
+        ("minutes", {"limit": "ten"}, "limit"),
+        ("minutes", {"cursor": "not-a-cursor"}, "cursor"),
+        ("minutes", {"format": "xml"}, "format"),
+        ("minutes/2026-03-01T00:00:30Z", {}, "minute"),
+        ("minutes/noon", {}, "minute"),
+        ("monthly", {"start": "2026-00"}, "start"),
+        ("monthly", {"start": "2026-05", "end": "2026-04"}, "end"),
+        ("monthly", {"scale": "cubic"}, "scale"),
+        ("hourly", {"month": "March"}, "month"),
+        ("hourly", {"month": "2026-03", "start": "2026-01"}, "month"),
+        ("daily", {}, "date"),
+        ("daily", {"date": "2026-02-30"}, "date"),
+        ("live", {"ships": "perhaps"}, "ships"),
+        ("stream", {"after": "soon"}, "after"),
+    ],
+)
+def test_bad_parameters_are_422_naming_the_parameter(client, path, params, parameter):
+    body = assert_api_error(client.get(f"/api/v1/areas/{AREA}/{path}", params=params), 422, "invalid_parameter")
+    assert body["details"]["parameter"] == parameter
+    assert body["message"].startswith(f"{parameter}:")
+
+
+def test_bad_last_event_id_is_422(client):
+    resp = client.get(f"/api/v1/areas/{AREA}/stream", headers={"Last-Event-ID": "minute-seven"})
+    assert assert_api_error(resp, 422, "invalid_parameter")["details"]["parameter"] == "Last-Event-ID"
+
+
+def test_request_body_over_the_limit_is_413(client):
+    assert_api_error(client.request("GET", "/api/v1/areas", content=b"x" * 1001), 413, "payload_too_large")
+
+    def chunks():
+        for _ in range(5):
+            yield b"y" * 300
+
+    assert_api_error(client.post("/api/v1/areas", content=chunks()), 413, "payload_too_large")
+
+
+def test_internal_error_has_the_shape_and_no_traceback(tmp_path):
+    url = f"sqlite:///{tmp_path / 'empty.sqlite'}"  # no tables: every query fails
+    settings = load_settings().with_overrides(store={"database_url": url})
+    with TestClient(create_app(settings), client=("127.0.0.1", 40002), raise_server_exceptions=False) as c:
+        body = assert_api_error(c.get(f"/api/v1/areas/{AREA}/live"), 500, "internal_error")
+        assert "sqlite" not in body["message"].lower() and "minutes" not in body["message"]
+        ready = assert_api_error(c.get("/readyz"), 503, "not_ready")
+        assert ready["details"] == {"store": "error"}
+
+
+def test_readyz_stale_then_fresh(settings, tmp_path):
+    with TestClient(create_app(settings), client=("127.0.0.1", 40003)) as c:
+        body = assert_api_error(c.get("/readyz"), 503, "not_ready")
+        assert body["details"]["areas"][AREA]["fresh"] is False
+    url = f"sqlite:///{tmp_path / 'fresh.sqlite'}"
+    now = datetime.now(UTC).replace(second=0, microsecond=0)
+    from datetime import timedelta
+
+    fill_store(url, simulated_minutes(AREA, now - timedelta(minutes=5), now, keep_fraction=1.0),
+               {AREA: "Europe/Rome"}).dispose()
+    fresh = load_settings().with_overrides(store={"database_url": url})
+    with TestClient(create_app(fresh), client=("127.0.0.1", 40004)) as c:
+        resp = c.get("/readyz")
+        assert resp.status_code == 200, resp.text
+        assert resp.json()["areas"][AREA]["fresh"] is True
+        assert resp.json()["areas"]["solent"]["fresh"] is False
