@@ -79,7 +79,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 from pyais.bit_vector import bit_vector
-from pyais.messages import MSG_CLASS
+from pyais.messages import MSG_CLASS, MessageType5, MessageType19, MessageType24PartB
 
 from ingest.errors import InputError, SourceError
 from ingest.records import MMSI_MAX, MMSI_MIN, Reason, RejectCounter, check_position
@@ -105,6 +105,24 @@ CLASS_OF_TYPE = {1: "A", 2: "A", 3: "A", 5: "A", 27: "A", 18: "B", 19: "B", 24: 
 MAX_FRAGMENTS = 9
 TYPE27_SOG_NOT_AVAILABLE = 63
 TYPE27_COG_NOT_AVAILABLE = 511
+
+
+def _field_position(cls: type, name: str) -> tuple[int, int]:
+    """(offset, width) of a field in pyais's declared layout of a message class."""
+    for entry in cls.decoder_plan():
+        if entry[0] == name:
+            return int(entry[1]), int(entry[2])
+    raise LookupError(f"pyais {cls.__name__} has no field {name!r}")
+
+
+# pyais turns ship_type into its ShipType enum, which maps reserved codes (for
+# example 38 or 107) to a neighbouring member or to 0; we keep the code as sent,
+# read with pyais's bit vector at the offset pyais declares for the field.
+SHIP_TYPE_FIELD = {
+    5: _field_position(MessageType5, "ship_type"),
+    19: _field_position(MessageType19, "ship_type"),
+    24: _field_position(MessageType24PartB, "ship_type"),
+}
 
 _HEX = {f"{i:02X}": i for i in range(256)} | {f"{i:02x}": i for i in range(256)}
 _SMALL = {str(i): i for i in range(10)}
@@ -645,7 +663,9 @@ class NmeaDecoder:
             if ais_id in POSITION_TYPES:
                 self._position(msg, ais_id, mmsi, time_ms, raw, row)
             if ais_id in STATIC_TYPES:
-                self._static(msg, ais_id, mmsi, time_ms, raw, row)
+                offset, width = SHIP_TYPE_FIELD[ais_id]
+                ship_code = bv.get_num(offset, width, False) if offset + width <= len(bv) else None
+                self._static(msg, ais_id, mmsi, ship_code, time_ms, raw, row)
         else:
             self._ignored[ais_id] += 1
 
@@ -699,7 +719,14 @@ class NmeaDecoder:
         cols[9].append(ship_class)
 
     def _static(
-        self, msg: Any, ais_id: int, mmsi: Any, time_ms: int | None, raw: str, row: list | None
+        self,
+        msg: Any,
+        ais_id: int,
+        mmsi: Any,
+        ship_code: int | None,
+        time_ms: int | None,
+        raw: str,
+        row: list | None,
     ) -> None:
         if mmsi is None or not MMSI_MIN <= mmsi <= MMSI_MAX:
             if ais_id != 19:  # a type 19 with a bad MMSI was counted once, as a position
@@ -712,7 +739,7 @@ class NmeaDecoder:
             if msg.partno == 0:
                 known[0] = (msg.shipname or "").strip() or None
             else:
-                known[1] = _ship_type(getattr(msg, "ship_type", None))
+                known[1] = _ship_type(ship_code)
                 if hasattr(msg, "to_bow"):
                     known[2:6] = [
                         _dim(msg.to_bow),
@@ -723,7 +750,7 @@ class NmeaDecoder:
             name, ship_type, bow, stern, port, stbd = known
         else:
             name = (msg.shipname or "").strip() or None
-            ship_type = _ship_type(msg.ship_type)
+            ship_type = _ship_type(ship_code)
             bow, stern, port, stbd = (
                 _dim(msg.to_bow),
                 _dim(msg.to_stern),
