@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import re
 import socket
+import subprocess
+import sys
 import threading
 import time
 
@@ -239,3 +243,116 @@ def test_udp_port_in_use_says_the_fix():
             UdpSource("127.0.0.1", taken.getsockname()[1])
     finally:
         taken.close()
+
+
+# ----------------------------------------------------------------------------- deci simulate on the network
+
+MESSINA = (15.45, 37.90, 15.80, 38.35)
+START = "2024-05-01T00:00"
+START_MS = 1_714_521_600_000
+
+
+def _deci_env() -> dict[str, str]:
+    return {k: v for k, v in os.environ.items() if not k.startswith("DECI_")}
+
+
+def _listening_port(proc: subprocess.Popen, timeout_s: float = 20) -> int:
+    """Read ``deci simulate``'s stderr until it says where it listens."""
+    box: dict = {}
+
+    def read() -> None:
+        for line in proc.stderr:
+            m = re.search(r"listening on tcp://[^:]+:(\d+)", line)
+            if m:
+                box["port"] = int(m.group(1))
+                return
+
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(timeout_s)
+    assert "port" in box, "deci simulate did not say where it listens"
+    return box["port"]
+
+
+def _read_until_closed(sock: socket.socket, timeout_s: float) -> bytes:
+    sock.settimeout(timeout_s)
+    chunks = []
+    while True:
+        data = sock.recv(65536)
+        if not data:
+            return b"".join(chunks)
+        chunks.append(data)
+
+
+def test_deci_simulate_serves_every_tcp_client(tmp_path):
+    from ingest.simulate import simulate
+
+    expected = [line for _, line in simulate(MESSINA, ships=10, seed=4, start_ms=START_MS, duration_s=120)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service", "simulate", "--tcp-listen", "127.0.0.1:0", "--speed", "60",
+         "--start", START, "--minutes", "2", "--ships", "10", "--seed", "4"],
+        cwd=tmp_path, env=_deci_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        port = _listening_port(proc)
+        first = socket.create_connection(("127.0.0.1", port), timeout=5)
+        time.sleep(0.5)                      # the feed runs; a second client joins it a quarter in
+        second = socket.create_connection(("127.0.0.1", port), timeout=5)
+        with first, second:
+            got_first = _read_until_closed(first, 15).decode().split("\r\n")
+            got_second = _read_until_closed(second, 15).decode().split("\r\n")
+        assert proc.wait(15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        proc.stderr.close()
+    assert got_first[-1] == "" and got_first[:-1] == expected
+    tail = got_second[:-1]
+    assert 0 < len(tail) < len(expected) * 0.9
+    assert tail == expected[-len(tail):]
+
+
+def test_tcp_source_reads_deci_simulate_as_a_live_feed(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service", "simulate", "--tcp-listen", "127.0.0.1:0", "--speed", "0",
+         "--start", START, "--minutes", "3", "--ships", "8", "--seed", "2"],
+        cwd=tmp_path, env=_deci_env(), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        port = _listening_port(proc)
+        source = open_source(f"tcp://127.0.0.1:{port}", reconnect_min_s=0.1, silence_timeout_s=5)
+        from ingest.simulate import simulate
+
+        expected = [line for _, line in simulate(MESSINA, ships=8, seed=2, start_ms=START_MS, duration_s=180)]
+        got = drain(source, until=lambda g: len(g) >= len(expected), timeout_s=20)
+        assert proc.wait(15) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+        proc.stderr.close()
+    assert [line for line, _ in got] == expected
+
+
+def test_deci_simulate_sends_udp_datagrams_to_a_udp_source(tmp_path):
+    from ingest.simulate import simulate
+
+    expected = [line for _, line in simulate(MESSINA, ships=5, seed=6, start_ms=START_MS, duration_s=60)]
+    source = UdpSource("127.0.0.1", 0)
+    holder: dict = {}
+
+    def listen() -> None:
+        holder["got"] = drain(source, until=lambda g: len(g) >= len(expected), timeout_s=20)
+
+    t = threading.Thread(target=listen)
+    t.start()
+    done = subprocess.run(
+        [sys.executable, "-m", "service", "simulate", "--udp", f"127.0.0.1:{source.address[1]}", "--speed", "30",
+         "--start", START, "--minutes", "1", "--ships", "5", "--seed", "6", "--quiet"],
+        cwd=tmp_path, env=_deci_env(), capture_output=True, text=True, timeout=30,
+    )
+    t.join(25)
+    assert not t.is_alive()
+    assert done.returncode == 0, done.stderr
+    assert [line for line, _ in holder["got"]] == expected
