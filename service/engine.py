@@ -15,11 +15,18 @@ Entropies are in nats (natural logarithm). The log-scale index is
 
 Numerics
 --------
-Every neighbourhood's moments are summed over the offsets ``p_j - p_i`` from
-the point itself, never over raw coordinates: for degree-valued positions near
-38° the subtraction of two nearby coordinates is exact, and the covariance is
-formed from numbers of the size of the neighbourhood, so ships a few metres
-apart keep all their digits. ``log1p`` keeps the tiny ``C det Σ`` (1e-10 to
+Every neighbourhood's moments are summed over the offsets ``u_j = p_j - p_i``
+from the point itself, never over raw coordinates: for degree-valued
+positions near 38° the subtraction of two nearby coordinates is exact
+(Sterbenz), and the covariance is formed from numbers of the size of the
+neighbourhood, so ships a few metres apart keep all their digits. This is as
+good as centring on the neighbourhood mean ``m``: the centred scatter is
+``S = Σ u u^T - k m m^T``, and because ``p_i`` itself belongs to ``N_i``
+(``u_i = 0`` contributes ``m m^T`` to ``S``), ``k m_x² <= k S_xx``, so the
+subtraction loses at most ``log10(k + 1)`` digits, against the 10+ digits
+that raw sums of squares of coordinates near 38 lose. A determinant that is not
+larger than its own rounding-error bound is taken as 0 (collinear, ``h = 0``):
+see :func:`_resolved_det`. ``log1p`` keeps the tiny ``C det Σ`` (1e-10 to
 1e-18 in degree units) that ``log(1 + x)`` would round to zero.
 
 Layout of the computation
@@ -467,6 +474,10 @@ def compute_deci_batch(
     keys_arr = np.asarray(keys)
     if keys_arr.ndim != 1:
         raise InputError(f"keys must be 1-D, got shape {keys_arr.shape}", details={"parameter": "keys"})
+    if keys_arr.dtype.kind in "fc" and np.isnan(keys_arr).any():
+        raise InputError(
+            "keys must not be NaN: give every row the key of its snapshot", details={"parameter": "keys"}
+        )
     total = keys_arr.shape[0]
     pts = _check_points(
         np.column_stack((np.asarray(x, dtype=np.float64).reshape(-1), np.asarray(y, dtype=np.float64).reshape(-1)))

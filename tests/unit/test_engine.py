@@ -307,6 +307,7 @@ def test_bad_input_raises_value_error_naming_the_parameter(points, radii, parame
         ([1, 1], [0.0, 1.0], [0.0, 1.0], [np.nan, 1.0], "radius"),
         ([1, 1], [0.0, 1.0], [0.0, 1.0], [1.0], "radius"),
         ([[1, 1]], [0.0, 1.0], [0.0, 1.0], [1.0, 1.0], "keys"),
+        ([1.0, np.nan], [0.0, 1.0], [0.0, 1.0], [1.0, 1.0], "keys"),
     ],
 )
 def test_batch_bad_input_raises_value_error_naming_the_parameter(keys, x, y, radius, parameter):
