@@ -121,8 +121,13 @@ class _ShipTimeIndex:
         return np.where(self.ships[pos_c] == m, pos_c, -1).astype(np.int64)
 
     def search(self, codes: IntArray, time_ms: npt.ArrayLike, side: str) -> IntArray:
-        """``searchsorted`` of ``(code, time)``; the time is clipped into the ship's block."""
-        q = np.clip(np.asarray(time_ms, dtype=np.int64) - self.t0, 0, self.stride - 1)
+        """``searchsorted`` of ``(code, time)``; the time is clipped into the ship's block.
+
+        Offsets of stored rows are in ``[0, stride - 2]``, so a query offset
+        clipped to ``-1`` (before every row) or ``stride - 1`` (after every
+        row) still lands at the start or the end of the ship's own block.
+        """
+        q = np.clip(np.asarray(time_ms, dtype=np.int64) - self.t0, -1, self.stride - 1)
         return np.searchsorted(self.key, np.maximum(codes, 0) * self.stride + q, side=side).astype(np.int64)
 
     def block_start(self, codes: IntArray) -> IntArray:

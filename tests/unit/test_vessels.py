@@ -141,3 +141,12 @@ def test_latest_statics_keeps_one_known_row_per_ship() -> None:
     got = latest_statics(st)
     assert dict(zip(got["mmsi"], got["length_m"], strict=True)) == {211000001: 120.0, 211000002: 30.0}
     assert latest_statics(st, at_ms=T0 + 20 * S)["length_m"].tolist() == [100.0, 30.0]
+
+
+def test_queries_before_the_first_row_find_nothing() -> None:
+    # the earliest static of all ships is at T0; a question just before it must not see it
+    h = StaticHistory(statics([(211000001, 0, 100.0), (211000002, 0, 50.0)]))
+    got = h.length_at([211000001, 211000002, 211000002], [T0 - 1, T0 - 1, T0])
+    assert np.isnan(got[:2]).all() and got[2] == 50.0
+    ph = PositionHistory(positions([(211000001, 0, 5.0, 0, "A"), (211000002, 0, 5.0, 0, "A")]))
+    assert ph.last_before([211000002, 211000002], [T0, T0 + 1]).tolist()[0] == -1
