@@ -225,7 +225,7 @@ def test_replay_at_60x_takes_about_two_seconds(two_minutes):
     lines = two_minutes.read_text().splitlines()
     span_s = (tag_time_ms(lines[-1]) - tag_time_ms(lines[0])) / 1000.0
     assert 115 <= span_s <= 120
-    source = ReplaySource(two_minutes, speed=60, time_of=tag_time_ms)
+    source = ReplaySource(two_minutes, speed=60)     # paced by ingest.nmea.line_time_ms
     t0 = time.monotonic()
     got = drain(source, timeout_s=20)
     elapsed = time.monotonic() - t0
