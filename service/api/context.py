@@ -7,7 +7,8 @@ from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Any
 
-from fastapi import Path, Request
+from fastapi import Path
+from starlette.requests import HTTPConnection
 from sqlalchemy import Engine
 
 from ingest.errors import NotFound
@@ -63,8 +64,9 @@ def area_geometry(settings: Settings, area: AreaSettings) -> dict[str, Any]:
     return doc.get("geometry", doc) if doc.get("type") == "Feature" else doc
 
 
-def get_context(request: Request) -> ApiContext:
-    return request.app.state.deci
+def get_context(conn: HTTPConnection) -> ApiContext:
+    """The app's :class:`ApiContext` (HTTP requests and WebSockets alike)."""
+    return conn.app.state.deci
 
 
 AREA_PATH = Path(description="area name, as configured (GET /api/v1/areas lists them)", examples=["messina"])
