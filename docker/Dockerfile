@@ -28,7 +28,7 @@ VOLUME ["/srv/deci/var", "/srv/deci/reports"]
 
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
-    CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/api/v1/healthz', timeout=4).status == 200 else 1)"
+    CMD python -c "import urllib.request,sys; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status == 200 else 1)"
 
 # In a container the API must listen on every interface; set API keys (DECI_API__API_KEYS) for that.
 CMD ["deci", "serve", "--host", "0.0.0.0", "--port", "8000"]

@@ -32,8 +32,13 @@
 
   function $(id) { return document.getElementById(id); }
 
+  // API keys: a browser's EventSource cannot send headers, so a token given to the page as
+  // ?access_token=... is passed on to every request as the same query parameter.
+  var TOKEN = new URLSearchParams(location.search).get("access_token");
+
   function apiUrl(path, params) {
-    var url = new URL("api/v1/" + path, document.baseURI);
+    var url = new URL(path.charAt(0) === "/" ? path.slice(1) : "api/v1/" + path, document.baseURI);
+    if (TOKEN) url.searchParams.set("access_token", TOKEN);
     if (params) {
       Object.keys(params).forEach(function (k) {
         if (params[k] !== undefined && params[k] !== null) url.searchParams.set(k, params[k]);
@@ -69,6 +74,12 @@
   }
 
   function titled(node, content) { el("title", null, node).textContent = content; return node; }
+
+  // Text in viewBox-scaled SVG: set the font size in user units so that it renders at `px` CSS pixels.
+  function fitFont(svg, viewWidth, px) {
+    var shown = svg.getBoundingClientRect().width || viewWidth;
+    svg.style.fontSize = (px * viewWidth / shown).toFixed(2) + "px";
+  }
 
   function clear(node) { while (node.firstChild) node.removeChild(node.firstChild); }
 
@@ -150,21 +161,23 @@
     return [];
   }
 
-  function makeProjection(bounds, width) {
+  function invMercY(y) { return (2 * Math.atan(Math.exp(y * Math.PI / 180)) - Math.PI / 2) * 180 / Math.PI; }
+
+  // Fit `bounds` (lon/lat) into a width x height box, centred; the visible extent fills the whole box.
+  function makeProjection(bounds, width, height) {
     var padX = (bounds[2] - bounds[0]) * 0.04 || 0.01, padY = (bounds[3] - bounds[1]) * 0.04 || 0.01;
     var x0 = bounds[0] - padX, x1 = bounds[2] + padX;
     var y0 = mercY(bounds[1] - padY), y1 = mercY(bounds[3] + padY);
-    var k = width / (x1 - x0);
-    var height = Math.max(200, Math.min(width * 1.6, (y1 - y0) * k));
-    if ((y1 - y0) * k > height) { k = height / (y1 - y0); }   // very tall areas: fit the height
-    var offX = (width - (x1 - x0) * k) / 2, offY = (height - (y1 - y0) * k) / 2;
+    var k = Math.min(width / (x1 - x0), height / (y1 - y0));
+    var lonMin = (x0 + x1) / 2 - width / 2 / k, yTop = (y0 + y1) / 2 + height / 2 / k;
     return {
       width: width, height: height, k: k,
-      x: function (lon) { return offX + (lon - x0) * k; },
-      y: function (lat) { return offY + (y1 - mercY(lat)) * k; },
-      X: function (mx) { return offX + (mx - x0) * k; },       // from a Mercator x (degrees of lon)
-      Y: function (my) { return offY + (y1 - my) * k; },       // from a Mercator y (degrees)
-      lon0: x0, lon1: x1, lat0: bounds[1] - padY, lat1: bounds[3] + padY
+      x: function (lon) { return (lon - lonMin) * k; },
+      y: function (lat) { return (yTop - mercY(lat)) * k; },
+      X: function (mx) { return (mx - lonMin) * k; },          // from a Mercator x (degrees of lon)
+      Y: function (my) { return (yTop - my) * k; },            // from a Mercator y (degrees)
+      lon0: lonMin, lon1: lonMin + width / k,
+      lat0: invMercY(yTop - height / k), lat1: invMercY(yTop)
     };
   }
 
@@ -212,12 +225,12 @@
     for (var lon = Math.ceil(proj.lon0 / step) * step; lon <= proj.lon1; lon += step) {
       var x = proj.x(lon);
       el("line", { class: "grat", x1: x, x2: x, y1: 0, y2: proj.height }, g);
-      text(g, x + 3, proj.height - 5, Math.abs(lon).toFixed(digits) + "°" + (lon < 0 ? "W" : "E"));
+      if (x < proj.width - 70) text(g, x + 3, proj.height - 5, Math.abs(lon).toFixed(digits) + "°" + (lon < 0 ? "W" : "E"));
     }
     for (var lat = Math.ceil(proj.lat0 / step) * step; lat <= proj.lat1; lat += step) {
       var y = proj.y(lat);
       el("line", { class: "grat", x1: 0, x2: proj.width, y1: y, y2: y }, g);
-      text(g, 4, y - 3, Math.abs(lat).toFixed(digits) + "°" + (lat < 0 ? "S" : "N"));
+      if (y > 20) text(g, 4, y - 3, Math.abs(lat).toFixed(digits) + "°" + (lat < 0 ? "S" : "N"));
     }
   }
 
@@ -237,6 +250,7 @@
 
   function drawMap(snapshot) {
     var svg = $("map"), area = state.area;
+    state.snapshot = snapshot;
     clear(svg);
     var rows = shipRows(snapshot);
     var bounds = geometryBounds(area && area.geometry);
@@ -245,9 +259,11 @@
         return [Math.min(b[0], r.lon), Math.min(b[1], r.lat), Math.max(b[2], r.lon), Math.max(b[3], r.lat)];
       }, [Infinity, Infinity, -Infinity, -Infinity]) : [-1, -1, 1, 1];
     }
-    var proj = makeProjection(bounds, 1000);
+    var rect = svg.getBoundingClientRect();
+    var aspect = rect.width > 0 && rect.height > 0 ? rect.height / rect.width : 1;
+    var proj = makeProjection(bounds, 1000, Math.round(1000 * aspect));
     svg.setAttribute("viewBox", "0 0 " + proj.width + " " + proj.height);
-    svg.style.aspectRatio = proj.width + " / " + proj.height;
+    fitFont(svg, proj.width, 12);
     var defs = el("defs", null, svg);
     var clip = el("clipPath", { id: "map-clip" }, defs);
     el("rect", { x: 0, y: 0, width: proj.width, height: proj.height }, clip);
@@ -268,7 +284,7 @@
     var local = (snapshot && snapshot.coord_mode || area && area.coord_mode) === "local";
     var radii = el("g", { class: "radii", "clip-path": "url(#map-clip)" }, svg);
     var ships = el("g", { class: "ships" }, svg);
-    var dot = Math.max(4, Math.min(8, proj.width / 140));
+    var dot = 6 * proj.width / (rect.width || proj.width);   // about 6 px on screen
     rows.forEach(function (r) {
       var x = proj.x(r.lon), y = proj.y(r.lat), c = colour(r);
       var rad = r.radius_deg !== undefined ? r.radius_deg : r.radius;
@@ -290,6 +306,7 @@
 
     var legend = $("map-legend");
     legend.innerHTML = "";
+    legend.hidden = !rows.length;
     var item = document.createElement("span");
     item.innerHTML = "ship colour: ln deci of the ship <span class='ramp' style='background:" + RAMP_CSS + "'></span> " +
       fmt(lo, 2) + " … " + fmt(hi, 2);
@@ -306,6 +323,7 @@
     legend.appendChild(n);
 
     $("map-minute").textContent = snapshot ? minuteLabel(snapshot.minute) : "";
+    if (snapshot) svg.setAttribute("data-minute", snapshot.minute); else svg.removeAttribute("data-minute");
     $("map-empty").hidden = !!snapshot;   // the empty map still shows the area and its graticule
   }
 
@@ -352,8 +370,9 @@
     clear(svg);
     if (!items.length) { showEmpty("series", true, "No data yet."); return; }
     showEmpty("series", false);
-    var W = 720, H = 300, m = { l: 52, r: 46, t: 12, b: 40 };
+    var W = 720, H = 300, m = { l: 52, r: 46, t: 20, b: 40 };
     svg.setAttribute("viewBox", "0 0 " + W + " " + H);
+    fitFont(svg, W, 12);
     var tEnd = new Date(state.lastMinute).getTime() + 60000, tStart = tEnd - SERIES_HOURS * 3600000;
     var lns = items.map(function (d) { return d.ln_deci; });
     var lo = Math.min(0, Math.min.apply(null, lns)), hi = Math.max.apply(null, lns);
@@ -380,8 +399,8 @@
     }
     el("line", { x1: m.l, x2: W - m.r, y1: H - m.b, y2: H - m.b }, axis);
     text(axis, (m.l + W - m.r) / 2, H - 4, "local time (" + tz + ")", { "text-anchor": "middle" });
-    text(axis, 12, (m.t + H - m.b) / 2, LN_LABEL, { "text-anchor": "middle", transform: "rotate(-90 12 " + (m.t + H - m.b) / 2 + ")" });
-    text(axis, W - 8, (m.t + H - m.b) / 2, "ships (count)", { "text-anchor": "middle", transform: "rotate(90 " + (W - 8) + " " + (m.t + H - m.b) / 2 + ")" });
+    text(axis, 12, (m.t + H - m.b) / 2, "ln DECI", { "text-anchor": "middle", transform: "rotate(-90 12 " + (m.t + H - m.b) / 2 + ")" });
+    text(axis, W - 8, (m.t + H - m.b) / 2, "ships", { "text-anchor": "middle", transform: "rotate(90 " + (W - 8) + " " + (m.t + H - m.b) / 2 + ")" });
 
     function path(valueOf, yOf) {
       var d = "", prev = null;
@@ -394,6 +413,11 @@
     }
     el("path", { class: "line-ships", d: path(function (d) { return d.n_ships; }, YS) }, svg);
     el("path", { class: "line-ln", d: path(function (d) { return d.ln_deci; }, Y) }, svg);
+    var key = el("g", { class: "axis" }, svg);
+    el("line", { class: "line-ln", x1: m.l + 6, x2: m.l + 26, y1: 10, y2: 10 }, key);
+    text(key, m.l + 30, 14, "ln DECI");
+    el("line", { class: "line-ships", x1: m.l + 100, x2: m.l + 120, y1: 10, y2: 10 }, key);
+    text(key, m.l + 124, 14, "ships (right axis)");
     var last = items[items.length - 1];
     el("circle", { cx: X(new Date(last.minute).getTime()), cy: Y(last.ln_deci), r: 3.5, fill: "var(--accent)" }, svg);
   }
@@ -432,6 +456,7 @@
 
   function drawHeat(body) {
     var svg = $("heat");
+    state.hourly = body;
     clear(svg);
     var items = (body && body.items) || [];
     $("heat-tz").textContent = "mean ln DECI, hours in " + ((body && body.timezone) || (state.area && state.area.timezone) || "UTC");
@@ -441,10 +466,11 @@
     var vals = items.map(function (d) { return d.mean; });
     var lo = Math.min.apply(null, vals), hi = Math.max.apply(null, vals);
     if (hi - lo < 1e-9) { lo -= 0.5; hi += 0.5; }
-    var W = 720, m = { l: 62, r: 10, t: 8, b: 56 }, cw = (W - m.l - m.r) / 24;
+    var W = 720, m = { l: 74, r: 10, t: 8, b: 62 }, cw = (W - m.l - m.r) / 24;
     var ch = Math.max(12, Math.min(28, 240 / months.length)), H = m.t + ch * months.length + m.b;
     svg.setAttribute("viewBox", "0 0 " + W + " " + H);
     svg.style.aspectRatio = W + " / " + H;
+    fitFont(svg, W, 11);
     var g = el("g", { class: "cells" }, svg);
     items.forEach(function (d) {
       var row = months.indexOf(d.month);
@@ -466,7 +492,7 @@
     el("rect", { x: rx, y: yb + 6, width: 150, height: 10, fill: "url(#" + gid + ")" }, axis);
     text(axis, rx - 6, yb + 15, fmt(lo, 2), { "text-anchor": "end" });
     text(axis, rx + 156, yb + 15, fmt(hi, 2), {});
-    text(axis, rx + 75, yb + 32, "mean ln DECI (natural log)", { "text-anchor": "middle" });
+    text(axis, rx + 75, yb + 32, "mean " + LN_LABEL, { "text-anchor": "middle" });
   }
 
   // ------------------------------------------------------------------ monthly table
@@ -601,7 +627,11 @@
 
   function init() {
     setInterval(tickAge, 1000);
-    var cfg = getJSON("config").catch(function () { return {}; });
+    // The tile URL (settings.dashboard.tile_url) comes from GET /api/v1/config when the API offers it;
+    // the OpenAPI document says whether it does, so an older API costs no failed request.
+    var cfg = getJSON("/openapi.json").then(function (doc) {
+      return doc && doc.paths && doc.paths["/api/v1/config"] ? getJSON("config") : {};
+    }).catch(function () { return {}; });
     Promise.all([getJSON("areas"), cfg]).then(function (r) {
       state.areas = r[0] || [];
       state.config = (r[1] && r[1].dashboard) || r[1] || {};
@@ -614,8 +644,14 @@
       var m = /area=([^&]+)/.exec(location.hash);
       selectArea(m ? decodeURIComponent(m[1]) : state.areas[0].name);
     }, report);
+    var resizeTimer = null;
     window.addEventListener("resize", function () {
-      if (state.lastMinute && state.series.length) drawSeries();
+      clearTimeout(resizeTimer);
+      resizeTimer = setTimeout(function () {
+        if (state.series.length) drawSeries();
+        if (state.snapshot !== undefined) drawMap(state.snapshot);
+        if (state.hourly) drawHeat(state.hourly);
+      }, 200);
     });
   }
 
