@@ -348,7 +348,7 @@ class _Traffic:
         rng = self.rng
         (ax, ay), (bx, by) = self.terminals
         # each ferry has its own berths, a little apart
-        jitter = 150.0 * index
+        jitter = min(150.0, 0.02 * (self.ymax - self.ymin)) * index
         speed = self._cruise_speed("A", "ferry")
         dist = math.hypot(bx - ax, by - ay)
         travel_ms = int(dist / (speed * _MS_PER_KNOT) * 1000)
@@ -506,7 +506,10 @@ class _Traffic:
 
     def _position(self, ship: _Ship, t_ms: int, out: list[tuple[int, str]]) -> None:
         st = self.state(ship, t_ms)
-        lon, lat = self.lonlat(st.x_m, st.y_m)
+        # berths and swinging circles of tiny areas could reach past the edge: never report outside
+        x_m = min(max(st.x_m, self.xmin), self.xmax)
+        y_m = min(max(st.y_m, self.ymin), self.ymax)
+        lon, lat = self.lonlat(x_m, y_m)
         second = (t_ms // 1000) % 60
         channel = "A" if self.rng.random() < 0.5 else "B"
         if ship.ship_class == "A":

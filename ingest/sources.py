@@ -36,6 +36,7 @@ a file cannot be opened.
 from __future__ import annotations
 
 import bz2
+import errno
 import gzip
 import logging
 import lzma
@@ -447,6 +448,34 @@ class TcpSource(Source):
         self._lock = threading.Lock()
         self.connected = False
 
+    def _connect(self) -> socket.socket | None:
+        """Connect within ``connect_timeout_s``, watching the stop flag; None when stopped."""
+        deadline = time.monotonic() + self.connect_timeout_s
+        last_error: OSError = OSError(f"cannot resolve {self.host}")
+        for family, kind, proto, _, address in socket.getaddrinfo(self.host, self.port, type=socket.SOCK_STREAM):
+            sock = socket.socket(family, kind, proto)
+            try:
+                sock.setblocking(False)
+                err = sock.connect_ex(address)
+                while err in (errno.EINPROGRESS, errno.EALREADY, errno.EWOULDBLOCK):
+                    if self._stop.is_set():
+                        sock.close()
+                        return None
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        raise TimeoutError(f"no answer within {self.connect_timeout_s:g} s")
+                    _, writable, _ = select.select([], [sock], [], min(POLL_S, remaining))
+                    if writable:
+                        err = sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+                if err:
+                    raise OSError(err, os.strerror(err))
+                sock.setblocking(True)
+                return sock
+            except OSError as exc:
+                sock.close()
+                last_error = exc
+        raise last_error
+
     def _wake(self) -> None:
         with self._lock:
             sock = self._sock
@@ -461,7 +490,9 @@ class TcpSource(Source):
         stop = self._stop
         while not stop.is_set():
             try:
-                sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+                sock = self._connect()
+                if sock is None:   # stopped while connecting
+                    break
             except OSError as exc:
                 log.info("%s: cannot connect (%s); retrying in %.1f s", self.name, exc, delay)
                 if stop.wait(delay):

@@ -94,7 +94,7 @@ def test_every_line_has_valid_checksums_and_a_tag_block_time(hour_of_messina):
         assert p["talker"] == "AI" and p["channel"] in "AB"
 
 
-@pytest.mark.parametrize("bbox", [MESSINA, SOCAL], ids=["messina", "socal"])
+@pytest.mark.parametrize("bbox", [MESSINA, SOCAL, (15.0, 38.0, 15.01, 38.005)], ids=["messina", "socal", "harbour"])
 def test_positions_lie_inside_the_area(bbox):
     lines = list(simulate(bbox, ships=40, seed=3, start_ms=START_MS, duration_s=1800))
     positions = [m for m in decode_all(lines) if m["msg_type"] in (1, 3, 18)]
