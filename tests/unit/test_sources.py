@@ -156,6 +156,7 @@ def test_tail_follows_appends_from_the_end_and_waits_for_whole_lines(tmp_path):
     path = tmp_path / "growing.log"
     path.write_text("old1\nold2\n")
     source = TailSource(path, poll_s=0.02)
+    written: dict[str, int] = {}
 
     def writer() -> None:
         with path.open("a") as f:
@@ -166,6 +167,7 @@ def test_tail_follows_appends_from_the_end_and_waits_for_whole_lines(tmp_path):
             f.write("hal")
             f.flush()
             time.sleep(0.1)
+            written["f_ms"] = time.time_ns() // 1_000_000
             f.write("f\n")
             f.flush()
 
@@ -174,8 +176,8 @@ def test_tail_follows_appends_from_the_end_and_waits_for_whole_lines(tmp_path):
     got = drain(source, until=lambda g: len(g) >= 6, timeout_s=10)
     thread.join(5)
     assert [line for line, _ in got] == [f"new{i}" for i in range(5)] + ["half"]
-    # receive times follow the appends: the half line arrived at least 0.1 s after new4
-    assert got[5][1] - got[4][1] >= 90
+    # the half-written line was not given out before its end was written
+    assert got[5][1] >= written["f_ms"]
 
 
 def test_tail_from_start_and_after_truncation(tmp_path):
