@@ -1,17 +1,48 @@
-"""`deci ingest`: not built yet."""
+"""`deci ingest`: the live worker, from a feed to the stores and the live feed."""
 
 from __future__ import annotations
 
 import argparse
+import json
+import signal
+import sys
+import threading
 
-from service.commands._common import add_config
+from service.commands._common import add_config, load
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("ingest", help="(not built yet)", description="(not built yet)")
+    p = sub.add_parser(
+        "ingest",
+        help="run the live worker on a feed (TCP, UDP, file, replay, simulator)",
+        description=(
+            "Read AIS NMEA lines from a source, close each minute when the feed's time passes its end "
+            "plus ingest.lateness_s, compute its DECI, write SQL and Parquet and publish it to the live "
+            "feed. A restart continues after the last closed minute. Sources: PATH, file:PATH, - (stdin), "
+            "tail:PATH, tcp://HOST:PORT, udp://HOST:PORT, replay:PATH?speed=60, sim or sim:AREA "
+            "(the built-in simulator)."
+        ),
+    )
     add_config(p)
+    p.add_argument("--source", required=True, metavar="SPEC", help="where the lines come from (see above)")
+    p.add_argument("--area", action="append", metavar="NAME", help="only this area (repeatable); default: all")
+    p.add_argument("--speed", type=float, default=None,
+                   help="replay/simulator speed: 1 = real time, 60 = a minute a second, 0 = as fast as possible")
+    p.add_argument("--status-every", type=float, default=60.0, metavar="S", help="seconds between status log lines")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise SystemExit("deci ingest: not built yet")
+    from service.worker import run_live
+
+    settings = load(args)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    status = run_live(settings, args.source, area_names=args.area, stop=stop, speed=args.speed,
+                      status_every_s=args.status_every)
+    print(json.dumps({
+        "lines": status.lines, "positions": status.positions, "minutes_closed": status.minutes_closed,
+        "late": status.late, "before_checkpoint": status.before_checkpoint,
+    }), file=sys.stderr)
+    return 0

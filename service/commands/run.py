@@ -1,17 +1,86 @@
-"""`deci run`: not built yet."""
+"""`deci run`: the main job: live worker on the built-in feed plus the API, in one process."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import threading
 
-from service.commands._common import add_config
+from service.commands._common import add_config, load
+
+log = logging.getLogger("deci.run")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("run", help="(not built yet)", description="(not built yet)")
+    p = sub.add_parser(
+        "run",
+        help="run the service: live worker on the built-in feed (or --source) and the API",
+        description=(
+            "The service in one process: a live worker reading the built-in simulator of the first "
+            "configured area (or --source SPEC, as for `deci ingest`) writes per-minute DECI to SQL and "
+            "Parquet, and the API and dashboard are served on --host/--port (default 127.0.0.1:8000). "
+            "The simulator starts --warmup minutes in the past so the dashboard has history at once."
+        ),
+    )
     add_config(p)
+    p.add_argument("--source", default="sim", metavar="SPEC", help="feed (default: sim, the built-in simulator)")
+    p.add_argument("--area", action="append", metavar="NAME", help="only this area (repeatable)")
+    p.add_argument("--speed", type=float, default=None, help="simulator/replay speed (default: simulate.speed)")
+    p.add_argument("--warmup", type=int, default=60, metavar="MIN",
+                   help="simulated minutes before now, computed at start (default 60)")
+    p.add_argument("--host", default=None, help="API bind address (default: api.host)")
+    p.add_argument("--port", type=int, default=None, help="API port (default: api.port)")
+    p.add_argument("--no-api", action="store_true", help="run the worker only")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    raise SystemExit("deci run: not built yet")
+    from service.worker import run_live
+
+    settings = load(args)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    stop = threading.Event()
+    failure: list[BaseException] = []
+
+    def work() -> None:
+        try:
+            run_live(settings, args.source, area_names=args.area, stop=stop, speed=args.speed,
+                     warmup_minutes=args.warmup)
+        except BaseException as exc:  # reported by the main thread  # noqa: BLE001
+            failure.append(exc)
+            log.exception("live worker stopped")
+
+    if args.no_api:
+        import signal
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: stop.set())
+        work()
+    else:
+        import uvicorn
+
+        from service.api.app import create_app
+        from service.commands.serve import GRACEFUL_SHUTDOWN_S, _make_server_class
+
+        # The store (and its schema) exists before the API opens it.
+        from service.store import open_store
+
+        open_store(settings).close()
+        worker = threading.Thread(target=work, name="deci-live-worker", daemon=True)
+        worker.start()
+        app = create_app(settings)
+        host = args.host or settings.api.host
+        port = settings.api.port if args.port is None else args.port
+        config = uvicorn.Config(app, host=host, port=port, lifespan="on", access_log=False,
+                                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, log_level="info")
+        server = _make_server_class()(config, stop_feed=app.state.deci.hub.stop_threadsafe)
+        print(f"DECI: dashboard and API on http://{host}:{port}/ (docs at /docs); data in {settings.data_dir}; "
+              "Ctrl-C stops", flush=True)
+        try:
+            server.run()
+        finally:
+            stop.set()
+            worker.join(timeout=10)
+    if failure:
+        raise failure[0]
+    return 0

@@ -1,0 +1,707 @@
+"""The pipeline: ingest -> snapshots -> engine -> store, live and in batch.
+
+Both paths use the same code for each step: :class:`ingest.nmea.NmeaDecoder`
+(or the export readers) for records, :func:`ingest.snapshots.build_snapshots`
+for the snapshots and their radii, :func:`service.compute.compute_minutes` for
+DECI, and :class:`service.store.Store` for the writes. Snapshots are causal
+(a minute only looks at reports before its end), so a live worker fed a file
+in time order and a backfill of the same file write the same rows.
+
+Live (:class:`LiveWorker`)
+    A minute ``[m, m + 60 s)`` closes when the feed's time (the newest report
+    time seen) passes ``m + 60 s + lateness_s``. Closed minutes are computed,
+    written, published to the in-process live feed and checkpointed (run
+    ``live:<source>``). A report for a minute that this run already closed is
+    *late*: it is counted (reason ``late``, and in that minute's
+    ``ingest_stats.late``), kept as history for the report intervals of later
+    minutes, and does not change the closed minute. After a restart the
+    worker continues after the last closed minute of its checkpoint; reports
+    before it only serve as history (counted as ``before_checkpoint``).
+
+Batch (:func:`backfill`)
+    All inputs are read (NMEA logs through the same decoder, one per file;
+    CSV/Parquet exports), then processed a calendar month (UTC) at a time with
+    the history each month needs. Each finished month is checkpointed under a
+    run id made of the inputs and the settings that change results, so a
+    rerun after a crash skips finished months and redoes the interrupted one;
+    writes are idempotent upserts, so the result equals an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ingest.areas import Area, areas_from_config
+from ingest.errors import InputError, SourceError
+from ingest.exports import iter_export, sniff_header
+from ingest.nmea import NmeaDecoder, iter_lines
+from ingest.records import Reason, RejectCounter
+from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
+from ingest.snapshots import SnapshotParams, build_snapshots, history_ms
+from ingest.vessels import latest_statics
+from service.compute import compute_minutes
+from service.progress import Progress
+from service.settings import Settings
+from service.store import Store
+from service.store.schema import STATS_COLUMNS
+
+log = logging.getLogger("deci.worker")
+
+MINUTE_MS = 60_000
+ALL_AREAS = "*"
+
+
+# --------------------------------------------------------------------------- shared set-up
+
+
+@dataclass
+class Pipeline:
+    """What both paths need: areas, snapshot parameters, the store."""
+
+    settings: Settings
+    areas: list[Area]
+    params: SnapshotParams
+    store: Store
+
+    @property
+    def coord_modes(self) -> dict[str, str]:
+        return {a.name: a.coord_mode for a in self.areas}
+
+    @classmethod
+    def open(cls, settings: Settings, *, area_names: Sequence[str] | None = None, store: Store | None = None) -> Pipeline:
+        dumped = settings.model_dump()
+        areas = areas_from_config(
+            dumped["areas"], settings.config_dir, settings.engine.coord_mode,
+            earth_radius_m=settings.engine.earth_radius_m,
+        )
+        if not areas:
+            raise InputError("no [[areas]] configured: add at least one sea area to the config file")
+        if area_names:
+            known = {a.name for a in areas}
+            unknown = [n for n in area_names if n not in known]
+            if unknown:
+                raise InputError(
+                    f"unknown area(s) {', '.join(unknown)}; configured: {', '.join(sorted(known))}",
+                    details={"parameter": "area"},
+                )
+            areas = [a for a in areas if a.name in set(area_names)]
+        params = SnapshotParams.from_settings(dumped["snapshot"], dumped["engine"])
+        if store is None:
+            from service.store import open_store
+
+            store = open_store(settings)
+        return cls(settings, areas, params, store)
+
+    def compute(self, positions: pd.DataFrame, statics: pd.DataFrame, start_ms: int, end_ms: int):
+        """Snapshots of ``[start_ms, end_ms)`` and their per-minute results."""
+        snaps = build_snapshots(positions, statics, self.areas, self.params, start_ms=start_ms, end_ms=end_ms)
+        return compute_minutes(snaps, self.coord_modes)
+
+
+def _stats_frame(source: str, per_minute: dict[int, list[Any]], minutes_ms: Iterable[int]) -> pd.DataFrame:
+    rows = []
+    for m in minutes_ms:
+        c = per_minute[m]
+        rows.append({
+            "source": source,
+            "minute": pd.Timestamp(m, unit="ms", tz="UTC"),
+            "messages": c[0], "positions": c[1], "statics": c[2], "duplicates": c[3],
+            "late": c[4], "rejected": c[5], "rejects_json": json.dumps(dict(sorted(c[6].items()))),
+        })
+    if not rows:
+        return empty_frame(STATS_COLUMNS)
+    return pd.DataFrame(rows).astype(STATS_COLUMNS)
+
+
+def _accumulate(per_minute: dict[int, list[Any]], frame: pd.DataFrame) -> None:
+    """Add a decoder's ``take_minute_stats()`` frame to running per-minute totals."""
+    for row in frame.itertuples(index=False):
+        c = per_minute.setdefault(int(row.minute_ms), [0, 0, 0, 0, 0, 0, {}])
+        c[0] += int(row.messages)
+        c[1] += int(row.positions)
+        c[2] += int(row.statics)
+        c[3] += int(row.duplicates)
+        c[5] += int(row.rejected)
+        for reason, n in json.loads(row.rejects_json).items():
+            c[6][reason] = c[6].get(reason, 0) + int(n)
+
+
+# --------------------------------------------------------------------------- live
+
+
+@dataclass
+class LiveStatus:
+    """What the live worker has done so far (for logs, tests and /metrics)."""
+
+    lines: int = 0
+    positions: int = 0
+    minutes_closed: int = 0
+    late: int = 0
+    before_checkpoint: int = 0
+    last_closed_ms: int | None = None
+    close_latency_s: list[float] = field(default_factory=list)
+
+
+class LiveWorker:
+    """Turns a stream of NMEA lines into closed, stored, published minutes.
+
+    Parameters
+    ----------
+    pipeline : Pipeline
+    source_name : str
+        Names the run (``live:<source_name>``) and the ``ingest_stats`` rows.
+    publish : callable, optional
+        ``publish(area, minute_row)`` for each written minute (the in-process
+        live feed); default :func:`service.api.feed.publish`.
+    rejects : RejectCounter, optional
+        Shared reject counter (kept in ``ingest.rejects_file`` when set).
+    drain_every : int
+        Lines between two looks at the decoder's output.
+    """
+
+    def __init__(
+        self,
+        pipeline: Pipeline,
+        source_name: str,
+        *,
+        publish: Callable[[str, dict[str, Any]], None] | None = None,
+        rejects: RejectCounter | None = None,
+        drain_every: int = 256,
+    ) -> None:
+        s = pipeline.settings
+        self.pipeline = pipeline
+        self.source_name = source_name
+        self.run_id = f"live:{source_name}"
+        self.rejects = rejects or RejectCounter(s.ingest.rejects_file or None)
+        self.decoder = NmeaDecoder(
+            dedup_window_s=s.snapshot.dedup_window_s,
+            fragment_expiry_s=s.ingest.fragment_expiry_s,
+            rejects=self.rejects,
+            source=source_name,
+        )
+        if publish is None:
+            from service.api.feed import publish as feed_publish
+
+            publish = feed_publish
+        self.publish = publish
+        self.lateness_ms = int(round(s.ingest.lateness_s * 1000))
+        self.drain_every = max(1, int(drain_every))
+        self.history_ms = history_ms(pipeline.params)
+        self.status = LiveStatus()
+        self._positions: list[pd.DataFrame] = []
+        self._history = empty_frame(POSITION_COLUMNS)
+        self._statics = empty_frame(STATIC_COLUMNS)
+        self._new_statics: list[pd.DataFrame] = []
+        self._per_minute: dict[int, list[Any]] = {}
+        self._since_drain = 0
+        self.feed_time_ms: int | None = None
+        self.next_minute_ms: int | None = None
+        self._resume_from_ms: int | None = None
+        self._restore()
+
+    # ------------------------------------------------------------ checkpoint
+
+    def _restore(self) -> None:
+        marks = [self.pipeline.store.get_checkpoint(self.run_id, a.name)[0] for a in self.pipeline.areas]
+        if marks and all(m is not None for m in marks):
+            last = min(marks)
+            nxt = int(pd.Timestamp(last).value // 1_000_000) + MINUTE_MS
+            self.next_minute_ms = nxt
+            self._resume_from_ms = nxt
+            log.warning("live worker %s resumes after %s", self.run_id, pd.Timestamp(last).isoformat())
+
+    # ------------------------------------------------------------ input
+
+    def feed(self, line: str, receive_time_ms: int | None = None) -> list[pd.DataFrame]:
+        """Take one line; returns the minute frames closed because of it (usually none)."""
+        self.decoder.feed(line, receive_time_ms)
+        self.status.lines += 1
+        self._since_drain += 1
+        if self._since_drain >= self.drain_every:
+            return self.drain()
+        return []
+
+    def drain(self, *, final: bool = False) -> list[pd.DataFrame]:
+        """Move decoded records into the history and close every minute the feed time allows."""
+        self._since_drain = 0
+        if final:
+            self.decoder.finish()
+        pos = self.decoder.take_positions()
+        st = self.decoder.take_statics()
+        _accumulate(self._per_minute, self.decoder.take_minute_stats())
+        if not st.empty:
+            self._new_statics.append(st)
+        if not pos.empty:
+            t = pos["time_ms"].to_numpy(dtype=np.int64)
+            newest = int(t.max())
+            self.feed_time_ms = newest if self.feed_time_ms is None else max(self.feed_time_ms, newest)
+            if self.next_minute_ms is None:
+                self.next_minute_ms = int(t.min()) // MINUTE_MS * MINUTE_MS
+            self._count_late(t)
+            self.status.positions += len(pos)
+            self._positions.append(pos)
+        closed = []
+        if self.feed_time_ms is not None and self.next_minute_ms is not None:
+            horizon = self.feed_time_ms - self.lateness_ms
+            end = (horizon // MINUTE_MS) * MINUTE_MS
+            if final:
+                end = max(end, (self.feed_time_ms // MINUTE_MS + 1) * MINUTE_MS)
+            if end > self.next_minute_ms:
+                closed = self._close(self.next_minute_ms, end)
+        return closed
+
+    def _count_late(self, t: np.ndarray) -> None:
+        closed_before = self.next_minute_ms
+        if closed_before is None:
+            return
+        old = t < closed_before
+        if not old.any():
+            return
+        if self._resume_from_ms is not None:
+            before_ckpt = t < self._resume_from_ms
+            self.status.before_checkpoint += int(np.count_nonzero(before_ckpt))
+            old &= ~before_ckpt
+        n_late = int(np.count_nonzero(old))
+        if n_late:
+            self.status.late += n_late
+            self.rejects.add(Reason.LATE, None, source=self.source_name, n=n_late)
+            minutes, counts = np.unique(t[old] // MINUTE_MS * MINUTE_MS, return_counts=True)
+            for m, n in zip(minutes.tolist(), counts.tolist(), strict=True):
+                c = self._per_minute.setdefault(int(m), [0, 0, 0, 0, 0, 0, {}])
+                c[4] += int(n)
+
+    # ------------------------------------------------------------ closing
+
+    def _close(self, start_ms: int, end_ms: int) -> list[pd.DataFrame]:
+        t0 = time.monotonic()
+        if self._positions:
+            self._history = pd.concat([self._history, *self._positions], ignore_index=True)
+            self._positions = []
+        if self._new_statics:
+            self._statics = latest_statics(pd.concat([self._statics, *self._new_statics], ignore_index=True))
+            self._new_statics = []
+        minutes, ships = self.pipeline.compute(self._history, self._statics, start_ms, end_ms)
+        done = sorted(m for m in self._per_minute if m < end_ms)
+        stats = _stats_frame(self.source_name, self._per_minute, done)
+        self.pipeline.store.write(minutes, ships, stats)
+        checkpoint = pd.Timestamp(end_ms - MINUTE_MS, unit="ms", tz="UTC").to_pydatetime()
+        for area in self.pipeline.areas:
+            self.pipeline.store.set_checkpoint(self.run_id, "live", area.name, checkpoint,
+                                               {"lines": self.status.lines, "late": self.status.late})
+        for row in minutes.to_dict(orient="records"):
+            row["minute"] = row["minute"].to_pydatetime()
+            try:
+                self.publish(row["area"], row)
+            except Exception:  # a feed problem must never stop the worker  # noqa: BLE001
+                log.exception("publishing minute %s of %s failed", row["minute"], row["area"])
+        _record_metrics(self.source_name, minutes, stats)
+        # Stats of closed minutes stay an hour (late reports still add to them), then go.
+        for m in [m for m in self._per_minute if m < end_ms - 60 * MINUTE_MS]:
+            del self._per_minute[m]
+        keep_from = end_ms - self.history_ms - MINUTE_MS
+        t = self._history["time_ms"].to_numpy(dtype=np.int64)
+        if t.size and t.min() < keep_from:
+            self._history = self._history.loc[t >= keep_from].reset_index(drop=True)
+        self.next_minute_ms = end_ms
+        self.status.minutes_closed += (end_ms - start_ms) // MINUTE_MS
+        self.status.last_closed_ms = end_ms - MINUTE_MS
+        self.status.close_latency_s.append(time.monotonic() - t0)
+        if len(self.status.close_latency_s) > 10_000:
+            del self.status.close_latency_s[:5_000]
+        return [minutes] if not minutes.empty else []
+
+    def run(self, lines: Iterable[tuple[str, int]], *, stop: threading.Event | None = None,
+            idle_flush_s: float = 1.0) -> LiveStatus:
+        """Consume ``(line, receive_time_ms)`` pairs until they end or ``stop`` is set."""
+        last_drain = time.monotonic()
+        for line, received in lines:
+            self.feed(line, received)
+            now = time.monotonic()
+            if now - last_drain >= idle_flush_s:
+                self.drain()
+                last_drain = now
+            if stop is not None and stop.is_set():
+                break
+        self.drain(final=stop is None or not stop.is_set())
+        self.rejects.flush()
+        return self.status
+
+
+def _record_metrics(source: str, minutes: pd.DataFrame, stats: pd.DataFrame) -> None:
+    from service import metrics
+
+    for area, n in minutes["area"].value_counts().items():
+        metrics.minute_computed(str(area), int(n))
+    if not stats.empty:
+        rejects: dict[str, int] = {}
+        for text in stats["rejects_json"]:
+            for k, v in json.loads(text).items():
+                rejects[k] = rejects.get(k, 0) + int(v)
+        metrics.ingest_counted(source, messages=int(stats["messages"].sum()),
+                               positions=int(stats["positions"].sum()), rejects=rejects)
+
+
+# --------------------------------------------------------------------------- batch
+
+
+NMEA_STARTS = ("!", "$", "\\")
+
+
+def expand_inputs(inputs: Sequence[str]) -> list[Path]:
+    """Files, directories (their files in name order) and globs, in the order given."""
+    out: list[Path] = []
+    for item in inputs:
+        matches = sorted(glob.glob(item)) if any(c in item for c in "*?[") else [item]
+        if not matches:
+            raise SourceError(f"{item}: no file matches this pattern")
+        for m in matches:
+            p = Path(m)
+            if p.is_dir():
+                out.extend(sorted(f for f in p.rglob("*") if f.is_file() and not f.name.startswith(".")))
+            elif p.is_file():
+                out.append(p)
+            else:
+                raise SourceError(f"{m}: no such file or directory")
+    return out
+
+
+def input_kind(path: Path) -> str:
+    """``"nmea"`` or ``"export"``, from the file name and its first line."""
+    name = path.name.lower()
+    if name.endswith(".parquet"):
+        return "export"
+    for line in iter_lines(path):
+        text = line.strip()
+        if not text:
+            continue
+        head = text.split(" ", 1)
+        if text.startswith(NMEA_STARTS) or (len(head) == 2 and head[1].lstrip().startswith(NMEA_STARTS)):
+            return "nmea"
+        return "export"
+    return "nmea"
+
+
+@dataclass
+class BackfillReport:
+    """What a backfill read and wrote."""
+
+    files: int = 0
+    rows: int = 0
+    positions: int = 0
+    statics: int = 0
+    duplicates: int = 0
+    rejected: dict[str, int] = field(default_factory=dict)
+    months: int = 0
+    months_skipped: int = 0
+    minutes: int = 0
+    seconds: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def _run_id(files: Sequence[Path], pipeline: Pipeline, start_ms: int | None, end_ms: int | None) -> str:
+    h = hashlib.sha256()
+    for f in files:
+        st = f.stat()
+        h.update(f"{f.resolve()}|{st.st_size}|{int(st.st_mtime)}\n".encode())
+    h.update(json.dumps({
+        "params": pipeline.params.__dict__,
+        "areas": [(a.name, a.coord_mode, a.bbox) for a in pipeline.areas],
+        "dedup": pipeline.settings.snapshot.dedup_window_s,
+        "range": [start_ms, end_ms],
+    }, sort_keys=True, default=str).encode())
+    return "backfill:" + h.hexdigest()[:32]
+
+
+def read_inputs(
+    files: Sequence[Path], settings: Settings, rejects: RejectCounter, report: BackfillReport,
+    progress: Progress | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Positions, statics and per-minute ingest counters of every input file."""
+    positions: list[pd.DataFrame] = []
+    statics: list[pd.DataFrame] = []
+    stats: list[pd.DataFrame] = []
+    mapping = {k: v for k, v in settings.ingest.columns.model_dump().items() if v}
+    for path in files:
+        source = path.name
+        if input_kind(path) == "nmea":
+            decoder = NmeaDecoder(
+                dedup_window_s=settings.snapshot.dedup_window_s,
+                fragment_expiry_s=settings.ingest.fragment_expiry_s,
+                rejects=rejects, source=source,
+            )
+            feed = decoder.feed
+            for line in iter_lines(path):
+                feed(line)
+            decoder.finish()
+            pos, st = decoder.take_positions(), decoder.take_statics()
+            per_minute: dict[int, list[Any]] = {}
+            _accumulate(per_minute, decoder.take_minute_stats())
+            stats.append(_stats_frame(source, per_minute, sorted(per_minute)))
+            s = decoder.stats
+            report.rows += s.lines
+            report.duplicates += s.duplicates
+        else:
+            pos_parts, st_parts = [], []
+            for part in iter_export(path, columns=mapping or None, rejects=rejects, source=source):
+                pos_parts.append(part.positions)
+                st_parts.append(part.statics)
+                report.rows += part.rows
+                report.duplicates += part.duplicates
+                if progress is not None:
+                    progress.update(0, rows=len(part.positions))
+            pos = pd.concat(pos_parts, ignore_index=True) if pos_parts else empty_frame(POSITION_COLUMNS)
+            st = pd.concat(st_parts, ignore_index=True) if st_parts else empty_frame(STATIC_COLUMNS)
+            if not pos.empty:
+                m, n = np.unique(pos["time_ms"].to_numpy() // MINUTE_MS * MINUTE_MS, return_counts=True)
+                stats.append(pd.DataFrame({
+                    "source": source, "minute": pd.to_datetime(m, unit="ms", utc=True),
+                    "messages": n, "positions": n, "statics": 0, "duplicates": 0, "late": 0, "rejected": 0,
+                    "rejects_json": "{}",
+                }).astype(STATS_COLUMNS))
+        report.files += 1
+        report.positions += len(pos)
+        report.statics += len(st)
+        positions.append(pos)
+        statics.append(st)
+    pos_all = pd.concat(positions, ignore_index=True) if positions else empty_frame(POSITION_COLUMNS)
+    st_all = pd.concat(statics, ignore_index=True) if statics else empty_frame(STATIC_COLUMNS)
+    stats_all = pd.concat(stats, ignore_index=True) if stats else empty_frame(STATS_COLUMNS)
+    # Time order, keeping arrival order among equal times (ties: the last received wins).
+    order = np.argsort(pos_all["time_ms"].to_numpy(dtype=np.int64), kind="stable")
+    pos_all = pos_all.iloc[order].reset_index(drop=True)
+    return pos_all, st_all, stats_all
+
+
+def month_bounds(start_ms: int, end_ms: int) -> Iterator[tuple[int, int]]:
+    """Calendar months (UTC) covering ``[start_ms, end_ms)``, clipped to it."""
+    cur = pd.Timestamp(start_ms, unit="ms", tz="UTC").normalize().replace(day=1)
+    while True:
+        m0 = int(cur.value // 1_000_000)
+        if m0 >= end_ms:
+            return
+        nxt = cur + pd.offsets.MonthBegin(1)
+        m1 = int(nxt.value // 1_000_000)
+        yield max(m0, start_ms), min(m1, end_ms)
+        cur = nxt
+
+
+def _to_ms(value: datetime | str | None) -> int | None:
+    if value is None:
+        return None
+    ts = pd.Timestamp(value)
+    ts = ts.tz_localize("UTC") if ts.tzinfo is None else ts.tz_convert("UTC")
+    ms = int(ts.value // 1_000_000)
+    return ms // MINUTE_MS * MINUTE_MS
+
+
+def backfill(
+    settings: Settings,
+    inputs: Sequence[str],
+    *,
+    start: datetime | str | None = None,
+    end: datetime | str | None = None,
+    area_names: Sequence[str] | None = None,
+    progress: bool = True,
+    store: Store | None = None,
+    on_month: Callable[[int, int], None] | None = None,
+) -> BackfillReport:
+    """Files -> snapshots -> batch engine -> both stores, a month at a time, resumable.
+
+    Parameters
+    ----------
+    settings : Settings
+    inputs : sequence of str
+        Files (NMEA logs, CSV/Parquet exports, compressed), directories, globs.
+    start, end : datetime or ISO str, optional
+        Only minutes in ``[start, end)`` (UTC when naive).
+    area_names : sequence of str, optional
+        Only these configured areas.
+    progress : bool
+        Progress bar on a terminal, log lines otherwise.
+    on_month : callable, optional
+        Called with each written month's bounds (ms) after its checkpoint.
+
+    Returns
+    -------
+    BackfillReport
+    """
+    started = time.monotonic()
+    files = expand_inputs(inputs)
+    if not files:
+        raise SourceError("backfill: no input files given")
+    own_store = store is None
+    pipeline = Pipeline.open(settings, area_names=area_names, store=store)
+    report = BackfillReport()
+    rejects = RejectCounter(settings.ingest.rejects_file or None)
+    try:
+        start_ms, end_ms = _to_ms(start), _to_ms(end)
+        if start_ms is not None and end_ms is not None and end_ms <= start_ms:
+            raise InputError("--to must be after --from", details={"parameter": "to"})
+        with Progress(None, unit="file", desc="reading", enabled=progress) as bar:
+            positions, statics, stats = read_inputs(files, settings, rejects, report, bar)
+        report.rejected = rejects.as_dict()
+        if positions.empty:
+            log.warning("backfill: the inputs hold no timed position report")
+            return report
+        t = positions["time_ms"].to_numpy(dtype=np.int64)
+        first = int(t[0]) // MINUTE_MS * MINUTE_MS
+        last = int(t[-1]) // MINUTE_MS * MINUTE_MS + MINUTE_MS
+        lo = first if start_ms is None else max(first, start_ms)
+        hi = last if end_ms is None else min(last, end_ms)
+        run_id = _run_id(files, pipeline, start_ms, end_ms)
+        _, state = pipeline.store.get_checkpoint(run_id, ALL_AREAS)
+        done = set(state.get("months", []))
+        months = list(month_bounds(lo, hi)) if hi > lo else []
+        back = history_ms(pipeline.params)
+        with Progress(len(months), unit="month", desc="backfill", enabled=progress) as bar:
+            for m0, m1 in months:
+                label = pd.Timestamp(m0, unit="ms", tz="UTC").strftime("%Y-%m")
+                if label in done:
+                    report.months_skipped += 1
+                    bar.update(1)
+                    continue
+                a, b = np.searchsorted(t, [m0 - back, m1], side="left")
+                st_until = statics.loc[statics["time_ms"].to_numpy() < m1] if not statics.empty else statics
+                minutes, ships = pipeline.compute(positions.iloc[a:b], st_until, m0, m1)
+                month_stats = stats.loc[(stats["minute"] >= pd.Timestamp(m0, unit="ms", tz="UTC"))
+                                        & (stats["minute"] < pd.Timestamp(m1, unit="ms", tz="UTC"))]
+                pipeline.store.write(minutes, ships, month_stats)
+                done.add(label)
+                pipeline.store.set_checkpoint(
+                    run_id, "backfill", ALL_AREAS,
+                    pd.Timestamp(m1, unit="ms", tz="UTC").to_pydatetime(),
+                    {"months": sorted(done), "files": [str(f) for f in files]},
+                )
+                report.months += 1
+                report.minutes += len(minutes)
+                bar.update(1, rows=int(b - a), minutes=len(minutes))
+                if on_month is not None:
+                    on_month(m0, m1)
+        return report
+    finally:
+        rejects.close()
+        report.seconds = time.monotonic() - started
+        if own_store:
+            pipeline.store.close()
+
+
+def now_utc() -> datetime:
+    return datetime.now(UTC)
+
+
+def env_flag(name: str) -> bool:
+    return os.environ.get(name, "").lower() in ("1", "true", "yes", "on")
+
+
+# --------------------------------------------------------------------------- live drivers
+
+
+def simulated_lines(
+    settings: Settings, area: Area, *, start_ms: int, speed: float, stop: threading.Event,
+    duration_s: float | None = None,
+) -> Iterator[tuple[str, int]]:
+    """The built-in feed: simulated traffic of ``area`` from ``start_ms``.
+
+    Lines whose time has already passed (a warm-up before now) go at once;
+    later ones are released when the simulated clock reaches them, the clock
+    running ``speed`` times faster than the wall clock (0 = no waiting).
+    """
+    from ingest.simulate import simulate
+
+    sim = settings.simulate
+    wall0 = time.time() * 1000.0
+    sim0 = max(float(start_ms), wall0)  # the simulated clock equals the wall clock from now on (times speed)
+    for t_ms, line in simulate(area.bbox, ships=sim.ships, seed=sim.seed, start_ms=start_ms, duration_s=duration_s):
+        if stop.is_set():
+            return
+        if speed > 0 and t_ms > sim0:
+            due_wall = wall0 + (t_ms - sim0) / speed
+            wait_s = (due_wall - time.time() * 1000.0) / 1000.0
+            if wait_s > 0 and stop.wait(wait_s):
+                return
+        yield line, int(time.time() * 1000)
+
+
+def source_lines(spec: str, settings: Settings, stop: threading.Event, *, speed: float | None = None):
+    """``(line, receive_ms)`` pairs of a source spec (see :func:`ingest.sources.open_source`)."""
+    from ingest.sources import open_source
+
+    ing = settings.ingest
+    source = open_source(
+        spec, reconnect_min_s=ing.reconnect_min_s, reconnect_max_s=ing.reconnect_max_s,
+        silence_timeout_s=ing.silence_timeout_s, speed=speed,
+    )
+
+    def lines() -> Iterator[tuple[str, int]]:
+        with source:
+            watcher = threading.Thread(target=lambda: (stop.wait(), source.stop()), daemon=True)
+            watcher.start()
+            yield from source
+
+    return source.name if hasattr(source, "name") else spec, lines()
+
+
+def run_live(
+    settings: Settings,
+    spec: str,
+    *,
+    area_names: Sequence[str] | None = None,
+    stop: threading.Event | None = None,
+    speed: float | None = None,
+    warmup_minutes: int = 0,
+    publish: Callable[[str, dict[str, Any]], None] | None = None,
+    status_every_s: float = 60.0,
+) -> LiveStatus:
+    """Run a live worker on a source spec (or ``sim`` / ``sim:AREA``, the built-in simulator)."""
+    stop = stop or threading.Event()
+    pipeline = Pipeline.open(settings, area_names=area_names)
+    try:
+        if spec == "sim" or spec.startswith("sim:"):
+            name = spec.partition(":")[2] or pipeline.areas[0].name
+            area = next((a for a in pipeline.areas if a.name == name), None)
+            if area is None:
+                raise InputError(f"sim:{name}: no such configured area", details={"parameter": "source"})
+            now = int(time.time() * 1000)
+            start = (now - warmup_minutes * MINUTE_MS) // MINUTE_MS * MINUTE_MS
+            worker = LiveWorker(pipeline, f"sim:{area.name}", publish=publish)
+            if worker.next_minute_ms is not None and worker.next_minute_ms > start:
+                start = worker.next_minute_ms  # continue after what is stored: never recompute a closed minute
+            lines: Iterable[tuple[str, int]] = simulated_lines(
+                settings, area, start_ms=start,
+                speed=settings.simulate.speed if speed is None else speed, stop=stop,
+            )
+        else:
+            name, lines = source_lines(spec, settings, stop, speed=speed)
+            worker = LiveWorker(pipeline, name, publish=publish)
+        log.warning("live worker %s: writing %s and %s", worker.run_id, settings.store.database_url,
+                    settings.parquet_dir)
+        reporter = threading.Thread(target=_report_status, args=(worker, stop, status_every_s), daemon=True)
+        reporter.start()
+        return worker.run(lines, stop=stop)
+    finally:
+        pipeline.store.close()
+
+
+def _report_status(worker: LiveWorker, stop: threading.Event, every_s: float) -> None:
+    while not stop.wait(every_s):
+        s = worker.status
+        last = "none" if s.last_closed_ms is None else pd.Timestamp(s.last_closed_ms, unit="ms", tz="UTC").isoformat()
+        log.warning("live %s: %d lines, %d positions, %d minutes closed (last %s), %d late, rejects %s",
+                    worker.run_id, s.lines, s.positions, s.minutes_closed, last, s.late,
+                    json.dumps(worker.rejects.as_dict()))
