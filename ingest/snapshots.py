@@ -260,15 +260,17 @@ def build_snapshots(
     r_area = np.concatenate(parts_area)
     r_minute = np.concatenate(parts_minute)
     r_cand = np.concatenate(parts_cand)
+    # per-ship questions first, while the rows are still mostly in (ship, time) order: the
+    # searches of the histories then walk their arrays forwards
+    q_mmsi = idx.ships[c_codes[r_cand]]
+    q_end = r_minute + MINUTE_MS
+    interval = hist.interval_s(q_mmsi, q_end, interval_window_s=params.interval_window_s,
+                               max_gap_s=params.max_gap_s)
+    length = StaticHistory(statics).length_at(q_mmsi, q_end, default_length_m=params.default_length_m)
     srt = np.lexsort((c_codes[r_cand], r_minute, r_area))  # area, minute, mmsi (codes follow mmsi order)
     r_area, r_minute, r_cand = r_area[srt], r_minute[srt], r_cand[srt]
+    interval, length, mmsi = interval[srt], length[srt], q_mmsi[srt]
     rows = c_rows[r_cand]
-    mmsi = idx.ships[c_codes[r_cand]]
-    minute_end = r_minute + MINUTE_MS
-
-    interval = hist.interval_s(mmsi, minute_end, interval_window_s=params.interval_window_s,
-                               max_gap_s=params.max_gap_s)
-    length = StaticHistory(statics).length_at(mmsi, minute_end, default_length_m=params.default_length_m)
     lon, lat = lon_all[rows], lat_all[rows]
     x = np.empty(rows.size)
     y = np.empty(rows.size)
@@ -283,7 +285,7 @@ def build_snapshots(
                                min_distance_m=params.min_distance_m, earth_radius_m=params.earth_radius_m)
     names = np.array([a.name for a in areas], dtype=object)
     frame = pd.DataFrame({
-        "area": names[r_area],
+        "area": pd.Series(names[r_area], dtype=object),
         "minute": pd.to_datetime(r_minute, unit="ms", utc=True).astype("datetime64[ns, UTC]"),
         "mmsi": mmsi.astype(np.int64),
         "lon": lon,
@@ -291,7 +293,7 @@ def build_snapshots(
         "x_deg": x,
         "y_deg": y,
         "sog_knots": sog,
-        "ship_class": positions["ship_class"].to_numpy(dtype=object)[rows],
+        "ship_class": pd.Series(positions["ship_class"].to_numpy(dtype=object)[rows], dtype=object),
         "length_m": length,
         "interval_s": interval,
         "d_min_deg": terms.d_min_deg,

@@ -26,7 +26,7 @@ from ingest.snapshots import MINUTE_MS, SnapshotParams, build_snapshots_chunked
 
 YEAR_START_MS = 1_672_531_200_000  # 2023-01-01 UTC
 REPORTS_PER_YEAR = 23_000_000
-SLOTS = 33          # ship "slots": a slot holds one ship at a time, ships change every few hours
+SLOTS = 38          # ship "slots": a slot holds one ship at a time, ships change every few hours
 MESSINA = (15.45, 37.90, 15.80, 38.35)
 
 
@@ -51,7 +51,7 @@ def synthetic_positions(days: int, seed: int = 7) -> tuple[pd.DataFrame, pd.Data
     is_b = rng.random(nv) < 0.3
     sog = np.where(rng.random(nv) < 0.15, rng.uniform(0, 0.5, nv), rng.uniform(4, 22, nv))
     # mean interval so that the total is about `target`
-    base = np.where(is_b, 2.0, 1.0) * (v_len.sum() / target)
+    base = np.where(is_b, 2.0, 1.0) * (v_len.sum() / target) * (1.0 - 0.5 * is_b.mean())
     counts = np.maximum(1, (v_len / base).astype(np.int64))
     n = int(counts.sum())
     visit = np.repeat(np.arange(nv), counts)
@@ -101,24 +101,24 @@ def main(argv: list[str]) -> None:
     print(f"data: {days} days, {len(positions):,} position reports, {positions['mmsi'].nunique():,} ships "
           f"(generated in {gen_s:.1f} s)", flush=True)
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     rows = minutes = 0
     for chunk in build_snapshots_chunked(positions, statics, [area], params, chunk_ms=7 * 86_400_000):
         rows += len(chunk)
         minutes += chunk["minute"].nunique()
-    ours_s = time.perf_counter() - t0
+    ours_s, ours_cpu = time.perf_counter() - t0, time.process_time() - c0
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     groups = baseline_groupby_last(positions)
-    base_s = time.perf_counter() - t0
+    base_s, base_cpu = time.perf_counter() - t0, time.process_time() - c0
 
     n = len(positions)
     print(f"snapshots: {minutes:,} minutes, {rows:,} ship rows ({rows / max(minutes, 1):.1f} ships a minute)")
-    print(f"build_snapshots (weekly chunks, radii included): {ours_s:.2f} s = {n / ours_s:,.0f} reports/s, "
-          f"{minutes / ours_s:,.0f} minutes/s")
-    print(f"baseline pandas groupby(mmsi, minute).last(): {base_s:.2f} s = {n / base_s:,.0f} reports/s "
-          f"({groups:,} groups)")
-    print(f"ratio build/baseline time: {ours_s / base_s:.2f}x")
+    print(f"build_snapshots (weekly chunks, radii included): {ours_s:.2f} s wall ({ours_cpu:.2f} s CPU) = "
+          f"{n / ours_s:,.0f} reports/s, {minutes / ours_s:,.0f} minutes/s")
+    print(f"baseline pandas groupby(mmsi, minute).last(): {base_s:.2f} s wall ({base_cpu:.2f} s CPU) = "
+          f"{n / base_s:,.0f} reports/s ({groups:,} groups)")
+    print(f"ratio build/baseline time: {ours_s / base_s:.2f}x wall, {ours_cpu / base_cpu:.2f}x CPU")
     if not quick:
         print(f"year budget for the snapshot step: 45 s; used {ours_s:.1f} s")
 
