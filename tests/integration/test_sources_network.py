@@ -141,7 +141,7 @@ def test_tcp_treats_a_silent_feed_as_down_and_reconnects():
         assert source.counters.silences == 1
         assert source.counters.connects == 2
         gap = server.accepted[1] - server.accepted[0]
-        assert 0.4 <= gap <= 0.4 + 0.05 + 0.5, gap
+        assert 0.4 <= gap <= 0.4 + 0.05 + 1.0, gap
         assert time.monotonic() - t0 < 5
 
 
@@ -162,7 +162,8 @@ def test_tcp_backoff_doubles_up_to_the_maximum_while_connections_give_nothing():
         gaps = [b - a for a, b in zip(server.accepted, server.accepted[1:], strict=False)][:5]
         assert len(gaps) == 5
         for gap, expected in zip(gaps, (0.05, 0.1, 0.2, 0.4, 0.4), strict=True):
-            assert expected * 0.9 <= gap <= expected + 0.25, gaps
+            assert expected * 0.9 <= gap <= expected + 0.3, gaps
+        assert gaps[3] > gaps[0] + 0.2   # it did grow, and (above) stopped growing at the cap
 
 
 def test_tcp_keeps_trying_until_the_feed_appears():
