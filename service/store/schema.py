@@ -47,8 +47,11 @@ from sqlalchemy import (
 
 from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 
-SCHEMA_VERSION = 1
-"""Bumped on every change of the tables below; a store of another version is refused."""
+SCHEMA_VERSION = 2
+"""Bumped on every change of the tables below; a store of another version is refused.
+
+History: 1 first tables; 2 ``minutes`` is a SQLite ``WITHOUT ROWID`` table.
+"""
 
 
 class UTCDateTime(TypeDecorator):
@@ -102,6 +105,7 @@ minutes = Table(
     Column("local_hour", SmallInteger, nullable=False),  # 0-23 in the area's time zone
     Index("ix_minutes_area_month", "area", "local_month"),
     Index("ix_minutes_area_date", "area", "local_date"),
+    sqlite_with_rowid=False,  # clustered on (area, minute): faster range reads and upserts
 )
 
 ships = Table(

@@ -368,22 +368,21 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
 
 
 def _frame(rows: list, dtypes: dict[str, str]) -> pd.DataFrame:
+    """Driver rows to a frame with ``dtypes`` (NULL floats become NaN, NULL strings stay None)."""
     names = list(dtypes)
-    if rows:
-        cols = list(zip(*rows, strict=True))
-    else:
-        cols = [()] * len(names)
+    table = np.array(rows, dtype=object).reshape(len(rows), len(names))
     data = {}
-    for name, values in zip(names, cols, strict=True):
-        dtype = dtypes[name]
+    for j, (name, dtype) in enumerate(dtypes.items()):
+        values = table[:, j]
         if dtype.startswith("datetime64"):
-            data[name] = pd.to_datetime(
-                pd.Series(values, dtype=object), utc=True, format="ISO8601"
-            ).astype(dtype)
+            codes, uniques = pd.factorize(values)  # parse each distinct time once
+            parsed = pd.to_datetime(pd.Series(uniques, dtype=object), utc=True, format="ISO8601")
+            data[name] = pd.Series(pd.DatetimeIndex(parsed).take(codes)).astype(dtype)
         elif dtype == "float64":
-            data[name] = pd.Series(np.array(values, dtype=np.float64))  # NULL (None) -> NaN
+            null = values == None  # noqa: E711 - elementwise test for SQL NULL
+            data[name] = pd.Series(np.where(null, np.nan, values).astype(np.float64))
         elif dtype == "int64":
-            data[name] = pd.Series(np.array(values, dtype=np.int64))
+            data[name] = pd.Series(values.astype(np.int64))
         else:
             data[name] = pd.Series(values, dtype=object)
     return pd.DataFrame(data, columns=names)
