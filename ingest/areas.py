@@ -26,7 +26,6 @@ dicts of ``settings.model_dump()["areas"]``.
 from __future__ import annotations
 
 import json
-
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property

@@ -336,7 +336,7 @@ def build_snapshots_chunked(
     for c0 in range(start, end, chunk_ms):
         c1 = min(c0 + chunk_ms, end)
         lo, hi = np.searchsorted(ts, [c0 - back, c1], side="left")
-        if not np.any((ts[lo:hi] >= c0)) and params.hold_s <= 0:
+        if not np.any(ts[lo:hi] >= c0) and params.hold_s <= 0:
             continue
         # keep input order inside the slice: ties in time are broken by arrival
         rows = np.sort(by_time[lo:hi])
