@@ -125,6 +125,12 @@ SHIP_TYPE_FIELD = {
 }
 
 _HEX = {f"{i:02X}": i for i in range(256)} | {f"{i:02x}": i for i in range(256)}
+_TAG_CACHE: dict[str, tuple[bool, int | None, str | None]] = {}
+_TAG_CACHE_SIZE = 4096  # tag blocks repeat within a second on busy feeds
+# message type of a payload's first character, as pyais's bit vector reads it
+_TYPE_OF_FIRST = {
+    chr(c): bit_vector(bytes([c]), 0).get(0, 6) for c in [*range(48, 88), *range(96, 120)]
+}
 _SMALL = {str(i): i for i in range(10)}
 _VDM = frozenset({"VDM", "VDO"})
 _NAN = math.nan
@@ -448,7 +454,6 @@ class NmeaDecoder:
         c = s[0]
         epoch_ms = None
         tag_ms = None
-        tag_source = None
         if c != "!":
             if c.isdigit():
                 epoch_ms, s = _split_epoch(s)
@@ -461,11 +466,18 @@ class NmeaDecoder:
                 if end < 0:
                     self._reject(Reason.BAD_TAG_BLOCK, line, epoch_ms)
                     return
-                ok, tag_ms, tag_source = _parse_tag_block(s[1:end])
+                inside = s[1:end]
+                parsed = _TAG_CACHE.get(inside)
+                if parsed is None:
+                    parsed = _parse_tag_block(inside)
+                    if len(_TAG_CACHE) >= _TAG_CACHE_SIZE:
+                        _TAG_CACHE.clear()
+                    _TAG_CACHE[inside] = parsed
+                ok, tag_ms, _ = parsed
                 if not ok:
                     self._reject(Reason.BAD_TAG_BLOCK, line, epoch_ms)
                     return
-                s = s[end + 1 :].strip()
+                s = s[end + 1 :]
                 if not s:
                     self._reject(
                         Reason.MALFORMED_SENTENCE, line, tag_ms if tag_ms is not None else epoch_ms
@@ -633,7 +645,9 @@ class NmeaDecoder:
         self._messages += 1
         row = None
         if time_ms is not None:
-            row = self._minute(time_ms)
+            row = (
+                self._minute_row if time_ms // 60_000 == self._minute_key else self._minute(time_ms)
+            )
             row[0] += 1
             # duplicates: generations of dedup_window_ms keep the memo bounded
             since = self._seen_since_ms
@@ -652,7 +666,9 @@ class NmeaDecoder:
 
         try:
             bv = bit_vector(payload.encode("ascii"), fill)
-            ais_id = bv.get(0, 6)
+            ais_id = _TYPE_OF_FIRST.get(payload[0])
+            if ais_id is None:
+                ais_id = bv.get(0, 6)
             msg = MSG_CLASS[ais_id].from_vector(bv)
         except Exception:  # pyais raises many kinds on corrupt payloads
             self._reject(Reason.DECODE_ERROR, raw, time_ms)

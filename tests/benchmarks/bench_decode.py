@@ -1,0 +1,176 @@
+"""Decode throughput: ``ingest.nmea.NmeaDecoder`` next to pyais's bare decode loop.
+
+A large NMEA file (tag-blocked sentences from ``ingest.simulate``, or, when
+the simulator is missing or fails, the real corpora's sentences replicated
+with fresh leading epochs) is written to a temporary directory. Both loops
+run over the same lines, in memory:
+
+* baseline: ``pyais.decode(*fragments)`` per message, the fragments grouped
+  before timing (pyais checks no checksum and keeps no state);
+* ours: ``NmeaDecoder.feed`` per line (checksums, tag blocks, reassembly,
+  duplicates, validation, per-minute counts, column buffers) and the frames
+  built at ``take_positions()``/``take_statics()``.
+
+The ratio is ours' time over pyais's (target <= 1.3). Also printed: the
+same with 10 % duplicates and 1 % junk lines, and ``decode_paths`` reading
+the file from disk. ``DECI_BENCH_QUICK=1`` makes a quarter of the file.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import pyais
+
+from ingest.nmea import NmeaDecoder, decode_paths
+
+MESSINA_BBOX = (15.45, 37.90, 15.80, 38.35)
+START_MS = 1_700_000_000_000
+REPEATS = 5
+
+
+def simulated_lines(ships: int, duration_s: float, **dirt: float) -> list[str]:
+    from ingest.simulate import simulate
+
+    return [line for _, line in simulate(MESSINA_BBOX, ships=ships, seed=7, start_ms=START_MS,
+                                         duration_s=duration_s, **dirt)]  # fmt: skip
+
+
+def replicated_lines(n_min: int) -> list[str]:
+    """Sentences of the real corpora, repeated with fresh leading epochs (one per line, 5 ms apart)."""
+    from tests.conftest import SHARED_AIS
+
+    sentences = []
+    for name in (
+        "simpleais/sample.ais",
+        "dma_aislib/decode_encode_messages.txt",
+        "pyais/tests/nmea_data_sample.txt",
+    ):
+        path = SHARED_AIS / name
+        if path.is_file():
+            for line in path.read_text().splitlines():
+                if "!" in line:
+                    sentences.append(line[line.index("!") :])
+    if not sentences:
+        raise SystemExit(f"bench_decode: no simulator and no corpora under {SHARED_AIS}")
+    out = []
+    t_ms = START_MS
+    while len(out) < n_min:
+        for s in sentences:
+            out.append(f"{t_ms / 1000:.3f} {s}")
+            t_ms += 5
+    return out
+
+
+def group_messages(lines: list[str]) -> list[tuple[str, ...]]:
+    """The pyais baseline's input: the sentences of each complete message, leading epochs cut off."""
+    groups: list[tuple[str, ...]] = []
+    pending: dict[tuple[str, str], list[str]] = {}
+    for line in lines:
+        s = line.split(" ", 1)[-1]
+        bang = s.find("!")
+        if bang < 0:
+            continue
+        fields = s[bang:].split(",")
+        if len(fields) < 7:
+            continue
+        if fields[1] == "1":
+            groups.append((s,))
+            continue
+        key = (fields[4], fields[3])
+        pending.setdefault(key, []).append(s)
+        if fields[1] == fields[2]:
+            groups.append(tuple(pending.pop(key)))
+    return groups
+
+
+def pyais_loop(groups: list[tuple[str, ...]]) -> tuple[float, int]:
+    started = time.perf_counter()
+    n = 0
+    decode = pyais.decode
+    for parts in groups:
+        try:
+            decode(*parts)
+            n += 1
+        except Exception:
+            pass
+    return time.perf_counter() - started, n
+
+
+def ours_loop(lines: list[str], **kw: float) -> tuple[float, NmeaDecoder]:
+    started = time.perf_counter()
+    decoder = NmeaDecoder(**kw)
+    feed = decoder.feed
+    for line in lines:
+        feed(line)
+    decoder.finish()
+    decoder.take_positions()
+    decoder.take_statics()
+    decoder.take_minute_stats()
+    return time.perf_counter() - started, decoder
+
+
+def compare(label: str, lines: list[str], **kw: float) -> float:
+    groups = group_messages(lines)
+    base_runs, our_runs = [], []
+    for _ in range(REPEATS):  # interleaved, best of each: a busy machine slows both alike
+        base_runs.append(pyais_loop(groups)[0])
+        our_runs.append(ours_loop(lines, **kw))
+    base_s = min(base_runs)
+    ours_s = min(r[0] for r in our_runs)
+    stats = our_runs[0][1].stats
+    ratio = ours_s / base_s
+    print(f"   {label}: {len(lines):,} lines, {stats.messages:,} messages "
+          f"({stats.positions:,} positions, {stats.statics:,} statics, {stats.duplicates:,} duplicates, "
+          f"{sum(stats.rejected.values()):,} rejects)")  # fmt: skip
+    print(f"      pyais.decode loop : {len(groups) / base_s:12,.0f} messages/s")
+    print(f"      NmeaDecoder       : {stats.messages / ours_s:12,.0f} messages/s  "
+          f"({len(lines) / ours_s:,.0f} lines/s)")  # fmt: skip
+    print(f"      overhead ratio    : {ratio:.2f}x  (target <= 1.30)")
+    return ratio
+
+
+def main(argv: list[str]) -> None:
+    quick = os.environ.get("DECI_BENCH_QUICK", "") not in ("", "0")
+    ships = 150 if quick else 600
+    try:
+        clean = simulated_lines(ships, 3600)
+        dirty = simulated_lines(ships, 3600, duplicates=0.10, garbage=0.01)
+        origin = f"ingest.simulate, {ships} ships, 1 h, Messina"
+        clean_kw: dict[str, float] = {}
+    except Exception as exc:  # the simulator belongs to another module: fall back to the corpora
+        print(f"   (simulator unavailable: {exc!r}; using the real corpora)")
+        clean = replicated_lines(50_000 if quick else 200_000)
+        dirty = clean
+        origin = "real corpora replicated with fresh times (0 s dedup window)"
+        clean_kw = {"dedup_window_s": 0.0}
+    print(f"   input: {origin}")
+    compare("clean feed", clean, **clean_kw)
+    if dirty is not clean:
+        compare("10% duplicates, 1% junk", dirty)
+        try:  # real sentences, a unique leading epoch on every line (no tag block to reuse)
+            # the corpora repeat their own duplicates (simpleais): a 0 s window decodes every message, like pyais
+            lines = replicated_lines(50_000 if quick else 200_000)
+            compare("real corpora, fresh epochs, no dedup", lines, dedup_window_s=0.0)
+        except SystemExit as exc:
+            print(f"   ({exc})")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "feed.nmea"
+        path.write_text("\n".join(clean) + "\n")
+        started = time.perf_counter()
+        result = decode_paths([path], records=False)
+        took = time.perf_counter() - started
+        size_mb = path.stat().st_size / 1e6
+        print(
+            f"   decode_paths from disk ({size_mb:.0f} MB): {result.stats.messages / took:,.0f} messages/s"
+        )
+
+
+if __name__ == "__main__":
+    import sys
+
+    main(sys.argv[1:])
