@@ -292,9 +292,14 @@ class LiveWorker:
             self._history = pd.concat([self._history, *self._positions], ignore_index=True)
             self._positions = []
         if self._new_statics:
-            self._statics = latest_statics(pd.concat([self._statics, *self._new_statics], ignore_index=True))
+            self._statics = pd.concat([self._statics, *self._new_statics], ignore_index=True)
             self._new_statics = []
         minutes, ships = self.pipeline.compute(self._history, self._statics, start_ms, end_ms)
+        # Of the statics, later minutes need the latest (with a length) at or before end_ms, and all newer ones.
+        if not self._statics.empty:
+            newer = self._statics["time_ms"].to_numpy(dtype=np.int64) > end_ms
+            self._statics = pd.concat(
+                [latest_statics(self._statics, at_ms=end_ms), self._statics.loc[newer]], ignore_index=True)
         done = sorted(m for m in self._per_minute if m < end_ms)
         stats = _stats_frame(self.source_name, self._per_minute, done)
         self.pipeline.store.write(minutes, ships, stats)

@@ -1,0 +1,223 @@
+"""The pipeline end to end: real and simulated AIS -> snapshots -> engine -> SQLite + Parquet.
+
+DECI is recomputed here from the stored per-ship rows with a plain loop per
+ship (an implementation of METHOD.md §1-2 written in this file), and the
+live worker fed a file in time order must write exactly what the backfill
+of the same file writes.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+import textwrap
+import threading
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from ingest.simulate import simulate
+from service.settings import load_settings
+from service.store import Store
+from service.worker import LiveWorker, Pipeline, backfill
+from tests.conftest import ais_corpus
+
+C = (2 * math.pi * math.e) ** 2
+SOLENT_BBOX = [-1.60, 50.50, -0.70, 50.95]
+SOCAL_BBOX = [-121.5, 32.0, -117.0, 34.6]
+MESSINA_BBOX = [15.45, 37.90, 15.80, 38.35]
+
+
+def write_config(tmp: Path, *, default_length_m: float = 0.0, areas: str | None = None) -> Path:
+    areas = areas or textwrap.dedent(f"""
+        [[areas]]
+        name = "solent"
+        bbox = {SOLENT_BBOX}
+        timezone = "Europe/London"
+
+        [[areas]]
+        name = "socal"
+        bbox = {SOCAL_BBOX}
+        timezone = "America/Los_Angeles"
+
+        [[areas]]
+        name = "messina"
+        bbox = {MESSINA_BBOX}
+        timezone = "Europe/Rome"
+        coord_mode = "local"
+    """)
+    path = tmp / "deci.toml"
+    path.write_text(
+        textwrap.dedent(f"""
+            [snapshot]
+            default_length_m = {default_length_m}
+            [store]
+            data_dir = "{tmp / 'var'}"
+            database_url = "sqlite:///{tmp / 'var' / 'deci.sqlite'}"
+        """) + areas,
+        encoding="utf-8",
+    )
+    return path
+
+
+def loop_deci(x: np.ndarray, y: np.ndarray, r: np.ndarray) -> float:
+    """DECI of one snapshot, one point at a time (METHOD.md §1-2)."""
+    total = 0.0
+    for i in range(len(x)):
+        if r[i] <= 0:
+            continue
+        near = [j for j in range(len(x)) if math.hypot(x[j] - x[i], y[j] - y[i]) <= r[i]]
+        k = len(near)
+        if k < 2:
+            continue
+        cov = np.cov(np.vstack([x[near], y[near]]), ddof=1)
+        arg = (cov[0, 0] + cov[1, 1]) ** 2 if k == 2 else max(float(np.linalg.det(cov)), 0.0)
+        h = 0.5 * math.log1p(C * arg)
+        total += 1.0 / h if h > 0 else 0.0
+    return total / len(x)
+
+
+def sql_minutes(db: Path) -> pd.DataFrame:
+    with sqlite3.connect(db) as con:
+        return pd.read_sql_query(
+            "SELECT area, minute, deci, ln_deci, n_ships, n_moving, coord_mode FROM minutes ORDER BY area, minute",
+            con,
+        )
+
+
+def check_store_against_loop(tmp: Path, settings, area: str, *, rel: float = 1e-9) -> pd.DataFrame:
+    with Store.open(data_dir=settings.store.data_dir, database_url=settings.store.database_url,
+                    area_timezones={a.name: a.timezone for a in settings.areas}) as store:
+        sql = store.read_minutes(area, source="sql")
+        parquet = store.read_minutes(area, source="parquet")
+        ships = store.read_ships(area, start=sql["minute"].min(), end=sql["minute"].max() + pd.Timedelta(minutes=1))
+    assert len(sql) > 0
+    pd.testing.assert_frame_equal(sql.reset_index(drop=True), parquet.reset_index(drop=True), check_like=True)
+    by_minute = dict(tuple(ships.groupby("minute")))
+    for row in sql.itertuples(index=False):
+        snap = by_minute[row.minute]
+        assert len(snap) == row.n_ships
+        assert int((snap["radius_deg"] > 0).sum()) == row.n_moving
+        expected = loop_deci(snap["x_deg"].to_numpy(), snap["y_deg"].to_numpy(), snap["radius_deg"].to_numpy())
+        assert row.deci == pytest.approx(expected, rel=rel, abs=0.0)
+        assert row.ln_deci == (math.log(expected) if expected > 0 else 0.0) or row.ln_deci == pytest.approx(
+            math.log(expected), rel=1e-12)
+    return sql
+
+
+def test_stonesoup_solent_backfill_sql_equals_parquet_equals_independent_deci(tmp_path: Path) -> None:
+    csv = ais_corpus("stonesoup_solent") / "SolentAIS_20160112_130211.csv"
+    settings = load_settings(write_config(tmp_path, default_length_m=100.0))
+    report = backfill(settings, [str(csv)], area_names=["solent"], progress=False)
+    raw = pd.read_csv(csv)
+    assert report.rows == len(raw)
+    sql = check_store_against_loop(tmp_path, settings, "solent")
+    # Ship counts per minute, independently: distinct MMSIs per minute inside the bbox.
+    t = pd.to_datetime(raw["Time"], utc=True).dt.floor("min")
+    inside = raw["Longitude_degrees"].between(SOLENT_BBOX[0], SOLENT_BBOX[2]) & raw["Latitude_degrees"].between(
+        SOLENT_BBOX[1], SOLENT_BBOX[3])
+    expected = raw[inside].assign(minute=t[inside]).groupby("minute")["MMSI"].nunique()
+    got = sql.set_index("minute")["n_ships"]
+    assert got.index.tolist() == expected.index.tolist()
+    assert got.tolist() == expected.tolist()
+    assert sql["n_moving"].sum() > 0 and (sql["deci"] > 0).any()
+
+
+def test_simpleais_backfill_lengths_from_type5(tmp_path: Path) -> None:
+    log = ais_corpus("simpleais") / "sample.ais"
+    settings = load_settings(write_config(tmp_path))
+    backfill(settings, [str(log)], area_names=["socal"], progress=False)
+    sql = check_store_against_loop(tmp_path, settings, "socal")
+    assert len(sql) >= 7
+    # Without a default length only ships with a type 5 static report can move (r > 0).
+    with Store.open(data_dir=settings.store.data_dir, database_url=settings.store.database_url,
+                    area_timezones={"socal": "America/Los_Angeles"}) as store:
+        ships = store.read_ships("socal", start=sql["minute"].min(), end=sql["minute"].max() + pd.Timedelta(minutes=1))
+    moving = ships[ships["radius_deg"] > 0]
+    assert len(moving) > 0
+    assert moving["length_m"].notna().all() and (moving["length_m"] > 0).all()
+
+
+def live_replay(settings, path: Path, *, drain_every: int = 97, name: str | None = None,
+                stop_after: int | None = None) -> LiveWorker:
+    """Feed ``path`` line by line to a live worker; ``stop_after`` lines stops it as a signal would."""
+    pipeline = Pipeline.open(settings)
+    published: list[tuple[str, object]] = []
+    worker = LiveWorker(pipeline, name or f"replay:{path.name}",
+                        publish=lambda a, row: published.append((a, row["minute"])), drain_every=drain_every)
+    stop = threading.Event()
+
+    def lines():
+        with path.open(encoding="utf-8", errors="replace") as fh:
+            for n, line in enumerate(fh, 1):
+                yield line.rstrip("\n"), 0
+                if stop_after is not None and n >= stop_after:
+                    stop.set()
+
+    worker.run(lines(), stop=stop)
+    pipeline.store.close()
+    worker.published = published  # type: ignore[attr-defined]
+    return worker
+
+
+def test_live_replay_of_simpleais_equals_backfill(tmp_path: Path) -> None:
+    log = ais_corpus("simpleais") / "sample.ais"
+    batch_dir, live_dir = tmp_path / "batch", tmp_path / "live"
+    batch_dir.mkdir()
+    live_dir.mkdir()
+    batch = load_settings(write_config(batch_dir))
+    live = load_settings(write_config(live_dir))
+    backfill(batch, [str(log)], progress=False)
+    worker = live_replay(live, log)
+    a = sql_minutes(batch_dir / "var" / "deci.sqlite")
+    b = sql_minutes(live_dir / "var" / "deci.sqlite")
+    assert len(a) >= 7
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
+    # each minute published once, in order
+    assert [m for _, m in worker.published] == sorted(m for _, m in worker.published)
+    assert len(worker.published) == len(b)
+
+
+def test_live_equals_backfill_on_simulated_traffic_and_restart_continues(tmp_path: Path) -> None:
+    start_ms = 1_514_764_800_000  # 2018-01-01T00:00Z
+    lines = [line for _, line in simulate(MESSINA_BBOX, ships=25, seed=7, start_ms=start_ms, duration_s=20 * 60,
+                                          duplicates=0.05, garbage=0.01)]
+    feed = tmp_path / "sim.nmea"
+    feed.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    batch_dir, live_dir = tmp_path / "batch", tmp_path / "live"
+    batch_dir.mkdir()
+    live_dir.mkdir()
+    backfill(load_settings(write_config(batch_dir)), [str(feed)], progress=False)
+    expected = sql_minutes(batch_dir / "var" / "deci.sqlite")
+    assert len(expected) >= 19 and (expected["coord_mode"] == "local").all()
+
+    # Live, stopped after the first half and restarted on the whole file: continues, recomputes nothing.
+    settings = load_settings(write_config(live_dir))
+    first = live_replay(settings, feed, name="replay:feed", stop_after=len(lines) // 2)
+    done = sql_minutes(live_dir / "var" / "deci.sqlite")
+    assert 0 < len(done) < len(expected)
+    second = live_replay(settings, feed, name="replay:feed")
+    assert second.status.before_checkpoint > 0
+    assert [m for _, m in second.published][0] > [m for _, m in first.published][-1]
+    got = sql_minutes(live_dir / "var" / "deci.sqlite")
+    pd.testing.assert_frame_equal(expected, got, check_exact=True)
+
+
+def test_backfill_twice_gives_the_same_rows(tmp_path: Path) -> None:
+    csv = ais_corpus("stonesoup_solent") / "SolentAIS_20160112_130211.csv"
+    settings = load_settings(write_config(tmp_path, default_length_m=100.0))
+    db = tmp_path / "var" / "deci.sqlite"
+    backfill(settings, [str(csv)], progress=False)
+    first = sql_minutes(db)
+    with sqlite3.connect(db) as con:
+        ships_before = con.execute("SELECT count(*), sum(deci) FROM ships").fetchone()
+        con.execute("DELETE FROM runs")  # forget the checkpoint: the month is computed and written again
+    again = backfill(settings, [str(csv)], progress=False)
+    assert again.months == 1
+    pd.testing.assert_frame_equal(first, sql_minutes(db), check_exact=True)
+    with sqlite3.connect(db) as con:
+        assert con.execute("SELECT count(*), sum(deci) FROM ships").fetchone() == ships_before
+    skipped = backfill(settings, [str(csv)], progress=False)
+    assert skipped.months == 0 and skipped.months_skipped == 1
