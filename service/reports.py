@@ -790,7 +790,9 @@ def chart_daily(summary: Mapping[str, Any]):
     pts = summary["hour_points"]
     t = [datetime.fromisoformat(p["minute"]).astimezone(tz).replace(tzinfo=None) for p in pts]
     ax2 = ax.twinx()
-    ax2.bar(t, [p["n_ships"] for p in pts], width=1 / 24, color="#9ecae1", alpha=0.6, label="ships (n_ships)", zorder=1)
+    ax2.fill_between(t, [p["n_ships"] for p in pts], step="mid", color="#9ecae1", alpha=0.6, linewidth=0,
+                     label="ships (n_ships)", zorder=1)
+    ax2.set_ylim(bottom=0)
     ax2.set_ylabel("ships in the area at that minute (count)")
     ax.set_zorder(ax2.get_zorder() + 1)
     ax.patch.set_visible(False)
@@ -838,6 +840,7 @@ def _save(fig, out: Path, stem: str) -> str:
 
     with matplotlib.rc_context({"svg.hashsalt": f"deci-{stem}", "svg.fonttype": "path"}):
         fig.savefig(out / f"{stem}.png", format="png", metadata={"Software": None})
+        fig.set_layout_engine("none")   # the layout is settled: do not solve it again for the SVG
         buf = io.StringIO()
         fig.savefig(buf, format="svg", metadata={"Date": None, "Creator": None})
     svg = buf.getvalue()
