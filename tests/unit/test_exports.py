@@ -251,3 +251,32 @@ def test_missing_file_is_a_source_error(tmp_path: Path) -> None:
     shutil.copy(ais_corpus("mobiml") / "test_aisdk_20180208_sample.csv", broken)
     with pytest.raises(SourceError):
         read_export(broken)
+
+
+def test_noaa_snake_case_header_gz_and_typed_parquet_times(tmp_path: Path) -> None:
+    text = (
+        "mmsi,base_date_time,longitude,latitude,sog,cog,heading,vessel_name,imo,call_sign,vessel_type,status,"
+        "length,width,draft,cargo,transceiver\n"
+        "367000001,2024-03-01 00:00:05,-70.1,42.1,12.5,45.0,44,ALPHA,,,70,0,180,30,9,70,A\n"
+        "367000002,2024-03-01T00:00:07Z,-70.2,42.2,0.1,360.0,511,BETA,,,37,15,12,4,1,,B\n"
+    )
+    path = tmp_path / "AIS_2024_03_01.csv.gz"
+    path.write_bytes(gzip.compress(text.encode()))
+    got = read_export(path)
+    assert got.format == "noaa_snake"
+    base = round(datetime(2024, 3, 1, tzinfo=UTC).timestamp() * 1000)
+    assert got.positions["time_ms"].tolist() == [base + 5000, base + 7000]
+    assert got.positions["ship_class"].tolist() == ["A", "B"]
+    assert got.positions["nav_status"].tolist() == [0, 15]
+    assert got.statics["length_m"].tolist() == [180.0, 12.0]
+    assert got.statics["name"].tolist() == ["ALPHA", "BETA"]
+    # a Parquet export with a real timestamp column (zone-less = UTC)
+    df = pd.DataFrame({"timestamp": pd.to_datetime(["2024-03-01 00:00:05", "2024-03-01 00:00:07"]),
+                       "mmsi": [367000001, 367000002], "lat": [42.1, 42.2], "lon": [-70.1, -70.2],
+                       "sog": [12.5, 0.1], "cog": [45.0, 10.0], "heading": [44.0, 511.0]})
+    pq_path = tmp_path / "typed.parquet"
+    df.to_parquet(pq_path)
+    got_pq = read_export(pq_path)
+    assert got_pq.format == "plain"
+    assert got_pq.positions["time_ms"].tolist() == [base + 5000, base + 7000]
+    assert np.isnan(got_pq.positions["heading_deg"].iloc[1])
