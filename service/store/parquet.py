@@ -159,7 +159,8 @@ class ParquetStore:
         minute_ns = _utc_ns(frame["minute"])
         day = minute_ns // _DAY_NS
         area_codes, areas = pd.factorize(frame["area"], sort=True)
-        group = area_codes.astype(np.int64) * (day.max() + 1) + day
+        rel_day = day - day.min()
+        group = area_codes.astype(np.int64) * (rel_day.max() + 1) + rel_day
         order = np.argsort(group, kind="stable")
         bounds = np.flatnonzero(np.diff(group[order])) + 1
         pieces = np.split(order, bounds)

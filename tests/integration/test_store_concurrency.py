@@ -57,7 +57,7 @@ def _batch(area: str, b: int, version: int) -> tuple[pd.DataFrame, pd.DataFrame]
     ships = pd.DataFrame(
         {
             "area": area,
-            "minute": np.repeat(minute.to_numpy(), SHIPS_PER_MINUTE),
+            "minute": pd.DatetimeIndex(minute).repeat(SHIPS_PER_MINUTE),
             "mmsi": np.tile(np.arange(SHIPS_PER_MINUTE, dtype=np.int64) + 211_000_000, len(i)),
             "lon": 15.5,
             "lat": 38.1,
@@ -73,11 +73,6 @@ def _batch(area: str, b: int, version: int) -> tuple[pd.DataFrame, pd.DataFrame]
             "entropy": 0.5,
             "deci": float(version),
         }
-    )
-    ships["minute"] = (
-        pd.DatetimeIndex(ships["minute"]).tz_localize("UTC")
-        if ships["minute"].dt.tz is None
-        else ships["minute"]
     )
     return minutes, ships
 

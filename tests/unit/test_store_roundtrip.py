@@ -56,7 +56,7 @@ def minutes_frame(
 def ships_frame(area: str, minutes: pd.Series, per_minute: int, *, seed: int = 0) -> pd.DataFrame:
     """``per_minute`` ships in each of ``minutes``, with NaN, nulls, infinities and big MMSIs."""
     rng = np.random.default_rng(seed)
-    minute = np.repeat(pd.DatetimeIndex(minutes).to_numpy(), per_minute)
+    minute = pd.DatetimeIndex(minutes).tz_convert("UTC").repeat(per_minute)
     n = len(minute)
     mmsi = np.tile(np.arange(per_minute, dtype=np.int64) + 200_000_000, len(minutes))
     mmsi[::per_minute] = BIG_MMSI  # the largest int64 in the first slot of every minute
@@ -75,9 +75,7 @@ def ships_frame(area: str, minutes: pd.Series, per_minute: int, *, seed: int = 0
     return pd.DataFrame(
         {
             "area": area,
-            "minute": pd.DatetimeIndex(minute).tz_localize("UTC")
-            if minute.dtype.kind == "M"
-            else minute,
+            "minute": minute,
             "mmsi": mmsi,
             "lon": rng.uniform(-180, 180, n),
             "lat": rng.uniform(-90, 90, n),
