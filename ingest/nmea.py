@@ -31,13 +31,20 @@ in the USCG format it is the logger's receive time, often on a different
 clock from the station's; off by default), the receive time a live source
 passes to :meth:`NmeaDecoder.feed`, else none.
 
-Multipart messages are reassembled per (source, talker, channel, sequence id):
-fragments must come in order (1, 2, ...); a fragment that does not continue
+Multipart messages are reassembled per (talker, channel, sequence id) within
+one decoder (the tag block's ``s:`` is left out of the key: feeds often put it
+on the first fragment only): fragments must come in order (1, 2, ...); a fragment that does not continue
 its key's pending message, the pending message it interrupts, and pending
 messages older than ``fragment_expiry_s`` of feed time (or still pending at
 :meth:`NmeaDecoder.finish`) are ``orphan_fragment`` rejects, one per
-fragment. Input without any time cannot expire fragments by time: they wait
-for a fragment 1 on the same key or the end of input.
+fragment. Feed time is the latest report time seen; input without any time
+cannot expire fragments by time: they wait for a fragment 1 on the same key or
+the end of input. Satellite feeds whose times jump by minutes between
+fragments need a larger ``fragment_expiry_s``.
+
+Message types come from pyais (types 28-63 have no decoder there: they are
+``decode_error``; type 0, which pyais reads as a type 1 layout, is ignored as
+type 0). An empty payload is a ``malformed_sentence``.
 
 Duplicates (METHOD.md §5): the same payload (hence the same MMSI) within
 ``dedup_window_s`` of its first reception is one report, at the first
@@ -53,7 +60,8 @@ whole degrees (511 = not available); both are mapped to NaN before
 
 Static records: ``length_m = to_bow + to_stern``, NaN when that is 0 or a
 part is not sent; ``ship_type`` 0 ("not available") is NaN; an empty name is
-``None``. Type 24 parts A (name) and B (type, dimensions) are merged per
+``None`` (pyais strips the trailing ``@`` padding). ``ship_type`` is the code
+as sent (pyais's enum folds reserved codes such as 38 into others). Type 24 parts A (name) and B (type, dimensions) are merged per
 MMSI: each part gives a static record with what is known so far.
 """
 
