@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Annotated, Any
 
-from fastapi import Path
-from starlette.requests import HTTPConnection
+from fastapi import Depends, Path
 from sqlalchemy import Engine
+from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
 from service.api.db import ResultCache, StoreVersion
@@ -70,3 +70,6 @@ def get_context(conn: HTTPConnection) -> ApiContext:
 
 
 AREA_PATH = Path(description="area name, as configured (GET /api/v1/areas lists them)", examples=["messina"])
+
+Ctx = Annotated[ApiContext, Depends(get_context)]
+"""The route parameter that receives the app's :class:`ApiContext`."""

@@ -13,6 +13,7 @@ count of ``minutes``, looked up at most once per ``refresh_s``.
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import time
 from collections import OrderedDict
@@ -20,6 +21,7 @@ from collections.abc import Callable, Iterator
 from datetime import datetime
 from typing import Any
 
+import anyio
 from sqlalchemy import Engine, create_engine, event, func, select
 
 from service.store.schema import minutes, ships
@@ -101,48 +103,72 @@ class StoreVersion:
 
 
 class ResultCache:
-    """A small LRU of computed results, each valid for one :class:`StoreVersion` token."""
+    """A small LRU of encoded responses, each valid for one :class:`StoreVersion` token.
 
-    def __init__(self, version: StoreVersion, *, size: int = 256) -> None:
+    :meth:`get` is single-flight: when many requests miss the same key at
+    once, one computes (in a worker thread) and the others wait for it. The
+    cache is bounded by entries and by total bytes.
+    """
+
+    def __init__(self, version: StoreVersion, *, size: int = 256, max_bytes: int = 64 << 20) -> None:
         self._version = version
         self._size = size
+        self._max_bytes = max_bytes
+        self._bytes = 0
         self._items: OrderedDict[tuple, tuple[object, Any]] = OrderedDict()
-        self._lock = threading.Lock()
+        self._locks: dict[tuple, asyncio.Lock] = {}
         self.hits = 0
         self.misses = 0
 
-    def get(self, key: tuple, compute: Callable[[], Any]) -> Any:
-        token = self._version.current()
-        with self._lock:
-            item = self._items.get(key)
-            if item is not None and item[0] == token:
-                self._items.move_to_end(key)
-                self.hits += 1
-                return item[1]
-        value = compute()
-        with self._lock:
-            self.misses += 1
-            self._items[key] = (token, value)
+    @staticmethod
+    def _cost(value: Any) -> int:
+        return len(value) if isinstance(value, (bytes, str)) else 1024
+
+    def _lookup(self, key: tuple, token: object) -> Any:
+        item = self._items.get(key)
+        if item is not None and item[0] == token:
             self._items.move_to_end(key)
-            while len(self._items) > self._size:
-                self._items.popitem(last=False)
+            self.hits += 1
+            return item[1]
+        return None
+
+    async def get(self, key: tuple, compute: Callable[[], Any]) -> Any:
+        """The cached value of ``key`` for the store's current version, else ``compute()`` (never None)."""
+        token = self._version.current()
+        found = self._lookup(key, token)
+        if found is not None:
+            return found
+        lock = self._locks.setdefault(key, asyncio.Lock())
+        async with lock:
+            token = self._version.current()
+            found = self._lookup(key, token)
+            if found is not None:
+                return found
+            value = await anyio.to_thread.run_sync(compute)
+            self.misses += 1
+            old = self._items.pop(key, None)
+            if old is not None:
+                self._bytes -= self._cost(old[1])
+            self._items[key] = (token, value)
+            self._bytes += self._cost(value)
+            while self._items and (len(self._items) > self._size or self._bytes > self._max_bytes):
+                _, (_, dropped) = self._items.popitem(last=False)
+                self._bytes -= self._cost(dropped)
+        if not lock.locked():
+            self._locks.pop(key, None)  # at worst a later miss computes twice: never a wrong value
         return value
 
 
-def area_span(engine: Engine) -> dict[str, tuple[datetime, datetime]]:
-    """First and last stored minute of every area (two index look-ups each)."""
+def area_span(engine: Engine, areas: list[str]) -> dict[str, tuple[datetime | None, datetime | None]]:
+    """First and last stored minute of each area (two primary-key look-ups each)."""
     c = minutes.c
+    out = {}
     with engine.connect() as conn:
-        rows = conn.execute(select(c.area, func.min(c.minute), func.max(c.minute)).group_by(c.area)).all()
-    return {a: (lo, hi) for a, lo, hi in rows}
-
-
-def first_last(engine: Engine, area: str) -> tuple[datetime | None, datetime | None]:
-    c = minutes.c
-    with engine.connect() as conn:
-        lo = conn.execute(select(func.min(c.minute)).where(c.area == area)).scalar()
-        hi = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
-    return lo, hi
+        for area in areas:
+            lo = conn.execute(select(func.min(c.minute)).where(c.area == area)).scalar()
+            hi = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
+            out[area] = (lo, hi)
+    return out
 
 
 def latest_minute(engine: Engine, area: str) -> dict[str, Any] | None:

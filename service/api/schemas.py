@@ -10,6 +10,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+from starlette.responses import Response
 
 Time = str
 
@@ -167,3 +168,14 @@ class ReadyOut(_Model):
     status: Literal["ready"] = "ready"
     store: Literal["ok"] = "ok"
     areas: dict[str, ReadyAreaOut]
+
+
+class JSONBytes(Response):
+    """A JSON body encoded in advance (cached aggregates, pages built without models)."""
+
+    media_type = "application/json"
+
+
+def encode(model: BaseModel) -> bytes:
+    """A response model as the JSON the route would send."""
+    return model.model_dump_json().encode()

@@ -8,14 +8,23 @@ from __future__ import annotations
 
 from typing import Literal
 
-from fastapi import Depends, Query
+from fastapi import Query
 
 from service import aggregates
-from service.api.context import AREA_PATH, ApiContext, get_context
+from service.api.context import AREA_PATH, Ctx
 from service.api.errors import invalid_parameter
 from service.api.params import check_order, iso, parse_date, parse_month
 from service.api.routes import api_router
-from service.api.schemas import DailyOut, DayHourOut, HourlyOut, HourOut, MonthlyOut, MonthOut
+from service.api.schemas import (
+    DailyOut,
+    DayHourOut,
+    HourlyOut,
+    HourOut,
+    JSONBytes,
+    MonthlyOut,
+    MonthOut,
+    encode,
+)
 
 router = api_router()
 
@@ -37,24 +46,24 @@ MONTH_END_Q = Query(None, description="last month YYYY-MM, inclusive")
     "minutes, and how many minutes were covered. Months without minutes are absent.",
     tags=["aggregates"],
 )
-def monthly(
+async def monthly(
+    ctx: Ctx,
     area: str = AREA_PATH,
     start: str | None = MONTH_START_Q,
     end: str | None = MONTH_END_Q,
     scale: Literal["log", "linear"] = SCALE_Q,
-    ctx: ApiContext = Depends(get_context),
-) -> MonthlyOut:
+) -> JSONBytes:
     a = ctx.area(area)
     m0, m1 = parse_month("start", start), parse_month("end", end)
     check_order("start", m0, "end", m1)
 
-    def compute() -> MonthlyOut:
+    def compute() -> bytes:
         with ctx.engine.connect() as conn:
             rows = aggregates.monthly(conn, area, start_month=m0, end_month=m1, scale=scale)
-        return MonthlyOut(area=area, timezone=a.timezone, scale=scale,
-                          items=[MonthOut(**r.as_dict()) for r in rows])
+        return encode(MonthlyOut(area=area, timezone=a.timezone, scale=scale,
+                                 items=[MonthOut(**r.as_dict()) for r in rows]))
 
-    return ctx.cache.get(("monthly", area, m0, m1, scale), compute)
+    return JSONBytes(await ctx.cache.get(("monthly", area, m0, m1, scale), compute))
 
 
 @router.get(
@@ -65,14 +74,14 @@ def monthly(
     "month of `start`..`end` (all months when none is given), with the minutes covered per cell.",
     tags=["aggregates"],
 )
-def hourly(
+async def hourly(
+    ctx: Ctx,
     area: str = AREA_PATH,
     month: str | None = Query(None, description="one month YYYY-MM (not with start/end)"),
     start: str | None = MONTH_START_Q,
     end: str | None = MONTH_END_Q,
     scale: Literal["log", "linear"] = SCALE_Q,
-    ctx: ApiContext = Depends(get_context),
-) -> HourlyOut:
+) -> JSONBytes:
     a = ctx.area(area)
     if month is not None and (start is not None or end is not None):
         raise invalid_parameter("month", "give either month or start/end, not both")
@@ -82,13 +91,13 @@ def hourly(
         m0, m1 = parse_month("start", start), parse_month("end", end)
         check_order("start", m0, "end", m1)
 
-    def compute() -> HourlyOut:
+    def compute() -> bytes:
         with ctx.engine.connect() as conn:
             rows = aggregates.hourly(conn, area, start_month=m0, end_month=m1, scale=scale)
-        return HourlyOut(area=area, timezone=a.timezone, scale=scale,
-                         items=[HourOut(**r.as_dict()) for r in rows])
+        return encode(HourlyOut(area=area, timezone=a.timezone, scale=scale,
+                                items=[HourOut(**r.as_dict()) for r in rows]))
 
-    return ctx.cache.get(("hourly", area, m0, m1, scale), compute)
+    return JSONBytes(await ctx.cache.get(("hourly", area, m0, m1, scale), compute))
 
 
 @router.get(
@@ -100,18 +109,18 @@ def hourly(
     "hour's first minute is the earlier one.",
     tags=["aggregates"],
 )
-def daily(
+async def daily(
+    ctx: Ctx,
     area: str = AREA_PATH,
     date: str = Query(description="YYYY-MM-DD in the area's time zone", examples=["2026-03-01"]),
-    ctx: ApiContext = Depends(get_context),
-) -> DailyOut:
+) -> JSONBytes:
     a = ctx.area(area)
     day = parse_date("date", date)
 
-    def compute() -> DailyOut:
+    def compute() -> bytes:
         with ctx.engine.connect() as conn:
             rows = aggregates.daily(conn, area, day)
         items = [DayHourOut(**{**r.as_dict(), "minute": iso(r.minute)}) for r in rows]  # type: ignore[arg-type]
-        return DailyOut(area=area, timezone=a.timezone, date=day, items=items)
+        return encode(DailyOut(area=area, timezone=a.timezone, date=day, items=items))
 
-    return ctx.cache.get(("daily", area, day), compute)
+    return JSONBytes(await ctx.cache.get(("daily", area, day), compute))

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from fastapi import Depends
+import json
 
-from service.api.context import ApiContext, get_context
+from service.api.context import Ctx
 from service.api.db import area_span
 from service.api.params import iso
 from service.api.routes import api_router
-from service.api.schemas import AreaOut
+from service.api.schemas import AreaOut, JSONBytes
 
 router = api_router()
 
@@ -21,19 +21,22 @@ router = api_router()
     "and last stored minute (null when the store holds none).",
     tags=["areas"],
 )
-def list_areas(ctx: ApiContext = Depends(get_context)) -> list[AreaOut]:
-    spans = ctx.cache.get(("span",), lambda: area_span(ctx.engine))
-    out = []
-    for a in ctx.settings.areas:
-        lo, hi = spans.get(a.name, (None, None))
-        out.append(
-            AreaOut(
-                name=a.name,
-                timezone=a.timezone,
-                coord_mode=ctx.settings.coord_mode_of(a),  # type: ignore[arg-type]
-                geometry=ctx.geometries[a.name],
-                first_minute=iso(lo),
-                last_minute=iso(hi),
+async def list_areas(ctx: Ctx) -> JSONBytes:
+    def compute() -> bytes:
+        spans = area_span(ctx.engine, [a.name for a in ctx.settings.areas])
+        out = []
+        for a in ctx.settings.areas:
+            lo, hi = spans.get(a.name, (None, None))
+            out.append(
+                AreaOut(
+                    name=a.name,
+                    timezone=a.timezone,
+                    coord_mode=ctx.settings.coord_mode_of(a),  # type: ignore[arg-type]
+                    geometry=ctx.geometries[a.name],
+                    first_minute=iso(lo),
+                    last_minute=iso(hi),
+                ).model_dump()
             )
-        )
-    return out
+        return json.dumps(out, separators=(",", ":")).encode()
+
+    return JSONBytes(await ctx.cache.get(("areas",), compute))

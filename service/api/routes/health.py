@@ -4,24 +4,27 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 from fastapi.responses import Response
 from sqlalchemy import text
 
 from service import metrics
-from service.api.context import ApiContext, get_context
+from service.api.context import Ctx
 from service.api.db import area_span
 from service.api.errors import NotReady
 from service.api.params import iso, utc
-from service.api.schemas import ErrorOut, HealthOut, ReadyAreaOut, ReadyOut
+from service.api.schemas import ErrorOut, HealthOut, JSONBytes, ReadyAreaOut, ReadyOut
 
 router = APIRouter(tags=["operations"])
 
 
+_HEALTHY = HealthOut().model_dump_json().encode()
+
+
 @router.get("/healthz", response_model=HealthOut, summary="Process up",
             description="Always 200 while the process serves requests; needs no API key.")
-def healthz() -> HealthOut:
-    return HealthOut()
+async def healthz() -> JSONBytes:
+    return JSONBytes(_HEALTHY)
 
 
 @router.get(
@@ -32,11 +35,11 @@ def healthz() -> HealthOut:
     "api.live_fresh_s seconds ago; otherwise 503 (code not_ready) with the same facts in details.",
     responses={503: {"model": ErrorOut, "description": "store unreachable or no area fresh"}},
 )
-def readyz(ctx: ApiContext = Depends(get_context)) -> ReadyOut:
+def readyz(ctx: Ctx) -> ReadyOut:
     try:
         with ctx.engine.connect() as conn:
             conn.execute(text("SELECT 1"))
-        spans = area_span(ctx.engine)
+        spans = area_span(ctx.engine, [a.name for a in ctx.settings.areas])
     except Exception as exc:
         raise NotReady(f"store unreachable: {type(exc).__name__}", details={"store": "error"}) from None
     now = datetime.now(UTC)

@@ -4,21 +4,37 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 from collections.abc import Iterator
 from typing import Literal
 
-from fastapi import Depends, Path, Query
+import anyio
+from fastapi import Path, Query
 from fastapi.responses import StreamingResponse
 
 from ingest.errors import NotFound
 from service.api import db
-from service.api.context import AREA_PATH, ApiContext, get_context
+from service.api.context import AREA_PATH, Ctx
 from service.api.errors import invalid_parameter
 from service.api.feed import live_dict
-from service.api.params import check_order, decode_cursor, encode_cursor, iso, parse_minute, parse_time, utc
+from service.api.params import (
+    check_order,
+    decode_cursor,
+    encode_cursor,
+    parse_minute,
+    parse_time,
+    utc,
+)
 from service.api.routes import api_router
-from service.api.schemas import LiveOut, MinuteOut, MinutesPage, ShipCollection, ShipFeature, ShipOut, SnapshotOut
+from service.api.schemas import (
+    JSONBytes,
+    LiveOut,
+    MinutesPage,
+    ShipCollection,
+    ShipFeature,
+    SnapshotOut,
+)
 
 router = api_router()
 
@@ -38,25 +54,28 @@ def _ship(row: dict) -> dict:
 @router.get(
     "/areas/{area}/live",
     response_model=LiveOut,
-    response_model_exclude_unset=True,
     summary="Latest closed minute",
     description="The newest stored minute of the area: deci, ln_deci, n_ships, n_moving and age_s, the seconds "
     "since the minute closed. `?ships=true` adds the per-ship rows. 404 when the area has no minute yet.",
     tags=["minutes"],
 )
-def live(
+async def live(
+    ctx: Ctx,
     area: str = AREA_PATH,
     ships: bool = Query(False, description="add the per-ship rows of the minute"),
-    ctx: ApiContext = Depends(get_context),
-) -> LiveOut:
+) -> JSONBytes:
     ctx.area(area)
-    row = db.latest_minute(ctx.engine, area)
-    if row is None:
+    row = await ctx.cache.get(("latest", area), lambda: db.latest_minute(ctx.engine, area) or _NO_MINUTE)
+    if row is _NO_MINUTE:
         raise NotFound(f"area {area!r} has no stored minute yet", details={"area": area})
     out = live_dict(area, row)
     if ships:
-        out["ships"] = [ShipOut(**_ship(s)) for s in db.minute_ships(ctx.engine, area, row["minute"])]
-    return LiveOut(**out)
+        rows = await anyio.to_thread.run_sync(db.minute_ships, ctx.engine, area, row["minute"])
+        out["ships"] = [_ship(s) for s in rows]
+    return JSONBytes(json.dumps(out, separators=(",", ":")).encode())
+
+
+_NO_MINUTE: dict = {}
 
 
 @router.get(
@@ -69,14 +88,14 @@ def live(
     tags=["minutes"],
     responses={200: {"content": {"text/csv": {}}, "description": "JSON page, or CSV with ?format=csv"}},
 )
-def list_minutes(
+async def list_minutes(
+    ctx: Ctx,
     area: str = AREA_PATH,
     start: str | None = START_Q,
     end: str | None = END_Q,
     limit: int | None = Query(None, description="page size: 1..api.max_page_size (default api.default_page_size)"),
     cursor: str | None = Query(None, description="next_cursor of the previous page (opaque)"),
     format: Literal["json", "csv"] = Query("json", description="json (paged) or csv (streamed)"),
-    ctx: ApiContext = Depends(get_context),
 ):
     ctx.area(area)
     t0, t1 = parse_time("start", start), parse_time("end", end)
@@ -93,14 +112,19 @@ def list_minutes(
             headers={"Content-Disposition": f'attachment; filename="{area}-minutes.csv"'},
         )
     size = limit or api.default_page_size
-    rows = db.minutes_page(ctx.engine, area, start=t0, end=t1, after=after, limit=size + 1)
-    more = len(rows) > size
-    rows = rows[:size]
-    items = [
-        MinuteOut(minute=iso(m), deci=d, ln_deci=ln, n_ships=ns, n_moving=nm)  # type: ignore[arg-type]
-        for m, d, ln, ns, nm in rows
-    ]
-    return MinutesPage(area=area, items=items, next_cursor=encode_cursor(rows[-1][0]) if more else None)
+
+    def page() -> bytes:
+        rows = db.minutes_page(ctx.engine, area, start=t0, end=t1, after=after, limit=size + 1)
+        more = len(rows) > size
+        rows = rows[:size]
+        items = [
+            {"minute": utc(m).isoformat(), "deci": d, "ln_deci": ln, "n_ships": ns, "n_moving": nm}
+            for m, d, ln, ns, nm in rows
+        ]
+        body = {"area": area, "items": items, "next_cursor": encode_cursor(rows[-1][0]) if more else None}
+        return json.dumps(body, separators=(",", ":")).encode()
+
+    return JSONBytes(await ctx.cache.get(("minutes", area, t0, t1, after, size), page))
 
 
 def _csv(rows: Iterator[tuple]) -> Iterator[str]:
@@ -128,9 +152,9 @@ def _csv(rows: Iterator[tuple]) -> Iterator[str]:
     tags=["minutes"],
 )
 def snapshot(
+    ctx: Ctx,
     area: str = AREA_PATH,
     minute: str = Path(description="the minute's start, ISO 8601, e.g. 2026-03-01T12:00:00Z", examples=["2026-03-01T12:00:00Z"]),
-    ctx: ApiContext = Depends(get_context),
 ) -> SnapshotOut:
     ctx.area(area)
     at = parse_minute("minute", minute)

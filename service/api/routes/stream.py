@@ -10,15 +10,15 @@ objects as text messages, resuming with ``?after=``.
 from __future__ import annotations
 
 import json
-from contextlib import aclosing
 from collections.abc import AsyncIterator
+from contextlib import aclosing
 from datetime import datetime
 
 import anyio
-from fastapi import Depends, Header, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import Header, Query, Request, WebSocket, WebSocketDisconnect
 from fastapi.responses import StreamingResponse
 
-from service.api.context import AREA_PATH, ApiContext, get_context
+from service.api.context import AREA_PATH, Ctx
 from service.api.feed import live_dict, sse_event
 from service.api.params import parse_time
 from service.api.routes import api_router
@@ -39,11 +39,11 @@ AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every st
     tags=["feed"],
 )
 async def stream(
+    ctx: Ctx,
     request: Request,
     area: str = AREA_PATH,
     after: str | None = AFTER_Q,
     last_event_id: str | None = Header(None, alias="Last-Event-ID", description="the id of the last event seen"),
-    ctx: ApiContext = Depends(get_context),
 ) -> StreamingResponse:
     ctx.area(area)
     resume: datetime | None = (
@@ -69,10 +69,10 @@ async def stream(
 
 @router.websocket("/areas/{area}/ws", name="live feed (WebSocket)")
 async def websocket_feed(
+    ctx: Ctx,
     websocket: WebSocket,
     area: str,
     after: str | None = None,
-    ctx: ApiContext = Depends(get_context),
 ) -> None:
     """The SSE feed's twin: one text message (the /live JSON) per closed minute; ``?after=ISO`` resumes."""
     from ingest.errors import DeciError

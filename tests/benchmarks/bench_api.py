@@ -1,0 +1,191 @@
+"""API latency under load, and the live feed's delay, against a real `deci serve` process.
+
+A SQLite store holds a year of minutes (525,600 rows) for one area, written
+through :class:`service.store.Store`. 50 concurrent loopback clients (httpx,
+keep-alive) hit each endpoint for 60 s (10 s with ``DECI_BENCH_QUICK=1``):
+``/healthz`` (the baseline: the cost of the HTTP stack alone), ``/monthly``,
+``/hourly``, ``/minutes`` (one day, 1440 rows) and ``/live``. Then a writer
+appends one minute a second while an SSE client follows the feed: the delay
+is from the write's commit to the event's arrival.
+
+Targets: p99 < 100 ms for the aggregates, < 50 ms for /live, feed delay < 1 s,
+no errors. Run: ``python -m tests.benchmarks api``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pandas as pd
+
+from service.store import Store
+
+AREA = "messina"
+TZ = "Europe/Rome"
+YEAR_START = datetime(2025, 1, 1, tzinfo=UTC)
+CLIENTS = 50
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _minutes(start: datetime, n: int, seed: int) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    minute = pd.date_range(start, periods=n, freq="60s", tz="UTC")
+    deci = np.exp(rng.normal(-2.0, 0.5, n))
+    n_ships = rng.integers(1, 41, n)
+    return pd.DataFrame({
+        "area": AREA, "minute": minute, "deci": deci, "ln_deci": np.log(deci),
+        "n_ships": n_ships, "n_moving": n_ships // 2, "coord_mode": "degrees",
+    })
+
+
+def build_store(folder: Path, n: int) -> tuple[str, float]:
+    url = f"sqlite:///{folder / 'deci.sqlite'}"
+    started = time.perf_counter()
+    with Store.open(data_dir=folder, database_url=url, area_timezones={AREA: TZ}) as store:
+        store.write(_minutes(YEAR_START, n, seed=1))
+    return url, time.perf_counter() - started
+
+
+async def _load(base: str, path: str, duration_s: float) -> dict:
+    latencies: list[float] = []
+    errors = 0
+    stop_at = time.perf_counter() + duration_s
+    limits = httpx.Limits(max_connections=CLIENTS, max_keepalive_connections=CLIENTS)
+    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=10.0) as client:
+
+        async def worker() -> None:
+            nonlocal errors
+            while time.perf_counter() < stop_at:
+                t0 = time.perf_counter()
+                try:
+                    resp = await client.get(path)
+                    await resp.aread()
+                    ok = resp.status_code == 200
+                except httpx.HTTPError:
+                    ok = False
+                latencies.append(time.perf_counter() - t0)
+                errors += not ok
+
+        await asyncio.gather(*(worker() for _ in range(CLIENTS)))
+    lat = np.array(latencies) * 1000
+    return {"n": len(lat), "rps": len(lat) / duration_s, "p50_ms": float(np.percentile(lat, 50)),
+            "p99_ms": float(np.percentile(lat, 99)), "errors": errors}
+
+
+def feed_delay(base: str, url: str, folder: Path, last: datetime, n: int) -> dict:
+    received: dict[str, float] = {}
+    written: dict[str, float] = {}
+    ready = threading.Event()
+    done = threading.Event()
+    want = {(last + timedelta(minutes=k + 1)).isoformat() for k in range(n)}
+
+    def listen() -> None:
+        with httpx.stream("GET", f"{base}/api/v1/areas/{AREA}/stream", timeout=30.0) as resp:
+            for line in resp.iter_lines():
+                if line.startswith("id:"):
+                    ready.set()
+                    key = line[3:].strip()
+                    received.setdefault(key, time.perf_counter())
+                    if want <= received.keys():
+                        done.set()
+                        return
+
+    listener = threading.Thread(target=listen, daemon=True)
+    listener.start()
+    ready.wait(30)
+    with Store.open(data_dir=folder, database_url=url, area_timezones={AREA: TZ}) as store:
+        rows = _minutes(last + timedelta(minutes=1), n, seed=2)
+        for i in range(n):
+            store.write(rows.iloc[[i]].reset_index(drop=True))
+            written[rows["minute"].iloc[i].isoformat()] = time.perf_counter()
+            time.sleep(1.0)
+    done.wait(30)
+    delays = [received[k] - written[k] for k in written if k in received]
+    return {"events": len(delays), "missing": n - len(delays), "p50_s": statistics.median(delays) if delays else None,
+            "max_s": max(delays) if delays else None}
+
+
+def main(argv: list[str]) -> None:
+    quick = os.environ.get("DECI_BENCH_QUICK") == "1"
+    duration_s = 10.0 if quick else 60.0
+    n = 525_600
+    with tempfile.TemporaryDirectory(prefix="deci-bench-") as tmp:
+        folder = Path(tmp)
+        url, build_s = build_store(folder, n)
+        print(f"store: {n} minutes of one area written in {build_s:.1f} s")
+        config = folder / "bench.toml"
+        config.write_text(
+            f'[store]\ndata_dir = "{folder}"\ndatabase_url = "{url}"\n'
+            f'[[areas]]\nname = "{AREA}"\nbbox = [15.45, 37.90, 15.80, 38.35]\ntimezone = "{TZ}"\n',
+            encoding="utf-8",
+        )
+        port = _free_port()
+        base = f"http://127.0.0.1:{port}"
+        proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(config), "--port", str(port)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    if httpx.get(base + "/healthz", timeout=1).status_code == 200:
+                        break
+                except httpx.TransportError:
+                    pass
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError("server did not start")
+                time.sleep(0.1)
+            day = "2025-06-15"
+            paths = {
+                "healthz (baseline)": "/healthz",
+                "monthly": f"/api/v1/areas/{AREA}/monthly",
+                "hourly (year)": f"/api/v1/areas/{AREA}/hourly?start=2025-01&end=2025-12",
+                "minutes (one day)": f"/api/v1/areas/{AREA}/minutes?start={day}T00:00:00Z&end=2025-06-16T00:00:00Z",
+                "live": f"/api/v1/areas/{AREA}/live",
+            }
+            for path in paths.values():  # warm up (first aggregate fills the cache)
+                httpx.get(base + path, timeout=30)
+            first = time.perf_counter()
+            httpx.get(base + f"/api/v1/areas/{AREA}/monthly?scale=linear", timeout=30)
+            cold_ms = (time.perf_counter() - first) * 1000
+            print(f"cold /monthly?scale=linear over the year (no cache): {cold_ms:.0f} ms")
+            print(f"{CLIENTS} concurrent clients, {duration_s:.0f} s each")
+            baseline = None
+            for name, path in paths.items():
+                r = asyncio.run(_load(base, path, duration_s))
+                baseline = baseline or r
+                print(f"  {name:22s} {r['rps']:7.0f} req/s  p50 {r['p50_ms']:6.1f} ms  p99 {r['p99_ms']:6.1f} ms  "
+                      f"errors {r['errors']}  (p99 x{r['p99_ms'] / baseline['p99_ms']:.2f} of baseline, "
+                      f"throughput x{r['rps'] / baseline['rps']:.2f})")
+            last = YEAR_START + timedelta(minutes=n - 1)
+            f = feed_delay(base, url, folder, last, 5 if quick else 20)
+            print(f"  feed: {f['events']} events, {f['missing']} missing, delay p50 {f['p50_s']:.3f} s, "
+                  f"max {f['max_s']:.3f} s (write commit -> SSE event; poll every api.stream_poll_s)")
+        finally:
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
