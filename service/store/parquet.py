@@ -18,6 +18,11 @@ the old file with :func:`os.replace`. A reader opens either the old or the new
 file, never a partial one, and files are never deleted, so a listed file can
 always be opened. Writers of one (table, area) are serialised by an advisory
 file lock, so two processes never lose each other's rows.
+
+NaN and nulls, as in SQL: a NaN in a nullable float column is stored as a
+Parquet null and read back as NaN; ``+inf``/``-inf`` are stored as they are;
+a null string is a null and reads back as ``None``. Columns that must be known
+are non-nullable fields of the schema.
 """
 
 from __future__ import annotations
