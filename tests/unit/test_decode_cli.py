@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import doctest
 import gzip
 import json
 import subprocess
@@ -10,9 +9,6 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-import pytest
-
-import ingest.nmea
 from tests.conftest import ais_corpus
 from tests.integration.test_decode_corpora import independent_messages
 
@@ -127,9 +123,3 @@ def test_help_names_the_output_keys():
     assert proc.returncode == 0
     for word in ("--stats", "--keep-rejects", "--config", "sog_knots", "length_m", "stdin"):
         assert word in proc.stdout
-
-
-@pytest.mark.parametrize("module", [ingest.nmea])
-def test_module_examples_pass(module):
-    result = doctest.testmod(module, verbose=False, report=True)
-    assert result.attempted > 0 and result.failed == 0

@@ -595,3 +595,12 @@ def test_decode_paths_reads_compressed_files_and_directories(tmp_path):
     assert result.positions.mmsi.tolist() == [211000010, 211000011, 211000012, 211000013]
     assert len(result.records) == 4 and result.stats.positions == 4
     assert Counter(result.minute_stats.positions.tolist()) == Counter({4: 1})
+
+
+def test_module_examples_pass():
+    import doctest
+
+    import ingest.nmea
+
+    result = doctest.testmod(ingest.nmea, verbose=False, report=True)
+    assert result.attempted > 0 and result.failed == 0
