@@ -23,7 +23,14 @@ from service import reports
 from service.api.app import create_app
 from service.settings import load_settings
 from service.store import open_store
-from tests.unit.test_reports import AREA, TZ, assert_same_report, make_minutes, make_ships, make_stats
+from tests.unit.test_reports import (
+    AREA,
+    TZ,
+    assert_same_report,
+    make_minutes,
+    make_ships,
+    make_stats,
+)
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 

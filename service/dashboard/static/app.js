@@ -406,7 +406,9 @@
       var d = "", prev = null;
       items.forEach(function (it) {
         var t = new Date(it.minute).getTime();
-        d += (prev === null || t - prev > 180000 ? "M" : "L") + X(t).toFixed(1) + "," + yOf(valueOf(it)).toFixed(1);
+        var xy = X(t).toFixed(1) + "," + yOf(valueOf(it)).toFixed(1);
+        // a new segment after a gap starts with a dot, so that isolated minutes stay visible
+        d += prev === null || t - prev > 180000 ? "M" + xy + "h0.01" : "L" + xy;
         prev = t;
       });
       return d;
@@ -488,11 +490,11 @@
     var gid = "heat-ramp";
     var defs = el("defs", null, svg), lg = el("linearGradient", { id: gid }, defs);
     VIRIDIS.forEach(function (c, i) { el("stop", { offset: (i / (VIRIDIS.length - 1) * 100) + "%", "stop-color": c }, lg); });
-    var rx = W - m.r - 220;
+    var rx = W - m.r - 190;
     el("rect", { x: rx, y: yb + 6, width: 150, height: 10, fill: "url(#" + gid + ")" }, axis);
     text(axis, rx - 6, yb + 15, fmt(lo, 2), { "text-anchor": "end" });
     text(axis, rx + 156, yb + 15, fmt(hi, 2), {});
-    text(axis, rx + 75, yb + 32, "mean " + LN_LABEL, { "text-anchor": "middle" });
+    text(axis, W - m.r, yb + 32, "mean " + LN_LABEL, { "text-anchor": "end" });
   }
 
   // ------------------------------------------------------------------ monthly table
