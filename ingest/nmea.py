@@ -107,6 +107,9 @@ __all__ = [
 EPOCH_MS_THRESHOLD = 100_000_000_000
 """An epoch at or above this is in milliseconds (1e11 s is the year 5138; 1e11 ms is 1973)."""
 
+MAX_TIME_MS = 253_402_300_799_999
+"""The last millisecond of the year 9999: later "times" are not times (and cannot be printed)."""
+
 POSITION_TYPES = frozenset({1, 2, 3, 18, 19, 27})
 STATIC_TYPES = frozenset({5, 19, 24})
 CLASS_OF_TYPE = {1: "A", 2: "A", 3: "A", 5: "A", 27: "A", 18: "B", 19: "B", 24: "B"}
@@ -205,6 +208,8 @@ def _parse_tag_block(text: str) -> tuple[bool, int | None, str | None]:
             if not math.isfinite(number) or number < 0:
                 return False, None, None
             c_ms = epoch_to_ms(number)
+            if c_ms > MAX_TIME_MS:
+                return False, None, None
         elif key == "s":
             source = value
     return True, c_ms, source
@@ -221,7 +226,10 @@ def _split_epoch(s: str) -> tuple[int | None, str]:
         return None, s
     if not math.isfinite(number) or number < 0:
         return None, s
-    return epoch_to_ms(number), parts[1]
+    time_ms = epoch_to_ms(number)
+    if time_ms > MAX_TIME_MS:
+        return None, s
+    return time_ms, parts[1]
 
 
 def line_time_ms(line: str) -> int | None:
@@ -266,7 +274,8 @@ def _trailing_epoch_ms(tail: str) -> int | None:
     """The last comma field after the checksum when it is a unix time (USCG/AISHub)."""
     last = tail.rsplit(",", 1)[-1].strip()
     if last.isdigit() and 9 <= len(last) <= 13:
-        return epoch_to_ms(float(last))
+        time_ms = epoch_to_ms(float(last))
+        return time_ms if time_ms <= MAX_TIME_MS else None
     return None
 
 

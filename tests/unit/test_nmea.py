@@ -304,6 +304,19 @@ def test_tag_block_time_in_seconds_and_milliseconds_and_source():
     assert d.take_positions().time_ms.tolist() == [T0_MS, T0_MS + 123]
 
 
+def test_times_past_the_year_9999_are_not_times():
+    data, fill = pos_payload()
+    s = sentence(data, fill)
+    d = NmeaDecoder(records=True, trailing_epoch=True)
+    d.feed(tag("c:999999999999999") + s)  # 1e15 ms: year 33658
+    d.feed(f"99999999999.5 {s}")  # seconds, year 5138: fine
+    d.feed(f"9999999999999999 {s}")  # not an epoch
+    d.feed(s + ",999999999999")  # 12 digits: milliseconds by magnitude
+    records = d.take_records()
+    assert d.stats.rejected == {"bad_tag_block": 1, "not_ais": 1}
+    assert [r["time"] for r in records] == ["5138-11-16T09:46:39.500Z", "2001-09-09T01:46:39.999Z"]
+
+
 def test_epoch_magnitude_rule():
     assert epoch_to_ms(1452468552.938) == 1452468552938
     assert epoch_to_ms(1452468552938) == 1452468552938
