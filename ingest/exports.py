@@ -45,6 +45,8 @@ Rules
   class column means Class A. Rows of other kinds of station (base station,
   AtoN, SAR aircraft, ...) are not vessels: they are counted as
   ``not_a_vessel`` and kept out, as their NMEA messages (types 4, 21, 9) are.
+* The rejects file keeps a rejected row's columns that the format uses (a
+  row with the wrong number of fields: its whole text).
 * Statics: a clean row with a length (``Length`` > 0) gives a static record
   (``msg_type`` 0, only ``length_m``, ``name`` and ``ship_type`` known); a
   ship's repeated identical static values are emitted once per block.
@@ -64,6 +66,7 @@ from typing import IO, Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
@@ -202,27 +205,75 @@ def _choose_format(header: list[str], columns: Mapping[str, Any] | None, where: 
 
 
 # --------------------------------------------------------------------------- normalisation
+#
+# Columns stay pyarrow arrays: a clean block is converted by pyarrow casts
+# (fast, vectorised); only a block whose cast fails (a stray non-numeric
+# value, mixed time formats) takes the slower per-value pandas path.
+
+_NULLS_LOWER = [s.lower() for s in NULL_STRINGS]
 
 
-def _numeric(raw: pd.Series) -> tuple[np.ndarray, np.ndarray]:
+def _is_text(t: pa.DataType) -> bool:
+    return pa.types.is_string(t) or pa.types.is_large_string(t)
+
+
+def _numeric(arr: pa.Array) -> tuple[np.ndarray, np.ndarray]:
     """Floats (NaN where empty) and a mask of present-but-not-numeric values."""
-    if pd.api.types.is_numeric_dtype(raw.dtype) and not pd.api.types.is_bool_dtype(raw.dtype):
-        return raw.to_numpy(dtype=np.float64, na_value=np.nan), np.zeros(len(raw), dtype=bool)
+    n = len(arr)
+    t = arr.type
+    if pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_decimal(t) or pa.types.is_null(t):
+        return np.asarray(pc.cast(arr, pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64), \
+            np.zeros(n, dtype=bool)
+    if not _is_text(t):
+        arr = pc.cast(arr, pa.string())
+    trimmed = pc.utf8_trim_whitespace(arr)
+    try:
+        return np.asarray(pc.cast(trimmed, pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64), \
+            np.zeros(n, dtype=bool)
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+        pass
+    raw = pd.Series(trimmed.to_numpy(zero_copy_only=False), dtype=object)
     num = pd.to_numeric(raw, errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
-    present = raw.notna().to_numpy()
-    return num, present & np.isnan(num) & ~raw.astype(str).str.strip().str.lower().isin(
-        [s.lower() for s in NULL_STRINGS]).to_numpy()
+    present = raw.notna().to_numpy() & ~raw.astype(str).str.lower().isin(_NULLS_LOWER).to_numpy()
+    return num, present & np.isnan(num)
 
 
-def _times_ms(raw: pd.Series, time_format: str | None) -> np.ndarray:
+def _epoch_ms(num: np.ndarray) -> np.ndarray:
+    """Unix seconds, or ms when above 1e11, to ms."""
+    return np.where(num > 1e11, num, num * 1000.0).round()
+
+
+def _timestamp_ms(arr: pa.Array) -> np.ndarray:
+    """A pyarrow timestamp array (zone-less = UTC) to unix ms as float, NaN where null."""
+    ms = pc.cast(pc.cast(arr, pa.timestamp("ms", tz=arr.type.tz), safe=False), pa.int64())
+    return np.asarray(pc.cast(ms, pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64)
+
+
+def _times_ms(arr: pa.Array, time_format: str | None) -> np.ndarray:
     """Unix ms as float, NaN where empty or unparseable; zone-less times are UTC."""
-    if pd.api.types.is_datetime64_any_dtype(raw.dtype):
-        return _ms_of(pd.to_datetime(raw, utc=True))
+    t = arr.type
+    if pa.types.is_timestamp(t):
+        return _timestamp_ms(arr)
+    if pa.types.is_date(t):
+        return _timestamp_ms(pc.cast(arr, pa.timestamp("ms")))
+    if not _is_text(t):
+        num, _bad = _numeric(arr)
+        return _epoch_ms(num)
+    arr = pc.utf8_trim_whitespace(arr)
     if time_format is None:
-        num, _bad = _numeric(raw)
-        if raw.notna().any() and np.all(np.isfinite(num[raw.notna().to_numpy()])):
-            return np.where(num > 1e11, num, num * 1000.0).round()
-        time_format = "ISO8601"
+        try:
+            return _epoch_ms(np.asarray(pc.cast(arr, pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64))
+        except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+            time_format = "ISO8601"
+    if time_format == "ISO8601":
+        for target in (pa.timestamp("ms"), pa.timestamp("ms", tz="UTC")):
+            try:
+                return _timestamp_ms(pc.cast(arr, target))
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+                continue
+    elif "%" in time_format and "%f" not in time_format:
+        return _timestamp_ms(pc.strptime(arr, format=time_format, unit="ms", error_is_null=True))
+    raw = pd.Series(arr.to_numpy(zero_copy_only=False), dtype=object)
     return _ms_of(pd.to_datetime(raw, format=time_format, utc=True, errors="coerce"))
 
 
@@ -234,30 +285,43 @@ def _ms_of(ts: pd.Series) -> np.ndarray:
     return ms
 
 
-def _nav_status(raw: pd.Series | None, n: int, text: bool) -> tuple[np.ndarray, np.ndarray]:
-    if raw is None:
+def _lookup(arr: pa.Array, table: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Case-insensitive lookup of text values: (index into table keys or -1, is_null, found)."""
+    text = arr if _is_text(arr.type) else pc.cast(arr, pa.string())
+    lower = pc.utf8_lower(pc.utf8_trim_whitespace(text))
+    keys = list(table)
+    idx = np.asarray(pc.fill_null(pc.index_in(lower, value_set=pa.array(keys)), -1).to_numpy(zero_copy_only=False),
+                     dtype=np.int64)
+    null = np.asarray(pc.fill_null(pc.or_(pc.is_null(lower), pc.is_in(lower, value_set=pa.array(_NULLS_LOWER))),
+                                   True).to_numpy(zero_copy_only=False), dtype=bool)
+    return idx, null, idx >= 0
+
+
+def _nav_status(arr: pa.Array | None, n: int, text: bool) -> tuple[np.ndarray, np.ndarray]:
+    if arr is None:
         return np.full(n, -1, dtype=np.int16), np.zeros(n, dtype=bool)
     if text:
-        codes = raw.astype(str).str.strip().str.lower().map(DMA_NAV_STATUS)
-        return codes.fillna(-1).to_numpy(dtype=np.int16), np.zeros(n, dtype=bool)
-    num, bad = _numeric(raw)
-    ok = np.isfinite(num) & (num >= 0) & (num <= 15) & (num == np.floor(num))
+        idx, _null, found = _lookup(arr, DMA_NAV_STATUS)
+        codes = np.asarray(list(DMA_NAV_STATUS.values()), dtype=np.int16)
+        return np.where(found, codes[np.maximum(idx, 0)], -1).astype(np.int16), np.zeros(n, dtype=bool)
+    num, bad = _numeric(arr)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(num) & (num >= 0) & (num <= 15) & (num == np.floor(num))
     return np.where(ok, num, -1).astype(np.int16), bad
 
 
-def _ship_class(raw: pd.Series | None, n: int) -> tuple[np.ndarray, np.ndarray]:
+def _ship_class(arr: pa.Array | None, n: int) -> tuple[np.ndarray, np.ndarray]:
     """Class "A"/"B" per row and a mask of rows that are not vessels."""
-    if raw is None:
+    if arr is None:
         return np.full(n, "A", dtype=object), np.zeros(n, dtype=bool)
-    key = raw.astype(str).str.strip().str.lower()
-    mapped = key.map(CLASS_VALUES)
-    empty = raw.isna().to_numpy() | key.isin([s.lower() for s in NULL_STRINGS]).to_numpy()
-    not_vessel = mapped.isna().to_numpy() & ~empty
-    return mapped.fillna("A").to_numpy(dtype=object), not_vessel
+    idx, null, found = _lookup(arr, CLASS_VALUES)
+    values = np.asarray(list(CLASS_VALUES.values()), dtype=object)
+    cls = np.where(found, values[np.maximum(idx, 0)], "A").astype(object)
+    return cls, ~found & ~null
 
 
 class _Normaliser:
-    """Turns raw column frames into positions/statics, counting rejects and duplicates."""
+    """Turns raw column blocks into positions/statics, counting rejects and duplicates."""
 
     def __init__(self, fmt: ExportFormat, rejects: RejectCounter, source: str) -> None:
         self.fmt = fmt
@@ -265,9 +329,11 @@ class _Normaliser:
         self.source = source
         self._prev_keys: pd.DataFrame | None = None
 
-    def __call__(self, raw: pd.DataFrame) -> ExportResult:
-        fmt, n = self.fmt, len(raw)
-        cols = {f: raw[c] for f, c in fmt.columns.items() if c in raw.columns}
+    def __call__(self, block: pa.RecordBatch | pa.Table) -> ExportResult:
+        fmt, n = self.fmt, block.num_rows
+        names = block.schema.names
+        cols = {f: block.column(names.index(c)) for f, c in fmt.columns.items() if c in names}
+        cols = {f: (c.combine_chunks() if isinstance(c, pa.ChunkedArray) else c) for f, c in cols.items()}
         malformed = np.zeros(n, dtype=bool)
         nums: dict[str, np.ndarray] = {}
         for f in ("mmsi", "lat", "lon", "sog_knots", "cog_deg", "heading_deg", "length_m", "ship_type"):
@@ -285,54 +351,68 @@ class _Normaliser:
         frame = pd.DataFrame({
             "time_ms": time_ms, "mmsi": nums["mmsi"], "msg_type": np.zeros(n, dtype=np.int16),
             "lat": nums["lat"], "lon": nums["lon"], "sog_knots": nums["sog_knots"], "cog_deg": nums["cog_deg"],
-            "heading_deg": nums["heading_deg"], "nav_status": nav, "ship_class": cls,
+            "heading_deg": nums["heading_deg"], "nav_status": nav, "ship_class": pd.Series(cls, dtype=object),
             "length_m": nums["length_m"], "ship_type": nums["ship_type"],
-            "name": cols["name"].to_numpy(dtype=object) if "name" in cols else np.full(n, None, dtype=object),
-        }, index=raw.index)
+        })
         pre = np.full(n, "", dtype=object)
         pre[not_vessel] = NOT_A_VESSEL
         pre[malformed] = str(Reason.MALFORMED_ROW)
         first_pass = pre == ""
         clean, reasons = validate_position_frame(frame.loc[first_pass])
-        all_reasons = pd.concat([pd.Series(pre[~first_pass], index=raw.index[~first_pass], dtype=object), reasons])
+        all_reasons = pd.concat([pd.Series(pre[~first_pass], index=frame.index[~first_pass], dtype=object),
+                                 reasons])
         if not all_reasons.empty:
             all_reasons = all_reasons.sort_index()
-            self.rejects.add_frame(all_reasons, raw.loc[all_reasons.index], source=self.source)
+            raw_rows = block.take(pa.array(all_reasons.index.to_numpy(dtype=np.int64))).to_pandas()
+            raw_rows.index = all_reasons.index
+            self.rejects.add_frame(all_reasons, raw_rows, source=self.source)
 
-        # duplicates: same MMSI, time and position; first kept
-        keys = clean[["mmsi", "time_ms", "lat", "lon"]]
-        dup = keys.duplicated(keep="first").to_numpy()
-        if self._prev_keys is not None and len(self._prev_keys) and len(keys):
-            seen = keys.merge(self._prev_keys.drop_duplicates(), how="left", indicator=True)["_merge"]
-            dup = dup | (seen == "both").to_numpy()
-        self._prev_keys = keys.reset_index(drop=True)
+        # duplicates: same MMSI, time and position; the first kept, also across the previous block
+        keys = clean[["mmsi", "time_ms", "lat", "lon"]].reset_index(drop=True)
+        prev = self._prev_keys
+        if prev is not None and len(prev) and len(keys):
+            prev = prev[prev["time_ms"].to_numpy() >= keys["time_ms"].min()]
+            both = pd.concat([prev, keys], ignore_index=True)
+            dup = both.duplicated(keep="first").to_numpy()[len(prev):]
+        else:
+            dup = keys.duplicated(keep="first").to_numpy()
+        self._prev_keys = keys
         clean = clean.loc[~dup]
         positions = clean[list(POSITION_COLUMNS)].astype(POSITION_COLUMNS).reset_index(drop=True)
-        statics = self._statics(clean)
+        statics = self._statics(clean, cols.get("name"))
         return ExportResult(positions, statics, n, int(dup.sum()), int(len(all_reasons)), fmt.name)
 
     @staticmethod
-    def _statics(clean: pd.DataFrame) -> pd.DataFrame:
+    def _statics(clean: pd.DataFrame, name_col: pa.Array | None) -> pd.DataFrame:
         length = clean["length_m"].to_numpy(dtype=np.float64)
         has = np.isfinite(length) & (length > 0)
         if not np.any(has):
             return empty_frame(STATIC_COLUMNS)
-        s = clean.loc[has, ["time_ms", "mmsi", "ship_class", "name", "ship_type", "length_m"]]
-        s = s.sort_values(["mmsi", "time_ms"], kind="stable")
-        vals = s[["mmsi", "length_m", "ship_type"]].to_numpy(dtype=np.float64)
-        name = s["name"].astype(object).where(s["name"].notna(), None).to_numpy(dtype=object)
+        s = clean.loc[has, ["time_ms", "mmsi", "ship_class", "ship_type", "length_m"]]
+        block_rows = s.index.to_numpy(dtype=np.int64)  # clean keeps the block's row numbers
+        if name_col is not None:
+            enc = pc.dictionary_encode(name_col.take(pa.array(block_rows)))
+            name_code = np.asarray(pc.fill_null(enc.indices, -1).to_numpy(zero_copy_only=False), dtype=np.int64)
+            name_values = np.asarray(enc.dictionary.to_pylist() + [None], dtype=object)
+        else:
+            name_code = np.full(len(s), -1, dtype=np.int64)
+            name_values = np.asarray([None], dtype=object)
+        order = np.lexsort((s["time_ms"].to_numpy(), s["mmsi"].to_numpy()))
+        vals = np.column_stack((s["mmsi"].to_numpy(dtype=np.float64), s["length_m"].to_numpy(dtype=np.float64),
+                                s["ship_type"].to_numpy(dtype=np.float64), name_code.astype(np.float64)))[order]
         same = np.zeros(len(s), dtype=bool)
         if len(s) > 1:
             eq = (vals[1:] == vals[:-1]) | (np.isnan(vals[1:]) & np.isnan(vals[:-1]))
-            same[1:] = eq.all(axis=1) & (name[1:] == name[:-1])
-        s = s.loc[~same]
+            same[1:] = eq.all(axis=1)
+        pick = order[~same]
         out = pd.DataFrame({
-            "time_ms": s["time_ms"].to_numpy(dtype=np.int64), "mmsi": s["mmsi"].to_numpy(dtype=np.int64),
-            "msg_type": np.zeros(len(s), dtype=np.int16), "ship_class": s["ship_class"].to_numpy(dtype=object),
-            "name": s["name"].astype(object).where(s["name"].notna(), None).to_numpy(dtype=object),
-            "ship_type": s["ship_type"].to_numpy(dtype=np.float64),
+            "time_ms": s["time_ms"].to_numpy(dtype=np.int64)[pick], "mmsi": s["mmsi"].to_numpy(dtype=np.int64)[pick],
+            "msg_type": np.zeros(pick.size, dtype=np.int16),
+            "ship_class": pd.Series(s["ship_class"].to_numpy(dtype=object)[pick], dtype=object),
+            "name": pd.Series(name_values[name_code[pick]], dtype=object),
+            "ship_type": s["ship_type"].to_numpy(dtype=np.float64)[pick],
             "to_bow_m": np.nan, "to_stern_m": np.nan, "to_port_m": np.nan, "to_starboard_m": np.nan,
-            "length_m": s["length_m"].to_numpy(dtype=np.float64),
+            "length_m": s["length_m"].to_numpy(dtype=np.float64)[pick],
         })
         return out.astype(STATIC_COLUMNS)
 
@@ -374,18 +454,20 @@ def _header(stream: IO[bytes]) -> tuple[list[str], bytes]:
     return next(csv.reader([text])), line
 
 
-def _csv_blocks(stream: IO[bytes], header: list[str], block_bytes: int,
-                on_invalid: Any) -> Iterator[pd.DataFrame]:
+def _csv_blocks(stream: IO[bytes], header: list[str], block_bytes: int, on_invalid: Any,
+                fmt: ExportFormat) -> Iterator[pa.RecordBatch]:
+    """Record batches of the format's columns only, every value as text (empty = null)."""
     names = [h.strip() or f"_column{i}" for i, h in enumerate(header)]
+    used = [c for c in names if c in set(fmt.columns.values())]
     reader = pacsv.open_csv(
         stream,
         read_options=pacsv.ReadOptions(column_names=names, block_size=block_bytes),
         parse_options=pacsv.ParseOptions(invalid_row_handler=on_invalid),
         convert_options=pacsv.ConvertOptions(
-            column_types={c: pa.string() for c in names}, null_values=NULL_STRINGS, strings_can_be_null=True),
+            include_columns=used, column_types={c: pa.string() for c in used}, null_values=NULL_STRINGS,
+            strings_can_be_null=True),
     )
-    for batch in reader:
-        yield batch.to_pandas()
+    yield from reader
 
 
 def iter_export(
@@ -417,7 +499,7 @@ def iter_export(
             _acc.append(row.text)
             return "skip"
 
-        for block in _csv_blocks(stream, header, block_bytes, on_invalid):
+        for block in _csv_blocks(stream, header, block_bytes, on_invalid, fmt):
             result = norm(block)
             if invalid:
                 for text in invalid:
@@ -446,7 +528,7 @@ def _iter_parquet(p: Path, columns: Mapping[str, Any] | None, counter: RejectCou
     norm = _Normaliser(fmt, counter, src)
     batch_rows = max(1024, block_bytes // 100)
     for batch in pf.iter_batches(batch_size=batch_rows, columns=wanted):
-        yield norm(batch.to_pandas())
+        yield norm(batch)
 
 
 def read_export(
