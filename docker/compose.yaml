@@ -32,7 +32,7 @@ x-deci: &deci
 services:
   worker:
     <<: *deci
-    command: ["sh", "-c", "exec deci ingest ${DECI_INGEST_ARGS:---source simulate}"]
+    command: ["sh", "-c", "exec deci ingest ${DECI_INGEST_ARGS:---source sim}"]
     healthcheck:
       disable: true
 

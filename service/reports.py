@@ -789,17 +789,23 @@ def chart_daily(summary: Mapping[str, Any]):
     tz = ZoneInfo(summary["timezone"])
     pts = summary["hour_points"]
     t = [datetime.fromisoformat(p["minute"]).astimezone(tz).replace(tzinfo=None) for p in pts]
-    ax2 = ax.twinx()
-    ax2.fill_between(t, [p["n_ships"] for p in pts], step="mid", color="#9ecae1", alpha=0.6, linewidth=0,
-                     label="ships (n_ships)", zorder=1)
-    ax2.set_ylim(bottom=0)
-    ax2.set_ylabel("ships in the area at that minute (count)")
-    ax.set_zorder(ax2.get_zorder() + 1)
-    ax.patch.set_visible(False)
-    ax.plot(t, [p["ln_deci"] for p in pts], color="#c0392b", linewidth=0.9, marker=".", markersize=2.5,
-            label="ln DECI at the first minute of each hour")
     days = summary["daily"]
     dt = [datetime.fromisoformat(d["date"]) + timedelta(hours=12) for d in days]
+    long_period = len(summary["months"]) > 1
+    ax2 = ax.twinx()
+    if long_period:   # a year: daily mean ships, hourly values faint
+        ax2.fill_between(dt, [d["mean_n_ships"] for d in days], step="mid", color="#9ecae1", alpha=0.6,
+                         linewidth=0, label="ships (daily mean n_ships)", zorder=1)
+    else:
+        ax2.fill_between(t, [p["n_ships"] for p in pts], step="mid", color="#9ecae1", alpha=0.6, linewidth=0,
+                         label="ships (n_ships)", zorder=1)
+    ax2.set_ylim(bottom=0)
+    ax2.set_ylabel("ships in the area (count)")
+    ax.set_zorder(ax2.get_zorder() + 1)
+    ax.patch.set_visible(False)
+    ax.plot(t, [p["ln_deci"] for p in pts], color="#c0392b", linewidth=0.5 if long_period else 0.9,
+            alpha=0.45 if long_period else 1.0, marker="" if long_period else ".", markersize=2.5,
+            label="ln DECI at the first minute of each hour")
     ax.plot(dt, [d["mean"] for d in days], color="black", linewidth=1.8, label="daily mean ln DECI")
     ax.set_xlabel(f"local time ({summary['timezone']})")
     ax.set_ylabel(LN_LABEL)

@@ -502,7 +502,7 @@
   function drawMonthly(logBody, linBody) {
     var tbody = $("monthly").querySelector("tbody");
     tbody.innerHTML = "";
-    var items = ((logBody && logBody.items) || []).slice().reverse();
+    var items = ((logBody && logBody.items) || []).slice().reverse().slice(0, 24);   // the newest two years
     var linear = {};
     ((linBody && linBody.items) || []).forEach(function (d) { linear[d.month] = d.mean; });
     if (!items.length) { showEmpty("monthly", true, "No data yet."); return; }
