@@ -106,10 +106,17 @@ class Pipeline:
             store = open_store(settings)
         return cls(settings, areas, params, store)
 
-    def compute(self, positions: pd.DataFrame, statics: pd.DataFrame, start_ms: int, end_ms: int):
-        """Snapshots of ``[start_ms, end_ms)`` and their per-minute results."""
+    def compute(self, positions: pd.DataFrame, statics: pd.DataFrame, start_ms: int, end_ms: int,
+                timings: dict[str, float] | None = None):
+        """Snapshots of ``[start_ms, end_ms)`` and their per-minute results (seconds added to ``timings``)."""
+        t0 = time.perf_counter()
         snaps = build_snapshots(positions, statics, self.areas, self.params, start_ms=start_ms, end_ms=end_ms)
-        return compute_minutes(snaps, self.coord_modes)
+        t1 = time.perf_counter()
+        result = compute_minutes(snaps, self.coord_modes)
+        if timings is not None:
+            timings["snapshots_s"] = timings.get("snapshots_s", 0.0) + t1 - t0
+            timings["engine_s"] = timings.get("engine_s", 0.0) + time.perf_counter() - t1
+        return result
 
 
 def _stats_frame(source: str, per_minute: dict[int, list[Any]], minutes_ms: Iterable[int]) -> pd.DataFrame:
@@ -180,7 +187,7 @@ class LiveWorker:
         *,
         publish: Callable[[str, dict[str, Any]], None] | None = None,
         rejects: RejectCounter | None = None,
-        drain_every: int = 256,
+        drain_every: int = 1000,
     ) -> None:
         s = pipeline.settings
         self.pipeline = pipeline
@@ -414,6 +421,8 @@ class BackfillReport:
     months_skipped: int = 0
     minutes: int = 0
     seconds: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+    """Seconds spent reading, building snapshots, in the engine and writing the stores."""
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -558,8 +567,10 @@ def backfill(
         start_ms, end_ms = _to_ms(start), _to_ms(end)
         if start_ms is not None and end_ms is not None and end_ms <= start_ms:
             raise InputError("--to must be after --from", details={"parameter": "to"})
+        t_read = time.perf_counter()
         with Progress(None, unit="file", desc="reading", enabled=progress) as bar:
             positions, statics, stats = read_inputs(files, settings, rejects, report, bar)
+        report.timings["read_s"] = time.perf_counter() - t_read
         report.rejected = rejects.as_dict()
         if positions.empty:
             log.warning("backfill: the inputs hold no timed position report")
@@ -583,10 +594,12 @@ def backfill(
                     continue
                 a, b = np.searchsorted(t, [m0 - back, m1], side="left")
                 st_until = statics.loc[statics["time_ms"].to_numpy() < m1] if not statics.empty else statics
-                minutes, ships = pipeline.compute(positions.iloc[a:b], st_until, m0, m1)
+                minutes, ships = pipeline.compute(positions.iloc[a:b], st_until, m0, m1, report.timings)
                 month_stats = stats.loc[(stats["minute"] >= pd.Timestamp(m0, unit="ms", tz="UTC"))
                                         & (stats["minute"] < pd.Timestamp(m1, unit="ms", tz="UTC"))]
+                t_store = time.perf_counter()
                 pipeline.store.write(minutes, ships, month_stats)
+                report.timings["store_s"] = report.timings.get("store_s", 0.0) + time.perf_counter() - t_store
                 done.add(label)
                 pipeline.store.set_checkpoint(
                     run_id, "backfill", ALL_AREAS,
