@@ -320,6 +320,22 @@ def _ship_class(arr: pa.Array | None, n: int) -> tuple[np.ndarray, np.ndarray]:
     return cls, ~found & ~null
 
 
+def _duplicated(keys: pd.DataFrame) -> np.ndarray:
+    """Rows repeating an earlier row's (mmsi, time_ms, lat, lon); only rows sharing MMSI and time are compared."""
+    n = len(keys)
+    mmsi = keys["mmsi"].to_numpy()
+    t = keys["time_ms"].to_numpy()
+    order = np.lexsort((mmsi, t))
+    ms, ts = mmsi[order], t[order]
+    tie = (ms[1:] == ms[:-1]) & (ts[1:] == ts[:-1])
+    dup = np.zeros(n, dtype=bool)
+    if not np.any(tie):
+        return dup
+    cand = np.unique(np.concatenate((order[1:][tie], order[:-1][tie])))  # file order
+    dup[cand] = keys.iloc[cand].duplicated(keep="first").to_numpy()
+    return dup
+
+
 class _Normaliser:
     """Turns raw column blocks into positions/statics, counting rejects and duplicates."""
 
@@ -372,10 +388,9 @@ class _Normaliser:
         prev = self._prev_keys
         if prev is not None and len(prev) and len(keys):
             prev = prev[prev["time_ms"].to_numpy() >= keys["time_ms"].min()]
-            both = pd.concat([prev, keys], ignore_index=True)
-            dup = both.duplicated(keep="first").to_numpy()[len(prev):]
+            dup = _duplicated(pd.concat([prev, keys], ignore_index=True))[len(prev):]
         else:
-            dup = keys.duplicated(keep="first").to_numpy()
+            dup = _duplicated(keys)
         self._prev_keys = keys
         clean = clean.loc[~dup]
         positions = clean[list(POSITION_COLUMNS)].astype(POSITION_COLUMNS).reset_index(drop=True)
