@@ -141,3 +141,57 @@ def test_deci_report_from_a_running_server_matches_the_store(store_config, tmp_p
         log.close()
     expected = reports.summarise(reports.data_from_store(settings, AREA, reports.Period.month("2016-02")))
     assert_same_report(json.loads((tmp_path / "api" / "report.json").read_text()), json.loads(json.dumps(expected)))
+
+
+def test_report_of_real_ais_matches_the_rows_and_the_backfill_counters(tmp_path):
+    """simpleais (Southern California, 2016-01-10): backfill, report, check against sqlite3 and the summary."""
+    import sqlite3
+
+    import numpy as np
+
+    from tests.conftest import ais_corpus
+
+    sample = ais_corpus("simpleais") / "sample.ais"
+    db = tmp_path / "var" / "deci.sqlite"
+    cfg = tmp_path / "deci.toml"
+    cfg.write_text(
+        f"""
+[store]
+data_dir = "{tmp_path / 'var'}"
+database_url = "sqlite:///{db}"
+
+[[areas]]
+name = "socal"
+bbox = [-121.5, 32.0, -117.0, 34.6]
+timezone = "America/Los_Angeles"
+""",
+        encoding="utf-8",
+    )
+    backfill = deci("backfill", "--config", str(cfg), "--no-progress", "--summary", str(tmp_path / "summary.json"),
+                    str(sample), cwd=tmp_path)
+    assert backfill.returncode == 0, backfill.stderr
+    out = tmp_path / "out"
+    run = deci("report", "--config", str(cfg), "--area", "socal", "--month", "2016-01", "--out", str(out), cwd=tmp_path)
+    assert run.returncode == 0, run.stderr
+    report = json.loads((out / "report.json").read_text())
+
+    with sqlite3.connect(db) as conn:
+        ln = np.array([r[0] for r in conn.execute("SELECT ln_deci FROM minutes WHERE area = 'socal'")])
+        n_ships = np.array([r[0] for r in conn.execute("SELECT n_ships FROM minutes WHERE area = 'socal'")])
+        mmsis = conn.execute("SELECT COUNT(DISTINCT mmsi) FROM ships WHERE area = 'socal'").fetchone()[0]
+    assert len(ln) > 0
+    row = report["table10"][0]
+    assert row["month"] == "2016-01" and row["minutes"] == len(ln)
+    assert (row["max"], row["min"]) == (ln.max(), ln.min())
+    assert row["mean"] == pytest.approx(ln.mean(), rel=1e-12)
+    assert report["ships"]["max_n_ships"] == n_ships.max()
+    assert report["ships"]["distinct_mmsi"] == mmsis > 0
+
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    ingest = report["ingest"]
+    assert (ingest["positions"], ingest["statics"], ingest["duplicates"]) == (
+        summary["positions"], summary["statics"], summary["duplicates"])
+    assert ingest["rejects_by_reason"] == summary["rejected"]
+    assert ingest["rejected"] == sum(summary["rejected"].values())
+    html = (out / "report.html").read_text()
+    assert "socal" in html and "America/Los_Angeles" in html
