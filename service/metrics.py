@@ -22,6 +22,7 @@ import logging
 from collections import Counter as _Counter
 from collections.abc import Iterator, Mapping
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import GaugeMetricFamily
@@ -90,9 +91,21 @@ def feed_lag(area: str, lag_s: float) -> None:
     FEED_LAG.labels(area=area).set(lag_s)
 
 
+_http_children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+
+
 def http_observed(method: str, route: str, status: int, duration_s: float) -> None:
-    HTTP_REQUESTS.labels(method=method, route=route, status=str(status)).inc()
-    HTTP_LATENCY.labels(method=method, route=route).observe(duration_s)
+    """Count one answered request and its latency (label children looked up once per key)."""
+    key = (method, route, status)
+    children = _http_children.get(key)
+    if children is None:
+        children = (
+            HTTP_REQUESTS.labels(method=method, route=route, status=str(status)),
+            HTTP_LATENCY.labels(method=method, route=route),
+        )
+        _http_children[key] = children
+    children[0].inc()
+    children[1].observe(duration_s)
 
 
 class StoreCollector(Collector):

@@ -64,7 +64,7 @@ def area_geometry(settings: Settings, area: AreaSettings) -> dict[str, Any]:
     return doc.get("geometry", doc) if doc.get("type") == "Feature" else doc
 
 
-def get_context(conn: HTTPConnection) -> ApiContext:
+async def get_context(conn: HTTPConnection) -> ApiContext:
     """The app's :class:`ApiContext` (HTTP requests and WebSockets alike)."""
     return conn.app.state.deci
 
@@ -72,4 +72,4 @@ def get_context(conn: HTTPConnection) -> ApiContext:
 AREA_PATH = Path(description="area name, as configured (GET /api/v1/areas lists them)", examples=["messina"])
 
 Ctx = Annotated[ApiContext, Depends(get_context)]
-"""The route parameter that receives the app's :class:`ApiContext`."""
+"""The route parameter that receives the app's :class:`ApiContext` (async: no worker thread)."""

@@ -1,8 +1,8 @@
 """API latency under load, and the live feed's delay, against a real `deci serve` process.
 
 A SQLite store holds a year of minutes (525,600 rows) for one area, written
-through :class:`service.store.Store`. 50 concurrent loopback clients (httpx,
-keep-alive) hit each endpoint for 60 s (10 s with ``DECI_BENCH_QUICK=1``):
+through :class:`service.store.Store`. 50 concurrent loopback clients (keep-alive
+connections, a bare asyncio client) hit each endpoint for 60 s (10 s with ``DECI_BENCH_QUICK=1``):
 ``/healthz`` (the baseline: the cost of the HTTP stack alone), ``/monthly``,
 ``/hourly``, ``/minutes`` (one day, 1440 rows) and ``/live``. Then a writer
 appends one minute a second while an SSE client follows the feed: the delay
@@ -64,27 +64,47 @@ def build_store(folder: Path, n: int) -> tuple[str, float]:
     return url, time.perf_counter() - started
 
 
-async def _load(base: str, path: str, duration_s: float) -> dict:
+async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes) -> int:
+    """One keep-alive HTTP/1.1 GET; returns the status (the body is read and dropped)."""
+    writer.write(request)
+    await writer.drain()
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.split(b"\r\n")
+    status = int(lines[0].split(b" ", 2)[1])
+    length = next(int(v) for k, _, v in (ln.partition(b":") for ln in lines[1:]) if k.lower() == b"content-length")
+    await reader.readexactly(length)
+    return status
+
+
+async def _load(port: int, path: str, duration_s: float) -> dict:
+    """``CLIENTS`` keep-alive connections, each sending the next request when the last is answered.
+
+    A bare asyncio client: httpx's per-request cost at this concurrency is
+    several times the server's and would measure the client instead.
+    """
     latencies: list[float] = []
     errors = 0
     stop_at = time.perf_counter() + duration_s
-    limits = httpx.Limits(max_connections=CLIENTS, max_keepalive_connections=CLIENTS)
-    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=10.0) as client:
+    request = f"GET {path} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode()
 
-        async def worker() -> None:
-            nonlocal errors
+    async def worker() -> None:
+        nonlocal errors
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
             while time.perf_counter() < stop_at:
                 t0 = time.perf_counter()
                 try:
-                    resp = await client.get(path)
-                    await resp.aread()
-                    ok = resp.status_code == 200
-                except httpx.HTTPError:
+                    ok = await asyncio.wait_for(_get(reader, writer, request), 10.0) == 200
+                except (TimeoutError, OSError, asyncio.IncompleteReadError, ValueError, StopIteration):
                     ok = False
+                    writer.close()
+                    reader, writer = await asyncio.open_connection("127.0.0.1", port)
                 latencies.append(time.perf_counter() - t0)
                 errors += not ok
+        finally:
+            writer.close()
 
-        await asyncio.gather(*(worker() for _ in range(CLIENTS)))
+    await asyncio.gather(*(worker() for _ in range(CLIENTS)))
     lat = np.array(latencies) * 1000
     return {"n": len(lat), "rps": len(lat) / duration_s, "p50_ms": float(np.percentile(lat, 50)),
             "p99_ms": float(np.percentile(lat, 99)), "errors": errors}
@@ -169,7 +189,7 @@ def main(argv: list[str]) -> None:
             print(f"{CLIENTS} concurrent clients, {duration_s:.0f} s each")
             baseline = None
             for name, path in paths.items():
-                r = asyncio.run(_load(base, path, duration_s))
+                r = asyncio.run(_load(port, path, duration_s))
                 baseline = baseline or r
                 print(f"  {name:22s} {r['rps']:7.0f} req/s  p50 {r['p50_ms']:6.1f} ms  p99 {r['p99_ms']:6.1f} ms  "
                       f"errors {r['errors']}  (p99 x{r['p99_ms'] / baseline['p99_ms']:.2f} of baseline, "

@@ -1,0 +1,53 @@
+"""Cached responses follow the store: a write by another connection is seen by the next request."""
+
+from __future__ import annotations
+
+import json
+from datetime import UTC, datetime, timedelta
+
+import pytest
+from starlette.testclient import TestClient
+
+from service.api.app import create_app
+from service.settings import load_settings
+from tests.api_helpers import create_store, insert_minutes, simulated_minutes
+
+AREA = "messina"
+TZ = {AREA: "Europe/Rome"}
+T0 = datetime(2026, 5, 10, 8, 0, tzinfo=UTC)
+
+
+@pytest.fixture
+def setup(tmp_path):
+    url = f"sqlite:///{tmp_path / 'c.sqlite'}"
+    engine = create_store(url)
+    insert_minutes(engine, simulated_minutes(AREA, T0, T0 + timedelta(hours=2), keep_fraction=1.0), TZ)
+    settings = load_settings().with_overrides(store={"database_url": url})
+    with TestClient(create_app(settings), client=("127.0.0.1", 1)) as client:
+        yield client, engine
+    engine.dispose()
+
+
+def test_every_cached_view_sees_a_later_write(setup):
+    client, engine = setup
+    base = f"/api/v1/areas/{AREA}"
+    paths = [f"{base}/monthly", f"{base}/hourly", f"{base}/daily?date=2026-05-10", f"{base}/live", "/api/v1/areas",
+             f"{base}/minutes?start=2026-05-10T08:00:00Z"]
+    before = {p: client.get(p).json() for p in paths}
+    again = {p: client.get(p).json() for p in paths if "/live" not in p}  # served from the cache
+    assert again == {p: v for p, v in before.items() if "/live" not in p}
+    new = simulated_minutes(AREA, T0 + timedelta(hours=3), T0 + timedelta(hours=3, minutes=1), keep_fraction=1.0,
+                            seed=99)
+    new["deci"], new["ln_deci"] = 50.0, 3.912023005428146  # above every simulated value
+    insert_minutes(engine, new, TZ)
+    after = {p: client.get(p).json() for p in paths}
+    assert after[f"{base}/monthly"]["items"][0]["minutes"] == before[f"{base}/monthly"]["items"][0]["minutes"] + 1
+    assert after[f"{base}/monthly"]["items"][0]["max"] == 3.912023005428146
+    assert len(after[f"{base}/hourly"]["items"]) == len(before[f"{base}/hourly"]["items"]) + 1  # a new hour cell
+    assert after[f"{base}/daily?date=2026-05-10"]["items"][-1]["ln_deci"] == 3.912023005428146
+    assert after[f"{base}/live"]["minute"] == (T0 + timedelta(hours=3)).isoformat()
+    areas = {a["name"]: a for a in after["/api/v1/areas"]}
+    assert areas[AREA]["last_minute"] == (T0 + timedelta(hours=3)).isoformat()
+    page = after[f"{base}/minutes?start=2026-05-10T08:00:00Z"]["items"]
+    assert len(page) == 121 and page[-1]["deci"] == 50.0
+    assert json.dumps(after) != json.dumps(before)
