@@ -12,12 +12,15 @@ at laptop and wall-display sizes into tmp_path.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
 import json
 import os
 import socket
 import subprocess
 import sys
 import time
+import urllib.error
 import urllib.request
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -36,6 +39,7 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-backg
 AREA = "messina"
 BBOX = (15.45, 37.90, 15.80, 38.35)
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
+TOKEN = "dashboard-test-token"
 
 
 def free_port() -> int:
@@ -68,13 +72,15 @@ def wait_for(check, timeout_s: float, what: str):
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
-@pytest.fixture
-def served(tmp_path, chromium_path):
+@contextlib.contextmanager
+def running_stack(tmp_path: Path, token: str | None = None):
     """`deci serve` over a store fed live by `deci ingest` replaying simulated AIS (a minute every 2 s).
 
     Three months of sparse older minutes are written first through ``Store.write``,
-    so that the hour-of-day heat map and the monthly table have history.
+    so that the hour-of-day heat map and the monthly table have history. With a
+    ``token`` the API requires that key.
     """
+    keys = f'api_keys = ["{hashlib.sha256(token.encode()).hexdigest()}"]' if token else ""
     var = tmp_path / "var"
     cfg = tmp_path / "deci.toml"
     cfg.write_text(
@@ -85,6 +91,7 @@ database_url = "sqlite:///{var / 'deci.sqlite'}"
 
 [api]
 stream_poll_s = 0.2
+{keys}
 
 [simulate]
 ships = 25
@@ -169,6 +176,18 @@ bbox = [10.0, 40.0, 10.5, 40.4]
             f.close()
 
 
+@pytest.fixture(scope="module")
+def served(tmp_path_factory, chromium_path):
+    with running_stack(tmp_path_factory.mktemp("stack")) as stack:
+        yield stack
+
+
+@pytest.fixture
+def served_with_key(tmp_path, chromium_path):
+    with running_stack(tmp_path, token=TOKEN) as stack:
+        yield stack
+
+
 def stored_minute(settings, minute: str) -> tuple[dict, pd.DataFrame]:
     """The stored minute row and its ship rows, read straight from the store."""
     at = pd.Timestamp(minute).to_pydatetime()
@@ -179,7 +198,7 @@ def stored_minute(settings, minute: str) -> tuple[dict, pd.DataFrame]:
     return rows.iloc[0].to_dict(), ships
 
 
-@pytest.fixture
+@pytest.fixture(scope="module")
 def browser(chromium_path):
     from playwright.sync_api import sync_playwright
 
@@ -273,4 +292,22 @@ def test_dashboard_on_a_wall_display_and_with_an_empty_area(served, browser, tmp
     assert not page.locator("#heat-empty").is_hidden() and not page.locator("#monthly-empty").is_hidden()
     page.wait_for_timeout(1500)   # a feed tick or two: still nothing to draw, still no errors
     page.screenshot(path=str(tmp_path / "dashboard-empty.png"))
+    assert problems == []
+
+
+def test_dashboard_with_an_api_key_passes_the_token_to_every_request(served_with_key, browser):
+    base, settings = served_with_key
+    with pytest.raises(urllib.error.HTTPError) as denied:
+        urllib.request.urlopen(f"{base}/api/v1/areas", timeout=5)
+    assert denied.value.code == 401
+    page, problems = open_page(browser, base + "/?access_token=" + TOKEN, {"width": 1280, "height": 800})
+    page.wait_for_selector("#map[data-minute] circle.ship", timeout=15_000)
+    state = page.evaluate(MAP_STATE)
+    _, ships = stored_minute(settings, state["minute"])
+    assert state["ships"] == len(ships)
+    page.wait_for_function("() => document.getElementById('feed').dataset.state === 'open'", timeout=10_000)
+    first = page.get_attribute("#live-ln", "data-minute")
+    page.wait_for_function(
+        "m => document.getElementById('live-ln').getAttribute('data-minute') !== m", arg=first, timeout=15_000
+    )
     assert problems == []
