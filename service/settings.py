@@ -221,30 +221,46 @@ def _parse_env_value(raw: str) -> Any:
     try:
         return tomllib.loads(f"v = {raw}")["v"]
     except tomllib.TOMLDecodeError:
-        if "," in raw and not raw.strip().startswith(("sqlite", "postgres", "http")):
-            return [part.strip() for part in raw.split(",") if part.strip()]
         return raw
 
 
+LIST_KEYS = {("api", "api_keys"), ("api", "cors_origins")}
+"""Keys whose environment value may also be a plain comma-separated list."""
+
+
 def _apply_env(data: dict[str, Any], environ: dict[str, str]) -> None:
+    sections = [s for s in Settings.model_fields if s not in ("areas", "config_path")]
     for name, raw in environ.items():
         if not name.startswith(ENV_PREFIX) or "__" not in name:
             continue
-        section, _, key = name[len(ENV_PREFIX) :].lower().partition("__")
+        section, *path = name[len(ENV_PREFIX) :].lower().split("__")
         if section == "areas":
             raise ConfigError(f"{name}: areas cannot be set from the environment; edit the config file")
-        if section not in Settings.model_fields or section == "config_path":
+        if section not in sections or not path or not all(path):
             raise ConfigError(
-                f"{name}: unknown section {section!r}; sections are "
-                + ", ".join(s for s in Settings.model_fields if s not in ("areas", "config_path")),
+                f"{name}: not a setting; use DECI_<SECTION>__<KEY> with a section among {', '.join(sections)}"
             )
-        value = _parse_env_value(raw)
-        if key in ("api_keys", "cors_origins") and isinstance(value, str):
-            value = [value]
-        data.setdefault(section, {})
-        if not isinstance(data[section], dict):
-            raise ConfigError(f"{name}: [{section}] is not a table in the config file")
-        data[section][key] = value
+        model: Any = Settings.model_fields[section].annotation
+        table = data.setdefault(section, {})
+        for depth, key in enumerate(path):
+            fields = getattr(model, "model_fields", {})
+            if key not in fields:
+                where = ".".join([section, *path[:depth]])
+                close = difflib.get_close_matches(key, list(fields), n=1)
+                hint = f"did you mean {ENV_PREFIX}{'__'.join([section, *path[:depth], close[0]]).upper()}? " if close else ""
+                raise ConfigError(
+                    f"{name}: unknown key {key!r} in [{where}] ({hint}known keys: {', '.join(fields)})"
+                )
+            if not isinstance(table, dict):
+                raise ConfigError(f"{name}: [{section}] is not a table in the config file")
+            if depth < len(path) - 1:
+                model = fields[key].annotation
+                table = table.setdefault(key, {})
+                continue
+            value = _parse_env_value(raw)
+            if (section, key) in LIST_KEYS and isinstance(value, str):
+                value = [part.strip() for part in value.split(",") if part.strip()]
+            table[key] = value
 
 
 def _hint_for(loc: tuple[Any, ...], kind: str) -> str:

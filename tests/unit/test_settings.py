@@ -91,12 +91,29 @@ def test_unknown_keys_are_rejected_with_the_key_and_the_fix(tmp_path, text, key,
 def test_unknown_key_from_the_environment_is_rejected(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_settings(environ={"DECI_ENGINE__COEF": "5"})
-    assert "engine.coef" in info.value.message
-    assert "did you mean 'coeff'" in info.value.message
-    with pytest.raises(ConfigError, match="DECI_NOPE__X: unknown section 'nope'; sections are engine"):
+    assert "DECI_ENGINE__COEF: unknown key 'coef' in [engine]" in info.value.message
+    assert "did you mean DECI_ENGINE__COEFF?" in info.value.message
+    assert "default.toml" not in info.value.message  # the fix is in the environment, not the file
+    with pytest.raises(ConfigError, match="DECI_NOPE__X: not a setting; use DECI_<SECTION>__<KEY> with a section among engine"):
         load_settings(environ={"DECI_NOPE__X": "1"})
+    with pytest.raises(ConfigError, match=r"unknown key 'timee' in \[ingest.columns\]"):
+        load_settings(environ={"DECI_INGEST__COLUMNS__TIMEE": "ts"})
     with pytest.raises(ConfigError, match="DECI_AREAS__NAME: areas cannot be set from the environment"):
         load_settings(environ={"DECI_AREAS__NAME": "x"})
+
+
+def test_environment_lists_and_nested_tables():
+    s = load_settings(environ={
+        "DECI_API__CORS_ORIGINS": "https://a.example, https://b.example",
+        "DECI_INGEST__COLUMNS__TIME": "ts",
+        "DECI_STORE__DATABASE_URL": "sqlite:///var/a,b.sqlite",
+        "DECI_INGEST__REJECTS_FILE": "var/rejects,1.jsonl",
+    })
+    assert s.api.cors_origins == ("https://a.example", "https://b.example")
+    assert s.ingest.columns.time == "ts"
+    # a comma inside a plain string setting is kept: only list settings split
+    assert s.store.database_url == "sqlite:///var/a,b.sqlite"
+    assert s.ingest.rejects_file == "var/rejects,1.jsonl"
 
 
 def test_environment_overrides_each_type():
