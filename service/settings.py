@@ -75,6 +75,7 @@ class IngestSettings(_Section):
     reconnect_min_s: float = Field(0.5, gt=0)
     reconnect_max_s: float = Field(30.0, gt=0)
     silence_timeout_s: float = Field(60.0, gt=0)
+    trailing_epoch: bool = False
     columns: ColumnMapping = ColumnMapping()
 
 

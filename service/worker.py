@@ -199,6 +199,7 @@ class LiveWorker:
             fragment_expiry_s=s.ingest.fragment_expiry_s,
             rejects=self.rejects,
             source=source_name,
+            trailing_epoch=s.ingest.trailing_epoch,
         )
         if publish is None:
             from service.api.feed import publish as feed_publish
@@ -457,7 +458,7 @@ def read_inputs(
             decoder = NmeaDecoder(
                 dedup_window_s=settings.snapshot.dedup_window_s,
                 fragment_expiry_s=settings.ingest.fragment_expiry_s,
-                rejects=rejects, source=source,
+                rejects=rejects, source=source, trailing_epoch=settings.ingest.trailing_epoch,
             )
             feed = decoder.feed
             for line in iter_lines(path):

@@ -52,6 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--trailing-epoch",
         action="store_true",
         help="take the unix time after the checksum (USCG/AISHub ',1357134218') as the report time "
+        "(also ingest.trailing_epoch) "
         "when the line has no tag block, leading epoch or $PGHP",
     )
     add_config(p)
@@ -72,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
             fragment_expiry_s=settings.ingest.fragment_expiry_s,
             rejects=rejects,
             records=True,
-            trailing_epoch=args.trailing_epoch,
+            trailing_epoch=args.trailing_epoch or settings.ingest.trailing_epoch,
         )
         for path in args.paths:
             decoder.source = str(path)
