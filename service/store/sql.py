@@ -29,7 +29,17 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from sqlalchemy import Engine, Table, create_engine, event, inspect, select
+from sqlalchemy import (
+    BigInteger,
+    Engine,
+    Integer,
+    SmallInteger,
+    Table,
+    create_engine,
+    event,
+    inspect,
+    select,
+)
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Connection, make_url
 
@@ -197,7 +207,8 @@ class SqlStore:
                     conn.exec_driver_sql(sql, rows)
 
     def validate(self, frames: dict[str, pd.DataFrame | None]) -> None:
-        """Refuse frames with a missing column, or NaN/null where the table forbids it.
+        """Refuse frames with a missing column, NaN/null where the table forbids it, or an
+        integer outside its column's range (the same on SQLite as on PostgreSQL).
 
         Raises
         ------
@@ -356,6 +367,17 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
         )
     for name in columns:
         col = table.c[name]
+        bounds = _int_bounds(col.type)
+        if bounds is not None and len(frame):
+            values = frame[name].dropna()
+            lo, hi = bounds
+            outside = int(((values < lo) | (values > hi)).sum()) if len(values) else 0
+            if outside:
+                raise InputError(
+                    f"{table.name}.{name}: {outside} row(s) outside the column's integer range "
+                    f"[{lo}, {hi}]; fix the producer",
+                    details={"table": table.name, "column": name, "rows": outside},
+                )
         if col.nullable:
             continue
         bad = int(frame[name].isna().sum())
@@ -365,6 +387,17 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
                 "fix the producer (only sog_knots, ship_class, length_m, interval_s, d_min_deg may be unknown)",
                 details={"table": table.name, "column": name, "rows": bad},
             )
+
+
+def _int_bounds(kind) -> tuple[int, int] | None:
+    """The value range of an integer column type (as PostgreSQL enforces it), else None."""
+    if isinstance(kind, SmallInteger):
+        return -(2**15), 2**15 - 1
+    if isinstance(kind, BigInteger):
+        return -(2**63), 2**63 - 1
+    if isinstance(kind, Integer):
+        return -(2**31), 2**31 - 1
+    return None
 
 
 def _frame(rows: list, dtypes: dict[str, str]) -> pd.DataFrame:

@@ -3,6 +3,7 @@ round trips, upserts, version check and checkpoints as on SQLite."""
 
 from __future__ import annotations
 
+import itertools
 import json
 from datetime import UTC, datetime
 
@@ -10,6 +11,8 @@ import numpy as np
 import pandas as pd
 import psycopg
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from sqlalchemy.engine import make_url
 
 from ingest.errors import ConfigError
@@ -18,6 +21,7 @@ from service.store.sql import SqlStore
 from tests.pgserver import create_database, postgres_url  # noqa: F401
 from tests.unit.test_store_roundtrip import (
     BIG_MMSI,
+    SHIP_ROW,
     assert_same_rows,
     expected_local,
     minutes_frame,
@@ -142,3 +146,26 @@ def test_checkpoints(store):
         datetime(2018, 1, 1, 0, 6, tzinfo=UTC),
         {"late": 4},
     )
+
+
+_examples = itertools.count()
+
+
+@settings(
+    max_examples=20,
+    deadline=None,
+    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
+)
+@given(rows=st.lists(SHIP_ROW, min_size=1, max_size=20))
+def test_property_any_ship_rows_round_trip_through_postgres(store, rows):
+    # one store for all examples: each example writes to an area of its own
+    area = f"prop-{next(_examples)}"
+    frame = pd.DataFrame(rows).assign(area=area)
+    frame["minute"] = pd.Timestamp("2017-12-31 23:00", tz="UTC") + pd.to_timedelta(
+        frame.pop("minute_index"), unit="min"
+    )
+    frame = frame[list(SHIP_COLUMNS)]
+    store.write(minutes_frame("messina", "2018-01-01", 1), frame)
+    for source in ("sql", "parquet"):
+        got = store.read_ships(area, start=pd.Timestamp("2017-01-01", tz="UTC"), source=source)
+        assert_same_rows(got, frame, SHIP_COLUMNS, ["minute", "mmsi"])

@@ -271,6 +271,17 @@ def test_bad_minutes_frames_are_refused_with_the_column_named(store, change, mes
         store.write(change(minutes_frame("messina", "2018-01-01", 3)))
 
 
+def test_integers_outside_their_column_range_are_refused(store):
+    mins = minutes_frame("messina", "2018-01-01", 2)
+    ships = ships_frame("messina", mins["minute"], 2)
+    ships.loc[1, "k"] = 2**31  # k is an INTEGER (32-bit) column
+    with pytest.raises(InputError, match=r"ships\.k: 1 row\(s\) outside"):
+        store.write(mins, ships)
+    with pytest.raises(InputError, match=r"minutes\.n_ships"):
+        store.write(mins.assign(n_ships=-(2**40)))
+    assert store.read_minutes("messina").empty
+
+
 def test_write_ships_false_keeps_ships_out_of_both_backends(tmp_path):
     with open_store(tmp_path, write_ships=False) as s:
         mins = minutes_frame("messina", "2018-01-01", 3)
@@ -304,7 +315,7 @@ def test_checkpoints_round_trip_and_replace(store):
 
 _finite = st.floats(allow_nan=False, allow_infinity=True, width=64)
 _maybe = st.floats(allow_nan=True, allow_infinity=True, width=64)
-_ship_row = st.fixed_dictionaries(
+SHIP_ROW = st.fixed_dictionaries(
     {
         "area": st.sampled_from(["messina", "socal"]),
         "minute_index": st.integers(0, 60 * 24 * 62),  # two months of minutes
@@ -319,7 +330,7 @@ _ship_row = st.fixed_dictionaries(
         "interval_s": _maybe,
         "d_min_deg": _maybe,
         "radius_deg": _finite,
-        "k": st.integers(-(2**63), 2**63 - 1),
+        "k": st.integers(-(2**31), 2**31 - 1),  # an INTEGER column
         "entropy": _finite,
         "deci": _finite,
     }
@@ -327,7 +338,7 @@ _ship_row = st.fixed_dictionaries(
 
 
 @settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(rows=st.lists(_ship_row, min_size=1, max_size=25))
+@given(rows=st.lists(SHIP_ROW, min_size=1, max_size=25))
 def test_property_any_ship_rows_round_trip_identically_through_both_backends(rows):
     frame = pd.DataFrame(rows)
     frame["minute"] = pd.Timestamp("2017-12-31 23:00", tz="UTC") + pd.to_timedelta(
