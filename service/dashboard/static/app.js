@@ -78,6 +78,8 @@
   // Text in viewBox-scaled SVG: set the font size in user units so that it renders at `px` CSS pixels.
   function fitFont(svg, viewWidth, px) {
     var shown = svg.getBoundingClientRect().width || viewWidth;
+    var root = parseFloat(getComputedStyle(document.documentElement).fontSize) || 16;
+    px = px * root / 16;   // follow the page's type scale (larger on a wall display)
     svg.style.fontSize = (px * viewWidth / shown).toFixed(2) + "px";
   }
 
