@@ -54,6 +54,7 @@ class Reason(StrEnum):
     HEADING_OUT_OF_RANGE = "heading_out_of_range"
     BAD_TIME = "bad_time"                    # unparseable or missing timestamp
     MALFORMED_ROW = "malformed_row"          # a CSV row with wrong fields or non-numeric values
+    NOT_A_VESSEL = "not_a_vessel"            # an export row of a base station, AtoN or SAR aircraft
     # pipeline
     NO_TIME = "no_time"                      # decodable, but the input carries no time: cannot be put in a minute
     LATE = "late"                            # live: arrived after its minute was closed

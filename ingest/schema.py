@@ -78,7 +78,7 @@ def conform(frame: pd.DataFrame, columns: dict[str, str]) -> pd.DataFrame:
     missing = [c for c in columns if c not in frame.columns]
     if missing:
         raise KeyError(f"missing columns: {', '.join(missing)}")
-    return frame[list(columns)].astype(columns, copy=False)
+    return frame[list(columns)].astype(columns)
 
 
 def minute_floor_ms(time_ms: np.ndarray | int) -> np.ndarray | int:
