@@ -20,7 +20,7 @@ from service.api import feed
 from service.api.app import create_app
 from service.commands.serve import _make_server_class
 from service.settings import load_settings
-from tests.api_helpers import create_store, insert_minutes, simulated_minutes
+from tests.api_helpers import create_store, insert_minutes, read_minutes_frame, simulated_minutes
 
 AREA = "messina"
 TZ = {AREA: "Europe/Rome"}
@@ -216,3 +216,57 @@ def test_websocket_twin_resumes_after(store):
             insert_minutes(engine, _rows(T0 + timedelta(minutes=5), 1, seed=3), TZ)
             live = json.loads(ws.receive_text())
             assert live["minute"] == _iso(T0 + timedelta(minutes=5)) and live["area"] == AREA
+
+
+def test_replay_source_through_the_live_worker_to_sse(tmp_path):
+    """A replayed real AIS file -> LiveWorker (store + in-process publish) -> SSE: each minute once, in order."""
+    from service.worker import LiveWorker, Pipeline, source_lines
+    from tests.conftest import ais_corpus
+
+    path = ais_corpus("simpleais") / "sample.ais"
+    url = f"sqlite:///{tmp_path / 'live.sqlite'}"
+    settings = load_settings().with_overrides(store={"database_url": url, "data_dir": str(tmp_path)},
+                                              api={"stream_poll_s": 0.05})
+    pipeline = Pipeline.open(settings, area_names=["socal"])  # creates the store
+    app = create_app(settings, keepalive_s=0.2)  # keep-alives let the client notice the end
+    stop = threading.Event()
+    with Served(app) as served:
+        got: list = []
+        done = threading.Event()
+
+        def listen() -> None:
+            deadline = time.monotonic() + TIMEOUT_S
+            with httpx.Client(timeout=5.0) as client, client.stream(
+                    "GET", served.url("/api/v1/areas/socal/stream")) as resp:
+                fields: dict[str, str] = {}
+                for line in resp.iter_lines():
+                    if time.monotonic() > deadline or (done.is_set() and line.startswith(":")):
+                        return
+                    if line and not line.startswith(":"):
+                        name, _, value = line.partition(":")
+                        fields[name] = value.removeprefix(" ")
+                    elif not line and fields.get("event") == "minute":
+                        got.append((fields["id"], json.loads(fields["data"])))
+                        fields = {}
+                        if done.is_set() and got[-1][0] == expected_last[0]:
+                            return
+
+        expected_last = [""]
+        listener = threading.Thread(target=listen, daemon=True)
+        listener.start()
+        time.sleep(0.3)
+        name, lines = source_lines(f"replay:{path}?speed=300", settings, stop)
+        worker = LiveWorker(pipeline, "replay-test")
+        worker.run(lines, stop=stop)
+        engine = sa.create_engine(url)
+        stored = read_minutes_frame(engine, "socal")
+        engine.dispose()
+        assert len(stored) >= 5
+        expected_last[0] = stored["minute"].iloc[-1].isoformat()
+        done.set()
+        listener.join(TIMEOUT_S)
+        assert not listener.is_alive()
+    pipeline.store.close()
+    assert [i for i, _ in got] == [t.isoformat() for t in stored["minute"]]
+    assert [d["deci"] for _, d in got] == stored["deci"].tolist()
+    assert [d["n_ships"] for _, d in got] == stored["n_ships"].tolist()
