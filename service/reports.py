@@ -345,6 +345,41 @@ def summarise_ingest(stats: pd.DataFrame) -> dict[str, Any]:
 # --------------------------------------------------------------------------- reading the stores
 
 
+def require_store(settings: Any) -> None:
+    """Raise :class:`NoData` when the configured store does not exist (instead of creating an empty one)."""
+    from sqlalchemy.engine import make_url
+
+    url = make_url(settings.store.database_url)
+    if url.get_backend_name() == "sqlite" and url.database not in (None, "", ":memory:"):
+        path = Path(url.database)
+        if not path.is_file():
+            raise NoData(
+                f"no store at {path} (store.database_url {settings.store.database_url!r}); nothing to report. "
+                "Check --config, or fill the store with `deci backfill` or `deci ingest` first",
+                details={"database": str(path)},
+            )
+
+
+def _engine(settings: Any):
+    """A SQLAlchemy engine on the store; a database that cannot be reached is a :class:`SourceError`."""
+    import sqlalchemy as sa
+
+    from ingest.errors import SourceError
+
+    require_store(settings)
+    engine = sa.create_engine(settings.store.database_url)
+    try:
+        with engine.connect():
+            pass
+    except sa.exc.OperationalError as exc:
+        engine.dispose()
+        raise SourceError(
+            f"store.database_url: cannot open the store ({str(exc.orig).strip() or type(exc.orig).__name__}); "
+            "check the URL, that the database runs and that this user may read it"
+        ) from None
+    return engine
+
+
 def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) -> dict[str, pd.DataFrame | None]:
     """The stored ``minutes``, ``ships`` (mmsi, minute) and ``ingest_stats`` rows in ``[start, end)``.
 
@@ -355,8 +390,7 @@ def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) ->
 
     from service.store import schema
 
-    url = settings.store.database_url
-    engine = sa.create_engine(url)
+    engine = _engine(settings)
     try:
         with engine.connect() as conn:
             insp = sa.inspect(conn)
@@ -403,6 +437,7 @@ def data_from_store(settings: Any, area: str, period: Period, *, source: str = "
     months = period.months + period.comparison_months()
     start, end = period.utc_bounds(a.timezone, months=months)
     p_start, p_end = period.utc_bounds(a.timezone)
+    require_store(settings)
     with open_store(settings, create=False) as store:
         minutes = store.read_minutes(area, start, end, source=source)
         ships = store.read_ships(area, start=p_start, end=p_end, source=source)
@@ -448,7 +483,7 @@ def data_from_aggregates(settings: Any, area: str, period: Period) -> ReportData
     rows = read_store_rows(settings, area, start, end)
     minutes = _minutes_frame(rows["minutes"])
     months = period.comparison_months() + period.months
-    engine = sa.create_engine(settings.store.database_url)
+    engine = _engine(settings)
     try:
         with engine.connect() as conn:
             if not sa.inspect(conn).has_table("minutes"):

@@ -72,20 +72,24 @@ def run(args: argparse.Namespace) -> int:
     else:
         period = reports.Period.month(args.month.strip())
 
-    if args.api:
-        import httpx
-
-        token = os.environ.get("DECI_API_TOKEN")
-        headers = {"Authorization": f"Bearer {token}"} if token else {}
-        with httpx.Client(base_url=args.api.rstrip("/"), headers=headers, timeout=60.0) as client:
-            data = reports.data_from_api(client, area.name, period, settings=settings)
-    elif args.method == "pandas":
-        data = reports.data_from_store(settings, area.name, period)
-    else:
-        data = reports.data_from_aggregates(settings, area.name, period)
-
     out = reports.output_dir(args.out, area=area.name, period=period)
     try:
+        if args.api:
+            import httpx
+
+            token = os.environ.get("DECI_API_TOKEN")
+            headers = {"Authorization": f"Bearer {token}"} if token else {}
+            try:
+                with httpx.Client(base_url=args.api.rstrip("/"), headers=headers, timeout=60.0) as client:
+                    data = reports.data_from_api(client, area.name, period, settings=settings)
+            except httpx.TransportError as exc:
+                from ingest.errors import SourceError
+
+                raise SourceError(f"--api {args.api}: cannot reach the API ({exc}); is `deci serve` running?") from None
+        elif args.method == "pandas":
+            data = reports.data_from_store(settings, area.name, period)
+        else:
+            data = reports.data_from_aggregates(settings, area.name, period)
         summary = reports.write_report(data, out)
     except reports.NoData as exc:
         print(f"deci report: no data: {exc.message}", file=sys.stderr)

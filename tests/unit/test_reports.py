@@ -341,3 +341,12 @@ def test_output_dir_fills_area_and_period():
     assert str(reports.output_dir("r/{area}/{period}", area="messina", period=p)) == "r/messina/2016-02"
     with pytest.raises(InputError, match="placeholders"):
         reports.output_dir("r/{month}", area="messina", period=p)
+
+
+def test_a_missing_store_is_no_data_and_is_not_created(settings):
+    db = settings.data_dir / "deci.sqlite"
+    assert not db.exists()
+    for load in (reports.data_from_aggregates, reports.data_from_store):
+        with pytest.raises(reports.NoData, match="no store at"):
+            load(settings, AREA, reports.Period.month("2016-02"))
+    assert not db.exists() and not settings.data_dir.exists()
