@@ -180,9 +180,9 @@ def main(argv: list[str]) -> None:
     )
     with tempfile.TemporaryDirectory(prefix="bench-store-") as tmp_name:
         tmp = Path(tmp_name)
-        _case("year of minutes", "minutes", _minutes(year, rng), None, tmp)
-        _case("day of ships", "ships", _ships(day, rng), None, tmp)
-        _case("month of ships", "ships", _ships(month, rng), None, tmp)
+        _case("year of minutes", "minutes", _minutes(year, rng), tmp)
+        _case("day of ships", "ships", _ships(day, rng), tmp)
+        _case("month of ships", "ships", _ships(month, rng), tmp)
         # the whole Store.write path (both backends, local-time columns, checks) on a month of minutes + ships
         mins, ships = _minutes(month, rng), _ships(month, rng)
         with Store.open(
