@@ -112,9 +112,7 @@ def _baseline_parquet(path: Path, frame: pd.DataFrame, schema: pa.Schema) -> flo
     return _timed(lambda: pq.write_table(table, path, compression="zstd"))
 
 
-def _case(
-    label: str, kind: str, frame: pd.DataFrame, store_minutes: pd.DataFrame, tmp: Path
-) -> None:
+def _case(label: str, kind: str, frame: pd.DataFrame, tmp: Path) -> None:
     """Time the store's SQL and Parquet writes of ``frame`` (a ``kind`` table) and their baselines."""
     n = len(frame)
     with Store.open(
