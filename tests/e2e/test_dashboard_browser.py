@@ -19,6 +19,7 @@ import os
 import socket
 import subprocess
 import sys
+import threading
 import time
 import urllib.error
 import urllib.request
@@ -311,3 +312,118 @@ def test_dashboard_with_an_api_key_passes_the_token_to_every_request(served_with
         "m => document.getElementById('live-ln').getAttribute('data-minute') !== m", arg=first, timeout=15_000
     )
     assert problems == []
+
+
+# A server with the proposed GET /api/v1/config (the dashboard's settings) added in front of the
+# dashboard mount, so that the tile path of the page is exercised against a loopback tile server.
+CONFIG_SERVER = """
+import sys
+import uvicorn
+from service.api.app import create_app
+from service.settings import load_settings
+
+settings = load_settings(sys.argv[1])
+app = create_app(settings)
+
+@app.get("/api/v1/config")
+def config() -> dict:
+    return {"dashboard": {"tile_url": settings.dashboard.tile_url}}
+
+app.router.routes.insert(0, app.router.routes.pop())
+uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[2]), log_level="warning")
+"""
+
+
+def png_tile() -> bytes:
+    """A 256 x 256 grey PNG, built by hand (zlib + the PNG chunk layout)."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    raw = b"".join(b"\x00" + b"\x60" * 256 for _ in range(256))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", 256, 256, 8, 0, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def test_a_configured_tile_url_adds_a_base_map(served, browser, tmp_path):
+    import http.server
+    import math
+    import re
+
+    _, settings = served
+    tile = png_tile()
+    requested: list[tuple[int, int, int]] = []
+
+    class Tiles(http.server.BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802
+            m = re.fullmatch(r"/tiles/(\d+)/(\d+)/(\d+)\.png", self.path)
+            if not m:
+                self.send_error(404)
+                return
+            requested.append(tuple(map(int, m.groups())))
+            self.send_response(200)
+            self.send_header("Content-Type", "image/png")
+            self.send_header("Content-Length", str(len(tile)))
+            self.end_headers()
+            self.wfile.write(tile)
+
+        def log_message(self, *args) -> None:
+            pass
+
+    tiles = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Tiles)
+    tile_thread = threading.Thread(target=tiles.serve_forever, daemon=True)
+    tile_thread.start()
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT),
+           "DECI_DASHBOARD__TILE_URL": f"http://127.0.0.1:{tiles.server_address[1]}/tiles/{{z}}/{{x}}/{{y}}.png"}
+    log = (tmp_path / "server.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-c", CONFIG_SERVER, settings.config_path, str(port)],
+                            cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        def up() -> bool:
+            try:
+                with urllib.request.urlopen(base + "/api/v1/config", timeout=1) as r:
+                    return json.loads(r.read())["dashboard"]["tile_url"].startswith("http://127.0.0.1")
+            except OSError:
+                return False
+
+        wait_for(up, 30, "the server with /api/v1/config")
+        page, problems = open_page(browser, base + "/", {"width": 1280, "height": 800})
+        page.wait_for_selector("#map[data-minute] circle.ship", timeout=15_000)
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('#map g.tiles image')].length > 0", timeout=10_000)
+        n_images = page.locator("#map g.tiles image").count()
+        wait_for(lambda: len(set(requested)) >= n_images, 10, "the tile requests")
+        # Every tile asked for is at one zoom and covers the area (slippy-map tile numbers of its bbox).
+        zooms = {z for z, _, _ in requested}
+        assert len(zooms) == 1
+        z = zooms.pop()
+        assert 6 <= z <= 14
+
+        def tile_of(lon: float, lat: float) -> tuple[int, int]:
+            n = 2 ** z
+            phi = math.radians(lat)
+            return int((lon + 180) / 360 * n), int((1 - math.asinh(math.tan(phi)) / math.pi) / 2 * n)
+
+        (x0, y1), (x1, y0) = tile_of(BBOX[0], BBOX[1]), tile_of(BBOX[2], BBOX[3])
+        xs = {x for _, x, _ in requested}
+        ys = {y for _, _, y in requested}
+        assert set(range(x0, x1 + 1)) <= xs and set(range(y0, y1 + 1)) <= ys
+        assert page.evaluate("document.querySelector('#map g.tiles image').getAttribute('href')").startswith(
+            f"http://127.0.0.1:{tiles.server_address[1]}/tiles/{z}/")
+        page.screenshot(path=str(tmp_path / "dashboard-tiles.png"))
+        assert problems == []
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+        log.close()
+        tiles.shutdown()
+        tiles.server_close()
+        tile_thread.join(timeout=5)

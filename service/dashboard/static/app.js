@@ -372,7 +372,7 @@
     clear(svg);
     if (!items.length) { showEmpty("series", true, "No data yet."); return; }
     showEmpty("series", false);
-    var W = 720, H = 300, m = { l: 52, r: 46, t: 20, b: 40 };
+    var W = 720, H = 300, m = { l: 52, r: 52, t: 20, b: 40 };
     svg.setAttribute("viewBox", "0 0 " + W + " " + H);
     fitFont(svg, W, 12);
     var tEnd = new Date(state.lastMinute).getTime() + 60000, tStart = tEnd - SERIES_HOURS * 3600000;
@@ -402,7 +402,7 @@
     el("line", { x1: m.l, x2: W - m.r, y1: H - m.b, y2: H - m.b }, axis);
     text(axis, (m.l + W - m.r) / 2, H - 4, "local time (" + tz + ")", { "text-anchor": "middle" });
     text(axis, 12, (m.t + H - m.b) / 2, "ln DECI", { "text-anchor": "middle", transform: "rotate(-90 12 " + (m.t + H - m.b) / 2 + ")" });
-    text(axis, W - 8, (m.t + H - m.b) / 2, "ships", { "text-anchor": "middle", transform: "rotate(90 " + (W - 8) + " " + (m.t + H - m.b) / 2 + ")" });
+    text(axis, W - 4, (m.t + H - m.b) / 2, "ships", { "text-anchor": "middle", transform: "rotate(90 " + (W - 4) + " " + (m.t + H - m.b) / 2 + ")" });
 
     function path(valueOf, yOf) {
       var d = "", prev = null;
