@@ -33,12 +33,12 @@ import glob
 import hashlib
 import json
 import logging
-import os
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -47,7 +47,7 @@ import pandas as pd
 
 from ingest.areas import Area, areas_from_config
 from ingest.errors import InputError, SourceError
-from ingest.exports import iter_export, sniff_header
+from ingest.exports import iter_export
 from ingest.nmea import NmeaDecoder, iter_lines
 from ingest.records import Reason, RejectCounter
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
@@ -586,7 +586,26 @@ def backfill(
         done = set(state.get("months", []))
         months = list(month_bounds(lo, hi)) if hi > lo else []
         back = history_ms(pipeline.params)
-        with Progress(len(months), unit="month", desc="backfill", enabled=progress) as bar:
+        # Month N is written by one writer thread while month N+1 is computed: the two cores
+        # overlap numpy work with SQLite/Parquet I/O. At most one month waits to be written, and a
+        # month is checkpointed only once it is in both stores.
+        def write_month(label: str, m1: int, minutes: pd.DataFrame, ships: pd.DataFrame,
+                        month_stats: pd.DataFrame) -> None:
+            t_store = time.perf_counter()
+            pipeline.store.write(minutes, ships, month_stats)
+            report.timings["store_s"] = report.timings.get("store_s", 0.0) + time.perf_counter() - t_store
+            done.add(label)
+            pipeline.store.set_checkpoint(
+                run_id, "backfill", ALL_AREAS,
+                pd.Timestamp(m1, unit="ms", tz="UTC").to_pydatetime(),
+                {"months": sorted(done), "files": [str(f) for f in files]},
+            )
+            report.months += 1
+            report.minutes += len(minutes)
+
+        pending: Future[None] | None = None
+        with Progress(len(months), unit="month", desc="backfill", enabled=progress) as bar, \
+                ThreadPoolExecutor(max_workers=1, thread_name_prefix="deci-store") as writer:
             for m0, m1 in months:
                 label = pd.Timestamp(m0, unit="ms", tz="UTC").strftime("%Y-%m")
                 if label in done:
@@ -598,34 +617,20 @@ def backfill(
                 minutes, ships = pipeline.compute(positions.iloc[a:b], st_until, m0, m1, report.timings)
                 month_stats = stats.loc[(stats["minute"] >= pd.Timestamp(m0, unit="ms", tz="UTC"))
                                         & (stats["minute"] < pd.Timestamp(m1, unit="ms", tz="UTC"))]
-                t_store = time.perf_counter()
-                pipeline.store.write(minutes, ships, month_stats)
-                report.timings["store_s"] = report.timings.get("store_s", 0.0) + time.perf_counter() - t_store
-                done.add(label)
-                pipeline.store.set_checkpoint(
-                    run_id, "backfill", ALL_AREAS,
-                    pd.Timestamp(m1, unit="ms", tz="UTC").to_pydatetime(),
-                    {"months": sorted(done), "files": [str(f) for f in files]},
-                )
-                report.months += 1
-                report.minutes += len(minutes)
+                if pending is not None:
+                    pending.result()  # re-raises a failed write here
+                pending = writer.submit(write_month, label, m1, minutes, ships, month_stats)
                 bar.update(1, rows=int(b - a), minutes=len(minutes))
                 if on_month is not None:
-                    on_month(m0, m1)
+                    pending.add_done_callback(lambda f, m0=m0, m1=m1: f.exception() or on_month(m0, m1))
+            if pending is not None:
+                pending.result()
         return report
     finally:
         rejects.close()
         report.seconds = time.monotonic() - started
         if own_store:
             pipeline.store.close()
-
-
-def now_utc() -> datetime:
-    return datetime.now(UTC)
-
-
-def env_flag(name: str) -> bool:
-    return os.environ.get(name, "").lower() in ("1", "true", "yes", "on")
 
 
 # --------------------------------------------------------------------------- live drivers
