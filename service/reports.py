@@ -381,45 +381,32 @@ def _engine(settings: Any):
 
 
 def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) -> dict[str, pd.DataFrame | None]:
-    """The stored ``minutes``, ``ships`` (mmsi, minute) and ``ingest_stats`` rows in ``[start, end)``.
+    """The stored minutes, ship counts and ``ingest_stats`` rows in ``[start, end)``, for the SQL path.
 
-    Read with SQLAlchemy Core on ``settings.store.database_url`` and the table
-    definitions of :mod:`service.store.schema` (the SQL store the API reads).
+    Minute rows and ingest counters come through :class:`service.store.Store`
+    (its fast columnar SQL reads); the distinct MMSIs are counted in SQL
+    (``ships``: ``n_distinct`` and ``rows``) instead of reading every ship row.
     """
     import sqlalchemy as sa
 
-    from service.store import schema
+    from service.store import open_store, schema
 
     engine = _engine(settings)
     try:
         with engine.connect() as conn:
-            insp = sa.inspect(conn)
-            if not insp.has_table("minutes"):
+            if not sa.inspect(conn).has_table("minutes"):
                 return {"minutes": None, "ships": None, "ingest_stats": None}
-            m = schema.minutes
-            q = (
-                sa.select(m.c.minute, m.c.deci, m.c.ln_deci, m.c.n_ships, m.c.n_moving)
-                .where(m.c.area == area, m.c.minute >= start, m.c.minute < end)
-                .order_by(m.c.minute)
+            s = schema.ships
+            q = sa.select(sa.func.count(sa.distinct(s.c.mmsi)), sa.func.count()).where(
+                s.c.area == area, s.c.minute >= start, s.c.minute < end
             )
-            minutes = pd.DataFrame(conn.execute(q).fetchall(), columns=MINUTE_COLUMNS)
-            ships = None
-            if insp.has_table("ships"):
-                s = schema.ships
-                q = sa.select(sa.func.count(sa.distinct(s.c.mmsi)), sa.func.count()).where(
-                    s.c.area == area, s.c.minute >= start, s.c.minute < end
-                )
-                n_distinct, n_rows = conn.execute(q).one()
-                ships = pd.DataFrame({"n_distinct": [int(n_distinct)], "rows": [int(n_rows)]})
-            stats = None
-            if insp.has_table("ingest_stats"):
-                t = schema.ingest_stats
-                q = sa.select(t).where(t.c.minute >= start, t.c.minute < end)
-                stats = pd.DataFrame(conn.execute(q).mappings().fetchall(), columns=[c.name for c in t.columns])
+            n_distinct, n_rows = conn.execute(q).one()
     finally:
         engine.dispose()
-    if not minutes.empty:
-        minutes["minute"] = pd.to_datetime(minutes["minute"], utc=True)
+    with open_store(settings, create=False) as store:
+        minutes = store.read_minutes(area, start, end)[MINUTE_COLUMNS]
+        stats = store.read_stats(start=start, end=end)
+    ships = pd.DataFrame({"n_distinct": [int(n_distinct)], "rows": [int(n_rows)]})
     return {"minutes": minutes, "ships": ships, "ingest_stats": stats}
 
 
