@@ -13,20 +13,10 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS, empty_frame
+from ingest.schema import empty_frame
 from service.engine import compute_deci_batch, ln_deci_array
-
-MINUTE_COLUMNS: dict[str, str] = {
-    "area": "object",
-    "minute": "datetime64[ns, UTC]",
-    "deci": "float64",
-    "ln_deci": "float64",
-    "n_ships": "int64",
-    "n_moving": "int64",
-    "coord_mode": "object",
-}
-
-SHIP_RESULT_COLUMNS: dict[str, str] = {**SNAPSHOT_COLUMNS, **RESULT_COLUMNS}
+from service.store.schema import MINUTE_INPUT_COLUMNS as MINUTE_COLUMNS
+from service.store.schema import SHIP_COLUMNS as SHIP_RESULT_COLUMNS
 
 
 def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tuple[pd.DataFrame, pd.DataFrame]:
