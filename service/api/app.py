@@ -35,7 +35,7 @@ from service.api.context import ApiContext
 from service.api.db import ResultCache, StoreVersion, make_engine
 from service.api.errors import install_error_handlers
 from service.api.feed import KEEPALIVE_S, FeedHub
-from service.api.routes import aggregates, areas, health, minutes, stream
+from service.api.routes import aggregates, areas, config, health, minutes, stream
 from service.settings import Settings
 
 log = logging.getLogger(__name__)
@@ -134,7 +134,7 @@ def create_app(
     )
     app.state.deci = ctx
     install_error_handlers(app)
-    for module in (areas, minutes, aggregates, stream):
+    for module in (areas, config, minutes, aggregates, stream):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(health.router)
 

@@ -154,6 +154,22 @@ class DailyOut(_Model):
     items: list[DayHourOut] = Field(description="hours with at least one stored minute, in order")
 
 
+class DashboardConfigOut(_Model):
+    tile_url: str = Field(description="base-map tile URL template ({z}/{x}/{y}); empty = no tiles")
+
+
+class FeedConfigOut(_Model):
+    default_page_size: int = Field(description="/minutes page size when no limit is given")
+    max_page_size: int = Field(description="largest accepted ?limit")
+    stream_poll_s: float = Field(description="how often the live feed looks for new minutes, seconds")
+    live_fresh_s: float = Field(description="/readyz calls the feed stale past this age, seconds")
+
+
+class ConfigOut(_Model):
+    dashboard: DashboardConfigOut
+    api: FeedConfigOut
+
+
 class HealthOut(_Model):
     status: Literal["ok"] = "ok"
 

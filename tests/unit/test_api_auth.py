@@ -122,3 +122,20 @@ def test_no_cors_headers_without_an_allow_list(url):
     with TestClient(_app(url), client=("127.0.0.1", 1)) as c:
         resp = c.get("/api/v1/areas", headers={"Origin": ORIGIN})
         assert resp.status_code == 200 and "access-control-allow-origin" not in resp.headers
+
+
+def test_dashboard_static_page_is_open_and_api_stays_closed(url, tmp_path):
+    (tmp_path / "index.html").write_text("<!doctype html><title>DECI</title>", encoding="utf-8")
+    (tmp_path / "app.js").write_text("console.log('deci');", encoding="utf-8")
+    app = create_app(
+        load_settings().with_overrides(store={"database_url": url},
+                                       api={"api_keys": [hashlib.sha256(TOKEN.encode()).hexdigest()]}),
+        dashboard_dir=tmp_path,
+    )
+    with TestClient(app, client=("203.0.113.9", 5555)) as c:
+        page = c.get("/")
+        assert page.status_code == 200 and "<title>DECI</title>" in page.text
+        assert c.get("/app.js").text == "console.log('deci');"
+        assert_api_error(c.get("/api/v1/areas"), 401, "unauthorized")
+        assert_api_error(c.get("/no-such-file.css"), 404, "not_found")
+        assert c.get("/api/v1/areas", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200

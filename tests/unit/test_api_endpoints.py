@@ -208,6 +208,14 @@ def test_other_area_is_kept_apart(client, store):
     assert client.get("/api/v1/areas/socal/live").json()["area"] == "socal"
 
 
+def test_config_for_clients(client):
+    body = client.get("/api/v1/config").json()
+    settings = load_settings()
+    assert body["dashboard"]["tile_url"] == settings.dashboard.tile_url
+    assert body["api"]["max_page_size"] == 20000 and body["api"]["stream_poll_s"] == settings.api.stream_poll_s
+    assert "database_url" not in str(body) and "api_keys" not in str(body)
+
+
 def test_health_and_metrics(client):
     assert client.get("/healthz").json() == {"status": "ok"}
     client.get(f"/api/v1/areas/{AREA}/monthly")
