@@ -161,6 +161,7 @@ class LiveStatus:
     before_checkpoint: int = 0
     last_closed_ms: int | None = None
     close_latency_s: list[float] = field(default_factory=list)
+    rejected: dict[str, int] = field(default_factory=dict)
 
 
 class LiveWorker:
@@ -337,7 +338,7 @@ class LiveWorker:
             del self.status.close_latency_s[:5_000]
         return [minutes] if not minutes.empty else []
 
-    def run(self, lines: Iterable[tuple[str, int]], *, stop: threading.Event | None = None,
+    def run(self, lines: Iterable[tuple[str, int | None]], *, stop: threading.Event | None = None,
             idle_flush_s: float = 1.0) -> LiveStatus:
         """Consume ``(line, receive_time_ms)`` pairs until they end or ``stop`` is set."""
         last_drain = time.monotonic()
@@ -351,6 +352,7 @@ class LiveWorker:
                 break
         self.drain(final=stop is None or not stop.is_set())
         self.rejects.flush()
+        self.status.rejected = self.rejects.as_dict()
         return self.status
 
 
@@ -672,11 +674,24 @@ def source_lines(spec: str, settings: Settings, stop: threading.Event, *, speed:
         silence_timeout_s=ing.silence_timeout_s, speed=speed,
     )
 
-    def lines() -> Iterator[tuple[str, int]]:
-        with source:
-            watcher = threading.Thread(target=lambda: (stop.wait(), source.stop()), daemon=True)
-            watcher.start()
-            yield from source
+    def lines() -> Iterator[tuple[str, int | None]]:
+        # A file's receive time is not a report time (METHOD.md §6): only live sources stamp lines.
+        live = bool(getattr(source, "live", True))
+        done = threading.Event()
+
+        def watch() -> None:
+            while not done.wait(0.2):
+                if stop.is_set():
+                    source.stop()
+                    return
+
+        threading.Thread(target=watch, name="deci-source-stop", daemon=True).start()
+        try:
+            with source:
+                for line, received in source:
+                    yield line, (received if live else None)
+        finally:
+            done.set()
 
     return source.name if hasattr(source, "name") else spec, lines()
 

@@ -43,6 +43,10 @@ def run(args: argparse.Namespace) -> int:
                       status_every_s=args.status_every)
     print(json.dumps({
         "lines": status.lines, "positions": status.positions, "minutes_closed": status.minutes_closed,
-        "late": status.late, "before_checkpoint": status.before_checkpoint,
+        "late": status.late, "before_checkpoint": status.before_checkpoint, "rejected": status.rejected,
     }), file=sys.stderr)
+    if status.lines and not status.positions and status.rejected.get("no_time"):
+        print("deci ingest: the input carries no report times (no tag block c:, leading epoch or $PGHP), "
+              "so nothing could be put into minutes; replay it through a live source or add times",
+              file=sys.stderr)
     return 0
