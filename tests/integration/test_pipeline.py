@@ -9,7 +9,10 @@ of the same file writes.
 from __future__ import annotations
 
 import math
+import os
 import sqlite3
+import subprocess
+import sys
 import textwrap
 import threading
 from pathlib import Path
@@ -102,8 +105,7 @@ def check_store_against_loop(tmp: Path, settings, area: str, *, rel: float = 1e-
         assert int((snap["radius_deg"] > 0).sum()) == row.n_moving
         expected = loop_deci(snap["x_deg"].to_numpy(), snap["y_deg"].to_numpy(), snap["radius_deg"].to_numpy())
         assert row.deci == pytest.approx(expected, rel=rel, abs=0.0)
-        assert row.ln_deci == (math.log(expected) if expected > 0 else 0.0) or row.ln_deci == pytest.approx(
-            math.log(expected), rel=1e-12)
+        assert row.ln_deci == pytest.approx(math.log(expected) if expected > 0 else 0.0, rel=1e-12, abs=1e-12)
     return sql
 
 
@@ -221,3 +223,27 @@ def test_backfill_twice_gives_the_same_rows(tmp_path: Path) -> None:
         assert con.execute("SELECT count(*), sum(deci) FROM ships").fetchone() == ships_before
     skipped = backfill(settings, [str(csv)], progress=False)
     assert skipped.months == 0 and skipped.months_skipped == 1
+
+
+def test_deci_backfill_command_with_time_bounds_and_area(tmp_path: Path) -> None:
+    csv = ais_corpus("stonesoup_solent") / "SolentAIS_20160112_130211.csv"
+    cfg = write_config(tmp_path, default_length_m=100.0)
+    summary = tmp_path / "summary.json"
+    result = subprocess.run(
+        [sys.executable, "-m", "service", "backfill", "--config", str(cfg), str(csv), "--area", "solent",
+         "--from", "2016-01-12T13:30", "--to", "2016-01-12T13:40:00+00:00", "--summary", str(summary)],
+        capture_output=True, text=True, timeout=120, check=False,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
+    )
+    assert result.returncode == 0, result.stderr
+    minutes = sql_minutes(tmp_path / "var" / "deci.sqlite")
+    assert minutes["minute"].tolist()[0].startswith("2016-01-12 13:30")
+    assert minutes["minute"].tolist()[-1].startswith("2016-01-12 13:39")
+    assert len(minutes) == 10 and set(minutes["area"]) == {"solent"}
+    assert '"minutes": 10' in summary.read_text(encoding="utf-8")
+    bad = subprocess.run(
+        [sys.executable, "-m", "service", "backfill", "--config", str(cfg), str(csv), "--area", "atlantis"],
+        capture_output=True, text=True, timeout=120, check=False,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
+    )
+    assert bad.returncode == 2 and "unknown area(s) atlantis; configured: messina, socal, solent" in bad.stderr
