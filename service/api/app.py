@@ -2,7 +2,7 @@
 
 Layout of the URL space:
 
-* ``/api/v1/...``: the resources (areas, live, minutes, aggregates, feed);
+* ``/api/v1/...``: the resources (areas, config, live, minutes, aggregates, feed);
 * ``/healthz``, ``/readyz``, ``/metrics``: operations, at the root only;
 * ``/docs``, ``/redoc``, ``/openapi.json``: the OpenAPI description;
 * ``/``: the dashboard's static page, when ``service/dashboard/static/index.html`` exists.

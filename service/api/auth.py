@@ -208,5 +208,8 @@ def log_access_mode(api_keys: tuple[str, ...]) -> str:
         line = f"API access: bearer token required ({len(api_keys)} key(s) configured)"
     else:
         line = "API access: no API key configured, open access for loopback clients only (others get 403)"
-    log.warning(line) if not api_keys else log.info(line)
+    if api_keys:
+        log.info(line)
+    else:
+        log.warning(line)
     return line

@@ -45,6 +45,7 @@ log = logging.getLogger(__name__)
 KEEPALIVE_S = 15.0
 CATCH_UP_BATCH = 1000
 RECENT_PUSHED = 256
+STOP_TIMEOUT_S = 5.0
 
 _HUBS: weakref.WeakSet[FeedHub] = weakref.WeakSet()
 _HUBS_LOCK = threading.Lock()
@@ -128,9 +129,12 @@ class FeedHub:
         if self._stop is not None:
             self._stop.set()
         if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+            # let a poll in flight finish (its connection goes back to the pool), then give up waiting
+            done, _ = await asyncio.wait({self._task}, timeout=STOP_TIMEOUT_S)
+            if not done:
+                self._task.cancel()
+                with contextlib.suppress(asyncio.CancelledError):
+                    await self._task
             self._task = None
 
     def stop_threadsafe(self) -> None:

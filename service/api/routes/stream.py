@@ -15,9 +15,10 @@ from contextlib import aclosing
 from datetime import datetime
 
 import anyio
-from fastapi import Header, Query, Request, WebSocket, WebSocketDisconnect
+from fastapi import Header, Query, WebSocket, WebSocketDisconnect
 from fastapi.responses import StreamingResponse
 
+from ingest.errors import DeciError
 from service.api.context import AREA_PATH, Ctx
 from service.api.feed import live_dict, sse_event
 from service.api.params import parse_time
@@ -40,7 +41,6 @@ AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every st
 )
 async def stream(
     ctx: Ctx,
-    request: Request,
     area: str = AREA_PATH,
     after: str | None = AFTER_Q,
     last_event_id: str | None = Header(None, alias="Last-Event-ID", description="the id of the last event seen"),
@@ -75,8 +75,6 @@ async def websocket_feed(
     after: str | None = None,
 ) -> None:
     """The SSE feed's twin: one text message (the /live JSON) per closed minute; ``?after=ISO`` resumes."""
-    from ingest.errors import DeciError
-
     try:
         ctx.area(area)
         resume = parse_time("after", after)
