@@ -78,3 +78,27 @@ def test_aggregates_run_in_sql(tmp_path):
         aggregates.daily(conn, "messina", "2026-01-02")
     engine.dispose()
     assert len(statements) == 3 and all("GROUP BY" in s for s in statements)
+
+
+def test_rows_written_by_the_store_aggregate_the_same(tmp_path):
+    """The same minutes through service.store.Store (its own local-time columns) give the same answers."""
+    from service.store import Store
+
+    frame = simulated_minutes("messina", datetime(2026, 10, 20, tzinfo=UTC), datetime(2026, 11, 2, tzinfo=UTC), seed=8)
+    ours = f"sqlite:///{tmp_path / 'ours.sqlite'}"
+    fill_store(ours, frame, {"messina": "Europe/Rome"}).dispose()
+    theirs = f"sqlite:///{tmp_path / 'store.sqlite'}"
+    with Store.open(data_dir=tmp_path, database_url=theirs, area_timezones={"messina": "Europe/Rome"}) as store:
+        store.write(frame)
+    results = []
+    for url in (ours, theirs):
+        engine = sa.create_engine(url)
+        with engine.connect() as conn:
+            results.append((
+                [m.as_dict() for m in aggregates.monthly(conn, "messina", scale="linear")],
+                [h.as_dict() for h in aggregates.hourly(conn, "messina")],
+                [{**d.as_dict(), "minute": pd.Timestamp(d.minute)} for d in aggregates.daily(conn, "messina", "2026-10-25")],
+            ))
+        engine.dispose()
+    assert results[0] == results[1]
+    assert compare_aggregates(theirs, "messina", "Europe/Rome", dates=3) == len(frame)

@@ -34,7 +34,9 @@ AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every st
     summary="Live feed (Server-Sent Events)",
     description="One `minute` event per closed minute, id = the minute (ISO 8601), data = the /live JSON. "
     "Reconnect with Last-Event-ID (or ?after=) to get the minutes missed; without either, the newest stored "
-    "minute comes first. Browsers' EventSource cannot send headers: use ?access_token= when keys are set.",
+    "minute comes first. Browsers' EventSource cannot send headers: use ?access_token= when keys are set. "
+    "The WebSocket twin is /api/v1/areas/{area}/ws (?after= to resume; one text message of the /live JSON "
+    "per minute).",
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}},
     tags=["feed"],
