@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Iterable
 from datetime import UTC, datetime, timedelta
 from typing import Any
@@ -25,6 +26,13 @@ import pandas as pd
 import sqlalchemy as sa
 
 from service.store import schema
+
+with warnings.catch_warnings():
+    # starlette's TestClient prefers httpx2 and warns when it runs on httpx (still supported)
+    warnings.filterwarnings("ignore", message=r"Using `httpx` with `starlette.testclient` is deprecated")
+    from starlette.testclient import TestClient
+
+__all__ = ["TestClient", "assert_api_error", "compare_aggregates", "fill_store"]
 
 ERROR_KEYS = {"status", "code", "message", "details"}
 

@@ -14,13 +14,18 @@ import pandas as pd
 import pytest
 import sqlalchemy as sa
 import uvicorn
-from starlette.testclient import TestClient
 
 from service.api import feed
 from service.api.app import create_app
 from service.commands.serve import _make_server_class
 from service.settings import load_settings
-from tests.api_helpers import create_store, insert_minutes, read_minutes_frame, simulated_minutes
+from tests.api_helpers import (
+    TestClient,
+    create_store,
+    insert_minutes,
+    read_minutes_frame,
+    simulated_minutes,
+)
 
 AREA = "messina"
 TZ = {AREA: "Europe/Rome"}

@@ -7,12 +7,11 @@ import re
 from datetime import UTC, datetime
 
 import pytest
-from starlette.testclient import TestClient
 
 from service.api.app import create_app
 from service.api.auth import key_matches
 from service.settings import load_settings
-from tests.api_helpers import assert_api_error, fill_store, simulated_minutes
+from tests.api_helpers import TestClient, assert_api_error, fill_store, simulated_minutes
 
 AREA = "messina"
 TOKEN = "s3cret-token"

@@ -6,11 +6,10 @@ import json
 from datetime import UTC, datetime, timedelta
 
 import pytest
-from starlette.testclient import TestClient
 
 from service.api.app import create_app
 from service.settings import load_settings
-from tests.api_helpers import create_store, insert_minutes, simulated_minutes
+from tests.api_helpers import TestClient, create_store, insert_minutes, simulated_minutes
 
 AREA = "messina"
 TZ = {AREA: "Europe/Rome"}

@@ -12,11 +12,11 @@ from datetime import UTC, datetime
 
 import pandas as pd
 import pytest
-from starlette.testclient import TestClient
 
 from service.api.app import create_app
 from service.settings import load_settings
 from tests.api_helpers import (
+    TestClient,
     fill_store,
     pandas_daily,
     pandas_hourly,

@@ -6,13 +6,11 @@ import json
 import re
 from datetime import UTC, datetime, timedelta
 
-from starlette.testclient import TestClient
-
 from service import metrics
 from service.api.app import create_app
 from service.settings import load_settings
 from service.store import schema
-from tests.api_helpers import create_store
+from tests.api_helpers import TestClient, create_store
 
 
 def _value(text: str, name: str, default: float | None = None, **labels: str) -> float:

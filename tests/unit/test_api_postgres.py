@@ -7,11 +7,11 @@ from datetime import UTC, datetime, timedelta
 
 import pytest
 import sqlalchemy as sa
-from starlette.testclient import TestClient
 
 from service.api.app import create_app
 from service.settings import load_settings
 from tests.api_helpers import (
+    TestClient,
     compare_aggregates,
     fill_store,
     insert_minutes,

@@ -11,11 +11,11 @@ import math
 import pandas as pd
 import pytest
 import sqlalchemy as sa
-from starlette.testclient import TestClient
 
 from service.api.app import create_app
 from service.settings import load_settings
 from tests.api_helpers import (
+    TestClient,
     compare_aggregates,
     pandas_daily,
     pandas_hourly,
