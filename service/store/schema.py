@@ -47,7 +47,7 @@ from sqlalchemy import (
 
 from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Bumped on every change of the tables below; a store of another version is refused.
 
 History: 1 first tables; 2 ``minutes`` is a SQLite ``WITHOUT ROWID`` table.
@@ -103,7 +103,8 @@ minutes = Table(
     Column("local_month", String(7), nullable=False),  # YYYY-MM in the area's time zone
     Column("local_date", String(10), nullable=False),  # YYYY-MM-DD in the area's time zone
     Column("local_hour", SmallInteger, nullable=False),  # 0-23 in the area's time zone
-    Index("ix_minutes_area_month", "area", "local_month"),
+    # Covers the monthly and hour-of-day aggregates: they read the index, never the table.
+    Index("ix_minutes_area_month", "area", "local_month", "local_hour", "ln_deci", "deci"),
     Index("ix_minutes_area_date", "area", "local_date"),
     sqlite_with_rowid=False,  # clustered on (area, minute): faster range reads and upserts
 )
