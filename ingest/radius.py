@@ -51,6 +51,22 @@ def _column(name: str, value: npt.ArrayLike, n: int) -> FloatArray:
     return arr
 
 
+def _check_ships(x_deg, y_deg, sog_knots, interval_s, length_m):
+    """The five per-ship columns as float arrays of one length, positions finite."""
+    x = np.asarray(x_deg, dtype=np.float64)
+    if x.ndim != 1:
+        raise InputError(f"x_deg must be 1-D, got shape {x.shape}", details={"parameter": "x_deg"})
+    n = x.shape[0]
+    y = _column("y_deg", y_deg, n)
+    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
+        raise InputError(
+            "x_deg and y_deg must be finite: drop or repair ships without a position first",
+            details={"parameter": "x_deg/y_deg"},
+        )
+    return x, y, _column("sog_knots", sog_knots, n), _column("interval_s", interval_s, n), \
+        _column("length_m", length_m, n)
+
+
 DENSE_MAX: int = 64
 """Snapshots up to this many ships get ``d_min`` from dense pairwise distances; larger ones from a k-d tree."""
 
@@ -164,19 +180,8 @@ def radius_terms(
     earth_radius_m: float = EARTH_RADIUS_M,
 ) -> RadiusTerms:
     """Compute ``r_i`` with its intermediate terms; see :func:`search_radii`."""
-    x = np.asarray(x_deg, dtype=np.float64)
-    if x.ndim != 1:
-        raise InputError(f"x_deg must be 1-D, got shape {x.shape}", details={"parameter": "x_deg"})
+    x, y, sog, t, length = _check_ships(x_deg, y_deg, sog_knots, interval_s, length_m)
     n = x.shape[0]
-    y = _column("y_deg", y_deg, n)
-    sog = _column("sog_knots", sog_knots, n)
-    t = _column("interval_s", interval_s, n)
-    length = _column("length_m", length_m, n)
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        raise InputError(
-            "x_deg and y_deg must be finite: drop or repair ships without a position first",
-            details={"parameter": "x_deg/y_deg"},
-        )
     _check_params(coeff, min_distance_m)
 
     zeros = np.zeros(n)
@@ -293,22 +298,11 @@ def radius_terms_batch(
     for ``d_min``), so the Python loop runs over distinct sizes, never over
     snapshots, except for the k-d tree of snapshots above ``DENSE_MAX``.
     """
-    x = np.asarray(x_deg, dtype=np.float64)
-    if x.ndim != 1:
-        raise InputError(f"x_deg must be 1-D, got shape {x.shape}", details={"parameter": "x_deg"})
+    x, y, sog, t, length = _check_ships(x_deg, y_deg, sog_knots, interval_s, length_m)
     n = x.shape[0]
     k = np.asarray(keys)
     if k.shape != (n,):
         raise InputError(f"keys must have shape ({n},) like x_deg, got {k.shape}", details={"parameter": "keys"})
-    y = _column("y_deg", y_deg, n)
-    sog = _column("sog_knots", sog_knots, n)
-    t = _column("interval_s", interval_s, n)
-    length = _column("length_m", length_m, n)
-    if not (np.all(np.isfinite(x)) and np.all(np.isfinite(y))):
-        raise InputError(
-            "x_deg and y_deg must be finite: drop or repair ships without a position first",
-            details={"parameter": "x_deg/y_deg"},
-        )
     _check_params(coeff, min_distance_m)
 
     lam = np.zeros(n)
