@@ -50,7 +50,8 @@ from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 SCHEMA_VERSION = 3
 """Bumped on every change of the tables below; a store of another version is refused.
 
-History: 1 first tables; 2 ``minutes`` is a SQLite ``WITHOUT ROWID`` table.
+History: 1 first tables; 2 ``minutes`` is a SQLite ``WITHOUT ROWID`` table; 3 a covering index for
+the aggregates, and ``ships`` is ``WITHOUT ROWID`` too.
 """
 
 
@@ -128,6 +129,7 @@ ships = Table(
     Column("k", Integer, nullable=False),
     Column("entropy", Float, nullable=False),
     Column("deci", Float, nullable=False),
+    sqlite_with_rowid=False,  # one B-tree keyed (area, minute, mmsi) instead of a table plus its key index
 )
 
 ingest_stats = Table(
