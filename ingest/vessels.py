@@ -23,10 +23,13 @@ Choices where METHOD.md is silent
   Class B 30 s (its moving rate). Such a ship has ``r = 0`` anyway (unknown
   speed), so the choice only shows in the stored ``interval_s``.
   A report with no class (neither "A" nor "B") is treated as Class A.
-* Length: the latest static report *that carries a length* (``length_m >
-  0``) at or before ``E``; a later static with no dimensions (a type 24
-  part A, a row with an empty Length) does not erase a known length.
-  ``default_length_m > 0`` is given to ships with no known length at all.
+* Length (METHOD.md §6): the most recent *length report* at or before ``E``:
+  a static with a length, or one that sends dimensions (``to_bow`` and
+  ``to_stern``) even if they are 0, which then means "unknown" and does
+  replace an older length. A static that carries no dimensions at all (a
+  type 24 part A, an export row with an empty Length) is not a length
+  report and leaves the known length as it is. ``default_length_m > 0`` is
+  given to ships whose length is unknown.
 """
 
 from __future__ import annotations
@@ -240,7 +243,7 @@ class StaticHistory:
     ----------
     statics : DataFrame
         ``STATIC_COLUMNS`` rows (at least ``time_ms``, ``mmsi``, ``length_m``).
-        Rows without a length (NaN or not positive) are ignored.
+        Rows that are not length reports (see :func:`length_reports`) are ignored.
     """
 
     def __init__(self, statics: pd.DataFrame | None) -> None:
@@ -250,7 +253,8 @@ class StaticHistory:
             length = np.zeros(0)
         else:
             length_all = statics["length_m"].to_numpy(dtype=np.float64)
-            keep = np.isfinite(length_all) & (length_all > 0)
+            keep = length_reports(statics)
+            length_all = np.where(length_all > 0, length_all, np.nan)
             mmsi = statics["mmsi"].to_numpy(dtype=np.int64)[keep]
             time_ms = statics["time_ms"].to_numpy(dtype=np.int64)[keep]
             length = length_all[keep]
@@ -258,7 +262,7 @@ class StaticHistory:
         self._length = length[self.index.order]
 
     def length_at(self, mmsi: npt.ArrayLike, at_ms: npt.ArrayLike, *, default_length_m: float = 0.0) -> FloatArray:
-        """Length of each ship from its latest static with a length at or before ``at_ms``.
+        """Length of each ship from its latest length report at or before ``at_ms``.
 
         Returns NaN where unknown, or ``default_length_m`` when that is > 0.
         """
@@ -275,16 +279,25 @@ class StaticHistory:
         return out
 
 
+def length_reports(statics: pd.DataFrame) -> npt.NDArray[np.bool_]:
+    """Which static rows report a length: a positive ``length_m``, or dimensions sent (0 = unknown)."""
+    length = statics["length_m"].to_numpy(dtype=np.float64)
+    sent = np.isfinite(length) & (length > 0)
+    if "to_bow_m" in statics and "to_stern_m" in statics:
+        sent |= np.isfinite(statics["to_bow_m"].to_numpy(dtype=np.float64)) & np.isfinite(
+            statics["to_stern_m"].to_numpy(dtype=np.float64))
+    return sent
+
+
 def latest_statics(statics: pd.DataFrame, at_ms: int | None = None) -> pd.DataFrame:
-    """One row per ship: its latest static carrying a length (at or before ``at_ms``).
+    """One row per ship: its latest length report (at or before ``at_ms``).
 
     What a live worker keeps of the statics between minutes: the builder
     needs nothing older (see :class:`StaticHistory`).
     """
     if statics.empty:
         return statics
-    length = statics["length_m"].to_numpy(dtype=np.float64)
-    keep = np.isfinite(length) & (length > 0)
+    keep = length_reports(statics)
     if at_ms is not None:
         keep &= statics["time_ms"].to_numpy(dtype=np.int64) <= at_ms
     s = statics.loc[keep]

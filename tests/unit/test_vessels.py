@@ -150,3 +150,20 @@ def test_queries_before_the_first_row_find_nothing() -> None:
     assert np.isnan(got[:2]).all() and got[2] == 50.0
     ph = PositionHistory(positions([(211000001, 0, 5.0, 0, "A"), (211000002, 0, 5.0, 0, "A")]))
     assert ph.last_before([211000002, 211000002], [T0, T0 + 1]).tolist()[0] == -1
+
+
+def test_a_later_static_with_zero_dimensions_makes_the_length_unknown() -> None:
+    """METHOD.md §6: the most recent static report gives the length; 0 means unknown."""
+    statics = pd.DataFrame({
+        "time_ms": [1_000, 2_000, 3_000, 4_000],
+        "mmsi": [211111111, 211111111, 222222222, 222222222],
+        "length_m": [100.0, np.nan, 50.0, np.nan],
+        "to_bow_m": [60.0, 0.0, 30.0, np.nan],      # 211111111 then sends 0/0: unknown
+        "to_stern_m": [40.0, 0.0, 20.0, np.nan],    # 222222222 then sends no dimensions (24 part A)
+    })
+    hist = StaticHistory(statics)
+    got = hist.length_at(np.array([211111111, 211111111, 222222222]), np.array([1_500, 2_500, 4_500]))
+    assert got[0] == 100.0 and np.isnan(got[1]) and got[2] == 50.0
+    assert hist.length_at(np.array([211111111]), np.array([2_500]), default_length_m=80.0)[0] == 80.0
+    kept = latest_statics(statics).set_index("mmsi")
+    assert np.isnan(kept.loc[211111111, "length_m"]) and kept.loc[222222222, "length_m"] == 50.0
