@@ -668,7 +668,7 @@ class NmeaDecoder:
             row[0] += 1
             # duplicates: generations of dedup_window_ms keep the memo bounded
             since = self._seen_since_ms
-            if since is None or time_ms - since > self.dedup_window_ms:
+            if since is None or abs(time_ms - since) > self.dedup_window_ms:
                 self._seen_old = self._seen
                 self._seen = {}
                 self._seen_since_ms = time_ms

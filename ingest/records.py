@@ -58,6 +58,7 @@ class Reason(StrEnum):
     # pipeline
     NO_TIME = "no_time"                      # decodable, but the input carries no time: cannot be put in a minute
     LATE = "late"                            # live: arrived after its minute was closed
+    FUTURE_TIME = "future_time"              # live: stamped minutes after the wall clock (a bad clock)
 
 
 class RejectCounter:

@@ -31,8 +31,10 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import heapq
 import json
 import logging
+import os
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -47,7 +49,7 @@ import pandas as pd
 
 from ingest.areas import Area, areas_from_config
 from ingest.errors import InputError, SourceError
-from ingest.exports import iter_export
+from ingest.exports import detect_format, iter_export
 from ingest.nmea import NmeaDecoder, iter_lines
 from ingest.records import Reason, RejectCounter
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
@@ -63,6 +65,8 @@ log = logging.getLogger("deci.worker")
 
 MINUTE_MS = 60_000
 ALL_AREAS = "*"
+FUTURE_TOLERANCE_MS = 5 * MINUTE_MS
+"""Live reports stamped further than this after the wall clock are rejected as ``future_time``."""
 
 
 # --------------------------------------------------------------------------- shared set-up
@@ -251,9 +255,11 @@ class LiveWorker:
             self.decoder.finish()
         pos = self.decoder.take_positions()
         st = self.decoder.take_statics()
-        _accumulate(self._per_minute, self.decoder.take_minute_stats())
+        self._add_stats(self.decoder.take_minute_stats())
         if not st.empty:
             self._new_statics.append(st)
+        if not pos.empty:
+            pos = self._drop_future(pos)
         if not pos.empty:
             t = pos["time_ms"].to_numpy(dtype=np.int64)
             newest = int(t.max())
@@ -262,7 +268,13 @@ class LiveWorker:
                 self.next_minute_ms = int(t.min()) // MINUTE_MS * MINUTE_MS
             self._count_late(t)
             self.status.positions += len(pos)
-            self._positions.append(pos)
+            # Reports older than any later minute needs (a replay before the checkpoint, very late
+            # ones) are counted above but not kept: memory stays bounded by history_ms.
+            keep_from = self.next_minute_ms - self.history_ms - MINUTE_MS
+            if int(t.min()) < keep_from:
+                pos = pos.loc[t >= keep_from]
+            if not pos.empty:
+                self._positions.append(pos)
         closed = []
         if self.feed_time_ms is not None and self.next_minute_ms is not None:
             horizon = self.feed_time_ms - self.lateness_ms
@@ -272,6 +284,48 @@ class LiveWorker:
             if end > self.next_minute_ms:
                 closed = self._close(self.next_minute_ms, end)
         return closed
+
+    def _drop_future(self, pos: pd.DataFrame) -> pd.DataFrame:
+        """Reject reports stamped more than ``FUTURE_TOLERANCE_MS`` after the wall clock.
+
+        One such report would otherwise move the feed time ahead, close minutes that are still
+        filling, and make every real report after it late.
+        """
+        t = pos["time_ms"].to_numpy(dtype=np.int64)
+        ahead = t > int(time.time() * 1000) + FUTURE_TOLERANCE_MS
+        n = int(np.count_nonzero(ahead))
+        if not n:
+            return pos
+        self.rejects.add(Reason.FUTURE_TIME, None, source=self.source_name, n=n)
+        return pos.loc[~ahead]
+
+    def _add_stats(self, frame: pd.DataFrame) -> None:
+        """Add the decoder's per-minute counts to the running totals.
+
+        A minute that was already written and is no longer in memory (a late report more than an
+        hour after it) starts from its stored row, so the upsert adds to it instead of replacing it
+        with a partial count. Minutes before the checkpoint of a restart are not counted again.
+        """
+        if frame.empty:
+            return
+        if self._resume_from_ms is not None:
+            frame = frame.loc[frame["minute_ms"] >= self._resume_from_ms]
+        if self.next_minute_ms is not None:
+            for m in frame["minute_ms"].tolist():
+                if m < self.next_minute_ms and m not in self._per_minute:
+                    self._per_minute[int(m)] = self._stored_stats(int(m))
+        _accumulate(self._per_minute, frame)
+
+    def _stored_stats(self, minute_ms: int) -> list[Any]:
+        at = pd.Timestamp(minute_ms, unit="ms", tz="UTC")
+        rows = self.pipeline.store.read_stats(self.source_name, start=at, end=at + pd.Timedelta(minutes=1))
+        if rows.empty:
+            return [0, 0, 0, 0, 0, 0, {}]
+        r = rows.iloc[0]
+        rejects = r["rejects_json"]
+        rejects = json.loads(rejects) if isinstance(rejects, str) else dict(rejects or {})
+        return [int(r["messages"]), int(r["positions"]), int(r["statics"]), int(r["duplicates"]),
+                int(r["late"]), int(r["rejected"]), rejects]
 
     def _count_late(self, t: np.ndarray) -> None:
         closed_before = self.next_minute_ms
@@ -394,20 +448,41 @@ def expand_inputs(inputs: Sequence[str]) -> list[Path]:
     return out
 
 
-def input_kind(path: Path) -> str:
-    """``"nmea"`` or ``"export"``, from the file name and its first line."""
+def input_kind(path: Path, mapping: dict[str, str] | None = None) -> str | None:
+    """``"nmea"``, ``"export"`` or ``None`` (neither), from the file name and its first data line.
+
+    An export is a Parquet file, or a CSV whose header is a known format or holds the mapped columns.
+    """
     name = path.name.lower()
     if name.endswith(".parquet"):
         return "export"
-    for line in iter_lines(path):
-        text = line.strip()
-        if not text:
-            continue
-        head = text.split(" ", 1)
-        if text.startswith(NMEA_STARTS) or (len(head) == 2 and head[1].lstrip().startswith(NMEA_STARTS)):
-            return "nmea"
-        return "export"
+    try:
+        for line in iter_lines(path):
+            text = line.strip()
+            if not text or text.startswith("#") and not text.startswith("# Timestamp"):
+                continue  # blank lines and comments (a DMA export's header starts with "# Timestamp")
+            head = text.split(" ", 1)
+            if text.startswith(NMEA_STARTS) or (len(head) == 2 and head[1].lstrip().startswith(NMEA_STARTS)):
+                return "nmea"
+            header = [h.strip().strip('"') for h in text.split(",")]
+            if detect_format(header) is not None or (mapping and set(mapping.values()) <= set(header)):
+                return "export"
+            return None
+    except (SourceError, UnicodeDecodeError, OSError):
+        return None
     return "nmea"
+
+
+def _timed_lines(index: int, path: Path) -> Iterator[tuple[int, int, int, str]]:
+    """``(time key, file index, line number, line)``: a line without its own time takes the last one."""
+    from ingest.nmea import line_time_ms
+
+    key = -(1 << 62)
+    for n, line in enumerate(iter_lines(path)):
+        t = line_time_ms(line)
+        if t is not None:
+            key = t
+        yield key, index, n, line
 
 
 @dataclass
@@ -422,6 +497,7 @@ class BackfillReport:
     rejected: dict[str, int] = field(default_factory=dict)
     months: int = 0
     months_skipped: int = 0
+    skipped: list[str] = field(default_factory=list)
     minutes: int = 0
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
@@ -447,51 +523,76 @@ def _run_id(files: Sequence[Path], pipeline: Pipeline, start_ms: int | None, end
 
 def read_inputs(
     files: Sequence[Path], settings: Settings, rejects: RejectCounter, report: BackfillReport,
-    progress: Progress | None = None,
+    progress: Progress | None = None, explicit: frozenset[Path] = frozenset(),
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
-    """Positions, statics and per-minute ingest counters of every input file."""
+    """Positions, statics and per-minute ingest counters of every input file.
+
+    Files named on the command line (``explicit``) must be NMEA or exports; other files found in
+    a directory that are neither (a README, say) are skipped with a warning and listed in the report.
+    """
     positions: list[pd.DataFrame] = []
     statics: list[pd.DataFrame] = []
     stats: list[pd.DataFrame] = []
     mapping = {k: v for k, v in settings.ingest.columns.model_dump().items() if v}
+    nmea: list[Path] = []
     for path in files:
-        source = path.name
-        if input_kind(path) == "nmea":
-            decoder = NmeaDecoder(
-                dedup_window_s=settings.snapshot.dedup_window_s,
-                fragment_expiry_s=settings.ingest.fragment_expiry_s,
-                rejects=rejects, source=source, trailing_epoch=settings.ingest.trailing_epoch,
-            )
-            feed = decoder.feed
-            for line in iter_lines(path):
-                feed(line)
-            decoder.finish()
-            pos, st = decoder.take_positions(), decoder.take_statics()
-            per_minute: dict[int, list[Any]] = {}
-            _accumulate(per_minute, decoder.take_minute_stats())
-            stats.append(_stats_frame(source, per_minute, sorted(per_minute)))
-            s = decoder.stats
-            report.rows += s.lines
-            report.duplicates += s.duplicates
-        else:
-            pos_parts, st_parts = [], []
-            for part in iter_export(path, columns=mapping or None, rejects=rejects, source=source):
-                pos_parts.append(part.positions)
-                st_parts.append(part.statics)
-                report.rows += part.rows
-                report.duplicates += part.duplicates
-                if progress is not None:
-                    progress.update(0, rows=len(part.positions))
-            pos = pd.concat(pos_parts, ignore_index=True) if pos_parts else empty_frame(POSITION_COLUMNS)
-            st = pd.concat(st_parts, ignore_index=True) if st_parts else empty_frame(STATIC_COLUMNS)
-            if not pos.empty:
-                m, n = np.unique(pos["time_ms"].to_numpy() // MINUTE_MS * MINUTE_MS, return_counts=True)
-                stats.append(pd.DataFrame({
-                    "source": source, "minute": pd.to_datetime(m, unit="ms", utc=True),
-                    "messages": n, "positions": n, "statics": 0, "duplicates": 0, "late": 0, "rejected": 0,
-                    "rejects_json": "{}",
-                }).astype(STATS_COLUMNS))
+        kind = input_kind(path, mapping)
+        if kind is None:
+            if path in explicit:
+                raise SourceError(f"{path}: neither an NMEA log nor a CSV/Parquet export")
+            log.warning("backfill: skipping %s (neither an NMEA log nor an export)", path)
+            report.skipped.append(str(path))
+            continue
         report.files += 1
+        if kind == "nmea":
+            nmea.append(path)
+            continue
+        source = str(path)
+        pos_parts, st_parts = [], []
+        for part in iter_export(path, columns=mapping or None, rejects=rejects, source=source):
+            pos_parts.append(part.positions)
+            st_parts.append(part.statics)
+            report.rows += part.rows
+            report.duplicates += part.duplicates
+            if progress is not None:
+                progress.update(0, rows=len(part.positions))
+        pos = pd.concat(pos_parts, ignore_index=True) if pos_parts else empty_frame(POSITION_COLUMNS)
+        st = pd.concat(st_parts, ignore_index=True) if st_parts else empty_frame(STATIC_COLUMNS)
+        # Per minute, an export gives its positions and statics; a rejected row often has no usable
+        # time, so rejects and duplicates are counted per run (the summary), not per minute.
+        per_minute: dict[int, list[Any]] = {}
+        for frame, slot in ((pos, 1), (st, 2)):
+            if not frame.empty:
+                m, n = np.unique(frame["time_ms"].to_numpy() // MINUTE_MS * MINUTE_MS, return_counts=True)
+                for mm, nn in zip(m.tolist(), n.tolist(), strict=True):
+                    c = per_minute.setdefault(int(mm), [0, 0, 0, 0, 0, 0, {}])
+                    c[0] += nn
+                    c[slot] += nn
+        stats.append(_stats_frame(source, per_minute, sorted(per_minute)))
+        report.positions += len(pos)
+        report.statics += len(st)
+        positions.append(pos)
+        statics.append(st)
+    if nmea:
+        # All NMEA logs go through one decoder, merged in time order, so that a report heard by
+        # several stations (one log each) counts once (METHOD.md §5).
+        source = str(nmea[0]) if len(nmea) == 1 else f"nmea:{os.path.commonpath([str(p) for p in nmea])}"
+        decoder = NmeaDecoder(
+            dedup_window_s=settings.snapshot.dedup_window_s,
+            fragment_expiry_s=settings.ingest.fragment_expiry_s,
+            rejects=rejects, source=source, trailing_epoch=settings.ingest.trailing_epoch,
+        )
+        feed = decoder.feed
+        streams = [_timed_lines(i, p) for i, p in enumerate(nmea)]
+        for _, _, _, line in (heapq.merge(*streams) if len(streams) > 1 else streams[0]):
+            feed(line)
+        decoder.finish()
+        pos, st = decoder.take_positions(), decoder.take_statics()
+        per_minute = {}
+        _accumulate(per_minute, decoder.take_minute_stats())
+        stats.append(_stats_frame(source, per_minute, sorted(per_minute)))
+        report.rows += decoder.stats.lines
+        report.duplicates += decoder.stats.duplicates
         report.positions += len(pos)
         report.statics += len(st)
         positions.append(pos)
@@ -572,7 +673,8 @@ def backfill(
             raise InputError("--to must be after --from", details={"parameter": "to"})
         t_read = time.perf_counter()
         with Progress(None, unit="file", desc="reading", enabled=progress) as bar:
-            positions, statics, stats = read_inputs(files, settings, rejects, report, bar)
+            explicit = frozenset(Path(i) for i in inputs if Path(i).is_file())
+            positions, statics, stats = read_inputs(files, settings, rejects, report, bar, explicit)
         report.timings["read_s"] = time.perf_counter() - t_read
         report.rejected = rejects.as_dict()
         if positions.empty:

@@ -146,7 +146,7 @@ def create_app(
         app.add_middleware(
             CORSMiddleware,
             allow_origins=list(settings.api.cors_origins),
-            allow_methods=["GET", "HEAD", "OPTIONS"],
+            allow_methods=["GET", "OPTIONS"],
             allow_headers=["Authorization", "Last-Event-ID", "Content-Type"],
             max_age=600,
         )

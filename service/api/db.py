@@ -7,8 +7,9 @@ naive, :func:`service.api.params.utc` makes them aware).
 :class:`StoreVersion` names the store's last write cheaply, so that
 aggregate results can be cached until the store changes: on SQLite it is
 ``PRAGMA data_version`` of one long-lived connection (it changes whenever
-another connection commits); elsewhere it is the newest minute and the row
-count of ``minutes``, looked up at most once per ``refresh_s``.
+another connection commits); elsewhere it is the store's write counter
+(``deci_meta.writes``, bumped in every write transaction), looked up at
+most once per ``refresh_s``.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from typing import Any
 import anyio
 from sqlalchemy import Engine, create_engine, event, func, select
 
-from service.store.schema import minutes, ships
+from service.store.schema import meta, minutes, ships
+from service.store.sql import WRITES_KEY
 
 MINUTE_COLUMNS = ("minute", "deci", "ln_deci", "n_ships", "n_moving")
 SHIP_COLUMNS = (
@@ -90,8 +92,11 @@ class StoreVersion:
                     cur.close()
             now = time.monotonic()
             if self._token is None or now - self._checked >= self._refresh_s:
+                # The store counts its writes in deci_meta (one key lookup, moved by every write,
+                # upserts of existing rows included).
                 with self._engine.connect() as conn:
-                    self._token = tuple(conn.execute(select(func.count(), func.max(minutes.c.minute))).one())
+                    self._token = conn.execute(
+                        select(meta.c.value).where(meta.c.key == WRITES_KEY)).scalar_one_or_none()
                 self._checked = now
             return self._token
 

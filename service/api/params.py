@@ -13,6 +13,7 @@ import base64
 import binascii
 import re
 from datetime import UTC, date, datetime
+from zoneinfo import ZoneInfo
 
 from service.api.errors import invalid_parameter
 
@@ -32,7 +33,10 @@ def parse_time(name: str, raw: str | None) -> datetime | None:
         ) from None
     if value.tzinfo is None:
         value = value.replace(tzinfo=UTC)
-    return value.astimezone(UTC)
+    try:
+        return value.astimezone(UTC)
+    except OverflowError:
+        raise invalid_parameter(name, f"{raw!r} is out of range: give a time between years 1 and 9999 in UTC") from None
 
 
 def parse_minute(name: str, raw: str) -> datetime:
@@ -45,8 +49,8 @@ def parse_minute(name: str, raw: str) -> datetime:
     return value
 
 
-def parse_month(name: str, raw: str | None) -> str | None:
-    """A month ``YYYY-MM`` (an ISO date or time is accepted and its UTC month taken)."""
+def parse_month(name: str, raw: str | None, timezone: str = "UTC") -> str | None:
+    """A month ``YYYY-MM`` (an ISO date or time is accepted: its month in ``timezone``, the area's)."""
     if raw is None or raw == "":
         return None
     m = _MONTH.match(raw.strip())
@@ -56,7 +60,11 @@ def parse_month(name: str, raw: str | None) -> str | None:
         return raw.strip()
     value = parse_time(name, raw)
     assert value is not None
-    return f"{value.year:04d}-{value.month:02d}"
+    try:
+        local = value.astimezone(ZoneInfo(timezone))
+    except OverflowError:
+        raise invalid_parameter(name, f"{raw!r} is out of range") from None
+    return f"{local.year:04d}-{local.month:02d}"
 
 
 def parse_date(name: str, raw: str) -> str:
@@ -96,7 +104,7 @@ def decode_cursor(raw: str | None) -> datetime | None:
         if not text.startswith("m1:"):
             raise ValueError(text)
         return utc(datetime.fromisoformat(text[3:]))
-    except (ValueError, binascii.Error, UnicodeDecodeError):
+    except (ValueError, OverflowError, binascii.Error, UnicodeDecodeError):
         raise invalid_parameter(
             "cursor", "not a cursor of this API; pass the next_cursor of the previous page unchanged"
         ) from None

@@ -35,6 +35,8 @@ from sqlalchemy import (
     Integer,
     SmallInteger,
     Table,
+    Text,
+    cast,
     create_engine,
     event,
     inspect,
@@ -46,6 +48,9 @@ from sqlalchemy.engine import Connection, make_url
 from ingest.errors import ConfigError, InputError
 from service.store import schema
 from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, utc_timestamp
+
+WRITES_KEY = "writes"
+"""The ``deci_meta`` key counting committed writes."""
 
 BATCH_ROWS = 50_000
 """Rows per ``executemany`` call."""
@@ -113,6 +118,13 @@ class SqlStore:
                 f"store.database_url {url!r}: only sqlite:/// and postgresql+psycopg:// are supported"
             )
         self._upserts = {name: self._compile_upsert(table) for name, table in _TABLES.items()}
+        # ``deci_meta.writes`` counts committed writes: readers (the API's cache) watch one row
+        # instead of scanning tables, and an upsert that rewrites existing rows still moves it.
+        ins = self._insert(schema.meta).values(key=WRITES_KEY, value="1")
+        self._bump_writes = ins.on_conflict_do_update(
+            index_elements=["key"],
+            set_={"value": cast(cast(schema.meta.c.value, BigInteger) + 1, Text)},
+        )
         try:
             self._check_schema(create)
         except BaseException:
@@ -205,6 +217,7 @@ class SqlStore:
             for (sql, columns), table, frame in prepared:
                 for rows in self._row_batches(table, frame, columns):
                     conn.exec_driver_sql(sql, rows)
+            conn.execute(self._bump_writes)
 
     def validate(self, frames: dict[str, pd.DataFrame | None]) -> None:
         """Refuse frames with a missing column, NaN/null where the table forbids it, or an

@@ -21,7 +21,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from ingest.simulate import simulate
+from ingest.simulate import nmea_checksum, simulate
 from service.settings import load_settings
 from service.store import Store
 from service.worker import LiveWorker, Pipeline, backfill
@@ -247,3 +247,66 @@ def test_deci_backfill_command_with_time_bounds_and_area(tmp_path: Path) -> None
         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
     )
     assert bad.returncode == 2 and "unknown area(s) atlantis; configured: messina, socal, solent" in bad.stderr
+
+
+def test_logs_of_two_stations_count_each_report_once_and_a_readme_is_skipped(tmp_path: Path) -> None:
+    log = ais_corpus("simpleais") / "sample.ais"
+    one, two = tmp_path / "one", tmp_path / "two"
+    one.mkdir()
+    two.mkdir()
+    logs = two / "logs"
+    logs.mkdir()
+    lines = log.read_text(encoding="utf-8", errors="replace").splitlines()
+    (logs / "a.ais").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    # the same reports heard by a second station 50 ms later
+    later = []
+    for line in lines:
+        stamp, _, rest = line.partition(" ")
+        later.append(f"{float(stamp) + 0.05:.3f} {rest}" if rest else line)
+    (logs / "b.ais").write_text("\n".join(later) + "\n", encoding="utf-8")
+    (logs / "README.md").write_text("# Station logs\nTwo receivers, one day.\n", encoding="utf-8")
+    backfill(load_settings(write_config(one)), [str(log)], area_names=["socal"], progress=False)
+    report = backfill(load_settings(write_config(two)), [str(logs)], area_names=["socal"], progress=False)
+    assert report.skipped == [str(logs / "README.md")] and report.files == 2
+    a = sql_minutes(one / "var" / "deci.sqlite")
+    b = sql_minutes(two / "var" / "deci.sqlite")
+    pd.testing.assert_frame_equal(a, b, check_exact=True)
+
+
+def test_a_report_stamped_in_the_future_is_rejected_and_closes_nothing(tmp_path: Path) -> None:
+    start_ms = 1_514_764_800_000
+    lines = [line for _, line in simulate(MESSINA_BBOX, ships=10, seed=5, start_ms=start_ms, duration_s=5 * 60)]
+    tag_body, _, rest = lines[100][1:].partition("\\")
+    new_tag = tag_body.split("*")[0].replace("c:1514764", "c:9914764", 1)  # a clock far in the future
+    assert new_tag != tag_body.split("*")[0]
+    fixed = f"\\{new_tag}*{nmea_checksum(new_tag):02X}\\{rest}"
+    feed = tmp_path / "feed.nmea"
+    feed.write_text("\n".join(lines[:100] + [fixed] + lines[100:]) + "\n", encoding="utf-8")
+    settings = load_settings(write_config(tmp_path))
+    worker = live_replay(settings, feed)
+    assert worker.status.rejected.get("future_time") == 1
+    assert worker.status.late == 0
+    assert worker.status.minutes_closed <= 6
+
+
+def test_a_restart_that_re_sends_part_of_a_closed_minute_keeps_its_counters(tmp_path: Path) -> None:
+    start_ms = 1_514_764_800_000
+    lines = [line for _, line in simulate(MESSINA_BBOX, ships=15, seed=9, start_ms=start_ms, duration_s=10 * 60)]
+    feed = tmp_path / "feed.nmea"
+    feed.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    resent = tmp_path / "resent.nmea"  # the feed comes back mid-way through an already closed minute
+    resent.write_text("\n".join(lines[int(len(lines) * 0.3):]) + "\n", encoding="utf-8")
+    settings = load_settings(write_config(tmp_path))
+    db = tmp_path / "var" / "deci.sqlite"
+    q = "SELECT minute, messages, positions, statics, duplicates, rejected FROM ingest_stats ORDER BY minute"
+    live_replay(settings, feed, name="tcp://feed", stop_after=int(len(lines) * 0.6))
+    with sqlite3.connect(db) as con:
+        before = con.execute(q).fetchall()
+        last = con.execute("SELECT max(minute) FROM minutes").fetchone()[0]
+    second = live_replay(settings, resent, name="tcp://feed")
+    assert second.status.before_checkpoint > 0
+    with sqlite3.connect(db) as con:
+        after = con.execute(q).fetchall()
+    closed = [r for r in before if r[0] <= last]
+    assert len(closed) >= 3
+    assert [r for r in after if r[0] <= last] == closed

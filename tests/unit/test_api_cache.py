@@ -50,3 +50,25 @@ def test_every_cached_view_sees_a_later_write(setup):
     page = after[f"{base}/minutes?start=2026-05-10T08:00:00Z"]["items"]
     assert len(page) == 121 and page[-1]["deci"] == 50.0
     assert json.dumps(after) != json.dumps(before)
+
+
+def test_the_write_counter_moves_on_every_store_write_even_an_upsert_of_the_same_keys(tmp_path):
+    """The token used off SQLite (PostgreSQL): deci_meta.writes, bumped inside each write transaction."""
+    from service.api.db import StoreVersion
+    from service.store import Store
+
+    url = f"sqlite:///{tmp_path / 'w.sqlite'}"
+    rows = simulated_minutes(AREA, T0, T0 + timedelta(minutes=30), keep_fraction=1.0)
+    with Store.open(data_dir=tmp_path / "var", database_url=url, area_timezones=TZ) as store:
+        version = StoreVersion(store.sql.engine, refresh_s=0.0)
+        version._sqlite = False  # the PostgreSQL path, on this SQLite file
+        store.write(rows)
+        first = version.current()
+        changed = rows.copy()
+        changed["ln_deci"] = changed["ln_deci"] + 1.0  # same keys, new values: row count and max(minute) unchanged
+        store.write(changed)
+        second = version.current()
+        store.write(changed)
+        third = version.current()
+        version.close()
+    assert first is not None and len({first, second, third}) == 3

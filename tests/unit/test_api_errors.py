@@ -69,6 +69,12 @@ def test_unknown_path_and_method(client):
         ("daily", {"date": "2026-02-30"}, "date"),
         ("live", {"ships": "perhaps"}, "ships"),
         ("stream", {"after": "soon"}, "after"),
+        # times that leave the calendar once their offset is applied
+        ("minutes", {"start": "0001-01-01T00:00:00+01:00"}, "start"),
+        ("minutes", {"end": "9999-12-31T23:59:00-01:00"}, "end"),
+        ("monthly", {"start": "0001-01-01T00:00:00+01:00"}, "start"),
+        ("minutes/0001-01-01T00:00:00+01:00", {}, "minute"),
+        ("minutes", {"cursor": "bTE6MDAwMS0wMS0wMVQwMDowMDowMCswMTowMA"}, "cursor"),
     ],
 )
 def test_bad_parameters_are_422_naming_the_parameter(client, path, params, parameter):
@@ -118,3 +124,12 @@ def test_readyz_stale_then_fresh(settings, tmp_path):
         assert resp.status_code == 200, resp.text
         assert resp.json()["areas"][AREA]["fresh"] is True
         assert resp.json()["areas"]["solent"]["fresh"] is False
+
+
+def test_a_month_given_as_a_time_is_taken_in_the_area_time_zone(client):
+    # 00:30 on 1 April in Rome is still 31 March in UTC: the month is April (the area's).
+    r = client.get(f"/api/v1/areas/{AREA}/hourly", params={"month": "2026-04-01T00:30:00+02:00"})
+    assert r.status_code == 200
+    march = client.get(f"/api/v1/areas/{AREA}/hourly", params={"month": "2026-03-31T23:30:00+02:00"}).json()
+    assert {item["month"] for item in march["items"]} == {"2026-03"}
+    assert r.json()["items"] == []  # the store holds 1-2 March only: nothing in April

@@ -54,7 +54,7 @@ async def monthly(
     scale: Literal["log", "linear"] = SCALE_Q,
 ) -> JSONBytes:
     a = ctx.area(area)
-    m0, m1 = parse_month("start", start), parse_month("end", end)
+    m0, m1 = parse_month("start", start, a.timezone), parse_month("end", end, a.timezone)
     check_order("start", m0, "end", m1)
 
     def compute() -> bytes:
@@ -86,9 +86,9 @@ async def hourly(
     if month is not None and (start is not None or end is not None):
         raise invalid_parameter("month", "give either month or start/end, not both")
     if month is not None:
-        m0 = m1 = parse_month("month", month)
+        m0 = m1 = parse_month("month", month, a.timezone)
     else:
-        m0, m1 = parse_month("start", start), parse_month("end", end)
+        m0, m1 = parse_month("start", start, a.timezone), parse_month("end", end, a.timezone)
         check_order("start", m0, "end", m1)
 
     def compute() -> bytes:
