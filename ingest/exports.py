@@ -465,7 +465,12 @@ def _header(stream: IO[bytes]) -> tuple[list[str], bytes]:
     line = stream.readline()
     if not line:
         return [], b""
-    text = line.decode("utf-8-sig").rstrip("\r\n")
+    try:
+        text = line.decode("utf-8-sig").rstrip("\r\n")
+    except UnicodeDecodeError:
+        raise SourceError(
+            "not a text export (its first line is not UTF-8): give a CSV, a compressed CSV or a Parquet file"
+        ) from None
     return next(csv.reader([text])), line
 
 
@@ -474,14 +479,19 @@ def _csv_blocks(stream: IO[bytes], header: list[str], block_bytes: int, on_inval
     """Record batches of the format's columns only, every value as text (empty = null)."""
     names = [h.strip() or f"_column{i}" for i, h in enumerate(header)]
     used = [c for c in names if c in set(fmt.columns.values())]
-    reader = pacsv.open_csv(
-        stream,
-        read_options=pacsv.ReadOptions(column_names=names, block_size=block_bytes),
-        parse_options=pacsv.ParseOptions(invalid_row_handler=on_invalid),
-        convert_options=pacsv.ConvertOptions(
-            include_columns=used, column_types={c: pa.string() for c in used}, null_values=NULL_STRINGS,
-            strings_can_be_null=True),
-    )
+    try:
+        reader = pacsv.open_csv(
+            stream,
+            read_options=pacsv.ReadOptions(column_names=names, block_size=block_bytes),
+            parse_options=pacsv.ParseOptions(invalid_row_handler=on_invalid),
+            convert_options=pacsv.ConvertOptions(
+                include_columns=used, column_types={c: pa.string() for c in used}, null_values=NULL_STRINGS,
+                strings_can_be_null=True),
+        )
+    except pa.ArrowInvalid as exc:
+        if "Empty CSV file" in str(exc):
+            return  # a header and no rows
+        raise SourceError(f"cannot read the rows of the export: {exc}") from exc
     yield from reader
 
 

@@ -280,3 +280,18 @@ def test_noaa_snake_case_header_gz_and_typed_parquet_times(tmp_path: Path) -> No
     assert got_pq.format == "plain"
     assert got_pq.positions["time_ms"].tolist() == [base + 5000, base + 7000]
     assert np.isnan(got_pq.positions["heading_deg"].iloc[1])
+
+
+def test_a_header_only_csv_has_no_rows_and_a_binary_file_is_refused_clearly(tmp_path):
+    from ingest.errors import SourceError
+    from ingest.exports import read_export
+
+    empty = tmp_path / "empty.csv"
+    empty.write_text("MMSI,BaseDateTime,LAT,LON,SOG,COG,Heading,VesselName,IMO,CallSign,VesselType,Status,"
+                     "Length,Width,Draft,Cargo,TransceiverClass\n", encoding="utf-8")
+    result = read_export(empty)
+    assert result.rows == 0 and result.positions.empty
+    binary = tmp_path / "ais.gpkg"
+    binary.write_bytes(b"SQLite format 3\x00\xff\xfe\x00\x10" * 4)
+    with pytest.raises(SourceError, match="not a text export"):
+        read_export(binary)
