@@ -47,6 +47,9 @@ __all__ = ["SCHEMA_VERSION", "Store", "local_time_columns", "open_store"]
 
 Source = Literal["sql", "parquet"]
 
+TIMEZONES_KEY = "area_timezones"
+"""The ``deci_meta`` key recording the time zone each area's minutes were binned in."""
+
 
 class Store:
     """Parquet dataset and SQL database behind one interface (see the module docstring).
@@ -109,7 +112,36 @@ class Store:
                 ) from None
         parquet = ParquetStore(os.path.join(os.fspath(data_dir), "parquet"), create=create)
         sql = SqlStore(database_url, create=create)
-        return cls(parquet, sql, write_ships=write_ships, area_timezones=area_timezones)
+        store = cls(parquet, sql, write_ships=write_ships, area_timezones=area_timezones)
+        try:
+            store._check_timezones()
+        except ConfigError:
+            sql.close()
+            raise
+        return store
+
+    def _check_timezones(self) -> None:
+        """Refuse a store whose minutes were binned in another time zone than the config now gives.
+
+        The local month, date and hour of every minute are stored when it is written; serving them
+        under a changed ``timezone`` would label old bins with the new zone.
+        """
+        recorded = json.loads(self.sql.get_meta(TIMEZONES_KEY) or "{}")
+        changed = {a: (recorded[a], tz) for a, tz in self.area_timezones.items() if a in recorded and recorded[a] != tz}
+        if changed:
+            area, (old, new) = sorted(changed.items())[0]
+            raise ConfigError(
+                f"area {area!r}: its stored minutes are binned in time zone {old!r}, the config now says {new!r}; "
+                f"set timezone = {old!r} again, or compute the area into a new database (deci backfill)",
+                details={"areas": sorted(changed)},
+            )
+        self._recorded_timezones = recorded
+
+    def _record_timezones(self, areas: set[str]) -> None:
+        new = {a: self.area_timezones[a] for a in areas if a not in self._recorded_timezones}
+        if new:
+            self._recorded_timezones = {**self._recorded_timezones, **new}
+            self.sql.set_meta(TIMEZONES_KEY, json.dumps(self._recorded_timezones, sort_keys=True))
 
     # ------------------------------------------------------------------ writes
 
@@ -155,6 +187,7 @@ class Store:
             if frame is not None and not frame.empty:
                 self.parquet.write(name, frame)
         self.sql.write(frames)
+        self._record_timezones(set(minute_rows["area"].unique()))
 
     def _prepare_minutes(self, minutes: pd.DataFrame) -> pd.DataFrame:
         _check_area_names(minutes, "minutes")

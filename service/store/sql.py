@@ -172,6 +172,18 @@ class SqlStore:
                 schema.meta.insert().values(key="schema_version", value=str(SCHEMA_VERSION))
             )
 
+    def get_meta(self, key: str) -> str | None:
+        """A value of ``deci_meta`` (None when the key is absent)."""
+        with self.engine.connect() as conn:
+            return conn.execute(select(schema.meta.c.value).where(schema.meta.c.key == key)).scalar_one_or_none()
+
+    def set_meta(self, key: str, value: str) -> None:
+        """Set a value of ``deci_meta``."""
+        stmt = self._insert(schema.meta).values(key=key, value=value)
+        stmt = stmt.on_conflict_do_update(index_elements=["key"], set_={"value": stmt.excluded.value})
+        with self._writer() as conn, conn.begin():
+            conn.execute(stmt)
+
     def schema_version(self) -> int:
         """The version recorded in ``deci_meta``."""
         with self.engine.connect() as conn:

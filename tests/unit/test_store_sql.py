@@ -230,3 +230,25 @@ def test_a_refused_ships_frame_writes_no_minutes_either(tmp_path, db):
         with pytest.raises(Exception, match="ships"):
             s.write(mins, ships.astype({"k": "Int64"}))
         assert s.read_minutes("messina").empty
+
+
+def test_a_changed_area_time_zone_is_refused_with_the_fix(tmp_path):
+    from datetime import UTC, datetime
+
+    import pandas as pd
+
+    from ingest.errors import ConfigError
+    from service.store import Store
+
+    url = f"sqlite:///{tmp_path / 'tz.sqlite'}"
+    minutes = pd.DataFrame({
+        "area": ["messina"], "minute": pd.to_datetime([datetime(2026, 3, 1, tzinfo=UTC)]), "deci": [1.0],
+        "ln_deci": [0.0], "n_ships": [2], "n_moving": [1], "coord_mode": ["degrees"],
+    })
+    with Store.open(data_dir=tmp_path, database_url=url, area_timezones={"messina": "UTC", "solent": "UTC"}) as s:
+        s.write(minutes)
+    # an area never written may change; one with stored minutes may not
+    Store.open(data_dir=tmp_path, database_url=url,
+               area_timezones={"messina": "UTC", "solent": "Europe/London"}).close()
+    with pytest.raises(ConfigError, match="binned in time zone 'UTC', the config now says 'Europe/Rome'"):
+        Store.open(data_dir=tmp_path, database_url=url, area_timezones={"messina": "Europe/Rome"})
