@@ -26,6 +26,7 @@ import pandas as pd
 import sqlalchemy as sa
 
 from service.store import schema
+from service.store.sql import WRITES_KEY
 
 with warnings.catch_warnings():
     # starlette's TestClient prefers httpx2 and warns when it runs on httpx (still supported)
@@ -159,8 +160,19 @@ def create_store(database_url: str) -> sa.Engine:
     return engine
 
 
+def bump_writes(conn: sa.Connection) -> None:
+    """Count a write in ``deci_meta.writes``, as ``Store.write`` does in its transaction."""
+    updated = conn.execute(
+        schema.meta.update().where(schema.meta.c.key == WRITES_KEY)
+        .values(value=sa.cast(sa.cast(schema.meta.c.value, sa.BigInteger) + 1, sa.Text))
+    ).rowcount
+    if not updated:
+        conn.execute(schema.meta.insert().values(key=WRITES_KEY, value="1"))
+
+
 def insert_minutes(engine: sa.Engine, frame: pd.DataFrame, timezones: dict[str, str]) -> None:
-    """Append per-minute rows (SQLAlchemy Core), with local columns from :func:`local_columns`."""
+    """Append per-minute rows (SQLAlchemy Core), with local columns from :func:`local_columns`,
+    counted as a store write."""
     if frame.empty:
         return
     rows = []
@@ -173,12 +185,14 @@ def insert_minutes(engine: sa.Engine, frame: pd.DataFrame, timezones: dict[str, 
             rows.append(rec)
     with engine.begin() as conn:
         conn.execute(schema.minutes.insert(), rows)
+        bump_writes(conn)
 
 
 def insert_ships(engine: sa.Engine, frame: pd.DataFrame) -> None:
     rows = [{k: _py(v) for k, v in rec.items()} for rec in frame.to_dict("records")]
     with engine.begin() as conn:
         conn.execute(schema.ships.insert(), rows)
+        bump_writes(conn)
 
 
 def fill_store(
