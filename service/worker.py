@@ -138,6 +138,22 @@ def _stats_frame(source: str, per_minute: dict[int, list[Any]], minutes_ms: Iter
     return pd.DataFrame(rows).astype(STATS_COLUMNS)
 
 
+def _export_stats(source: str, pos: pd.DataFrame, st: pd.DataFrame) -> pd.DataFrame:
+    """``ingest_stats`` rows of an export: positions and statics per minute (vectorised)."""
+    counts = [
+        pd.Series(frame["time_ms"].to_numpy(dtype=np.int64) // MINUTE_MS * MINUTE_MS).value_counts()
+        for frame in (pos, st)
+    ]
+    per = pd.concat(counts, axis=1, keys=["positions", "statics"]).fillna(0).astype(np.int64).sort_index()
+    if per.empty:
+        return empty_frame(STATS_COLUMNS)
+    return pd.DataFrame({
+        "source": source, "minute": pd.to_datetime(per.index.to_numpy(), unit="ms", utc=True),
+        "messages": per["positions"].to_numpy(), "positions": per["positions"].to_numpy(),  # one row, one message
+        "statics": per["statics"].to_numpy(), "duplicates": 0, "late": 0, "rejected": 0, "rejects_json": "{}",
+    }).astype(STATS_COLUMNS)
+
+
 def _accumulate(per_minute: dict[int, list[Any]], frame: pd.DataFrame) -> None:
     """Add a decoder's ``take_minute_stats()`` frame to running per-minute totals."""
     for row in frame.itertuples(index=False):
@@ -560,15 +576,7 @@ def read_inputs(
         st = pd.concat(st_parts, ignore_index=True) if st_parts else empty_frame(STATIC_COLUMNS)
         # Per minute, an export gives its positions and statics; a rejected row often has no usable
         # time, so rejects and duplicates are counted per run (the summary), not per minute.
-        per_minute: dict[int, list[Any]] = {}
-        for frame, slot in ((pos, 1), (st, 2)):
-            if not frame.empty:
-                m, n = np.unique(frame["time_ms"].to_numpy() // MINUTE_MS * MINUTE_MS, return_counts=True)
-                for mm, nn in zip(m.tolist(), n.tolist(), strict=True):
-                    c = per_minute.setdefault(int(mm), [0, 0, 0, 0, 0, 0, {}])
-                    c[0] += nn
-                    c[slot] += nn
-        stats.append(_stats_frame(source, per_minute, sorted(per_minute)))
+        stats.append(_export_stats(source, pos, st))
         report.positions += len(pos)
         report.statics += len(st)
         positions.append(pos)
