@@ -23,13 +23,13 @@ same on every database; grouping and the sums run in the database.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from typing import Literal
 
 from sqlalchemy import Connection, and_, func, select
 
 from ingest.errors import InputError
+from service.engine import ln_deci
 from service.store.schema import minutes
 
 Scale = Literal["log", "linear"]
@@ -82,10 +82,8 @@ class HourFirst:
 
 
 def ln0(value: float | None) -> float:
-    """``ln(value)`` for ``value > 0``, else ``0`` (METHOD.md §2, thesis footnote 9)."""
-    if value is None or not value > 0:
-        return 0.0
-    return math.log(value)
+    """``ln(value)`` for ``value > 0``, else ``0`` (METHOD.md §2, thesis footnote 9): :func:`ln_deci`."""
+    return 0.0 if value is None else ln_deci(value)
 
 
 def check_scale(scale: str) -> Scale:
