@@ -15,6 +15,7 @@ request body limit). Errors of every kind leave in the one JSON shape of
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -26,9 +27,11 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy import Engine
+from sqlalchemy import Engine, select
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from ingest.errors import ConfigError
 from service import metrics
 from service.api.auth import GuardMiddleware, log_access_mode
 from service.api.context import ApiContext
@@ -37,6 +40,8 @@ from service.api.errors import install_error_handlers
 from service.api.feed import KEEPALIVE_S, FeedHub
 from service.api.routes import aggregates, areas, config, health, minutes, stream
 from service.settings import Settings
+from service.store import TIMEZONES_KEY, check_area_timezones
+from service.store.schema import meta
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +108,12 @@ def create_app(
     """
     own_engine = engine is None
     engine = engine if engine is not None else make_engine(settings.store.database_url)
+    try:
+        _check_timezones(engine, settings)
+    except ConfigError:
+        if own_engine:
+            engine.dispose()
+        raise
     version = StoreVersion(engine, refresh_s=settings.api.stream_poll_s)
     hub = FeedHub(engine, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
                   keepalive_s=keepalive_s)
@@ -156,6 +167,16 @@ def create_app(
     if (static / "index.html").is_file():
         app.mount("/", StaticFiles(directory=static, html=True), name="dashboard")
     return app
+
+
+def _check_timezones(engine: Engine, settings: Settings) -> None:
+    """The store's recorded area time zones must be the configured ones (see ``check_area_timezones``)."""
+    try:
+        with engine.connect() as conn:
+            raw = conn.execute(select(meta.c.value).where(meta.c.key == TIMEZONES_KEY)).scalar_one_or_none()
+    except SQLAlchemyError:  # no store yet: nothing recorded
+        return
+    check_area_timezones(json.loads(raw or "{}"), {a.name: a.timezone for a in settings.areas})
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:

@@ -121,20 +121,8 @@ class Store:
         return store
 
     def _check_timezones(self) -> None:
-        """Refuse a store whose minutes were binned in another time zone than the config now gives.
-
-        The local month, date and hour of every minute are stored when it is written; serving them
-        under a changed ``timezone`` would label old bins with the new zone.
-        """
         recorded = json.loads(self.sql.get_meta(TIMEZONES_KEY) or "{}")
-        changed = {a: (recorded[a], tz) for a, tz in self.area_timezones.items() if a in recorded and recorded[a] != tz}
-        if changed:
-            area, (old, new) = sorted(changed.items())[0]
-            raise ConfigError(
-                f"area {area!r}: its stored minutes are binned in time zone {old!r}, the config now says {new!r}; "
-                f"set timezone = {old!r} again, or compute the area into a new database (deci backfill)",
-                details={"areas": sorted(changed)},
-            )
+        check_area_timezones(recorded, self.area_timezones)
         self._recorded_timezones = recorded
 
     def _record_timezones(self, areas: set[str]) -> None:
@@ -267,6 +255,27 @@ class Store:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def check_area_timezones(recorded: dict[str, str], configured: dict[str, str]) -> None:
+    """Refuse a store whose minutes were binned in another time zone than the config now gives.
+
+    The local month, date and hour of every minute are stored when it is written; serving them
+    under a changed ``timezone`` would label old bins with the new zone.
+
+    Raises
+    ------
+    ConfigError
+        Naming the first changed area and the two ways out.
+    """
+    changed = {a: (recorded[a], tz) for a, tz in configured.items() if a in recorded and recorded[a] != tz}
+    if changed:
+        area, (old, new) = sorted(changed.items())[0]
+        raise ConfigError(
+            f"area {area!r}: its stored minutes are binned in time zone {old!r}, the config now says {new!r}; "
+            f"set timezone = {old!r} again, or compute the area into a new database (deci backfill)",
+            details={"areas": sorted(changed)},
+        )
 
 
 def open_store(settings, *, create: bool = True) -> Store:

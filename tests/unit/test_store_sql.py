@@ -252,3 +252,24 @@ def test_a_changed_area_time_zone_is_refused_with_the_fix(tmp_path):
                area_timezones={"messina": "UTC", "solent": "Europe/London"}).close()
     with pytest.raises(ConfigError, match="binned in time zone 'UTC', the config now says 'Europe/Rome'"):
         Store.open(data_dir=tmp_path, database_url=url, area_timezones={"messina": "Europe/Rome"})
+
+
+def test_the_api_refuses_a_store_binned_in_another_time_zone(tmp_path):
+    from datetime import UTC, datetime
+
+    import pandas as pd
+
+    from ingest.errors import ConfigError
+    from service.api.app import create_app
+    from service.settings import load_settings
+    from service.store import Store
+
+    url = f"sqlite:///{tmp_path / 'tz.sqlite'}"
+    with Store.open(data_dir=tmp_path, database_url=url, area_timezones={"messina": "UTC"}) as s:
+        s.write(pd.DataFrame({
+            "area": ["messina"], "minute": pd.to_datetime([datetime(2026, 3, 1, tzinfo=UTC)]), "deci": [1.0],
+            "ln_deci": [0.0], "n_ships": [2], "n_moving": [1], "coord_mode": ["degrees"],
+        }))
+    settings = load_settings().with_overrides(store={"database_url": url})  # messina is Europe/Rome there
+    with pytest.raises(ConfigError, match="binned in time zone 'UTC', the config now says 'Europe/Rome'"):
+        create_app(settings)
