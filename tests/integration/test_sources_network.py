@@ -13,6 +13,7 @@ import time
 import pytest
 
 from ingest.sources import TcpSource, UdpSource, open_source
+from tests.unit.test_sources import drain
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -84,30 +85,6 @@ class ScriptedServer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def drain(source, *, until, timeout_s: float) -> list[tuple[str, int]]:
-    """Iterate in a thread until ``until(got)`` or the timeout; then stop and check the thread ended."""
-    got: list[tuple[str, int]] = []
-    done = threading.Event()
-
-    def run() -> None:
-        try:
-            for item in source:
-                got.append(item)
-                if until(got):
-                    break
-        finally:
-            done.set()
-
-    thread = threading.Thread(target=run, daemon=True)
-    thread.start()
-    done.wait(timeout_s)
-    source.stop()
-    thread.join(5)
-    assert not thread.is_alive(), "source did not stop"
-    source.close()
-    return got
 
 
 def test_tcp_reconnects_after_the_server_drops_and_gets_both_connections_lines():
