@@ -154,10 +154,15 @@ def _export_stats(source: str, pos: pd.DataFrame, st: pd.DataFrame) -> pd.DataFr
     }).astype(STATS_COLUMNS)
 
 
+def _no_counts() -> list[Any]:
+    """Counters of one minute: messages, positions, statics, duplicates, late, rejected, {reason: n}."""
+    return [0, 0, 0, 0, 0, 0, {}]
+
+
 def _accumulate(per_minute: dict[int, list[Any]], frame: pd.DataFrame) -> None:
     """Add a decoder's ``take_minute_stats()`` frame to running per-minute totals."""
     for row in frame.itertuples(index=False):
-        c = per_minute.setdefault(int(row.minute_ms), [0, 0, 0, 0, 0, 0, {}])
+        c = per_minute.setdefault(int(row.minute_ms), _no_counts())
         c[0] += int(row.messages)
         c[1] += int(row.positions)
         c[2] += int(row.statics)
@@ -336,7 +341,7 @@ class LiveWorker:
         at = pd.Timestamp(minute_ms, unit="ms", tz="UTC")
         rows = self.pipeline.store.read_stats(self.source_name, start=at, end=at + pd.Timedelta(minutes=1))
         if rows.empty:
-            return [0, 0, 0, 0, 0, 0, {}]
+            return _no_counts()
         r = rows.iloc[0]
         rejects = r["rejects_json"]
         rejects = json.loads(rejects) if isinstance(rejects, str) else dict(rejects or {})
@@ -360,7 +365,7 @@ class LiveWorker:
             self.rejects.add(Reason.LATE, None, source=self.source_name, n=n_late)
             minutes, counts = np.unique(t[old] // MINUTE_MS * MINUTE_MS, return_counts=True)
             for m, n in zip(minutes.tolist(), counts.tolist(), strict=True):
-                c = self._per_minute.setdefault(int(m), [0, 0, 0, 0, 0, 0, {}])
+                c = self._per_minute.setdefault(int(m), _no_counts())
                 c[4] += int(n)
 
     # ------------------------------------------------------------ closing
