@@ -9,7 +9,8 @@ Two kinds of figures:
 * read from the store at scrape time, for a worker that runs elsewhere:
   :class:`StoreCollector` sums the ``ingest_stats`` of the last hour
   (``deci_store_ingest_*_last_hour``, rejects by reason) and gives each
-  area's newest minute and its age.
+  area's newest minute and its age; :class:`StatusCollector` gives the state
+  of every component (feed sources, the store writer) of :mod:`service.status`.
 
 Everything is registered on :data:`REGISTRY` (not the process-global default
 registry), exposed by :func:`render`.
@@ -19,9 +20,11 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections import Counter as _Counter
 from collections.abc import Iterator, Mapping
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
@@ -177,6 +180,44 @@ class StoreCollector(Collector):
             age.add_metric([area], max(0.0, now.timestamp() - t.timestamp() - 60.0))
         yield last
         yield age
+
+
+class StatusCollector(Collector):
+    """Components of :mod:`service.status` (this process and fresh heartbeat files) at scrape time."""
+
+    def __init__(self, folder: Path | None) -> None:
+        self.folder = folder
+
+    def describe(self) -> Iterator[GaugeMetricFamily]:
+        return iter(())
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        from service import status
+
+        up = GaugeMetricFamily("deci_component_up", "1 ok, 0.5 degraded, 0 down, by component",
+                               labels=["component", "state"])
+        since = GaugeMetricFamily("deci_component_state_seconds", "seconds in the current state",
+                                  labels=["component", "state"])
+        now = time.time()
+        for name, c in sorted(status.read_status(self.folder, status.board()).items()):
+            up.add_metric([name, c.state], {"ok": 1.0, "degraded": 0.5}.get(c.state, 0.0))
+            since.add_metric([name, c.state], max(0.0, now - c.since_s))
+        yield up
+        yield since
+
+
+_status_collector: StatusCollector | None = None
+
+
+def attach_status(folder: Path | None) -> StatusCollector:
+    """Register (once) a :class:`StatusCollector` reading ``folder``'s heartbeat files."""
+    global _status_collector
+    if _status_collector is None:
+        _status_collector = StatusCollector(folder)
+        REGISTRY.register(_status_collector)
+    else:
+        _status_collector.folder = folder
+    return _status_collector
 
 
 _store_collectors: dict[int, StoreCollector] = {}

@@ -55,6 +55,7 @@ from ingest.records import Reason, RejectCounter
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
 from ingest.snapshots import SnapshotParams, build_snapshots, history_ms
 from ingest.vessels import latest_statics
+from service import status
 from service.compute import compute_minutes
 from service.progress import Progress
 from service.settings import Settings
@@ -824,6 +825,8 @@ def run_live(
 ) -> LiveStatus:
     """Run a live worker on a source spec (or ``sim`` / ``sim:AREA``, the built-in simulator)."""
     stop = stop or threading.Event()
+    board = status.board(status.status_dir(settings), process=f"worker-{os.getpid()}")
+    board.flush()
     pipeline = Pipeline.open(settings, area_names=area_names)
     try:
         if spec == "sim" or spec.startswith("sim:"):
@@ -850,10 +853,18 @@ def run_live(
         return worker.run(lines, stop=stop)
     finally:
         pipeline.store.close()
+        board.close()
 
 
 def _report_status(worker: LiveWorker, stop: threading.Event, every_s: float) -> None:
-    while not stop.wait(every_s):
+    # The heartbeat file must be rewritten well within status.STALE_AFTER_S.
+    beat_s = min(every_s, status.STALE_AFTER_S / 3)
+    last_log = time.monotonic()
+    while not stop.wait(beat_s):
+        status.board().flush()
+        if time.monotonic() - last_log < every_s:
+            continue
+        last_log = time.monotonic()
         s = worker.status
         last = "none" if s.last_closed_ms is None else pd.Timestamp(s.last_closed_ms, unit="ms", tz="UTC").isoformat()
         log.warning("live %s: %d lines, %d positions, %d minutes closed (last %s), %d late, rejects %s",

@@ -32,7 +32,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from ingest.errors import ConfigError
-from service import metrics
+from service import metrics, status
 from service.api.auth import GuardMiddleware, log_access_mode
 from service.api.context import ApiContext
 from service.api.db import ResultCache, StoreVersion, make_engine
@@ -119,6 +119,7 @@ def create_app(
                   keepalive_s=keepalive_s)
     ctx = ApiContext(settings=settings, engine=engine, version=version, cache=ResultCache(version), hub=hub)
     metrics.attach_store(engine)
+    metrics.attach_status(status.status_dir(settings))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

@@ -180,10 +180,21 @@ class ReadyAreaOut(_Model):
     fresh: bool
 
 
+class ComponentOut(_Model):
+    state: Literal["ok", "degraded", "down"] = Field(description="down fails /readyz; degraded is reported only")
+    message: str
+    since: Time = Field(description="when the component entered this state")
+    process: str = Field(description="the process that reported it")
+
+
 class ReadyOut(_Model):
     status: Literal["ready"] = "ready"
     store: Literal["ok"] = "ok"
     areas: dict[str, ReadyAreaOut]
+    components: dict[str, ComponentOut] = Field(
+        default_factory=dict,
+        description="feed sources, the store writer, ... as reported by the worker(s) and this process",
+    )
 
 
 class JSONBytes(Response):

@@ -105,7 +105,7 @@ def test_internal_error_has_the_shape_and_no_traceback(tmp_path):
         body = assert_api_error(c.get(f"/api/v1/areas/{AREA}/live"), 500, "internal_error")
         assert "sqlite" not in body["message"].lower() and "minutes" not in body["message"]
         ready = assert_api_error(c.get("/readyz"), 503, "not_ready")
-        assert ready["details"] == {"store": "error"}
+        assert ready["details"]["store"] == "error"
 
 
 def test_readyz_stale_then_fresh(settings, tmp_path):

@@ -8,12 +8,12 @@ from fastapi import APIRouter
 from fastapi.responses import Response
 from sqlalchemy import text
 
-from service import metrics
+from service import metrics, status
 from service.api.context import Ctx
 from service.api.db import area_span
 from service.api.errors import NotReady
 from service.api.params import iso, utc
-from service.api.schemas import ErrorOut, HealthOut, JSONBytes, ReadyAreaOut, ReadyOut
+from service.api.schemas import ComponentOut, ErrorOut, HealthOut, JSONBytes, ReadyAreaOut, ReadyOut
 
 router = APIRouter(tags=["operations"])
 
@@ -31,17 +31,26 @@ async def healthz() -> JSONBytes:
     "/readyz",
     response_model=ReadyOut,
     summary="Store reachable and live feed fresh",
-    description="200 when the store answers and at least one area's newest minute closed less than "
-    "api.live_fresh_s seconds ago; otherwise 503 (code not_ready) with the same facts in details.",
+    description="200 when the store answers, at least one area's newest minute closed less than "
+    "api.live_fresh_s seconds ago and no component (feed source, store writer) reported by a running "
+    "worker or this process is down; otherwise 503 (code not_ready) with the same facts in details.",
     responses={503: {"model": ErrorOut, "description": "store unreachable or no area fresh"}},
 )
 def readyz(ctx: Ctx) -> ReadyOut:
+    components = {
+        name: ComponentOut(state=c.state, message=c.message, process=c.process,
+                           since=iso(datetime.fromtimestamp(c.since_s, UTC)) or "")
+        for name, c in sorted(status.read_status(status.status_dir(ctx.settings), status.board()).items())
+    }
+    comp_details = {k: v.model_dump() for k, v in components.items()}
     try:
         with ctx.engine.connect() as conn:
             conn.execute(text("SELECT 1"))
         spans = area_span(ctx.engine, [a.name for a in ctx.settings.areas])
     except Exception as exc:
-        raise NotReady(f"store unreachable: {type(exc).__name__}", details={"store": "error"}) from None
+        first_line = (str(exc).splitlines() or [""])[0][:200]
+        raise NotReady(f"store unreachable: {type(exc).__name__}: {first_line}",
+                       details={"store": "error", "components": comp_details}) from None
     now = datetime.now(UTC)
     areas = {}
     for a in ctx.settings.areas:
@@ -53,16 +62,25 @@ def readyz(ctx: Ctx) -> ReadyOut:
         raise NotReady(
             f"live feed stale: no area has a minute closed within api.live_fresh_s = "
             f"{ctx.settings.api.live_fresh_s:g} s",
-            details={"store": "ok", "areas": {k: v.model_dump() for k, v in areas.items()}},
+            details={"store": "ok", "areas": {k: v.model_dump() for k, v in areas.items()},
+                     "components": comp_details},
         )
-    return ReadyOut(areas=areas)
+    down = [k for k, v in components.items() if v.state == "down"]
+    if down:
+        raise NotReady(
+            "down: " + "; ".join(f"{k} ({components[k].message})" for k in down),
+            details={"store": "ok", "areas": {k: v.model_dump() for k, v in areas.items()},
+                     "components": comp_details},
+        )
+    return ReadyOut(areas=areas, components=components)
 
 
 @router.get(
     "/metrics",
     summary="Prometheus metrics",
     description="Request counts and latencies, minutes computed and ingest figures counted in this process, "
-    "ingest_stats of the last hour read from the store, feed lag and clients.",
+    "ingest_stats of the last hour read from the store, feed lag and clients, and the state of every "
+    "component (deci_component_up, deci_component_state_seconds) reported by a running worker or this process.",
     response_class=Response,
     responses={200: {"content": {"text/plain": {}}}},
 )
