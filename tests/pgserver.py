@@ -12,6 +12,13 @@ server is stopped and its folder removed at the end of the session.
 :func:`create_database` makes a further empty database on the same server for
 a test that needs one of its own.
 
+``new_store_url`` runs a test twice, on SQLite and on PostgreSQL: it is a
+callable ``new_store_url(folder) -> URL`` of a new empty store (a SQLite file
+``<folder>/var/deci.sqlite``, or a new database on the session's server), so
+one test body covers both backends::
+
+    from tests.pgserver import new_store_url, postgres_url  # noqa: F401
+
 The tests skip, with the reason, when ``initdb``/``pg_ctl`` are not on the
 PATH. PostgreSQL refuses to run as root, so under root the server runs as an
 unprivileged user (``nobody`` through ``runuser`` or ``setpriv``).
@@ -26,7 +33,7 @@ import shutil
 import socket
 import subprocess
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -161,3 +168,16 @@ def postgres_url() -> Iterator[str]:
                     timeout_s=40,
                 )
         shutil.rmtree(root, ignore_errors=True)
+
+
+BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
+"""The two SQL backends, as fixture parameters (PostgreSQL ones carry the ``postgres`` mark)."""
+
+
+@pytest.fixture(params=BACKENDS)
+def new_store_url(request: pytest.FixtureRequest) -> Callable[[Path], str]:
+    """``new_store_url(folder)``: URL of a new empty store, on SQLite then on PostgreSQL."""
+    if request.param == "sqlite":
+        return lambda folder: f"sqlite:///{Path(folder) / 'var' / 'deci.sqlite'}"
+    server = request.getfixturevalue("postgres_url")
+    return lambda folder: create_database(server)

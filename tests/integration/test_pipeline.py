@@ -3,7 +3,8 @@
 DECI is recomputed here from the stored per-ship rows with a plain loop per
 ship (an implementation of METHOD.md §1-2 written in this file), and the
 live worker fed a file in time order must write exactly what the backfill
-of the same file writes.
+of the same file writes. The tests that take ``new_store_url`` run twice: on
+SQLite and on a real PostgreSQL server (tests.pgserver).
 """
 
 from __future__ import annotations
@@ -20,12 +21,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import sqlalchemy as sa
 
 from ingest.simulate import nmea_checksum, simulate
 from service.settings import load_settings
 from service.store import Store
 from service.worker import LiveWorker, Pipeline, backfill
 from tests.conftest import ais_corpus
+from tests.pgserver import new_store_url, postgres_url  # noqa: F401
 
 C = (2 * math.pi * math.e) ** 2
 SOLENT_BBOX = [-1.60, 50.50, -0.70, 50.95]
@@ -33,7 +36,8 @@ SOCAL_BBOX = [-121.5, 32.0, -117.0, 34.6]
 MESSINA_BBOX = [15.45, 37.90, 15.80, 38.35]
 
 
-def write_config(tmp: Path, *, default_length_m: float = 0.0, areas: str | None = None) -> Path:
+def write_config(tmp: Path, *, default_length_m: float = 0.0, areas: str | None = None,
+                 database_url: str | None = None) -> Path:
     areas = areas or textwrap.dedent(f"""
         [[areas]]
         name = "solent"
@@ -58,7 +62,7 @@ def write_config(tmp: Path, *, default_length_m: float = 0.0, areas: str | None 
             default_length_m = {default_length_m}
             [store]
             data_dir = "{tmp / 'var'}"
-            database_url = "sqlite:///{tmp / 'var' / 'deci.sqlite'}"
+            database_url = "{database_url or f"sqlite:///{tmp / 'var' / 'deci.sqlite'}"}"
         """) + areas,
         encoding="utf-8",
     )
@@ -82,12 +86,30 @@ def loop_deci(x: np.ndarray, y: np.ndarray, r: np.ndarray) -> float:
     return total / len(x)
 
 
-def sql_minutes(db: Path) -> pd.DataFrame:
+MINUTES_QUERY = "SELECT area, minute, deci, ln_deci, n_ships, n_moving, coord_mode FROM minutes ORDER BY area, minute"
+
+
+def sql_minutes(db: Path | str) -> pd.DataFrame:
+    """The minutes table of a SQLite file (``Path``) or of any store URL (``str``)."""
+    if isinstance(db, str):
+        engine = sa.create_engine(db)
+        try:
+            with engine.connect() as conn:
+                return pd.read_sql_query(sa.text(MINUTES_QUERY), conn)
+        finally:
+            engine.dispose()
     with sqlite3.connect(db) as con:
-        return pd.read_sql_query(
-            "SELECT area, minute, deci, ln_deci, n_ships, n_moving, coord_mode FROM minutes ORDER BY area, minute",
-            con,
-        )
+        return pd.read_sql_query(MINUTES_QUERY, con)
+
+
+def sql_rows(url: str, query: str) -> list[tuple]:
+    engine = sa.create_engine(url)
+    try:
+        with engine.begin() as conn:
+            result = conn.execute(sa.text(query))
+            return [tuple(r) for r in result] if result.returns_rows else []
+    finally:
+        engine.dispose()
 
 
 def check_store_against_loop(tmp: Path, settings, area: str, *, rel: float = 1e-9) -> pd.DataFrame:
@@ -109,9 +131,9 @@ def check_store_against_loop(tmp: Path, settings, area: str, *, rel: float = 1e-
     return sql
 
 
-def test_stonesoup_solent_backfill_sql_equals_parquet_equals_independent_deci(tmp_path: Path) -> None:
+def test_stonesoup_solent_backfill_sql_equals_parquet_equals_independent_deci(tmp_path: Path, new_store_url) -> None:  # noqa: F811 - the fixture imported above
     csv = ais_corpus("stonesoup_solent") / "SolentAIS_20160112_130211.csv"
-    settings = load_settings(write_config(tmp_path, default_length_m=100.0))
+    settings = load_settings(write_config(tmp_path, default_length_m=100.0, database_url=new_store_url(tmp_path)))
     report = backfill(settings, [str(csv)], area_names=["solent"], progress=False)
     raw = pd.read_csv(csv)
     assert report.rows == len(raw)
@@ -127,9 +149,9 @@ def test_stonesoup_solent_backfill_sql_equals_parquet_equals_independent_deci(tm
     assert sql["n_moving"].sum() > 0 and (sql["deci"] > 0).any()
 
 
-def test_simpleais_backfill_lengths_from_type5(tmp_path: Path) -> None:
+def test_simpleais_backfill_lengths_from_type5(tmp_path: Path, new_store_url) -> None:  # noqa: F811 - the fixture imported above
     log = ais_corpus("simpleais") / "sample.ais"
-    settings = load_settings(write_config(tmp_path))
+    settings = load_settings(write_config(tmp_path, database_url=new_store_url(tmp_path)))
     backfill(settings, [str(log)], area_names=["socal"], progress=False)
     sql = check_store_against_loop(tmp_path, settings, "socal")
     assert len(sql) >= 7
@@ -164,17 +186,18 @@ def live_replay(settings, path: Path, *, drain_every: int = 97, name: str | None
     return worker
 
 
-def test_live_replay_of_simpleais_equals_backfill(tmp_path: Path) -> None:
+def test_live_replay_of_simpleais_equals_backfill(tmp_path: Path, new_store_url) -> None:  # noqa: F811 - the fixture imported above
     log = ais_corpus("simpleais") / "sample.ais"
     batch_dir, live_dir = tmp_path / "batch", tmp_path / "live"
     batch_dir.mkdir()
     live_dir.mkdir()
-    batch = load_settings(write_config(batch_dir))
-    live = load_settings(write_config(live_dir))
+    batch_url, live_url = new_store_url(batch_dir), new_store_url(live_dir)
+    batch = load_settings(write_config(batch_dir, database_url=batch_url))
+    live = load_settings(write_config(live_dir, database_url=live_url))
     backfill(batch, [str(log)], progress=False)
     worker = live_replay(live, log)
-    a = sql_minutes(batch_dir / "var" / "deci.sqlite")
-    b = sql_minutes(live_dir / "var" / "deci.sqlite")
+    a = sql_minutes(batch_url)
+    b = sql_minutes(live_url)
     assert len(a) >= 7
     pd.testing.assert_frame_equal(a, b, check_exact=True)
     # each minute published once, in order
@@ -182,7 +205,7 @@ def test_live_replay_of_simpleais_equals_backfill(tmp_path: Path) -> None:
     assert len(worker.published) == len(b)
 
 
-def test_live_equals_backfill_on_simulated_traffic_and_restart_continues(tmp_path: Path) -> None:
+def test_live_equals_backfill_on_simulated_traffic_and_restart_continues(tmp_path: Path, new_store_url) -> None:  # noqa: F811 - the fixture imported above
     start_ms = 1_514_764_800_000  # 2018-01-01T00:00Z
     lines = [line for _, line in simulate(MESSINA_BBOX, ships=25, seed=7, start_ms=start_ms, duration_s=20 * 60,
                                           duplicates=0.05, garbage=0.01)]
@@ -191,36 +214,36 @@ def test_live_equals_backfill_on_simulated_traffic_and_restart_continues(tmp_pat
     batch_dir, live_dir = tmp_path / "batch", tmp_path / "live"
     batch_dir.mkdir()
     live_dir.mkdir()
-    backfill(load_settings(write_config(batch_dir)), [str(feed)], progress=False)
-    expected = sql_minutes(batch_dir / "var" / "deci.sqlite")
+    batch_url, live_url = new_store_url(batch_dir), new_store_url(live_dir)
+    backfill(load_settings(write_config(batch_dir, database_url=batch_url)), [str(feed)], progress=False)
+    expected = sql_minutes(batch_url)
     assert len(expected) >= 19 and (expected["coord_mode"] == "local").all()
 
     # Live, stopped after the first half and restarted on the whole file: continues, recomputes nothing.
-    settings = load_settings(write_config(live_dir))
+    settings = load_settings(write_config(live_dir, database_url=live_url))
     first = live_replay(settings, feed, name="replay:feed", stop_after=len(lines) // 2)
-    done = sql_minutes(live_dir / "var" / "deci.sqlite")
+    done = sql_minutes(live_url)
     assert 0 < len(done) < len(expected)
     second = live_replay(settings, feed, name="replay:feed")
     assert second.status.before_checkpoint > 0
     assert [m for _, m in second.published][0] > [m for _, m in first.published][-1]
-    got = sql_minutes(live_dir / "var" / "deci.sqlite")
+    got = sql_minutes(live_url)
     pd.testing.assert_frame_equal(expected, got, check_exact=True)
 
 
-def test_backfill_twice_gives_the_same_rows(tmp_path: Path) -> None:
+def test_backfill_twice_gives_the_same_rows(tmp_path: Path, new_store_url) -> None:  # noqa: F811 - the fixture imported above
     csv = ais_corpus("stonesoup_solent") / "SolentAIS_20160112_130211.csv"
-    settings = load_settings(write_config(tmp_path, default_length_m=100.0))
-    db = tmp_path / "var" / "deci.sqlite"
+    url = new_store_url(tmp_path)
+    settings = load_settings(write_config(tmp_path, default_length_m=100.0, database_url=url))
     backfill(settings, [str(csv)], progress=False)
-    first = sql_minutes(db)
-    with sqlite3.connect(db) as con:
-        ships_before = con.execute("SELECT count(*), sum(deci) FROM ships").fetchone()
-        con.execute("DELETE FROM runs")  # forget the checkpoint: the month is computed and written again
+    first = sql_minutes(url)
+    ships_before = sql_rows(url, "SELECT count(*), sum(deci) FROM ships")
+    assert ships_before[0][0] > 0
+    sql_rows(url, "DELETE FROM runs")  # forget the checkpoint: the month is computed and written again
     again = backfill(settings, [str(csv)], progress=False)
     assert again.months == 1
-    pd.testing.assert_frame_equal(first, sql_minutes(db), check_exact=True)
-    with sqlite3.connect(db) as con:
-        assert con.execute("SELECT count(*), sum(deci) FROM ships").fetchone() == ships_before
+    pd.testing.assert_frame_equal(first, sql_minutes(url), check_exact=True)
+    assert sql_rows(url, "SELECT count(*), sum(deci) FROM ships") == ships_before
     skipped = backfill(settings, [str(csv)], progress=False)
     assert skipped.months == 0 and skipped.months_skipped == 1
 

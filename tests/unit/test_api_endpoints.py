@@ -1,6 +1,7 @@
 """Every REST endpoint against a store filled with a simulated month (March 2026, Europe/Rome, a DST change).
 
 Expected values come from the rows themselves through pandas (tests.api_helpers), never from the API.
+Every test runs twice: on a SQLite file and on a real PostgreSQL server (tests.pgserver).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from tests.api_helpers import (
     simulated_minutes,
     simulated_ships,
 )
+from tests.pgserver import BACKENDS, create_database, postgres_url  # noqa: F401
 
 AREA = "messina"
 TZ = "Europe/Rome"
@@ -32,10 +34,12 @@ END = datetime(2026, 4, 1, 2, 0, tzinfo=UTC)
 LOCAL = {AREA: TZ, "socal": "America/Los_Angeles"}
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    path = tmp_path_factory.mktemp("api") / "deci.sqlite"
-    url = f"sqlite:///{path}"
+@pytest.fixture(scope="module", params=BACKENDS)
+def store(request, tmp_path_factory):
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path_factory.mktemp('api') / 'deci.sqlite'}"
+    else:
+        url = create_database(request.getfixturevalue("postgres_url"))
     frame = simulated_minutes(AREA, START, END, seed=11)
     last = frame["minute"].iloc[-1]
     ships = pd.concat([simulated_ships(AREA, last, 7, seed=1), simulated_ships(AREA, frame["minute"].iloc[10], 3)])
