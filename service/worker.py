@@ -58,7 +58,7 @@ from ingest.vessels import latest_statics
 from service import status
 from service.compute import compute_minutes
 from service.progress import Progress
-from service.settings import Settings
+from service.settings import Settings, redact_url
 from service.store import Store
 from service.store.schema import STATS_COLUMNS
 
@@ -846,7 +846,7 @@ def run_live(
         else:
             name, lines = source_lines(spec, settings, stop, speed=speed)
             worker = LiveWorker(pipeline, name, publish=publish)
-        log.warning("live worker %s: writing %s and %s", worker.run_id, settings.store.database_url,
+        log.warning("live worker %s: writing %s and %s", worker.run_id, redact_url(settings.store.database_url),
                     settings.parquet_dir)
         reporter = threading.Thread(target=_report_status, args=(worker, stop, status_every_s), daemon=True)
         reporter.start()
