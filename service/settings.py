@@ -18,6 +18,7 @@ from __future__ import annotations
 import difflib
 import json
 import os
+import re
 import tomllib
 from pathlib import Path
 from typing import Any, Literal
@@ -95,6 +96,8 @@ class ApiSettings(_Section):
     max_request_bytes: int = Field(65536, gt=0)
     live_fresh_s: float = Field(180.0, gt=0)
     stream_poll_s: float = Field(1.0, gt=0)
+    max_range_days: float = Field(3660.0, gt=0)
+    reports_dir: str = "reports"
 
     @field_validator("api_keys")
     @classmethod
@@ -342,8 +345,29 @@ def load_settings(path: str | os.PathLike[str] | None = None, *, environ: dict[s
     return settings
 
 
+def redact_url(url: str) -> str:
+    """A database URL fit for logs and messages: its password replaced by ``***``.
+
+    >>> redact_url("postgresql+psycopg://deci:s3cret@db.example:5432/deci")
+    'postgresql+psycopg://deci:***@db.example:5432/deci'
+    >>> redact_url("sqlite:///var/deci.sqlite")
+    'sqlite:///var/deci.sqlite'
+    """
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError
+
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except (ArgumentError, ValueError, TypeError):  # not a URL SQLAlchemy reads: hide any user:password@
+        return _USERINFO.sub(r"\1***@", str(url))
+
+
+_USERINFO = re.compile(r"(//[^/:@]*:)[^@/]*@")
+
+
 def settings_as_json(settings: Settings) -> str:
-    """The effective settings as JSON (API keys redacted), for logs and ``--print-config``."""
+    """The effective settings as JSON (API keys and database password redacted), for logs and ``--print-config``."""
     data = settings.model_dump()
     data["api"]["api_keys"] = [f"{k[:8]}…" for k in data["api"]["api_keys"]]
+    data["store"]["database_url"] = redact_url(data["store"]["database_url"])
     return json.dumps(data, indent=2, default=str)

@@ -10,7 +10,7 @@ from service.commands._common import add_config, load
 
 log = logging.getLogger(__name__)
 
-GRACEFUL_SHUTDOWN_S = 5.0
+GRACEFUL_SHUTDOWN_S = 5
 """After a stop signal, open connections get this long before they are cut."""
 
 
@@ -32,6 +32,7 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from service.api.app import create_app
+    from service.settings import redact_url
 
     settings = load(args)
     app = create_app(settings)
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         log_level="info",
     )
     server = _make_server_class()(config, stop_feed=app.state.deci.hub.stop_threadsafe)
-    log.info("serving %s on http://%s:%d", settings.store.database_url, host, port)
+    log.info("serving %s on http://%s:%d", redact_url(settings.store.database_url), host, port)
     server.run()
     return 0
 

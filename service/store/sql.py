@@ -21,6 +21,7 @@ is refused with a :class:`~ingest.errors.ConfigError` that says what to do.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterable, Iterator, Sequence
 from datetime import UTC, datetime
@@ -92,12 +93,13 @@ class SqlStore:
     def __init__(self, url: str, *, create: bool = True) -> None:
         parsed = make_url(url)
         self.url = url
+        safe_url = parsed.render_as_string(hide_password=True)  # messages never carry the password
         self.dialect = parsed.get_backend_name()
         if self.dialect == "sqlite":
             database = parsed.database or ""
             if database in ("", ":memory:") or database.startswith("file:"):
                 raise ConfigError(
-                    f"store.database_url {url!r}: give a SQLite file (sqlite:///var/deci.sqlite); "
+                    f"store.database_url {safe_url!r}: give a SQLite file (sqlite:///var/deci.sqlite); "
                     "an in-memory database cannot be shared by the worker and the API"
                 )
             Path(database).parent.mkdir(parents=True, exist_ok=True)
@@ -107,7 +109,7 @@ class SqlStore:
         elif self.dialect == "postgresql":
             if parsed.get_driver_name() != "psycopg":
                 raise ConfigError(
-                    f"store.database_url {url!r}: use the psycopg 3 driver, postgresql+psycopg://..."
+                    f"store.database_url {safe_url!r}: use the psycopg 3 driver, postgresql+psycopg://..."
                 )
             self.engine = create_engine(
                 url, connect_args={"options": "-c TimeZone=UTC"}, pool_pre_ping=True
@@ -115,7 +117,7 @@ class SqlStore:
             self._insert = postgresql.insert
         else:
             raise ConfigError(
-                f"store.database_url {url!r}: only sqlite:/// and postgresql+psycopg:// are supported"
+                f"store.database_url {safe_url!r}: only sqlite:/// and postgresql+psycopg:// are supported"
             )
         self._upserts = {name: self._compile_upsert(table) for name, table in _TABLES.items()}
         # ``deci_meta.writes`` counts committed writes: readers (the API's cache) watch one row
@@ -334,7 +336,7 @@ class SqlStore:
         with self.engine.connect() as conn:
             row = conn.execute(
                 select(runs.c.checkpoint, runs.c.state).where(
-                    runs.c.run_id == run_id, runs.c.area == area
+                    runs.c.run_id == run_key(run_id), runs.c.area == area
                 )
             ).first()
         if row is None:
@@ -346,7 +348,7 @@ class SqlStore:
     ) -> None:
         runs = schema.runs
         values = {
-            "run_id": run_id,
+            "run_id": run_key(run_id),
             "kind": kind,
             "area": area,
             "checkpoint": None if checkpoint is None else utc_timestamp(checkpoint).to_pydatetime(),
@@ -363,6 +365,21 @@ class SqlStore:
 
     def close(self) -> None:
         self.engine.dispose()
+
+
+def run_key(run_id: str) -> str:
+    """``run_id`` as stored in ``runs.run_id``: unchanged when it fits the column, else cut and hashed.
+
+    A live run is named after its source (``live:replay:/a/long/path?speed=60``),
+    which may be longer than the column; PostgreSQL refuses such a value
+    (SQLite does not check lengths). A longer name keeps its first characters
+    and ends with 16 hex digits of its SHA-256, so distinct names stay distinct.
+    """
+    width = schema.runs.c.run_id.type.length
+    if len(run_id) <= width:
+        return run_id
+    digest = hashlib.sha256(run_id.encode("utf-8")).hexdigest()[:16]
+    return f"{run_id[: width - len(digest) - 1]}~{digest}"
 
 
 def _sqlite_events(engine: Engine) -> None:
