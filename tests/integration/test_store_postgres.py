@@ -148,6 +148,22 @@ def test_checkpoints(store):
     )
 
 
+def test_a_run_named_longer_than_its_column_keeps_its_checkpoint(store, pg_url):
+    # a live run is named after its source; a replayed file's path is easily longer than runs.run_id
+    width = _psql(pg_url, "SELECT character_maximum_length FROM information_schema.columns "
+                          "WHERE table_name = 'runs' AND column_name = 'run_id'")[0][0]
+    long_a = "live:replay:/" + "deep/" * 20 + "feed-a.nmea?speed=60"
+    long_b = long_a.replace("feed-a", "feed-b")
+    assert len(long_a) > width and long_a[:width] == long_b[:width]
+    at = datetime(2018, 1, 1, 0, 5, tzinfo=UTC)
+    store.set_checkpoint(long_a, "live", "messina", at, {"lines": 1})
+    store.set_checkpoint(long_b, "live", "messina", at.replace(minute=9), {"lines": 2})
+    assert store.get_checkpoint(long_a, "messina") == (at, {"lines": 1})
+    assert store.get_checkpoint(long_b, "messina") == (at.replace(minute=9), {"lines": 2})
+    stored = _psql(pg_url, "SELECT run_id FROM runs ORDER BY run_id")
+    assert len(stored) == 2 and all(len(r[0]) <= width for r in stored)
+
+
 _examples = itertools.count()
 
 
