@@ -206,7 +206,7 @@ class Area:
             doc = doc.get("geometry") or {}
             kind = doc.get("type")
         if kind == "Polygon":
-            polygons = (tuple(doc["coordinates"]),)
+            polygons: tuple[tuple[Any, ...], ...] = (tuple(doc["coordinates"]),)
         elif kind == "MultiPolygon":
             polygons = tuple(tuple(p) for p in doc["coordinates"])
         else:

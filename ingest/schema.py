@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import UTC, datetime
+from typing import cast
 
 import numpy as np
 import pandas as pd
@@ -83,7 +84,7 @@ def conform(frame: pd.DataFrame, columns: dict[str, str]) -> pd.DataFrame:
 
 def minute_floor_ms(time_ms: np.ndarray | int) -> np.ndarray | int:
     """Start of the UTC minute of a unix-ms time."""
-    return (np.asarray(time_ms) // 60_000) * 60_000 if not np.isscalar(time_ms) else (int(time_ms) // 60_000) * 60_000
+    return (np.asarray(time_ms) // 60_000) * 60_000 if not np.isscalar(time_ms) else (int(cast(int, time_ms)) // 60_000) * 60_000
 
 
 def ms_to_datetime(time_ms: int) -> datetime:

@@ -45,6 +45,7 @@ import random
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from typing import Any, cast
 
 import pyais
 
@@ -438,6 +439,7 @@ class _Traffic:
             change = base + (legs[i + 1][0] if i + 1 < len(legs) else period)
             if at_berth:
                 return _State(fx, fy, 0.0, rng.uniform(0, 359.9), round(ship.heading_bias_deg) % 360, 5, change)
+            assert to is not None  # a leg under way has a destination
             tx, ty = to
             frac = (phase - start) / ship.travel_ms
             vx, vy = tx - fx, ty - fy
@@ -513,7 +515,7 @@ class _Traffic:
         second = (t_ms // 1000) % 60
         channel = "A" if self.rng.random() < 0.5 else "B"
         if ship.ship_class == "A":
-            data = {
+            data: dict[str, Any] = {
                 "msg_type": 3 if self.rng.random() < 0.1 else 1,
                 "mmsi": ship.mmsi, "status": st.nav_status, "turn": 0, "speed": round(st.sog_knots, 1),
                 "accuracy": 1, "lon": lon, "lat": lat, "course": round(st.cog_deg, 1),
@@ -537,7 +539,7 @@ class _Traffic:
         channel = "A" if self.rng.random() < 0.5 else "B"
         if ship.ship_class == "A":
             eta = datetime.fromtimestamp(t_ms / 1000 + 3600 * (6 + ship.mmsi % 40), tz=UTC)
-            data = {
+            data: dict[str, Any] = {
                 "msg_type": 5, "mmsi": ship.mmsi, "ais_version": 0, "imo": ship.imo, "callsign": ship.callsign,
                 "shipname": ship.name, "ship_type": ship.ship_type, "to_bow": ship.to_bow_m,
                 "to_stern": ship.to_stern_m, "to_port": ship.to_port_m, "to_starboard": ship.to_starboard_m,
@@ -578,10 +580,10 @@ class _Traffic:
             if end_ms is not None and t_ms >= end_ms:
                 return
             if kind == _LINE:
-                yield t_ms, payload  # type: ignore[misc]
+                yield t_ms, cast(str, payload)
                 continue
             if kind == _SPAWN:
-                ship_kind, ship_class = payload  # type: ignore[misc]
+                ship_kind, ship_class = cast(tuple[str, str], payload)
                 if ship_kind == "transit":   # a ship of the same class replaces it: the mix stays
                     new = self._transit(ship_class, t_ms, already_inside=False)
                 else:

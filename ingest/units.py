@@ -14,6 +14,7 @@ Examples
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 import numpy.typing as npt
@@ -51,7 +52,7 @@ def metres_to_degrees(length_m: ArrayLike, *, earth_radius_m: float = EARTH_RADI
     """
     factor = 180.0 / (math.pi * earth_radius_m)
     if np.isscalar(length_m):
-        return float(length_m) * factor
+        return float(cast(float, length_m)) * factor
     return np.asarray(length_m, dtype=np.float64) * factor
 
 
@@ -59,7 +60,7 @@ def degrees_to_metres(angle_deg: ArrayLike, *, earth_radius_m: float = EARTH_RAD
     """Inverse of :func:`metres_to_degrees`."""
     factor = math.pi * earth_radius_m / 180.0
     if np.isscalar(angle_deg):
-        return float(angle_deg) * factor
+        return float(cast(float, angle_deg)) * factor
     return np.asarray(angle_deg, dtype=np.float64) * factor
 
 
@@ -67,7 +68,7 @@ def knots_to_metres_per_s(speed_knots: ArrayLike):
     """Convert knots to metres per second (1 kn = 1852 m / 3600 s)."""
     factor = METRES_PER_NAUTICAL_MILE / SECONDS_PER_HOUR
     if np.isscalar(speed_knots):
-        return float(speed_knots) * factor
+        return float(cast(float, speed_knots)) * factor
     return np.asarray(speed_knots, dtype=np.float64) * factor
 
 

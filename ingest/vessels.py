@@ -34,6 +34,8 @@ Choices where METHOD.md is silent
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
 import numpy.typing as npt
 import pandas as pd
@@ -123,7 +125,7 @@ class _ShipTimeIndex:
         pos_c = np.minimum(pos, len(self.ships) - 1)
         return np.where(self.ships[pos_c] == m, pos_c, -1).astype(np.int64)
 
-    def search(self, codes: IntArray, time_ms: npt.ArrayLike, side: str) -> IntArray:
+    def search(self, codes: IntArray, time_ms: npt.ArrayLike, side: Literal["left", "right"]) -> IntArray:
         """``searchsorted`` of ``(code, time)``; the time is clipped into the ship's block.
 
         Offsets of stored rows are in ``[0, stride - 2]``, so a query offset

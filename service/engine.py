@@ -370,7 +370,9 @@ def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray):
     return (k, *sums)
 
 
-def _finish(k, sx, sy, sxx, syy, sxy, r):
+def _finish(*moments_and_radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Entropy and deci from the six moments ``k, sx, sy, sxx, syy, sxy`` and the radii ``r``."""
+    k, sx, sy, sxx, syy, sxy, r = moments_and_radii
     h = entropy_from_moments(k, sx, sy, sxx, syy, sxy, r)
     return h, deci_from_entropy(h)
 

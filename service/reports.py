@@ -43,7 +43,7 @@ from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, date, datetime, timedelta
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 from zoneinfo import ZoneInfo
 
 import numpy as np
@@ -137,7 +137,7 @@ class Period:
 
     def dates(self) -> list[str]:
         """Every local date of the period, ``YYYY-MM-DD``."""
-        out = []
+        out: list[str] = []
         for m in self.months:
             y, mo = int(m[:4]), int(m[5:])
             out.extend(f"{m}-{d:02d}" for d in range(1, calendar.monthrange(y, mo)[1] + 1))
@@ -410,7 +410,8 @@ def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) ->
     return {"minutes": minutes, "ships": ships, "ingest_stats": stats}
 
 
-def data_from_store(settings: Any, area: str, period: Period, *, source: str = "sql") -> ReportData:
+def data_from_store(settings: Any, area: str, period: Period, *,
+                    source: Literal["sql", "parquet"] = "sql") -> ReportData:
     """A report's data from the store's rows, aggregated here with pandas (:func:`data_from_rows`).
 
     Parameters

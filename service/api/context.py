@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Annotated, Any
@@ -44,24 +43,14 @@ class ApiContext:
 
 def area_geometry(settings: Settings, area: AreaSettings) -> dict[str, Any]:
     """An area's GeoJSON geometry (Polygon or MultiPolygon, lon/lat)."""
-    try:
-        from ingest.areas import areas_from_config
-    except ImportError:  # pragma: no cover - ingest.areas is part of the project
-        areas_from_config = None
-    if areas_from_config is not None:
-        built = areas_from_config(
-            [area.model_dump()], settings.config_dir, settings.engine.coord_mode,
-            earth_radius_m=settings.engine.earth_radius_m,
-        )[0]
-        return built.geometry_geojson()["geometry"]
-    if area.bbox is not None:
-        lon0, lat0, lon1, lat1 = area.bbox
-        ring = [[lon0, lat0], [lon1, lat0], [lon1, lat1], [lon0, lat1], [lon0, lat0]]
-        return {"type": "Polygon", "coordinates": [ring]}
-    doc = json.loads(settings.geojson_path(area).read_text(encoding="utf-8"))  # type: ignore[union-attr]
-    if doc.get("type") == "FeatureCollection":
-        doc = doc["features"][0]
-    return doc.get("geometry", doc) if doc.get("type") == "Feature" else doc
+    from ingest.areas import areas_from_config
+
+    built = areas_from_config(
+        [area.model_dump()], settings.config_dir, settings.engine.coord_mode,
+        earth_radius_m=settings.engine.earth_radius_m,
+    )[0]
+    geometry: dict[str, Any] = built.geometry_geojson()["geometry"]
+    return geometry
 
 
 async def get_context(conn: HTTPConnection) -> ApiContext:

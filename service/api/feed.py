@@ -28,7 +28,7 @@ import logging
 import threading
 import weakref
 from collections import deque
-from collections.abc import AsyncIterator, Mapping
+from collections.abc import AsyncGenerator, Mapping
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
@@ -200,7 +200,7 @@ class FeedHub:
 
     # ------------------------------------------------------------ consumers
 
-    async def follow(self, area: str, after: datetime | None) -> AsyncIterator[dict[str, Any] | None]:
+    async def follow(self, area: str, after: datetime | None) -> AsyncGenerator[dict[str, Any] | None, None]:
         """Minute rows of ``area`` after ``after`` in order, then live ones; ``None`` = keep-alive.
 
         With ``after=None`` the newest stored minute comes first. Ends when the

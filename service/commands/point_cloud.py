@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from typing import Any
 
 from ingest.errors import InputError
 from service.commands._common import add_config
@@ -81,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
         except ValueError as exc:
             raise InputError(f"{args.file}: --radius-column {args.radius_column!r} must hold numbers ({exc})") from None
         _require_finite(args.file, f"radius column {args.radius_column!r}", ~np.isnan(column) & (column >= 0), ">= 0 or inf")
-        sweeps = [("column", column)]
+        sweeps: list[tuple[Any, Any]] = [("column", column)]
     else:
         sweeps = [(r, r) for r in parse_radii(args.radius)]
 

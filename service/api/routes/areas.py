@@ -31,7 +31,7 @@ async def list_areas(ctx: Ctx) -> JSONBytes:
                 AreaOut(
                     name=a.name,
                     timezone=a.timezone,
-                    coord_mode=ctx.settings.coord_mode_of(a),  # type: ignore[arg-type]
+                    coord_mode=ctx.settings.coord_mode_of(a),
                     geometry=ctx.geometries[a.name],
                     first_minute=iso(lo),
                     last_minute=iso(hi),
