@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup run test test-all bench lint browser clean
+.PHONY: setup run test test-all bench lint typecheck check check-long browser clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,16 @@ bench: setup
 
 lint: setup
 	$(BIN)/ruff check service ingest tests
+
+typecheck: setup
+	$(BIN)/mypy
+
+# Lint, type checks and the suite (bounded fuzzing, fault, load and security tests included).
+check: lint typecheck test
+
+# The long versions as well: slow tests (fault runs, load for minutes) and a million fuzzed inputs.
+check-long: lint typecheck test-all
+	$(BIN)/python -m tests.fuzz --count 1000000
 
 clean:
 	rm -rf $(VENV) var .pytest_cache
