@@ -37,6 +37,7 @@ from sqlalchemy import (
     SmallInteger,
     Table,
     Text,
+    bindparam,
     cast,
     create_engine,
     event,
@@ -299,31 +300,29 @@ class SqlStore:
         ``start <= minute < end``, sorted by key, with the dtypes of ``schema``."""
         t = _TABLES[table]
         dtypes = _DTYPES[table]
-        clauses, params = [], {}
+        conditions, params = [], {}
         for i, (name, value) in enumerate((where or {}).items()):
-            clauses.append(f"{t.c[name].name} = {self._ph(f'w{i}')}")
+            conditions.append(t.c[name] == bindparam(f"w{i}"))
             params[f"w{i}"] = self._time_param(value) if name == "minute" else value
         if start is not None:
-            clauses.append(f"minute >= {self._ph('lo')}")
+            conditions.append(t.c.minute >= bindparam("lo"))
             params["lo"] = self._time_param(start)
         if end is not None:
-            clauses.append(f"minute < {self._ph('hi')}")
+            conditions.append(t.c.minute < bindparam("hi"))
             params["hi"] = self._time_param(end)
-        sql = f"SELECT {', '.join(dtypes)} FROM {t.name}"
-        if clauses:
-            sql += " WHERE " + " AND ".join(clauses)
-        sql += " ORDER BY " + ", ".join(KEYS[table])
+        stmt = select(*(t.c[name] for name in dtypes)).where(*conditions).order_by(*(t.c[k] for k in KEYS[table]))
+        # compiled to the driver's own SQL and bound parameters, run on the raw cursor (no row processing)
+        compiled = stmt.compile(dialect=self.engine.dialect)
+        sql = str(compiled)
+        args: Any = [params[n] for n in compiled.positiontup or ()] if compiled.positional else params
         with self.engine.connect() as conn, conn.begin():
             cursor = conn.connection.dbapi_connection.cursor()
             try:
-                cursor.execute(sql, params)
+                cursor.execute(sql, args)
                 rows = cursor.fetchall()
             finally:
                 cursor.close()
         return _frame(rows, dtypes)
-
-    def _ph(self, name: str) -> str:
-        return f":{name}" if self.dialect == "sqlite" else f"%({name})s"
 
     def _time_param(self, value: datetime | pd.Timestamp | str) -> str | datetime:
         ts = utc_timestamp(value)
@@ -382,6 +381,10 @@ def run_key(run_id: str) -> str:
     return f"{run_id[: width - len(digest) - 1]}~{digest}"
 
 
+_SQLITE_BEGIN = {"DEFERRED": "BEGIN DEFERRED", "IMMEDIATE": "BEGIN IMMEDIATE", "EXCLUSIVE": "BEGIN EXCLUSIVE"}
+"""The only transaction openings an execution option ``sqlite_begin`` may ask for."""
+
+
 def _sqlite_events(engine: Engine) -> None:
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record) -> None:
@@ -398,7 +401,7 @@ def _sqlite_events(engine: Engine) -> None:
     @event.listens_for(engine, "begin")
     def _on_begin(conn: Connection) -> None:
         mode = conn.get_execution_options().get("sqlite_begin", "DEFERRED")
-        conn.exec_driver_sql(f"BEGIN {mode}")
+        conn.exec_driver_sql(_SQLITE_BEGIN[mode])
 
 
 def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -> None:
