@@ -543,19 +543,16 @@ def _run_id(files: Sequence[Path], pipeline: Pipeline, start_ms: int | None, end
     return "backfill:" + h.hexdigest()[:32]
 
 
-def read_inputs(
-    files: Sequence[Path], settings: Settings, rejects: RejectCounter, report: BackfillReport,
-    progress: Progress | None = None, explicit: frozenset[Path] = frozenset(),
-) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
-    """Positions, statics and per-minute ingest counters of every input file.
+def classify_inputs(
+    files: Sequence[Path], settings: Settings, report: BackfillReport, explicit: frozenset[Path] = frozenset(),
+) -> tuple[list[Path], list[Path]]:
+    """The exports and the NMEA logs among ``files``, each in the order given.
 
     Files named on the command line (``explicit``) must be NMEA or exports; other files found in
     a directory that are neither (a README, say) are skipped with a warning and listed in the report.
     """
-    positions: list[pd.DataFrame] = []
-    statics: list[pd.DataFrame] = []
-    stats: list[pd.DataFrame] = []
-    mapping = {k: v for k, v in settings.ingest.columns.model_dump().items() if v}
+    mapping = export_mapping(settings)
+    exports: list[Path] = []
     nmea: list[Path] = []
     for path in files:
         kind = input_kind(path, mapping)
@@ -566,58 +563,121 @@ def read_inputs(
             report.skipped.append(str(path))
             continue
         report.files += 1
-        if kind == "nmea":
-            nmea.append(path)
-            continue
-        source = str(path)
-        pos_parts, st_parts = [], []
-        for part in iter_export(path, columns=mapping or None, rejects=rejects, source=source):
-            pos_parts.append(part.positions)
-            st_parts.append(part.statics)
-            report.rows += part.rows
-            report.duplicates += part.duplicates
-            if progress is not None:
-                progress.update(0, rows=len(part.positions))
-        pos = pd.concat(pos_parts, ignore_index=True) if pos_parts else empty_frame(POSITION_COLUMNS)
-        st = pd.concat(st_parts, ignore_index=True) if st_parts else empty_frame(STATIC_COLUMNS)
-        # Per minute, an export gives its positions and statics; a rejected row often has no usable
-        # time, so rejects and duplicates are counted per run (the summary), not per minute.
-        stats.append(_export_stats(source, pos, st))
-        report.positions += len(pos)
-        report.statics += len(st)
-        positions.append(pos)
-        statics.append(st)
-    if nmea:
-        # All NMEA logs go through one decoder, merged in time order, so that a report heard by
-        # several stations (one log each) counts once (METHOD.md §5).
-        source = str(nmea[0]) if len(nmea) == 1 else f"nmea:{os.path.commonpath([str(p) for p in nmea])}"
-        decoder = NmeaDecoder(
-            dedup_window_s=settings.snapshot.dedup_window_s,
-            fragment_expiry_s=settings.ingest.fragment_expiry_s,
-            rejects=rejects, source=source, trailing_epoch=settings.ingest.trailing_epoch,
-        )
-        feed = decoder.feed
-        streams = [_timed_lines(i, p) for i, p in enumerate(nmea)]
-        for _, _, _, line in (heapq.merge(*streams) if len(streams) > 1 else streams[0]):
-            feed(line)
-        decoder.finish()
-        pos, st = decoder.take_positions(), decoder.take_statics()
-        per_minute = {}
-        _accumulate(per_minute, decoder.take_minute_stats())
-        stats.append(_stats_frame(source, per_minute, sorted(per_minute)))
-        report.rows += decoder.stats.lines
-        report.duplicates += decoder.stats.duplicates
-        report.positions += len(pos)
-        report.statics += len(st)
-        positions.append(pos)
-        statics.append(st)
-    pos_all = pd.concat(positions, ignore_index=True) if positions else empty_frame(POSITION_COLUMNS)
-    st_all = pd.concat(statics, ignore_index=True) if statics else empty_frame(STATIC_COLUMNS)
-    stats_all = pd.concat(stats, ignore_index=True) if stats else empty_frame(STATS_COLUMNS)
-    # Time order, keeping arrival order among equal times (ties: the last received wins).
+        (nmea if kind == "nmea" else exports).append(path)
+    return exports, nmea
+
+
+def export_mapping(settings: Settings) -> dict[str, str]:
+    """The ``[ingest.columns]`` mapping of generic exports (empty: none configured)."""
+    return {k: v for k, v in settings.ingest.columns.model_dump().items() if v}
+
+
+def read_export_file(
+    path: Path, mapping: dict[str, str], rejects: RejectCounter, report: BackfillReport,
+    progress: Progress | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Positions, statics and per-minute ingest counters of one CSV/Parquet export (``report`` counts it)."""
+    source = str(path)
+    pos_parts, st_parts = [], []
+    for part in iter_export(path, columns=mapping or None, rejects=rejects, source=source):
+        pos_parts.append(part.positions)
+        st_parts.append(part.statics)
+        report.rows += part.rows
+        report.duplicates += part.duplicates
+        if progress is not None:
+            progress.update(0, rows=len(part.positions))
+    pos = pd.concat(pos_parts, ignore_index=True) if pos_parts else empty_frame(POSITION_COLUMNS)
+    st = pd.concat(st_parts, ignore_index=True) if st_parts else empty_frame(STATIC_COLUMNS)
+    report.positions += len(pos)
+    report.statics += len(st)
+    # Per minute, an export gives its positions and statics; a rejected row often has no usable
+    # time, so rejects and duplicates are counted per run (the summary), not per minute.
+    return pos, st, _export_stats(source, pos, st)
+
+
+def read_nmea_logs(
+    nmea: Sequence[Path], settings: Settings, rejects: RejectCounter, report: BackfillReport,
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Positions, statics and per-minute ingest counters of all NMEA logs, through ONE decoder.
+
+    The logs are merged in time order into one decoder, so that a report heard by several
+    stations (one log each) counts once (METHOD.md §5): they cannot be decoded apart.
+    """
+    source = str(nmea[0]) if len(nmea) == 1 else f"nmea:{os.path.commonpath([str(p) for p in nmea])}"
+    decoder = NmeaDecoder(
+        dedup_window_s=settings.snapshot.dedup_window_s,
+        fragment_expiry_s=settings.ingest.fragment_expiry_s,
+        rejects=rejects, source=source, trailing_epoch=settings.ingest.trailing_epoch,
+    )
+    feed = decoder.feed
+    streams = [_timed_lines(i, p) for i, p in enumerate(nmea)]
+    for _, _, _, line in (heapq.merge(*streams) if len(streams) > 1 else streams[0]):
+        feed(line)
+    decoder.finish()
+    pos, st = decoder.take_positions(), decoder.take_statics()
+    per_minute: dict[int, list[Any]] = {}
+    _accumulate(per_minute, decoder.take_minute_stats())
+    report.rows += decoder.stats.lines
+    report.duplicates += decoder.stats.duplicates
+    report.positions += len(pos)
+    report.statics += len(st)
+    return pos, st, _stats_frame(source, per_minute, sorted(per_minute))
+
+
+def merge_inputs(
+    parts: Sequence[tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]],
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """One positions, statics and stats frame of the inputs' parts, positions in time order.
+
+    Positions keep the order of ``parts`` among equal times (ties: the last received wins).
+    """
+    pos_all = pd.concat([p[0] for p in parts], ignore_index=True) if parts else empty_frame(POSITION_COLUMNS)
+    st_all = pd.concat([p[1] for p in parts], ignore_index=True) if parts else empty_frame(STATIC_COLUMNS)
+    stats_all = pd.concat([p[2] for p in parts], ignore_index=True) if parts else empty_frame(STATS_COLUMNS)
     order = np.argsort(pos_all["time_ms"].to_numpy(dtype=np.int64), kind="stable")
     pos_all = pos_all.iloc[order].reset_index(drop=True)
     return pos_all, st_all, stats_all
+
+
+def read_inputs(
+    files: Sequence[Path], settings: Settings, rejects: RejectCounter, report: BackfillReport,
+    progress: Progress | None = None, explicit: frozenset[Path] = frozenset(),
+) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Positions, statics and per-minute ingest counters of every input file.
+
+    Exports are read one by one in the order given, then all NMEA logs together
+    (:func:`read_nmea_logs`); see :func:`classify_inputs` for the files that are neither.
+    """
+    exports, nmea = classify_inputs(files, settings, report, explicit)
+    mapping = export_mapping(settings)
+    parts = [read_export_file(path, mapping, rejects, report, progress) for path in exports]
+    if nmea:
+        parts.append(read_nmea_logs(nmea, settings, rejects, report))
+    return merge_inputs(parts)
+
+
+def month_stats(stats: pd.DataFrame, m0: int, m1: int) -> pd.DataFrame:
+    """The ``ingest_stats`` rows of the minutes in ``[m0, m1)`` (unix ms)."""
+    return stats.loc[(stats["minute"] >= pd.Timestamp(m0, unit="ms", tz="UTC"))
+                     & (stats["minute"] < pd.Timestamp(m1, unit="ms", tz="UTC"))]
+
+
+def write_checkpointed_month(
+    pipeline: Pipeline, report: BackfillReport, run_id: str, files: Sequence[Path], done: set[str],
+    label: str, m1: int, minutes: pd.DataFrame, ships: pd.DataFrame, stats: pd.DataFrame,
+) -> None:
+    """Write one month's rows to both stores, then checkpoint it as done (``label`` added to ``done``)."""
+    t_store = time.perf_counter()
+    pipeline.store.write(minutes, ships, stats)
+    report.timings["store_s"] = report.timings.get("store_s", 0.0) + time.perf_counter() - t_store
+    done.add(label)
+    pipeline.store.set_checkpoint(
+        run_id, "backfill", ALL_AREAS,
+        pd.Timestamp(m1, unit="ms", tz="UTC").to_pydatetime(),
+        {"months": sorted(done), "files": [str(f) for f in files]},
+    )
+    report.months += 1
+    report.minutes += len(minutes)
 
 
 def month_bounds(start_ms: int, end_ms: int) -> Iterator[tuple[int, int]]:
@@ -631,6 +691,19 @@ def month_bounds(start_ms: int, end_ms: int) -> Iterator[tuple[int, int]]:
         m1 = int(nxt.value // 1_000_000)
         yield max(m0, start_ms), min(m1, end_ms)
         cur = nxt
+
+
+def backfill_months(time_ms: np.ndarray, start_ms: int | None, end_ms: int | None) -> list[tuple[int, int]]:
+    """The months (UTC, clipped) a backfill computes, given its sorted report times (unix ms).
+
+    From the first report's minute to the end of the last report's minute, within
+    ``[start_ms, end_ms)`` when those are given.
+    """
+    first = int(time_ms[0]) // MINUTE_MS * MINUTE_MS
+    last = int(time_ms[-1]) // MINUTE_MS * MINUTE_MS + MINUTE_MS
+    lo = first if start_ms is None else max(first, start_ms)
+    hi = last if end_ms is None else min(last, end_ms)
+    return list(month_bounds(lo, hi)) if hi > lo else []
 
 
 def _to_ms(value: datetime | str | None) -> int | None:
@@ -695,32 +768,14 @@ def backfill(
             log.warning("backfill: the inputs hold no timed position report")
             return report
         t = positions["time_ms"].to_numpy(dtype=np.int64)
-        first = int(t[0]) // MINUTE_MS * MINUTE_MS
-        last = int(t[-1]) // MINUTE_MS * MINUTE_MS + MINUTE_MS
-        lo = first if start_ms is None else max(first, start_ms)
-        hi = last if end_ms is None else min(last, end_ms)
         run_id = _run_id(files, pipeline, start_ms, end_ms)
         _, state = pipeline.store.get_checkpoint(run_id, ALL_AREAS)
         done = set(state.get("months", []))
-        months = list(month_bounds(lo, hi)) if hi > lo else []
+        months = backfill_months(t, start_ms, end_ms)
         back = history_ms(pipeline.params)
         # Month N is written by one writer thread while month N+1 is computed: the two cores
         # overlap numpy work with SQLite/Parquet I/O. At most one month waits to be written, and a
         # month is checkpointed only once it is in both stores.
-        def write_month(label: str, m1: int, minutes: pd.DataFrame, ships: pd.DataFrame,
-                        month_stats: pd.DataFrame) -> None:
-            t_store = time.perf_counter()
-            pipeline.store.write(minutes, ships, month_stats)
-            report.timings["store_s"] = report.timings.get("store_s", 0.0) + time.perf_counter() - t_store
-            done.add(label)
-            pipeline.store.set_checkpoint(
-                run_id, "backfill", ALL_AREAS,
-                pd.Timestamp(m1, unit="ms", tz="UTC").to_pydatetime(),
-                {"months": sorted(done), "files": [str(f) for f in files]},
-            )
-            report.months += 1
-            report.minutes += len(minutes)
-
         pending: Future[None] | None = None
         with Progress(len(months), unit="month", desc="backfill", enabled=progress) as bar, \
                 ThreadPoolExecutor(max_workers=1, thread_name_prefix="deci-store") as writer:
@@ -733,11 +788,10 @@ def backfill(
                 a, b = np.searchsorted(t, [m0 - back, m1], side="left")
                 st_until = statics.loc[statics["time_ms"].to_numpy() < m1] if not statics.empty else statics
                 minutes, ships = pipeline.compute(positions.iloc[a:b], st_until, m0, m1, report.timings)
-                month_stats = stats.loc[(stats["minute"] >= pd.Timestamp(m0, unit="ms", tz="UTC"))
-                                        & (stats["minute"] < pd.Timestamp(m1, unit="ms", tz="UTC"))]
                 if pending is not None:
                     pending.result()  # re-raises a failed write here
-                pending = writer.submit(write_month, label, m1, minutes, ships, month_stats)
+                pending = writer.submit(write_checkpointed_month, pipeline, report, run_id, files, done,
+                                        label, m1, minutes, ships, month_stats(stats, m0, m1))
                 bar.update(1, rows=int(b - a), minutes=len(minutes))
                 if on_month is not None:
                     pending.add_done_callback(lambda f, m0=m0, m1=m1: f.exception() or on_month(m0, m1))
