@@ -12,13 +12,14 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 
 WORKDIR /srv/deci
 
-# Dependencies first (cached while only the code changes), then the project itself.
+# The project from the repository (its dependencies from pyproject.toml, psycopg for PostgreSQL included).
 COPY pyproject.toml README.md ./
 COPY ingest ./ingest
 COPY service ./service
-RUN pip install .
+RUN pip install . && rm -rf build *.egg-info
 
-# Settings and area files; the store (SQLite + Parquet, store.data_dir = "var") and reports live in volumes.
+# Settings and area files; the store's folder (SQLite file or Parquet dataset, store.data_dir = "var")
+# and the reports are volumes. docker/compose.yaml puts the SQL tables in PostgreSQL.
 COPY config ./config
 RUN useradd --system --uid 10001 --home-dir /srv/deci deci \
     && mkdir -p /srv/deci/var /srv/deci/reports \

@@ -1,14 +1,24 @@
-# DECI on one host: the live worker writes the store, the API serves it and the dashboard,
-# and the report job writes last month's report on the 1st of each month.
+# DECI on one host: PostgreSQL holds the store, the live worker writes it, two API replicas
+# serve it behind one port (an nginx proxy), and the report job writes last month's report on
+# the 1st of each month.
 #
-#   docker compose -f docker/compose.yaml up -d                       # SQLite in the deci-var volume
-#   docker compose -f docker/compose.yaml --profile postgres up -d    # with PostgreSQL (set DECI_DATABASE_URL, see README)
+#   docker compose -f docker/compose.yaml up -d           # http://127.0.0.1:8000/?access_token=<token>
+#   docker compose -f docker/compose.yaml up -d --scale api=3
+#
+# The store is PostgreSQL, not SQLite: several API processes and the worker use it at once,
+# from several containers (a SQLite file in a shared volume is for one host process at a time;
+# for that, run the image alone, see docker/README.md).
 #
 # Variables (a .env file beside this one, or the environment):
+#   DECI_API_KEYS      SHA-256 digests of the read-only API tokens, comma-separated (required in
+#                      practice: behind the proxy no client is on loopback, so without keys the
+#                      API answers only /healthz and the dashboard's static files)
 #   DECI_INGEST_ARGS   what `deci ingest` reads (default: the built-in simulator)
 #   DECI_REPORT_AREAS  areas to report each month (default: messina)
-#   DECI_DATABASE_URL  store URL (default: SQLite in the shared volume)
-#   DECI_API_KEYS      SHA-256 digests of the read-only API tokens (needed: the API is not on loopback here)
+#   POSTGRES_PASSWORD  password of the `deci` database user (default: deci)
+#   DECI_PORT          host port of the API on 127.0.0.1 (default: 8000)
+# Any other setting: DECI_<SECTION>__<KEY> lines in docker/deci.env (optional file), read by
+# every DECI service.
 
 name: deci
 
@@ -18,32 +28,80 @@ x-deci: &deci
     dockerfile: docker/Dockerfile
   image: deci:latest
   restart: unless-stopped
+  env_file:
+    - path: deci.env
+      required: false
   volumes:
-    - deci-var:/srv/deci/var
-    - deci-reports:/srv/deci/reports
+    - deci-var:/srv/deci/var          # Parquet dataset and the worker's status files
+    - deci-reports:/srv/deci/reports  # monthly reports
   environment: &deci-env
     DECI_CONFIG: /srv/deci/config/default.toml
-    DECI_STORE__DATABASE_URL: ${DECI_DATABASE_URL:-sqlite:///var/deci.sqlite}
+    DECI_STORE__DATABASE_URL: postgresql+psycopg://deci:${POSTGRES_PASSWORD:-deci}@postgres:5432/deci
   depends_on:
     postgres:
       condition: service_healthy
-      required: false
 
 services:
+  postgres:
+    image: postgres:16
+    restart: unless-stopped
+    environment:
+      POSTGRES_DB: deci
+      POSTGRES_USER: deci
+      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-deci}
+    volumes:
+      - deci-pg:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD-SHELL", "pg_isready -U deci -d deci"]
+      interval: 10s
+      timeout: 5s
+      retries: 5
+      start_period: 20s
+
   worker:
     <<: *deci
     command: ["sh", "-c", "exec deci ingest ${DECI_INGEST_ARGS:---source sim}"]
     healthcheck:
       disable: true
+    x-healthcheck-disabled: >-
+      the worker has no port to probe; a stalled feed shows as "stale" on the API's /readyz
+      (api.live_fresh_s), and restart: unless-stopped restarts the worker when it exits
 
   api:
     <<: *deci
     command: ["deci", "serve", "--host", "0.0.0.0", "--port", "8000"]
+    deploy:
+      replicas: 2
+    expose:
+      - "8000"
     environment:
       <<: *deci-env
       DECI_API__API_KEYS: ${DECI_API_KEYS:-}
+    healthcheck:
+      test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=4).status != 200)"]
+      interval: 30s
+      timeout: 5s
+      retries: 3
+      start_period: 20s
+
+  proxy:
+    # One port for every replica of `api`: nginx re-resolves the service name through Docker's
+    # DNS (one address per replica) and spreads the requests over them (docker/nginx.conf).
+    image: nginx:1.27-alpine
+    restart: unless-stopped
+    volumes:
+      - ./nginx.conf:/etc/nginx/conf.d/default.conf:ro
     ports:
-      - "127.0.0.1:8000:8000"
+      - "127.0.0.1:${DECI_PORT:-8000}:8000"
+    depends_on:
+      api:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/healthz"]
+      interval: 30s
+      timeout: 5s
+      retries: 3
+      start_period: 10s
 
   report:
     <<: *deci
@@ -73,22 +131,9 @@ services:
       DECI_REPORT_AREAS: ${DECI_REPORT_AREAS:-messina}
     healthcheck:
       disable: true
-
-  postgres:
-    image: postgres:16
-    profiles: ["postgres"]
-    restart: unless-stopped
-    environment:
-      POSTGRES_DB: deci
-      POSTGRES_USER: deci
-      POSTGRES_PASSWORD: ${POSTGRES_PASSWORD:-deci}
-    volumes:
-      - deci-pg:/var/lib/postgresql/data
-    healthcheck:
-      test: ["CMD-SHELL", "pg_isready -U deci -d deci"]
-      interval: 10s
-      timeout: 5s
-      retries: 5
+    x-healthcheck-disabled: >-
+      a scheduler loop that sleeps between hourly checks and serves nothing; each report's
+      outcome is in its log line (docker compose logs report)
 
 volumes:
   deci-var:
