@@ -33,12 +33,12 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from ingest.errors import ConfigError
 from service import metrics, status
-from service.api.auth import GuardMiddleware, log_access_mode
+from service.api.auth import GuardMiddleware, install_log_redaction, log_access_mode
 from service.api.context import ApiContext
 from service.api.db import ResultCache, StoreVersion, make_engine
 from service.api.errors import install_error_handlers
 from service.api.feed import KEEPALIVE_S, FeedHub
-from service.api.routes import aggregates, areas, config, health, minutes, stream
+from service.api.routes import aggregates, areas, config, health, minutes, reports, stream
 from service.settings import Settings
 from service.store import TIMEZONES_KEY, check_area_timezones
 from service.store.schema import meta
@@ -106,6 +106,7 @@ def create_app(
         Static dashboard folder (default ``service/dashboard/static``); mounted
         at ``/`` when it holds ``index.html``.
     """
+    install_log_redaction()
     own_engine = engine is None
     engine = engine if engine is not None else make_engine(settings.store.database_url)
     try:
@@ -146,7 +147,7 @@ def create_app(
     )
     app.state.deci = ctx
     install_error_handlers(app)
-    for module in (areas, config, minutes, aggregates, stream):
+    for module in (areas, config, minutes, aggregates, reports, stream):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(health.router)
 

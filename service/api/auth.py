@@ -14,6 +14,10 @@
   ``/healthz`` and the dashboard's static files.
 * Request bodies over ``api.max_request_bytes`` -> 413, by
   ``Content-Length``, or by reading a chunked body up front.
+* Logs never carry a token: :class:`RedactTokens` (installed on uvicorn's
+  loggers by :func:`install_log_redaction`) replaces the value of every
+  ``access_token=`` in a log line by ``***`` (uvicorn's access log and its
+  WebSocket lines print the query string).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import hashlib
 import hmac
 import ipaddress
 import logging
+import re
 from collections.abc import Iterable
 from urllib.parse import parse_qs
 
@@ -33,6 +38,50 @@ from service.api.errors import PayloadTooLarge, error_bytes
 log = logging.getLogger(__name__)
 
 PROTECTED_PREFIXES = ("/api/", "/readyz", "/metrics", "/docs", "/redoc", "/openapi.json")
+
+
+TOKEN_PARAM = re.compile(r"(access_token=)[^&\s\"']*", re.IGNORECASE)
+REDACTED_LOGGERS = ("uvicorn.access", "uvicorn.error", "uvicorn")
+
+
+def redact_tokens(text: str) -> str:
+    """``text`` with the value of every ``access_token=`` query parameter replaced by ``***``."""
+    return TOKEN_PARAM.sub(r"\1***", text)
+
+
+class RedactTokens(logging.Filter):
+    """A log filter that takes ``access_token`` values out of a record's message and arguments.
+
+    The arguments are redacted one by one (not merged into the message):
+    uvicorn's access formatter reads them as a tuple.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if isinstance(record.msg, str) and "access_token=" in record.msg.lower():
+            record.msg = redact_tokens(record.msg)
+        if isinstance(record.args, tuple):
+            record.args = tuple(_redact_arg(a) for a in record.args)
+        elif isinstance(record.args, dict):
+            record.args = {k: _redact_arg(v) for k, v in record.args.items()}
+        return True
+
+
+def _redact_arg(value: object) -> object:
+    text = value.decode("latin-1") if isinstance(value, bytes) else value
+    if isinstance(text, str) and "access_token=" in text.lower():
+        return redact_tokens(text)
+    return value
+
+
+_REDACT = RedactTokens()
+
+
+def install_log_redaction(names: Iterable[str] = REDACTED_LOGGERS) -> None:
+    """Put :class:`RedactTokens` on uvicorn's loggers (once; logging configuration keeps it)."""
+    for name in names:
+        logger = logging.getLogger(name)
+        if _REDACT not in logger.filters:
+            logger.addFilter(_REDACT)
 
 
 def token_digest(token: str) -> str:

@@ -81,6 +81,50 @@ def check_order(start_name: str, start: object | None, end_name: str, end: objec
         raise invalid_parameter(end_name, f"{end} is before {start_name} {start}; swap them")
 
 
+def check_range(start_name: str, start: datetime | None, end_name: str, end: datetime | None,
+                max_days: float, *, stored: bool = False) -> None:
+    """``[start, end)`` must span at most ``max_days`` days (``api.max_range_days``); open bounds pass.
+
+    ``stored``: an open bound was filled with the store's first or last minute (the message says so).
+    """
+    if start is None or end is None:
+        return
+    days = (end - start).total_seconds() / 86400.0
+    if days > max_days:
+        what = "the stored minutes of the range" if stored else f"{start_name}..{end_name}"
+        raise invalid_parameter(
+            end_name,
+            f"{what} span {days:,.1f} days, more than api.max_range_days = {max_days:g}; "
+            f"give {start_name} and {end_name} and ask for shorter ranges one after another",
+            range_days=round(days, 3),
+            max_range_days=max_days,
+        )
+
+
+def month_span_days(first: str, last: str) -> int:
+    """Days from the first day of month ``first`` to the end of month ``last`` (both ``YYYY-MM``)."""
+    y0, m0 = map(int, first.split("-"))
+    y1, m1 = map(int, last.split("-"))
+    y1, m1 = (y1 + 1, 1) if m1 == 12 else (y1, m1 + 1)
+    return (date(y1, m1, 1) - date(y0, m0, 1)).days
+
+
+def check_month_range(start_name: str, first: str | None, end_name: str, last: str | None,
+                      max_days: float) -> None:
+    """Months ``first..last`` (inclusive) must cover at most ``max_days`` days; open bounds pass."""
+    if first is None or last is None:
+        return
+    days = month_span_days(first, last)
+    if days > max_days:
+        raise invalid_parameter(
+            end_name,
+            f"months {first}..{last} cover {days:,} days, more than api.max_range_days = {max_days:g}; "
+            f"give {start_name} and {end_name} closer together (open bounds are the stored months)",
+            range_days=days,
+            max_range_days=max_days,
+        )
+
+
 def utc(value: datetime) -> datetime:
     """A stored time as aware UTC (SQLite hands back naive UTC datetimes)."""
     return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)

@@ -163,6 +163,18 @@ class FeedConfigOut(_Model):
     max_page_size: int = Field(description="largest accepted ?limit")
     stream_poll_s: float = Field(description="how often the live feed looks for new minutes, seconds")
     live_fresh_s: float = Field(description="/readyz calls the feed stale past this age, seconds")
+    max_range_days: float = Field(description="longest time range of one /minutes, /monthly or /hourly request, days")
+
+
+class ReportFolderOut(_Model):
+    period: str = Field(description="YYYY-MM (a month's report) or YYYY (a year's)")
+    files: list[str] = Field(description="the files of the folder, e.g. report.html, report.json, daily_trend.svg")
+    html: str | None = Field(description="URL of report.html (null when the folder has none)")
+
+
+class ReportsOut(_Model):
+    area: str
+    items: list[ReportFolderOut] = Field(description="report folders, oldest period first")
 
 
 class ConfigOut(_Model):

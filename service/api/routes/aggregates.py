@@ -8,12 +8,14 @@ from __future__ import annotations
 
 from typing import Literal
 
+import anyio
 from fastapi import Query
 
 from service import aggregates
 from service.api.context import AREA_PATH, Ctx
+from service.api.db import area_span
 from service.api.errors import invalid_parameter
-from service.api.params import check_order, iso, parse_date, parse_month
+from service.api.params import check_month_range, check_order, iso, parse_date, parse_month
 from service.api.routes import api_router
 from service.api.schemas import (
     DailyOut,
@@ -35,7 +37,18 @@ SCALE_Q = Query(
 )
 MONTH_START_Q = Query(None, description="first month YYYY-MM, inclusive, in the area's time zone (an ISO date or "
                       "time is accepted and its month taken)")
-MONTH_END_Q = Query(None, description="last month YYYY-MM, inclusive")
+MONTH_END_Q = Query(None, description="last month YYYY-MM, inclusive; start..end cover at most api.max_range_days "
+                    "days (open bounds: the stored months)")
+
+
+async def _bounded_months(ctx: Ctx, area: str, timezone: str, m0: str | None, m1: str | None) -> None:
+    """Months ``m0..m1`` (open bounds: the area's stored months) within ``api.max_range_days``."""
+    max_days = ctx.settings.api.max_range_days
+    if m0 is None or m1 is None:
+        lo, hi = (await anyio.to_thread.run_sync(area_span, ctx.engine, [area])).get(area, (None, None))
+        m0 = m0 or parse_month("start", iso(lo), timezone)
+        m1 = m1 or parse_month("end", iso(hi), timezone)
+    check_month_range("start", m0, "end", m1, max_days)
 
 
 @router.get(
@@ -56,6 +69,7 @@ async def monthly(
     a = ctx.area(area)
     m0, m1 = parse_month("start", start, a.timezone), parse_month("end", end, a.timezone)
     check_order("start", m0, "end", m1)
+    await _bounded_months(ctx, area, a.timezone, m0, m1)
 
     def compute() -> bytes:
         with ctx.engine.connect() as conn:
@@ -90,6 +104,7 @@ async def hourly(
     else:
         m0, m1 = parse_month("start", start, a.timezone), parse_month("end", end, a.timezone)
         check_order("start", m0, "end", m1)
+        await _bounded_months(ctx, area, a.timezone, m0, m1)
 
     def compute() -> bytes:
         with ctx.engine.connect() as conn:

@@ -22,5 +22,6 @@ async def client_config(ctx: Ctx) -> ConfigOut:
     return ConfigOut(
         dashboard=DashboardConfigOut(tile_url=ctx.settings.dashboard.tile_url),
         api=FeedConfigOut(default_page_size=api.default_page_size, max_page_size=api.max_page_size,
-                          stream_poll_s=api.stream_poll_s, live_fresh_s=api.live_fresh_s),
+                          stream_poll_s=api.stream_poll_s, live_fresh_s=api.live_fresh_s,
+                          max_range_days=api.max_range_days),
     )

@@ -7,6 +7,7 @@ import io
 import json
 import math
 from collections.abc import Iterator
+from datetime import timedelta
 from typing import Literal
 
 import anyio
@@ -20,6 +21,7 @@ from service.api.errors import invalid_parameter
 from service.api.feed import live_dict
 from service.api.params import (
     check_order,
+    check_range,
     decode_cursor,
     encode_cursor,
     parse_minute,
@@ -39,7 +41,9 @@ from service.api.schemas import (
 router = api_router()
 
 START_Q = Query(None, description="first minute, inclusive: ISO 8601 (no offset = UTC), e.g. 2026-03-01T00:00:00Z")
-END_Q = Query(None, description="end, exclusive: ISO 8601 (no offset = UTC)")
+END_Q = Query(None, description="end, exclusive: ISO 8601 (no offset = UTC); end - start at most "
+              "api.max_range_days days (GET /api/v1/config)")
+MINUTE = timedelta(minutes=1)
 
 
 def _clean(value: object) -> object:
@@ -102,9 +106,14 @@ async def list_minutes(
     check_order("start", t0, "end", t1)
     after = decode_cursor(cursor)
     api = ctx.settings.api
+    check_range("start", t0, "end", t1, api.max_range_days)
     if limit is not None and not 1 <= limit <= api.max_page_size:
         raise invalid_parameter("limit", f"{limit} is out of range; give 1..{api.max_page_size} (api.max_page_size)")
     if format == "csv":
+        if t0 is None or t1 is None:  # an open CSV range is the stored span: bounded like any other
+            lo, hi = (await anyio.to_thread.run_sync(db.area_span, ctx.engine, [area])).get(area, (None, None))
+            check_range("start", t0 or (utc(lo) if lo else None), "end",
+                        t1 or (utc(hi) + MINUTE if hi else None), api.max_range_days, stored=True)
         rows = db.iter_minutes(ctx.engine, area, start=t0, end=t1, after=after, chunk=api.max_page_size, limit=limit)
         return StreamingResponse(
             _csv(rows),
