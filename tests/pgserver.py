@@ -20,7 +20,8 @@ one test body covers both backends::
     from tests.pgserver import new_store_url, postgres_url  # noqa: F401
 
 The tests skip, with the reason, when ``initdb``/``pg_ctl`` are not on the
-PATH. PostgreSQL refuses to run as root, so under root the server runs as an
+PATH. Outside pytest (the benchmarks), :func:`running_server` starts the same
+server as a context manager and raises :class:`PostgresUnavailable`. PostgreSQL refuses to run as root, so under root the server runs as an
 unprivileged user (``nobody`` through ``runuser`` or ``setpriv``).
 """
 
@@ -34,12 +35,21 @@ import socket
 import subprocess
 import tempfile
 from collections.abc import Callable, Iterator
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import pytest
 
 START_TIMEOUT_S = 60
 _counter = itertools.count(1)
+
+
+class PostgresUnavailable(RuntimeError):
+    """No PostgreSQL server can be started here (the message says why); tests skip on it."""
+
+
+class PostgresFailed(RuntimeError):
+    """initdb or pg_ctl ran and failed (the message carries their output); tests fail on it."""
 
 
 def _free_port() -> int:
@@ -55,7 +65,9 @@ def _as_user_prefix() -> tuple[list[str], tuple[int, int] | None]:
     try:
         user = pwd.getpwnam("nobody")
     except KeyError:
-        pytest.skip("PostgreSQL refuses to run as root and there is no 'nobody' user to run it as")
+        raise PostgresUnavailable(
+            "PostgreSQL refuses to run as root and there is no 'nobody' user to run it as"
+        ) from None
     if shutil.which("runuser"):
         return ["runuser", "-u", "nobody", "--"], (user.pw_uid, user.pw_gid)
     if shutil.which("setpriv"):
@@ -66,7 +78,9 @@ def _as_user_prefix() -> tuple[list[str], tuple[int, int] | None]:
             "--clear-groups",
             "--",
         ], (user.pw_uid, user.pw_gid)
-    pytest.skip("PostgreSQL refuses to run as root and neither runuser nor setpriv is available")
+    raise PostgresUnavailable(
+        "PostgreSQL refuses to run as root and neither runuser nor setpriv is available"
+    )
 
 
 def _run(cmd: list[str], *, timeout_s: float) -> subprocess.CompletedProcess:
@@ -89,12 +103,20 @@ def create_database(server_url: str, name: str | None = None) -> str:
     return url.set(database=name).render_as_string(hide_password=False)
 
 
-@pytest.fixture(scope="session")
-def postgres_url() -> Iterator[str]:
-    """URL of an empty database on a PostgreSQL server private to this test session."""
+@contextmanager
+def running_server() -> Iterator[str]:
+    """A throw-away PostgreSQL server while the block runs; yields the URL of its ``postgres`` database.
+
+    Raises
+    ------
+    PostgresUnavailable
+        ``initdb``/``pg_ctl`` are not on the PATH, or there is no way to run them unprivileged.
+    PostgresFailed
+        The server could not be initialised or started (their output in the message).
+    """
     initdb, pg_ctl = shutil.which("initdb"), shutil.which("pg_ctl")
     if not initdb or not pg_ctl:
-        pytest.skip(
+        raise PostgresUnavailable(
             "PostgreSQL server binaries initdb/pg_ctl not on PATH (install postgresql to run these tests)"
         )
     prefix, owner = _as_user_prefix()
@@ -122,10 +144,10 @@ def postgres_url() -> Iterator[str]:
             timeout_s=START_TIMEOUT_S,
         )
         if done.returncode != 0:
-            pytest.fail(f"initdb failed ({done.returncode}): {done.stderr.strip()[-800:]}")
+            raise PostgresFailed(f"initdb failed ({done.returncode}): {done.stderr.strip()[-800:]}")
         options = (
             f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off "
-            "-c synchronous_commit=off -c full_page_writes=off -c max_connections=50"
+            "-c synchronous_commit=off -c full_page_writes=off -c max_connections=100"
         )
         done = _run(
             [
@@ -150,12 +172,11 @@ def postgres_url() -> Iterator[str]:
             else ""
         )
         if done.returncode != 0:
-            pytest.fail(
+            raise PostgresFailed(
                 f"pg_ctl start failed ({done.returncode}): {done.stderr.strip()} {log[-800:]}"
             )
         started = True
-        server = f"postgresql+psycopg://postgres@127.0.0.1:{port}/postgres"
-        yield create_database(server, "deci")
+        yield f"postgresql+psycopg://postgres@127.0.0.1:{port}/postgres"
     finally:
         if started:
             stop = _run(
@@ -169,6 +190,18 @@ def postgres_url() -> Iterator[str]:
                 )
         shutil.rmtree(root, ignore_errors=True)
 
+
+@pytest.fixture(scope="session")
+def postgres_url() -> Iterator[str]:
+    """URL of an empty database on a PostgreSQL server private to this test session."""
+    with ExitStack() as stack:
+        try:
+            url = stack.enter_context(running_server())
+        except PostgresUnavailable as exc:
+            pytest.skip(str(exc))
+        except PostgresFailed as exc:
+            pytest.fail(str(exc))
+        yield create_database(url, "deci")
 
 BACKENDS = ["sqlite", pytest.param("postgres", marks=pytest.mark.postgres)]
 """The two SQL backends, as fixture parameters (PostgreSQL ones carry the ``postgres`` mark)."""
