@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from typing import Literal
 
-import anyio
 from fastapi import Query
 
 from service import aggregates
@@ -45,7 +44,9 @@ async def _bounded_months(ctx: Ctx, area: str, timezone: str, m0: str | None, m1
     """Months ``m0..m1`` (open bounds: the area's stored months) within ``api.max_range_days``."""
     max_days = ctx.settings.api.max_range_days
     if m0 is None or m1 is None:
-        lo, hi = (await anyio.to_thread.run_sync(area_span, ctx.engine, [area])).get(area, (None, None))
+        # cached per store version like the aggregates: a cached answer costs no query
+        span = await ctx.cache.get(("span", area), lambda: area_span(ctx.engine, [area]))
+        lo, hi = span.get(area, (None, None))
         m0 = m0 or parse_month("start", iso(lo), timezone)
         m1 = m1 or parse_month("end", iso(hi), timezone)
     check_month_range("start", m0, "end", m1, max_days)
