@@ -25,14 +25,15 @@ SHIPS = 6
 STEP_S = 120
 
 
-def make_export(path: Path) -> int:
-    """Four months of six ships reporting every two minutes in the Strait of Messina, as a plain Parquet export."""
+def make_export(path: Path, *, months: int = MONTHS, ships: int = SHIPS, step_s: int = STEP_S) -> int:
+    """``months`` months of ``ships`` ships reporting every ``step_s`` seconds in the Strait of Messina
+    (default: four months of six ships every two minutes), as a plain Parquet export."""
     rng = np.random.default_rng(11)
     start = pd.Timestamp("2018-01-01", tz="UTC")
-    end = pd.Timestamp("2018-01-01", tz="UTC") + pd.DateOffset(months=MONTHS)
-    times = pd.date_range(start, end, freq=f"{STEP_S}s", inclusive="left")
+    end = pd.Timestamp("2018-01-01", tz="UTC") + pd.DateOffset(months=months)
+    times = pd.date_range(start, end, freq=f"{step_s}s", inclusive="left")
     parts = []
-    for s in range(SHIPS):
+    for s in range(ships):
         n = len(times)
         lon = 15.55 + 0.1 * rng.random() + np.cumsum(rng.normal(0, 2e-4, n))
         lat = 38.05 + 0.1 * rng.random() + np.cumsum(rng.normal(0, 2e-4, n))
