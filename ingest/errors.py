@@ -6,6 +6,7 @@
     ├── InputError             bad data or arguments given to a function (also a ValueError)
     ├── ConfigError            a setting is unknown, mistyped or inconsistent
     ├── SourceError            a feed or file cannot be opened or read
+    ├── StoreError             the store cannot be written or read (disk full, read-only, locked, corrupt file)
     └── NotFound               a named thing (area, minute, ...) does not exist
 
 ``service`` maps this tree onto its single HTTP error shape; nothing below the
@@ -47,6 +48,22 @@ class SourceError(DeciError):
 
     status = 503
     code = "source_error"
+
+
+class StoreError(DeciError):
+    """The store cannot be written or read; ``kind`` says why, the message how to fix it.
+
+    Kinds: ``disk_full``, ``read_only``, ``permission``, ``locked``, ``io_error``,
+    ``unreachable``, ``missing``, ``corrupt_parquet``, ``corrupt_database``, ``error`` (anything else).
+    ``details["kind"]`` repeats it for the API's error shape.
+    """
+
+    status = 503
+    code = "store_unavailable"
+
+    def __init__(self, message: str, *, kind: str = "error", details: dict | None = None) -> None:
+        super().__init__(message, details={"kind": kind, **(details or {})})
+        self.kind = kind
 
 
 class NotFound(DeciError):

@@ -76,6 +76,7 @@ class IngestSettings(_Section):
     reconnect_min_s: float = Field(0.5, gt=0)
     reconnect_max_s: float = Field(30.0, gt=0)
     silence_timeout_s: float = Field(60.0, gt=0)
+    max_line_bytes: int = Field(65536, ge=128)
     trailing_epoch: bool = False
     columns: ColumnMapping = ColumnMapping()
 
@@ -84,6 +85,13 @@ class StoreSettings(_Section):
     data_dir: str = "var"
     database_url: str = "sqlite:///var/deci.sqlite"
     write_ships: bool = True
+    busy_timeout_s: float = Field(60.0, ge=0)
+    retry_min_s: float = Field(1.0, gt=0)
+    retry_max_s: float = Field(60.0, gt=0)
+    down_after_s: float = Field(30.0, ge=0)
+    max_pending_minutes: int = Field(1440, ge=1)
+    check_data_dir: bool = True
+    min_free_mb: float = Field(16.0, ge=0)
 
 
 class ApiSettings(_Section):

@@ -10,8 +10,13 @@ in time order and a backfill of the same file write the same rows.
 Live (:class:`LiveWorker`)
     A minute ``[m, m + 60 s)`` closes when the feed's time (the newest report
     time seen) passes ``m + 60 s + lateness_s``. Closed minutes are computed,
-    written, published to the in-process live feed and checkpointed (run
-    ``live:<source>``). A report for a minute that this run already closed is
+    written, checkpointed (run ``live:<source>``) and then published to the
+    in-process live feed: a minute is announced only once it is stored. A
+    storage fault (disk full, read-only folder, database locked, ...) keeps the
+    closed minutes in memory and retries with backoff
+    (:mod:`service.store.queue`; component ``store`` of the health board); past
+    ``store.max_pending_minutes`` waiting the worker stops reading its source
+    until the store takes writes again, and drops none. A report for a minute that this run already closed is
     *late*: it is counted (reason ``late``, and in that minute's
     ``ingest_stats.late``), kept as history for the report intervals of later
     minutes, and does not change the closed minute. After a restart the
@@ -59,7 +64,8 @@ from service import status
 from service.compute import compute_minutes
 from service.progress import Progress
 from service.settings import Settings, redact_url
-from service.store import Store
+from service.store import Store, StoreError
+from service.store.queue import Batch, WriteQueue
 from service.store.schema import STATS_COLUMNS
 
 log = logging.getLogger("deci.worker")
@@ -188,6 +194,10 @@ class LiveStatus:
     last_closed_ms: int | None = None
     close_latency_s: list[float] = field(default_factory=list)
     rejected: dict[str, int] = field(default_factory=dict)
+    minutes_stored: int = 0
+    pending_minutes: int = 0
+    """Closed minutes waiting for the store (a storage fault)."""
+    store_failures: int = 0
 
 
 class LiveWorker:
@@ -199,12 +209,14 @@ class LiveWorker:
     source_name : str
         Names the run (``live:<source_name>``) and the ``ingest_stats`` rows.
     publish : callable, optional
-        ``publish(area, minute_row)`` for each written minute (the in-process
+        ``publish(area, minute_row)`` for each stored minute (the in-process
         live feed); default :func:`service.api.feed.publish`.
     rejects : RejectCounter, optional
         Shared reject counter (kept in ``ingest.rejects_file`` when set).
     drain_every : int
         Lines between two looks at the decoder's output.
+    board : StatusBoard, optional
+        Health board for the ``store`` component (default: the process's).
     """
 
     def __init__(
@@ -215,6 +227,7 @@ class LiveWorker:
         publish: Callable[[str, dict[str, Any]], None] | None = None,
         rejects: RejectCounter | None = None,
         drain_every: int = 1000,
+        board: status.StatusBoard | None = None,
     ) -> None:
         s = pipeline.settings
         self.pipeline = pipeline
@@ -246,6 +259,14 @@ class LiveWorker:
         self.feed_time_ms: int | None = None
         self.next_minute_ms: int | None = None
         self._resume_from_ms: int | None = None
+        self._stop: threading.Event | None = None
+        self._quarantined_seen = len(pipeline.store.parquet.quarantined)
+        self._queue = WriteQueue(
+            self._write_batches, board=board or status.board(),
+            retry_min_s=s.store.retry_min_s, retry_max_s=s.store.retry_max_s,
+            down_after_s=s.store.down_after_s, max_pending_minutes=s.store.max_pending_minutes,
+            notices=self._store_notices,
+        )
         self._restore()
 
     # ------------------------------------------------------------ checkpoint
@@ -305,6 +326,8 @@ class LiveWorker:
                 end = max(end, (self.feed_time_ms // MINUTE_MS + 1) * MINUTE_MS)
             if end > self.next_minute_ms:
                 closed = self._close(self.next_minute_ms, end)
+        if not closed and len(self._queue):
+            closed = self._flush()
         return closed
 
     def _drop_future(self, pos: pd.DataFrame) -> pd.DataFrame:
@@ -333,9 +356,17 @@ class LiveWorker:
         if self._resume_from_ms is not None:
             frame = frame.loc[frame["minute_ms"] >= self._resume_from_ms]
         if self.next_minute_ms is not None:
+            unreadable = set()
             for m in frame["minute_ms"].tolist():
-                if m < self.next_minute_ms and m not in self._per_minute:
-                    self._per_minute[int(m)] = self._stored_stats(int(m))
+                if m < self.next_minute_ms and m not in self._per_minute and m not in unreadable:
+                    try:
+                        self._per_minute[int(m)] = self._stored_stats(int(m))
+                    except StoreError as exc:  # a partial count would replace the stored one: skip
+                        unreadable.add(m)
+                        log.warning("live %s: late counts of %s not added to ingest_stats (%s)", self.run_id,
+                                    pd.Timestamp(int(m), unit="ms", tz="UTC").isoformat(), exc.message)
+            if unreadable:
+                frame = frame.loc[~frame["minute_ms"].isin(unreadable)]
         _accumulate(self._per_minute, frame)
 
     def _stored_stats(self, minute_ms: int) -> list[Any]:
@@ -387,21 +418,8 @@ class LiveWorker:
                 [latest_statics(self._statics, at_ms=end_ms), self._statics.loc[newer]], ignore_index=True)
         done = sorted(m for m in self._per_minute if m < end_ms)
         stats = _stats_frame(self.source_name, self._per_minute, done)
-        self.pipeline.store.write(minutes, ships, stats)
-        checkpoint = pd.Timestamp(end_ms - MINUTE_MS, unit="ms", tz="UTC").to_pydatetime()
-        for area in self.pipeline.areas:
-            self.pipeline.store.set_checkpoint(self.run_id, "live", area.name, checkpoint,
-                                               {"lines": self.status.lines, "late": self.status.late})
-        for row in minutes.to_dict(orient="records"):
-            row["minute"] = row["minute"].to_pydatetime()
-            try:
-                self.publish(row["area"], row)
-            except Exception:  # a feed problem must never stop the worker  # noqa: BLE001
-                log.exception("publishing minute %s of %s failed", row["minute"], row["area"])
         _record_metrics(self.source_name, minutes, stats)
-        # Stats of closed minutes stay an hour (late reports still add to them), then go.
-        for m in [m for m in self._per_minute if m < end_ms - 60 * MINUTE_MS]:
-            del self._per_minute[m]
+        self._queue.put(Batch(start_ms, end_ms, minutes, ships, stats))
         keep_from = end_ms - self.history_ms - MINUTE_MS
         t = self._history["time_ms"].to_numpy(dtype=np.int64)
         if t.size and t.min() < keep_from:
@@ -409,14 +427,76 @@ class LiveWorker:
         self.next_minute_ms = end_ms
         self.status.minutes_closed += (end_ms - start_ms) // MINUTE_MS
         self.status.last_closed_ms = end_ms - MINUTE_MS
+        stored = self._flush()
+        # Stats of closed minutes stay an hour (late reports still add to them), and while they
+        # wait for the store (their stored row is not there to add to), then go.
+        oldest = self._queue.oldest_start_ms
+        forget_before = min(end_ms, end_ms if oldest is None else oldest) - 60 * MINUTE_MS
+        for m in [m for m in self._per_minute if m < forget_before]:
+            del self._per_minute[m]
         self.status.close_latency_s.append(time.monotonic() - t0)
         if len(self.status.close_latency_s) > 10_000:
             del self.status.close_latency_s[:5_000]
-        return [minutes] if not minutes.empty else []
+        return stored
+
+    # ------------------------------------------------------------ storing
+
+    def _flush(self, *, block: bool = False) -> list[pd.DataFrame]:
+        """Write the closed minutes that wait (if a retry is due), then publish them; the frames stored."""
+        written = self._queue.flush(block=block, stop=self._stop)
+        self.status.pending_minutes = self._queue.pending_minutes
+        self.status.store_failures = self._queue.failures
+        frames = []
+        for batch in written:
+            self.status.minutes_stored += batch.n_minutes
+            for row in batch.minutes.to_dict(orient="records"):
+                row["minute"] = row["minute"].to_pydatetime()
+                try:
+                    self.publish(row["area"], row)
+                except Exception:  # a feed problem must never stop the worker  # noqa: BLE001
+                    log.exception("publishing minute %s of %s failed", row["minute"], row["area"])
+            if not batch.minutes.empty:
+                frames.append(batch.minutes)
+        return frames
+
+    def _write_batches(self, batches: list[Batch]) -> None:
+        """Store the rows of ``batches`` (oldest first) in one write, then checkpoint their end."""
+        minutes = _concat([b.minutes for b in batches])
+        ships = _concat([b.ships for b in batches if b.ships is not None])
+        stats = _concat([b.stats for b in batches if b.stats is not None])
+        if stats is not None and len(batches) > 1:  # each close rewrites the last hour's counts: the last wins
+            stats = stats.drop_duplicates(["source", "minute"], keep="last")
+        self.pipeline.store.write(minutes, ships, stats)
+        checkpoint = pd.Timestamp(batches[-1].end_ms - MINUTE_MS, unit="ms", tz="UTC").to_pydatetime()
+        for area in self.pipeline.areas:
+            self.pipeline.store.set_checkpoint(self.run_id, "live", area.name, checkpoint,
+                                               {"lines": self.status.lines, "late": self.status.late})
+
+    def _store_notices(self) -> list[str]:
+        """Unreadable Parquet files the last write kept aside (reported degraded on the board)."""
+        kept = self.pipeline.store.parquet.quarantined[self._quarantined_seen:]
+        self._quarantined_seen += len(kept)
+        return [f"kept unreadable Parquet file {orig} aside as {aside} and rebuilt its day from SQL; "
+                "inspect it and delete it when nothing in it is needed" for orig, aside in kept]
+
+    def finish_writes(self) -> list[pd.DataFrame]:
+        """Write what still waits for the store, retrying until it works or the stop event is set."""
+        stored = self._flush(block=True)
+        if len(self._queue):
+            log.error("live %s stopped with %d closed minute(s) not stored (%s); the checkpoint is before them, "
+                      "so a restart on the same input computes them again", self.run_id,
+                      self._queue.pending_minutes, self._queue.error.message if self._queue.error else "no write")
+        return stored
 
     def run(self, lines: Iterable[tuple[str, int | None]], *, stop: threading.Event | None = None,
             idle_flush_s: float = 1.0) -> LiveStatus:
-        """Consume ``(line, receive_time_ms)`` pairs until they end or ``stop`` is set."""
+        """Consume ``(line, receive_time_ms)`` pairs until they end or ``stop`` is set.
+
+        At the end, closed minutes still waiting for the store (a storage fault) are retried
+        until they are written or ``stop`` is set; then the ones left are logged as not stored
+        (the checkpoint is before them: a restart on the same input computes them again).
+        """
+        self._stop = stop
         last_drain = time.monotonic()
         for line, received in lines:
             self.feed(line, received)
@@ -427,9 +507,20 @@ class LiveWorker:
             if stop is not None and stop.is_set():
                 break
         self.drain(final=stop is None or not stop.is_set())
+        self.finish_writes()
         self.rejects.flush()
         self.status.rejected = self.rejects.as_dict()
         return self.status
+
+
+def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame | None:
+    """One frame of ``frames`` (empty ones left out unless all are); None for no frame."""
+    if not frames:
+        return None
+    full = [f for f in frames if not f.empty]
+    if len(full) <= 1:
+        return full[0] if full else frames[0]
+    return pd.concat(full, ignore_index=True)
 
 
 def _record_metrics(source: str, minutes: pd.DataFrame, stats: pd.DataFrame) -> None:
@@ -574,10 +665,13 @@ def export_mapping(settings: Settings) -> dict[str, str]:
 
 def read_export_file(
     path: Path, mapping: dict[str, str], rejects: RejectCounter, report: BackfillReport,
-    progress: Progress | None = None,
+    progress: Progress | None = None, source: str | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
-    """Positions, statics and per-minute ingest counters of one CSV/Parquet export (``report`` counts it)."""
-    source = str(path)
+    """Positions, statics and per-minute ingest counters of one CSV/Parquet export (``report`` counts it).
+
+    ``source`` names the file in ``ingest_stats`` and the rejects file (default: ``path`` as given).
+    """
+    source = str(path) if source is None else source
     pos_parts, st_parts = [], []
     for part in iter_export(path, columns=mapping or None, rejects=rejects, source=source):
         pos_parts.append(part.positions)
@@ -597,13 +691,15 @@ def read_export_file(
 
 def read_nmea_logs(
     nmea: Sequence[Path], settings: Settings, rejects: RejectCounter, report: BackfillReport,
+    source: str | None = None,
 ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """Positions, statics and per-minute ingest counters of all NMEA logs, through ONE decoder.
 
     The logs are merged in time order into one decoder, so that a report heard by several
     stations (one log each) counts once (METHOD.md §5): they cannot be decoded apart.
+    ``source`` names them in ``ingest_stats`` (default :func:`nmea_source`).
     """
-    source = str(nmea[0]) if len(nmea) == 1 else f"nmea:{os.path.commonpath([str(p) for p in nmea])}"
+    source = nmea_source(nmea) if source is None else source
     decoder = NmeaDecoder(
         dedup_window_s=settings.snapshot.dedup_window_s,
         fragment_expiry_s=settings.ingest.fragment_expiry_s,
@@ -622,6 +718,11 @@ def read_nmea_logs(
     report.positions += len(pos)
     report.statics += len(st)
     return pos, st, _stats_frame(source, per_minute, sorted(per_minute))
+
+
+def nmea_source(nmea: Sequence[Path]) -> str:
+    """The ``ingest_stats`` source of a backfill's NMEA logs: the one file, or ``nmea:<common folder>``."""
+    return str(nmea[0]) if len(nmea) == 1 else f"nmea:{os.path.commonpath([str(p) for p in nmea])}"
 
 
 def merge_inputs(
@@ -834,15 +935,49 @@ def simulated_lines(
         yield line, int(time.time() * 1000)
 
 
-def source_lines(spec: str, settings: Settings, stop: threading.Event, *, speed: float | None = None):
-    """``(line, receive_ms)`` pairs of a source spec (see :func:`ingest.sources.open_source`)."""
+SOURCE_FAULT_COUNTERS = ("connects", "disconnects", "silences", "reconnects", "reconnect_attempts", "outages",
+                         "too_long", "decode_errors", "read_errors")
+"""Source counters shown with its ``source:<name>`` component on the health board."""
+SOURCE_REFRESH_S = 1.0
+"""How often the board's figures of a source that is not ok (its outage seconds) are refreshed."""
+
+
+def source_details(source: Any) -> dict[str, Any]:
+    """The figures of a source given with its board state: fault counters, outage seconds."""
+    counters = source.counters.as_dict()
+    details: dict[str, Any] = {k: counters[k] for k in SOURCE_FAULT_COUNTERS if k in counters}
+    if hasattr(source, "outage_s"):
+        details["outage_s"] = round(float(source.outage_s()), 3)
+    return details
+
+
+def source_lines(spec: str, settings: Settings, stop: threading.Event, *, speed: float | None = None,
+                 on_reject: Callable[[str, str], None] | None = None,
+                 board: status.StatusBoard | None = None):
+    """``(line, receive_ms)`` pairs of a source spec (see :func:`ingest.sources.open_source`).
+
+    Lines longer than ``ingest.max_line_bytes`` are dropped by the source and passed to
+    ``on_reject(reason, head)``. A source that reports its state (TCP) is the component
+    ``source:<name>`` of ``board`` (default: the process's board) with its fault counters and
+    outage seconds as details; the component is removed when the lines end (a stop on purpose is
+    not a fault).
+    """
     from ingest.sources import open_source
 
     ing = settings.ingest
+    component: list[str] = []  # set once the source has a name
+
+    def on_state(state: str, message: str) -> None:
+        if component:
+            (board or status.board()).set(component[0], state, message, **source_details(source))
+
     source = open_source(
         spec, reconnect_min_s=ing.reconnect_min_s, reconnect_max_s=ing.reconnect_max_s,
-        silence_timeout_s=ing.silence_timeout_s, speed=speed,
+        silence_timeout_s=ing.silence_timeout_s, speed=speed, max_line_bytes=ing.max_line_bytes,
+        on_reject=on_reject, on_state=on_state,
     )
+    name = source.name if hasattr(source, "name") else spec
+    component.append(f"source:{name}")
 
     def lines() -> Iterator[tuple[str, int | None]]:
         # A file's receive time is not a report time (METHOD.md §6): only live sources stamp lines.
@@ -850,10 +985,14 @@ def source_lines(spec: str, settings: Settings, stop: threading.Event, *, speed:
         done = threading.Event()
 
         def watch() -> None:
+            last = time.monotonic()
             while not done.wait(0.2):
                 if stop.is_set():
                     source.stop()
                     return
+                if source.state not in (None, "ok") and time.monotonic() - last >= SOURCE_REFRESH_S:
+                    last = time.monotonic()
+                    on_state(source.state, source.state_message)  # the outage seconds grow
 
         threading.Thread(target=watch, name="deci-source-stop", daemon=True).start()
         try:
@@ -862,8 +1001,10 @@ def source_lines(spec: str, settings: Settings, stop: threading.Event, *, speed:
                     yield line, (received if live else None)
         finally:
             done.set()
+            if source.state is not None:
+                (board or status.board()).remove(component[0])
 
-    return source.name if hasattr(source, "name") else spec, lines()
+    return name, lines()
 
 
 def run_live(
@@ -898,8 +1039,15 @@ def run_live(
                 speed=settings.simulate.speed if speed is None else speed, stop=stop,
             )
         else:
-            name, lines = source_lines(spec, settings, stop, speed=speed)
+            decoders: list[NmeaDecoder] = []  # the worker's, once it exists (the lines start after)
+
+            def on_reject(reason: str, head: str) -> None:
+                if decoders:
+                    decoders[0].reject(reason, head)
+
+            name, lines = source_lines(spec, settings, stop, speed=speed, on_reject=on_reject, board=board)
             worker = LiveWorker(pipeline, name, publish=publish)
+            decoders.append(worker.decoder)
         log.warning("live worker %s: writing %s and %s", worker.run_id, redact_url(settings.store.database_url),
                     settings.parquet_dir)
         reporter = threading.Thread(target=_report_status, args=(worker, stop, status_every_s), daemon=True)

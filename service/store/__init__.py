@@ -12,6 +12,14 @@ backends. Parquet is written first, then SQL in one transaction, so whatever
 the API reads from SQL is also in Parquet; a crash between the two is
 repaired by writing the same input again.
 
+Storage faults (disk full, a read-only or unwritable folder, a locked or
+unreachable database, I/O errors) leave every method as one
+:class:`~ingest.errors.StoreError` whose ``kind`` names the fault and whose
+message says how to fix it (:mod:`service.store.faults`). A Parquet day file
+that cannot be read (someone else's, truncated, another schema) is kept aside
+and the day rebuilt from its SQL rows on the next write of that day
+(:mod:`service.store.parquet`).
+
 >>> from service.store import Store                              # doctest: +SKIP
 >>> with Store.open(data_dir="var", database_url="sqlite:///var/deci.sqlite",
 ...                 area_timezones={"messina": "Europe/Rome"}) as store:
@@ -31,7 +39,8 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 import numpy as np
 import pandas as pd
 
-from ingest.errors import ConfigError, InputError
+from ingest.errors import ConfigError, InputError, StoreError
+from service.store.faults import guard
 from service.store.parquet import ParquetStore
 from service.store.schema import (
     MINUTE_COLUMNS,
@@ -43,7 +52,7 @@ from service.store.schema import (
 )
 from service.store.sql import SqlStore
 
-__all__ = ["SCHEMA_VERSION", "Store", "local_time_columns", "open_store"]
+__all__ = ["SCHEMA_VERSION", "Store", "StoreError", "local_time_columns", "open_store"]
 
 Source = Literal["sql", "parquet"]
 
@@ -70,6 +79,8 @@ class Store:
         self.sql = sql
         self.write_ships = write_ships
         self.area_timezones = dict(area_timezones)
+        if parquet.recover is None:
+            parquet.recover = self._sql_day_rows
 
     @classmethod
     def open(
@@ -80,6 +91,7 @@ class Store:
         write_ships: bool = True,
         area_timezones: dict[str, str],
         create: bool = True,
+        busy_timeout_s: float = 60.0,
     ) -> Store:
         """Open (and, with ``create``, make) both backends.
 
@@ -96,12 +108,16 @@ class Store:
             local month, date and hour of each minute are derived from it.
         create : bool
             Create a missing dataset or database.
+        busy_timeout_s : float
+            How long a write waits for another connection's lock (``store.busy_timeout_s``).
 
         Raises
         ------
         ConfigError
             A time zone is unknown, the URL is unsupported, or a backend holds
             another schema version (the message says what to do).
+        StoreError
+            The data folder or the database cannot be reached, created or written.
         """
         for area, tz in area_timezones.items():
             try:
@@ -110,15 +126,27 @@ class Store:
                 raise ConfigError(
                     f"area {area!r}: unknown time zone {tz!r}; use an IANA name such as 'Europe/Rome'"
                 ) from None
-        parquet = ParquetStore(os.path.join(os.fspath(data_dir), "parquet"), create=create)
-        sql = SqlStore(database_url, create=create)
+        root = os.path.join(os.fspath(data_dir), "parquet")
+        with guard("opening the Parquet dataset", root):
+            parquet = ParquetStore(root, create=create)
+        with guard("opening the database", database_url):
+            sql = SqlStore(database_url, create=create, busy_timeout_s=busy_timeout_s)
         store = cls(parquet, sql, write_ships=write_ships, area_timezones=area_timezones)
         try:
-            store._check_timezones()
-        except ConfigError:
+            with store._sql_guard("reading the store's time zones"):
+                store._check_timezones()
+        except (ConfigError, StoreError):
             sql.close()
             raise
         return store
+
+    def _sql_guard(self, what: str):
+        return guard(what, self.sql.safe_url)
+
+    def _sql_day_rows(self, table: str, area: str, start: pd.Timestamp, end: pd.Timestamp) -> pd.DataFrame:
+        """The SQL rows of one area's day: what rebuilds an unreadable Parquet day file."""
+        with self._sql_guard(f"reading {table} of {area} to rebuild a Parquet day"):
+            return self.sql.read(table, where={"area": area}, start=start, end=end)
 
     def _check_timezones(self) -> None:
         recorded = json.loads(self.sql.get_meta(TIMEZONES_KEY) or "{}")
@@ -159,6 +187,10 @@ class Store:
             A column is missing or of the wrong kind, an area has no
             configured time zone, or a column that must be known holds NaN.
             Nothing is written then.
+        StoreError
+            A storage fault (``kind``: disk_full, read_only, permission, locked, ...).
+            Some Parquet day files may hold the rows, SQL does not: writing the same
+            rows again once the fault is fixed completes the write.
         """
         minute_rows = self._prepare_minutes(minutes)
         if ships is not None:
@@ -173,9 +205,15 @@ class Store:
         self.sql.validate(frames)  # before either backend writes anything
         for frame, name in ((minute_rows, "minutes"), (ship_rows, "ships")):
             if frame is not None and not frame.empty:
-                self.parquet.write(name, frame)
-        self.sql.write(frames)
-        self._record_timezones(set(minute_rows["area"].unique()))
+                with guard(f"writing {name} to Parquet", self.parquet.root):
+                    self.parquet.write(name, frame)
+        try:
+            with self._sql_guard("writing to the database"):
+                self.sql.write(frames)
+                self._record_timezones(set(minute_rows["area"].unique()))
+        except StoreError:
+            self.sql.reset()
+            raise
 
     def _prepare_minutes(self, minutes: pd.DataFrame) -> pd.DataFrame:
         _check_area_names(minutes, "minutes")
@@ -201,8 +239,10 @@ class Store:
     ) -> pd.DataFrame:
         """Per-minute rows of ``area`` with ``start <= minute < end``, sorted by minute (``MINUTE_COLUMNS``)."""
         if source == "parquet":
-            return self.parquet.read("minutes", area, start, end)
-        return self.sql.read("minutes", where={"area": area}, start=start, end=end)
+            with guard("reading minutes from Parquet", self.parquet.root):
+                return self.parquet.read("minutes", area, start, end)
+        with self._sql_guard("reading minutes"):
+            return self.sql.read("minutes", where={"area": area}, start=start, end=end)
 
     def read_ships(
         self,
@@ -218,8 +258,10 @@ class Store:
             start = utc_timestamp(minute)
             end = start + pd.Timedelta(microseconds=1)
         if source == "parquet":
-            return self.parquet.read("ships", area, start, end)
-        return self.sql.read("ships", where={"area": area}, start=start, end=end)
+            with guard("reading ships from Parquet", self.parquet.root):
+                return self.parquet.read("ships", area, start, end)
+        with self._sql_guard("reading ships"):
+            return self.sql.read("ships", where={"area": area}, start=start, end=end)
 
     def read_stats(
         self,
@@ -229,13 +271,15 @@ class Store:
     ) -> pd.DataFrame:
         """Ingest counters (of one input when ``source_name`` is given), sorted by (source, minute)."""
         where = {"source": source_name} if source_name is not None else None
-        return self.sql.read("ingest_stats", where=where, start=start, end=end)
+        with self._sql_guard("reading ingest counters"):
+            return self.sql.read("ingest_stats", where=where, start=start, end=end)
 
     # ------------------------------------------------------------------ checkpoints
 
     def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict]:
         """The last checkpoint (UTC) and state of a run in an area; ``(None, {})`` when it never ran."""
-        return self.sql.get_checkpoint(run_id, area)
+        with self._sql_guard("reading a checkpoint"):
+            return self.sql.get_checkpoint(run_id, area)
 
     def set_checkpoint(
         self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict
@@ -243,7 +287,12 @@ class Store:
         """Record how far a run got (``kind``: ``backfill`` or ``live``); ``state`` is stored as JSON."""
         if kind not in ("backfill", "live"):
             raise InputError(f"kind: {kind!r} is not a run kind; use 'backfill' or 'live'")
-        self.sql.set_checkpoint(run_id, kind, area, checkpoint, state)
+        try:
+            with self._sql_guard("writing a checkpoint"):
+                self.sql.set_checkpoint(run_id, kind, area, checkpoint, state)
+        except StoreError:
+            self.sql.reset()
+            raise
 
     # ------------------------------------------------------------------ lifetime
 
@@ -286,6 +335,7 @@ def open_store(settings, *, create: bool = True) -> Store:
         write_ships=settings.store.write_ships,
         area_timezones={a.name: a.timezone for a in settings.areas},
         create=create,
+        busy_timeout_s=settings.store.busy_timeout_s,
     )
 
 

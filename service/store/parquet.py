@@ -19,6 +19,17 @@ file, never a partial one, and files are never deleted, so a listed file can
 always be opened. Writers of one (table, area) are serialised by an advisory
 file lock, so two processes never lose each other's rows.
 
+A day file that cannot be read back as this schema (truncated, random bytes,
+another program's file, a foreign schema) is never deleted and never merged:
+a write of that day rebuilds the day from the rows the ``recover`` callable
+gives (the store passes the day's SQL rows) merged with the new ones, keeps
+the unreadable bytes as
+``<root>/_corrupt/<table>/area=<area>/month=<YYYY-MM>/<YYYY-MM-DD>.parquet.corrupt-<UTC time>``
+(a hard link made before the new file replaces it; the ``_`` keeps it out of
+dataset readers) and logs an error naming both paths. A read of such a file
+raises :class:`~ingest.errors.StoreError` (kind ``corrupt_parquet``) naming
+the file and the fix.
+
 NaN and nulls, as in SQL: a NaN in a nullable float column is stored as a
 Parquet null and read back as NaN; ``+inf``/``-inf`` are stored as they are;
 a null string is a null and reads back as ``None``. Columns that must be known
@@ -28,12 +39,15 @@ are non-nullable fields of the schema.
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import json
+import logging
 import os
+import shutil
 import uuid
-from collections.abc import Iterator
-from datetime import datetime
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +55,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from ingest.errors import ConfigError
+from ingest.errors import ConfigError, StoreError
 from service.store.schema import KEYS, MINUTE_COLUMNS, SCHEMA_VERSION, SHIP_COLUMNS, utc_timestamp
 
 _TS = pa.timestamp("us", tz="UTC")
@@ -89,6 +103,17 @@ DTYPES: dict[str, dict[str, str]] = {"minutes": MINUTE_COLUMNS, "ships": SHIP_CO
 
 _DAY_NS = 86_400 * 10**9
 _META = "_deci_meta.json"
+CORRUPT_DIR = "_corrupt"
+"""Folder under the dataset root where unreadable day files are moved (never deleted)."""
+
+log = logging.getLogger("deci.store")
+
+Recover = Callable[[str, str, pd.Timestamp, pd.Timestamp], pd.DataFrame]
+"""``recover(table, area, day_start, day_end)``: the rows of a day whose file was unreadable."""
+
+
+class CorruptFile(Exception):
+    """A day file that is not a readable file of its table's schema (internal to this module)."""
 
 
 class ParquetStore:
@@ -102,6 +127,9 @@ class ParquetStore:
         Create the folder and its version file when they do not exist.
     compression : str
         Parquet codec of the files.
+    recover : callable, optional
+        Rows of a day whose file is unreadable (see :data:`Recover`); without it such a
+        day is rebuilt from the new rows only (the broken file is still kept aside).
 
     Raises
     ------
@@ -111,10 +139,14 @@ class ParquetStore:
     """
 
     def __init__(
-        self, root: str | os.PathLike[str], *, create: bool = True, compression: str = "zstd"
+        self, root: str | os.PathLike[str], *, create: bool = True, compression: str = "zstd",
+        recover: Recover | None = None,
     ) -> None:
         self.root = Path(root)
         self.compression = compression
+        self.recover = recover
+        self.quarantined: list[tuple[Path, Path]] = []
+        """``(original, moved to)`` of every unreadable file this store moved aside."""
         self._check_version(create)
 
     # ------------------------------------------------------------------ version
@@ -181,8 +213,14 @@ class ParquetStore:
                     self._merge_day(table, self._day_path(table, area, day_start), data.take(rows))
 
     def _merge_day(self, table: str, path: Path, new: pa.Table) -> None:
+        broken: str | None = None
         if path.exists():
-            new = pa.concat_tables([pq.read_table(path, schema=SCHEMAS[table]), new])
+            try:
+                old = read_day(path, table)
+            except CorruptFile as exc:
+                broken = str(exc)
+                old = self._recovered_rows(table, new)
+            new = pa.concat_tables([old, new])
         merged = new.take(_last_per_key(new, KEYS[table]))
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
@@ -191,10 +229,43 @@ class ParquetStore:
                 pq.write_table(merged, fh, compression=self.compression)
                 fh.flush()
                 os.fsync(fh.fileno())
+            if broken is not None:
+                # Kept under a second name before the new file takes the day's name: at every
+                # moment the unreadable bytes exist somewhere, and a failure before this point
+                # leaves the file in place for the next try.
+                self._set_aside(table, path, broken, merged.num_rows)
             os.replace(tmp, path)
         finally:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
+
+    def _recovered_rows(self, table: str, new: pa.Table) -> pa.Table:
+        """The rows of an unreadable file's day from ``recover`` (none without it)."""
+        if self.recover is None:
+            return SCHEMAS[table].empty_table()
+        minute = new["minute"].cast(pa.int64()).to_numpy()
+        day_start = pd.Timestamp(int(minute[0]) * 1000 // _DAY_NS * _DAY_NS, tz="UTC")
+        frame = self.recover(table, str(new["area"][0]), day_start, day_start + pd.Timedelta(days=1))
+        return pa.Table.from_pandas(frame[list(SCHEMAS[table].names)], schema=SCHEMAS[table],
+                                    preserve_index=False)
+
+    def _set_aside(self, table: str, path: Path, why: str, n_rows: int) -> None:
+        rel = path.relative_to(self.root)
+        stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+        aside = self.root / CORRUPT_DIR / rel.parent / f"{rel.name}.corrupt-{stamp}"
+        aside.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            os.link(path, aside)
+        except OSError as exc:
+            if exc.errno not in (errno.EPERM, errno.EXDEV, errno.EMLINK, errno.ENOTSUP):
+                raise
+            shutil.copy2(path, aside)  # a file system without hard links
+        self.quarantined.append((path, aside))
+        source = "the SQL store's rows" if self.recover is not None else "the new rows only (no recovery source)"
+        log.error(
+            "Parquet file %s is not a readable DECI %s file (%s): kept it as %s (not deleted) and rebuilt "
+            "the day from %s plus the new rows (%d rows); inspect the kept file and delete it when nothing "
+            "in it is needed", path, table, why, aside, source, n_rows)
 
     @contextlib.contextmanager
     def _lock(self, table: str, area: str) -> Iterator[None]:
@@ -230,9 +301,16 @@ class ParquetStore:
         tables = []
         for path in self._files(table, area, lo, hi):
             try:
-                tables.append(pq.read_table(path, schema=SCHEMAS[table]))
-            except FileNotFoundError:  # never deleted by us; a folder removed by hand
+                tables.append(read_day(path, table))
+            except FileNotFoundError:  # never deleted by us; moved aside, or removed by hand
                 continue
+            except CorruptFile as exc:
+                raise StoreError(
+                    f"Parquet file {path} is not a readable DECI {table} file ({exc}); move it out of "
+                    f"the dataset (to {self.root / CORRUPT_DIR}) and rerun deci backfill for that day, or "
+                    "let the next live write of that day move it aside and rebuild it from SQL",
+                    kind="corrupt_parquet", details={"where": str(path)},
+                ) from None
         if not tables:
             return _to_frame(SCHEMAS[table].empty_table(), table)
         data = pa.concat_tables(tables)
@@ -265,6 +343,43 @@ class ParquetStore:
                     continue
                 out.append(path)
         return out
+
+
+def read_day(path: Path, table: str) -> pa.Table:
+    """One day file as ``SCHEMAS[table]``.
+
+    Raises
+    ------
+    CorruptFile
+        The file is not Parquet, is truncated, lacks a column of the schema, holds a column
+        that cannot be cast to it, or has nulls where the schema forbids them.
+    OSError
+        The disk or the OS failed (with an ``errno``); not a fault of the file.
+    """
+    schema = SCHEMAS[table]
+    try:
+        pf = pq.ParquetFile(path)
+        found = pf.schema_arrow
+        missing = [name for name in schema.names if found.get_field_index(name) < 0]
+        if missing:
+            raise CorruptFile(f"foreign schema: no column {', '.join(missing)}")
+        data = pf.read(columns=list(schema.names))
+        nulls = [f.name for f in schema if not f.nullable and data[f.name].null_count]
+        if nulls:
+            raise CorruptFile(f"nulls in column {', '.join(nulls)}")
+        return data.select(schema.names).cast(schema)
+    except CorruptFile:
+        raise
+    except OSError as exc:
+        if exc.errno is not None:
+            raise
+        raise CorruptFile(_first_line(exc)) from exc
+    except (pa.ArrowException, ValueError, TypeError) as exc:
+        raise CorruptFile(_first_line(exc)) from exc
+
+
+def _first_line(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:200]}"
 
 
 def _to_frame(data: pa.Table, table: str) -> pd.DataFrame:

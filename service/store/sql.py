@@ -83,6 +83,9 @@ class SqlStore:
         ``postgresql+psycopg://user:pass@host:port/db``.
     create : bool
         Create the tables in a database that has none.
+    busy_timeout_s : float
+        How long a write waits for another connection's lock before it fails with
+        "database is locked" (SQLite ``busy_timeout``; PostgreSQL ``lock_timeout``).
 
     Raises
     ------
@@ -91,10 +94,12 @@ class SqlStore:
         another schema version.
     """
 
-    def __init__(self, url: str, *, create: bool = True) -> None:
+    def __init__(self, url: str, *, create: bool = True, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> None:
         parsed = make_url(url)
         self.url = url
         safe_url = parsed.render_as_string(hide_password=True)  # messages never carry the password
+        self.safe_url = safe_url
+        busy_ms = max(0, int(round(busy_timeout_s * 1000)))
         self.dialect = parsed.get_backend_name()
         if self.dialect == "sqlite":
             database = parsed.database or ""
@@ -104,8 +109,8 @@ class SqlStore:
                     "an in-memory database cannot be shared by the worker and the API"
                 )
             Path(database).parent.mkdir(parents=True, exist_ok=True)
-            self.engine = create_engine(url, connect_args={"timeout": BUSY_TIMEOUT_MS / 1000})
-            _sqlite_events(self.engine)
+            self.engine = create_engine(url, connect_args={"timeout": busy_ms / 1000})
+            _sqlite_events(self.engine, busy_ms)
             self._insert = sqlite.insert
         elif self.dialect == "postgresql":
             if parsed.get_driver_name() != "psycopg":
@@ -113,7 +118,8 @@ class SqlStore:
                     f"store.database_url {safe_url!r}: use the psycopg 3 driver, postgresql+psycopg://..."
                 )
             self.engine = create_engine(
-                url, connect_args={"options": "-c TimeZone=UTC"}, pool_pre_ping=True
+                url, connect_args={"options": f"-c TimeZone=UTC -c lock_timeout={max(1, busy_ms)}"},
+                pool_pre_ping=True,
             )
             self._insert = postgresql.insert
         else:
@@ -362,6 +368,11 @@ class SqlStore:
         with self._writer() as conn, conn.begin():
             conn.execute(stmt)
 
+    def reset(self) -> None:
+        """Drop the pooled connections (after a fault: a connection opened while the file was
+        read-only, or to a server that restarted, would keep failing)."""
+        self.engine.dispose()
+
     def close(self) -> None:
         self.engine.dispose()
 
@@ -385,12 +396,12 @@ _SQLITE_BEGIN = {"DEFERRED": "BEGIN DEFERRED", "IMMEDIATE": "BEGIN IMMEDIATE", "
 """The only transaction openings an execution option ``sqlite_begin`` may ask for."""
 
 
-def _sqlite_events(engine: Engine) -> None:
+def _sqlite_events(engine: Engine, busy_ms: int = BUSY_TIMEOUT_MS) -> None:
     @event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record) -> None:
         dbapi_conn.isolation_level = None  # the driver stays out; transactions begin below
         cur = dbapi_conn.cursor()
-        cur.execute(f"PRAGMA busy_timeout = {BUSY_TIMEOUT_MS}")
+        cur.execute(f"PRAGMA busy_timeout = {busy_ms}")
         mode = cur.execute("PRAGMA journal_mode").fetchone()[0]
         if mode != "wal":
             cur.execute("PRAGMA journal_mode = WAL")

@@ -14,6 +14,8 @@ from service.api.db import area_span
 from service.api.errors import NotReady
 from service.api.params import iso, utc
 from service.api.schemas import ComponentOut, ErrorOut, HealthOut, JSONBytes, ReadyAreaOut, ReadyOut
+from service.store.faults import check_store_folders
+from service.store.queue import COMPONENT as STORE_COMPONENT
 
 router = APIRouter(tags=["operations"])
 
@@ -31,16 +33,19 @@ async def healthz() -> JSONBytes:
     "/readyz",
     response_model=ReadyOut,
     summary="Store reachable and live feed fresh",
-    description="200 when the store answers, at least one area's newest minute closed less than "
-    "api.live_fresh_s seconds ago and no component (feed source, store writer) reported by a running "
-    "worker or this process is down; otherwise 503 (code not_ready) with the same facts in details.",
-    responses={503: {"model": ErrorOut, "description": "store unreachable or no area fresh"}},
+    description="200 when the store answers, its folders are writable and not full (store.check_data_dir, "
+    "store.min_free_mb), at least one area's newest minute closed less than api.live_fresh_s seconds ago "
+    "and no component (feed source, store writer) reported by a running worker or this process is down; "
+    "otherwise 503 (code not_ready) with the same facts in details: details.store names the store's fault "
+    "(error = unreachable, read_only, permission, disk_full, locked, io_error, ...).",
+    responses={503: {"model": ErrorOut, "description": "store unreachable, not writable or down, or no area fresh"}},
 )
 def readyz(ctx: Ctx) -> ReadyOut:
+    reported = status.read_status(status.status_dir(ctx.settings), status.board())
     components = {
         name: ComponentOut(state=c.state, message=c.message, process=c.process,
                            since=iso(datetime.fromtimestamp(c.since_s, UTC)) or "")
-        for name, c in sorted(status.read_status(status.status_dir(ctx.settings), status.board()).items())
+        for name, c in sorted(reported.items())
     }
     comp_details = {k: v.model_dump() for k, v in components.items()}
     try:
@@ -51,6 +56,18 @@ def readyz(ctx: Ctx) -> ReadyOut:
         first_line = (str(exc).splitlines() or [""])[0][:200]
         raise NotReady(f"store unreachable: {type(exc).__name__}: {first_line}",
                        details={"store": "error", "components": comp_details}) from None
+    # The API's own look at the data folder: a worker's heartbeat file lives in it, so when it is
+    # read-only or full the worker's report of the fault cannot reach this process.
+    folder_faults = check_store_folders(ctx.settings)
+    if folder_faults:
+        raise NotReady("store not writable: " + "; ".join(f["message"] for f in folder_faults),
+                       details={"store": folder_faults[0]["kind"], "data_dir": folder_faults,
+                                "components": comp_details})
+    writer = reported.get(STORE_COMPONENT)
+    if writer is not None and writer.state == "down":  # a worker cannot write (disk full, locked, ...)
+        raise NotReady(f"store down: {writer.message}",
+                       details={"store": writer.details.get("kind", "error"), "store_writer": writer.details,
+                                "components": comp_details})
     now = datetime.now(UTC)
     areas = {}
     for a in ctx.settings.areas:
