@@ -454,6 +454,13 @@ class NmeaDecoder:
             row[4] += 1
             row[5][str(reason)] += 1
 
+    def reject(self, reason: Reason | str, raw: Any = None) -> None:
+        """Count input dropped before it reached :meth:`feed` (an over-long line a source cut off).
+
+        It goes to the minute of the latest time seen on the feed, as a line without a time does.
+        """
+        self._reject(Reason(reason), raw, None)
+
     # ------------------------------------------------------------------ framing
 
     def feed(self, line: str, receive_time_ms: int | None = None) -> None:

@@ -44,6 +44,7 @@ class Reason(StrEnum):
     NOT_AIS = "not_ais"                      # another NMEA sentence ($GPRMC, $PFOO, ...) or text
     ORPHAN_FRAGMENT = "orphan_fragment"      # a multipart fragment whose message never completed
     DECODE_ERROR = "decode_error"            # pyais could not decode the payload
+    LINE_TOO_LONG = "line_too_long"          # a line longer than ingest.max_line_bytes, dropped by the source
     # content (NMEA and exports)
     BAD_MMSI = "bad_mmsi"                    # not a 9-digit MMSI
     NO_POSITION = "no_position"              # lat 91 / lon 181 or missing

@@ -28,9 +28,21 @@ lines were received long before they are read: a bare NMEA file has no time.
 Every source is an iterator and a context manager, has :meth:`Source.stop`
 (ends iteration promptly, from any thread), :meth:`Source.close`, and
 :class:`SourceCounters` (lines, bytes, connects, disconnects, decode errors,
-read errors, silences). A source never raises on a bad line; it raises
-:class:`~ingest.errors.SourceError` (with the fix in its message) only when
-a file cannot be opened.
+read errors, silences, over-long lines, reconnects and outages). A source never
+raises on a bad line; it raises :class:`~ingest.errors.SourceError` (with the
+fix in its message) only when a file cannot be opened.
+
+A line longer than ``max_line_bytes`` (default :data:`MAX_LINE_BYTES`) is
+dropped as it arrives, never buffered whole: it is counted in ``too_long`` and
+passed to the optional ``on_reject(reason, head)`` callback with reason
+``"line_too_long"`` and its first :data:`REJECT_HEAD_BYTES` bytes, so a feed
+sending garbage without line endings cannot grow memory without bound.
+
+Sources that know whether they work (:class:`TcpSource`) report it through the
+optional ``on_state(state, message)`` callback, with ``state`` one of
+:data:`STATES` (``ok``, ``degraded``, ``down``: the vocabulary of the service's
+health board, which this package does not import); :attr:`Source.state` holds
+the last one.
 """
 
 from __future__ import annotations
@@ -59,6 +71,14 @@ log = logging.getLogger(__name__)
 POLL_S = 0.1
 """How often blocking reads wake up to look at the stop flag."""
 READ_BYTES = 65536
+MAX_LINE_BYTES = 65536
+"""Default longest line kept (an NMEA sentence is 82 characters; tag blocks add a few dozen)."""
+REJECT_HEAD_BYTES = 200
+"""How much of an over-long line is handed to ``on_reject``."""
+LINE_TOO_LONG = "line_too_long"
+"""Reject reason of an over-long line (``ingest.records.Reason.LINE_TOO_LONG``)."""
+STATES = ("ok", "degraded", "down")
+"""States a source reports through ``on_state``."""
 
 Line = tuple[str, int]
 
@@ -80,23 +100,51 @@ class SourceCounters:
     read_errors: int = 0     # files that broke while being read (corrupt archive, I/O error)
     silences: int = 0        # TCP feeds that went silent for silence_timeout_s
     files: int = 0           # files opened
+    too_long: int = 0        # lines longer than max_line_bytes, dropped
+    reconnects: int = 0      # TCP: connections that brought data back after an outage
+    reconnect_attempts: int = 0  # TCP: connection attempts during outages (failed or not)
+    outages: int = 0         # TCP: times a working feed stopped delivering (dropped, silent)
+    outage_ms: int = 0       # TCP: time spent in finished outages
 
     def as_dict(self) -> dict[str, int]:
         return asdict(self)
 
 
 class Source:
-    """Base of every line source: iteration, stop, close, counters."""
+    """Base of every line source: iteration, stop, close, counters, line cap, state callbacks.
+
+    Parameters
+    ----------
+    live : bool, optional
+        Whether receive times are report times (see the module docstring).
+    max_line_bytes : int, optional
+        Longest line kept; longer ones are dropped and counted (default :data:`MAX_LINE_BYTES`).
+    on_reject : callable, optional
+        ``on_reject(reason, head)`` for every line the source itself drops (``line_too_long``).
+    on_state : callable, optional
+        ``on_state(state, message)`` when the source's state or its message changes.
+    """
 
     kind = "source"
     live = True
 
-    def __init__(self, *, live: bool | None = None) -> None:
+    def __init__(self, *, live: bool | None = None, max_line_bytes: int | None = None,
+                 on_reject: Callable[[str, str], None] | None = None,
+                 on_state: Callable[[str, str], None] | None = None) -> None:
         self.counters = SourceCounters()
         self._stop = threading.Event()
         self._iterator: Iterator[Line] | None = None
         if live is not None:
             self.live = bool(live)
+        limit = MAX_LINE_BYTES if max_line_bytes is None else int(max_line_bytes)
+        if limit < 1:
+            raise InputError(f"max_line_bytes must be >= 1; got {max_line_bytes!r}")
+        self.max_line_bytes = limit
+        self.on_reject = on_reject
+        self.on_state = on_state
+        self.state: str | None = None
+        self.state_message = ""
+        self._skipping = False  # inside an over-long line: drop bytes up to its end
 
     # subclasses implement _lines()
     def _lines(self) -> Iterator[Line]:  # pragma: no cover - abstract
@@ -148,24 +196,66 @@ class Source:
             self.counters.decode_errors += 1
             return raw.decode("utf-8", errors="replace")
 
+    def _set_state(self, state: str, message: str) -> None:
+        """Record the state and tell ``on_state`` when it or its message changed (never raises)."""
+        if state == self.state and message == self.state_message:
+            return
+        self.state, self.state_message = state, message
+        if self.on_state is not None:
+            try:
+                self.on_state(state, message)
+            except Exception:  # a broken observer must not stop the feed  # noqa: BLE001
+                log.exception("%s: on_state callback failed", getattr(self, "name", self.kind))
+
+    def _too_long(self, head: bytes) -> None:
+        """Count a dropped over-long line and hand its start to ``on_reject``."""
+        self.counters.too_long += 1
+        log.warning("%s: dropped a line longer than %d bytes", getattr(self, "name", self.kind), self.max_line_bytes)
+        if self.on_reject is not None:
+            try:
+                self.on_reject(LINE_TOO_LONG, head[:REJECT_HEAD_BYTES].decode("utf-8", errors="replace"))
+            except Exception:  # noqa: BLE001 - a broken observer must not stop the feed
+                log.exception("%s: on_reject callback failed", getattr(self, "name", self.kind))
+
     def _split(self, buffer: bytearray, data: bytes, received_ms: int) -> Iterator[Line]:
-        """Append ``data`` to ``buffer`` and yield its complete lines (the rest stays buffered)."""
+        """Append ``data`` to ``buffer`` and yield its complete lines (the rest stays buffered).
+
+        ``buffer`` never holds more than ``max_line_bytes`` plus one read: a line that grows past
+        the cap is counted (``too_long``), dropped, and the bytes up to its end are skipped.
+        """
         self.counters.bytes += len(data)
+        if self._skipping:
+            end = data.find(b"\n")
+            if end < 0:
+                return
+            self._skipping = False
+            data = data[end + 1:]
         buffer += data
         if b"\n" not in data:
+            if len(buffer) > self.max_line_bytes:
+                self._too_long(bytes(buffer[:REJECT_HEAD_BYTES]))
+                buffer.clear()
+                self._skipping = True
             return
         *complete, rest = bytes(buffer).split(b"\n")
         buffer[:] = rest
         for raw in complete:
             raw = raw.rstrip(b"\r")
-            if raw.strip():
+            if len(raw) > self.max_line_bytes:
+                self._too_long(raw)
+            elif raw.strip():
                 self.counters.lines += 1
                 yield self._text(raw), received_ms
+        if len(buffer) > self.max_line_bytes:
+            self._too_long(bytes(buffer[:REJECT_HEAD_BYTES]))
+            buffer.clear()
+            self._skipping = True
 
     def _flush(self, buffer: bytearray, received_ms: int) -> Iterator[Line]:
         """Yield what is left in ``buffer`` as a last line (a feed that ended mid-line)."""
         raw = bytes(buffer).rstrip(b"\r\n")
         buffer.clear()
+        self._skipping = False  # the rest of an over-long line was counted when it was dropped
         if raw.strip():
             self.counters.lines += 1
             yield self._text(raw), received_ms
@@ -238,8 +328,8 @@ class FileSource(Source):
     kind = "file"
     live = False
 
-    def __init__(self, path: str | os.PathLike[str], *, live: bool | None = None) -> None:
-        super().__init__(live=live)
+    def __init__(self, path: str | os.PathLike[str], *, live: bool | None = None, **base: Any) -> None:
+        super().__init__(live=live, **base)
         self.path = Path(path)
         self.name = str(self.path)
         self.files = list_files(self.path)
@@ -262,12 +352,24 @@ class FileSource(Source):
 
     def _read_stream(self, stream: IO[bytes], path: Path) -> Iterator[Line]:
         counters, stop = self.counters, self._stop
+        limit = self.max_line_bytes + 2  # room for the line ending
         try:
-            for raw in stream:
-                if stop.is_set():
+            while True:
+                raw = stream.readline(limit)
+                if not raw or stop.is_set():
                     return
                 counters.bytes += len(raw)
+                if len(raw) == limit and not raw.endswith(b"\n"):
+                    head = raw
+                    while raw and not raw.endswith(b"\n"):   # skip the rest of the line, a read at a time
+                        raw = stream.readline(READ_BYTES)
+                        counters.bytes += len(raw)
+                    self._too_long(head)
+                    continue
                 raw = raw.rstrip(b"\r\n")
+                if len(raw) > self.max_line_bytes:
+                    self._too_long(raw)
+                    continue
                 if not raw.strip():
                     continue
                 counters.lines += 1
@@ -295,8 +397,8 @@ class StdinSource(Source):
 
     kind = "stdin"
 
-    def __init__(self, stream: BinaryIO | None = None, *, live: bool | None = None) -> None:
-        super().__init__(live=live)
+    def __init__(self, stream: BinaryIO | None = None, *, live: bool | None = None, **base: Any) -> None:
+        super().__init__(live=live, **base)
         self.stream = stream if stream is not None else sys.stdin.buffer
         self.name = "-"
 
@@ -344,8 +446,8 @@ class TailSource(Source):
     kind = "tail"
 
     def __init__(self, path: str | os.PathLike[str], *, from_start: bool = False, poll_s: float = POLL_S,
-                 live: bool | None = None) -> None:
-        super().__init__(live=live)
+                 live: bool | None = None, **base: Any) -> None:
+        super().__init__(live=live, **base)
         self.path = Path(path)
         self.name = str(self.path)
         self.from_start = from_start
@@ -408,13 +510,32 @@ def _host_port(text: str, *, what: str) -> tuple[str, int]:
 
 
 class TcpSource(Source):
-    """A TCP client for an NMEA feed that reconnects by itself.
+    """A TCP client for an NMEA feed that reconnects by itself and reports its state.
 
     After a failed connection or a dropped one it waits ``reconnect_min_s``,
     doubling up to ``reconnect_max_s`` while attempts keep failing; the delay
     goes back to ``reconnect_min_s`` once a connection has delivered data. A
     connection that delivers nothing for ``silence_timeout_s`` is treated as
     down: counted in ``silences``, closed and reconnected.
+
+    States (``on_state``; :attr:`state`):
+
+    ``degraded``
+        at start ("connecting") until the first data arrives, and as soon as a
+        feed that delivered data stops: the server closed the connection, it
+        broke, or it was silent for ``silence_timeout_s`` (an *outage* begins);
+    ``down``
+        after the first failed attempt to get data back: a connection that
+        cannot be made (refused, timed out), or one that ends or stays silent
+        without delivering anything; also when the very first connection fails;
+    ``ok``
+        when data arrives on a connection; this ends an outage.
+
+    Connecting alone is not ``ok``: a server that accepts and sends nothing is
+    not a working feed. The counters say how often and how long: ``outages``,
+    ``outage_ms`` (finished outages; :meth:`outage_s` includes the current one),
+    ``reconnects`` (outages ended by a connection that delivered data) and
+    ``reconnect_attempts``.
 
     Parameters
     ----------
@@ -426,13 +547,16 @@ class TcpSource(Source):
         Seconds without data after which the feed is reconnected (default 60).
     connect_timeout_s : float, optional
         Time allowed for one connection attempt (default 10 s).
+    **base
+        ``live``, ``max_line_bytes``, ``on_reject``, ``on_state`` (:class:`Source`).
     """
 
     kind = "tcp"
 
     def __init__(self, host: str, port: int, *, reconnect_min_s: float = 0.5, reconnect_max_s: float = 30.0,
-                 silence_timeout_s: float = 60.0, connect_timeout_s: float = 10.0, live: bool | None = None) -> None:
-        super().__init__(live=live)
+                 silence_timeout_s: float = 60.0, connect_timeout_s: float = 10.0, live: bool | None = None,
+                 **base: Any) -> None:
+        super().__init__(live=live, **base)
         if reconnect_min_s <= 0 or reconnect_max_s < reconnect_min_s:
             raise InputError("reconnect_min_s must be > 0 and reconnect_max_s >= reconnect_min_s; "
                              f"got {reconnect_min_s!r}, {reconnect_max_s!r}")
@@ -447,6 +571,12 @@ class TcpSource(Source):
         self._sock: socket.socket | None = None
         self._lock = threading.Lock()
         self.connected = False
+        self._outage_since: float | None = None  # monotonic start of the current outage
+
+    def outage_s(self) -> float:
+        """Seconds spent in outages so far, the current one included."""
+        current = 0.0 if self._outage_since is None else time.monotonic() - self._outage_since
+        return self.counters.outage_ms / 1000.0 + current
 
     def _connect(self) -> socket.socket | None:
         """Connect within ``connect_timeout_s``, watching the stop flag; None when stopped."""
@@ -485,16 +615,37 @@ class TcpSource(Source):
             except OSError:
                 pass
 
+    def _lost(self, why: str, got_data: bool, delay: float) -> None:
+        """A connection ended: an outage begins (it delivered data) or an attempt failed (it did not)."""
+        if got_data:
+            self.counters.outages += 1
+            self._outage_since = time.monotonic()
+            self._set_state("degraded", f"{why}; reconnecting in {delay:.1f} s")
+        else:
+            self._set_state("down", f"{why} before any data; retrying in {delay:.1f} s")
+
+    def _back(self) -> None:
+        """Data arrived on a connection: the feed works (again)."""
+        if self._outage_since is not None:
+            self.counters.outage_ms += int(round((time.monotonic() - self._outage_since) * 1000))
+            self.counters.reconnects += 1
+            self._outage_since = None
+        self._set_state("ok", f"receiving from {self.host}:{self.port}")
+
     def _lines(self) -> Iterator[Line]:
         delay = self.reconnect_min_s
         stop = self._stop
+        self._set_state("degraded", "connecting")
         while not stop.is_set():
+            if self._outage_since is not None or self.state == "down":
+                self.counters.reconnect_attempts += 1
             try:
                 sock = self._connect()
                 if sock is None:   # stopped while connecting
                     break
             except OSError as exc:
                 log.info("%s: cannot connect (%s); retrying in %.1f s", self.name, exc, delay)
+                self._set_state("down", f"cannot connect ({exc}); retrying in {delay:.1f} s")
                 if stop.wait(delay):
                     break
                 delay = min(delay * 2, self.reconnect_max_s)
@@ -505,6 +656,7 @@ class TcpSource(Source):
             self.connected = True
             log.info("%s: connected", self.name)
             got_data = False
+            why = "connection ended"
             buffer = bytearray()
             try:
                 sock.settimeout(min(POLL_S, self.silence_timeout_s))
@@ -515,16 +667,21 @@ class TcpSource(Source):
                     except TimeoutError:
                         if time.monotonic() - last_data >= self.silence_timeout_s:
                             self.counters.silences += 1
+                            why = f"no data for {self.silence_timeout_s:g} s"
                             log.warning("%s: no data for %.1f s; reconnecting", self.name, self.silence_timeout_s)
                             break
                         continue
                     except OSError as exc:
+                        why = f"connection broke ({exc})"
                         log.info("%s: connection broke (%s)", self.name, exc)
                         break
                     if not data:
+                        why = "the server closed the connection"
                         log.info("%s: the server closed the connection", self.name)
                         break
-                    got_data = True
+                    if not got_data:
+                        got_data = True
+                        self._back()
                     last_data = time.monotonic()
                     yield from self._split(buffer, data, now_ms())
                 yield from self._flush(buffer, now_ms())
@@ -536,7 +693,10 @@ class TcpSource(Source):
                 self.counters.disconnects += 1
             if got_data:
                 delay = self.reconnect_min_s
-            if stop.is_set() or stop.wait(delay):
+            if stop.is_set():
+                break
+            self._lost(why, got_data, delay)
+            if stop.wait(delay):
                 break
             if not got_data:
                 delay = min(delay * 2, self.reconnect_max_s)
@@ -553,8 +713,8 @@ class UdpSource(Source):
 
     kind = "udp"
 
-    def __init__(self, host: str, port: int, *, live: bool | None = None) -> None:
-        super().__init__(live=live)
+    def __init__(self, host: str, port: int, *, live: bool | None = None, **base: Any) -> None:
+        super().__init__(live=live, **base)
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
@@ -643,13 +803,14 @@ class ReplaySource(Source):
     kind = "replay"
 
     def __init__(self, path: str | os.PathLike[str], *, speed: float = 1.0,
-                 time_of: Callable[[str], int | None] | None = None, live: bool | None = None) -> None:
-        super().__init__(live=live)
+                 time_of: Callable[[str], int | None] | None = None, live: bool | None = None,
+                 **base: Any) -> None:
+        super().__init__(live=live, **base)
         speed = float(speed)
         if speed < 0:
             raise InputError(f"speed must be >= 0 (0 = as fast as possible, 1 = real time); got {speed!r}")
         self.speed = speed
-        self.file = FileSource(path)
+        self.file = FileSource(path, max_line_bytes=self.max_line_bytes, on_reject=self.on_reject)
         self.counters = self.file.counters
         self.name = f"replay:{path}?speed={speed:g}"
         self._time_of = time_of
@@ -686,14 +847,20 @@ _OPTIONS: dict[str, Callable[[str], Any]] = {
     "live": lambda v: str(v).lower() in ("1", "true", "yes", "on"),
     "time_of": lambda v: v,
     "stream": lambda v: v,
+    "max_line_bytes": int,
+    "on_reject": lambda v: v,
+    "on_state": lambda v: v,
 }
+_CALLABLE_OPTIONS = frozenset({"time_of", "stream", "on_reject", "on_state"})
+_BASE = ("live", "max_line_bytes", "on_reject", "on_state")
+"""Options every kind takes (:class:`Source`)."""
 _ACCEPTS: dict[str, tuple[str, ...]] = {
-    "file": ("live",),
-    "stdin": ("live", "stream"),
-    "tail": ("from_start", "poll_s", "live"),
-    "tcp": ("reconnect_min_s", "reconnect_max_s", "silence_timeout_s", "connect_timeout_s", "live"),
-    "udp": ("live",),
-    "replay": ("speed", "time_of", "live"),
+    "file": _BASE,
+    "stdin": ("stream", *_BASE),
+    "tail": ("from_start", "poll_s", *_BASE),
+    "tcp": ("reconnect_min_s", "reconnect_max_s", "silence_timeout_s", "connect_timeout_s", *_BASE),
+    "udp": _BASE,
+    "replay": ("speed", "time_of", *_BASE),
 }
 SPEC_FORMS = "PATH, file:PATH, -, tail:PATH, tcp://HOST:PORT, udp://HOST:PORT, replay:PATH?speed=X"
 
@@ -710,7 +877,8 @@ def open_source(spec: str, **options: Any) -> Source:
     **options
         Options of the source kinds (``speed``, ``reconnect_min_s``,
         ``reconnect_max_s``, ``silence_timeout_s``, ``connect_timeout_s``,
-        ``from_start``, ``poll_s``, ``live``, ``time_of``, ``stream``).
+        ``from_start``, ``poll_s``, ``live``, ``time_of``, ``stream``) and of
+        every kind (``max_line_bytes``, ``on_reject``, ``on_state``).
         Options meant for another kind are ignored, so one set (say, the
         ``[ingest]`` settings) serves every spec; the query string wins over them.
 
@@ -739,6 +907,8 @@ def open_source(spec: str, **options: Any) -> Source:
         raise InputError(f"open_source: unknown option(s) {', '.join(unknown)}; known: {', '.join(_OPTIONS)}")
     merged: dict[str, Any] = {k: v for k, v in options.items() if k in _ACCEPTS[kind] and v is not None}
     for k, v in query.items():
+        if k in _CALLABLE_OPTIONS:
+            raise InputError(f"source {spec!r}: option {k!r} is a Python object, it cannot be given in the spec")
         if k not in _ACCEPTS[kind]:
             raise InputError(f"source {spec!r}: option {k!r} does not apply to {kind} sources; "
                              f"they take: {', '.join(_ACCEPTS[kind])}")

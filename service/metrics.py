@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 from sqlalchemy import Engine, func, select
 
@@ -182,6 +182,17 @@ class StoreCollector(Collector):
         yield age
 
 
+SOURCE_FIGURES = {
+    "reconnects": ("deci_source_reconnects", "Feed source: outages ended by a connection that delivered data"),
+    "outages": ("deci_source_outages", "Feed source: times a working feed stopped delivering (dropped, silent)"),
+    "outage_s": ("deci_source_outage_seconds",
+                 "Feed source: seconds without data after it had worked, the current outage included"),
+    "too_long": ("deci_source_lines_too_long", "Feed source: lines longer than ingest.max_line_bytes, dropped"),
+}
+"""Details of ``source:*`` components (:func:`service.worker.source_details`) exported as counters
+(``<name>_total{component}``): figures of a worker that may run in another process."""
+
+
 class StatusCollector(Collector):
     """Components of :mod:`service.status` (this process and fresh heartbeat files) at scrape time."""
 
@@ -199,11 +210,19 @@ class StatusCollector(Collector):
         since = GaugeMetricFamily("deci_component_state_seconds", "seconds in the current state",
                                   labels=["component", "state"])
         now = time.time()
+        figures = {key: CounterMetricFamily(metric, help_text, labels=["component"])
+                   for key, (metric, help_text) in SOURCE_FIGURES.items()}
         for name, c in sorted(status.read_status(self.folder, status.board()).items()):
             up.add_metric([name, c.state], {"ok": 1.0, "degraded": 0.5}.get(c.state, 0.0))
             since.add_metric([name, c.state], max(0.0, now - c.since_s))
+            if name.startswith("source:"):
+                for key, family in figures.items():
+                    value = c.details.get(key)
+                    if isinstance(value, int | float):
+                        family.add_metric([name], float(value))
         yield up
         yield since
+        yield from figures.values()
 
 
 _status_collector: StatusCollector | None = None
