@@ -899,6 +899,12 @@ def backfill(
             if pending is not None:
                 pending.result()
         return report
+    except StoreError as exc:
+        raise StoreError(
+            f"backfill stopped: {exc.message}. {report.months} month(s) of this run were written and "
+            "checkpointed; once the fault is fixed, rerun the same command: finished months are skipped",
+            kind=exc.kind, details={**exc.details, "months_written": report.months},
+        ) from exc
     finally:
         rejects.close()
         report.seconds = time.monotonic() - started

@@ -8,6 +8,8 @@ import sys
 
 from service.commands._common import add_config, load
 
+DEFAULT_CONNECT_TIMEOUT_S = 10.0  # service.distributed.DEFAULT_CONNECT_TIMEOUT_S, not imported: --help stays fast
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -17,7 +19,10 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Read NMEA logs and CSV/Parquet exports (files, directories, globs; .gz/.bz2/.zip), build "
             "the per-minute snapshots of every configured area, compute DECI and write SQL and Parquet. "
             "Work is checkpointed per month: rerunning the same command after a crash skips finished "
-            "months and redoes the interrupted one; writes are idempotent."
+            "months and redoes the interrupted one; writes are idempotent. "
+            "With --workers N or --scheduler URL the files are read and the (area, day) partitions "
+            "computed on a Dask cluster (pip install 'deci[dask]'); this process writes the same "
+            "rows to the same stores, with the same checkpoints."
         ),
     )
     add_config(p)
@@ -27,17 +32,50 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--area", action="append", metavar="NAME", help="only this area (repeatable); default: all")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress log lines")
     p.add_argument("--summary", metavar="FILE", help="also write the run's summary as JSON to FILE")
+    dist = p.add_argument_group(
+        "distributed (Dask)",
+        "Read the inputs and compute one task per area and UTC day on Dask workers; without either "
+        "option everything runs in this process. Workers need deci installed and the INPUT files at "
+        "the same paths (a shared file system). Needs: pip install 'deci[dask]'.",
+    )
+    where = dist.add_mutually_exclusive_group()
+    where.add_argument("--scheduler", metavar="URL",
+                       help="use the running Dask scheduler at URL (e.g. tcp://host:8786)")
+    where.add_argument("--workers", metavar="N", type=_positive_int,
+                       help="start a local Dask cluster of N worker processes (one thread each) for this run")
+    dist.add_argument("--connect-timeout", metavar="SECONDS", type=float, default=DEFAULT_CONNECT_TIMEOUT_S,
+                      help="how long to wait for the --scheduler and its first worker before giving up "
+                           "(default: %(default)g)")
     p.set_defaults(func=run)
 
 
-def run(args: argparse.Namespace) -> int:
-    from service.worker import backfill
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
+
+def run(args: argparse.Namespace) -> int:
     settings = load(args)
-    report = backfill(
-        settings, args.inputs, start=args.start, end=args.end, area_names=args.area,
-        progress=not args.no_progress,
-    )
+    if args.scheduler is not None or args.workers is not None:
+        from service.distributed import backfill_distributed
+
+        report = backfill_distributed(
+            settings, args.inputs, scheduler=args.scheduler, workers=args.workers,
+            connect_timeout_s=args.connect_timeout, start=args.start, end=args.end, area_names=args.area,
+            progress=not args.no_progress,
+        )
+    else:
+        from service.worker import backfill
+
+        report = backfill(
+            settings, args.inputs, start=args.start, end=args.end, area_names=args.area,
+            progress=not args.no_progress,
+        )
     summary = report.as_dict()
     text = json.dumps(summary, indent=2, default=str)
     if args.summary:
