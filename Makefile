@@ -37,6 +37,11 @@ test-all: setup browser
 bench: setup
 	$(BIN)/python -m tests.benchmarks
 
+# Five minutes of load on loopback (deci serve + deci ingest at 2,000 lines/s, 50 clients, 20 SSE):
+# latency per endpoint; fails when a criterion of tests/load/driver.py is not met.
+load: setup
+	$(BIN)/python -m tests.benchmarks.bench_load --duration 300 --strict
+
 lint: setup
 	$(BIN)/ruff check service ingest tests
 

@@ -47,14 +47,26 @@ SHIP_COLUMNS = (
 )
 
 
+SQLITE_READERS = 8
+"""SQLite connections of the API, all kept open (no overflow): see :func:`make_engine`."""
+
+
 def make_engine(database_url: str) -> Engine:
-    """A pooled engine for concurrent readers; SQLite connections are read-only."""
+    """A pooled engine for concurrent readers; SQLite connections are read-only.
+
+    On SQLite the pool is fixed (``SQLITE_READERS`` connections, no overflow):
+    while one connection of a process has a WAL database open, SQLite defers
+    closing the file of every other one it closes (closing it would drop the
+    process's POSIX locks), so overflow connections opened and closed under
+    load would leave their descriptors open up to the peak. A request beyond
+    the pool waits for a connection (reads take milliseconds).
+    """
     if database_url.startswith("sqlite"):
         engine = create_engine(
             database_url,
             connect_args={"check_same_thread": False, "timeout": 30},
-            pool_size=8,
-            max_overflow=32,
+            pool_size=SQLITE_READERS,
+            max_overflow=0,
         )
 
         @event.listens_for(engine, "connect")

@@ -64,16 +64,65 @@ def build_store(folder: Path, n: int) -> tuple[str, float]:
     return url, time.perf_counter() - started
 
 
-async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes) -> int:
-    """One keep-alive HTTP/1.1 GET; returns the status (the body is read and dropped)."""
+def start_server(config: Path, port: int, *, timeout_s: float = 60.0,
+                 stderr: int | None = subprocess.PIPE) -> subprocess.Popen:
+    """A real ``deci serve`` process on 127.0.0.1:``port``, returned once ``/healthz`` answers 200."""
+    proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(config), "--port", str(port)],
+                            stdout=subprocess.DEVNULL, stderr=stderr, text=True)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
+                return proc
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline or proc.poll() is not None:
+            stop_process(proc)
+            raise RuntimeError("server did not start")
+        time.sleep(0.1)
+
+
+def stop_process(proc: subprocess.Popen, *, timeout_s: float = 15.0) -> int:
+    """SIGINT (a clean stop), then SIGKILL after ``timeout_s``; returns the exit code."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        return proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.wait()
+
+
+async def read_chunk(reader: asyncio.StreamReader) -> bytes:
+    """The next chunk of a ``Transfer-Encoding: chunked`` body (``b""`` at its end)."""
+    size = int((await reader.readuntil(b"\r\n")).split(b";", 1)[0], 16)
+    data = await reader.readexactly(size + 2) if size else b""
+    if not size:
+        await reader.readuntil(b"\r\n")  # the empty trailer
+    return data[:-2]
+
+
+async def http_get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes) -> tuple[int, bytes]:
+    """One keep-alive HTTP/1.1 GET: ``(status, body)``, the body sized by Content-Length or chunked."""
     writer.write(request)
     await writer.drain()
     head = await reader.readuntil(b"\r\n\r\n")
     lines = head.split(b"\r\n")
     status = int(lines[0].split(b" ", 2)[1])
-    length = next(int(v) for k, _, v in (ln.partition(b":") for ln in lines[1:]) if k.lower() == b"content-length")
-    await reader.readexactly(length)
-    return status
+    headers = {k.strip().lower(): v.strip() for k, _, v in (ln.partition(b":") for ln in lines[1:] if ln)}
+    if b"content-length" in headers:
+        return status, await reader.readexactly(int(headers[b"content-length"]))
+    if headers.get(b"transfer-encoding", b"").lower() != b"chunked":
+        raise ValueError(f"a response without Content-Length nor chunked body: {head[:200]!r}")
+    parts = []
+    while chunk := await read_chunk(reader):
+        parts.append(chunk)
+    return status, b"".join(parts)
+
+
+async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, request: bytes) -> int:
+    """One keep-alive HTTP/1.1 GET; returns the status (the body is read and dropped)."""
+    return (await http_get(reader, writer, request))[0]
 
 
 async def _load(port: int, path: str, duration_s: float) -> dict:
@@ -159,19 +208,8 @@ def main(argv: list[str]) -> None:
         )
         port = _free_port()
         base = f"http://127.0.0.1:{port}"
-        proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(config), "--port", str(port)],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = start_server(config, port)
         try:
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if httpx.get(base + "/healthz", timeout=1).status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise RuntimeError("server did not start")
-                time.sleep(0.1)
             day = "2025-06-15"
             paths = {
                 "healthz (baseline)": "/healthz",
@@ -199,12 +237,7 @@ def main(argv: list[str]) -> None:
             print(f"  feed: {f['events']} events, {f['missing']} missing, delay p50 {f['p50_s']:.3f} s, "
                   f"max {f['max_s']:.3f} s (write commit -> SSE event; poll every api.stream_poll_s)")
         finally:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+            stop_process(proc)
 
 
 if __name__ == "__main__":
