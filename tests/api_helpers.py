@@ -33,7 +33,7 @@ with warnings.catch_warnings():
     warnings.filterwarnings("ignore", message=r"Using `httpx` with `starlette.testclient` is deprecated")
     from starlette.testclient import TestClient
 
-__all__ = ["TestClient", "assert_api_error", "compare_aggregates", "fill_store"]
+__all__ = ["Served", "TestClient", "assert_api_error", "compare_aggregates", "fill_store"]
 
 ERROR_KEYS = {"status", "code", "message", "details"}
 
@@ -315,3 +315,55 @@ def month_start(year: int, month: int, tz: str = "UTC") -> datetime:
 
 def utc_minutes(start: datetime, n: int) -> list[datetime]:
     return [start + timedelta(minutes=i) for i in range(n)]
+
+
+# --------------------------------------------------------------------------- a real server
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Served:
+    """An app under real uvicorn in a thread, on a free loopback port (``with Served(app) as s: s.url(...)``)."""
+
+    def __init__(self, app: Any, *, timeout_s: float = 20.0, **config: Any) -> None:
+        import threading
+
+        import uvicorn
+
+        from service.commands.serve import _make_server_class
+
+        self.port = free_port()
+        self.timeout_s = timeout_s
+        options = {"lifespan": "on", "log_level": "warning", "timeout_graceful_shutdown": 2, **config}
+        cfg = uvicorn.Config(app, host="127.0.0.1", port=self.port, **options)
+        self.server = _make_server_class()(cfg, stop_feed=app.state.deci.hub.stop_threadsafe)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+
+    @property
+    def base(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def url(self, path: str) -> str:
+        return self.base + path
+
+    def __enter__(self) -> Served:
+        import time
+
+        self.thread.start()
+        deadline = time.monotonic() + self.timeout_s
+        while not self.server.started:
+            assert self.thread.is_alive() and time.monotonic() < deadline, "uvicorn did not start"
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.thread.is_alive():
+            self.server.handle_exit(2, None)
+            self.thread.join(self.timeout_s)
+        assert not self.thread.is_alive(), "uvicorn did not stop"

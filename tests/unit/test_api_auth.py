@@ -1,4 +1,9 @@
-"""API keys (hashed, bearer), loopback-only open access, CORS allow-list."""
+"""API keys (hashed, bearer), loopback-only open access, CORS allow-list.
+
+Every route of the app (walked from ``app.routes``: REST, SSE, WebSocket,
+docs, OpenAPI, metrics, readyz, report files) is protected unless it is
+listed in ``PUBLIC`` (``/healthz`` and the dashboard's static files).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +16,7 @@ import pytest
 from service.api.app import create_app
 from service.api.auth import key_matches
 from service.settings import load_settings
-from tests.api_helpers import TestClient, assert_api_error, fill_store, simulated_minutes
+from tests.api_helpers import Served, TestClient, assert_api_error, fill_store, simulated_minutes
 
 AREA = "messina"
 TOKEN = "s3cret-token"
@@ -30,40 +35,154 @@ def _app(url, **api):
     return create_app(load_settings().with_overrides(store={"database_url": url}, api=api))
 
 
-def _concrete_paths(app) -> list[str]:
-    """Every GET route of the app (from its OpenAPI document, plus the docs pages), parameters filled in."""
-    fill = {"area": AREA, "minute": "2026-03-01T00:00:00Z"}
-    paths = ["/docs", "/redoc", "/openapi.json"]
-    for template, ops in app.openapi()["paths"].items():
-        if "get" not in ops:
+PUBLIC = {"/healthz", "/"}
+"""Open without a key: the liveness probe and the dashboard's static files (mounted at ``/``)."""
+
+FILL = {"area": AREA, "minute": "2026-03-01T00:00:00Z", "period": "2026-03", "file": "report.json"}
+QUERY = {"/daily": "?date=2026-03-01"}
+
+
+def walk_routes(routes) -> list[tuple[str, str]]:
+    """``(path template, method)`` of every route of the app, ``"WEBSOCKET"`` and ``"MOUNT"`` included."""
+    from fastapi.routing import APIWebSocketRoute
+    from starlette.routing import Mount, WebSocketRoute
+
+    out: list[tuple[str, str]] = []
+    for route in routes:
+        if hasattr(route, "effective_route_contexts"):  # an included router (FastAPI >= 0.130)
+            prefix = route.include_context.prefix
+            for ctx in route.effective_route_contexts():
+                if isinstance(ctx.original_route, (WebSocketRoute, APIWebSocketRoute)):
+                    # a WebSocket's context may carry no path: the router's prefix + the route's
+                    out.append((ctx.path or prefix + ctx.original_route.path, "WEBSOCKET"))
+                else:
+                    out += walk_routes([ctx])
             continue
-        path = re.sub(r"\{(\w+)\}", lambda m: fill[m.group(1)], template)
-        paths.append(path + ("?date=2026-03-01" if path.endswith("/daily") else ""))
-    return paths
+        original = getattr(route, "original_route", route)
+        if isinstance(original, (WebSocketRoute, APIWebSocketRoute)):
+            out.append((route.path, "WEBSOCKET"))
+        elif isinstance(original, Mount):
+            out.append((route.path or "/", "MOUNT"))
+        else:
+            out += [(route.path, m) for m in sorted(route.methods or ())]
+    return out
+
+
+def _concrete(template: str) -> str:
+    path = re.sub(r"\{(\w+)\}", lambda m: FILL[m.group(1)], template)
+    return path + next((q for end, q in QUERY.items() if path.endswith(end)), "")
+
+
+WRONG_PLACES = [
+    ({"Authorization": f"Basic {TOKEN}"}, {}),
+    ({"Authorization": TOKEN}, {}),
+    ({"Authorization": f"Token {TOKEN}"}, {}),
+    ({"X-API-Key": TOKEN}, {}),
+    ({"Cookie": f"access_token={TOKEN}"}, {}),
+    ({}, {"api_key": TOKEN}),
+    ({}, {"token": TOKEN}),
+    ({"Authorization": f"Bearer {hashlib.sha256(TOKEN.encode()).hexdigest()}"}, {}),  # the digest is no token
+]
+"""A key sent where the API does not look (or the stored digest instead of the token): refused."""
+
+
+def _refused(resp, method: str) -> None:
+    if method == "HEAD":  # no body
+        assert resp.status_code == 401 and resp.headers.get("www-authenticate") == "Bearer", resp.status_code
+    else:
+        assert_api_error(resp, 401, "unauthorized")
 
 
 @pytest.fixture(scope="module")
-def keyed(url):
-    app = _app(url, api_keys=[hashlib.sha256(TOKEN.encode()).hexdigest()], cors_origins=[ORIGIN])
+def reports_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reports")
+    folder = root / AREA / "2026-03"
+    folder.mkdir(parents=True)
+    (folder / "report.json").write_text('{"area": "messina"}', encoding="utf-8")
+    return root
+
+
+@pytest.fixture(scope="module")
+def keyed(url, reports_dir):
+    app = _app(url, api_keys=[hashlib.sha256(TOKEN.encode()).hexdigest()], cors_origins=[ORIGIN],
+               reports_dir=str(reports_dir))
     with TestClient(app, client=("203.0.113.9", 5555)) as c:  # a remote client: keys decide
         yield app, c
 
 
-def test_every_route_but_healthz_needs_the_key(keyed):
+def test_every_route_is_protected_or_listed_public(keyed):
+    """A route added later is protected by default: anything not under a protected prefix must be in PUBLIC."""
+    from service.api.auth import is_protected
+
+    app, _ = keyed
+    routes = walk_routes(app.routes)
+    paths = {p for p, _ in routes}
+    assert {"/api/v1/areas/{area}/ws", "/api/v1/areas/{area}/stream", "/api/v1/areas/{area}/reports/{period}/{file}",
+            "/metrics", "/readyz", "/openapi.json", "/docs", "/redoc", "/healthz"} <= paths
+    assert ("/api/v1/areas/{area}/ws", "WEBSOCKET") in routes
+    assert len(routes) >= 20
+    for path, _method in routes:
+        assert is_protected(path) or path in PUBLIC, f"{path} is neither protected nor listed as public"
+    assert not any(is_protected(p) for p in PUBLIC)
+    for template, ops in keyed[0].openapi()["paths"].items():
+        for op in ops.values():
+            assert bool(op.get("security")) == (template not in PUBLIC), template
+
+
+def test_every_protected_route_refuses_without_the_right_key_and_accepts_it(keyed):
     app, c = keyed
-    paths = _concrete_paths(app)
-    assert {"/api/v1/areas", "/metrics", "/readyz", "/openapi.json", "/docs", "/healthz"} <= {p.split("?")[0] for p in paths}
-    assert len(paths) >= 14
-    for path in paths:
-        if path == "/healthz":
-            assert c.get(path).status_code == 200
-            continue
-        assert_api_error(c.get(path), 401, "unauthorized")
-        assert_api_error(c.get(path, headers={"Authorization": "Bearer wrong"}), 401, "unauthorized")
-        assert_api_error(c.get(path, headers={"Authorization": f"Basic {TOKEN}"}), 401, "unauthorized")
-        if not path.endswith("/stream"):
-            ok = c.get(path, headers={"Authorization": f"Bearer {TOKEN}"})
-            assert ok.status_code in (200, 503), (path, ok.status_code, ok.text[:200])  # readyz: stale store
+    checked = 0
+    for template, method in walk_routes(app.routes):
+        if template in PUBLIC or method in ("WEBSOCKET", "MOUNT"):
+            continue  # the WebSocket: test_feed_accepts_the_key_on_a_real_server; the dashboard is PUBLIC
+        path = _concrete(template)
+        _refused(c.request(method, path), method)
+        _refused(c.request(method, path, headers={"Authorization": "Bearer wrong"}), method)
+        _refused(c.request(method, path, params={"access_token": "wrong"}), method)
+        for headers, params in WRONG_PLACES:
+            _refused(c.request(method, path, headers=headers, params=params), method)
+        if template.endswith("/stream"):
+            continue  # endless: accepted over a real server in test_feed_accepts_the_key_on_a_real_server
+        ok = c.request(method, path, headers={"Authorization": f"Bearer {TOKEN}"})
+        assert ok.status_code in ((200, 503) if path == "/readyz" else (200,)), (method, path, ok.text[:200])
+        checked += 1
+    assert checked >= 20
+
+
+def test_public_routes_need_no_key(keyed):
+    _, c = keyed
+    assert c.get("/healthz").status_code == 200
+    assert c.get("/healthz", headers={"Authorization": "Bearer wrong"}).status_code == 200
+
+
+def test_feed_accepts_the_key_on_a_real_server(keyed):
+    """SSE and WebSocket over real uvicorn: refused without the key or with a wrong one, served with it."""
+    import json
+
+    import httpx
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    app, _ = keyed
+    with Served(app) as server:
+        sse = server.url(f"/api/v1/areas/{AREA}/stream")
+        assert_api_error(httpx.get(sse, timeout=5.0), 401, "unauthorized")
+        assert_api_error(httpx.get(sse, params={"access_token": "wrong"}, timeout=5.0), 401, "unauthorized")
+        for params, headers in (({"access_token": TOKEN}, {}), ({}, {"Authorization": f"Bearer {TOKEN}"})):
+            with httpx.stream("GET", sse, params=params, headers=headers, timeout=5.0) as resp:
+                assert resp.status_code == 200 and resp.headers["content-type"].startswith("text/event-stream")
+                assert next(resp.iter_lines()).startswith("retry:")
+        ws = f"ws://127.0.0.1:{server.port}/api/v1/areas/{AREA}/ws"
+        for bad in ("", "?access_token=wrong", f"?api_key={TOKEN}"):
+            with pytest.raises(InvalidStatus) as info:
+                with connect(ws + bad, open_timeout=5.0):
+                    pass
+            assert info.value.response.status_code == 403  # closed before accept: uvicorn answers 403
+        with connect(ws + f"?access_token={TOKEN}", open_timeout=5.0) as sock:
+            first = json.loads(sock.recv(timeout=10.0))
+            assert first["area"] == AREA and first["minute"].startswith("2026-03-01T05:5")
+        with connect(ws, additional_headers={"Authorization": f"Bearer {TOKEN}"}, open_timeout=5.0) as sock:
+            assert json.loads(sock.recv(timeout=10.0))["area"] == AREA
 
 
 def test_query_token_for_browsers(keyed):
