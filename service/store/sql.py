@@ -401,7 +401,7 @@ def _sqlite_events(engine: Engine, busy_ms: int = BUSY_TIMEOUT_MS) -> None:
     def _on_connect(dbapi_conn, _record) -> None:
         dbapi_conn.isolation_level = None  # the driver stays out; transactions begin below
         cur = dbapi_conn.cursor()
-        cur.execute(f"PRAGMA busy_timeout = {busy_ms}")
+        cur.execute(f"PRAGMA busy_timeout = {int(busy_ms)}")  # PRAGMA takes no bound parameter
         mode = cur.execute("PRAGMA journal_mode").fetchone()[0]
         if mode != "wal":
             cur.execute("PRAGMA journal_mode = WAL")
