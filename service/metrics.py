@@ -22,7 +22,7 @@ import json
 import logging
 import time
 from collections import Counter as _Counter
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
@@ -114,9 +114,12 @@ def http_observed(method: str, route: str, status: int, duration_s: float) -> No
 class StoreCollector(Collector):
     """Figures read from the store at scrape time (a worker in another process)."""
 
-    def __init__(self, engine: Engine, *, window_s: float = 3600.0) -> None:
+    def __init__(self, engine: Engine, *, window_s: float = 3600.0, areas: Sequence[str] | None = None) -> None:
         self.engine = engine
         self.window_s = window_s
+        # Areas whose newest minute is reported, one primary-key look-up each; None = every stored
+        # area, found by a scan of the whole minutes table (tens of ms a year of minutes).
+        self.areas = list(areas) if areas is not None else None
 
     def describe(self) -> Iterator[GaugeMetricFamily]:
         return iter(())
@@ -148,7 +151,12 @@ class StoreCollector(Collector):
                     reasons.update({str(k): int(v) for k, v in json.loads(text).items()})
                 except (ValueError, TypeError, AttributeError):
                     reasons["unreadable_rejects_json"] += 1
-            newest = conn.execute(select(m.area, func.max(m.minute)).group_by(m.area)).all()
+            if self.areas is None:
+                newest = conn.execute(select(m.area, func.max(m.minute)).group_by(m.area)).all()
+            else:
+                found = ((a, conn.execute(select(func.max(m.minute)).where(m.area == a)).scalar())
+                         for a in self.areas)
+                newest = [(a, t) for a, t in found if t is not None]
         up = GaugeMetricFamily("deci_store_up", "1 when the store answered the scrape")
         up.add_metric([], 1)
         yield up
@@ -242,16 +250,18 @@ def attach_status(folder: Path | None) -> StatusCollector:
 _store_collectors: dict[int, StoreCollector] = {}
 
 
-def attach_store(engine: Engine) -> StoreCollector:
-    """Register (once per engine) a :class:`StoreCollector` on :data:`REGISTRY`."""
+def attach_store(engine: Engine, *, areas: Sequence[str] | None = None) -> StoreCollector:
+    """Register (once per engine) a :class:`StoreCollector` on :data:`REGISTRY` (``areas``: see it)."""
     key = id(engine)
     if key not in _store_collectors:
         for old in list(_store_collectors.values()):
             REGISTRY.unregister(old)
         _store_collectors.clear()
-        coll = StoreCollector(engine)
+        coll = StoreCollector(engine, areas=areas)
         REGISTRY.register(coll)
         _store_collectors[key] = coll
+    else:
+        _store_collectors[key].areas = list(areas) if areas is not None else None
     return _store_collectors[key]
 
 

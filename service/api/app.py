@@ -119,7 +119,7 @@ def create_app(
     hub = FeedHub(engine, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
                   keepalive_s=keepalive_s)
     ctx = ApiContext(settings=settings, engine=engine, version=version, cache=ResultCache(version), hub=hub)
-    metrics.attach_store(engine)
+    metrics.attach_store(engine, areas=[a.name for a in settings.areas])  # newest minutes by key, no scan
     metrics.attach_status(status.status_dir(settings))
 
     @asynccontextmanager

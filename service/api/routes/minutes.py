@@ -36,6 +36,7 @@ from service.api.schemas import (
     ShipCollection,
     ShipFeature,
     SnapshotOut,
+    encode,
 )
 
 router = api_router()
@@ -160,34 +161,42 @@ def _csv(rows: Iterator[tuple]) -> Iterator[str]:
     "start in ISO 8601 (no offset = UTC; URL-encode '+' as %2B).",
     tags=["minutes"],
 )
-def snapshot(
+async def snapshot(
     ctx: Ctx,
     area: str = AREA_PATH,
     minute: str = Path(description="the minute's start, ISO 8601, e.g. 2026-03-01T12:00:00Z", examples=["2026-03-01T12:00:00Z"]),
-) -> SnapshotOut:
+) -> JSONBytes:
     ctx.area(area)
     at = parse_minute("minute", minute)
-    row = db.one_minute(ctx.engine, area, at)
-    if row is None:
+
+    def compute() -> bytes:
+        row = db.one_minute(ctx.engine, area, at)
+        if row is None:
+            return b""  # cached too: the next write may store it
+        features = []
+        for s in db.minute_ships(ctx.engine, area, at):
+            s = _ship(s)
+            features.append(
+                ShipFeature(
+                    geometry={"type": "Point", "coordinates": [s["lon"], s["lat"]]},
+                    properties={k: v for k, v in s.items() if k not in ("lon", "lat")},
+                )
+            )
+        live_row = live_dict(area, row)
+        return encode(SnapshotOut(
+            area=area,
+            minute=live_row["minute"],
+            deci=live_row["deci"],
+            ln_deci=live_row["ln_deci"],
+            n_ships=live_row["n_ships"],
+            n_moving=live_row["n_moving"],
+            coord_mode=live_row["coord_mode"],
+            ships=ShipCollection(features=features),
+        ))
+
+    # Every client of the live dashboard asks for the newest minute: built once per store version.
+    body = await ctx.cache.get(("snapshot", area, at), compute)
+    if not body:
         raise NotFound(f"area {area!r} has no stored minute {at.isoformat()}", details={"area": area,
                                                                                      "minute": at.isoformat()})
-    features = []
-    for s in db.minute_ships(ctx.engine, area, at):
-        s = _ship(s)
-        features.append(
-            ShipFeature(
-                geometry={"type": "Point", "coordinates": [s["lon"], s["lat"]]},
-                properties={k: v for k, v in s.items() if k not in ("lon", "lat")},
-            )
-        )
-    live_row = live_dict(area, row)
-    return SnapshotOut(
-        area=area,
-        minute=live_row["minute"],
-        deci=live_row["deci"],
-        ln_deci=live_row["ln_deci"],
-        n_ships=live_row["n_ships"],
-        n_moving=live_row["n_moving"],
-        coord_mode=live_row["coord_mode"],
-        ships=ShipCollection(features=features),
-    )
+    return JSONBytes(body)
