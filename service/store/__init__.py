@@ -40,6 +40,7 @@ import numpy as np
 import pandas as pd
 
 from ingest.errors import ConfigError, InputError, StoreError
+from service.settings import redact_url
 from service.store.faults import guard
 from service.store.parquet import ParquetStore
 from service.store.schema import (
@@ -129,7 +130,7 @@ class Store:
         root = os.path.join(os.fspath(data_dir), "parquet")
         with guard("opening the Parquet dataset", root):
             parquet = ParquetStore(root, create=create)
-        with guard("opening the database", database_url):
+        with guard("opening the database", redact_url(database_url)):  # messages never carry the password
             sql = SqlStore(database_url, create=create, busy_timeout_s=busy_timeout_s)
         store = cls(parquet, sql, write_ships=write_ships, area_timezones=area_timezones)
         try:
