@@ -15,6 +15,9 @@
 
 from __future__ import annotations
 
+import hashlib
+import http.client
+import json
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -22,8 +25,10 @@ import pandas as pd
 import pytest
 
 from service.api.app import create_app
+from service.reports import REPORT_FILES
 from service.settings import load_settings
 from tests.api_helpers import (
+    Served,
     TestClient,
     assert_api_error,
     fill_store,
@@ -165,3 +170,108 @@ def test_the_default_maximum_refuses_ten_years_of_csv(tmp_path):
         body = assert_api_error(c.get(f"/api/v1/areas/{AREA}/minutes", params=params), 422)
         assert body["details"]["max_range_days"] == 3660
         assert c.get("/api/v1/config").json()["api"]["max_range_days"] == 3660
+
+
+# --------------------------------------------------------------------------- report files
+
+SECRET = "TOP-SECRET-outside-the-reports-folder-3c1f"
+CONTENT_TYPES = {".html": "text/html", ".json": "application/json", ".csv": "text/csv", ".png": "image/png",
+                 ".svg": "image/svg+xml"}
+
+
+@pytest.fixture(scope="module")
+def report_tree(tmp_path_factory):
+    """reports/<area>/{2026-03, 2026} with every file, links leading out, and a secret beside the folder."""
+    root = tmp_path_factory.mktemp("served")
+    outside = root / "outside"
+    outside.mkdir()
+    (outside / "secret.txt").write_text(SECRET, encoding="utf-8")
+    (outside / "report.html").write_text(SECRET, encoding="utf-8")
+    reports = root / "reports"
+    written = {}
+    for period in ("2026-03", "2026"):
+        folder = reports / AREA / period
+        folder.mkdir(parents=True)
+        for name in REPORT_FILES:
+            data = f"{period}/{name}: {hashlib.sha256(name.encode()).hexdigest()}".encode()
+            (folder / name).write_bytes(data)
+            written[(period, name)] = data
+    (reports / AREA / "2026-04").mkdir()
+    (reports / AREA / "2026-04" / "report.html").symlink_to(outside / "report.html")  # a file link out
+    (reports / AREA / "2026-05").symlink_to(outside, target_is_directory=True)  # a folder link out
+    (reports / AREA / "notes").mkdir()  # not a period
+    (reports / AREA / "notes" / "report.html").write_text(SECRET, encoding="utf-8")
+    (reports / AREA / "2026-03" / "extra.txt").write_text(SECRET, encoding="utf-8")  # not a report file
+    url = f"sqlite:///{root / 'deci.sqlite'}"
+    fill_store(url, simulated_minutes(AREA, datetime(2026, 3, 1, tzinfo=UTC), datetime(2026, 3, 1, 1, tzinfo=UTC)),
+               {AREA: TZ}).dispose()
+    app = create_app(_settings(url, reports_dir=str(reports)))
+    return app, written, outside
+
+
+def test_report_folders_are_listed_and_served_with_their_content_types(report_tree):
+    app, written, _ = report_tree
+    with TestClient(app, client=("127.0.0.1", 1)) as c:
+        listing = c.get(f"/api/v1/areas/{AREA}/reports").json()
+        assert [f["period"] for f in listing["items"]] == ["2026", "2026-03"]  # links out and "notes" left out
+        assert all(f["files"] == list(REPORT_FILES) for f in listing["items"])
+        assert listing["items"][1]["html"] == f"/api/v1/areas/{AREA}/reports/2026-03/report.html"
+        for (period, name), data in written.items():
+            resp = c.get(f"/api/v1/areas/{AREA}/reports/{period}/{name}")
+            assert resp.status_code == 200, (period, name)
+            assert resp.content == data
+            assert resp.headers["content-type"].split(";")[0] == CONTENT_TYPES[Path(name).suffix]
+            assert resp.headers["x-content-type-options"] == "nosniff"
+        for missing in ("2026-02/report.html", "2026-03/report.pdf", "2026-03/extra.txt", "notes/report.html",
+                        "2026-13/report.html", "26-03/report.html"):
+            assert_api_error(c.get(f"/api/v1/areas/{AREA}/reports/{missing}"), 404, "not_found")
+        assert_api_error(c.get("/api/v1/areas/atlantis/reports"), 404, "not_found")
+        assert c.get("/api/v1/areas/solent/reports").status_code == 404  # not configured in this app
+
+
+def _raw_get(port: int, target: str) -> tuple[int, bytes]:
+    """GET with the request target sent byte for byte (no client-side normalisation of ``..``)."""
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10.0)
+    try:
+        conn.putrequest("GET", target, skip_accept_encoding=True)
+        conn.endheaders()
+        resp = conn.getresponse()
+        return resp.status, resp.read()
+    finally:
+        conn.close()
+
+
+def test_no_path_traversal_reaches_a_file_outside(report_tree):
+    app, _, outside = report_tree
+    base = f"/api/v1/areas/{AREA}/reports"
+    secret_abs = str(outside / "secret.txt")
+    targets = [
+        f"{base}/../../../../../../etc/passwd",
+        f"{base}/2026-03/../../../../outside/secret.txt",
+        f"{base}/2026-03/..%2f..%2f..%2f..%2foutside%2fsecret.txt",
+        f"{base}/%2e%2e/%2e%2e/%2e%2e/outside/secret.txt",
+        f"{base}/2026-03/%2e%2e%2f%2e%2e%2f%2e%2e%2foutside%2fsecret.txt",
+        f"{base}/2026-03/%252e%252e%252fsecret.txt",
+        f"{base}/2026-03/%2F{secret_abs.lstrip('/').replace('/', '%2F')}",
+        f"{base}/2026-03/{secret_abs}",
+        f"{base}/2026-03//etc/passwd",
+        f"{base}/2026-03/report.html%00.png",
+        f"{base}/2026-03/report.html%00",
+        f"{base}/2026-03/..%5c..%5c..%5coutside%5csecret.txt",
+        f"{base}/2026-03/..\\..\\..\\outside\\secret.txt",
+        f"{base}/2026-04/report.html",  # a link to a file outside
+        f"{base}/2026-05/report.html",  # inside a folder link to outside
+        f"{base}/2026-05/secret.txt",
+        f"{base}/notes/report.html",
+        "/api/v1/areas/..%2f..%2foutside/reports/2026-03/report.html",
+        "/api/v1/areas/%2e%2e/reports/2026-03/report.html",
+    ]
+    with Served(app) as server:
+        ok_status, ok_body = _raw_get(server.port, f"{base}/2026-03/report.json")
+        assert ok_status == 200 and ok_body.startswith(b"2026-03/report.json")
+        for target in targets:
+            status, body = _raw_get(server.port, target)
+            assert status in (400, 404, 422), (target, status)
+            assert SECRET.encode() not in body and b"root:" not in body, target
+            if status in (404, 422) and body.startswith(b"{"):
+                assert set(json.loads(body)) == {"status", "code", "message", "details"}, target
