@@ -420,6 +420,7 @@ class LiveWorker:
         stats = _stats_frame(self.source_name, self._per_minute, done)
         _record_metrics(self.source_name, minutes, stats)
         self._queue.put(Batch(start_ms, end_ms, minutes, ships, stats))
+        self.status.pending_minutes = self._queue.pending_minutes
         keep_from = end_ms - self.history_ms - MINUTE_MS
         t = self._history["time_ms"].to_numpy(dtype=np.int64)
         if t.size and t.min() < keep_from:

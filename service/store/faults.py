@@ -122,7 +122,7 @@ def is_fault(exc: BaseException) -> bool:
     """True for exceptions of the disk or the database (not of bad input or a bug)."""
     if isinstance(exc, DeciError):
         return False
-    if isinstance(exc, OSError | _DB_FAULTS):  # pyarrow's I/O errors are OSErrors
+    if isinstance(exc, (OSError, *_DB_FAULTS)):  # pyarrow's I/O errors are OSErrors
         return True
     # sqlite3's "database disk image is malformed" is a plain DatabaseError
     return type(exc) is sa_exc.DatabaseError

@@ -128,6 +128,8 @@ class WriteQueue:
         """Queue a batch (written by the next :meth:`flush` that is due)."""
         self._pending.append(batch)
         self.pending_minutes += batch.n_minutes
+        if self.error is not None:  # keep the board's count current between retries
+            self._report(self.error)
 
     # ------------------------------------------------------------------ writing
 
