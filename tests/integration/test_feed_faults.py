@@ -142,6 +142,13 @@ def hold_until_released(conn: socket.socket, server: FeedServer) -> None:
     server.release.wait(WAIT_S)
 
 
+def keep_alive(conn: socket.socket, event: threading.Event) -> None:
+    """Wait for ``event``, sending blank lines (skipped by sources) so the feed never looks silent."""
+    deadline = time.monotonic() + WAIT_S
+    while not event.wait(0.2) and time.monotonic() < deadline:
+        conn.sendall(b"\r\n")
+
+
 def send_paced(conn: socket.socket, lines: list[bytes], *, total_s: float, chunks: int = 20) -> None:
     """Send ``lines`` in ``chunks`` pieces spread over ``total_s`` (a feed at a steady pace)."""
     for part in np.array_split(np.arange(len(lines)), chunks):
@@ -215,7 +222,8 @@ def plan(case: str, feed: dict[str, object], rng: np.random.Generator):
     """Server handlers for one fault, the lines it delivers whole, and the garbage's expected rejects.
 
     The first connection waits for ``start``, sends part A (paced, so that the test sees the feed
-    ``ok`` while it flows; the flood sends it at once), waits for ``go`` and breaks. Until ``mend``
+    ``ok`` while it flows; the flood sends it at once), waits for ``go`` (sending blank lines, so
+    that a slow test never sees a silent feed) and breaks. Until ``mend``
     every new connection is held silent (then closed without data); after it, the first new
     connection gets part B, waits for ``finish`` and closes (an end the worker notices only once it
     has taken every line).
@@ -260,7 +268,7 @@ def plan(case: str, feed: dict[str, object], rng: np.random.Generator):
             timing["flood_s"] = time.perf_counter() - t0
         else:
             send_paced(conn, payload_a, total_s=2.0)
-        ev["go"].wait(WAIT_S)
+        keep_alive(conn, ev["go"])
         if case == "stall":
             ev["mend"].wait(WAIT_S)  # silent: the worker gives up on it, and on the next connection
             return
@@ -277,7 +285,7 @@ def plan(case: str, feed: dict[str, object], rng: np.random.Generator):
             return
         part_b_sent.set()
         conn.sendall(b"".join(encode(part_b)))
-        ev["finish"].wait(WAIT_S)
+        keep_alive(conn, ev["finish"])
 
     return [first], later, ev, sent_a + part_b, extra, timing
 
