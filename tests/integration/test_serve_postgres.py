@@ -1,8 +1,8 @@
 """Two `deci serve` processes on one PostgreSQL store while `deci ingest` writes it.
 
-The set-up of several API replicas (docker/compose.yaml): the live worker
-replays a simulated feed into PostgreSQL (`deci ingest --source replay:...`),
-and two real uvicorn processes on loopback ports serve the same database. Both
+The set-up of several API replicas (docker/compose.yaml): two real uvicorn
+processes on loopback ports serve one PostgreSQL database while the live worker
+replays a simulated feed into it (`deci ingest --source replay:...`). Both
 must answer every request with 200 while the minutes arrive, never show a
 minute count that goes back, log no error, and at the end serve a /monthly
 equal to the aggregate computed here from the minutes table with pandas.
@@ -23,6 +23,7 @@ import pytest
 import sqlalchemy as sa
 
 from ingest.simulate import simulate
+from service.store import Store
 from tests.api_helpers import pandas_monthly, read_minutes_frame
 from tests.pgserver import create_database, postgres_url  # noqa: F401
 
@@ -75,11 +76,8 @@ def _wait_for(check, what: str, timeout_s: float, procs: list[tuple[subprocess.P
 
 
 def _stored_count(engine: sa.Engine) -> int:
-    try:
-        with engine.connect() as conn:
-            return int(conn.execute(sa.text("SELECT count(*) FROM minutes")).scalar_one())
-    except sa.exc.ProgrammingError:  # the worker has not created the tables yet
-        return 0
+    with engine.connect() as conn:
+        return int(conn.execute(sa.text("SELECT count(*) FROM minutes")).scalar_one())
 
 
 def _healthy(base: str) -> bool:
@@ -106,23 +104,25 @@ def test_two_api_processes_follow_one_worker_on_postgres(tmp_path: Path, postgre
         f'[[areas]]\nname = "{AREA}"\nbbox = {BBOX}\ntimezone = "{TZ}"\n',
         encoding="utf-8",
     )
+    # the empty store first (tables, recorded time zone), so that the servers start on it
+    Store.open(data_dir=tmp_path / "var", database_url=url, area_timezones={AREA: TZ}).close()
     engine = sa.create_engine(url)
     procs: list[tuple[subprocess.Popen, Path]] = []
     try:
-        worker_log = tmp_path / "ingest.log"
-        worker = _deci(["ingest", "--config", str(config), "--source", f"replay:{feed}?speed={REPLAY_SPEED}"],
-                       worker_log)
-        procs.append((worker, worker_log))
-        _wait_for(lambda: _stored_count(engine) > 0, "first minute stored", START_TIMEOUT_S, procs)
-
         bases = []
         for i in range(2):
             port = _free_port()
             log = tmp_path / f"serve-{i}.log"
             procs.append((_deci(["serve", "--config", str(config), "--port", str(port)], log), log))
             bases.append(f"http://127.0.0.1:{port}")
-        servers = procs[1:]
+        servers = list(procs)
         _wait_for(lambda: all(_healthy(b) for b in bases), "both servers healthy", START_TIMEOUT_S, servers)
+
+        worker_log = tmp_path / "ingest.log"
+        worker = _deci(["ingest", "--config", str(config), "--source", f"replay:{feed}?speed={REPLAY_SPEED}"],
+                       worker_log)
+        procs.append((worker, worker_log))
+        _wait_for(lambda: _stored_count(engine) > 0, "first minute stored", START_TIMEOUT_S, procs)
 
         seen: dict[str, list[tuple[str, int]]] = {b: [] for b in bases}  # (live minute, monthly minutes)
         statuses: list[int] = []
