@@ -18,20 +18,28 @@ from __future__ import annotations
 import hashlib
 import http.client
 import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
 from datetime import UTC, datetime
 from pathlib import Path
 
+import httpx
 import pandas as pd
 import pytest
 
 from service.api.app import create_app
 from service.reports import REPORT_FILES
-from service.settings import load_settings
+from service.settings import load_settings, redact_url
 from tests.api_helpers import (
     Served,
     TestClient,
     assert_api_error,
     fill_store,
+    free_port,
     simulated_minutes,
 )
 from tests.sql_scan import scan_source, scan_tree
@@ -275,3 +283,168 @@ def test_no_path_traversal_reaches_a_file_outside(report_tree):
             assert SECRET.encode() not in body and b"root:" not in body, target
             if status in (404, 422) and body.startswith(b"{"):
                 assert set(json.loads(body)) == {"status", "code", "message", "details"}, target
+
+
+# --------------------------------------------------------------------------- secrets never logged
+
+
+def _digest(token: str) -> str:
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def _pg_url(user: str = "deci", driver: str = "+psycopg") -> str:
+    """A PostgreSQL URL with a password, on a loopback port nobody listens on (connections fail)."""
+    return f"postgresql{driver}://{user}:{PASSWORD}@127.0.0.1:{free_port()}/deci"
+
+
+def _no_secret(text: str, *secrets: str) -> None:
+    for secret in secrets:
+        assert secret not in text, f"{secret!r} leaked:\n" + "\n".join(
+            line for line in text.splitlines() if secret in line)
+
+
+CLIENT_LOGGERS = ("httpx", "httpcore", "websockets.client")
+"""The test's own HTTP and WebSocket clients, which log the URLs they are asked for."""
+
+
+def _exercise(base: str, ws_base: str) -> None:
+    """Requests carrying the token (and a wrong one) every way the API takes it."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    with httpx.Client(base_url=base, timeout=10.0) as c:
+        assert c.get("/api/v1/areas", params={"access_token": TOKEN}).status_code == 200
+        assert c.get("/api/v1/areas", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+        assert c.get("/api/v1/areas", params={"access_token": WRONG_TOKEN}).status_code == 401
+        assert c.get("/api/v1/areas", headers={"Authorization": f"Bearer {WRONG_TOKEN}"}).status_code == 401
+        assert c.get("/api/v1/areas/atlantis/live", params={"access_token": TOKEN}).status_code == 404
+        with c.stream("GET", f"/api/v1/areas/{AREA}/stream", params={"access_token": TOKEN}) as resp:
+            assert resp.status_code == 200 and next(resp.iter_lines()).startswith("retry:")
+    with connect(f"{ws_base}/api/v1/areas/{AREA}/ws?access_token={TOKEN}", open_timeout=10.0) as sock:
+        assert json.loads(sock.recv(timeout=10.0))["area"] == AREA
+    with pytest.raises(InvalidStatus):
+        with connect(f"{ws_base}/api/v1/areas/{AREA}/ws?after=2026-03-01T00:00:00Z&access_token={WRONG_TOKEN}",
+                     open_timeout=10.0):
+            pass
+
+
+@pytest.fixture(scope="module")
+def keyed_store(tmp_path_factory):
+    root = tmp_path_factory.mktemp("secrets")
+    url = f"sqlite:///{root / 'deci.sqlite'}"
+    fill_store(url, simulated_minutes(AREA, datetime(2026, 3, 1, tzinfo=UTC), datetime(2026, 3, 1, 1, tzinfo=UTC)),
+               {AREA: TZ}).dispose()
+    return root, url
+
+
+def test_no_token_in_the_log_of_real_uvicorn_with_its_access_log(keyed_store, caplog):
+    _, url = keyed_store
+    app = create_app(_settings(url, api_keys=[_digest(TOKEN)]))
+    with caplog.at_level(logging.DEBUG):
+        with Served(app, access_log=True, log_config=None, log_level="debug") as server:
+            _exercise(server.base, f"ws://127.0.0.1:{server.port}")
+    server_side = [r for r in caplog.records if not r.name.startswith(CLIENT_LOGGERS)]
+    assert {r.name for r in server_side} >= {"uvicorn.access", "uvicorn.error"}
+    _no_secret("\n".join(f"{r.name} {r.getMessage()}" for r in server_side), TOKEN, WRONG_TOKEN)
+    access = [r.getMessage() for r in caplog.records if r.name == "uvicorn.access"]
+    assert len(access) >= 5 and any("/api/v1/areas?access_token=*** " in m for m in access), access
+    assert any("WebSocket" in r.getMessage() and "access_token=***" in r.getMessage() for r in caplog.records)
+
+
+def test_no_password_in_the_log_or_answers_of_an_app_whose_database_is_down(caplog):
+    settings = _settings(_pg_url(), api_keys=[_digest(TOKEN)])
+    from service.settings import settings_as_json
+
+    _no_secret(settings_as_json(settings), PASSWORD, TOKEN)
+    _no_secret(redact_url(settings.store.database_url), PASSWORD)
+    with caplog.at_level(logging.DEBUG):
+        with TestClient(create_app(settings), client=("127.0.0.1", 1), raise_server_exceptions=False) as c:
+            auth = {"Authorization": f"Bearer {TOKEN}"}
+            bodies = [c.get(path, headers=auth) for path in
+                      ("/readyz", "/api/v1/areas", f"/api/v1/areas/{AREA}/live", f"/api/v1/areas/{AREA}/monthly")]
+    assert [r.status_code for r in bodies] == [503, 500, 500, 500]
+    assert "connection" in bodies[0].json()["message"].lower()  # the driver's reason, without credentials
+    _no_secret(caplog.text + "".join(r.text for r in bodies), PASSWORD, TOKEN)
+    assert any(r.levelno >= logging.ERROR for r in caplog.records)  # the failures were logged
+
+
+def _config(root: Path, url: str) -> Path:
+    path = root / f"deci-{free_port()}.toml"
+    path.write_text(
+        f'[store]\ndata_dir = "{root}"\ndatabase_url = "{url}"\n[api]\nstream_poll_s = 0.2\n'
+        f'[[areas]]\nname = "{AREA}"\nbbox = [15.45, 37.90, 15.80, 38.35]\ntimezone = "{TZ}"\n',
+        encoding="utf-8",
+    )
+    return path
+
+
+def _env(**extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DECI_")}
+    return {**env, "PYTHONUNBUFFERED": "1", **extra}
+
+
+def _serve(root: Path, url: str, env: dict[str, str], exercise) -> str:
+    """``deci serve`` in a subprocess: wait for /healthz, run ``exercise(base, port)``, stop; all its output."""
+    port = free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(_config(root, url)),
+                             "--port", str(port)], cwd=root, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            assert proc.poll() is None, proc.communicate(timeout=10)[0]
+            try:
+                if httpx.get(base + "/healthz", timeout=1.0).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "deci serve did not answer /healthz in time"
+            time.sleep(0.1)
+        exercise(base, port)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10)
+    return out
+
+
+def _exercise_database_down(base: str, port: int) -> None:
+    """The token every way the API takes it, against a server whose database cannot be reached."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    with httpx.Client(base_url=base, timeout=10.0) as c:
+        ready = c.get("/readyz", params={"access_token": TOKEN})
+        assert_api_error(ready, 503, "not_ready")
+        assert_api_error(c.get("/api/v1/areas", headers={"Authorization": f"Bearer {WRONG_TOKEN}"}), 401)
+        assert_api_error(c.get("/api/v1/config", params={"access_token": WRONG_TOKEN}), 401)
+        assert c.get("/api/v1/config", headers={"Authorization": f"Bearer {TOKEN}"}).status_code == 200
+        with c.stream("GET", f"/api/v1/areas/{AREA}/stream", params={"access_token": TOKEN}) as resp:
+            assert resp.status_code == 200 and next(resp.iter_lines()).startswith("retry:")
+    # the server ends a connection after an unhandled error: this one has its own
+    failed = httpx.get(f"{base}/api/v1/areas", params={"access_token": TOKEN}, timeout=10.0)
+    assert_api_error(failed, 500, "internal_error")
+    with connect(f"ws://127.0.0.1:{port}/api/v1/areas/{AREA}/ws?access_token={TOKEN}", open_timeout=10.0):
+        pass
+    with pytest.raises(InvalidStatus):
+        with connect(f"ws://127.0.0.1:{port}/api/v1/areas/{AREA}/ws?access_token={WRONG_TOKEN}", open_timeout=10.0):
+            pass
+
+
+def test_deci_serve_and_ingest_print_no_secret(tmp_path):
+    """An API key, a database password and ?access_token= : none in any line ``deci serve``/``deci ingest`` print."""
+    env = _env(DECI_API__API_KEYS=_digest(TOKEN))
+    out = _serve(tmp_path, _pg_url(), env, _exercise_database_down)
+    _no_secret(out, PASSWORD, TOKEN, WRONG_TOKEN)
+    assert "deci:***@127.0.0.1" in out  # the start-up line names the database, password hidden
+    assert "WebSocket" in out and "access_token=***" in out  # uvicorn printed the query string, redacted
+    assert "Traceback" in out  # the failed /areas was logged in full: still no password
+    done = subprocess.run([sys.executable, "-m", "service", "ingest", "--config", str(_config(tmp_path, _pg_url())),
+                           "--source", "sim", "--speed", "0"], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2, done.stderr[-2000:]
+    _no_secret(done.stdout + done.stderr, PASSWORD, TOKEN)
+    assert "deci:***@127.0.0.1" in done.stderr, done.stderr[-2000:]
