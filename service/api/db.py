@@ -124,7 +124,10 @@ class ResultCache:
 
     :meth:`get` is single-flight: when many requests miss the same key at
     once, one computes (in a worker thread) and the others wait for it. The
-    cache is bounded by entries and by total bytes.
+    cache is bounded by entries and by total bytes, and holds only values of
+    the newest token: the token never comes back, so when it moves the
+    entries of older ones are dropped (under a live worker the keys move too,
+    e.g. each new minute's snapshot, and stale entries would fill the bounds).
     """
 
     def __init__(self, version: StoreVersion, *, size: int = 256, max_bytes: int = 64 << 20) -> None:
@@ -134,6 +137,7 @@ class ResultCache:
         self._bytes = 0
         self._items: OrderedDict[tuple, tuple[object, Any]] = OrderedDict()
         self._locks: dict[tuple, asyncio.Lock] = {}
+        self._token: object = None
         self.hits = 0
         self.misses = 0
 
@@ -149,6 +153,15 @@ class ResultCache:
             return item[1]
         return None
 
+    def _drop_stale(self, token: object) -> None:
+        """Forget the entries of every token but ``token`` (the current one)."""
+        self._token = token
+        for key in [k for k, (t, _) in self._items.items() if t != token]:
+            self._bytes -= self._cost(self._items.pop(key)[1])
+
+    def __len__(self) -> int:
+        return len(self._items)
+
     async def get(self, key: tuple, compute: Callable[[], Any]) -> Any:
         """The cached value of ``key`` for the store's current version, else ``compute()`` (never None)."""
         token = self._version.current()
@@ -163,6 +176,9 @@ class ResultCache:
                 return found
             value = await anyio.to_thread.run_sync(compute)
             self.misses += 1
+            latest = self._version.current()  # a write may have landed during compute()
+            if latest != self._token:
+                self._drop_stale(latest)
             old = self._items.pop(key, None)
             if old is not None:
                 self._bytes -= self._cost(old[1])

@@ -43,7 +43,15 @@ import numpy as np
 
 from service.store import Store
 from tests.benchmarks.bench_api import AREA, TZ, _free_port, _minutes, start_server, stop_process
-from tests.load.clients import FeedLog, MixPlan, MixResult, run_mix, sse_subscriber, ws_subscriber
+from tests.load.clients import (
+    KINDS,
+    FeedLog,
+    MixPlan,
+    MixResult,
+    run_mix,
+    sse_subscriber,
+    ws_subscriber,
+)
 from tests.load.feeder import MINUTE_MS, TcpFeeder, make_traffic
 from tests.load.probes import (
     ProcFigures,
@@ -413,8 +421,6 @@ def problems(report: LoadReport) -> list[str]:
     if server_5xx:
         out.append(f"server counted 5xx responses: {server_5xx}")
     asked = {label.split(" (")[0] for label in report.mix.statuses}
-    from tests.load.clients import KINDS
-
     if set(KINDS) - asked:
         out.append(f"endpoints never answered: {sorted(set(KINDS) - asked)}")
     if report.rate_main < (1 - RATE_TOLERANCE) * cfg.rate_per_s:
@@ -485,7 +491,7 @@ def summary(report: LoadReport) -> str:
         f"{report.worker.get('lines')} lines, {report.worker.get('positions')} positions, closed "
         f"{report.worker.get('minutes_closed')} minutes (store: {report.live_minutes} live minutes)",
         f"worker at the end of the main phase: newest stored {report.newest_at_end or '-'}, "
-        f"feed time allows {report.expected_newest or '-'}",
+        f"newest the feed time {DELIVERY_GRACE_S:g} s earlier let it close {report.expected_newest or '-'}",
     ]
     statuses: dict[int, int] = {}
     for c in report.mix.statuses.values():
@@ -512,6 +518,9 @@ def summary(report: LoadReport) -> str:
         cpu = [(main[-1].server.cpu_s - main[0].server.cpu_s) / span_s]
         if main[0].worker and main[-1].worker:
             cpu.append((main[-1].worker.cpu_s - main[0].worker.cpu_s) / span_s)
+        tenths = [main[min(len(main) - 1, k * len(main) // 10)] for k in range(10)] + [main[-1]]
+        lines.append("server RSS MiB at each tenth of the main phase: "
+                     + " ".join(f"{s.server.rss_kib / 1024:.0f}" for s in tenths))
         lines.append("CPU over the main phase: server " + ", worker ".join(f"{100 * c:.0f} %" for c in cpu)
                      + " of one core")
         lines.append(f"server RSS mean {np.mean(first):.1f} -> {np.mean(second):.1f} MiB (first/second half, "

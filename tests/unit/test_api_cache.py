@@ -72,3 +72,39 @@ def test_the_write_counter_moves_on_every_store_write_even_an_upsert_of_the_same
         third = version.current()
         version.close()
     assert first is not None and len({first, second, third}) == 3
+
+
+def test_the_cache_keeps_only_entries_of_the_current_store_version(tmp_path):
+    import asyncio
+
+    from service.api.db import ResultCache, StoreVersion, make_engine
+
+    url = f"sqlite:///{tmp_path / 'v.sqlite'}"
+    writer = create_store(url)
+    reader = make_engine(url)
+    version = StoreVersion(reader)
+    cache = ResultCache(version)
+    at = [T0]
+
+    def write_one() -> None:
+        insert_minutes(writer, simulated_minutes(AREA, at[0], at[0] + timedelta(minutes=1), keep_fraction=1.0), TZ)
+        at[0] += timedelta(minutes=1)
+
+    async def run() -> list[int]:
+        sizes = []
+        for k in range(3):  # three keys of one version
+            assert await cache.get(("k", k), lambda k=k: f"v{k}".encode()) == f"v{k}".encode()
+        sizes.append(len(cache))
+        write_one()  # another connection commits: the three entries can never be hit again
+        assert await cache.get(("k", 0), lambda: b"new") == b"new"
+        sizes.append(len(cache))
+        assert await cache.get(("k", 0), lambda: b"not called") == b"new"
+        return sizes
+
+    try:
+        assert asyncio.run(run()) == [3, 1]
+        assert (cache.hits, cache.misses) == (1, 4)
+    finally:
+        version.close()
+        reader.dispose()
+        writer.dispose()
