@@ -20,9 +20,12 @@ Compute: one task per (area, UTC day)
     run's months. Its task (:func:`compute_partition`) builds the snapshots
     of that area alone (:func:`ingest.snapshots.build_snapshots`) and runs
     :func:`service.compute.compute_minutes` on them. It gets the positions
-    of ``[d0 - history_ms, d1)``: the history makes the trailing
-    report-interval window (and held ships) of the first minutes of a day
-    the same as in a run that is not cut at midnight. The single-process run
+    of ``[d0 - history_ms, d1)`` of the ships that are in the area that day
+    (every report of theirs, wherever it is: their report intervals use
+    them; other ships cannot change the area's rows): the history makes the
+    trailing report-interval window (and held ships) of the first minutes of
+    a day the same as in a run that is not cut at midnight. Areas without a
+    ship that day get no task. The single-process run
     gives a month every static before the month's end, and a minute's length
     comes from the latest length report at or before the minute's end; a day
     gets what decides those lengths: each ship's latest length report at
@@ -32,9 +35,9 @@ Compute: one task per (area, UTC day)
 
 Memory
     The client holds the merged positions, as the single-process backfill
-    does. It sends each day's slice to the cluster once (``scatter``), shared
-    by that day's area tasks, instead of the whole table to every task, and
-    keeps only a few days in flight (:data:`DAYS_IN_FLIGHT_PER_THREAD` per
+    does. It sends each (area, day) its slice once (``scatter``; the day's
+    statics once, shared by its areas), instead of the whole table to every
+    task, and keeps only a few days in flight (:data:`DAYS_IN_FLIGHT_PER_THREAD` per
     worker thread), so the workers hold a few days of input at a time. A
     month's results are kept on the client until a writer thread has
     written them, while the next month is computed.
@@ -394,8 +397,9 @@ class _StaticsByDay:
         """Latest length report per ship at ``d0``, then the statics of ``(d0, bound_ms)``."""
         upto = int(np.searchsorted(self._t, d0, side="right"))
         if upto > self._at:
+            new = self._statics.iloc[self._at:upto]
             self._summary = latest_statics(
-                pd.concat([self._summary, self._statics.iloc[self._at:upto]], ignore_index=True))
+                new if self._summary.empty else pd.concat([self._summary, new], ignore_index=True))
             self._at = upto
         until = int(np.searchsorted(self._t, bound_ms, side="left"))
         day = self._statics.iloc[upto:until]
@@ -410,8 +414,9 @@ class _StaticsByDay:
 class _Day:
     """A submitted day: one task per area, the day's scattered inputs and its number of positions."""
 
-    tasks: list[tuple[Partition, Any]]
-    inputs: tuple[Any, Any]
+    tasks: list[tuple[int, Partition, Any]]
+    """(area index in the config's order, partition, future)."""
+    inputs: list[Any]
     rows: int
 
 
@@ -539,6 +544,7 @@ def _compute_and_write(
     areas = pipeline.areas
     params = pipeline.params
     back = history_ms(params)
+    hold_ms = int(round(params.hold_s * 1000.0))
     t = positions["time_ms"].to_numpy(dtype=np.int64)
     by_day = _StaticsByDay(statics if not statics.empty else empty_frame(STATIC_COLUMNS))
 
@@ -562,15 +568,24 @@ def _compute_and_write(
         # Statics at exactly d1 decide the length of the day's last minute, as they do in the
         # single-process run, except at the month's end, where that run's statics stop.
         day_statics = by_day.for_day(d0, d1 + 1 if d1 < month.m1 else month.m1)
-        pos_f = client.scatter(positions.iloc[a:b], hash=False)
         st_f = client.scatter(day_statics, hash=False)
-        tasks = []
-        for area in areas:
-            part = Partition(area.name, d0, d1)
+        day = positions.iloc[a:b]
+        lon, lat = day["lon"].to_numpy(dtype=np.float64), day["lat"].to_numpy(dtype=np.float64)
+        mmsi = day["mmsi"].to_numpy(dtype=np.int64)
+        can_make_row = t[a:b] >= d0 - hold_ms  # in the day, or held into it (as build_snapshots picks them)
+        tasks, inputs = [], [st_f]
+        for area_index, area in enumerate(areas):
+            inside = area.contains(lon, lat) & can_make_row
+            if not inside.any():
+                continue  # no ship of this area in the day: no row
+            # Only the ships of the area matter, with all their reports (their intervals use them
+            # wherever they are); a boolean mask keeps the order of ties.
+            pos_f = client.scatter(day.iloc[np.flatnonzero(np.isin(mmsi, np.unique(mmsi[inside])))], hash=False)
             fut = client.submit(compute_partition, pos_f, st_f, area, params, d0, d1,
                                 key=f"deci-{area.name}-{d0 // DAY_MS}-{uuid.uuid4().hex[:12]}", pure=False)
-            tasks.append((part, fut))
-        return _Day(tasks, (pos_f, st_f), b - a)  # the day keeps its inputs on the cluster until collected
+            tasks.append((area_index, Partition(area.name, d0, d1), fut))
+            inputs.append(pos_f)
+        return _Day(tasks, inputs, b - a)  # the day keeps its inputs on the cluster until collected
 
     in_flight: deque[tuple[_Month, int, _Day]] = deque()
     window = DAYS_IN_FLIGHT_PER_THREAD * _worker_threads(client)
@@ -607,13 +622,13 @@ def _compute_and_write(
         write_ready()  # months with no report at all are written (empty) and checkpointed too
         while in_flight:
             month, d0, day = in_flight.popleft()
-            for area_index, (part, fut) in enumerate(day.tasks):
+            for area_index, part, fut in day.tasks:
                 minutes, ships, timings = _result(fut, part.label)
                 for k, v in timings.items():
                     report.timings[k] = report.timings.get(k, 0.0) + v
                 month.results[(area_index, d0)] = (minutes, ships)
                 bar.update(1, minutes=len(minutes))
-            bar.update(0, rows=day.rows)
+            bar.update(len(areas) - len(day.tasks), rows=day.rows)  # the areas with no ship that day
             month.days_left -= 1
             fill()
             write_ready()

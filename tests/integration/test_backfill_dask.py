@@ -52,6 +52,7 @@ SEGMENTS = (  # (start, hours): traffic across a midnight, then across the month
 )
 MIDNIGHT = pd.Timestamp("2024-01-31T00:00Z")
 EDGE_MMSI = 235_000_999
+ENTERING_MMSI = 235_000_998
 WINDOW_S = 600.0  # [snapshot] interval_window_s and max_gap_s of the default config
 
 
@@ -117,12 +118,24 @@ def write_solent_export(folder: Path) -> tuple[Path, pd.DataFrame]:
 
 
 def write_edge_export(folder: Path) -> Path:
-    """A ship in the Solent every 20 s from 23:50 to 00:10 whose only length arrives at 00:00:00 exactly.
+    """Two ships at the midnight of January 30/31, written by hand.
 
-    A minute's length is the latest length report at or before the minute's end (METHOD.md §6),
-    so the minute 23:59 already has it: the partition of January 30 must see that static of
-    January 31, 00:00:00.
+    One is in the Solent every 20 s from 23:50 to 00:10 and its only length arrives at 00:00:00
+    exactly. A minute's length is the latest length report at or before the minute's end
+    (METHOD.md §6), so the minute 23:59 already has it: the partition of January 30 must see
+    that static of January 31, 00:00:00.
+
+    The other reports every 12 s just west of the area from 23:52:00 to 23:59:48, then inside it
+    at 00:00:00 and 00:00:30: its report interval in the minute 00:00 is the mean of 41 gaps,
+    40 of 12 s and one of 30 s, most of them outside the area and on the day before.
     """
+    outside = pd.date_range(MIDNIGHT - pd.Timedelta(minutes=8), periods=40, freq="12s")
+    inside = pd.DatetimeIndex([MIDNIGHT, MIDNIGHT + pd.Timedelta(seconds=30)])
+    entering = pd.DataFrame({
+        "timestamp": outside.append(inside).strftime("%Y-%m-%dT%H:%M:%SZ"), "mmsi": ENTERING_MMSI,
+        "lat": 50.70, "lon": [-1.65] * len(outside) + [-1.55] * len(inside),
+        "sog": 12.0, "cog": 90.0, "heading": 511, "status": 0, "length": 120.0,
+    })
     times = pd.date_range(MIDNIGHT - pd.Timedelta(minutes=10), MIDNIGHT + pd.Timedelta(minutes=10),
                           freq="20s", inclusive="left")
     n = len(times)
@@ -133,7 +146,7 @@ def write_edge_export(folder: Path) -> Path:
         "length": np.where(times == MIDNIGHT, 150.0, np.nan),
     })
     path = folder / "edge.csv"
-    frame.to_csv(path, index=False)
+    pd.concat([frame, entering]).sort_values("timestamp", kind="stable").to_csv(path, index=False)
     return path
 
 
@@ -209,8 +222,10 @@ def test_dask_backfill_writes_the_single_process_rows_in_sql_and_parquet(runs: R
 def test_report_intervals_across_midnight_use_the_previous_days_reports(runs: Runs) -> None:
     """The minute 00:00 of a partition: interval_s from the gaps of [00:01 - 600 s, 00:01), computed here."""
     ships = sql_table(runs.dask, "ships", "mmsi")
-    first = ships.loc[(ships["area"] == "solent") & (pd.to_datetime(ships["minute"], utc=True) == MIDNIGHT)
-                      & (ships["mmsi"] != EDGE_MMSI)]
+    first = ships.loc[(ships["area"] == "solent") & (pd.to_datetime(ships["minute"], utc=True) == MIDNIGHT)]
+    entering = first.loc[first["mmsi"] == ENTERING_MMSI, "interval_s"].tolist()
+    assert entering == [pytest.approx((40 * 12 + 30) / 41, rel=1e-12)]  # not 30 s: the reports outside count
+    first = first.loc[~first["mmsi"].isin([EDGE_MMSI, ENTERING_MMSI])]
     t = pd.to_datetime(runs.solent["timestamp"], utc=True).dt.as_unit("ms").astype("int64").to_numpy()
     end = ms(MIDNIGHT) + 60_000
     crossing = 0
