@@ -384,16 +384,20 @@ def _env(**extra: str) -> dict[str, str]:
 
 
 def _serve(root: Path, url: str, env: dict[str, str], exercise) -> str:
-    """``deci serve`` in a subprocess: wait for /healthz, run ``exercise(base, port)``, stop; all its output."""
+    """``deci serve`` in a subprocess: wait for /healthz, run ``exercise(base, port)``, stop; all its output.
+
+    The output goes to a file, not a pipe: a pipe nobody reads fills up and stalls the server.
+    """
     port = free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(_config(root, url)),
-                             "--port", str(port)], cwd=root, env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+    log_path = root / f"serve-{port}.log"
+    with open(log_path, "w", encoding="utf-8") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(_config(root, url)),
+                                 "--port", str(port)], cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         while True:
-            assert proc.poll() is None, proc.communicate(timeout=10)[0]
+            assert proc.poll() is None, log_path.read_text(encoding="utf-8")
             try:
                 if httpx.get(base + "/healthz", timeout=1.0).status_code == 200:
                     break
@@ -403,12 +407,12 @@ def _serve(root: Path, url: str, env: dict[str, str], exercise) -> str:
             time.sleep(0.1)
         exercise(base, port)
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=20)
+        proc.wait(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
-            proc.communicate(timeout=10)
-    return out
+            proc.wait(timeout=10)
+    return log_path.read_text(encoding="utf-8")
 
 
 def _exercise_database_down(base: str, port: int) -> None:
