@@ -11,11 +11,14 @@ of each (the cluster's start-up apart), the speed-up ratio, the stages, and
 the peak resident memory of each worker process. Both stores are checked to
 hold the same minutes.
 
-``DECI_BENCH_QUICK=1`` runs three days instead of a month.
+``DECI_BENCH_QUICK=1`` runs three days instead of a month;
+``DECI_STORE__WRITE_SHIPS=false`` leaves out the per-ship rows (the client's
+writes are then a smaller part of the run).
 """
 
 from __future__ import annotations
 
+import importlib
 import os
 import resource
 import sqlite3
@@ -135,13 +138,16 @@ def main(argv: list[str]) -> None:
         print(f"input: {AREAS} areas x {days} days, {n:,} reports in {AREAS} Parquet exports "
               f"(made in {time.perf_counter() - t0:.1f} s)", flush=True)
 
-        single = backfill(load_settings(_config(tmp / "single")), files, progress=False)
+        settings = load_settings(_config(tmp / "single"))
+        print(f"store.write_ships = {settings.store.write_ships} (DECI_STORE__WRITE_SHIPS=false: minutes only)")
+        single = backfill(settings, files, progress=False)
         print(f"single process: {single.seconds:.1f} s, {n / single.seconds:,.0f} reports/s, "
               f"{single.minutes:,} minutes ({_stages(single.timings)})", flush=True)
 
         t0 = time.perf_counter()
         with LocalCluster(n_workers=WORKERS, threads_per_worker=1, processes=True, host="127.0.0.1",
                           dashboard_address=None) as cluster, Client(cluster) as client:
+            client.run(importlib.import_module, "service.distributed")  # the workers' imports: start-up too
             startup_s = time.perf_counter() - t0
             pids = client.run(os.getpid)
             idle = {addr: psutil.Process(pid).memory_info().rss for addr, pid in pids.items()}
