@@ -171,8 +171,9 @@ def run_with_kills(cmd: list[str], rng: np.random.Generator, *, kills: int, prog
     """Start ``cmd``, SIGKILL it at a random point, ``kills`` times; then run it to its end.
 
     A kill point is either a random progress count in ``(now, total)`` plus up to ``jitter_s`` of
-    delay (always so for the first kill, so that every run is killed mid-way at least once), or a
-    random delay of up to ``full_s`` (the uninterrupted run's duration) from the start.
+    delay (always so for the first kill, with a count in the first half, so that every run is
+    killed mid-way at least once), or a random delay of up to ``full_s`` (the uninterrupted run's
+    duration) from the start.
     """
     log: list[dict[str, object]] = []
     for i in range(kills):
@@ -183,7 +184,10 @@ def run_with_kills(cmd: list[str], rng: np.random.Generator, *, kills: int, prog
         try:
             deadline = time.monotonic() + WAIT_S
             if i == 0 or rng.random() < 0.5:
-                target = int(rng.integers(before + 1, total)) if before + 1 < total else total
+                # the first kill in the first half of the work, so that work is left after it
+                # (minutes are written in batches: a late target can be passed by the last one)
+                top = max(before + 1, total // 2) if i == 0 else total - 1
+                target = int(rng.integers(before + 1, top + 1)) if before + 1 < total else total
                 mode = f"progress>={target}"
                 while progress() < target and proc.poll() is None and time.monotonic() < deadline:
                     time.sleep(0.005)
