@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup run test test-all bench lint typecheck check check-long browser clean
+.PHONY: setup run test test-all bench lint typecheck check check-long browser clean audit
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -44,6 +44,12 @@ load: setup
 
 lint: setup
 	$(BIN)/ruff check service ingest tests
+
+# Known vulnerabilities in the installed dependencies (pip-audit asks the PyPI advisory service;
+# AUDIT_FLAGS="-s osv" asks OSV instead). Fails when a package has one, or could not be checked.
+AUDIT_FLAGS ?=
+audit: setup
+	$(BIN)/pip-audit --progress-spinner off --skip-editable --strict --desc on $(AUDIT_FLAGS)
 
 typecheck: setup
 	$(BIN)/mypy

@@ -7,7 +7,8 @@ import sys
 
 from service.commands._common import add_config
 
-DEFAULT_OUT = "reports/{area}/{period}"
+DEFAULT_OUT = "{reports_dir}/{area}/{period}"
+"""Default ``--out``: under ``api.reports_dir`` (``reports``), where the API serves reports from."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,8 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--out",
         metavar="DIR",
-        default=DEFAULT_OUT,
-        help=f"output directory; {{area}} and {{period}} are filled in (default: {DEFAULT_OUT})",
+        default=None,
+        help="output directory; {area} and {period} are filled in (default: <api.reports_dir>/{area}/{period}, "
+        "i.e. reports/{area}/{period}, where GET /api/v1/areas/{area}/reports finds it)",
     )
     p.add_argument(
         "--api",
@@ -72,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         period = reports.Period.month(args.month.strip())
 
-    out = reports.output_dir(args.out, area=area.name, period=period)
+    template = args.out or DEFAULT_OUT.replace("{reports_dir}", settings.api.reports_dir.replace("{", "{{").replace("}", "}}"))
+    out = reports.output_dir(template, area=area.name, period=period)
     try:
         if args.api:
             import httpx

@@ -501,18 +501,32 @@
 
   // ------------------------------------------------------------------ monthly table
 
-  function drawMonthly(logBody, linBody) {
+  function drawMonthly(logBody, linBody, reportsBody) {
     var tbody = $("monthly").querySelector("tbody");
     tbody.innerHTML = "";
     var items = ((logBody && logBody.items) || []).slice().reverse().slice(0, 24);   // the newest two years
     var linear = {};
     ((linBody && linBody.items) || []).forEach(function (d) { linear[d.month] = d.mean; });
+    var reports = {};   // month -> URL of the report deci report wrote (GET /areas/{area}/reports)
+    ((reportsBody && reportsBody.items) || []).forEach(function (f) { if (f.html) reports[f.period] = f.html; });
     if (!items.length) { showEmpty("monthly", true, "No data yet."); return; }
     showEmpty("monthly", false);
     items.forEach(function (d) {
       var tr = document.createElement("tr");
-      [d.month, fmt(d.max), fmt(d.min), fmt(d.mean), fmt(linear[d.month]), String(d.minutes) + " min"].forEach(function (c) {
-        var td = document.createElement("td"); td.textContent = c; tr.appendChild(td);
+      [d.month, fmt(d.max), fmt(d.min), fmt(d.mean), fmt(linear[d.month]), String(d.minutes) + " min"].forEach(function (c, i) {
+        var td = document.createElement("td");
+        if (i === 0 && reports[d.month]) {
+          var a = document.createElement("a");
+          a.href = apiUrl(reports[d.month]);
+          a.textContent = c;
+          a.title = "monthly report of " + c;
+          a.target = "_blank";
+          a.rel = "noopener";
+          td.appendChild(a);
+        } else {
+          td.textContent = c;
+        }
+        tr.appendChild(td);
       });
       tbody.appendChild(tr);
     });
@@ -526,11 +540,12 @@
     return Promise.all([
       getJSON("areas/" + name + "/hourly", { start: startMonth, end: endMonth }),
       getJSON("areas/" + name + "/monthly", {}),
-      getJSON("areas/" + name + "/monthly", { scale: "linear" })
+      getJSON("areas/" + name + "/monthly", { scale: "linear" }),
+      getJSON("areas/" + name + "/reports", {}).catch(function () { return null; })   // links only
     ]).then(function (r) {
       if (gen !== state.generation) return;
       drawHeat(r[0]);
-      drawMonthly(r[1], r[2]);
+      drawMonthly(r[1], r[2], r[3]);
     });
   }
 
