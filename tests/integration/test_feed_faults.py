@@ -369,8 +369,9 @@ def test_feed_fault_is_survived_and_every_delivered_minute_equals_a_backfill(tmp
     live_status = result["status"]
     assert component not in status.board().snapshot()  # a stop on purpose is not a fault
     if case == "flood":
-        print(f"flood: {len(feed['a']) * FLOOD_REPEATS} lines in {timing['flood_s']:.2f} s, "  # type: ignore[call-overload]
-              f"{len(feed['a']) * FLOOD_REPEATS / timing['flood_s']:,.0f} lines/s taken by the worker")  # type: ignore[call-overload]
+        n = len(feed["a"]) * FLOOD_REPEATS  # type: ignore[call-overload]
+        print(f"flood: {n} lines sent in {timing['flood_s']:.2f} s, {n / timing['flood_s']:,.0f} lines/s "
+              "taken (the sender is held back by TCP flow control; socket buffers included)")
 
     # the minutes: equal to a backfill of exactly the delivered lines, complete outside the outage
     batch_dir = tmp_path / "batch"
