@@ -182,21 +182,29 @@ def _check_timezones(engine: Engine, settings: Settings) -> None:
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:
-    """The OpenAPI document, with the bearer scheme on every route but ``/healthz``."""
+    """The OpenAPI document, with the bearer (or ``?access_token=``) scheme on every route but ``/healthz``."""
     if app.openapi_schema:
         return app.openapi_schema
     schema = get_openapi(
         title=app.title, version=app.version, summary=app.summary, description=app.description, routes=app.routes
     )
-    schema.setdefault("components", {}).setdefault("securitySchemes", {})["bearer"] = {
+    schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
+    schemes["bearer"] = {
         "type": "http",
         "scheme": "bearer",
         "description": "an API key; its SHA-256 hex digest is in api.api_keys",
+    }
+    schemes["access_token"] = {
+        "type": "apiKey",
+        "in": "query",
+        "name": "access_token",
+        "description": "the same key as a query parameter, for clients that cannot send headers "
+        "(a browser's EventSource or WebSocket); redacted from the server's logs",
     }
     for path, ops in schema.get("paths", {}).items():
         if path == "/healthz":
             continue
         for op in ops.values():
-            op["security"] = [{"bearer": []}]
+            op["security"] = [{"bearer": []}, {"access_token": []}]
     app.openapi_schema = schema
     return schema

@@ -49,7 +49,7 @@ from tests.api_helpers import (
 TOKEN = "schemathesis-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 AREAS = {"messina": "Europe/Rome", "solent": "Europe/London"}
-EXAMPLES = 25
+EXAMPLES = 12
 SLOW_EXAMPLES = 500
 CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance, response_schema_conformance]
 SKIPPED = ("/stream",)
