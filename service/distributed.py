@@ -535,6 +535,14 @@ def backfill_distributed(
             pipeline.store.close()
 
 
+def _after_write(on_month: Callable[[int, int], None], m0: int, m1: int) -> Callable[[ThreadFuture[None]], None]:
+    """A done-callback of a month's write: ``on_month(m0, m1)`` once it succeeded."""
+    def call(written: ThreadFuture[None]) -> None:
+        if written.exception() is None:
+            on_month(m0, m1)
+    return call
+
+
 def _compute_and_write(
     client: Any, pipeline: Pipeline, report: BackfillReport, run_id: str, files: Sequence[Path],
     done: set[str], positions: pd.DataFrame, statics: pd.DataFrame, stats: pd.DataFrame,
@@ -615,8 +623,7 @@ def _compute_and_write(
                                         month.label, month.m1, minutes, ships,
                                         month_stats(stats, month.m0, month.m1))
                 if on_month is not None:
-                    pending.add_done_callback(
-                        lambda f, m0=month.m0, m1=month.m1: f.exception() or on_month(m0, m1))
+                    pending.add_done_callback(_after_write(on_month, month.m0, month.m1))
 
         fill()
         write_ready()  # months with no report at all are written (empty) and checkpointed too

@@ -158,6 +158,7 @@ class Runs:
     dask: Path
     single_report: object
     dask_report: object
+    written: list[tuple[int, int]]
 
 
 @pytest.fixture(scope="module")
@@ -175,9 +176,10 @@ def runs(tmp_path_factory: pytest.TempPathFactory, cluster: str) -> Runs:
     inputs = [str(solent), str(write_edge_export(data)), *map(str, logs)]
     root = tmp_path_factory.mktemp("runs")
     single_report = backfill(load_settings(write_config(root / "single")), inputs, progress=False)
+    written: list[tuple[int, int]] = []
     dask_report = backfill_distributed(load_settings(write_config(root / "dask")), inputs, scheduler=cluster,
-                                       progress=False)
-    return Runs(inputs, frame, root / "single", root / "dask", single_report, dask_report)
+                                       progress=False, on_month=lambda m0, m1: written.append((m0, m1)))
+    return Runs(inputs, frame, root / "single", root / "dask", single_report, dask_report, written)
 
 
 def sql_table(folder: Path, table: str, order: str) -> pd.DataFrame:
@@ -212,6 +214,9 @@ def test_dask_backfill_writes_the_single_process_rows_in_sql_and_parquet(runs: R
     assert set(minutes["area"]) == {"messina", "solent"}
     assert minutes["minute"].str.slice(0, 10).nunique() == 3  # Jan 30, Jan 31, Feb 1: three day partitions
     assert runs.single_report.months == runs.dask_report.months == 2  # January and February
+    first, last = pd.to_datetime(minutes["minute"], utc=True).agg(["min", "max"])
+    feb = pd.Timestamp("2024-02-01T00:00Z")
+    assert runs.written == [(ms(first), ms(feb)), (ms(feb), ms(last) + 60_000)]  # each after its checkpoint
     summary = {k: v for k, v in runs.dask_report.as_dict().items() if k not in ("seconds", "timings")}
     assert summary == {k: v for k, v in runs.single_report.as_dict().items() if k not in ("seconds", "timings")}
     assert runs.dask_report.duplicates > 0 and runs.dask_report.rejected  # station 2's copies, the garbage
