@@ -55,9 +55,13 @@ Rules
 from __future__ import annotations
 
 import bz2
+import codecs
 import csv
 import gzip
+import io
+import re
 import zipfile
+import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -82,6 +86,9 @@ NOT_A_VESSEL = "not_a_vessel"
 
 NULL_STRINGS = ["", "None", "NULL", "null", "NaN", "nan", "NA", "N/A"]
 DEFAULT_BLOCK_BYTES = 32 << 20
+MAX_HEADER_BYTES = 1 << 20
+"""A CSV whose first line end is further in than this has no header line: it is refused."""
+_READ_ERRORS = (OSError, EOFError, zlib.error, zipfile.BadZipFile)  # a damaged file or compressed stream
 
 
 @dataclass(frozen=True)
@@ -201,6 +208,11 @@ def _choose_format(header: list[str], columns: Mapping[str, Any] | None, where: 
     if absent:
         raise InputError(f"{where}: column(s) {', '.join(absent)} not in the file's header",
                          details={"parameter": "columns"})
+    names = [h.strip() for h in header]
+    twice = sorted({c for c in fmt.columns.values() if names.count(c) > 1})
+    if twice:
+        raise InputError(f"{where}: column(s) {', '.join(twice)} appear more than once in the header; "
+                         "rename the copies (or map another column)", details={"parameter": "columns"})
     return fmt
 
 
@@ -217,15 +229,25 @@ def _is_text(t: pa.DataType) -> bool:
     return pa.types.is_string(t) or pa.types.is_large_string(t)
 
 
+def _text(arr: pa.Array) -> pa.Array:
+    """A column as text: pyarrow's cast, or each value's ``str`` for types it cannot cast (lists, structs)."""
+    if _is_text(arr.type):
+        return arr
+    try:
+        return pc.cast(arr, pa.string())
+    except (pa.ArrowInvalid, pa.ArrowNotImplementedError):  # also binary values that are not UTF-8
+        return pa.array([None if v is None else str(v) for v in arr.to_pylist()], type=pa.string())
+
+
 def _numeric(arr: pa.Array) -> tuple[np.ndarray, np.ndarray]:
     """Floats (NaN where empty) and a mask of present-but-not-numeric values."""
     n = len(arr)
     t = arr.type
     if pa.types.is_integer(t) or pa.types.is_floating(t) or pa.types.is_decimal(t) or pa.types.is_null(t):
-        return np.asarray(pc.cast(arr, pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64), \
-            np.zeros(n, dtype=bool)
-    if not _is_text(t):
-        arr = pc.cast(arr, pa.string())
+        # safe=False: integers beyond 2**53 become the nearest float (range checks reject them)
+        return np.asarray(pc.cast(arr, pa.float64(), safe=False).to_numpy(zero_copy_only=False),
+                          dtype=np.float64), np.zeros(n, dtype=bool)
+    arr = _text(arr)
     trimmed = pc.utf8_trim_whitespace(arr)
     try:
         return np.asarray(pc.cast(trimmed, pa.float64()).to_numpy(zero_copy_only=False), dtype=np.float64), \
@@ -280,14 +302,15 @@ def _times_ms(arr: pa.Array, time_format: str | None) -> np.ndarray:
 def _ms_of(ts: pd.Series) -> np.ndarray:
     """Unix ms (float, exact below 2**53) of a UTC datetime Series, NaN where NaT."""
     missing = ts.isna().to_numpy()
-    ms = (pd.DatetimeIndex(ts).as_unit("ns").asi8 // 1_000_000).astype(np.float64)
+    # in ms, not ns: years 1-9999 fit (ns overflows before 1678 and after 2262)
+    ms = pd.DatetimeIndex(ts).as_unit("ms").asi8.astype(np.float64)
     ms[missing] = np.nan
     return ms
 
 
 def _lookup(arr: pa.Array, table: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Case-insensitive lookup of text values: (index into table keys or -1, is_null, found)."""
-    text = arr if _is_text(arr.type) else pc.cast(arr, pa.string())
+    text = _text(arr)
     lower = pc.utf8_lower(pc.utf8_trim_whitespace(text))
     keys = list(table)
     idx = np.asarray(pc.fill_null(pc.index_in(lower, value_set=pa.array(keys)), -1).to_numpy(zero_copy_only=False),
@@ -460,18 +483,68 @@ def _open_streams(path: Path) -> Iterator[tuple[str, IO[bytes]]]:
         raise SourceError(f"cannot read {path}: {exc}") from exc
 
 
-def _header(stream: IO[bytes]) -> tuple[list[str], bytes]:
-    """The header's column names and the header line's bytes (the stream is left after it)."""
-    line = stream.readline()
-    if not line:
-        return [], b""
+class _Utf8Body(io.RawIOBase):
+    """The rows after the header: ``rest`` (already read) then the stream, invalid UTF-8 as U+FFFD.
+
+    pyarrow refuses a block with bytes that are not UTF-8 (and cannot hand
+    such a row to the invalid-row handler); replaced, the value fails its
+    column's parse and the row is counted like any other bad row.
+    """
+
+    def __init__(self, rest: bytes, stream: IO[bytes]) -> None:
+        super().__init__()
+        self._stream = stream
+        self._decoder = codecs.getincrementaldecoder("utf-8")("replace")
+        self._buf = self._decoder.decode(rest).encode("utf-8")
+        self._pos = 0
+        self._eof = False
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        while self._pos >= len(self._buf) and not self._eof:
+            chunk = self._stream.read(1 << 20)
+            if not chunk:
+                self._eof = True
+            self._buf = self._decoder.decode(chunk, final=not chunk).encode("utf-8")
+            self._pos = 0
+        n = min(len(b), len(self._buf) - self._pos)
+        b[:n] = self._buf[self._pos : self._pos + n]
+        self._pos += n
+        return n
+
+
+_LINE_END = re.compile(rb"\r\n|\r|\n")
+
+
+def _header(stream: IO[bytes]) -> tuple[list[str], IO[bytes]]:
+    """The header's column names and a stream of the rows after it.
+
+    The header ends at the first CR, LF or CRLF (files with CR line ends
+    too); it must be UTF-8 (else the file is not a text export).
+    """
+    data = b""
+    while True:
+        chunk = stream.read(64 << 10)
+        data += chunk
+        end = _LINE_END.search(data)
+        # a CR at the very end of what was read may be the first half of a CRLF
+        if (end and (end.end() < len(data) or end.group() != b"\r")) or not chunk:
+            break
+        if len(data) > MAX_HEADER_BYTES:
+            raise SourceError(f"no header line in the first {MAX_HEADER_BYTES} bytes: give a CSV whose first "
+                              "line names the columns")
+    line, rest = (data[: end.start()], data[end.end() :]) if end else (data, b"")
+    if not line and not rest:
+        return [], io.BytesIO(b"")
     try:
-        text = line.decode("utf-8-sig").rstrip("\r\n")
+        text = line.decode("utf-8-sig")
     except UnicodeDecodeError:
         raise SourceError(
             "not a text export (its first line is not UTF-8): give a CSV, a compressed CSV or a Parquet file"
         ) from None
-    return next(csv.reader([text])), line
+    return next(csv.reader([text]), []), io.BufferedReader(_Utf8Body(rest, stream), 1 << 20)
 
 
 def _csv_blocks(stream: IO[bytes], header: list[str], block_bytes: int, on_invalid: Any,
@@ -483,7 +556,8 @@ def _csv_blocks(stream: IO[bytes], header: list[str], block_bytes: int, on_inval
         reader = pacsv.open_csv(
             stream,
             read_options=pacsv.ReadOptions(column_names=names, block_size=block_bytes),
-            parse_options=pacsv.ParseOptions(invalid_row_handler=on_invalid),
+            # quoted values may hold line ends (one row, not two broken ones)
+            parse_options=pacsv.ParseOptions(invalid_row_handler=on_invalid, newlines_in_values=True),
             convert_options=pacsv.ConvertOptions(
                 include_columns=used, column_types={c: pa.string() for c in used}, null_values=NULL_STRINGS,
                 strings_can_be_null=True),
@@ -492,7 +566,17 @@ def _csv_blocks(stream: IO[bytes], header: list[str], block_bytes: int, on_inval
         if "Empty CSV file" in str(exc):
             return  # a header and no rows
         raise SourceError(f"cannot read the rows of the export: {exc}") from exc
-    yield from reader
+    while True:
+        try:
+            block = reader.read_next_batch()
+        except StopIteration:
+            return
+        except pa.ArrowInvalid as exc:
+            raise SourceError(
+                f"cannot read the rows of the export after the rows already read: {exc}; a row longer than "
+                f"the read block ({block_bytes} bytes) or a damaged file"
+            ) from exc
+        yield block
 
 
 def iter_export(
@@ -512,18 +596,30 @@ def iter_export(
         yield from _iter_parquet(p, columns, counter, source or str(p), block_bytes)
         return
     for name, stream in _open_streams(p):
-        src = source or name
-        header, _line = _header(stream)
-        if not header:
-            continue
-        fmt = _choose_format(header, columns, name)
-        norm = _Normaliser(fmt, counter, src)
-        invalid: list[str] = []
+        try:
+            yield from _iter_csv(name, stream, columns, counter, source or name, block_bytes)
+        except _READ_ERRORS as exc:
+            raise SourceError(
+                f"cannot read {name}: {exc}; the file is damaged or not in the format its name says "
+                "(rows before the damage were read and counted)"
+            ) from exc
 
-        def on_invalid(row: pacsv.InvalidRow, _acc: list[str] = invalid) -> str:
-            _acc.append(row.text)
-            return "skip"
 
+def _iter_csv(name: str, stream: IO[bytes], columns: Mapping[str, Any] | None, counter: RejectCounter,
+              src: str, block_bytes: int) -> Iterator[ExportResult]:
+    """The blocks of one CSV stream (one file, or one member of a zip)."""
+    header, stream = _header(stream)
+    if not header:
+        return
+    fmt = _choose_format(header, columns, name)
+    norm = _Normaliser(fmt, counter, src)
+    invalid: list[str] = []
+
+    def on_invalid(row: pacsv.InvalidRow, _acc: list[str] = invalid) -> str:
+        _acc.append(row.text)
+        return "skip"
+
+    try:
         for block in _csv_blocks(stream, header, block_bytes, on_invalid, fmt):
             result = norm(block)
             if invalid:
@@ -533,26 +629,38 @@ def iter_export(
                 result.rejected += len(invalid)
                 invalid.clear()
             yield result
-        if invalid:  # malformed rows after the last block
-            for text in invalid:
-                counter.add(Reason.MALFORMED_ROW, text, source=src)
-            yield ExportResult(empty_frame(POSITION_COLUMNS), empty_frame(STATIC_COLUMNS), len(invalid), 0,
-                               len(invalid), fmt.name)
-            invalid.clear()
+    except Exception:
+        for text in invalid:  # rows read before the error are still counted
+            counter.add(Reason.MALFORMED_ROW, text, source=src)
+        raise
+    if invalid:  # malformed rows after the last block
+        for text in invalid:
+            counter.add(Reason.MALFORMED_ROW, text, source=src)
+        yield ExportResult(empty_frame(POSITION_COLUMNS), empty_frame(STATIC_COLUMNS), len(invalid), 0,
+                           len(invalid), fmt.name)
+        invalid.clear()
 
 
 def _iter_parquet(p: Path, columns: Mapping[str, Any] | None, counter: RejectCounter, src: str,
                   block_bytes: int) -> Iterator[ExportResult]:
     try:
         pf = pq.ParquetFile(p)
-    except (OSError, pa.ArrowInvalid) as exc:
+    except (OSError, pa.ArrowException) as exc:
         raise SourceError(f"cannot read {p} as Parquet: {exc}") from exc
     header = pf.schema_arrow.names
     fmt = _choose_format(header, columns, str(p))
     wanted = [c for c in fmt.columns.values() if c in header]
     norm = _Normaliser(fmt, counter, src)
     batch_rows = max(1024, block_bytes // 100)
-    for batch in pf.iter_batches(batch_size=batch_rows, columns=wanted):
+    batches = pf.iter_batches(batch_size=batch_rows, columns=wanted)
+    while True:
+        try:
+            batch = next(batches)
+        except StopIteration:
+            return
+        except (OSError, pa.ArrowException) as exc:
+            raise SourceError(f"cannot read {p} as Parquet: {exc}; the file is damaged "
+                              "(row groups before the damage were read and counted)") from exc
         yield norm(batch)
 
 

@@ -75,6 +75,7 @@ import json
 import math
 import sys
 import zipfile
+import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -90,7 +91,7 @@ from pyais.bit_vector import bit_vector
 from pyais.messages import MSG_CLASS, MessageType5, MessageType19, MessageType24PartB
 
 from ingest.errors import InputError, SourceError
-from ingest.records import MMSI_MAX, MMSI_MIN, Reason, RejectCounter, check_position
+from ingest.records import MAX_TIME_MS, MMSI_MAX, MMSI_MIN, Reason, RejectCounter, check_position
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS
 
 __all__ = [
@@ -107,8 +108,6 @@ __all__ = [
 EPOCH_MS_THRESHOLD = 100_000_000_000
 """An epoch at or above this is in milliseconds (1e11 s is the year 5138; 1e11 ms is 1973)."""
 
-MAX_TIME_MS = 253_402_300_799_999
-"""The last millisecond of the year 9999: later "times" are not times (and cannot be printed)."""
 
 POSITION_TYPES = frozenset({1, 2, 3, 18, 19, 27})
 STATIC_TYPES = frozenset({5, 19, 24})
@@ -273,7 +272,7 @@ def _pghp_ms(fields: list[str]) -> int:
 def _trailing_epoch_ms(tail: str) -> int | None:
     """The last comma field after the checksum when it is a unix time (USCG/AISHub)."""
     last = tail.rsplit(",", 1)[-1].strip()
-    if last.isdigit() and 9 <= len(last) <= 13:
+    if last.isascii() and last.isdigit() and 9 <= len(last) <= 13:  # isdigit alone takes "³" and "١"
         time_ms = epoch_to_ms(float(last))
         return time_ms if time_ms <= MAX_TIME_MS else None
     return None
@@ -979,8 +978,13 @@ def iter_lines(path: str | Path) -> Iterator[str]:
                 for member in sorted(archive.namelist()):
                     if member.endswith("/"):
                         continue
-                    with archive.open(member) as raw:
-                        yield from _open_text(raw)  # type: ignore[arg-type]
+                    try:
+                        with archive.open(member) as raw:
+                            yield from _open_text(raw)  # type: ignore[arg-type]
+                    except (OSError, EOFError, zlib.error, zipfile.BadZipFile) as exc:
+                        raise SourceError(
+                            f"cannot read {member!r} in {str(p)!r}: {exc}; the archive is damaged"
+                        ) from exc
             return
         else:
             stream = p.open("r", encoding="ascii", errors="replace", newline=None)
@@ -991,7 +995,7 @@ def iter_lines(path: str | Path) -> Iterator[str]:
     try:
         with stream:
             yield from stream
-    except (OSError, EOFError, zipfile.BadZipFile) as exc:
+    except (OSError, EOFError, zlib.error, zipfile.BadZipFile) as exc:
         raise SourceError(
             f"cannot read {str(p)!r}: {exc}; the file is damaged or not in the format its name says"
         ) from exc

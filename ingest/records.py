@@ -32,6 +32,10 @@ LON_NOT_AVAILABLE = 181.0
 SOG_NOT_AVAILABLE = 102.3
 COG_NOT_AVAILABLE = 360.0
 HEADING_NOT_AVAILABLE = 511.0
+MIN_TIME_MS = -62_135_596_800_000
+"""The first millisecond of the year 1 (unix ms): earlier "times" are not times."""
+MAX_TIME_MS = 253_402_300_799_999
+"""The last millisecond of the year 9999: later "times" are not times (and cannot be printed)."""
 
 
 class Reason(StrEnum):
@@ -178,7 +182,9 @@ def validate_position_frame(frame: pd.DataFrame) -> tuple[pd.DataFrame, pd.Serie
     missing). Returns the valid rows (sentinels mapped to NaN, ``mmsi`` and
     ``time_ms`` as int64) and, for the rejected rows, a Series of reasons
     indexed like ``frame``. The first failing rule names the reason, in the
-    order of :func:`check_position`.
+    order of :func:`check_position`. A time outside the years 1-9999
+    (:data:`MIN_TIME_MS`, :data:`MAX_TIME_MS`) is a ``bad_time``, like a
+    missing one.
     """
     n = len(frame)
     reason = np.full(n, "", dtype=object)
@@ -196,7 +202,7 @@ def validate_position_frame(frame: pd.DataFrame) -> tuple[pd.DataFrame, pd.Serie
     hdg = pd.to_numeric(frame["heading_deg"], errors="coerce").to_numpy(dtype=np.float64, na_value=np.nan)
 
     with np.errstate(invalid="ignore"):
-        mark(~np.isfinite(time_ms), Reason.BAD_TIME)
+        mark(~((time_ms >= MIN_TIME_MS) & (time_ms <= MAX_TIME_MS)), Reason.BAD_TIME)  # also NaN
         mark(~(np.isfinite(mmsi) & (mmsi >= MMSI_MIN) & (mmsi <= MMSI_MAX) & (mmsi == np.floor(mmsi))), Reason.BAD_MMSI)
         mark(np.isnan(lat) | np.isnan(lon) | (lat == LAT_NOT_AVAILABLE) | (lon == LON_NOT_AVAILABLE), Reason.NO_POSITION)
         mark(~((lat >= -90) & (lat <= 90)), Reason.LAT_OUT_OF_RANGE)
