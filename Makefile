@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup run test test-all bench lint typecheck check check-long browser clean audit
+.PHONY: setup run test test-all bench fuzz lint typecheck check check-long browser clean audit
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -41,6 +41,13 @@ bench: setup
 # latency per endpoint; fails when a criterion of tests/load/driver.py is not met.
 load: setup
 	$(BIN)/python -m tests.benchmarks.bench_load --duration 300 --strict
+
+# The long fuzz run of the ingest: FUZZ_COUNT malformed inputs (NMEA streams and files, CSV, Parquet);
+# the first failing input is written to var/fuzz/crashes (replay: python -m tests.fuzz --replay FILE).
+FUZZ_COUNT ?= 1000000
+FUZZ_JOBS  ?= 2
+fuzz: setup
+	$(BIN)/python -m tests.fuzz --count $(FUZZ_COUNT) --jobs $(FUZZ_JOBS)
 
 lint: setup
 	$(BIN)/ruff check service ingest tests
