@@ -47,6 +47,15 @@ Rules
   ``not_a_vessel`` and kept out, as their NMEA messages (types 4, 21, 9) are.
 * The rejects file keeps a rejected row's columns that the format uses (a
   row with the wrong number of fields: its whole text).
+* Lines may end in LF, CRLF or CR; quoted values may hold line ends and
+  commas. Bytes that are not UTF-8 become U+FFFD, so their row is counted
+  (as ``malformed_row`` when the value is a number), not the file refused.
+* A time outside the years 1-9999 is ``bad_time``.
+* A damaged file (a compressed stream, a zip member, a Parquet page) or a
+  row longer than the read block raises :class:`~ingest.errors.SourceError`;
+  the blocks before the damage were already yielded and counted. A column
+  the format uses that appears twice in the header is an
+  :class:`~ingest.errors.InputError`.
 * Statics: a clean row with a length (``Length`` > 0) gives a static record
   (``msg_type`` 0, only ``length_m``, ``name`` and ``ship_type`` known); a
   ship's repeated identical static values are emitted once per block.
@@ -81,8 +90,8 @@ from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
 FIELDS = ("time", "mmsi", "lat", "lon", "sog_knots", "cog_deg", "heading_deg", "length_m", "ship_class",
           "nav_status", "name", "ship_type")
 REQUIRED_FIELDS = ("time", "mmsi", "lat", "lon")
-NOT_A_VESSEL = "not_a_vessel"
-"""Reject reason for rows of base stations, AtoN, SAR aircraft (not in :class:`Reason` yet)."""
+NOT_A_VESSEL = str(Reason.NOT_A_VESSEL)
+"""Reject reason for rows of base stations, AtoN, SAR aircraft (``Reason.NOT_A_VESSEL``)."""
 
 NULL_STRINGS = ["", "None", "NULL", "null", "NaN", "nan", "NA", "N/A"]
 DEFAULT_BLOCK_BYTES = 32 << 20

@@ -956,7 +956,8 @@ def iter_lines(path: str | Path) -> Iterator[str]:
     (its files in name order, recursively) or ``-`` (stdin).
 
     Bytes that are not ASCII become U+FFFD, so such a line is rejected, not raised.
-    Raises :class:`SourceError` when a path cannot be opened.
+    Raises :class:`SourceError` when a path cannot be opened or a compressed
+    file (or zip member) is damaged; the lines before the damage were yielded.
     """
     if str(path) == "-":
         yield from _open_text(sys.stdin.buffer)

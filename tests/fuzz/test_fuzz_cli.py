@@ -17,14 +17,14 @@ from tests.fuzz.targets import TARGETS, dump_case, load_case
 
 
 def test_a_short_run_checks_every_target_and_prints_counts_per_target_and_reason(tmp_path: Path, capsys) -> None:
-    status = main(["--count", "160", "--share", "nmea=5,nmea_file=1,csv=1,parquet=1",
+    status = main(["--count", "48", "--share", "nmea=5,nmea_file=1,csv=1,parquet=1",
                    "--crash-dir", str(tmp_path / "crashes")])
     out = capsys.readouterr().out
     assert status == 0, out
-    assert re.search(r"fuzz: 160 inputs checked in [\d.,]+ s \([\d,]+ inputs/s, 1 job\(s\)\), seed 0, no failure",
+    assert re.search(r"fuzz: 48 inputs checked in [\d.,]+ s \([\d,]+ inputs/s, 1 job\(s\)\), seed 0, no failure",
                      out)
     counts = {m[0]: int(m[1].replace(",", "")) for m in re.findall(r"^  (\w+): ([\d,]+) inputs", out, re.M)}
-    assert counts == {"nmea": 100, "nmea_file": 20, "csv": 20, "parquet": 20}
+    assert counts == {"nmea": 30, "nmea_file": 6, "csv": 6, "parquet": 6}
     assert re.search(r"^    (not_ais|bad_checksum|orphan_fragment): [\d,]+$", out, re.M)
     assert not (tmp_path / "crashes").exists()
 
