@@ -520,7 +520,8 @@ def summary(report: LoadReport) -> str:
             cpu.append((main[-1].worker.cpu_s - main[0].worker.cpu_s) / span_s)
         tenths = [main[min(len(main) - 1, k * len(main) // 10)] for k in range(10)] + [main[-1]]
         lines.append("server RSS MiB at each tenth of the main phase: "
-                     + " ".join(f"{s.server.rss_kib / 1024:.0f}" for s in tenths))
+                     + " ".join(f"{s.server.rss_kib / 1024:.0f}" for s in tenths)
+                     + "; worker: " + " ".join(f"{s.worker.rss_kib / 1024:.0f}" for s in tenths if s.worker))
         lines.append("CPU over the main phase: server " + ", worker ".join(f"{100 * c:.0f} %" for c in cpu)
                      + " of one core")
         lines.append(f"server RSS mean {np.mean(first):.1f} -> {np.mean(second):.1f} MiB (first/second half, "

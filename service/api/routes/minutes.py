@@ -117,7 +117,7 @@ async def list_minutes(
                         t1 or (utc(hi) + MINUTE if hi else None), api.max_range_days, stored=True)
         rows = db.iter_minutes(ctx.engine, area, start=t0, end=t1, after=after, chunk=api.max_page_size, limit=limit)
         return StreamingResponse(
-            _csv(rows),
+            _csv(rows, every=api.max_page_size),
             media_type="text/csv; charset=utf-8",
             headers={"Content-Disposition": f'attachment; filename="{area}-minutes.csv"'},
         )
@@ -137,7 +137,13 @@ async def list_minutes(
     return JSONBytes(await ctx.cache.get(("minutes", area, t0, t1, after, size), page))
 
 
-def _csv(rows: Iterator[tuple]) -> Iterator[str]:
+def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:
+    """CSV text in pieces of ``every`` rows: one piece per page the store is read in.
+
+    Starlette runs each step of a sync iterator in a worker thread; under load
+    every step waits for a thread and for the event loop, so fewer, larger
+    pieces answer sooner (one piece for a day of minutes).
+    """
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(db.MINUTE_COLUMNS)
@@ -145,7 +151,7 @@ def _csv(rows: Iterator[tuple]) -> Iterator[str]:
     for m, d, ln, ns, nm in rows:
         writer.writerow((utc(m).isoformat(), repr(float(d)), repr(float(ln)), ns, nm))
         n += 1
-        if n % 1000 == 0:
+        if n % every == 0:
             yield buf.getvalue()
             buf.seek(0)
             buf.truncate()
