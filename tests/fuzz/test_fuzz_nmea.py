@@ -15,6 +15,8 @@ from ingest.records import Reason
 from tests.fuzz import corpus
 from tests.fuzz.conftest import FUZZ
 from tests.fuzz.invariants import (
+    DECODER_REASONS,
+    EXPORT_REASONS,
     FRAMING,
     InvariantError,
     RejectsTap,
@@ -48,6 +50,12 @@ def test_damaged_log_files_are_read_or_refused_with_a_source_error(case) -> None
             run_nmea_file(case, Path(tmp) / "input", tap)
         finally:
             tap.close()
+
+
+def test_the_reasons_the_checks_allow_are_all_in_the_vocabulary() -> None:
+    vocabulary = {str(r) for r in Reason}
+    assert DECODER_REASONS <= vocabulary and EXPORT_REASONS <= vocabulary
+    assert "late" not in DECODER_REASONS | EXPORT_REASONS  # the live pipeline's, never a decoder's or reader's
 
 
 def _stream(lines: list[str]) -> NmeaCase:
