@@ -400,8 +400,8 @@ def problems(report: LoadReport) -> list[str]:
     1. no 5xx, indeed no status but 200, and no transport error or timeout, on any endpoint
        (client side), and no 5xx in the server's own ``deci_http_requests``;
     2. every endpoint of :data:`tests.load.clients.KINDS` was asked;
-    3. the feeder achieved the target rate within 5 % over the main phase; the worker read every
-       line sent, closed as many minutes as the store holds live ones, and was at most
+    3. the feeder achieved the target rate within 5 % over the main phase; the worker exited 0, read
+       every line sent, closed as many minutes as the store holds live ones, and was at most
        ``WORKER_BEHIND_MAX_MINUTES`` behind the feed time when the main phase ended;
     4. each SSE / WebSocket subscriber passes :func:`feed_problems`;
     5. memory flat: mean server RSS of the main phase's second half <= (1 + RSS_GROWTH_MAX) x the first
@@ -425,6 +425,8 @@ def problems(report: LoadReport) -> list[str]:
         out.append(f"endpoints never answered: {sorted(set(KINDS) - asked)}")
     if report.rate_main < (1 - RATE_TOLERANCE) * cfg.rate_per_s:
         out.append(f"feed rate {report.rate_main:.0f} lines/s < {cfg.rate_per_s:.0f} - 5 %")
+    if report.worker_exit != 0:
+        out.append(f"deci ingest exited with {report.worker_exit}")
     if report.worker.get("lines") != report.lines_sent:
         out.append(f"worker read {report.worker.get('lines')} lines of {report.lines_sent} sent")
     if report.worker.get("minutes_closed") != report.live_minutes:
