@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup run test test-all bench fuzz lint typecheck check check-long browser clean audit
+.PHONY: setup run test test-all bench load fuzz lint typecheck check check-long browser clean audit
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
