@@ -151,8 +151,9 @@ class StoreCollector(Collector):
                     reasons.update({str(k): int(v) for k, v in json.loads(text).items()})
                 except (ValueError, TypeError, AttributeError):
                     reasons["unreadable_rejects_json"] += 1
+            newest: list[tuple[Any, Any]]
             if self.areas is None:
-                newest = conn.execute(select(m.area, func.max(m.minute)).group_by(m.area)).all()
+                newest = [tuple(r) for r in conn.execute(select(m.area, func.max(m.minute)).group_by(m.area))]
             else:
                 found = ((a, conn.execute(select(func.max(m.minute)).where(m.area == a)).scalar())
                          for a in self.areas)
