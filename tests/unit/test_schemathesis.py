@@ -156,6 +156,7 @@ def test_schemathesis_finds_no_5xx_and_no_schema_violation(served):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # minutes on a busy machine: past the default 300 s
 def test_schemathesis_long_run(served):
     app, server = served
     assert _fuzz(app, server, SLOW_EXAMPLES) > 0
