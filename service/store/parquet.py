@@ -17,7 +17,9 @@ to a hidden temporary file in the same folder, flushed to disk and moved over
 the old file with :func:`os.replace`. A reader opens either the old or the new
 file, never a partial one, and files are never deleted, so a listed file can
 always be opened. Writers of one (table, area) are serialised by an advisory
-file lock, so two processes never lose each other's rows.
+file lock, so two processes never lose each other's rows. A temporary file
+left by a writer killed before its rename (hidden, so no reader lists it) is
+removed by the next write of its day.
 
 A day file that cannot be read back as this schema (truncated, random bytes,
 another program's file, a foreign schema) is never deleted and never merged:
@@ -223,6 +225,11 @@ class ParquetStore:
             new = pa.concat_tables([old, new])
         merged = new.take(_last_per_key(new, KEYS[table]))
         path.parent.mkdir(parents=True, exist_ok=True)
+        # Writers of this (table, area) hold its lock, so a temporary file of this day found now
+        # was left by a writer that was killed (SIGKILL, power loss) before its rename: remove it.
+        for stale in path.parent.glob(f".{path.name}.*.tmp"):
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
         try:
             with open(tmp, "wb") as fh:

@@ -33,9 +33,11 @@ import pytest
 from ingest.nmea import line_time_ms
 from ingest.simulate import simulate
 from service.settings import load_settings
+from service.store.parquet import ParquetStore
 from service.store.schema import KEYS
 from service.worker import backfill
 from tests.integration.test_backfill_resume import make_export, months_done
+from tests.unit.test_store_roundtrip import minutes_frame, open_store
 
 PROJECT = Path(__file__).resolve().parents[2]
 MESSINA_BBOX = [15.45, 37.90, 15.80, 38.35]
@@ -119,9 +121,9 @@ def sql_tables(db: Path) -> dict[str, pd.DataFrame]:
 def parquet_table(root: Path, table: str) -> pd.DataFrame:
     """Every file of one Parquet table, each opened on its own, with the checks of a reader.
 
-    Every day file opens; a key occurs once in a file and once over all files; anything else in
-    the folders is hidden (a name starting with ``.``), so that neither this store's reader nor
-    ``pyarrow.dataset`` picks it up; and ``pyarrow.dataset`` reads exactly the day files' rows.
+    Every day file opens; a key occurs once in a file and once over all files; nothing else is in
+    the folders (no temporary file of a killed write); and ``pyarrow.dataset`` reads exactly the
+    day files' rows.
     """
     base = root / table
     frames, leftovers = [], []
@@ -132,7 +134,9 @@ def parquet_table(root: Path, table: str) -> pd.DataFrame:
         frame = pq.read_table(path).to_pandas()
         assert not frame.duplicated(list(KEYS[table])).any(), f"{path}: a key occurs twice"
         frames.append(frame)
-    assert all(p.name.startswith(".") for p in leftovers), f"visible leftovers: {leftovers}"
+    # a write killed before its rename leaves a hidden temporary file; the rewrite of its day after
+    # the restart removes it
+    assert not leftovers, f"left in the dataset: {leftovers}"
     assert frames, f"no Parquet file under {base}"
     rows = pd.concat(frames, ignore_index=True)
     assert not rows.duplicated(list(KEYS[table])).any(), f"{table}: a key occurs in two files"
@@ -337,3 +341,23 @@ def test_backfill_killed_at_random_points_ends_equal_to_an_uninterrupted_run(tmp
 @pytest.mark.parametrize("seed", SLOW_SEEDS)
 def test_backfill_killed_many_times_ends_equal_to_an_uninterrupted_run(tmp_path, backfill_reference, seed):
     _kill_backfill(tmp_path, backfill_reference, seed, max_kills=4)
+
+
+# --------------------------------------------------------------------------- the store's part
+
+
+def test_a_temporary_file_of_a_killed_write_is_removed_by_the_next_write_of_its_day(tmp_path):
+    store = ParquetStore(tmp_path / "pq")
+    with open_store(tmp_path) as s:
+        rows = s._prepare_minutes(minutes_frame("messina", "2018-01-01", 30))
+    store.write("minutes", rows.iloc[:10])
+    day = tmp_path / "pq" / "minutes" / "area=messina" / "month=2018-01" / "2018-01-01.parquet"
+    stale = day.with_name(f".{day.name}.4242.0123abcd.tmp")  # what a SIGKILL before the rename leaves
+    stale.write_bytes(b"PAR1 half a file")
+    other_day = day.with_name(".2018-01-02.parquet.4242.0123abcd.tmp")
+    other_day.write_bytes(b"PAR1")
+    assert len(pads.dataset(tmp_path / "pq" / "minutes", format="parquet", partitioning="hive").files) == 1
+    store.write("minutes", rows)
+    assert not stale.exists()
+    assert other_day.exists()  # another day's: removed when that day is written
+    assert pq.read_table(day).num_rows == 30
