@@ -217,9 +217,12 @@ def run_with_kills(cmd: list[str], rng: np.random.Generator, *, kills: int, prog
     return log
 
 
-def assert_killed_mid_run(log: list[dict[str, object]], total: int) -> None:
-    mid = [k for k in log if k.get("killed") and 0 < int(k["after"]) < total]  # type: ignore[call-overload]
+def assert_killed_mid_run(log: list[dict[str, object]], total: int, what: str) -> None:
+    kills = [k for k in log if k.get("killed")]
+    mid = [k for k in kills if 0 < int(k["after"]) < total]  # type: ignore[call-overload]
     assert mid, f"no kill landed mid-run: {log}"
+    print(f"{what}: {len(kills)} SIGKILL(s) at " + ", ".join(f"{k['mode']} (stored {k['after']}/{total})"
+                                                          for k in kills))
 
 
 # --------------------------------------------------------------------------- live worker
@@ -276,7 +279,7 @@ def _kill_live(tmp_path: Path, reference: dict[str, object], seed: int, max_kill
     log = run_with_kills(ingest_cmd(cfg, reference["feed"]), rng,  # type: ignore[arg-type]
                          kills=int(rng.integers(1, max_kills + 1)), progress=lambda: stored_minutes(db_of(folder)),
                          total=total, full_s=float(reference["full_s"]), jitter_s=0.1)  # type: ignore[arg-type]
-    assert_killed_mid_run(log, total)
+    assert_killed_mid_run(log, total, f"live seed {seed}")
     assert_same_stores(reference["expected"], store_contents(folder))  # type: ignore[arg-type]
 
 
@@ -325,7 +328,7 @@ def _kill_backfill(tmp_path: Path, reference: dict[str, object], seed: int, max_
                          kills=int(rng.integers(1, max_kills + 1)), progress=lambda: months_done(db_of(folder)),
                          total=EXPORT_MONTHS, full_s=float(reference["full_s"]),  # type: ignore[arg-type]
                          jitter_s=0.5)
-    assert_killed_mid_run(log, EXPORT_MONTHS)
+    assert_killed_mid_run(log, EXPORT_MONTHS, f"backfill seed {seed}")
     assert "already done" in str(log[-1]["stderr"])
     assert_same_stores(reference["expected"], store_contents(folder))  # type: ignore[arg-type]
 
