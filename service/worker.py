@@ -34,6 +34,7 @@ Batch (:func:`backfill`)
 
 from __future__ import annotations
 
+import functools
 import glob
 import hashlib
 import heapq
@@ -273,8 +274,9 @@ class LiveWorker:
 
     def _restore(self) -> None:
         marks = [self.pipeline.store.get_checkpoint(self.run_id, a.name)[0] for a in self.pipeline.areas]
-        if marks and all(m is not None for m in marks):
-            last = min(marks)
+        known = [m for m in marks if m is not None]
+        if marks and len(known) == len(marks):
+            last = min(known)
             nxt = int(pd.Timestamp(last).value // 1_000_000) + MINUTE_MS
             self.next_minute_ms = nxt
             self._resume_from_ms = nxt
@@ -817,6 +819,12 @@ def _to_ms(value: datetime | str | None) -> int | None:
     return ms // MINUTE_MS * MINUTE_MS
 
 
+def _month_done(on_month: Callable[[int, int], None], m0: int, m1: int, written: Future[None]) -> None:
+    """``on_month(m0, m1)`` once a month's write has succeeded (a failed one re-raises in the caller)."""
+    if written.exception() is None:
+        on_month(m0, m1)
+
+
 def backfill(
     settings: Settings,
     inputs: Sequence[str],
@@ -896,7 +904,7 @@ def backfill(
                                         label, m1, minutes, ships, month_stats(stats, m0, m1))
                 bar.update(1, rows=int(b - a), minutes=len(minutes))
                 if on_month is not None:
-                    pending.add_done_callback(lambda f, m0=m0, m1=m1: f.exception() or on_month(m0, m1))
+                    pending.add_done_callback(functools.partial(_month_done, on_month, m0, m1))
             if pending is not None:
                 pending.result()
         return report

@@ -106,7 +106,8 @@ def kind_of(exc: BaseException) -> str:
 def classify(exc: BaseException, *, what: str, where: str) -> StoreError:
     """A :class:`StoreError` for ``exc`` raised while doing ``what`` on ``where`` (a path or URL)."""
     kind = kind_of(exc)
-    filename = next((e.filename for e in _chain(exc) if getattr(e, "filename", None)), None)
+    names = (getattr(e, "filename", None) for e in _chain(exc))
+    filename = next((n for n in names if n), None)
     target = os.fspath(filename) if filename is not None else where
     first = (str(getattr(exc, "orig", None) or exc).splitlines() or [""])[0][:300]
     return StoreError(

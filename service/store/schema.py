@@ -28,6 +28,7 @@ dtypes of the frames the store reads back (the Parquet schemas in
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from typing import overload
 
 import pandas as pd
 from sqlalchemy import (
@@ -78,6 +79,10 @@ class UTCDateTime(TypeDecorator):
         return value.astimezone(UTC)
 
 
+@overload
+def utc_timestamp(value: None) -> None: ...
+@overload
+def utc_timestamp(value: datetime | pd.Timestamp | str) -> pd.Timestamp: ...
 def utc_timestamp(value: datetime | pd.Timestamp | str | None) -> pd.Timestamp | None:
     """``value`` as a UTC ``pandas.Timestamp`` (naive values are taken as UTC); ``None`` stays ``None``."""
     if value is None:

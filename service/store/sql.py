@@ -121,7 +121,7 @@ class SqlStore:
                 url, connect_args={"options": f"-c TimeZone=UTC -c lock_timeout={max(1, busy_ms)}"},
                 pool_pre_ping=True,
             )
-            self._insert = postgresql.insert
+            self._insert = postgresql.insert  # type: ignore[assignment]
         else:
             raise ConfigError(
                 f"store.database_url {safe_url!r}: only sqlite:/// and postgresql+psycopg:// are supported"
@@ -322,13 +322,15 @@ class SqlStore:
         sql = str(compiled)
         args: Any = [params[n] for n in compiled.positiontup or ()] if compiled.positional else params
         with self.engine.connect() as conn, conn.begin():
-            cursor = conn.connection.dbapi_connection.cursor()
+            dbapi = conn.connection.dbapi_connection
+            assert dbapi is not None  # a checked-out connection has its DB-API connection
+            cursor = dbapi.cursor()
             try:
                 cursor.execute(sql, args)
                 rows = cursor.fetchall()
             finally:
                 cursor.close()
-        return _frame(rows, dtypes)
+        return _frame(list(rows), dtypes)
 
     def _time_param(self, value: datetime | pd.Timestamp | str) -> str | datetime:
         ts = utc_timestamp(value)
@@ -385,7 +387,7 @@ def run_key(run_id: str) -> str:
     (SQLite does not check lengths). A longer name keeps its first characters
     and ends with 16 hex digits of its SHA-256, so distinct names stay distinct.
     """
-    width = schema.runs.c.run_id.type.length
+    width: int = getattr(schema.runs.c.run_id.type, "length", None) or 0
     if len(run_id) <= width:
         return run_id
     digest = hashlib.sha256(run_id.encode("utf-8")).hexdigest()[:16]
