@@ -4,8 +4,8 @@ Each run is killed one or more times at points drawn from a seeded RNG (either w
 hold a random number of minutes or months, plus a random delay, or after a random delay from
 start), restarted, and finally left to finish. Its stores must then equal those of an
 uninterrupted run of the same input: the same minutes, ships and ingest counters in SQL (exact
-floats), every Parquet file readable by pyarrow with one row per key, no temporary file a
-reader would pick up, and the Parquet rows equal to the uninterrupted run's.
+floats), every Parquet file readable by pyarrow with one row per key, no temporary file of a
+killed write left behind, and the Parquet rows equal to the uninterrupted run's.
 
 The default suite runs three seeds of each; ``--run-slow`` adds ``DECI_FAULT_RUNS`` (default 20)
 seeds of each with up to four kills per run.
