@@ -97,7 +97,8 @@ NULL_STRINGS = ["", "None", "NULL", "null", "NaN", "nan", "NA", "N/A"]
 DEFAULT_BLOCK_BYTES = 32 << 20
 MAX_HEADER_BYTES = 1 << 20
 """A CSV whose first line end is further in than this has no header line: it is refused."""
-_READ_ERRORS = (OSError, EOFError, zlib.error, zipfile.BadZipFile)  # a damaged file or compressed stream
+# a damaged file or compressed stream (NotImplementedError: a zip header naming an unknown compression method)
+_READ_ERRORS = (OSError, EOFError, zlib.error, zipfile.BadZipFile, NotImplementedError)
 
 
 @dataclass(frozen=True)
@@ -488,7 +489,7 @@ def _open_streams(path: Path) -> Iterator[tuple[str, IO[bytes]]]:
         else:
             with path.open("rb") as fh:
                 yield str(path), fh
-    except (OSError, zipfile.BadZipFile, EOFError) as exc:
+    except _READ_ERRORS as exc:
         raise SourceError(f"cannot read {path}: {exc}") from exc
 
 

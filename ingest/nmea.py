@@ -982,7 +982,8 @@ def iter_lines(path: str | Path) -> Iterator[str]:
                     try:
                         with archive.open(member) as raw:
                             yield from _open_text(raw)  # type: ignore[arg-type]
-                    except (OSError, EOFError, zlib.error, zipfile.BadZipFile) as exc:
+                    # NotImplementedError: a damaged header naming an unknown compression method
+                    except (OSError, EOFError, zlib.error, zipfile.BadZipFile, NotImplementedError) as exc:
                         raise SourceError(
                             f"cannot read {member!r} in {str(p)!r}: {exc}; the archive is damaged"
                         ) from exc
