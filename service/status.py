@@ -186,12 +186,13 @@ _board_lock = threading.Lock()
 
 
 def board(folder: Path | None = None, *, process: str | None = None) -> StatusBoard:
-    """The process-wide board; the first call with a ``folder`` sets where it is mirrored."""
+    """The process-wide board; a call with a ``folder`` (a worker starting) sets where it is mirrored."""
     global _board
     with _board_lock:
         if _board is None:
             _board = StatusBoard(folder, process=process)
-        elif folder is not None and _board.folder is None:
+        elif folder is not None and _board.folder != folder:
+            _board.close()  # the file in the old folder would go stale: remove it now
             _board.folder = folder
             if process:
                 _board.process = process
