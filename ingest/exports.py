@@ -655,9 +655,9 @@ def _iter_parquet(p: Path, columns: Mapping[str, Any] | None, counter: RejectCou
                   block_bytes: int) -> Iterator[ExportResult]:
     try:
         pf = pq.ParquetFile(p)
-    except (OSError, pa.ArrowException) as exc:
+        header = pf.schema_arrow.names
+    except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:  # damaged metadata: names not UTF-8
         raise SourceError(f"cannot read {p} as Parquet: {exc}") from exc
-    header = pf.schema_arrow.names
     fmt = _choose_format(header, columns, str(p))
     wanted = [c for c in fmt.columns.values() if c in header]
     norm = _Normaliser(fmt, counter, src)
