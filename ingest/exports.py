@@ -723,7 +723,10 @@ def sniff_header(path: str | Path) -> list[str]:
     """The header row of a CSV export (first CSV of a zip), for format checks."""
     p = Path(path)
     if p.suffix.lower() == ".parquet":
-        return list(pq.ParquetFile(p).schema_arrow.names)
+        try:
+            return list(pq.ParquetFile(p).schema_arrow.names)
+        except (OSError, pa.ArrowException, UnicodeDecodeError) as exc:
+            raise SourceError(f"cannot read {p} as Parquet: {exc}") from exc
     for _name, stream in _open_streams(p):
         header, _ = _header(stream)
         return header
