@@ -74,7 +74,7 @@ import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, cast
 
 import numpy as np
 import pandas as pd
@@ -482,7 +482,7 @@ def _open_streams(path: Path) -> Iterator[tuple[str, IO[bytes]]]:
                         yield f"{path}!{m}", fh
         elif suffix == ".gz":
             with gzip.open(path, "rb") as fh:
-                yield str(path), fh
+                yield str(path), cast(IO[bytes], fh)
         elif suffix == ".bz2":
             with bz2.open(path, "rb") as fh:
                 yield str(path), fh

@@ -83,7 +83,7 @@ from datetime import UTC, datetime
 from functools import reduce
 from operator import xor
 from pathlib import Path
-from typing import Any
+from typing import IO, Any, cast
 
 import numpy as np
 import pandas as pd
@@ -117,7 +117,7 @@ TYPE27_SOG_NOT_AVAILABLE = 63
 TYPE27_COG_NOT_AVAILABLE = 511
 
 
-def _field_position(cls: type, name: str) -> tuple[int, int]:
+def _field_position(cls: Any, name: str) -> tuple[int, int]:
     """(offset, width) of a field in pyais's declared layout of a message class."""
     for entry in cls.decoder_plan():
         if entry[0] == name:
@@ -744,6 +744,7 @@ class NmeaDecoder:
             if not self.keep_records:
                 self._reject(Reason.NO_TIME, raw, None)
             return
+        assert row is not None  # a timed report has its minute's row
         row[1] += 1
         cols = self._p_cols
         cols[0].append(time_ms)
@@ -823,6 +824,7 @@ class NmeaDecoder:
             if not self.keep_records:
                 self._reject(Reason.NO_TIME, raw, None)
             return
+        assert row is not None  # a timed report has its minute's row
         row[2] += 1
         for col, value in zip(
             self._s_cols,
@@ -947,8 +949,8 @@ def record_to_json(record: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------- files
 
 
-def _open_text(data: io.BufferedIOBase) -> io.TextIOWrapper:
-    return io.TextIOWrapper(data, encoding="ascii", errors="replace", newline=None)
+def _open_text(data: IO[bytes] | gzip.GzipFile | bz2.BZ2File) -> io.TextIOWrapper:
+    return io.TextIOWrapper(cast(Any, data), encoding="ascii", errors="replace", newline=None)
 
 
 def iter_lines(path: str | Path) -> Iterator[str]:
@@ -981,7 +983,7 @@ def iter_lines(path: str | Path) -> Iterator[str]:
                         continue
                     try:
                         with archive.open(member) as raw:
-                            yield from _open_text(raw)  # type: ignore[arg-type]
+                            yield from _open_text(raw)
                     # NotImplementedError: a damaged header naming an unknown compression method
                     except (OSError, EOFError, zlib.error, zipfile.BadZipFile, NotImplementedError) as exc:
                         raise SourceError(
