@@ -65,8 +65,7 @@ typecheck: setup
 check: lint typecheck test
 
 # The long versions as well: slow tests (fault runs, load for minutes) and a million fuzzed inputs.
-check-long: lint typecheck test-all
-	$(BIN)/python -m tests.fuzz --count 1000000
+check-long: lint typecheck test-all fuzz
 
 clean:
 	rm -rf $(VENV) var .pytest_cache
