@@ -16,7 +16,6 @@ import os
 import sqlite3
 import subprocess
 import sys
-import textwrap
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,6 +30,7 @@ from ingest.nmea import NmeaDecoder
 from ingest.simulate import simulate
 from service.settings import load_settings
 from service.worker import backfill
+from tests import config_files
 
 distributed = pytest.importorskip("dask.distributed", reason="dask is not installed: pip install 'deci[dask]'")
 
@@ -44,8 +44,8 @@ from service.distributed import (  # noqa: E402  (after the skip when dask is ab
 
 PROJECT = Path(__file__).resolve().parents[2]
 DECI = PROJECT / ".venv" / "bin" / "deci"
-MESSINA_BBOX = [15.45, 37.90, 15.80, 38.35]
-SOLENT_BBOX = [-1.60, 50.50, -0.70, 50.95]
+MESSINA_BBOX = config_files.MESSINA_BBOX
+SOLENT_BBOX = config_files.SOLENT_BBOX
 SEGMENTS = (  # (start, hours): traffic across a midnight, then across the month boundary
     (pd.Timestamp("2024-01-30T22:30Z"), 2.5),
     (pd.Timestamp("2024-01-31T23:00Z"), 1.5),
@@ -61,25 +61,10 @@ def ms(ts: pd.Timestamp) -> int:
 
 
 def write_config(folder: Path) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "deci.toml"
-    path.write_text(textwrap.dedent(f"""
-        [ingest]
-        rejects_file = "{folder / 'rejects.jsonl'}"
-        [store]
-        data_dir = "{folder / 'var'}"
-        database_url = "sqlite:///{folder / 'var' / 'deci.sqlite'}"
-        [[areas]]
-        name = "messina"
-        bbox = {MESSINA_BBOX}
-        timezone = "Europe/Rome"
-        [[areas]]
-        name = "solent"
-        bbox = {SOLENT_BBOX}
-        timezone = "Europe/London"
-        coord_mode = "local"
-    """), encoding="utf-8")
-    return path
+    return config_files.write_config(
+        folder, [config_files.MESSINA, {**config_files.SOLENT, "coord_mode": "local"}],
+        ingest={"rejects_file": folder / "rejects.jsonl"},
+    )
 
 
 def traffic(bbox: list[float], seed: int, **options: float) -> Iterator[tuple[int, str]]:

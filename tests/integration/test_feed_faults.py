@@ -16,7 +16,6 @@ import json
 import re
 import socket
 import sqlite3
-import textwrap
 import threading
 import time
 import tracemalloc
@@ -34,13 +33,14 @@ from service import status
 from service.api.app import create_app
 from service.settings import load_settings
 from service.worker import backfill, run_live
+from tests import config_files
 from tests.api_helpers import TestClient
 from tests.integration.test_sources_network import ScriptedServer
 from tests.unit.test_sources import drain
 
 pytestmark = pytest.mark.timeout(120)
 
-MESSINA_BBOX = [15.45, 37.90, 15.80, 38.35]
+MESSINA_BBOX = config_files.MESSINA_BBOX
 MINUTE_MS = 60_000
 FEED_MINUTES = 14
 OUTAGE = (6, 8)
@@ -173,20 +173,7 @@ def feed() -> dict[str, object]:
 
 
 def write_config(folder: Path) -> Path:
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "deci.toml"
-    path.write_text(textwrap.dedent(f"""
-        [store]
-        data_dir = "{folder / 'var'}"
-        database_url = "sqlite:///{folder / 'var' / 'deci.sqlite'}"
-        [api]
-        live_fresh_s = 7200
-        [[areas]]
-        name = "messina"
-        bbox = {MESSINA_BBOX}
-        timezone = "Europe/Rome"
-    """), encoding="utf-8")
-    return path
+    return config_files.write_config(folder, api={"live_fresh_s": 7200})
 
 
 def sql(db: Path, query: str) -> pd.DataFrame:

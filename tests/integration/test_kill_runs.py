@@ -19,7 +19,6 @@ import signal
 import sqlite3
 import subprocess
 import sys
-import textwrap
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -36,12 +35,12 @@ from service.settings import load_settings
 from service.store.parquet import ParquetStore
 from service.store.schema import KEYS
 from service.worker import backfill
+from tests import config_files
 from tests.integration.test_backfill_resume import make_export, months_done
 from tests.unit.test_store_roundtrip import minutes_frame, open_store
 
 PROJECT = Path(__file__).resolve().parents[2]
-MESSINA_BBOX = [15.45, 37.90, 15.80, 38.35]
-NORTH_BBOX = [15.45, 38.10, 15.80, 38.35]
+MESSINA_BBOX = config_files.MESSINA_BBOX
 START_MS = 1_514_764_800_000  # 2018-01-01T00:00Z
 FEED_MINUTES = 60
 FEED_SHIPS = 15
@@ -64,22 +63,8 @@ SQL_QUERIES = {
 
 def write_config(folder: Path) -> Path:
     """Two overlapping areas, so that a kill can fall between their checkpoints."""
-    folder.mkdir(parents=True, exist_ok=True)
-    path = folder / "deci.toml"
-    path.write_text(textwrap.dedent(f"""
-        [store]
-        data_dir = "{folder / 'var'}"
-        database_url = "sqlite:///{folder / 'var' / 'deci.sqlite'}"
-        [[areas]]
-        name = "messina"
-        bbox = {MESSINA_BBOX}
-        timezone = "Europe/Rome"
-        [[areas]]
-        name = "messina-north"
-        bbox = {NORTH_BBOX}
-        timezone = "Europe/Rome"
-    """), encoding="utf-8")
-    return path
+    north = {"name": "messina-north", "bbox": config_files.MESSINA_NORTH_BBOX, "timezone": "Europe/Rome"}
+    return config_files.write_config(folder, [config_files.MESSINA, north])
 
 
 def env() -> dict[str, str]:

@@ -20,7 +20,6 @@ import random
 import sqlite3
 import subprocess
 import sys
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -39,9 +38,10 @@ from service.settings import Settings, load_settings
 from service.store import open_store
 from service.store.queue import COMPONENT
 from service.worker import MINUTE_MS, LiveWorker, Pipeline, backfill
+from tests import config_files
 from tests.api_helpers import TestClient, assert_api_error
 
-MESSINA_BBOX = [15.45, 37.90, 15.80, 38.35]
+MESSINA_BBOX = config_files.MESSINA_BBOX
 AREA = "messina"
 SOURCE = "faults"
 TRAFFIC_MINUTES = 12
@@ -57,24 +57,9 @@ def write_config(tmp: Path, data_dir: Path, **store: object) -> Settings:
     """Settings of one area writing SQLite and Parquet under ``data_dir``; fast retries."""
     values = {"busy_timeout_s": 0.2, "retry_min_s": 0.05, "retry_max_s": 0.2, "down_after_s": 0.3,
               "min_free_mb": 0, **store}
-    extra = "\n".join(f"{k} = {str(v).lower() if isinstance(v, bool) else v}" for k, v in values.items())
-    path = tmp / "deci.toml"
-    path.write_text(textwrap.dedent(f"""
-        [store]
-        data_dir = "{data_dir}"
-        database_url = "sqlite:///{data_dir / 'deci.sqlite'}"
-        """) + extra + textwrap.dedent(f"""
-
-        [api]
-        live_fresh_s = 3600
-
-        [[areas]]
-        name = "{AREA}"
-        bbox = {MESSINA_BBOX}
-        timezone = "Europe/Rome"
-        coord_mode = "local"
-        """), encoding="utf-8")
-    return load_settings(path)
+    area = {"name": AREA, "bbox": MESSINA_BBOX, "timezone": "Europe/Rome", "coord_mode": "local"}
+    return load_settings(config_files.write_config(tmp, [area], data_dir=data_dir, store=values,
+                                                   api={"live_fresh_s": 3600}))
 
 
 @pytest.fixture(scope="module")
