@@ -97,11 +97,11 @@ from service.worker import (
     expand_inputs,
     export_mapping,
     merge_inputs,
-    month_stats,
     nmea_source,
     read_export_file,
     read_nmea_logs,
-    write_checkpointed_month,
+    store_faults_explained,
+    submit_month_write,
 )
 
 log = logging.getLogger("deci.distributed")
@@ -510,7 +510,7 @@ def backfill_distributed(
     report = BackfillReport()
     try:
         t_cluster = time.perf_counter()
-        with dask_client(scheduler, workers, connect_timeout_s) as client:
+        with store_faults_explained(report), dask_client(scheduler, workers, connect_timeout_s) as client:
             report.timings["cluster_s"] = time.perf_counter() - t_cluster
             t_read = time.perf_counter()
             with Progress(None, unit="file", desc="reading", enabled=progress) as bar:
@@ -533,14 +533,6 @@ def backfill_distributed(
         report.seconds = time.monotonic() - started
         if own_store:
             pipeline.store.close()
-
-
-def _after_write(on_month: Callable[[int, int], None], m0: int, m1: int) -> Callable[[ThreadFuture[None]], None]:
-    """A done-callback of a month's write: ``on_month(m0, m1)`` once it succeeded."""
-    def call(written: ThreadFuture[None]) -> None:
-        if written.exception() is None:
-            on_month(m0, m1)
-    return call
 
 
 def _compute_and_write(
@@ -617,13 +609,8 @@ def _compute_and_write(
                 month = todo_left.popleft()
                 minutes, ships = _month_frames(month)
                 month.results.clear()
-                if pending is not None:
-                    pending.result()  # re-raises a failed write here
-                pending = writer.submit(write_checkpointed_month, pipeline, report, run_id, files, done,
-                                        month.label, month.m1, minutes, ships,
-                                        month_stats(stats, month.m0, month.m1))
-                if on_month is not None:
-                    pending.add_done_callback(_after_write(on_month, month.m0, month.m1))
+                pending = submit_month_write(writer, pending, on_month, pipeline, report, run_id, files, done,
+                                             month.label, month.m0, month.m1, minutes, ships, stats)
 
         fill()
         write_ready()  # months with no report at all are written (empty) and checkpointed too

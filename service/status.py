@@ -77,6 +77,7 @@ class StatusBoard:
         self.process = process or f"pid{os.getpid()}"
         self._components: dict[str, ComponentStatus] = {}
         self._lock = threading.Lock()
+        self._write_lock = threading.Lock()  # one writer of the heartbeat file at a time
         self._write_failed = False
 
     def set(self, component: str, state: State | str, message: str = "", **details: Any) -> None:
@@ -117,7 +118,15 @@ class StatusBoard:
         return None if self.folder is None else self.folder / f"{self.process}.json"
 
     def flush(self) -> None:
-        """Write the heartbeat file now (also refreshes its age); never raises."""
+        """Write the heartbeat file now (also refreshes its age); never raises.
+
+        The source, the store queue and the heartbeat loop flush from their own threads: one
+        write at a time, so a reader never gets a file another thread is still writing.
+        """
+        with self._write_lock:
+            self._flush()
+
+    def _flush(self) -> None:
         path = self.path
         if path is None:
             return

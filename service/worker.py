@@ -34,6 +34,7 @@ Batch (:func:`backfill`)
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import glob
 import hashlib
@@ -434,7 +435,7 @@ class LiveWorker:
         # Stats of closed minutes stay an hour (late reports still add to them), and while they
         # wait for the store (their stored row is not there to add to), then go.
         oldest = self._queue.oldest_start_ms
-        forget_before = min(end_ms, end_ms if oldest is None else oldest) - 60 * MINUTE_MS
+        forget_before = (end_ms if oldest is None else oldest) - 60 * MINUTE_MS
         for m in [m for m in self._per_minute if m < forget_before]:
             del self._per_minute[m]
         self.status.close_latency_s.append(time.monotonic() - t0)
@@ -825,6 +826,37 @@ def _month_done(on_month: Callable[[int, int], None], m0: int, m1: int, written:
         on_month(m0, m1)
 
 
+def submit_month_write(
+    writer: ThreadPoolExecutor, pending: Future[None] | None, on_month: Callable[[int, int], None] | None,
+    pipeline: Pipeline, report: BackfillReport, run_id: str, files: Sequence[Path], done: set[str],
+    label: str, m0: int, m1: int, minutes: pd.DataFrame, ships: pd.DataFrame, stats: pd.DataFrame,
+) -> Future[None]:
+    """Hand a month to the writer thread once the previous one is written (its failure re-raised here).
+
+    At most one month waits to be written; ``on_month(m0, m1)`` is called after its checkpoint.
+    """
+    if pending is not None:
+        pending.result()
+    written = writer.submit(write_checkpointed_month, pipeline, report, run_id, files, done,
+                            label, m1, minutes, ships, month_stats(stats, m0, m1))
+    if on_month is not None:
+        written.add_done_callback(functools.partial(_month_done, on_month, m0, m1))
+    return written
+
+
+@contextlib.contextmanager
+def store_faults_explained(report: BackfillReport) -> Iterator[None]:
+    """Re-raise a storage fault of a backfill with what was written and how to go on."""
+    try:
+        yield
+    except StoreError as exc:
+        raise StoreError(
+            f"backfill stopped: {exc.message}. {report.months} month(s) of this run were written and "
+            "checkpointed; once the fault is fixed, rerun the same command: finished months are skipped",
+            kind=exc.kind, details={**exc.details, "months_written": report.months},
+        ) from exc
+
+
 def backfill(
     settings: Settings,
     inputs: Sequence[str],
@@ -865,55 +897,46 @@ def backfill(
     report = BackfillReport()
     rejects = RejectCounter(settings.ingest.rejects_file or None)
     try:
-        start_ms, end_ms = _to_ms(start), _to_ms(end)
-        if start_ms is not None and end_ms is not None and end_ms <= start_ms:
-            raise InputError("--to must be after --from", details={"parameter": "to"})
-        t_read = time.perf_counter()
-        with Progress(None, unit="file", desc="reading", enabled=progress) as bar:
-            explicit = frozenset(Path(i) for i in inputs if Path(i).is_file())
-            positions, statics, stats = read_inputs(files, settings, rejects, report, bar, explicit)
-        report.timings["read_s"] = time.perf_counter() - t_read
-        report.rejected = rejects.as_dict()
-        if positions.empty:
-            log.warning("backfill: the inputs hold no timed position report")
-            return report
-        t = positions["time_ms"].to_numpy(dtype=np.int64)
-        run_id = _run_id(files, pipeline, start_ms, end_ms)
-        _, state = pipeline.store.get_checkpoint(run_id, ALL_AREAS)
-        done = set(state.get("months", []))
-        months = backfill_months(t, start_ms, end_ms)
-        back = history_ms(pipeline.params)
-        # Month N is written by one writer thread while month N+1 is computed: the two cores
-        # overlap numpy work with SQLite/Parquet I/O. At most one month waits to be written, and a
-        # month is checkpointed only once it is in both stores.
-        pending: Future[None] | None = None
-        with Progress(len(months), unit="month", desc="backfill", enabled=progress) as bar, \
-                ThreadPoolExecutor(max_workers=1, thread_name_prefix="deci-store") as writer:
-            for m0, m1 in months:
-                label = pd.Timestamp(m0, unit="ms", tz="UTC").strftime("%Y-%m")
-                if label in done:
-                    report.months_skipped += 1
-                    bar.update(1)
-                    continue
-                a, b = np.searchsorted(t, [m0 - back, m1], side="left")
-                st_until = statics.loc[statics["time_ms"].to_numpy() < m1] if not statics.empty else statics
-                minutes, ships = pipeline.compute(positions.iloc[a:b], st_until, m0, m1, report.timings)
+        with store_faults_explained(report):
+            start_ms, end_ms = _to_ms(start), _to_ms(end)
+            if start_ms is not None and end_ms is not None and end_ms <= start_ms:
+                raise InputError("--to must be after --from", details={"parameter": "to"})
+            t_read = time.perf_counter()
+            with Progress(None, unit="file", desc="reading", enabled=progress) as bar:
+                explicit = frozenset(Path(i) for i in inputs if Path(i).is_file())
+                positions, statics, stats = read_inputs(files, settings, rejects, report, bar, explicit)
+            report.timings["read_s"] = time.perf_counter() - t_read
+            report.rejected = rejects.as_dict()
+            if positions.empty:
+                log.warning("backfill: the inputs hold no timed position report")
+                return report
+            t = positions["time_ms"].to_numpy(dtype=np.int64)
+            run_id = _run_id(files, pipeline, start_ms, end_ms)
+            _, state = pipeline.store.get_checkpoint(run_id, ALL_AREAS)
+            done = set(state.get("months", []))
+            months = backfill_months(t, start_ms, end_ms)
+            back = history_ms(pipeline.params)
+            # Month N is written by one writer thread while month N+1 is computed: the two cores
+            # overlap numpy work with SQLite/Parquet I/O. At most one month waits to be written, and a
+            # month is checkpointed only once it is in both stores.
+            pending: Future[None] | None = None
+            with Progress(len(months), unit="month", desc="backfill", enabled=progress) as bar, \
+                    ThreadPoolExecutor(max_workers=1, thread_name_prefix="deci-store") as writer:
+                for m0, m1 in months:
+                    label = pd.Timestamp(m0, unit="ms", tz="UTC").strftime("%Y-%m")
+                    if label in done:
+                        report.months_skipped += 1
+                        bar.update(1)
+                        continue
+                    a, b = np.searchsorted(t, [m0 - back, m1], side="left")
+                    st_until = statics.loc[statics["time_ms"].to_numpy() < m1] if not statics.empty else statics
+                    minutes, ships = pipeline.compute(positions.iloc[a:b], st_until, m0, m1, report.timings)
+                    pending = submit_month_write(writer, pending, on_month, pipeline, report, run_id, files, done,
+                                                 label, m0, m1, minutes, ships, stats)
+                    bar.update(1, rows=int(b - a), minutes=len(minutes))
                 if pending is not None:
-                    pending.result()  # re-raises a failed write here
-                pending = writer.submit(write_checkpointed_month, pipeline, report, run_id, files, done,
-                                        label, m1, minutes, ships, month_stats(stats, m0, m1))
-                bar.update(1, rows=int(b - a), minutes=len(minutes))
-                if on_month is not None:
-                    pending.add_done_callback(functools.partial(_month_done, on_month, m0, m1))
-            if pending is not None:
-                pending.result()
-        return report
-    except StoreError as exc:
-        raise StoreError(
-            f"backfill stopped: {exc.message}. {report.months} month(s) of this run were written and "
-            "checkpointed; once the fault is fixed, rerun the same command: finished months are skipped",
-            kind=exc.kind, details={**exc.details, "months_written": report.months},
-        ) from exc
+                    pending.result()
+            return report
     finally:
         rejects.close()
         report.seconds = time.monotonic() - started

@@ -182,8 +182,9 @@ class ResultCache:
             old = self._items.pop(key, None)
             if old is not None:
                 self._bytes -= self._cost(old[1])
-            self._items[key] = (token, value)
-            self._bytes += self._cost(value)
+            if latest == token:  # a value computed across a write is served once, never cached
+                self._items[key] = (token, value)
+                self._bytes += self._cost(value)
             while self._items and (len(self._items) > self._size or self._bytes > self._max_bytes):
                 _, (_, dropped) = self._items.popitem(last=False)
                 self._bytes -= self._cost(dropped)

@@ -340,12 +340,17 @@ class SqlStore:
 
     def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict]:
         runs = schema.runs
+        key = run_key(run_id)
+        # A SQLite store written before names were cut holds a long name as it was.
+        keys = [key] if key == run_id else [key, run_id]
         with self.engine.connect() as conn:
-            row = conn.execute(
-                select(runs.c.checkpoint, runs.c.state).where(
-                    runs.c.run_id == run_key(run_id), runs.c.area == area
-                )
-            ).first()
+            row = None
+            for k in keys:
+                row = conn.execute(
+                    select(runs.c.checkpoint, runs.c.state).where(runs.c.run_id == k, runs.c.area == area)
+                ).first()
+                if row is not None:
+                    break
         if row is None:
             return None, {}
         return row.checkpoint, json.loads(row.state)

@@ -63,11 +63,15 @@ def readyz(ctx: Ctx) -> ReadyOut:
         raise NotReady("store not writable: " + "; ".join(f["message"] for f in folder_faults),
                        details={"store": folder_faults[0]["kind"], "data_dir": folder_faults,
                                 "components": comp_details})
-    writer = reported.get(STORE_COMPONENT)
-    if writer is not None and writer.state == "down":  # a worker cannot write (disk full, locked, ...)
-        raise NotReady(f"store down: {writer.message}",
-                       details={"store": writer.details.get("kind", "error"), "store_writer": writer.details,
-                                "components": comp_details})
+    down = [k for k, v in components.items() if v.state == "down"]
+    if down:  # a feed source that lost its server, a worker that cannot write (disk full, locked, ...)
+        writer = reported.get(STORE_COMPONENT)
+        store_kind = writer.details.get("kind", "error") if writer is not None and writer.state == "down" else "ok"
+        raise NotReady(
+            "down: " + "; ".join(f"{k} ({components[k].message})" for k in down),
+            details={"store": store_kind, "components": comp_details,
+                     **({"store_writer": writer.details} if store_kind != "ok" and writer is not None else {})},
+        )
     now = datetime.now(UTC)
     areas = {}
     for a in ctx.settings.areas:
@@ -79,13 +83,6 @@ def readyz(ctx: Ctx) -> ReadyOut:
         raise NotReady(
             f"live feed stale: no area has a minute closed within api.live_fresh_s = "
             f"{ctx.settings.api.live_fresh_s:g} s",
-            details={"store": "ok", "areas": {k: v.model_dump() for k, v in areas.items()},
-                     "components": comp_details},
-        )
-    down = [k for k, v in components.items() if v.state == "down"]
-    if down:
-        raise NotReady(
-            "down: " + "; ".join(f"{k} ({components[k].message})" for k in down),
             details={"store": "ok", "areas": {k: v.model_dump() for k, v in areas.items()},
                      "components": comp_details},
         )
