@@ -125,7 +125,19 @@ class WriteQueue:
         return self._pending[0].start_ms if self._pending else None
 
     def put(self, batch: Batch) -> None:
-        """Queue a batch (written by the next :meth:`flush` that is due)."""
+        """Queue a batch (written by the next :meth:`flush` that is due).
+
+        A batch's stats rows supersede the same ``(source, minute)`` rows of the batch before
+        it (each close rewrites the counts of the minutes still open to late reports), so those
+        are dropped here: during a long fault each minute's counts are held once, not once per
+        waiting batch.
+        """
+        prev = self._pending[-1] if self._pending else None
+        if prev is not None and prev.stats is not None and batch.stats is not None:
+            keys = ["source", "minute"]
+            newer = pd.MultiIndex.from_frame(batch.stats[keys])
+            old = prev.stats
+            prev.stats = old.loc[~pd.MultiIndex.from_frame(old[keys]).isin(newer)]
         self._pending.append(batch)
         self.pending_minutes += batch.n_minutes
         if self.error is not None:  # keep the board's count current between retries
