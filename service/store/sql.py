@@ -48,6 +48,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Connection, make_url
 
 from ingest.errors import ConfigError, InputError
+from service.settings import redact_url
 from service.store import schema
 from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, utc_timestamp
 
@@ -97,8 +98,7 @@ class SqlStore:
     def __init__(self, url: str, *, create: bool = True, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> None:
         parsed = make_url(url)
         self.url = url
-        safe_url = parsed.render_as_string(hide_password=True)  # messages never carry the password
-        self.safe_url = safe_url
+        safe_url = self.safe_url = redact_url(url)  # messages never carry the password
         busy_ms = max(0, int(round(busy_timeout_s * 1000)))
         self.dialect = parsed.get_backend_name()
         if self.dialect == "sqlite":
@@ -147,7 +147,7 @@ class SqlStore:
         return self.engine.connect().execution_options(sqlite_begin="IMMEDIATE")
 
     def _check_schema(self, create: bool) -> None:
-        safe_url = make_url(self.url).render_as_string(hide_password=True)
+        safe_url = self.safe_url
         with self._writer() as conn, conn.begin():
             if self.dialect == "postgresql":
                 conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({_PG_ADVISORY_KEY})")
