@@ -11,7 +11,7 @@ from sqlalchemy import Engine
 from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
-from service.api.db import ResultCache, StoreVersion
+from service.api.db import ResultCache, StoreVersion, area_span
 from service.api.feed import FeedHub
 from service.settings import AreaSettings, Settings
 
@@ -35,6 +35,11 @@ class ApiContext:
             known = ", ".join(self._areas) or "(none configured)"
             raise NotFound(f"unknown area {name!r}; configured areas: {known}", details={"area": name})
         return found
+
+    async def stored_span(self, area: str) -> tuple[Any, Any]:
+        """First and last stored minute of ``area`` (``(None, None)`` when none), cached per store version."""
+        span = await self.cache.get(("span", area), lambda: area_span(self.engine, [area]))
+        return span.get(area, (None, None))
 
     @cached_property
     def geometries(self) -> dict[str, dict[str, Any]]:

@@ -12,7 +12,6 @@ from fastapi import Query
 
 from service import aggregates
 from service.api.context import AREA_PATH, Ctx
-from service.api.db import area_span
 from service.api.errors import invalid_parameter
 from service.api.params import check_month_range, check_order, iso, parse_date, parse_month
 from service.api.routes import api_router
@@ -44,9 +43,7 @@ async def _bounded_months(ctx: Ctx, area: str, timezone: str, m0: str | None, m1
     """Months ``m0..m1`` (open bounds: the area's stored months) within ``api.max_range_days``."""
     max_days = ctx.settings.api.max_range_days
     if m0 is None or m1 is None:
-        # cached per store version like the aggregates: a cached answer costs no query
-        span = await ctx.cache.get(("span", area), lambda: area_span(ctx.engine, [area]))
-        lo, hi = span.get(area, (None, None))
+        lo, hi = await ctx.stored_span(area)
         m0 = m0 or parse_month("start", iso(lo), timezone)
         m1 = m1 or parse_month("end", iso(hi), timezone)
     check_month_range("start", m0, "end", m1, max_days)

@@ -112,7 +112,7 @@ async def list_minutes(
         raise invalid_parameter("limit", f"{limit} is out of range; give 1..{api.max_page_size} (api.max_page_size)")
     if format == "csv":
         if t0 is None or t1 is None:  # an open CSV range is the stored span: bounded like any other
-            lo, hi = (await anyio.to_thread.run_sync(db.area_span, ctx.engine, [area])).get(area, (None, None))
+            lo, hi = await ctx.stored_span(area)
             check_range("start", t0 or (utc(lo) if lo else None), "end",
                         t1 or (utc(hi) + MINUTE if hi else None), api.max_range_days, stored=True)
         rows = db.iter_minutes(ctx.engine, area, start=t0, end=t1, after=after, chunk=api.max_page_size, limit=limit)
