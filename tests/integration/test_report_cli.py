@@ -23,6 +23,7 @@ from service import reports
 from service.api.app import create_app
 from service.settings import load_settings
 from service.store import open_store
+from tests import config_files
 from tests.unit.test_reports import (
     AREA,
     TZ,
@@ -37,20 +38,7 @@ PROJECT_ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture
 def store_config(tmp_path):
-    cfg = tmp_path / "deci.toml"
-    cfg.write_text(
-        f"""
-[store]
-data_dir = "{tmp_path / 'var'}"
-database_url = "sqlite:///{tmp_path / 'var' / 'deci.sqlite'}"
-
-[[areas]]
-name = "{AREA}"
-bbox = [15.45, 37.90, 15.80, 38.35]
-timezone = "{TZ}"
-""",
-        encoding="utf-8",
-    )
+    cfg = config_files.write_config(tmp_path, [{"name": AREA, "bbox": config_files.MESSINA_BBOX, "timezone": TZ}])
     settings = load_settings(cfg)
     minutes = make_minutes()
     with open_store(settings) as store:
@@ -153,20 +141,8 @@ def test_report_of_real_ais_matches_the_rows_and_the_backfill_counters(tmp_path)
 
     sample = ais_corpus("simpleais") / "sample.ais"
     db = tmp_path / "var" / "deci.sqlite"
-    cfg = tmp_path / "deci.toml"
-    cfg.write_text(
-        f"""
-[store]
-data_dir = "{tmp_path / 'var'}"
-database_url = "sqlite:///{db}"
-
-[[areas]]
-name = "socal"
-bbox = [-121.5, 32.0, -117.0, 34.6]
-timezone = "America/Los_Angeles"
-""",
-        encoding="utf-8",
-    )
+    socal = {"name": "socal", "bbox": [-121.5, 32.0, -117.0, 34.6], "timezone": "America/Los_Angeles"}
+    cfg = config_files.write_config(tmp_path, [socal])
     backfill = deci("backfill", "--config", str(cfg), "--no-progress", "--summary", str(tmp_path / "summary.json"),
                     str(sample), cwd=tmp_path)
     assert backfill.returncode == 0, backfill.stderr

@@ -19,6 +19,7 @@ from ingest.errors import InputError
 from service import reports
 from service.settings import load_settings
 from service.store import open_store
+from tests import config_files
 
 AREA = "messina"
 TZ = "Europe/Rome"
@@ -96,25 +97,9 @@ def make_stats() -> pd.DataFrame:
 
 @pytest.fixture
 def settings(tmp_path):
-    cfg = tmp_path / "deci.toml"
-    cfg.write_text(
-        f"""
-[store]
-data_dir = "{tmp_path / 'var'}"
-database_url = "sqlite:///{tmp_path / 'var' / 'deci.sqlite'}"
-
-[[areas]]
-name = "{AREA}"
-bbox = [15.45, 37.90, 15.80, 38.35]
-timezone = "{TZ}"
-
-[[areas]]
-name = "empty"
-bbox = [10.0, 40.0, 11.0, 41.0]
-""",
-        encoding="utf-8",
-    )
-    return load_settings(cfg)
+    areas = [{"name": AREA, "bbox": config_files.MESSINA_BBOX, "timezone": TZ},
+             {"name": "empty", "bbox": [10.0, 40.0, 11.0, 41.0]}]
+    return load_settings(config_files.write_config(tmp_path, areas))
 
 
 @pytest.fixture
