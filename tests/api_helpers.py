@@ -320,6 +320,29 @@ def utc_minutes(start: datetime, n: int) -> list[datetime]:
 # --------------------------------------------------------------------------- a real server
 
 
+def wait_healthy(base: str, proc: Any, *, timeout_s: float, output: Any = None) -> None:
+    """Poll ``base/healthz`` until it answers 200; fail if the server process ``proc`` ends or time runs out.
+
+    ``output()`` (optional) gives the server's output for the failure message.
+    """
+    import subprocess
+    import time
+
+    import httpx
+
+    assert isinstance(proc, subprocess.Popen)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        assert proc.poll() is None, output() if output is not None else f"server exited with {proc.returncode}"
+        try:
+            if httpx.get(base + "/healthz", timeout=1.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        assert time.monotonic() < deadline, f"{base} did not answer /healthz within {timeout_s:g} s"
+        time.sleep(0.1)
+
+
 def free_port() -> int:
     import socket
 

@@ -13,7 +13,7 @@ from datetime import UTC, datetime
 import httpx
 import pytest
 
-from tests.api_helpers import fill_store, pandas_monthly, simulated_minutes
+from tests.api_helpers import fill_store, pandas_monthly, simulated_minutes, wait_healthy
 
 START_TIMEOUT_S = 30.0
 AREA = "messina"
@@ -44,16 +44,7 @@ def server(tmp_path):
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
     base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + START_TIMEOUT_S
-    while True:
-        assert proc.poll() is None, proc.communicate()[1]
-        try:
-            if httpx.get(base + "/healthz", timeout=1.0).status_code == 200:
-                break
-        except httpx.TransportError:
-            pass
-        assert time.monotonic() < deadline, "server did not answer /healthz in time"
-        time.sleep(0.1)
+    wait_healthy(base, proc, timeout_s=START_TIMEOUT_S, output=lambda: proc.communicate()[1])
     try:
         yield base, proc, frame
     finally:

@@ -12,8 +12,6 @@ import os
 import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 
 import pytest
@@ -24,6 +22,7 @@ from service.api.app import create_app
 from service.settings import load_settings
 from service.store import open_store
 from tests import config_files
+from tests.api_helpers import wait_healthy
 from tests.unit.test_reports import (
     AREA,
     TZ,
@@ -107,15 +106,7 @@ def test_deci_report_from_a_running_server_matches_the_store(store_config, tmp_p
     )
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + 30
-        while True:
-            try:
-                with urllib.request.urlopen(base + "/healthz", timeout=1):
-                    break
-            except OSError:
-                if server.poll() is not None or time.monotonic() > deadline:
-                    pytest.fail("deci serve did not start: " + log_path.read_text()[-2000:])
-                time.sleep(0.1)
+        wait_healthy(base, server, timeout_s=30, output=lambda: log_path.read_text()[-2000:])
         via_api = deci("report", "--config", str(cfg), "--area", AREA, "--month", "2016-02", "--api", base,
                        "--out", str(tmp_path / "api"), cwd=tmp_path)
         assert via_api.returncode == 0, via_api.stderr

@@ -23,7 +23,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -41,6 +40,7 @@ from tests.api_helpers import (
     fill_store,
     free_port,
     simulated_minutes,
+    wait_healthy,
 )
 from tests.sql_scan import scan_source, scan_tree
 
@@ -395,16 +395,7 @@ def _serve(root: Path, url: str, env: dict[str, str], exercise) -> str:
                                  "--port", str(port)], cwd=root, env=env, stdout=log, stderr=subprocess.STDOUT)
     base = f"http://127.0.0.1:{port}"
     try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while True:
-            assert proc.poll() is None, log_path.read_text(encoding="utf-8")
-            try:
-                if httpx.get(base + "/healthz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "deci serve did not answer /healthz in time"
-            time.sleep(0.1)
+        wait_healthy(base, proc, timeout_s=START_TIMEOUT_S, output=lambda: log_path.read_text(encoding="utf-8"))
         exercise(base, port)
         proc.send_signal(signal.SIGINT)
         proc.wait(timeout=20)
