@@ -14,7 +14,7 @@ Examples
 from __future__ import annotations
 
 import math
-from typing import cast
+from typing import TypeVar, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -26,6 +26,27 @@ METRES_PER_NAUTICAL_MILE: float = 1852.0
 SECONDS_PER_HOUR: float = 3600.0
 
 ArrayLike = float | npt.ArrayLike
+
+MINUTE_MS: int = 60_000
+"""One minute in milliseconds: the snapshot step and the unit of every stored minute key."""
+
+HOUR_MS: int = 3_600_000
+DAY_MS: int = 86_400_000
+
+IntOrArray = TypeVar("IntOrArray", int, "npt.NDArray[np.int64]")
+
+
+def floor_minute_ms(time_ms: IntOrArray) -> IntOrArray:
+    """Start of the UTC minute holding ``time_ms`` (epoch milliseconds, int or int64 array).
+
+    Examples
+    --------
+    >>> floor_minute_ms(119_999)
+    60000
+    >>> floor_minute_ms(np.array([-1, 0, 60_000], dtype=np.int64)).tolist()
+    [-60000, 0, 60000]
+    """
+    return time_ms // MINUTE_MS * MINUTE_MS
 
 
 def metres_to_degrees(length_m: ArrayLike, *, earth_radius_m: float = EARTH_RADIUS_M):
