@@ -80,7 +80,7 @@ def _rel(path: Path) -> str:
         ("as docs/method.md §4.", ["4"]),
         ("the subsection docs/method.md §8.2 says", ["8.2"]),
         ("aggregates of docs/method.md\n§8 over the minutes", ["8"]),
-        ("see METHOD.md §5 and §7 of RFC 9110", []),
+        ("see method.md §5 (no docs/ path) and §7 of RFC 9110", []),
     ],
 )
 def test_citations_are_read_in_every_form_the_code_uses(text: str, want: list[str]) -> None:
