@@ -30,7 +30,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import numpy.typing as npt
@@ -186,12 +186,16 @@ class Area:
                 doc = json.loads(path.read_text(encoding="utf-8"))
             except FileNotFoundError:
                 raise InputError(f"GeoJSON file {path} not found", details={"parameter": "geojson"}) from None
-            except json.JSONDecodeError as exc:
+            except (json.JSONDecodeError, UnicodeDecodeError) as exc:
                 raise InputError(f"{path} is not valid JSON: {exc}", details={"parameter": "geojson"}) from None
+            except OSError as exc:
+                raise InputError(f"GeoJSON file {path} is not readable: {exc.strerror or exc}",
+                                 details={"parameter": "geojson"}) from None
         props: Mapping[str, Any] = {}
         kind = doc.get("type") if isinstance(doc, Mapping) else None
         if kind == "FeatureCollection":
-            feats = [f for f in doc.get("features", []) if (f.get("geometry") or {}).get("type") in
+            feats = [f for f in doc.get("features") or [] if isinstance(f, Mapping)
+                     and isinstance(f.get("geometry"), Mapping) and f["geometry"].get("type") in
                      ("Polygon", "MultiPolygon")]
             if len(feats) != 1:
                 raise InputError(
@@ -203,12 +207,16 @@ class Area:
             kind = "Feature"
         if kind == "Feature":
             props = doc.get("properties") or {}
+            props = props if isinstance(props, Mapping) else {}
             doc = doc.get("geometry") or {}
-            kind = doc.get("type")
+            kind = doc.get("type") if isinstance(doc, Mapping) else None
+        coords = doc.get("coordinates") if kind in ("Polygon", "MultiPolygon") else None
+        if kind in ("Polygon", "MultiPolygon") and not isinstance(coords, list | tuple):
+            raise InputError(f"{where}: the {kind} has no coordinates list", details={"parameter": "geojson"})
         if kind == "Polygon":
-            polygons: tuple[tuple[Any, ...], ...] = (tuple(doc["coordinates"]),)
+            polygons: tuple[tuple[Any, ...], ...] = (tuple(cast(Sequence[Any], coords)),)
         elif kind == "MultiPolygon":
-            polygons = tuple(tuple(p) for p in doc["coordinates"])
+            polygons = tuple(tuple(p) if isinstance(p, list | tuple) else (p,) for p in cast(Sequence[Any], coords))
         else:
             raise InputError(
                 f"{where}: expected a Polygon, MultiPolygon, Feature or FeatureCollection, got {kind!r}",

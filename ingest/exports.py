@@ -25,8 +25,9 @@ Anything else is read with a column mapping ``{our_field: file_column}``
 ship_class``, and optionally ``nav_status, name, ship_type``), the
 ``[ingest.columns]`` table of the config.
 
-Files may be ``.csv``, ``.parquet``, ``.csv.gz``, ``.csv.bz2`` or ``.zip``
-(every CSV member, in name order). :func:`iter_export` reads a block at a time
+Files may be ``.csv``, ``.parquet``, ``.csv.gz``, ``.csv.bz2``, ``.csv.xz`` or
+``.zip`` (every ``.csv``/``.txt`` member that is not hidden, in name order);
+opening and decompression are :mod:`ingest.files`'. :func:`iter_export` reads a block at a time
 (bounded memory); :func:`read_export` reads everything.
 
 Rules
@@ -63,18 +64,14 @@ Rules
 
 from __future__ import annotations
 
-import bz2
 import codecs
 import csv
-import gzip
 import io
 import re
-import zipfile
-import zlib
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from pathlib import Path
-from typing import IO, Any, cast
+from pathlib import Path, PurePosixPath
+from typing import IO, Any
 
 import numpy as np
 import pandas as pd
@@ -83,6 +80,7 @@ import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 import pyarrow.parquet as pq
 
+from ingest import files
 from ingest.errors import InputError, SourceError
 from ingest.records import Reason, RejectCounter, validate_position_frame
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
@@ -97,8 +95,8 @@ NULL_STRINGS = ["", "None", "NULL", "null", "NaN", "nan", "NA", "N/A"]
 DEFAULT_BLOCK_BYTES = 32 << 20
 MAX_HEADER_BYTES = 1 << 20
 """A CSV whose first line end is further in than this has no header line: it is refused."""
-# a damaged file or compressed stream (NotImplementedError: a zip header naming an unknown compression method)
-_READ_ERRORS = (OSError, EOFError, zlib.error, zipfile.BadZipFile, NotImplementedError)
+# a damaged file or compressed stream (ingest.files.READ_ERRORS)
+_READ_ERRORS = files.READ_ERRORS
 
 
 @dataclass(frozen=True)
@@ -468,29 +466,21 @@ class _Normaliser:
 # --------------------------------------------------------------------------- file access
 
 
+def _is_csv_member(name: str) -> bool:
+    return name.lower().endswith((".csv", ".txt")) and not files.is_hidden(PurePosixPath(name))
+
+
 def _open_streams(path: Path) -> Iterator[tuple[str, IO[bytes]]]:
-    """(name, binary stream) of each CSV inside ``path`` (decompressing as its suffix says)."""
-    suffix = path.suffix.lower()
+    """(name, binary stream) of each CSV inside ``path`` (:func:`ingest.files.iter_members`)."""
+    found = False
     try:
-        if suffix == ".zip":
-            with zipfile.ZipFile(path) as zf:
-                members = sorted(m for m in zf.namelist() if m.lower().endswith((".csv", ".txt")))
-                if not members:
-                    raise SourceError(f"{path}: the zip archive holds no .csv file")
-                for m in members:
-                    with zf.open(m) as fh:
-                        yield f"{path}!{m}", fh
-        elif suffix == ".gz":
-            with gzip.open(path, "rb") as fh:
-                yield str(path), cast(IO[bytes], fh)
-        elif suffix == ".bz2":
-            with bz2.open(path, "rb") as fh:
-                yield str(path), fh
-        else:
-            with path.open("rb") as fh:
-                yield str(path), fh
+        for name, stream in files.iter_members(path, accept=_is_csv_member):
+            found = True
+            yield name, stream
     except _READ_ERRORS as exc:
         raise SourceError(f"cannot read {path}: {exc}") from exc
+    if not found and path.suffix.lower() in files.ARCHIVE_SUFFIXES:
+        raise SourceError(f"{path}: the zip archive holds no .csv file")
 
 
 class _Utf8Body(io.RawIOBase):
@@ -686,7 +676,7 @@ def read_export(
     Parameters
     ----------
     path : path-like
-        ``.csv``, ``.parquet``, ``.csv.gz``, ``.csv.bz2`` or ``.zip``.
+        ``.csv``, ``.parquet``, ``.csv.gz``, ``.csv.bz2``, ``.csv.xz`` or ``.zip``.
     columns : mapping, optional
         ``{our_field: file_column}`` for a generic export (``None`` values
         ignored, so ``settings.ingest.columns`` can be passed as a dict);

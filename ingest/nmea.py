@@ -67,15 +67,10 @@ MMSI: each part gives a static record with what is known so far.
 
 from __future__ import annotations
 
-import bz2
 import calendar
-import gzip
-import io
 import json
 import math
 import sys
-import zipfile
-import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -83,14 +78,15 @@ from datetime import UTC, datetime
 from functools import reduce
 from operator import xor
 from pathlib import Path
-from typing import IO, Any, cast
+from typing import Any
 
 import numpy as np
 import pandas as pd
 from pyais.bit_vector import bit_vector
 from pyais.messages import MSG_CLASS, MessageType5, MessageType19, MessageType24PartB
 
-from ingest.errors import InputError, SourceError
+from ingest import files
+from ingest.errors import InputError
 from ingest.records import MAX_TIME_MS, MMSI_MAX, MMSI_MIN, Reason, RejectCounter, check_position
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS
 
@@ -949,60 +945,20 @@ def record_to_json(record: dict[str, Any]) -> str:
 # ---------------------------------------------------------------------- files
 
 
-def _open_text(data: IO[bytes] | gzip.GzipFile | bz2.BZ2File) -> io.TextIOWrapper:
-    return io.TextIOWrapper(cast(Any, data), encoding="ascii", errors="replace", newline=None)
-
-
 def iter_lines(path: str | Path) -> Iterator[str]:
-    """Lines of a file (``.gz``, ``.bz2``, ``.zip`` opened transparently), a directory
-    (its files in name order, recursively) or ``-`` (stdin).
+    """Lines of a file (``.gz``, ``.bz2``, ``.xz``, ``.zip`` opened transparently), a directory
+    (its files in name order, recursively, hidden ones left out) or ``-`` (stdin).
 
-    Bytes that are not ASCII become U+FFFD, so such a line is rejected, not raised.
-    Raises :class:`SourceError` when a path cannot be opened or a compressed
-    file (or zip member) is damaged; the lines before the damage were yielded.
+    The rules are :mod:`ingest.files`': bytes that are not UTF-8 become U+FFFD,
+    so such a line is rejected, not raised. Raises :class:`SourceError` when a
+    path cannot be opened or a compressed file (or zip member) is damaged; the
+    lines before the damage were yielded.
     """
     if str(path) == "-":
-        yield from _open_text(sys.stdin.buffer)
+        yield from files.text_lines(sys.stdin.buffer)
         return
-    p = Path(path)
-    if p.is_dir():
-        for child in sorted(p.rglob("*")):
-            if child.is_file():
-                yield from iter_lines(child)
-        return
-    try:
-        name = p.name.lower()
-        if name.endswith(".gz"):
-            stream = _open_text(gzip.open(p, "rb"))
-        elif name.endswith(".bz2"):
-            stream = _open_text(bz2.open(p, "rb"))
-        elif name.endswith(".zip"):
-            with zipfile.ZipFile(p) as archive:
-                for member in sorted(archive.namelist()):
-                    if member.endswith("/"):
-                        continue
-                    try:
-                        with archive.open(member) as raw:
-                            yield from _open_text(raw)
-                    # NotImplementedError: a damaged header naming an unknown compression method
-                    except (OSError, EOFError, zlib.error, zipfile.BadZipFile, NotImplementedError) as exc:
-                        raise SourceError(
-                            f"cannot read {member!r} in {str(p)!r}: {exc}; the archive is damaged"
-                        ) from exc
-            return
-        else:
-            stream = p.open("r", encoding="ascii", errors="replace", newline=None)
-    except (OSError, zipfile.BadZipFile) as exc:
-        raise SourceError(
-            f"cannot read {str(p)!r}: {exc}; check the path (PATH may be a file, a directory or -)"
-        ) from exc
-    try:
-        with stream:
-            yield from stream
-    except (OSError, EOFError, zlib.error, zipfile.BadZipFile) as exc:
-        raise SourceError(
-            f"cannot read {str(p)!r}: {exc}; the file is damaged or not in the format its name says"
-        ) from exc
+    for f in files.list_files(path):
+        yield from files.iter_text(f)
 
 
 @dataclass

@@ -8,7 +8,8 @@ and the unix time in ms at which it was read. Blank lines are skipped.
 spec (:func:`open_source`)  source
 =========================  ===================================================
 ``PATH``, ``file:PATH``     :class:`FileSource`: a file, or a directory of files
-                            in name order; ``.gz``/``.bz2``/``.xz`` transparently
+                            in name order; ``.gz``/``.bz2``/``.xz``/``.zip``
+                            transparently (:mod:`ingest.files`)
 ``-``                       :class:`StdinSource`: standard input
 ``tail:PATH``               :class:`TailSource`: follows a growing file
 ``tcp://HOST:PORT``         :class:`TcpSource`: a TCP client that reconnects with
@@ -47,11 +48,8 @@ the last one.
 
 from __future__ import annotations
 
-import bz2
 import errno
-import gzip
 import logging
-import lzma
 import os
 import select
 import socket
@@ -64,6 +62,7 @@ from pathlib import Path
 from typing import IO, Any, BinaryIO
 from urllib.parse import parse_qsl
 
+from ingest import files
 from ingest.errors import InputError, SourceError
 
 log = logging.getLogger(__name__)
@@ -189,12 +188,10 @@ class Source:
     # ------------------------------------------------------------------ helpers
 
     def _text(self, raw: bytes) -> str:
-        """Decode one line's bytes; non-UTF-8 bytes are replaced and counted."""
-        try:
-            return raw.decode("utf-8")
-        except UnicodeDecodeError:
-            self.counters.decode_errors += 1
-            return raw.decode("utf-8", errors="replace")
+        """Decode one line's bytes (:func:`ingest.files.decode_line`); non-UTF-8 bytes are replaced and counted."""
+        text, replaced = files.decode_line(raw)
+        self.counters.decode_errors += replaced
+        return text
 
     def _set_state(self, state: str, message: str) -> None:
         """Record the state and tell ``on_state`` when it or its message changed (never raises)."""
@@ -267,55 +264,27 @@ class Source:
 # ----------------------------------------------------------------------------- files
 
 
-def _open_binary(path: Path) -> BinaryIO:
-    """Open a file for reading bytes, decompressing ``.gz``/``.bz2``/``.xz`` transparently."""
-    suffix = path.suffix.lower()
-    try:
-        if suffix == ".gz":
-            return gzip.open(path, "rb")  # type: ignore[return-value]
-        if suffix == ".bz2":
-            return bz2.open(path, "rb")  # type: ignore[return-value]
-        if suffix == ".xz":
-            return lzma.open(path, "rb")  # type: ignore[return-value]
-        return path.open("rb")
-    except FileNotFoundError:
-        raise SourceError(f"input file {path} not found: check the path (relative paths start from "
-                          f"{Path.cwd()})", details={"path": str(path)}) from None
-    except PermissionError:
-        raise SourceError(f"input file {path} is not readable: fix its permissions (chmod a+r)",
-                          details={"path": str(path)}) from None
-    except OSError as exc:
-        raise SourceError(f"cannot open input file {path}: {exc.strerror or exc}", details={"path": str(path)}) from None
-
-
 def list_files(path: str | os.PathLike[str]) -> list[Path]:
     """The files a path stands for: itself, or a directory's files (recursively) in name order.
 
-    Hidden files (``.name``) are left out. Raises :class:`SourceError` when the
-    path does not exist or a directory holds no file.
+    The rule is :func:`ingest.files.list_files`' (hidden files and folders,
+    ``.name``, left out). Raises :class:`SourceError` when the path does not
+    exist or a directory holds no file.
     """
-    p = Path(path)
-    if p.is_dir():
-        files = sorted(
-            (f for f in p.rglob("*") if f.is_file() and not any(part.startswith(".") for part in f.relative_to(p).parts)),
-            key=lambda f: f.relative_to(p).as_posix(),
-        )
-        if not files:
-            raise SourceError(f"directory {p} holds no input files: put AIS logs in it or give a file path",
-                              details={"path": str(p)})
-        return files
-    if not p.exists():
-        raise SourceError(f"input {p} not found: check the path (relative paths start from {Path.cwd()})",
-                          details={"path": str(p)})
-    return [p]
+    found = files.list_files(path)
+    if not found:
+        raise SourceError(f"directory {path} holds no input files: put AIS logs in it or give a file path",
+                          details={"path": str(path)})
+    return found
 
 
 class FileSource(Source):
     """Lines of a file, or of every file of a directory in name order.
 
-    Compressed files (``.gz``, ``.bz2``, ``.xz``) are read transparently. A file
-    that breaks while being read (a truncated archive, an I/O error) is counted
-    in ``read_errors``, logged, and the next file is read.
+    Compressed files (``.gz``, ``.bz2``, ``.xz``) and every member of a ``.zip``
+    are read transparently (:mod:`ingest.files`). A file that cannot be opened or
+    breaks while being read (a truncated archive, an I/O error) is counted in
+    ``read_errors``, logged, and the next file is read.
 
     Parameters
     ----------
@@ -334,23 +303,29 @@ class FileSource(Source):
         self.name = str(self.path)
         self.files = list_files(self.path)
         # try the first file now, so that an unreadable one fails at open time, not mid-iteration
-        _open_binary(self.files[0]).close()
+        files.open_binary(self.files[0]).close()
 
     def _lines(self) -> Iterator[Line]:
         for f in self.files:
             if self._stop.is_set():
                 return
+            members = files.iter_members(f)
             try:
-                stream = _open_binary(f)
-            except SourceError as exc:
-                self.counters.read_errors += 1
-                log.warning("%s; skipping it", exc.message)
-                continue
-            self.counters.files += 1
-            with stream:
-                yield from self._read_stream(stream, f)
+                while not self._stop.is_set():
+                    try:
+                        where, stream = next(members)
+                    except StopIteration:
+                        break
+                    except SourceError as exc:
+                        self.counters.read_errors += 1
+                        log.warning("%s; skipping it", exc.message)
+                        break
+                    self.counters.files += 1
+                    yield from self._read_stream(stream, where)
+            finally:
+                members.close()
 
-    def _read_stream(self, stream: IO[bytes], path: Path) -> Iterator[Line]:
+    def _read_stream(self, stream: IO[bytes], path: str) -> Iterator[Line]:
         counters, stop = self.counters, self._stop
         limit = self.max_line_bytes + 2  # room for the line ending
         try:
@@ -373,13 +348,8 @@ class FileSource(Source):
                 if not raw.strip():
                     continue
                 counters.lines += 1
-                try:
-                    text = raw.decode("utf-8")
-                except UnicodeDecodeError:
-                    counters.decode_errors += 1
-                    text = raw.decode("utf-8", errors="replace")
-                yield text, now_ms()
-        except (OSError, EOFError, lzma.LZMAError) as exc:
+                yield self._text(raw), now_ms()
+        except files.READ_ERRORS as exc:
             counters.read_errors += 1
             log.warning("input file %s broke while being read (%s); going on with the next file", path, exc)
 
@@ -493,9 +463,9 @@ class TailSource(Source):
 
 
 def _open_binary_plain(path: Path) -> BinaryIO:
-    if path.suffix.lower() in (".gz", ".bz2", ".xz"):
+    if files.is_compressed(path):
         raise SourceError(f"tail:{path} is compressed: a growing file must be plain text; use file:{path}")
-    return _open_binary(path)
+    return files.open_binary(path)
 
 
 # ----------------------------------------------------------------------------- network

@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import argparse
 import gzip
-import json
 import logging
 import queue
 import socket
 import sys
 import threading
 import time
-from collections.abc import Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import IO
@@ -94,44 +92,19 @@ def parse_time_ms(text: str, *, option: str) -> int:
     return int(round(dt.timestamp() * 1000))
 
 
-def _coordinates(node) -> Iterator[tuple[float, float]]:
-    if isinstance(node, (list, tuple)):
-        if len(node) >= 2 and all(isinstance(v, (int, float)) for v in node[:2]):
-            yield float(node[0]), float(node[1])
-        else:
-            for child in node:
-                yield from _coordinates(child)
+def geojson_bbox(path: Path, name: str) -> tuple[float, float, float, float]:
+    """Bounding box (lon_min, lat_min, lon_max, lat_max) of a GeoJSON area, as the worker reads it.
 
+    The file is read by :meth:`ingest.areas.Area.from_geojson`, so an area the
+    simulator accepts is one the worker accepts.
+    """
+    from ingest.areas import Area
 
-def geojson_bbox(path: Path) -> tuple[float, float, float, float]:
-    """Bounding box (lon_min, lat_min, lon_max, lat_max) of every polygon of a GeoJSON file."""
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(f"area geojson {path} not found (paths are relative to the config file)") from None
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"area geojson {path} is not readable JSON: {exc}") from None
-
-    def geometries(obj) -> Iterator[dict]:
-        if not isinstance(obj, dict):
-            return
-        kind = obj.get("type")
-        if kind == "FeatureCollection":
-            for feature in obj.get("features") or ():
-                yield from geometries(feature)
-        elif kind == "Feature":
-            yield from geometries(obj.get("geometry"))
-        elif kind == "GeometryCollection":
-            for g in obj.get("geometries") or ():
-                yield from geometries(g)
-        elif kind in ("Polygon", "MultiPolygon"):
-            yield obj
-
-    points = [pt for g in geometries(data) for pt in _coordinates(g.get("coordinates"))]
-    if not points:
-        raise ConfigError(f"area geojson {path} holds no Polygon or MultiPolygon: draw the area as a polygon")
-    lons, lats = zip(*points, strict=True)
-    return min(lons), min(lats), max(lons), max(lats)
+        return Area.from_geojson(path, name=name).bbox
+    except InputError as exc:
+        raise ConfigError(f"area {name!r}: {exc.message} (geojson paths are relative to the config file)",
+                          details=exc.details) from None
 
 
 def area_bbox(settings, name: str | None) -> tuple[str, tuple[float, float, float, float]]:
@@ -141,7 +114,7 @@ def area_bbox(settings, name: str | None) -> tuple[str, tuple[float, float, floa
     area = settings.area(name) if name else settings.areas[0]
     if area.bbox is not None:
         return area.name, tuple(area.bbox)
-    return area.name, geojson_bbox(settings.geojson_path(area))
+    return area.name, geojson_bbox(settings.geojson_path(area), area.name)
 
 
 def _span(args: argparse.Namespace) -> tuple[int, float | None]:
