@@ -73,6 +73,23 @@ def test_geojson_shapes(tmp_path) -> None:
         Area.from_geojson(poly)
 
 
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"\xff\xfe{not json", "not valid JSON"),
+        (json.dumps({"type": "Polygon"}).encode(), "no coordinates list"),
+        (json.dumps({"type": "Feature", "properties": "x", "geometry": 3}).encode(), "got None"),
+        (json.dumps({"type": "FeatureCollection", "features": [1, {"geometry": "x"}]}).encode(), "found 0"),
+        (json.dumps({"type": "MultiPolygon", "coordinates": [7]}).encode(), "ring 0"),
+    ],
+)
+def test_a_damaged_geojson_file_is_an_input_error(tmp_path, content: bytes, message: str) -> None:
+    path = tmp_path / "bad.geojson"
+    path.write_bytes(content)
+    with pytest.raises(InputError, match=message):
+        Area.from_geojson(path, name="bad")
+
+
 def test_geojson_rectangle_is_exact_like_bbox() -> None:
     rect = {"type": "Polygon", "coordinates": [[[-1.6, 50.5], [-0.7, 50.5], [-0.7, 50.95], [-1.6, 50.95],
                                                  [-1.6, 50.5]]]}

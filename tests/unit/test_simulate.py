@@ -332,6 +332,26 @@ def test_deci_simulate_takes_defaults_from_the_config_and_writes_stdout(tmp_path
     assert done.stdout.splitlines() == expected
 
 
+def test_simulate_reads_geojson_as_the_worker_does(tmp_path):
+    from ingest.errors import ConfigError
+    from service.commands.simulate import geojson_bbox
+
+    ring = [[10.0, 43.0], [10.2, 43.0], [10.3, 43.4], [10.0, 43.0]]
+    hole = [[10.1, 43.05], [10.15, 43.05], [10.15, 43.1], [10.1, 43.05]]
+    shape = tmp_path / "shape.json"
+    shape.write_text(json.dumps({"type": "Feature", "properties": {},
+                                 "geometry": {"type": "Polygon", "coordinates": [ring, hole]}}))
+    lons, lats = zip(*ring, strict=True)
+    assert geojson_bbox(shape, "livorno") == (min(lons), min(lats), max(lons), max(lats))
+    # two areas in one file: refused, as the worker refuses them, with the fix and the area named
+    shape.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "geometry": {"type": "Polygon", "coordinates": [ring]}}] * 2}))
+    with pytest.raises(ConfigError, match="'livorno'.*exactly one Polygon"):
+        geojson_bbox(shape, "livorno")
+    with pytest.raises(ConfigError, match="not found.*relative to the config file"):
+        geojson_bbox(tmp_path / "nope.json", "livorno")
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
