@@ -33,6 +33,7 @@ Text (:func:`text_lines`, :func:`decode_line`)
 from __future__ import annotations
 
 import bz2
+import contextlib
 import glob
 import gzip
 import io
@@ -236,12 +237,13 @@ def iter_text(path: Path) -> Iterator[str]:
     SourceError
         The file cannot be opened or is damaged; the lines before the damage were yielded.
     """
-    for where, stream in iter_members(path):
-        with text_lines(stream) as text:
-            try:
-                yield from text
-            except READ_ERRORS as exc:
-                raise damaged(where, exc) from exc
+    with contextlib.closing(iter_members(path)) as members:
+        for where, stream in members:
+            with text_lines(stream) as text:
+                try:
+                    yield from text
+                except READ_ERRORS as exc:
+                    raise damaged(where, exc) from exc
 
 
 __all__ = [
