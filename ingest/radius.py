@@ -20,7 +20,9 @@ import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
+from ingest import defaults
 from ingest.errors import InputError
+from ingest.groups import group_by_key
 from ingest.units import EARTH_RADIUS_M, knots_to_degrees_per_s, metres_to_degrees
 
 FloatArray = npt.NDArray[np.float64]
@@ -51,7 +53,13 @@ def _column(name: str, value: npt.ArrayLike, n: int) -> FloatArray:
     return arr
 
 
-def _check_ships(x_deg, y_deg, sog_knots, interval_s, length_m):
+def _check_ships(
+    x_deg: npt.ArrayLike,
+    y_deg: npt.ArrayLike,
+    sog_knots: npt.ArrayLike,
+    interval_s: npt.ArrayLike,
+    length_m: npt.ArrayLike,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
     """The five per-ship columns as float arrays of one length, positions finite."""
     x = np.asarray(x_deg, dtype=np.float64)
     if x.ndim != 1:
@@ -80,7 +88,7 @@ def _row_sums(a: FloatArray) -> FloatArray:
     A fixed summation order, independent of ``B``, so one snapshot alone and
     the same snapshot in a stack give bit-identical sums.
     """
-    acc = a[:, 0].copy()
+    acc: FloatArray = a[:, 0].copy()
     for j in range(1, a.shape[1]):
         acc += a[:, j]
     return acc
@@ -88,7 +96,7 @@ def _row_sums(a: FloatArray) -> FloatArray:
 
 def _largest_eigenvalue_stacked(x: FloatArray, y: FloatArray) -> FloatArray:
     """:func:`largest_eigenvalue` of each row of ``(B, n)`` arrays, ``n >= 2``."""
-    n = x.shape[1]
+    n = int(x.shape[1])
     dx = x - (_row_sums(x) / n)[:, None]
     dy = y - (_row_sums(y) / n)[:, None]
     sxx = _row_sums(dx * dx) / (n - 1)
@@ -101,10 +109,11 @@ def _largest_eigenvalue_stacked(x: FloatArray, y: FloatArray) -> FloatArray:
 def _nearest_stacked(x: FloatArray, y: FloatArray) -> FloatArray:
     """Nearest-other distances for each row of ``(B, n)`` arrays, ``2 <= n <= DENSE_MAX``."""
     n = x.shape[1]
-    d2 = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2
+    d2: FloatArray = (x[:, :, None] - x[:, None, :]) ** 2 + (y[:, :, None] - y[:, None, :]) ** 2
     diag = np.arange(n)
     d2[:, diag, diag] = np.inf
-    return np.sqrt(d2.min(axis=2))
+    nearest: FloatArray = np.sqrt(d2.min(axis=2))
+    return nearest
 
 
 def _nearest_tree(x: FloatArray, y: FloatArray) -> FloatArray:
@@ -137,7 +146,9 @@ def nearest_other_distance(x: FloatArray, y: FloatArray) -> FloatArray:
     if n < 2:
         return np.full(n, np.nan)
     if n <= DENSE_MAX:
-        return _nearest_stacked(np.asarray(x, dtype=np.float64)[None, :], np.asarray(y, dtype=np.float64)[None, :])[0]
+        stacked = _nearest_stacked(np.asarray(x, dtype=np.float64)[None, :], np.asarray(y, dtype=np.float64)[None, :])
+        nearest: FloatArray = stacked[0]
+        return nearest
     return _nearest_tree(np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64))
 
 
@@ -175,8 +186,8 @@ def radius_terms(
     interval_s: npt.ArrayLike,
     length_m: npt.ArrayLike,
     *,
-    coeff: float = 1000.0,
-    min_distance_m: float = 1.0,
+    coeff: float = defaults.COEFF,
+    min_distance_m: float = defaults.MIN_DISTANCE_M,
     earth_radius_m: float = EARTH_RADIUS_M,
 ) -> RadiusTerms:
     """Compute ``r_i`` with its intermediate terms; see :func:`search_radii`."""
@@ -205,8 +216,8 @@ def search_radii(
     interval_s: npt.ArrayLike,
     length_m: npt.ArrayLike,
     *,
-    coeff: float = 1000.0,
-    min_distance_m: float = 1.0,
+    coeff: float = defaults.COEFF,
+    min_distance_m: float = defaults.MIN_DISTANCE_M,
 ) -> FloatArray:
     """Search radius of every ship of one snapshot, in degrees (Eq. 25-26).
 
@@ -222,10 +233,10 @@ def search_radii(
     length_m : array_like, shape (n,)
         Ship length (AIS ``to_bow + to_stern``) in metres; NaN or 0 means unknown.
     coeff : float, optional
-        The heuristic factor of Eq. 26, default 1000.
+        The heuristic factor of Eq. 26, default :data:`ingest.defaults.COEFF` (1000).
     min_distance_m : float, optional
-        Floor of ``d_min`` in metres, default 1, so two ships reported at one
-        spot do not give an infinite radius.
+        Floor of ``d_min`` in metres, default :data:`ingest.defaults.MIN_DISTANCE_M`
+        (1), so two ships reported at one spot do not give an infinite radius.
 
     Returns
     -------
@@ -266,8 +277,8 @@ def radius_terms_batch(
     interval_s: npt.ArrayLike,
     length_m: npt.ArrayLike,
     *,
-    coeff: float = 1000.0,
-    min_distance_m: float = 1.0,
+    coeff: float = defaults.COEFF,
+    min_distance_m: float = defaults.MIN_DISTANCE_M,
     earth_radius_m: float = EARTH_RADIUS_M,
 ) -> BatchRadiusTerms:
     """:func:`radius_terms` of many snapshots in one call.
@@ -308,10 +319,7 @@ def radius_terms_batch(
     lam = np.zeros(n)
     d_raw = np.full(n, np.nan)
     if n:
-        order = np.argsort(k, kind="stable")
-        ks = k[order]
-        starts = np.flatnonzero(np.r_[True, ks[1:] != ks[:-1]])
-        sizes = np.diff(np.r_[starts, n])
+        order, starts, sizes = group_by_key(k)
         xs, ys = x[order], y[order]
         for size in np.unique(sizes):
             if size < 2:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from ingest.groups import group_by_key
 from ingest.schema import empty_frame
 from service.engine import compute_deci_batch, ln_deci_array
 from service.store.schema import MINUTE_INPUT_COLUMNS as MINUTE_COLUMNS
@@ -54,9 +55,7 @@ def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tup
     ships["deci"] = res.values
 
     moving = (snapshots["radius_deg"].to_numpy() > 0).astype(np.int64)
-    order = np.argsort(keys, kind="stable")
-    sorted_keys = keys[order]
-    starts = np.concatenate(([0], np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1))
+    order, starts, _ = group_by_key(keys)
     n_moving = np.add.reduceat(moving[order], starts)
 
     key_area = (res.keys >> 40).astype(np.int64)

@@ -44,15 +44,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NoReturn
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
 from ingest.errors import InputError
+from ingest.groups import group_by_key
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
+Moments = tuple[IntArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]
+"""Per-point ``k, sx, sy, sxx, syy, sxy`` of the neighbourhoods (see :func:`entropy_from_moments`)."""
 
 ENTROPY_CONSTANT: float = (2.0 * math.pi * math.e) ** 2
 """``C = (2 π e)^2``, the 2-D normal-entropy constant of Eq. 17."""
@@ -235,7 +239,9 @@ def entropy_from_moments(
     return h
 
 
-def _resolved_det(kl, sxx, syy, cxx, cyy, cxy):
+def _resolved_det(
+    kl: FloatArray, sxx: FloatArray, syy: FloatArray, cxx: FloatArray, cyy: FloatArray, cxy: FloatArray
+) -> FloatArray:
     """``det Σ``, or 0 where it is not larger than its own rounding-error bound.
 
     The moments are sums of ``k`` rounded products, so ``cxx``, ``cyy`` and
@@ -269,7 +275,7 @@ def deci_from_entropy(h: FloatArray) -> FloatArray:
 # --------------------------------------------------------------------------- kernels
 
 
-def _moments_stacked(x: FloatArray, y: FloatArray, r2: FloatArray):
+def _moments_stacked(x: FloatArray, y: FloatArray, r2: FloatArray) -> Moments:
     """Moments for a stack of equal-size snapshots ``x, y, r2`` of shape ``(B, n)``.
 
     Returns six ``(B, n)`` arrays ``k, sx, sy, sxx, syy, sxy``; row ``i`` of
@@ -292,10 +298,11 @@ def _moments_stacked(x: FloatArray, y: FloatArray, r2: FloatArray):
     return k, sx, sy, sxx, syy, sxy
 
 
-def _moments_rows(x: FloatArray, y: FloatArray, r2: FloatArray, rows: IntArray):
+def _moments_rows(x: FloatArray, y: FloatArray, r2: FloatArray, rows: IntArray) -> Moments:
     """Dense moments of the given rows of one large snapshot, block by block."""
     n = x.shape[0]
-    out = [np.zeros(rows.shape[0], dtype=np.int64)] + [np.zeros(rows.shape[0]) for _ in range(5)]
+    k = np.zeros(rows.shape[0], dtype=np.int64)
+    sx, sy, sxx, syy, sxy = (np.zeros(rows.shape[0]) for _ in range(5))
     step = max(1, BLOCK_ELEMENTS // max(n, 1))
     for start in range(0, rows.shape[0], step):
         sel = rows[start : start + step]
@@ -308,16 +315,16 @@ def _moments_rows(x: FloatArray, y: FloatArray, r2: FloatArray, rows: IntArray):
         dxm = dx * m
         dym = dy * m
         block = slice(start, start + sel.shape[0])
-        out[0][block] = np.count_nonzero(mask, axis=1)
-        out[1][block] = dxm.sum(axis=1)
-        out[2][block] = dym.sum(axis=1)
-        out[3][block] = np.einsum("ij,ij->i", dxm, dx)
-        out[4][block] = np.einsum("ij,ij->i", dym, dy)
-        out[5][block] = np.einsum("ij,ij->i", dxm, dy)
-    return tuple(out)
+        k[block] = np.count_nonzero(mask, axis=1)
+        sx[block] = dxm.sum(axis=1)
+        sy[block] = dym.sum(axis=1)
+        sxx[block] = np.einsum("ij,ij->i", dxm, dx)
+        syy[block] = np.einsum("ij,ij->i", dym, dy)
+        sxy[block] = np.einsum("ij,ij->i", dxm, dy)
+    return k, sx, sy, sxx, syy, sxy
 
 
-def _moments_sparse(x: FloatArray, y: FloatArray, r: FloatArray, rows: IntArray, tree: cKDTree):
+def _moments_sparse(x: FloatArray, y: FloatArray, r: FloatArray, rows: IntArray, tree: cKDTree) -> Moments:
     """Moments of the given rows from cKDTree candidate pairs (finite radii only)."""
     r_max = float(r[rows].max()) * (1.0 + 1e-9)
     pairs = tree.sparse_distance_matrix(tree, r_max, output_type="ndarray")
@@ -331,15 +338,15 @@ def _moments_sparse(x: FloatArray, y: FloatArray, r: FloatArray, rows: IntArray,
     i, dx, dy = i[keep], dx[keep], dy[keep]
     n = x.shape[0]
     k = np.bincount(i, minlength=n).astype(np.int64)
-    sx = np.bincount(i, weights=dx, minlength=n)
-    sy = np.bincount(i, weights=dy, minlength=n)
-    sxx = np.bincount(i, weights=dx * dx, minlength=n)
-    syy = np.bincount(i, weights=dy * dy, minlength=n)
-    sxy = np.bincount(i, weights=dx * dy, minlength=n)
-    return k[rows], sx[rows], sy[rows], sxx[rows], syy[rows], sxy[rows]
+
+    def row_sums(weights: FloatArray) -> FloatArray:
+        # bincount with weights sums in float64 (the stubs say int)
+        return np.bincount(i, weights=weights, minlength=n).astype(np.float64, copy=False)[rows]
+
+    return k[rows], row_sums(dx), row_sums(dy), row_sums(dx * dx), row_sums(dy * dy), row_sums(dx * dy)
 
 
-def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray):
+def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray) -> Moments:
     """Moments of one large snapshot: dense blocks, or KD-tree pairs when radii are small."""
     n = x.shape[0]
     r2 = r * r
@@ -348,38 +355,36 @@ def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray):
     k = np.zeros(n, dtype=np.int64)
     sums = [np.zeros(n) for _ in range(5)]
 
-    use_sparse = False
-    tree = None
+    # (rows, tree): the rows' moments come from the tree's pairs, or dense blocks without one
+    groups: list[tuple[IntArray, cKDTree | None]] = []
     if finite.size:
-        xy = np.column_stack((x, y))
-        tree = cKDTree(xy)
+        tree = cKDTree(np.column_stack((x, y)))
         r_max = float(r[finite].max())
         # Pairs within the largest finite radius, counted in C: the KD path pays
         # off when they are a small part of the n² the dense path touches.
         use_sparse = tree.count_neighbors(tree, r_max) < 0.1 * n * n
-    groups = []
-    if finite.size:
-        groups.append((finite, use_sparse))
+        groups.append((finite, tree if use_sparse else None))
     if infinite.size:
-        groups.append((infinite, False))
-    for rows, sparse in groups:
-        res = _moments_sparse(x, y, r, rows, tree) if sparse else _moments_rows(x, y, r2, rows)
+        groups.append((infinite, None))
+    for rows, pairs_tree in groups:
+        res = _moments_rows(x, y, r2, rows) if pairs_tree is None else _moments_sparse(x, y, r, rows, pairs_tree)
         k[rows] = res[0]
         for s, v in zip(sums, res[1:], strict=True):
             s[rows] = v
-    return (k, *sums)
+    return k, sums[0], sums[1], sums[2], sums[3], sums[4]
 
 
-def _finish(*moments_and_radii: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _finish(
+    k: IntArray, sx: FloatArray, sy: FloatArray, sxx: FloatArray, syy: FloatArray, sxy: FloatArray, r: FloatArray
+) -> tuple[FloatArray, FloatArray]:
     """Entropy and deci from the six moments ``k, sx, sy, sxx, syy, sxy`` and the radii ``r``."""
-    k, sx, sy, sxx, syy, sxy, r = moments_and_radii
     h = entropy_from_moments(k, sx, sy, sxx, syy, sxy, r)
     return h, deci_from_entropy(h)
 
 
 def _mean(values: FloatArray) -> float:
     # The same summation as the batch form (np.add.reduceat), so both agree bit for bit.
-    return float(np.add.reduceat(values, [0])[0]) / values.shape[0]
+    return float(np.add.reduceat(values, [0])[0]) / int(values.shape[0])
 
 
 # --------------------------------------------------------------------------- public API
@@ -435,10 +440,12 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
         return DeciResult(None, empty, empty.copy(), np.zeros(0, dtype=np.int64))
     x = pts[:, 0].copy()
     y = pts[:, 1].copy()
+    moments: Moments
     if n <= SMALL_SNAPSHOT_MAX:
-        moments = [m[0] for m in _moments_stacked(x[None, :], y[None, :], (r * r)[None, :])]
+        k, sx, sy, sxx, syy, sxy = _moments_stacked(x[None, :], y[None, :], (r * r)[None, :])
+        moments = (k[0], sx[0], sy[0], sxx[0], syy[0], sxy[0])
     else:
-        moments = list(_moments_large(x, y, r))
+        moments = _moments_large(x, y, r)
     h, values = _finish(*moments, r)
     return DeciResult(_mean(values), values, h, moments[0])
 
@@ -495,11 +502,7 @@ def compute_deci_batch(
     if total == 0:
         return BatchResult(keys_arr[:0], np.zeros(0), np.zeros(0, dtype=np.int64), values, entropy, neighbours)
 
-    order = np.argsort(keys_arr, kind="stable")
-    sorted_keys = keys_arr[order]
-    boundary = np.flatnonzero(sorted_keys[1:] != sorted_keys[:-1]) + 1
-    starts = np.concatenate(([0], boundary)).astype(np.int64)
-    sizes = np.diff(np.concatenate((starts, [total]))).astype(np.int64)
+    order, starts, sizes = group_by_key(keys_arr)
     xs = pts[order, 0]
     ys = pts[order, 1]
     rs = r_all[order]
@@ -536,10 +539,10 @@ def compute_deci_batch(
     values[order] = v_sorted
     entropy[order] = h_sorted
     neighbours[order] = k_sorted
-    return BatchResult(sorted_keys[starts], index, sizes, values, entropy, neighbours)
+    return BatchResult(keys_arr[order[starts]], index, sizes, values, entropy, neighbours)
 
 
-def _shape_error(total: int, x: npt.ArrayLike, y: npt.ArrayLike):
+def _shape_error(total: int, x: npt.ArrayLike, y: npt.ArrayLike) -> NoReturn:
     raise InputError(
         f"x and y must have shape ({total},) like keys, got {np.asarray(x).shape} and {np.asarray(y).shape}",
         details={"parameter": "x/y"},
