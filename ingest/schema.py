@@ -11,16 +11,11 @@ dtypes (units in names, times as unix milliseconds UTC):
     one ship of one (area, minute) snapshot per row, with its search radius:
     the input of the engine. The engine adds ``k``, ``entropy`` and ``deci``.
 
-:class:`Snapshot` is one (area, minute) of ``SNAPSHOT_COLUMNS`` rows.
+Rows sharing ``area`` and ``minute`` form one snapshot.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from datetime import UTC, datetime
-from typing import cast
-
-import numpy as np
 import pandas as pd
 
 POSITION_COLUMNS: dict[str, str] = {
@@ -73,47 +68,3 @@ def empty_frame(columns: dict[str, str]) -> pd.DataFrame:
     """An empty frame with the given columns and dtypes."""
     return pd.DataFrame({name: pd.Series(dtype=dtype) for name, dtype in columns.items()})
 
-
-def conform(frame: pd.DataFrame, columns: dict[str, str]) -> pd.DataFrame:
-    """Select and cast ``frame`` to ``columns`` (a KeyError names a missing column)."""
-    missing = [c for c in columns if c not in frame.columns]
-    if missing:
-        raise KeyError(f"missing columns: {', '.join(missing)}")
-    return frame[list(columns)].astype(columns)
-
-
-def minute_floor_ms(time_ms: np.ndarray | int) -> np.ndarray | int:
-    """Start of the UTC minute of a unix-ms time."""
-    return (np.asarray(time_ms) // 60_000) * 60_000 if not np.isscalar(time_ms) else (int(cast(int, time_ms)) // 60_000) * 60_000
-
-
-def ms_to_datetime(time_ms: int) -> datetime:
-    """Unix ms to a timezone-aware UTC datetime."""
-    return datetime.fromtimestamp(time_ms / 1000.0, tz=UTC)
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """The ships of one area in one minute: the one type that crosses into ``service``.
-
-    Attributes
-    ----------
-    area : str
-        Area name.
-    minute : datetime
-        Start of the minute, timezone-aware UTC.
-    coord_mode : str
-        ``"degrees"`` or ``"local"``: how ``x_deg``/``y_deg`` were made.
-    ships : DataFrame
-        One row per ship with the ``SNAPSHOT_COLUMNS`` (``area`` and
-        ``minute`` repeated on every row).
-    """
-
-    area: str
-    minute: datetime
-    coord_mode: str
-    ships: pd.DataFrame
-
-    @property
-    def n_ships(self) -> int:
-        return int(len(self.ships))

@@ -40,29 +40,27 @@ Choices where METHOD.md is silent
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, fields
 
 import numpy as np
 import numpy.typing as npt
 import pandas as pd
 
+from ingest import defaults
 from ingest.areas import Area
 from ingest.errors import InputError
 from ingest.radius import radius_terms_batch
-from ingest.schema import SNAPSHOT_COLUMNS, Snapshot, empty_frame
-from ingest.units import EARTH_RADIUS_M
+from ingest.schema import SNAPSHOT_COLUMNS, empty_frame
+from ingest.units import DAY_MS, EARTH_RADIUS_M, MINUTE_MS, floor_minute_ms
 from ingest.vessels import PositionHistory, StaticHistory
-
-MINUTE_MS = 60_000
-DAY_MS = 86_400_000
 
 IntArray = npt.NDArray[np.int64]
 
 
 @dataclass(frozen=True)
 class SnapshotParams:
-    """Parameters of the snapshot and its radii (defaults of METHOD.md §9).
+    """Parameters of the snapshot and its radii (defaults of METHOD.md §9, :mod:`ingest.defaults`).
 
     Attributes
     ----------
@@ -82,12 +80,12 @@ class SnapshotParams:
         Sphere radius of Eq. 24.
     """
 
-    hold_s: float = 0.0
-    interval_window_s: float = 600.0
-    max_gap_s: float = 600.0
-    min_distance_m: float = 1.0
-    coeff: float = 1000.0
-    default_length_m: float = 0.0
+    hold_s: float = defaults.HOLD_S
+    interval_window_s: float = defaults.INTERVAL_WINDOW_S
+    max_gap_s: float = defaults.MAX_GAP_S
+    min_distance_m: float = defaults.MIN_DISTANCE_M
+    coeff: float = defaults.COEFF
+    default_length_m: float = defaults.DEFAULT_LENGTH_M
     earth_radius_m: float = EARTH_RADIUS_M
 
     def __post_init__(self) -> None:
@@ -104,20 +102,17 @@ class SnapshotParams:
 
     @classmethod
     def from_settings(cls, snapshot: Mapping[str, object], engine: Mapping[str, object]) -> SnapshotParams:
-        """From ``settings.model_dump()["snapshot"]`` and ``["engine"]`` (unknown keys ignored)."""
-        def get(d: Mapping[str, object], key: str, default: float) -> float:
-            value = d.get(key, default)
-            return float(value) if isinstance(value, int | float) else default
+        """From ``settings.model_dump()["snapshot"]`` and ``["engine"]`` (unknown keys ignored).
 
-        return cls(
-            hold_s=get(snapshot, "hold_s", 0.0),
-            interval_window_s=get(snapshot, "interval_window_s", 600.0),
-            max_gap_s=get(snapshot, "max_gap_s", 600.0),
-            min_distance_m=get(snapshot, "min_distance_m", 1.0),
-            default_length_m=get(snapshot, "default_length_m", 0.0),
-            coeff=get(engine, "coeff", 1000.0),
-            earth_radius_m=get(engine, "earth_radius_m", EARTH_RADIUS_M),
-        )
+        A key that is missing, or not a number, keeps the field's default.
+        """
+        engine_keys = ("coeff", "earth_radius_m")
+        values: dict[str, float] = {}
+        for field in fields(cls):
+            value = (engine if field.name in engine_keys else snapshot).get(field.name)
+            if isinstance(value, int | float):
+                values[field.name] = float(value)
+        return cls(**values)
 
 
 def history_ms(params: SnapshotParams) -> int:
@@ -137,7 +132,7 @@ def _check_minute(name: str, value: int | None) -> int | None:
         return None
     v = int(value)
     if v % MINUTE_MS:
-        raise InputError(f"{name} must be a whole UTC minute in unix ms (a multiple of 60000), got {v}",
+        raise InputError(f"{name} must be a whole UTC minute in unix ms (a multiple of {MINUTE_MS}), got {v}",
                          details={"parameter": name})
     return v
 
@@ -155,7 +150,7 @@ def _hold_rows(
     # held minutes m: minute + 60 s <= m <= time + hold, m < next report's minute, start <= m < end
     first = np.maximum(minute + MINUTE_MS, start_ms)
     upper = np.minimum.reduce([
-        ((time_ms + hold_ms) // MINUTE_MS) * MINUTE_MS,
+        floor_minute_ms(time_ms + hold_ms),
         next_minute - MINUTE_MS,
         np.full(n, end_ms - MINUTE_MS, dtype=np.int64),
     ])
@@ -197,14 +192,11 @@ def build_snapshots(
     -------
     DataFrame
         ``SNAPSHOT_COLUMNS``, ordered by area (as given), minute, MMSI.
-        ``frame.attrs["coord_modes"]`` maps each area to its coordinate mode
-        (used by :func:`iter_snapshots`).
     """
     params = params or SnapshotParams()
     start = _check_minute("start_ms", start_ms)
     end = _check_minute("end_ms", end_ms)
     out = empty_frame(SNAPSHOT_COLUMNS)
-    out.attrs["coord_modes"] = {a.name: a.coord_mode for a in areas}
     if positions.empty or not areas:
         return out
     hist = PositionHistory(positions)
@@ -212,13 +204,13 @@ def build_snapshots(
     order = idx.order
     t = idx.time_ms
     if start is None:
-        start = int(t.min() // MINUTE_MS * MINUTE_MS)
+        start = floor_minute_ms(int(t.min()))
     if end is None:
-        end = int(t.max() // MINUTE_MS * MINUTE_MS + MINUTE_MS)
+        end = floor_minute_ms(int(t.max())) + MINUTE_MS
     if end <= start:
         return out
     hold_ms = int(round(params.hold_s * 1000.0))
-    minute = t // MINUTE_MS * MINUTE_MS
+    minute = floor_minute_ms(t)
 
     # reports that can make a row: in a minute of the range, or held into it
     cand = np.flatnonzero((t >= start - hold_ms) & (t < end))
@@ -299,9 +291,7 @@ def build_snapshots(
         "d_min_deg": terms.d_min_deg,
         "radius_deg": terms.radius_deg,
     })
-    frame = frame.astype(SNAPSHOT_COLUMNS)
-    frame.attrs["coord_modes"] = {a.name: a.coord_mode for a in areas}
-    return frame
+    return frame.astype(SNAPSHOT_COLUMNS)
 
 
 def build_snapshots_chunked(
@@ -330,8 +320,8 @@ def build_snapshots_chunked(
     ts = t[by_time]
     start = _check_minute("start_ms", start_ms)
     end = _check_minute("end_ms", end_ms)
-    start = int(ts[0] // MINUTE_MS * MINUTE_MS) if start is None else start
-    end = int(ts[-1] // MINUTE_MS * MINUTE_MS + MINUTE_MS) if end is None else end
+    start = floor_minute_ms(int(ts[0])) if start is None else start
+    end = floor_minute_ms(int(ts[-1])) + MINUTE_MS if end is None else end
     back = history_ms(params)
     for c0 in range(start, end, chunk_ms):
         c1 = min(c0 + chunk_ms, end)
@@ -344,40 +334,3 @@ def build_snapshots_chunked(
         if not frame.empty:
             yield frame
 
-
-def iter_snapshots(frame: pd.DataFrame, coord_modes: Mapping[str, str] | None = None) -> Iterator[Snapshot]:
-    """One :class:`ingest.schema.Snapshot` per (area, minute) of a snapshot frame, in frame order.
-
-    ``coord_modes`` maps area names to their mode; default
-    ``frame.attrs["coord_modes"]`` as set by :func:`build_snapshots`.
-    """
-    modes = dict(frame.attrs.get("coord_modes", {}))
-    modes.update(coord_modes or {})
-    if frame.empty:
-        return
-    area = frame["area"].to_numpy(dtype=object)
-    minute = pd.DatetimeIndex(frame["minute"]).asi8
-    change = np.r_[True, (area[1:] != area[:-1]) | (minute[1:] != minute[:-1])]
-    bounds = np.r_[np.flatnonzero(change), len(frame)]
-    for a0, a1 in zip(bounds[:-1], bounds[1:], strict=True):
-        name = str(area[a0])
-        if name not in modes:
-            raise InputError(
-                f"no coordinate mode known for area {name!r}: pass coord_modes={{'{name}': 'degrees'}}",
-                details={"parameter": "coord_modes"},
-            )
-        ships = frame.iloc[a0:a1].reset_index(drop=True)
-        yield Snapshot(name, ships["minute"].iloc[0].to_pydatetime(), modes[name], ships)
-
-
-def concat_snapshots(frames: Iterable[pd.DataFrame]) -> pd.DataFrame:
-    """Concatenate snapshot frames, keeping the coordinate modes."""
-    frames = list(frames)
-    if not frames:
-        return empty_frame(SNAPSHOT_COLUMNS)
-    modes: dict[str, str] = {}
-    for f in frames:
-        modes.update(f.attrs.get("coord_modes", {}))
-    out = pd.concat(frames, ignore_index=True)
-    out.attrs["coord_modes"] = modes
-    return out

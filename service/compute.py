@@ -15,9 +15,12 @@ import pandas as pd
 
 from ingest.groups import group_by_key
 from ingest.schema import empty_frame
+from ingest.units import MINUTE_MS
 from service.engine import compute_deci_batch, ln_deci_array
 from service.store.schema import MINUTE_INPUT_COLUMNS as MINUTE_COLUMNS
 from service.store.schema import SHIP_COLUMNS as SHIP_RESULT_COLUMNS
+
+MINUTE_NS = MINUTE_MS * 1_000_000
 
 
 def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tuple[pd.DataFrame, pd.DataFrame]:
@@ -44,7 +47,7 @@ def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tup
     areas = snapshots["area"].astype(str)
     area_names, area_code = np.unique(areas.to_numpy(), return_inverse=True)
     minute_ns = pd.DatetimeIndex(snapshots["minute"]).tz_convert("UTC").as_unit("ns").asi8
-    minute_no = minute_ns // 60_000_000_000
+    minute_no = minute_ns // MINUTE_NS
     keys = area_code.astype(np.int64) * (1 << 40) + minute_no
     res = compute_deci_batch(keys, snapshots["x_deg"].to_numpy(), snapshots["y_deg"].to_numpy(),
                              snapshots["radius_deg"].to_numpy())
@@ -59,7 +62,7 @@ def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tup
     n_moving = np.add.reduceat(moving[order], starts)
 
     key_area = (res.keys >> 40).astype(np.int64)
-    key_minute = (res.keys & ((1 << 40) - 1)) * 60_000_000_000
+    key_minute = (res.keys & ((1 << 40) - 1)) * MINUTE_NS
     names = area_names[key_area]
     minutes = pd.DataFrame(
         {

@@ -27,6 +27,7 @@ from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from ingest.errors import ConfigError
+from ingest.units import EARTH_RADIUS_M
 
 PROJECT_ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_CONFIG = PROJECT_ROOT / "config" / "default.toml"
@@ -42,7 +43,7 @@ class _Section(BaseModel):
 class EngineSettings(_Section):
     coeff: float = Field(1000.0, ge=0)
     coord_mode: CoordMode = "degrees"
-    earth_radius_m: float = Field(6_371_000.0, gt=0)
+    earth_radius_m: float = Field(EARTH_RADIUS_M, gt=0)
 
 
 class SnapshotSettings(_Section):

@@ -24,7 +24,7 @@ from ingest.areas import Area
 from ingest.exports import read_export
 from ingest.nmea import NmeaDecoder
 from ingest.radius import radius_terms
-from ingest.snapshots import SnapshotParams, build_snapshots, iter_snapshots
+from ingest.snapshots import SnapshotParams, build_snapshots
 from tests.conftest import ais_corpus
 
 MINUTE_MS = 60_000
@@ -103,11 +103,10 @@ def test_solent_last_positions_and_intervals(solent_rows, solent_snapshots) -> N
 
 
 def test_solent_radii_match_one_snapshot_at_a_time(solent_snapshots) -> None:
-    snaps = list(iter_snapshots(solent_snapshots))
+    snaps = [ships for _, ships in solent_snapshots.groupby("minute", sort=True)]
     assert len(snaps) == 85
     moving = 0
-    for s in snaps[::10]:
-        sh = s.ships
+    for sh in snaps[::10]:
         terms = radius_terms(sh["x_deg"], sh["y_deg"], sh["sog_knots"], sh["interval_s"], sh["length_m"])
         assert np.array_equal(sh["radius_deg"].to_numpy(), terms.radius_deg)
         assert np.array_equal(sh["d_min_deg"].to_numpy(), terms.d_min_deg)
@@ -124,7 +123,8 @@ def test_solent_local_mode_counts_equal_degrees_mode() -> None:
     b = build_snapshots(got.positions, got.statics, [local], SnapshotParams(default_length_m=100.0))
     assert a[["minute", "mmsi"]].equals(b[["minute", "mmsi"]])
     assert not np.allclose(a["x_deg"], b["x_deg"])
-    assert b.attrs["coord_modes"] == {"solent": "local"}
+    x, y = local.to_xy(b["lon"].to_numpy(), b["lat"].to_numpy())
+    assert np.array_equal(b["x_deg"].to_numpy(), x) and np.array_equal(b["y_deg"].to_numpy(), y)
 
 
 def independent_simpleais_counts(path) -> dict[int, int]:

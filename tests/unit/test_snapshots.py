@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 from datetime import UTC, datetime
 
 import numpy as np
@@ -10,16 +11,16 @@ import pytest
 
 from ingest.areas import Area
 from ingest.errors import InputError
-from ingest.radius import radius_terms
+from ingest.radius import radius_terms, radius_terms_batch, search_radii
 from ingest.schema import POSITION_COLUMNS, SNAPSHOT_COLUMNS
 from ingest.snapshots import (
     SnapshotParams,
     build_snapshots,
     build_snapshots_chunked,
-    concat_snapshots,
     history_ms,
-    iter_snapshots,
 )
+from service.compute import compute_minutes
+from service.settings import Settings
 
 M = 60_000
 T0 = 1_700_000_040_000  # a whole minute
@@ -69,7 +70,6 @@ def test_overlapping_areas_and_row_order() -> None:
     assert np.array_equal(east["x_deg"].to_numpy(), x) and np.array_equal(east["y_deg"].to_numpy(), y)
     box = snap[snap["area"] == "box"]
     assert np.array_equal(box["x_deg"].to_numpy(), box["lon"].to_numpy())
-    assert snap.attrs["coord_modes"] == {"box": "degrees", "east": "local"}
 
 
 def test_interval_length_and_radius_columns() -> None:
@@ -146,7 +146,9 @@ def test_chunked_and_live_minute_by_minute_give_the_batch_numbers(hold_s: float)
                        "length_m": 50.0 + np.arange(12) * 10})
     params = SnapshotParams(hold_s=hold_s)
     batch = build_snapshots(pos, st, [BOX, EAST], params)
-    chunked = concat_snapshots(build_snapshots_chunked(pos, st, [BOX, EAST], params, chunk_ms=7 * M))
+    chunks = list(build_snapshots_chunked(pos, st, [BOX, EAST], params, chunk_ms=7 * M))
+    assert len(chunks) == 13  # 90 minutes in chunks of 7, every chunk with ships
+    chunked = pd.concat(chunks, ignore_index=True)
     key = ["area", "minute", "mmsi"]
     pd.testing.assert_frame_equal(batch.sort_values(key, kind="stable").reset_index(drop=True),
                                   chunked.sort_values(key, kind="stable").reset_index(drop=True))
@@ -171,19 +173,20 @@ def test_counts_per_minute_against_pandas() -> None:
     assert (pd.DatetimeIndex(got.index).asi8 // 1_000_000 // M).tolist() == expected.index.tolist()
 
 
-def test_iter_snapshots() -> None:
+def test_results_per_area_and_minute_with_the_areas_coordinate_modes() -> None:
+    """The snapshot frame as the pipeline uses it: one result per (area, minute), modes from the areas."""
     pos = synthetic(3, 5, 6)
-    snap = build_snapshots(pos, None, [BOX, EAST])
-    snaps = list(iter_snapshots(snap))
-    assert sum(s.n_ships for s in snaps) == len(snap)
-    assert {(s.area, s.coord_mode) for s in snaps} == {("box", "degrees"), ("east", "local")}
-    assert all(s.minute.tzinfo is not None and s.minute.second == 0 for s in snaps)
-    assert snaps[0].minute == datetime.fromtimestamp(T0 / 1000, tz=UTC)
-    bare = snap.copy()
-    bare.attrs = {}
-    with pytest.raises(InputError, match="coord_modes"):
-        list(iter_snapshots(bare))
-    assert len(list(iter_snapshots(bare, {"box": "degrees", "east": "local"}))) == len(snaps)
+    areas = [BOX, EAST]
+    snap = build_snapshots(pos, None, areas)
+    minutes, ships = compute_minutes(snap, {a.name: a.coord_mode for a in areas})
+    expected = snap.groupby(["area", "minute"]).size()
+    assert list(zip(minutes["area"], minutes["minute"], strict=True)) == expected.index.tolist()
+    assert minutes["n_ships"].tolist() == expected.tolist()
+    assert dict(zip(minutes["area"], minutes["coord_mode"], strict=True)) == {"box": "degrees", "east": "local"}
+    first = minutes["minute"].min().to_pydatetime()
+    assert first == datetime.fromtimestamp(T0 / 1000, tz=UTC)
+    assert (pd.DatetimeIndex(minutes["minute"]).asi8 % (M * 1_000_000) == 0).all()
+    assert len(ships) == len(snap)
 
 
 def test_params_validation_and_history() -> None:
@@ -195,6 +198,21 @@ def test_params_validation_and_history() -> None:
     assert history_ms(SnapshotParams(hold_s=900)) == 900_000
     p = SnapshotParams.from_settings({"hold_s": 30, "default_length_m": 100.0}, {"coeff": 500.0})
     assert (p.hold_s, p.default_length_m, p.coeff, p.interval_window_s) == (30.0, 100.0, 500.0, 600.0)
+    # a value that is not a number keeps the default; an engine key in the snapshot section is ignored
+    q = SnapshotParams.from_settings({"max_gap_s": "long", "coeff": 1.0}, {"earth_radius_m": 6_000_000})
+    assert (q.max_gap_s, q.coeff, q.earth_radius_m) == (600.0, 1000.0, 6_000_000.0)
+
+
+def test_defaults_agree_with_the_settings() -> None:
+    """The keyword defaults of the snapshot and the radius are the settings' defaults."""
+    dumped = Settings().model_dump()
+    assert SnapshotParams() == SnapshotParams.from_settings(dumped["snapshot"], dumped["engine"])
+    for function in (search_radii, radius_terms, radius_terms_batch):
+        parameters = inspect.signature(function).parameters
+        assert parameters["coeff"].default == dumped["engine"]["coeff"]
+        assert parameters["min_distance_m"].default == dumped["snapshot"]["min_distance_m"]
+        if "earth_radius_m" in parameters:
+            assert parameters["earth_radius_m"].default == dumped["engine"]["earth_radius_m"]
 
 
 def test_empty_input() -> None:
