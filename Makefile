@@ -27,7 +27,8 @@ browser:
 run: setup
 	$(BIN)/deci run --config $(CONFIG)
 
-test: setup browser
+# ruff and mypy first (about 25 s), then the suite.
+test: setup browser lint typecheck
 	$(BIN)/python -m pytest
 
 # Long runs (a simulated year, large corpora) as well.
@@ -62,7 +63,7 @@ typecheck: setup
 	$(BIN)/mypy
 
 # Lint, type checks and the suite (bounded fuzzing, fault, load and security tests included).
-check: lint typecheck test
+check: test
 
 # The long versions as well: slow tests (fault runs, load for minutes) and a million fuzzed inputs.
 check-long: lint typecheck test-all fuzz

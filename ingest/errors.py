@@ -1,4 +1,9 @@
-"""The one exception tree of the project.
+"""The one exception tree of the project, shared by every layer.
+
+It lives at the bottom of the import graph (``ingest`` imports nothing from
+``service``) so that every module can raise from it, and so it names the
+failures of every layer, the store's (:class:`StoreError`, raised only in
+``service``) included.
 
 ::
 
@@ -9,9 +14,10 @@
     ├── StoreError             the store cannot be written or read (disk full, read-only, locked, corrupt file)
     └── NotFound               a named thing (area, minute, ...) does not exist
 
-``service`` maps this tree onto its single HTTP error shape; nothing below the
-service layer raises HTTP errors. Each class carries the HTTP status the API
-answers with.
+Each class carries the HTTP status and the error code the API answers with
+(``status``, ``code``): plain class attributes, used only by ``service.api``,
+which maps the tree onto its single JSON error shape. Nothing outside the API
+raises HTTP errors.
 """
 
 from __future__ import annotations
