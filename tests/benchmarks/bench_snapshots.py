@@ -22,7 +22,8 @@ import pandas as pd
 
 from ingest.areas import Area
 from ingest.schema import POSITION_COLUMNS
-from ingest.snapshots import MINUTE_MS, SnapshotParams, build_snapshots_chunked
+from ingest.snapshots import SnapshotParams, build_snapshots_chunked
+from ingest.units import MINUTE_MS
 
 YEAR_START_MS = 1_672_531_200_000  # 2023-01-01 UTC
 REPORTS_PER_YEAR = 23_000_000
