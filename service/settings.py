@@ -135,12 +135,45 @@ class SimulateSettings(_Section):
     speed: float = Field(1.0, ge=0)
 
 
+class ContextSettings(_Section):
+    """``[context]``: how a minute is placed against its baseline (service.risk.context)."""
+
+    baseline_days: int = Field(28, ge=1, le=3660)
+    min_baseline_minutes: int = Field(60, ge=0)
+    levels_elevated: float = Field(90.0, ge=0, le=100)
+    levels_high: float = Field(99.0, ge=0, le=100)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ContextSettings:
+        if self.levels_elevated > self.levels_high:
+            raise ValueError("levels_elevated must not exceed levels_high (percentiles, 0-100)")
+        return self
+
+
+class AreaContextSettings(_Section):
+    """An area's ``context = {...}``: overrides of ``[context]`` and optional fixed ln DECI limits."""
+
+    baseline_days: int | None = Field(None, ge=1, le=3660)
+    min_baseline_minutes: int | None = Field(None, ge=0)
+    levels_elevated: float | None = Field(None, ge=0, le=100)
+    levels_high: float | None = Field(None, ge=0, le=100)
+    elevated_ln_deci: float | None = None
+    high_ln_deci: float | None = None
+
+    @model_validator(mode="after")
+    def _ordered(self) -> AreaContextSettings:
+        if self.elevated_ln_deci is not None and self.high_ln_deci is not None and self.elevated_ln_deci > self.high_ln_deci:
+            raise ValueError("elevated_ln_deci must not exceed high_ln_deci")
+        return self
+
+
 class AreaSettings(_Section):
     name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$")
     bbox: tuple[float, float, float, float] | None = None
     geojson: str | None = None
     timezone: str = "UTC"
     coord_mode: CoordMode | None = None
+    context: AreaContextSettings = AreaContextSettings()
 
     @field_validator("timezone")
     @classmethod
@@ -162,6 +195,81 @@ class AreaSettings(_Section):
         return self
 
 
+class AlertRuleSettings(_Section):
+    """One ``[[alerts.rules]]`` entry (service.risk.alerts.AlertRule)."""
+
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]*$")
+    area: str = "*"
+    level: Literal["elevated", "high"] | None = None
+    above_ln_deci: float | None = None
+    for_minutes: int = Field(3, ge=1)
+    clear_minutes: int = Field(10, ge=1)
+    cooldown_minutes: int = Field(30, ge=0)
+
+    @model_validator(mode="after")
+    def _one_threshold(self) -> AlertRuleSettings:
+        if (self.level is None) == (self.above_ln_deci is None):
+            raise ValueError(
+                f"rule {self.name!r}: give exactly one of level = \"elevated\" | \"high\" or above_ln_deci = NUMBER"
+            )
+        return self
+
+
+class WebhookSettings(_Section):
+    """One ``[[alerts.webhooks]]`` receiver (Standard Webhooks 1.0)."""
+
+    url: str
+    secret: str
+    rules: tuple[str, ...] = ()
+
+    @field_validator("url")
+    @classmethod
+    def _http(cls, url: str) -> str:
+        if not re.match(r"^https?://[^/\s]+", url):
+            raise ValueError(f"webhook url must be an http:// or https:// URL, not {url!r}")
+        return url
+
+    @field_validator("secret")
+    @classmethod
+    def _whsec(cls, secret: str) -> str:
+        from service.risk.webhooks import secret_key
+
+        try:
+            secret_key(secret)
+        except ConfigError as exc:
+            raise ValueError(str(exc)) from None
+        return secret
+
+
+class AlertsSettings(_Section):
+    """``[alerts]``: rules, webhook receivers and their delivery."""
+
+    rules: tuple[AlertRuleSettings, ...] = ()
+    webhooks: tuple[WebhookSettings, ...] = ()
+    max_attempts: int = Field(8, ge=1)
+    timeout_s: float = Field(5.0, gt=0)
+    retry_min_s: float = Field(5.0, gt=0)
+    retry_max_s: float = Field(600.0, gt=0)
+
+    @model_validator(mode="after")
+    def _names(self) -> AlertsSettings:
+        names = [r.name for r in self.rules]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"alert rule names must be unique; repeated: {', '.join(dupes)}")
+        for hook in self.webhooks:
+            for rule in hook.rules:
+                if rule not in names:
+                    close = difflib.get_close_matches(rule, names, n=1)
+                    hint = f"did you mean {close[0]!r}? " if close else ""
+                    raise ValueError(
+                        f"webhook {hook.url}: unknown rule {rule!r} ({hint}rules: {', '.join(names) or '(none)'})"
+                    )
+        if self.retry_min_s > self.retry_max_s:
+            raise ValueError("retry_min_s must not exceed retry_max_s")
+        return self
+
+
 class Settings(_Section):
     """Every setting of the service; see ``config/default.toml`` for each key's meaning."""
 
@@ -172,6 +280,8 @@ class Settings(_Section):
     api: ApiSettings = ApiSettings()
     dashboard: DashboardSettings = DashboardSettings()
     simulate: SimulateSettings = SimulateSettings()
+    context: ContextSettings = ContextSettings()
+    alerts: AlertsSettings = AlertsSettings()
     areas: tuple[AreaSettings, ...] = ()
     config_path: str | None = None
     """Where the settings were read from (set by :func:`load_settings`)."""
@@ -182,6 +292,13 @@ class Settings(_Section):
         dupes = sorted({n for n in names if names.count(n) > 1})
         if dupes:
             raise ValueError(f"area names must be unique; repeated: {', '.join(dupes)}")
+        for rule in self.alerts.rules:
+            if rule.area != "*" and rule.area not in names:
+                close = difflib.get_close_matches(rule.area, names, n=1)
+                hint = f"did you mean {close[0]!r}? " if close else ""
+                raise ValueError(
+                    f"alert rule {rule.name!r}: unknown area {rule.area!r} ({hint}use \"*\" or one of: {', '.join(names) or '(none)'})"
+                )
         return self
 
     # ------------------------------------------------------------------ helpers
@@ -266,13 +383,23 @@ def _apply_env(data: dict[str, Any], environ: dict[str, str]) -> None:
             if not isinstance(table, dict):
                 raise ConfigError(f"{name}: [{section}] is not a table in the config file")
             if depth < len(path) - 1:
-                model = fields[key].annotation
+                model = _model_of(fields[key].annotation)
                 table = table.setdefault(key, {})
                 continue
             value = _parse_env_value(raw)
             if (section, key) in LIST_KEYS and isinstance(value, str):
                 value = [part.strip() for part in value.split(",") if part.strip()]
             table[key] = value
+
+
+def _model_of(ann: Any) -> Any:
+    """The settings model inside an annotation (``tuple[M, ...]``, ``M | None`` or ``M``)."""
+    if hasattr(ann, "model_fields"):
+        return ann
+    for arg in getattr(ann, "__args__", ()):
+        if hasattr(arg, "model_fields"):
+            return arg
+    return ann
 
 
 def _hint_for(loc: tuple[Any, ...], kind: str) -> str:
@@ -283,8 +410,7 @@ def _hint_for(loc: tuple[Any, ...], kind: str) -> str:
             field = model.model_fields.get(part) if hasattr(model, "model_fields") else None
             if field is None:
                 break
-            ann = field.annotation
-            model = getattr(ann, "__args__", (ann,))[0] if part == "areas" else ann
+            model = _model_of(field.annotation)
         known = list(getattr(model, "model_fields", {}))
         close = difflib.get_close_matches(path[-1], known, n=1)
         hint = f"did you mean {close[0]!r}? " if close else ""
@@ -378,4 +504,6 @@ def settings_as_json(settings: Settings) -> str:
     data = settings.model_dump()
     data["api"]["api_keys"] = [f"{k[:8]}…" for k in data["api"]["api_keys"]]
     data["store"]["database_url"] = redact_url(data["store"]["database_url"])
+    for hook in data["alerts"]["webhooks"]:
+        hook["secret"] = "whsec_***"
     return json.dumps(data, indent=2, default=str)
