@@ -203,7 +203,8 @@ class Explanation:
         lon = float(np.mean(self.lon[chosen]))
         where = f"near {abs(lat):.2f} {'N' if lat >= 0 else 'S'} {abs(lon):.2f} {'E' if lon >= 0 else 'W'}"
         if len(chosen) == 1:
-            return f"{pct} of this minute's DECI comes from 1 ship (MMSI {int(self.mmsi[chosen[0]])}) {where}"
+            text = f"{pct} of this minute's DECI comes from 1 ship (MMSI {int(self.mmsi[chosen[0]])}) {where}"
+            return text[0].upper() + text[1:]
         span = max(
             float(haversine_m(self.lon[a], self.lat[a], self.lon[b], self.lat[b], earth_radius_m=self.earth_radius_m))
             for ai, a in enumerate(chosen)

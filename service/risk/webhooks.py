@@ -318,10 +318,11 @@ class WebhookDeliverer:
             try:
                 self.sender(msg.url, msg.body, signed_headers(msg.secret, msg.msg_id, ts, msg.body), self.timeout_s)
             except Exception as exc:  # any failure of the receiver or the network is a failed attempt
-                blocked.add(msg.url)
                 attempts = msg.attempts + 1
                 error = f"{msg.url}: {type(exc).__name__}: {exc}"
                 give_up = attempts >= self.max_attempts
+                if not give_up:
+                    blocked.add(msg.url)  # the next message to this URL waits for this one
                 nxt = None if give_up else self.clock() + self.backoff_s(attempts)
                 self.outbox.mark_failed(msg.seq, attempts, nxt, error)
                 with self.counters._lock:
