@@ -180,3 +180,72 @@ def test_missing_and_broken_files(tmp_path):
         load_settings(tmp_path / "absent.toml", environ={})
     with pytest.raises(ConfigError, match="is not valid TOML"):
         load_settings(_write(tmp_path, "[engine\n"), environ={})
+
+
+# ---------------------------------------------------------------- [context] and [alerts]
+
+SECRET = "whsec_" + "MfKQ9r8GKYqrTwjUPD8ILPZIo2LaLaSw"  # 24 bytes of base64
+AREA = "[[areas]]\nname = 'messina'\nbbox = [15.45, 37.90, 15.80, 38.35]\ntimezone = 'Europe/Rome'\n"
+
+
+def test_shipped_context_and_alert_defaults():
+    from service.risk.alerts import AlertRule
+    from service.risk.context import ContextParams
+
+    s = load_settings(environ={})
+    assert (s.context.baseline_days, s.context.min_baseline_minutes) == (28, 60)
+    assert (s.context.levels_elevated, s.context.levels_high) == (90.0, 99.0)
+    assert [(r.name, r.area, r.level, r.for_minutes, r.clear_minutes, r.cooldown_minutes) for r in s.alerts.rules] == [
+        ("high-any", "*", "high", 3, 10, 30)
+    ]
+    assert s.alerts.webhooks == () and s.alerts.max_attempts >= 1 and s.alerts.timeout_s > 0
+    assert ContextParams.from_settings(s, "messina") == ContextParams()
+    assert AlertRule.from_settings(s.alerts.rules[0]) == AlertRule("high-any", "*", level="high")
+    # A settings object built without a file has the same [context].
+    assert Settings().context == s.context
+
+
+def test_area_context_overrides_and_the_environment(tmp_path):
+    from service.risk.context import ContextParams
+
+    text = AREA + "context = {min_baseline_minutes = 10, high_ln_deci = 12.5}\n"
+    s = load_settings(_write(tmp_path, text), environ={"DECI_CONTEXT__BASELINE_DAYS": "7"})
+    assert ContextParams.from_settings(s, "messina") == ContextParams(
+        baseline_days=7, min_baseline_minutes=10, high_ln_deci=12.5
+    )
+    s = load_settings(_write(tmp_path, AREA), environ={"DECI_CONTEXT__MIN_BASELINE_MINUTES": "10"})
+    assert s.context.min_baseline_minutes == 10
+    with pytest.raises(ConfigError, match="did you mean DECI_CONTEXT__LEVELS_HIGH"):
+        load_settings(environ={"DECI_CONTEXT__LEVELS_HIHG": "95"})
+    with pytest.raises(ConfigError, match="did you mean 'high_ln_deci'"):
+        load_settings(_write(tmp_path, AREA + "context = {high_ln = 3.0}\n"), environ={})
+    with pytest.raises(ConfigError, match="levels_elevated must not exceed levels_high"):
+        load_settings(_write(tmp_path, "[context]\nlevels_elevated = 99.5\n"), environ={})
+    with pytest.raises(ConfigError, match="elevated_ln_deci must not exceed high_ln_deci"):
+        load_settings(_write(tmp_path, AREA + "context = {elevated_ln_deci = 9.0, high_ln_deci = 3.0}\n"), environ={})
+
+
+def test_alert_rules_and_webhooks_are_validated(tmp_path):
+    rule = "[[alerts.rules]]\nname = 'r1'\narea = 'messina'\nabove_ln_deci = 8.0\nfor_minutes = 2\n"
+    hook = f"[[alerts.webhooks]]\nurl = 'https://vts.example.org/hook'\nsecret = '{SECRET}'\nrules = ['r1']\n"
+    s = load_settings(_write(tmp_path, AREA + rule + hook), environ={"DECI_ALERTS__MAX_ATTEMPTS": "3"})
+    assert s.alerts.rules[0].above_ln_deci == 8.0 and s.alerts.rules[0].for_minutes == 2
+    assert s.alerts.webhooks[0].rules == ("r1",) and s.alerts.max_attempts == 3
+    from service.settings import settings_as_json
+
+    assert SECRET not in settings_as_json(s)  # secrets stay out of logs
+    bad = [
+        (rule.replace("above_ln_deci = 8.0", "above_ln_deci = 8.0\nlevel = 'high'"), "exactly one of level"),
+        (rule.replace("above_ln_deci = 8.0\n", ""), "exactly one of level"),
+        (rule.replace("8.0", "8.0\nlevel = 'extreme'"), "'elevated' or 'high'"),
+        (rule.replace("'messina'", "'mesina'"), "did you mean 'messina'"),
+        (rule + rule, "repeated: r1"),
+        (rule.replace("for_minutes", "for_minute"), "did you mean 'for_minutes'"),
+        (rule + hook.replace("['r1']", "['r2']"), "unknown rule 'r2'"),
+        (rule + hook.replace(SECRET, "s3cret"), "whsec_"),
+        (rule + hook.replace("https://vts.example.org/hook", "vts.example.org"), "http:// or https://"),
+    ]
+    for text, fix in bad:
+        with pytest.raises(ConfigError) as info:
+            load_settings(_write(tmp_path, AREA + text), environ={})
+        assert fix in info.value.message, (text, info.value.message)
