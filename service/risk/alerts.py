@@ -407,6 +407,79 @@ class AlertEngine:
             self._tracks[(rule, area)] = _Track(**data)
         return dropped
 
+    def history_minutes(self) -> int:
+        """How many minutes before the last evaluated one :meth:`rebuild` needs (the longest for/clear)."""
+        return max([1, *(max(r.for_minutes, r.clear_minutes) for r in self.rules)])
+
+    @classmethod
+    def rebuild(
+        cls,
+        rules: Sequence[AlertRule],
+        episodes: Iterable[Episode],
+        recent: Mapping[str, Sequence[AlertMinute]],
+        through_ms: Mapping[str, int],
+    ) -> AlertEngine:
+        """The state rebuilt from what the store holds, when no saved :meth:`state` is at hand.
+
+        Parameters
+        ----------
+        rules : sequence of AlertRule
+        episodes : iterable of Episode
+            At least the latest episode (open or closed) of each rule and area
+            (more are fine: the latest by ``opened_minute_ms`` is used).
+        recent : mapping area -> sequence of AlertMinute
+            The area's stored minutes after ``through_ms[area] -``
+            :meth:`history_minutes` minutes, up to ``through_ms[area]``, with
+            their levels (and tops).
+        through_ms : mapping area -> int
+            The last minute of each area already evaluated (its events stored).
+
+        Returns
+        -------
+        AlertEngine
+            Stepping the minutes after ``through_ms`` gives the events an
+            engine that never stopped would give.
+        """
+        engine = cls(rules)
+        latest: dict[tuple[str, str], Episode] = {}
+        for ep in episodes:
+            key = (ep.rule, ep.area)
+            if key not in latest or ep.opened_minute_ms > latest[key].opened_minute_ms:
+                latest[key] = ep
+        for area, last in through_ms.items():
+            mins = sorted(recent.get(area, ()), key=lambda am: am.minute_ms)
+            for rule in engine.rules:
+                if not rule.applies_to(area):
+                    continue
+                tr = engine._track(rule, area)
+                tr.last_ms = int(last)
+                ep = latest.get((rule.name, area))
+                if ep is not None and ep.state == "open":
+                    tr.episode = ep.to_json()
+                    above = [am.minute_ms for am in mins if am.minute_ms >= ep.opened_minute_ms and rule.is_above(am)]
+                    tr.last_above_ms = max(above) if above else max(ep.opened_minute_ms, ep.peak_minute_ms)
+                    continue
+                if ep is not None and ep.closed_minute_ms is not None:
+                    tr.cooldown_until_ms = ep.closed_minute_ms + rule.cooldown_minutes * MINUTE_MS
+                # The pending run: the consecutive minutes above that end at the last minute.
+                by_minute = {am.minute_ms: am for am in mins}
+                run: list[AlertMinute] = []
+                m = int(last)
+                while m in by_minute and rule.is_above(by_minute[m]) and (
+                    tr.cooldown_until_ms is None or m >= tr.cooldown_until_ms
+                ) and (ep is None or ep.closed_minute_ms is None or m > ep.closed_minute_ms):
+                    run.append(by_minute[m])
+                    m -= MINUTE_MS
+                if run:
+                    run.reverse()
+                    tr.run_start_ms, tr.run_len = run[0].minute_ms, len(run)
+                    best = run[0]
+                    for am in run[1:]:
+                        if am.ln_deci > best.ln_deci:
+                            best = am
+                    tr.run_peak = _peak_of(best)
+        return engine
+
     @classmethod
     def restored(cls, rules: Sequence[AlertRule], state: Mapping[str, Any] | None) -> AlertEngine:
         """A new engine with ``state`` loaded (``None``: a fresh start)."""

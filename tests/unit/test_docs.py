@@ -23,6 +23,8 @@ def _fields(model: type[BaseModel], prefix: str = "") -> list[str]:
         ann = field.annotation
         if isinstance(ann, type) and issubclass(ann, BaseModel):
             out += _fields(ann, f"{prefix}{name}.")
+        elif _table_array(ann) is not None:
+            continue  # an array of tables ([[alerts.rules]]): checked by the test below
         else:
             out.append(f"{prefix}{name}")
     return out
@@ -42,6 +44,31 @@ def test_every_setting_is_in_the_default_config_with_a_comment() -> None:
         assert key in data.get(section, {}), f"{dotted} missing from {DEFAULT_CONFIG.name}"
         line = next(ln for ln in lines if re.match(rf"^{key}\s*=", ln))
         assert "#" in line.split("=", 1)[1], f"{dotted} has no comment in {DEFAULT_CONFIG.name}"
+
+
+def _table_array(ann: object) -> type[BaseModel] | None:
+    """The model of a ``tuple[Model, ...]`` setting (a TOML array of tables), else None."""
+    args = getattr(ann, "__args__", ())
+    if getattr(ann, "__origin__", None) is tuple and args and isinstance(args[0], type) and issubclass(args[0], BaseModel):
+        return args[0]
+    return None
+
+
+def test_every_array_of_tables_is_shown_with_each_key() -> None:
+    # [[section.key]] entries: the header appears (as a table or in a commented example), and every
+    # key of the entry appears in a line of the example or in the comment block that describes it.
+    text = DEFAULT_CONFIG.read_text(encoding="utf-8")
+    for section, sfield in Settings.model_fields.items():
+        model = sfield.annotation
+        if section in ("areas", "config_path") or not (isinstance(model, type) and issubclass(model, BaseModel)):
+            continue
+        for name, field in model.model_fields.items():
+            entry = _table_array(field.annotation)
+            if entry is None:
+                continue
+            assert re.search(rf"^#?\s*\[\[{section}\.{name}\]\]", text, re.M), f"[[{section}.{name}]] not shown"
+            for key in entry.model_fields:
+                assert re.search(rf"\b{key}\b", text), f"[[{section}.{name}]] {key} is not documented"
 
 
 def test_the_default_config_validates_and_lists_areas() -> None:

@@ -127,7 +127,10 @@ def oracle(rule: AlertRule, stored: dict[int, tuple[float, int]]):
     return out
 
 
-sequences = st.lists(st.tuples(st.integers(1, 14), st.floats(0, 10), st.integers(0, 3)), min_size=1, max_size=80)
+sequences = st.lists(
+    st.tuples(st.integers(1, 14), st.sampled_from([0.0, 2.5, 4.0, 5.0, 6.5, 8.0, 9.0, 9.5]), st.integers(0, 5)),
+    min_size=1, max_size=80,
+)
 rules = st.builds(
     AlertRule, name=st.just("r"), above_ln_deci=st.sampled_from([3.0, 5.0, 8.0]),
     for_minutes=st.integers(1, 4), clear_minutes=st.integers(1, 12), cooldown_minutes=st.integers(0, 20),
@@ -158,6 +161,26 @@ def test_engine_equals_dense_oracle_and_survives_a_restart_at_every_split(steps,
         after = second.run(minutes[split:])
         assert replayed == []
         assert before + after == straight
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(steps=sequences, rule=rules)
+def test_rebuilt_from_stored_episodes_and_recent_minutes_continues_exactly(steps, rule):
+    # After a kill -9 without a saved state: the store's episodes and last minutes are enough.
+    stored = _stored(steps)
+    minutes = [("a", rec(m, x, n)) for m, (x, n) in sorted(stored.items())]
+    straight = AlertEngine([rule]).run(minutes)
+    for split in range(1, len(minutes) + 1):
+        first = AlertEngine([rule])
+        before = first.run(minutes[:split])
+        table: dict[str, Episode] = {}  # the alerts table: each episode as last written
+        for ev in before:
+            table[ev.episode.key] = ev.episode
+        last = minutes[split - 1][1].minute_ms
+        span = first.history_minutes() * MIN
+        recent = {"a": [am for _, am in minutes[:split] if am.minute_ms > last - span]}
+        second = AlertEngine.rebuild([rule], table.values(), recent, {"a": last})
+        assert before + second.run(minutes[split:]) == straight
 
 
 def test_load_refuses_another_state_version_and_reports_dropped_rules():

@@ -166,3 +166,12 @@ def test_context_frame_since_and_integer_minutes():
     assert len(full) == 200 and len(part) == 50
     pd.testing.assert_frame_equal(full.iloc[150:].reset_index(drop=True), part)
     assert set(full["level"]) <= {"unknown", "normal", "elevated", "high"}
+
+
+@pytest.mark.parametrize("name", ["service.risk.context", "service.risk.explain", "service.risk.alerts"])
+def test_doctests_of_the_risk_modules(name):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
+    assert result.failed == 0
