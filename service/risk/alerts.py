@@ -442,10 +442,10 @@ class AlertEngine:
         """
         engine = cls(rules)
         latest: dict[tuple[str, str], Episode] = {}
-        for ep in episodes:
-            key = (ep.rule, ep.area)
-            if key not in latest or ep.opened_minute_ms > latest[key].opened_minute_ms:
-                latest[key] = ep
+        for item in episodes:
+            key = (item.rule, item.area)
+            if key not in latest or item.opened_minute_ms > latest[key].opened_minute_ms:
+                latest[key] = item
         for area, last in through_ms.items():
             mins = sorted(recent.get(area, ()), key=lambda am: am.minute_ms)
             for rule in engine.rules:
