@@ -117,13 +117,18 @@ class OutboxMessage:
 
     ``seq`` orders messages (the store's autoincrement id); ``msg_id`` is the
     ``webhook-id``; (``msg_id``, ``url``) is unique, so enqueuing the same
-    state change twice (a replay after a restart) keeps one message.
+    state change twice (a replay after a restart) keeps one message. The
+    secret is not stored: the deliverer signs with the configured webhook's.
+
+    A suggested table: ``webhook_outbox(seq INTEGER PRIMARY KEY, msg_id, url,
+    body TEXT, attempts, next_attempt (UTC), state 'pending'|'delivered'|'failed',
+    last_error, created, delivered)`` with a unique index on ``(msg_id, url)``,
+    rows inserted in the same transaction as the minute and its alerts.
     """
 
     seq: int
     msg_id: str
     url: str
-    secret: str
     body: bytes
     attempts: int = 0
     next_attempt_s: float = 0.0
@@ -149,8 +154,8 @@ def outbox_messages(
     webhooks: Sequence[Webhook],
     *,
     alert_data: Mapping[str, Mapping[str, Any]] | None = None,
-) -> list[tuple[str, str, str, bytes]]:
-    """``(msg_id, url, secret, body)`` for every event and every webhook that wants its rule.
+) -> list[tuple[str, str, bytes]]:
+    """``(msg_id, url, body)`` for every event and every webhook that wants its rule, in event order.
 
     The alert data is ``event.episode.as_dict()``, or ``alert_data[event.id]``
     when given (the integrator adds the store's ``id`` to the alert that way).
@@ -161,7 +166,7 @@ def outbox_messages(
         body = message_body(ev.type, minute_iso(ev.minute_ms) or "", data)
         for hook in webhooks:
             if hook.wants(ev.episode.rule):
-                out.append((ev.id, hook.url, hook.secret, body))
+                out.append((ev.id, hook.url, body))
     return out
 
 
@@ -176,7 +181,7 @@ class MemoryOutbox:
         self.errors: dict[int, str] = {}
         self._next = 1
 
-    def enqueue(self, msg_id: str, url: str, secret: str, body: bytes, *, now_s: float = 0.0) -> bool:
+    def enqueue(self, msg_id: str, url: str, body: bytes, *, now_s: float = 0.0) -> bool:
         """Add a message; ``False`` (nothing added) when (msg_id, url) is already there."""
         with self._lock:
             if (msg_id, url) in self._keys:
@@ -184,7 +189,7 @@ class MemoryOutbox:
             seq = self._next
             self._next += 1
             self._keys.add((msg_id, url))
-            self._rows[seq] = OutboxMessage(seq, msg_id, url, secret, body, 0, now_s, now_s)
+            self._rows[seq] = OutboxMessage(seq, msg_id, url, body, 0, now_s, now_s)
             self._state[seq] = "pending"
             return True
 
@@ -253,6 +258,9 @@ class WebhookDeliverer:
     ----------
     outbox : Outbox
         The persistent messages.
+    webhooks : sequence of Webhook
+        The configured receivers: each message is signed with its URL's
+        secret; a message to a URL no longer configured is given up.
     max_attempts : int
         Attempts per message before it is given up.
     timeout_s : float
@@ -270,6 +278,7 @@ class WebhookDeliverer:
     def __init__(
         self,
         outbox: Outbox,
+        webhooks: Sequence[Webhook],
         *,
         max_attempts: int = 8,
         timeout_s: float = 5.0,
@@ -283,6 +292,7 @@ class WebhookDeliverer:
         if max_attempts < 1:
             raise ValueError("max_attempts must be >= 1")
         self.outbox = outbox
+        self.secrets = {hook.url: hook.secret for hook in webhooks}
         self.max_attempts = max_attempts
         self.timeout_s = timeout_s
         self.retry_min_s = retry_min_s
@@ -295,6 +305,20 @@ class WebhookDeliverer:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+
+    @classmethod
+    def from_settings(cls, outbox: Outbox, settings: Any, **kwargs: Any) -> WebhookDeliverer:
+        """A deliverer for ``settings.alerts`` (webhooks, max_attempts, timeout_s, retry_min_s, retry_max_s)."""
+        a = settings.alerts
+        return cls(
+            outbox,
+            [Webhook.from_settings(h) for h in a.webhooks],
+            max_attempts=a.max_attempts,
+            timeout_s=a.timeout_s,
+            retry_min_s=a.retry_min_s,
+            retry_max_s=a.retry_max_s,
+            **kwargs,
+        )
 
     def backoff_s(self, attempts: int) -> float:
         """Wait after the ``attempts``-th failed attempt: ``retry_min_s · 2^(attempts-1)``, capped."""
@@ -315,12 +339,15 @@ class WebhookDeliverer:
                 continue
             tried += 1
             ts = int(self.clock())
+            secret = self.secrets.get(msg.url)
             try:
-                self.sender(msg.url, msg.body, signed_headers(msg.secret, msg.msg_id, ts, msg.body), self.timeout_s)
+                if secret is None:
+                    raise LookupError("this webhook is no longer configured")
+                self.sender(msg.url, msg.body, signed_headers(secret, msg.msg_id, ts, msg.body), self.timeout_s)
             except Exception as exc:  # any failure of the receiver or the network is a failed attempt
                 attempts = msg.attempts + 1
                 error = f"{msg.url}: {type(exc).__name__}: {exc}"
-                give_up = attempts >= self.max_attempts
+                give_up = attempts >= self.max_attempts or secret is None
                 if not give_up:
                     blocked.add(msg.url)  # the next message to this URL waits for this one
                 nxt = None if give_up else self.clock() + self.backoff_s(attempts)

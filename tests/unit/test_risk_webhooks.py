@@ -119,7 +119,7 @@ def test_fails_twice_then_accepts_once_per_state_change_in_order(receivers):
     for msg in outbox_messages(events, hooks) + outbox_messages(events, hooks):  # enqueued twice: kept once
         outbox.enqueue(*msg)
     assert len(outbox.pending(100)) == 3  # the second webhook wants another rule
-    deliverer = WebhookDeliverer(outbox, retry_min_s=0.05, retry_max_s=0.2, poll_s=0.02, timeout_s=2.0).start()
+    deliverer = WebhookDeliverer(outbox, hooks, retry_min_s=0.05, retry_max_s=0.2, poll_s=0.02, timeout_s=2.0).start()
     try:
         assert wait_for(lambda: not outbox.pending(100))
     finally:
@@ -143,9 +143,9 @@ def test_fails_twice_then_accepts_once_per_state_change_in_order(receivers):
 def test_a_hanging_receiver_does_not_slow_the_caller(receivers):
     rcv = receivers(hang=True)
     outbox = MemoryOutbox()
-    deliverer = WebhookDeliverer(outbox, timeout_s=0.3, retry_min_s=0.05, poll_s=0.02).start()
-    engine = AlertEngine([AlertRule("hot", above_ln_deci=5.0, for_minutes=1, clear_minutes=1, cooldown_minutes=0)])
     hooks = [Webhook(rcv.url, new_secret())]
+    deliverer = WebhookDeliverer(outbox, hooks, timeout_s=0.3, retry_min_s=0.05, poll_s=0.02).start()
+    engine = AlertEngine([AlertRule("hot", above_ln_deci=5.0, for_minutes=1, clear_minutes=1, cooldown_minutes=0)])
     slowest = 0.0
     try:
         for i in range(200):  # minutes keep closing: open, close, open, ... each enqueues messages
@@ -170,15 +170,33 @@ def test_gives_up_after_max_attempts_and_moves_on():
         dead_url = f"http://127.0.0.1:{s.getsockname()[1]}/hook"
     outbox = MemoryOutbox()
     secret = new_secret()
-    outbox.enqueue("msg_a", dead_url, secret, b"{}")
-    outbox.enqueue("msg_b", dead_url, secret, b"{}")
+    outbox.enqueue("msg_a", dead_url, b"{}")
+    outbox.enqueue("msg_b", dead_url, b"{}")
+    outbox.enqueue("msg_c", "http://127.0.0.1:9/removed", b"{}")  # a receiver taken out of the config
     clock = [1000.0]
-    d = WebhookDeliverer(outbox, max_attempts=2, retry_min_s=10.0, timeout_s=1.0, clock=lambda: clock[0])
-    assert d.run_once() == 1  # msg_b waits behind msg_a
+    d = WebhookDeliverer(outbox, [Webhook(dead_url, secret)], max_attempts=2, retry_min_s=10.0, timeout_s=1.0,
+                         clock=lambda: clock[0])
+    assert d.run_once() == 2  # msg_b waits behind msg_a; msg_c is given up at once
+    assert outbox.state_of(3) == "dead" and "no longer configured" in outbox.errors[3]
     assert d.run_once() == 0  # backing off
     clock[0] += 10.0
     assert d.run_once() == 2  # msg_a gives up; msg_b's first attempt follows
     assert outbox.state_of(1) == "dead" and outbox.state_of(2) == "pending"
     c = d.counters.snapshot()
-    assert (c["failed"], c["retried"], c["delivered"]) == (1, 2, 0)
+    assert (c["failed"], c["retried"], c["delivered"]) == (2, 2, 0)  # msg_a and msg_c given up
     assert d.backoff_s(1) == 10.0 and d.backoff_s(3) == 40.0
+
+
+def test_deliverer_from_settings(tmp_path):
+    from service.settings import load_settings
+
+    secret = new_secret()
+    cfg = tmp_path / "deci.toml"
+    cfg.write_text(
+        "[alerts]\nmax_attempts = 4\ntimeout_s = 1.5\n[[alerts.rules]]\nname = 'r'\nlevel = 'high'\n"
+        f"[[alerts.webhooks]]\nurl = 'http://127.0.0.1:9/x'\nsecret = '{secret}'\n"
+        "[[areas]]\nname = 'm'\nbbox = [0, 0, 1, 1]\n",
+        encoding="utf-8",
+    )
+    d = WebhookDeliverer.from_settings(MemoryOutbox(), load_settings(cfg, environ={}))
+    assert (d.max_attempts, d.timeout_s, d.secrets) == (4, 1.5, {"http://127.0.0.1:9/x": secret})
