@@ -123,6 +123,11 @@ class AlertMinute:
     top: Sequence[Mapping[str, Any]] = ()
     """The minute's top contributors (:meth:`service.risk.explain.Explanation.top`), JSON-able."""
 
+    @classmethod
+    def of(cls, minute_ms: int, ln_deci: float, n_ships: int, context: Any, top: Sequence[Mapping[str, Any]] = ()) -> AlertMinute:
+        """From a stored minute and its :class:`service.risk.context.MinuteContext`."""
+        return cls(int(minute_ms), float(ln_deci), int(n_ships), context.level, context.percentile, tuple(top))
+
 
 @dataclass(frozen=True)
 class Episode:

@@ -337,6 +337,11 @@ class ContextWindow:
         return self._latest
 
 
+def windows_from_settings(settings: Any) -> dict[str, ContextWindow]:
+    """One empty :class:`ContextWindow` per configured area (seed each from the store at start)."""
+    return {a.name: ContextWindow(a.timezone, ContextParams.from_settings(settings, a.name)) for a in settings.areas}
+
+
 # --------------------------------------------------------------------------- many minutes at once
 
 CONTEXT_COLUMNS: dict[str, str] = {

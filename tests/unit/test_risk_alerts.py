@@ -222,8 +222,7 @@ def test_live_and_batch_give_the_same_episodes():
     live_engine = AlertEngine(rules)
     live = []
     for m, x in zip(t.tolist(), v.tolist(), strict=True):
-        ctx = window.observe(m, x)
-        live.extend(live_engine.step("messina", AlertMinute(m, x, 4, ctx.level, ctx.percentile)))
+        live.extend(live_engine.step("messina", AlertMinute.of(m, x, 4, window.observe(m, x))))
 
     frame = pd.DataFrame({"minute": pd.to_datetime(t, unit="ms", utc=True), "ln_deci": v, "n_ships": 4})
     ctx = context_frame(frame, "Europe/Rome", params)

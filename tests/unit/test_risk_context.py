@@ -175,3 +175,15 @@ def test_doctests_of_the_risk_modules(name):
 
     result = doctest.testmod(importlib.import_module(name), optionflags=doctest.ELLIPSIS)
     assert result.failed == 0
+
+
+def test_empty_frame_and_windows_from_settings():
+    from service.risk.context import windows_from_settings
+    from service.settings import load_settings
+
+    out = context_frame(pd.DataFrame({"minute": pd.to_datetime([], utc=True), "ln_deci": []}), "UTC")
+    assert out.empty and list(out.columns) == ["minute", "percentile", "level", "baseline_minutes", "trend_15m"]
+    s = load_settings(environ={"DECI_CONTEXT__BASELINE_DAYS": "3"})
+    windows = windows_from_settings(s)
+    assert list(windows) == [a.name for a in s.areas]
+    assert windows["socal"].tz == ZoneInfo("America/Los_Angeles") and windows["messina"].params.baseline_days == 3
