@@ -9,7 +9,7 @@ Two kinds of figures:
 * read from the store at scrape time, for a worker that runs elsewhere:
   :class:`StoreCollector` sums the ``ingest_stats`` of the last hour
   (``deci_store_ingest_*_last_hour``, rejects by reason) and gives each
-  area's newest minute and its age; :class:`StatusCollector` gives the state
+  area's newest minute and its age (queries of :class:`service.store.read.Reader`); :class:`StatusCollector` gives the state
   of every component (feed sources, the store writer) of :mod:`service.status`.
 
 Everything is registered on :data:`REGISTRY` (not the process-global default
@@ -30,9 +30,8 @@ from typing import Any
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
-from sqlalchemy import Engine, func, select
 
-from service.store.schema import ingest_stats, minutes
+from service.store.read import Reader
 
 log = logging.getLogger(__name__)
 
@@ -114,8 +113,8 @@ def http_observed(method: str, route: str, status: int, duration_s: float) -> No
 class StoreCollector(Collector):
     """Figures read from the store at scrape time (a worker in another process)."""
 
-    def __init__(self, engine: Engine, *, window_s: float = 3600.0, areas: Sequence[str] | None = None) -> None:
-        self.engine = engine
+    def __init__(self, reader: Reader, *, window_s: float = 3600.0, areas: Sequence[str] | None = None) -> None:
+        self.reader = reader
         self.window_s = window_s
         # Areas whose newest minute is reported, one primary-key look-up each; None = every stored
         # area, found by a scan of the whole minutes table (tens of ms a year of minutes).
@@ -136,28 +135,19 @@ class StoreCollector(Collector):
 
     def _collect(self, now: datetime) -> Iterator[GaugeMetricFamily]:
         since = now - timedelta(seconds=self.window_s)
-        s = ingest_stats.c
-        m = minutes.c
-        with self.engine.connect() as conn:
-            totals = conn.execute(
-                select(s.source, func.sum(s.messages), func.sum(s.positions), func.sum(s.rejected))
-                .where(s.minute >= since)
-                .group_by(s.source)
-            ).all()
-            reject_rows = conn.execute(select(s.rejects_json).where(s.minute >= since, s.rejected > 0)).scalars()
-            reasons: _Counter[str] = _Counter()
-            for text in reject_rows:
-                try:
-                    reasons.update({str(k): int(v) for k, v in json.loads(text).items()})
-                except (ValueError, TypeError, AttributeError):
-                    reasons["unreadable_rejects_json"] += 1
-            newest: list[tuple[Any, Any]]
-            if self.areas is None:
-                newest = [tuple(r) for r in conn.execute(select(m.area, func.max(m.minute)).group_by(m.area))]
-            else:
-                found = ((a, conn.execute(select(func.max(m.minute)).where(m.area == a)).scalar())
-                         for a in self.areas)
-                newest = [(a, t) for a, t in found if t is not None]
+        reader = self.reader
+        totals = reader.ingest_totals(since)
+        reasons: _Counter[str] = _Counter()
+        for text in reader.rejects_since(since):
+            try:
+                reasons.update({str(k): int(v) for k, v in json.loads(text).items()})
+            except (ValueError, TypeError, AttributeError):
+                reasons["unreadable_rejects_json"] += 1
+        newest: list[tuple[Any, Any]]
+        if self.areas is None:
+            newest = list(reader.newest_minute_of_every_area())
+        else:
+            newest = [(a, t) for a, t in reader.newest_minutes(self.areas).items() if t is not None]
         up = GaugeMetricFamily("deci_store_up", "1 when the store answered the scrape")
         up.add_metric([], 1)
         yield up
@@ -251,14 +241,14 @@ def attach_status(folder: Path | None) -> StatusCollector:
 _store_collectors: dict[int, StoreCollector] = {}
 
 
-def attach_store(engine: Engine, *, areas: Sequence[str] | None = None) -> StoreCollector:
-    """Register (once per engine) a :class:`StoreCollector` on :data:`REGISTRY` (``areas``: see it)."""
-    key = id(engine)
+def attach_store(reader: Reader, *, areas: Sequence[str] | None = None) -> StoreCollector:
+    """Register (once per reader) a :class:`StoreCollector` on :data:`REGISTRY` (``areas``: see it)."""
+    key = id(reader)
     if key not in _store_collectors:
         for old in list(_store_collectors.values()):
             REGISTRY.unregister(old)
         _store_collectors.clear()
-        coll = StoreCollector(engine, areas=areas)
+        coll = StoreCollector(reader, areas=areas)
         REGISTRY.register(coll)
         _store_collectors[key] = coll
     else:

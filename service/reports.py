@@ -73,7 +73,6 @@ COMPARISON_MONTHS = 3
 TOP_N = 3
 """How many busiest and quietest hours and days the report lists."""
 
-MINUTE_COLUMNS = ["minute", "deci", "ln_deci", "n_ships", "n_moving"]
 _MONTH_RE = re.compile(r"^(\d{4})-(\d{2})$")
 
 
@@ -360,24 +359,24 @@ def require_store(settings: Any) -> None:
             )
 
 
-def _engine(settings: Any):
-    """A SQLAlchemy engine on the store; a database that cannot be reached is a :class:`SourceError`."""
+def _reader(settings: Any) -> Any:
+    """The store's :class:`~service.store.read.Reader`; a database that cannot be reached is a :class:`SourceError`."""
     import sqlalchemy as sa
 
     from ingest.errors import SourceError
+    from service.store.read import Reader
 
     require_store(settings)
-    engine = sa.create_engine(settings.store.database_url)
+    reader = Reader.from_settings(settings)
     try:
-        with engine.connect():
-            pass
+        reader.ping()
     except sa.exc.OperationalError as exc:
-        engine.dispose()
+        reader.close()
         raise SourceError(
             f"store.database_url: cannot open the store ({str(exc.orig).strip() or type(exc.orig).__name__}); "
             "check the URL, that the database runs and that this user may read it"
         ) from None
-    return engine
+    return reader
 
 
 def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) -> dict[str, pd.DataFrame | None]:
@@ -387,25 +386,16 @@ def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) ->
     (its fast columnar SQL reads); the distinct MMSIs are counted in SQL
     (``ships``: ``n_distinct`` and ``rows``) instead of reading every ship row.
     """
-    import sqlalchemy as sa
+    from service.store import open_store
+    from service.store.read import SERIES_COLUMNS
 
-    from service.store import open_store, schema
-
-    engine = _engine(settings)
-    try:
-        with engine.connect() as conn:
-            if not sa.inspect(conn).has_table("minutes"):
-                return {"minutes": None, "ships": None, "ingest_stats": None}
-            s = schema.ships
-            q = sa.select(sa.func.count(sa.distinct(s.c.mmsi)), sa.func.count()).where(
-                s.c.area == area, s.c.minute >= start, s.c.minute < end
-            )
-            n_distinct, n_rows = conn.execute(q).one()
-    finally:
-        engine.dispose()
-    with open_store(settings, create=False) as store:
-        minutes = store.read_minutes(area, start, end)[MINUTE_COLUMNS]
-        stats = store.read_stats(start=start, end=end)
+    with _reader(settings) as reader:
+        if not reader.has_store():
+            return {"minutes": None, "ships": None, "ingest_stats": None}
+        n_distinct, n_rows = reader.ship_counts(area, start, end)
+        with open_store(settings, create=False) as store:  # the reader's engine: one pool
+            minutes = store.read_minutes(area, start, end)[list(SERIES_COLUMNS)]
+            stats = store.read_stats(start=start, end=end)
     ships = pd.DataFrame({"n_distinct": [int(n_distinct)], "rows": [int(n_rows)]})
     return {"minutes": minutes, "ships": ships, "ingest_stats": stats}
 
@@ -462,31 +452,22 @@ def data_from_aggregates(settings: Any, area: str, period: Period) -> ReportData
     The per-minute rows of the period are read too, for the distribution,
     ship counts and daily means.
     """
-    import sqlalchemy as sa
-
-    from service import aggregates
-
     a = settings.area(area)
     start, end = period.utc_bounds(a.timezone)
     rows = read_store_rows(settings, area, start, end)
     minutes = _minutes_frame(rows["minutes"])
     months = period.comparison_months() + period.months
-    engine = _engine(settings)
-    try:
-        with engine.connect() as conn:
-            if not sa.inspect(conn).has_table("minutes"):
-                monthly, hourly, points = [], [], []
-            else:
-                monthly = [m.as_dict() for m in aggregates.monthly(
-                    conn, area, start_month=period.first_month, end_month=period.last_month)]
-                hourly = [h.as_dict() for h in aggregates.hourly(
-                    conn, area, start_month=months[0], end_month=months[-1])]
-                dates = sorted(set(_local(minutes["minute"], a.timezone).dt.strftime("%Y-%m-%d"))) if len(minutes) else []
-                points = [
-                    {"date": d, **p.as_dict()} for d in dates for p in aggregates.daily(conn, area, d)
-                ]
-    finally:
-        engine.dispose()
+    with _reader(settings) as reader:
+        if not reader.has_store():
+            monthly, hourly, points = [], [], []
+        else:
+            monthly = [m.as_dict() for m in reader.monthly(
+                area, start_month=period.first_month, end_month=period.last_month)]
+            hourly = [h.as_dict() for h in reader.hourly(area, start_month=months[0], end_month=months[-1])]
+            dates = sorted(set(_local(minutes["minute"], a.timezone).dt.strftime("%Y-%m-%d"))) if len(minutes) else []
+            points = [
+                {"date": d, **p.as_dict()} for d, day in reader.daily_of_dates(area, dates).items() for p in day
+            ]
     hour_points = pd.DataFrame(points, columns=["date", "hour", "minute", "ln_deci", "n_ships"])
     if not hour_points.empty:
         hour_points["minute"] = pd.to_datetime(hour_points["minute"], utc=True)
@@ -532,7 +513,9 @@ def _api_minutes(client: Any, area: str, start: datetime, end: datetime) -> pd.D
         if not cursor:
             break
         params = {"start": _iso(start), "end": _iso(end), "cursor": cursor}
-    frame = pd.DataFrame(items, columns=MINUTE_COLUMNS)
+    from service.store.read import SERIES_COLUMNS
+
+    frame = pd.DataFrame(items, columns=list(SERIES_COLUMNS))
     return frame
 
 

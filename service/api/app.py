@@ -15,7 +15,6 @@ request body limit). Errors of every kind leave in the one JSON shape of
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import AsyncIterator
@@ -27,7 +26,6 @@ from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 from fastapi.staticfiles import StaticFiles
-from sqlalchemy import Engine, select
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -35,13 +33,13 @@ from ingest.errors import ConfigError
 from service import metrics, status
 from service.api.auth import GuardMiddleware, install_log_redaction, log_access_mode
 from service.api.context import ApiContext
-from service.api.db import ResultCache, StoreVersion, make_engine
+from service.api.db import ResultCache, StoreVersion
 from service.api.errors import install_error_handlers
 from service.api.feed import KEEPALIVE_S, FeedHub
 from service.api.routes import aggregates, areas, config, health, minutes, reports, stream
 from service.settings import Settings
-from service.store import TIMEZONES_KEY, check_area_timezones
-from service.store.schema import meta
+from service.store import check_area_timezones
+from service.store.read import Reader
 
 log = logging.getLogger(__name__)
 
@@ -87,7 +85,7 @@ class MetricsMiddleware:
 def create_app(
     settings: Settings,
     *,
-    engine: Engine | None = None,
+    reader: Reader | None = None,
     keepalive_s: float = KEEPALIVE_S,
     dashboard_dir: Path | None = None,
 ) -> FastAPI:
@@ -97,9 +95,10 @@ def create_app(
     ----------
     settings : Settings
         The service's settings (areas, ``[api]``, ``[store]``).
-    engine : sqlalchemy.Engine, optional
-        Read from this engine instead of opening ``store.database_url``
-        (the caller then owns it).
+    reader : Reader, optional
+        Read through this reader instead of one on ``store.database_url``
+        (the caller then owns it). By default the reader shares the process's
+        engine on the database with the store's writer (``deci run``: one pool).
     keepalive_s : float
         Seconds between keep-alive comments of an idle live feed.
     dashboard_dir : Path, optional
@@ -107,19 +106,19 @@ def create_app(
         at ``/`` when it holds ``index.html``.
     """
     install_log_redaction()
-    own_engine = engine is None
-    engine = engine if engine is not None else make_engine(settings.store.database_url)
+    own_reader = reader is None
+    reader = reader if reader is not None else Reader.from_settings(settings)
     try:
-        _check_timezones(engine, settings)
+        _check_timezones(reader, settings)
     except ConfigError:
-        if own_engine:
-            engine.dispose()
+        if own_reader:
+            reader.close()
         raise
-    version = StoreVersion(engine, refresh_s=settings.api.stream_poll_s)
-    hub = FeedHub(engine, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
+    version = StoreVersion(reader, refresh_s=settings.api.stream_poll_s)
+    hub = FeedHub(reader, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
                   keepalive_s=keepalive_s)
-    ctx = ApiContext(settings=settings, engine=engine, version=version, cache=ResultCache(version), hub=hub)
-    metrics.attach_store(engine, areas=[a.name for a in settings.areas])  # newest minutes by key, no scan
+    ctx = ApiContext(settings=settings, reader=reader, version=version, cache=ResultCache(version), hub=hub)
+    metrics.attach_store(reader, areas=[a.name for a in settings.areas])  # newest minutes by key, no scan
     metrics.attach_status(status.status_dir(settings))
 
     @asynccontextmanager
@@ -131,8 +130,8 @@ def create_app(
         finally:
             await hub.stop()
             version.close()
-            if own_engine:
-                engine.dispose()
+            if own_reader:
+                reader.close()
 
     app = FastAPI(
         title="DECI API",
@@ -171,14 +170,13 @@ def create_app(
     return app
 
 
-def _check_timezones(engine: Engine, settings: Settings) -> None:
+def _check_timezones(reader: Reader, settings: Settings) -> None:
     """The store's recorded area time zones must be the configured ones (see ``check_area_timezones``)."""
     try:
-        with engine.connect() as conn:
-            raw = conn.execute(select(meta.c.value).where(meta.c.key == TIMEZONES_KEY)).scalar_one_or_none()
+        recorded = reader.area_timezones()
     except SQLAlchemyError:  # no store yet: nothing recorded
         return
-    check_area_timezones(json.loads(raw or "{}"), {a.name: a.timezone for a in settings.areas})
+    check_area_timezones(recorded, {a.name: a.timezone for a in settings.areas})
 
 
 def _openapi(app: FastAPI) -> dict[str, Any]:

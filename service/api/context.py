@@ -1,4 +1,4 @@
-"""What every route needs: settings, the store's engine, the result cache, the feed hub."""
+"""What every route needs: settings, the store's reader, the result cache, the feed hub."""
 
 from __future__ import annotations
 
@@ -7,19 +7,19 @@ from functools import cached_property
 from typing import Annotated, Any
 
 from fastapi import Depends, Path
-from sqlalchemy import Engine
 from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
-from service.api.db import ResultCache, StoreVersion, area_span
+from service.api.db import ResultCache, StoreVersion
 from service.api.feed import FeedHub
 from service.settings import AreaSettings, Settings
+from service.store.read import Reader
 
 
 @dataclass
 class ApiContext:
     settings: Settings
-    engine: Engine
+    reader: Reader
     version: StoreVersion
     cache: ResultCache
     hub: FeedHub
@@ -38,7 +38,7 @@ class ApiContext:
 
     async def stored_span(self, area: str) -> tuple[Any, Any]:
         """First and last stored minute of ``area`` (``(None, None)`` when none), cached per store version."""
-        span = await self.cache.get(("span", area), lambda: area_span(self.engine, [area]))
+        span = await self.cache.get(("span", area), lambda: self.reader.stored_span([area]))
         return span.get(area, (None, None))
 
     @cached_property

@@ -33,12 +33,10 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import anyio
-from sqlalchemy import Engine, func, select
 
 from service import metrics
-from service.api import db
 from service.api.params import utc
-from service.store.schema import minutes
+from service.store.read import Reader
 
 log = logging.getLogger(__name__)
 
@@ -95,13 +93,13 @@ class FeedHub:
 
     def __init__(
         self,
-        engine: Engine,
+        reader: Reader,
         areas: list[str],
         *,
         poll_s: float,
         keepalive_s: float = KEEPALIVE_S,
     ) -> None:
-        self.engine = engine
+        self.reader = reader
         self.areas = list(areas)
         self.poll_s = poll_s
         self.keepalive_s = keepalive_s
@@ -190,13 +188,8 @@ class FeedHub:
                 await asyncio.wait_for(self._stop.wait(), timeout=self.poll_s)
 
     def _newest_minutes(self) -> dict[str, datetime | None]:
-        c = minutes.c
-        out: dict[str, datetime | None] = {}
-        with self.engine.connect() as conn:
-            for area in self.areas:
-                value = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
-                out[area] = utc(value) if value is not None else None
-        return out
+        newest = self.reader.newest_minutes(self.areas)
+        return {area: utc(value) if value is not None else None for area, value in newest.items()}
 
     # ------------------------------------------------------------ consumers
 
@@ -209,7 +202,7 @@ class FeedHub:
         assert self._stop is not None, "FeedHub.start() first"
         stop = self._stop
         if after is None:
-            latest = await anyio.to_thread.run_sync(db.latest_minute, self.engine, area)
+            latest = await anyio.to_thread.run_sync(self.reader.latest_minute, area)
             if latest is not None:
                 latest["minute"] = utc(latest["minute"])
                 after = latest["minute"] - timedelta(microseconds=1)
@@ -248,13 +241,7 @@ class FeedHub:
             metrics.FEED_CLIENTS.dec()
 
     def _after(self, area: str, last: datetime | None) -> list[dict[str, Any]]:
-        c = minutes.c
-        stmt = select(*(c[k] for k in db.MINUTE_COLUMNS), c.coord_mode).where(c.area == area)
-        if last is not None:
-            stmt = stmt.where(c.minute > last)
-        stmt = stmt.order_by(c.minute).limit(CATCH_UP_BATCH)
-        with self.engine.connect() as conn:
-            rows = [dict(r) for r in conn.execute(stmt).mappings()]
+        rows = self.reader.minutes_after(area, last, limit=CATCH_UP_BATCH)
         for r in rows:
             r["minute"] = utc(r["minute"])
         return rows

@@ -49,16 +49,14 @@ from service.store.schema import (
     SCHEMA_VERSION,
     SHIP_COLUMNS,
     STATS_COLUMNS,
+    TIMEZONES_KEY,
     utc_timestamp,
 )
 from service.store.sql import SqlStore
 
-__all__ = ["SCHEMA_VERSION", "Store", "StoreError", "local_time_columns", "open_store"]
+__all__ = ["SCHEMA_VERSION", "TIMEZONES_KEY", "Store", "StoreError", "local_time_columns", "open_store"]
 
 Source = Literal["sql", "parquet"]
-
-TIMEZONES_KEY = "area_timezones"
-"""The ``deci_meta`` key recording the time zone each area's minutes were binned in."""
 
 
 class Store:

@@ -171,6 +171,12 @@ meta = Table(
     Column("value", Text, nullable=False),
 )
 
+WRITES_KEY = "writes"
+"""The ``deci_meta`` key counting committed writes (readers watch it to see that the store changed)."""
+
+TIMEZONES_KEY = "area_timezones"
+"""The ``deci_meta`` key recording the time zone each area's minutes were binned in (JSON object)."""
+
 
 # ---------------------------------------------------------------- frame dtypes
 

@@ -1,11 +1,11 @@
 """The SQL half of the store: SQLAlchemy 2, SQLite by default, PostgreSQL by URL.
 
-SQLite runs in WAL mode with ``synchronous=NORMAL`` and a busy timeout, so
-readers never wait for the writer and never see ``database is locked``; every
+The engine is the process's one engine on the database
+(:func:`service.store.engines.engine_for`, shared with the read side
+:class:`service.store.read.Reader`): SQLite in WAL mode with a busy timeout,
+PostgreSQL through psycopg 3 with its session time zone set to UTC. Every
 write takes the write lock up front (``BEGIN IMMEDIATE``), so a writer never
 has to upgrade a read snapshot (which the busy timeout cannot help with).
-PostgreSQL is reached with ``postgresql+psycopg://`` URLs (psycopg 3), its
-session time zone set to UTC.
 
 Bulk writes are upserts: the dialect's ``INSERT ... ON CONFLICT (key) DO
 UPDATE`` compiled once per table and run through the driver's
@@ -32,34 +32,28 @@ import numpy as np
 import pandas as pd
 from sqlalchemy import (
     BigInteger,
-    Engine,
     Integer,
     SmallInteger,
     Table,
     Text,
     bindparam,
     cast,
-    create_engine,
-    event,
     inspect,
     select,
 )
 from sqlalchemy.dialects import postgresql, sqlite
-from sqlalchemy.engine import Connection, make_url
+from sqlalchemy.engine import Connection
 
 from ingest.errors import ConfigError, InputError
 from service.settings import redact_url
 from service.store import schema
-from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, utc_timestamp
+from service.store.engines import BUSY_TIMEOUT_MS, check_url, engine_for, release
+from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, WRITES_KEY, utc_timestamp
 
-WRITES_KEY = "writes"
-"""The ``deci_meta`` key counting committed writes."""
+__all__ = ["BATCH_ROWS", "BUSY_TIMEOUT_MS", "WRITES_KEY", "SqlStore", "run_key"]
 
 BATCH_ROWS = 50_000
 """Rows per ``executemany`` call."""
-
-BUSY_TIMEOUT_MS = 60_000
-"""How long a SQLite connection waits for a lock before giving up."""
 
 _TABLES: dict[str, Table] = {
     "minutes": schema.minutes,
@@ -96,36 +90,17 @@ class SqlStore:
     """
 
     def __init__(self, url: str, *, create: bool = True, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> None:
-        parsed = make_url(url)
+        parsed = check_url(url)
         self.url = url
-        safe_url = self.safe_url = redact_url(url)  # messages never carry the password
-        busy_ms = max(0, int(round(busy_timeout_s * 1000)))
+        self.safe_url = redact_url(url)  # messages never carry the password
         self.dialect = parsed.get_backend_name()
         if self.dialect == "sqlite":
-            database = parsed.database or ""
-            if database in ("", ":memory:") or database.startswith("file:"):
-                raise ConfigError(
-                    f"store.database_url {safe_url!r}: give a SQLite file (sqlite:///var/deci.sqlite); "
-                    "an in-memory database cannot be shared by the worker and the API"
-                )
-            Path(database).parent.mkdir(parents=True, exist_ok=True)
-            self.engine = create_engine(url, connect_args={"timeout": busy_ms / 1000})
-            _sqlite_events(self.engine, busy_ms)
+            Path(parsed.database or "").parent.mkdir(parents=True, exist_ok=True)
             self._insert = sqlite.insert
-        elif self.dialect == "postgresql":
-            if parsed.get_driver_name() != "psycopg":
-                raise ConfigError(
-                    f"store.database_url {safe_url!r}: use the psycopg 3 driver, postgresql+psycopg://..."
-                )
-            self.engine = create_engine(
-                url, connect_args={"options": f"-c TimeZone=UTC -c lock_timeout={max(1, busy_ms)}"},
-                pool_pre_ping=True,
-            )
-            self._insert = postgresql.insert  # type: ignore[assignment]
         else:
-            raise ConfigError(
-                f"store.database_url {safe_url!r}: only sqlite:/// and postgresql+psycopg:// are supported"
-            )
+            self._insert = postgresql.insert  # type: ignore[assignment]
+        self.engine = engine_for(url, busy_timeout_s=busy_timeout_s)
+        self._released = False
         self._upserts = {name: self._compile_upsert(table) for name, table in _TABLES.items()}
         # ``deci_meta.writes`` counts committed writes: readers (the API's cache) watch one row
         # instead of scanning tables, and an upsert that rewrites existing rows still moves it.
@@ -137,7 +112,7 @@ class SqlStore:
         try:
             self._check_schema(create)
         except BaseException:
-            self.engine.dispose()
+            self.close()
             raise
 
     # ------------------------------------------------------------------ schema
@@ -381,7 +356,10 @@ class SqlStore:
         self.engine.dispose()
 
     def close(self) -> None:
-        self.engine.dispose()
+        """Give the engine back (its pool closes with its last user)."""
+        if not self._released:
+            self._released = True
+            release(self.engine)
 
 
 def run_key(run_id: str) -> str:
@@ -397,29 +375,6 @@ def run_key(run_id: str) -> str:
         return run_id
     digest = hashlib.sha256(run_id.encode("utf-8")).hexdigest()[:16]
     return f"{run_id[: width - len(digest) - 1]}~{digest}"
-
-
-_SQLITE_BEGIN = {"DEFERRED": "BEGIN DEFERRED", "IMMEDIATE": "BEGIN IMMEDIATE", "EXCLUSIVE": "BEGIN EXCLUSIVE"}
-"""The only transaction openings an execution option ``sqlite_begin`` may ask for."""
-
-
-def _sqlite_events(engine: Engine, busy_ms: int = BUSY_TIMEOUT_MS) -> None:
-    @event.listens_for(engine, "connect")
-    def _on_connect(dbapi_conn, _record) -> None:
-        dbapi_conn.isolation_level = None  # the driver stays out; transactions begin below
-        cur = dbapi_conn.cursor()
-        cur.execute(f"PRAGMA busy_timeout = {int(busy_ms)}")  # PRAGMA takes no bound parameter
-        mode = cur.execute("PRAGMA journal_mode").fetchone()[0]
-        if mode != "wal":
-            cur.execute("PRAGMA journal_mode = WAL")
-        cur.execute("PRAGMA synchronous = NORMAL")
-        cur.execute("PRAGMA foreign_keys = ON")
-        cur.close()
-
-    @event.listens_for(engine, "begin")
-    def _on_begin(conn: Connection) -> None:
-        mode = conn.get_execution_options().get("sqlite_begin", "DEFERRED")
-        conn.exec_driver_sql(_SQLITE_BEGIN[mode])
 
 
 def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -> None:

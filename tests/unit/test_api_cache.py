@@ -56,11 +56,12 @@ def test_the_write_counter_moves_on_every_store_write_even_an_upsert_of_the_same
     """The token used off SQLite (PostgreSQL): deci_meta.writes, bumped inside each write transaction."""
     from service.api.db import StoreVersion
     from service.store import Store
+    from service.store.read import Reader
 
     url = f"sqlite:///{tmp_path / 'w.sqlite'}"
     rows = simulated_minutes(AREA, T0, T0 + timedelta(minutes=30), keep_fraction=1.0)
     with Store.open(data_dir=tmp_path / "var", database_url=url, area_timezones=TZ) as store:
-        version = StoreVersion(store.sql.engine, refresh_s=0.0)
+        version = StoreVersion(Reader(store.sql.engine), refresh_s=0.0)
         version._sqlite = False  # the PostgreSQL path, on this SQLite file
         store.write(rows)
         first = version.current()
@@ -77,11 +78,12 @@ def test_the_write_counter_moves_on_every_store_write_even_an_upsert_of_the_same
 def test_the_cache_keeps_only_entries_of_the_current_store_version(tmp_path):
     import asyncio
 
-    from service.api.db import ResultCache, StoreVersion, make_engine
+    from service.api.db import ResultCache, StoreVersion
+    from service.store.read import Reader
 
     url = f"sqlite:///{tmp_path / 'v.sqlite'}"
     writer = create_store(url)
-    reader = make_engine(url)
+    reader = Reader.open(url)
     version = StoreVersion(reader)
     cache = ResultCache(version)
     at = [T0]
@@ -106,5 +108,5 @@ def test_the_cache_keeps_only_entries_of_the_current_store_version(tmp_path):
         assert (cache.hits, cache.misses) == (1, 4)
     finally:
         version.close()
-        reader.dispose()
+        reader.close()
         writer.dispose()

@@ -10,6 +10,7 @@ import sqlalchemy as sa
 
 from service.api.app import create_app
 from service.settings import load_settings
+from service.store.read import Reader
 from tests.api_helpers import (
     TestClient,
     compare_aggregates,
@@ -46,9 +47,9 @@ def test_aggregates_equal_pandas_on_postgres(pg_store):
 def test_api_over_postgres_follows_writes(pg_store):
     url, writer, frame = pg_store
     settings = load_settings().with_overrides(store={"database_url": url}, api={"stream_poll_s": 0.2})
-    reader = sa.create_engine(url, pool_size=4, max_overflow=4)
+    engine = sa.create_engine(url, pool_size=4, max_overflow=4)
     try:
-        with TestClient(create_app(settings, engine=reader), client=("127.0.0.1", 1)) as c:
+        with TestClient(create_app(settings, reader=Reader(engine)), client=("127.0.0.1", 1)) as c:
             base = f"/api/v1/areas/{AREA}"
             monthly = c.get(f"{base}/monthly", params={"scale": "linear"}).json()["items"]
             want = pandas_monthly(frame, TZ, "linear")
@@ -71,4 +72,4 @@ def test_api_over_postgres_follows_writes(pg_store):
             after = c.get(f"{base}/monthly", params={"scale": "linear"}).json()["items"]
             assert after[-1]["minutes"] == monthly[-1]["minutes"] + 1
     finally:
-        reader.dispose()
+        engine.dispose()

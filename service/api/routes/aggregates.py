@@ -1,6 +1,7 @@
 """Aggregates of METHOD.md §8: ``/monthly`` (Table 10), ``/hourly`` (Figure 20), ``/daily`` (Figure 22).
 
-Computed in SQL by :mod:`service.aggregates` and cached until the store is
+Computed in SQL by :mod:`service.aggregates` (through the store's
+:class:`~service.store.read.Reader`) and cached until the store is
 written again (:class:`service.api.db.ResultCache`).
 """
 
@@ -10,7 +11,6 @@ from typing import Literal
 
 from fastapi import Query
 
-from service import aggregates
 from service.api.context import AREA_PATH, Ctx
 from service.api.errors import invalid_parameter
 from service.api.params import check_month_range, check_order, iso, parse_date, parse_month
@@ -70,8 +70,7 @@ async def monthly(
     await _bounded_months(ctx, area, a.timezone, m0, m1)
 
     def compute() -> bytes:
-        with ctx.engine.connect() as conn:
-            rows = aggregates.monthly(conn, area, start_month=m0, end_month=m1, scale=scale)
+        rows = ctx.reader.monthly(area, start_month=m0, end_month=m1, scale=scale)
         return encode(MonthlyOut(area=area, timezone=a.timezone, scale=scale,
                                  items=[MonthOut(**r.as_dict()) for r in rows]))
 
@@ -105,8 +104,7 @@ async def hourly(
         await _bounded_months(ctx, area, a.timezone, m0, m1)
 
     def compute() -> bytes:
-        with ctx.engine.connect() as conn:
-            rows = aggregates.hourly(conn, area, start_month=m0, end_month=m1, scale=scale)
+        rows = ctx.reader.hourly(area, start_month=m0, end_month=m1, scale=scale)
         return encode(HourlyOut(area=area, timezone=a.timezone, scale=scale,
                                 items=[HourOut(**r.as_dict()) for r in rows]))
 
@@ -131,8 +129,7 @@ async def daily(
     day = parse_date("date", date)
 
     def compute() -> bytes:
-        with ctx.engine.connect() as conn:
-            rows = aggregates.daily(conn, area, day)
+        rows = ctx.reader.daily(area, day)
         items = [DayHourOut(**{**r.as_dict(), "minute": iso(r.minute)}) for r in rows]  # type: ignore[arg-type]
         return encode(DailyOut(area=area, timezone=a.timezone, date=day, items=items))
 

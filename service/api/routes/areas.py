@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 from service.api.context import Ctx
-from service.api.db import area_span
 from service.api.params import iso
 from service.api.routes import api_router
 from service.api.schemas import AreaOut, JSONBytes
@@ -23,7 +22,7 @@ router = api_router()
 )
 async def list_areas(ctx: Ctx) -> JSONBytes:
     def compute() -> bytes:
-        spans = area_span(ctx.engine, [a.name for a in ctx.settings.areas])
+        spans = ctx.reader.stored_span([a.name for a in ctx.settings.areas])
         out = []
         for a in ctx.settings.areas:
             lo, hi = spans.get(a.name, (None, None))

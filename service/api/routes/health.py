@@ -6,11 +6,9 @@ from datetime import UTC, datetime
 
 from fastapi import APIRouter
 from fastapi.responses import Response
-from sqlalchemy import text
 
 from service import metrics, status
 from service.api.context import Ctx
-from service.api.db import area_span
 from service.api.errors import NotReady
 from service.api.params import iso, utc
 from service.api.schemas import ComponentOut, ErrorOut, HealthOut, JSONBytes, ReadyAreaOut, ReadyOut
@@ -49,9 +47,8 @@ def readyz(ctx: Ctx) -> ReadyOut:
     }
     comp_details = {k: v.model_dump() for k, v in components.items()}
     try:
-        with ctx.engine.connect() as conn:
-            conn.execute(text("SELECT 1"))
-        spans = area_span(ctx.engine, [a.name for a in ctx.settings.areas])
+        ctx.reader.ping()
+        spans = ctx.reader.stored_span([a.name for a in ctx.settings.areas])
     except Exception as exc:
         first_line = (str(exc).splitlines() or [""])[0][:200]
         raise NotReady(f"store unreachable: {type(exc).__name__}: {first_line}",

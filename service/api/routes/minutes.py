@@ -15,7 +15,6 @@ from fastapi import Path, Query
 from fastapi.responses import StreamingResponse
 
 from ingest.errors import NotFound
-from service.api import db
 from service.api.context import AREA_PATH, Ctx
 from service.api.errors import invalid_parameter
 from service.api.feed import live_dict
@@ -38,6 +37,7 @@ from service.api.schemas import (
     SnapshotOut,
     encode,
 )
+from service.store.read import SERIES_COLUMNS
 
 router = api_router()
 
@@ -70,12 +70,12 @@ async def live(
     ships: bool = Query(False, description="add the per-ship rows of the minute"),
 ) -> JSONBytes:
     ctx.area(area)
-    row = await ctx.cache.get(("latest", area), lambda: db.latest_minute(ctx.engine, area) or _NO_MINUTE)
+    row = await ctx.cache.get(("latest", area), lambda: ctx.reader.latest_minute(area) or _NO_MINUTE)
     if row is _NO_MINUTE:
         raise NotFound(f"area {area!r} has no stored minute yet", details={"area": area})
     out = live_dict(area, row)
     if ships:
-        rows = await anyio.to_thread.run_sync(db.minute_ships, ctx.engine, area, row["minute"])
+        rows = await anyio.to_thread.run_sync(ctx.reader.minute_ships, area, row["minute"])
         out["ships"] = [_ship(s) for s in rows]
     return JSONBytes(json.dumps(out, separators=(",", ":")).encode())
 
@@ -115,7 +115,7 @@ async def list_minutes(
             lo, hi = await ctx.stored_span(area)
             check_range("start", t0 or (utc(lo) if lo else None), "end",
                         t1 or (utc(hi) + MINUTE if hi else None), api.max_range_days, stored=True)
-        rows = db.iter_minutes(ctx.engine, area, start=t0, end=t1, after=after, chunk=api.max_page_size, limit=limit)
+        rows = ctx.reader.iter_minutes(area, start=t0, end=t1, after=after, chunk=api.max_page_size, limit=limit)
         return StreamingResponse(
             _csv(rows, every=api.max_page_size),
             media_type="text/csv; charset=utf-8",
@@ -124,7 +124,7 @@ async def list_minutes(
     size = limit or api.default_page_size
 
     def page() -> bytes:
-        rows = db.minutes_page(ctx.engine, area, start=t0, end=t1, after=after, limit=size + 1)
+        rows = ctx.reader.minutes_page(area, start=t0, end=t1, after=after, limit=size + 1)
         more = len(rows) > size
         rows = rows[:size]
         items = [
@@ -146,7 +146,7 @@ def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:
     """
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
-    writer.writerow(db.MINUTE_COLUMNS)
+    writer.writerow(SERIES_COLUMNS)
     n = 0
     for m, d, ln, ns, nm in rows:
         writer.writerow((utc(m).isoformat(), repr(float(d)), repr(float(ln)), ns, nm))
@@ -176,11 +176,11 @@ async def snapshot(
     at = parse_minute("minute", minute)
 
     def compute() -> bytes:
-        row = db.one_minute(ctx.engine, area, at)
+        row = ctx.reader.minute(area, at)
         if row is None:
             return b""  # cached too: the next write may store it
         features = []
-        for s in db.minute_ships(ctx.engine, area, at):
+        for s in ctx.reader.minute_ships(area, at):
             s = _ship(s)
             features.append(
                 ShipFeature(

@@ -1,0 +1,332 @@
+"""The read side of the SQL store: every query the API, the reports and the metrics run.
+
+A :class:`Reader` reads through the process's one engine on the database
+(:func:`service.store.engines.engine_for`, shared with the writer
+:class:`service.store.sql.SqlStore`); on SQLite its connections are
+``query_only``. Each query is a named method that returns plain rows (tuples,
+dicts, frames or the small records of :mod:`service.aggregates`), never a
+connection: callers keep their own concerns (HTTP, caching, rendering).
+
+Times are bound as aware UTC datetimes and come back as UTC (SQLite returns
+them naive from aggregate functions, :func:`service.api.params.utc` makes
+them aware).
+
+Adding a query: a method that opens ``with self.connect() as conn``, runs
+SQLAlchemy Core on :mod:`service.store.schema` and returns plain values.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from collections.abc import Iterator, Sequence
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import Connection, Engine, distinct, func, inspect, select, text
+
+from service import aggregates
+from service.store.engines import BUSY_TIMEOUT_MS, READ_ONLY, engine_for, release
+from service.store.schema import TIMEZONES_KEY, WRITES_KEY, ingest_stats, meta, minutes, ships
+
+__all__ = ["SERIES_COLUMNS", "SHIP_DETAIL_COLUMNS", "Reader", "Span"]
+
+SERIES_COLUMNS = ("minute", "deci", "ln_deci", "n_ships", "n_moving")
+"""The per-minute series one area serves (``/minutes``, the live feed, the reports): a row of ``minutes``
+without its area and local-time columns."""
+
+SHIP_DETAIL_COLUMNS = (
+    "mmsi",
+    "lon",
+    "lat",
+    "x_deg",
+    "y_deg",
+    "sog_knots",
+    "ship_class",
+    "length_m",
+    "interval_s",
+    "d_min_deg",
+    "radius_deg",
+    "k",
+    "entropy",
+    "deci",
+)
+"""The per-ship detail of one minute: a row of ``ships`` without its key (area, minute)."""
+
+Span = tuple[datetime | None, datetime | None]
+"""First and last stored minute of an area (``(None, None)`` when it has none)."""
+
+
+class Reader:
+    """Named read queries on the store's SQL database (see the module docstring).
+
+    Parameters
+    ----------
+    engine : sqlalchemy.Engine
+        The engine to read through. :meth:`open` takes the process's shared
+        engine of a URL (and gives it back on :meth:`close`); an engine given
+        here stays its caller's.
+    """
+
+    def __init__(self, engine: Engine, *, _shared: bool = False) -> None:
+        self.engine = engine
+        self.dialect = engine.dialect.name
+        self._shared = _shared
+        self._closed = False
+        self._version_lock = threading.Lock()
+        self._version_conn: Any = None
+
+    @classmethod
+    def open(cls, url: str, *, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> Reader:
+        """A reader on the process's engine of ``url`` (the one the writer of the same URL uses).
+
+        Raises
+        ------
+        ConfigError
+            The URL is not one the store supports.
+        """
+        return cls(engine_for(url, busy_timeout_s=busy_timeout_s), _shared=True)
+
+    @classmethod
+    def from_settings(cls, settings: Any) -> Reader:
+        """:meth:`open` on ``store.database_url`` of a :class:`service.settings.Settings`."""
+        return cls.open(settings.store.database_url, busy_timeout_s=settings.store.busy_timeout_s)
+
+    def connect(self) -> Connection:
+        """A read-only connection (``query_only`` on SQLite); close it, or use it in a ``with`` block."""
+        return self.engine.connect().execution_options(**{READ_ONLY: True})
+
+    def close(self) -> None:
+        """Close the :meth:`data_version` connection and give a shared engine back (once)."""
+        self.close_data_version()
+        if self._shared and not self._closed:
+            release(self.engine)
+        self._closed = True
+
+    def __enter__(self) -> Reader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ the store itself
+
+    def ping(self) -> None:
+        """Run ``SELECT 1``: raises the driver's error when the database does not answer."""
+        with self.connect() as conn:
+            conn.execute(text("SELECT 1"))
+
+    def has_store(self) -> bool:
+        """Whether the database holds the store's tables (``minutes``)."""
+        with self.connect() as conn:
+            return bool(inspect(conn).has_table(minutes.name))
+
+    def meta(self, key: str) -> str | None:
+        """A value of ``deci_meta`` (None when the key is absent)."""
+        with self.connect() as conn:
+            value: str | None = conn.execute(select(meta.c.value).where(meta.c.key == key)).scalar_one_or_none()
+        return value
+
+    def area_timezones(self) -> dict[str, str]:
+        """``{area: time zone}`` the stored minutes were binned in (empty for a new store)."""
+        recorded: dict[str, str] = json.loads(self.meta(TIMEZONES_KEY) or "{}")
+        return recorded
+
+    def write_count(self) -> str | None:
+        """The store's write counter (``deci_meta.writes``): it moves on every committed write."""
+        return self.meta(WRITES_KEY)
+
+    def data_version(self) -> int:
+        """SQLite's ``PRAGMA data_version`` of one long-lived connection: it changes whenever another
+        connection commits (SQLite only)."""
+        with self._version_lock:
+            if self._version_conn is None:
+                self._version_conn = self.engine.raw_connection()
+            cur = self._version_conn.cursor()
+            try:
+                cur.execute("PRAGMA data_version")
+                return int(cur.fetchone()[0])
+            finally:
+                cur.close()
+
+    def close_data_version(self) -> None:
+        """Give the :meth:`data_version` connection back to the pool (a later call opens another)."""
+        with self._version_lock:
+            if self._version_conn is not None:
+                self._version_conn.close()
+                self._version_conn = None
+
+    # ------------------------------------------------------------------ minutes
+
+    def stored_span(self, areas: Sequence[str]) -> dict[str, Span]:
+        """First and last stored minute of each area (two primary-key look-ups each)."""
+        c = minutes.c
+        out: dict[str, Span] = {}
+        with self.connect() as conn:
+            for area in areas:
+                lo = conn.execute(select(func.min(c.minute)).where(c.area == area)).scalar()
+                hi = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
+                out[area] = (lo, hi)
+        return out
+
+    def newest_minutes(self, areas: Sequence[str]) -> dict[str, datetime | None]:
+        """The newest stored minute of each area (a primary-key look-up each; None when it has none)."""
+        c = minutes.c
+        with self.connect() as conn:
+            return {
+                area: conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
+                for area in areas
+            }
+
+    def newest_minute_of_every_area(self) -> list[tuple[str, datetime]]:
+        """``(area, newest minute)`` of every area with a stored minute (a scan of the whole table)."""
+        c = minutes.c
+        with self.connect() as conn:
+            return [(r[0], r[1]) for r in conn.execute(select(c.area, func.max(c.minute)).group_by(c.area))]
+
+    def latest_minute(self, area: str) -> dict[str, Any] | None:
+        """The newest stored minute of ``area`` (:data:`SERIES_COLUMNS` and ``coord_mode``), or None."""
+        c = minutes.c
+        stmt = (
+            select(*(c[k] for k in SERIES_COLUMNS), c.coord_mode)
+            .where(c.area == area)
+            .order_by(c.minute.desc())
+            .limit(1)
+        )
+        with self.connect() as conn:
+            row = conn.execute(stmt).mappings().first()
+        return dict(row) if row else None
+
+    def minute(self, area: str, minute: datetime) -> dict[str, Any] | None:
+        """One stored minute (:data:`SERIES_COLUMNS` and ``coord_mode``), or None."""
+        c = minutes.c
+        stmt = select(*(c[k] for k in SERIES_COLUMNS), c.coord_mode).where(c.area == area, c.minute == minute)
+        with self.connect() as conn:
+            row = conn.execute(stmt).mappings().first()
+        return dict(row) if row else None
+
+    def minutes_page(
+        self,
+        area: str,
+        *,
+        start: datetime | None,
+        end: datetime | None,
+        after: datetime | None,
+        limit: int,
+    ) -> list[tuple[Any, ...]]:
+        """Up to ``limit`` minutes in ``[start, end)`` strictly after ``after``, in time order.
+
+        Rows are tuples in :data:`SERIES_COLUMNS` order (keyset pagination on the
+        ``(area, minute)`` primary key).
+        """
+        c = minutes.c
+        stmt = select(*(c[k] for k in SERIES_COLUMNS)).where(c.area == area)
+        if start is not None:
+            stmt = stmt.where(c.minute >= start)
+        if end is not None:
+            stmt = stmt.where(c.minute < end)
+        if after is not None:
+            stmt = stmt.where(c.minute > after)
+        stmt = stmt.order_by(c.minute).limit(limit)
+        with self.connect() as conn:
+            return [tuple(r) for r in conn.execute(stmt)]
+
+    def iter_minutes(
+        self,
+        area: str,
+        *,
+        start: datetime | None,
+        end: datetime | None,
+        after: datetime | None,
+        chunk: int,
+        limit: int | None = None,
+    ) -> Iterator[tuple[Any, ...]]:
+        """Every minute of the range (as :meth:`minutes_page`), fetched ``chunk`` rows at a time."""
+        sent = 0
+        while limit is None or sent < limit:
+            want = chunk if limit is None else min(chunk, limit - sent)
+            rows = self.minutes_page(area, start=start, end=end, after=after, limit=want)
+            yield from rows
+            sent += len(rows)
+            if len(rows) < want:
+                return
+            after = rows[-1][0]
+
+    def minutes_after(self, area: str, after: datetime | None, *, limit: int) -> list[dict[str, Any]]:
+        """Up to ``limit`` minutes after ``after`` (all when None), in time order, as
+        dicts of :data:`SERIES_COLUMNS` and ``coord_mode``."""
+        c = minutes.c
+        stmt = select(*(c[k] for k in SERIES_COLUMNS), c.coord_mode).where(c.area == area)
+        if after is not None:
+            stmt = stmt.where(c.minute > after)
+        stmt = stmt.order_by(c.minute).limit(limit)
+        with self.connect() as conn:
+            return [dict(r) for r in conn.execute(stmt).mappings()]
+
+    # ------------------------------------------------------------------ ships
+
+    def minute_ships(self, area: str, minute: datetime) -> list[dict[str, Any]]:
+        """The per-ship rows of one minute (:data:`SHIP_DETAIL_COLUMNS`), by MMSI."""
+        s = ships.c
+        stmt = (
+            select(*(s[k] for k in SHIP_DETAIL_COLUMNS))
+            .where(s.area == area, s.minute == minute)
+            .order_by(s.mmsi)
+        )
+        with self.connect() as conn:
+            return [dict(r) for r in conn.execute(stmt).mappings()]
+
+    def ship_counts(self, area: str, start: datetime, end: datetime) -> tuple[int, int]:
+        """``(distinct MMSIs, ship rows)`` of ``area`` with ``start <= minute < end``, counted in SQL."""
+        s = ships.c
+        stmt = select(func.count(distinct(s.mmsi)), func.count()).where(
+            s.area == area, s.minute >= start, s.minute < end
+        )
+        with self.connect() as conn:
+            n_distinct, n_rows = conn.execute(stmt).one()
+        return int(n_distinct), int(n_rows)
+
+    # ------------------------------------------------------------------ aggregates (service.aggregates)
+
+    def monthly(
+        self, area: str, *, start_month: str | None = None, end_month: str | None = None, scale: str = "log"
+    ) -> list[aggregates.MonthStats]:
+        """Table 10: :func:`service.aggregates.monthly` of ``area``."""
+        with self.connect() as conn:
+            return aggregates.monthly(conn, area, start_month=start_month, end_month=end_month, scale=scale)
+
+    def hourly(
+        self, area: str, *, start_month: str | None = None, end_month: str | None = None, scale: str = "log"
+    ) -> list[aggregates.HourStats]:
+        """Figure 20: :func:`service.aggregates.hourly` of ``area``."""
+        with self.connect() as conn:
+            return aggregates.hourly(conn, area, start_month=start_month, end_month=end_month, scale=scale)
+
+    def daily(self, area: str, local_date: str) -> list[aggregates.HourFirst]:
+        """Figure 22: :func:`service.aggregates.daily` of ``area`` on one local date."""
+        with self.connect() as conn:
+            return aggregates.daily(conn, area, local_date)
+
+    def daily_of_dates(self, area: str, local_dates: Sequence[str]) -> dict[str, list[aggregates.HourFirst]]:
+        """:meth:`daily` of several local dates, on one connection."""
+        with self.connect() as conn:
+            return {d: aggregates.daily(conn, area, d) for d in local_dates}
+
+    # ------------------------------------------------------------------ ingest counters
+
+    def ingest_totals(self, since: datetime) -> list[tuple[str, int, int, int]]:
+        """``(source, messages, positions, rejected)`` summed over the minutes from ``since``, by source."""
+        s = ingest_stats.c
+        stmt = (
+            select(s.source, func.sum(s.messages), func.sum(s.positions), func.sum(s.rejected))
+            .where(s.minute >= since)
+            .group_by(s.source)
+        )
+        with self.connect() as conn:
+            return [(str(src), int(m or 0), int(p or 0), int(r or 0)) for src, m, p, r in conn.execute(stmt)]
+
+    def rejects_since(self, since: datetime) -> list[str]:
+        """The ``rejects_json`` texts of the minutes from ``since`` that rejected anything."""
+        s = ingest_stats.c
+        with self.connect() as conn:
+            return list(conn.execute(select(s.rejects_json).where(s.minute >= since, s.rejected > 0)).scalars())
