@@ -32,8 +32,9 @@ from __future__ import annotations
 import json
 import os
 import re
+from contextlib import AbstractContextManager
 from datetime import datetime
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
 import numpy as np
@@ -53,6 +54,9 @@ from service.store.schema import (
     utc_timestamp,
 )
 from service.store.sql import SqlStore
+
+if TYPE_CHECKING:
+    from service.settings import Settings
 
 __all__ = ["SCHEMA_VERSION", "TIMEZONES_KEY", "Store", "StoreError", "local_time_columns", "open_store"]
 
@@ -139,7 +143,7 @@ class Store:
             raise
         return store
 
-    def _sql_guard(self, what: str):
+    def _sql_guard(self, what: str) -> AbstractContextManager[None]:
         return guard(what, self.sql.safe_url)
 
     def _sql_day_rows(self, table: str, area: str, start: pd.Timestamp, end: pd.Timestamp) -> pd.DataFrame:
@@ -275,13 +279,13 @@ class Store:
 
     # ------------------------------------------------------------------ checkpoints
 
-    def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict]:
+    def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict[str, Any]]:
         """The last checkpoint (UTC) and state of a run in an area; ``(None, {})`` when it never ran."""
         with self._sql_guard("reading a checkpoint"):
             return self.sql.get_checkpoint(run_id, area)
 
     def set_checkpoint(
-        self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict
+        self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict[str, Any]
     ) -> None:
         """Record how far a run got (``kind``: ``backfill`` or ``live``); ``state`` is stored as JSON."""
         if kind not in ("backfill", "live"):
@@ -301,7 +305,7 @@ class Store:
     def __enter__(self) -> Store:
         return self
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
@@ -326,7 +330,7 @@ def check_area_timezones(recorded: dict[str, str], configured: dict[str, str]) -
         )
 
 
-def open_store(settings, *, create: bool = True) -> Store:
+def open_store(settings: Settings, *, create: bool = True) -> Store:
     """:meth:`Store.open` from a :class:`service.settings.Settings` (``[store]`` and ``[[areas]]``)."""
     return Store.open(
         data_dir=settings.data_dir,

@@ -402,7 +402,8 @@ def _to_frame(data: pa.Table, table: str) -> pd.DataFrame:
 
 def _utc_ns(minute: pd.Series) -> np.ndarray:
     """Unix nanoseconds of a ``datetime64[ns, UTC]`` column."""
-    return minute.astype("datetime64[ns, UTC]").array.asi8
+    ns: np.ndarray = minute.astype("datetime64[ns, UTC]").array.asi8
+    return ns
 
 
 def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:

@@ -45,6 +45,7 @@ from sqlalchemy import (
     Text,
     TypeDecorator,
 )
+from sqlalchemy.engine import Dialect
 
 from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 
@@ -56,13 +57,13 @@ the aggregates, and ``ships`` is ``WITHOUT ROWID`` too.
 """
 
 
-class UTCDateTime(TypeDecorator):
+class UTCDateTime(TypeDecorator[datetime]):
     """A timezone-aware UTC ``datetime`` on every database (see the module docstring)."""
 
     impl = DateTime(timezone=True)
     cache_ok = True
 
-    def process_bind_param(self, value: datetime | None, dialect) -> datetime | None:
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
         if value is None:
             return None
         if value.tzinfo is None:
@@ -71,7 +72,7 @@ class UTCDateTime(TypeDecorator):
         # SQLite keeps the text of the naive UTC time; PostgreSQL gets the aware value.
         return value.replace(tzinfo=None) if dialect.name == "sqlite" else value
 
-    def process_result_value(self, value: datetime | None, dialect) -> datetime | None:
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
         if value is None:
             return None
         if value.tzinfo is None:

@@ -29,9 +29,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pandas as pd
 from sqlalchemy import (
     BigInteger,
+    Column,
     Integer,
     SmallInteger,
     Table,
@@ -186,7 +188,7 @@ class SqlStore:
             set_={c.name: stmt.excluded[c.name] for c in table.columns if not c.primary_key},
         )
         if self.dialect == "postgresql":
-            compiled = stmt.compile(dialect=postgresql.psycopg.dialect(paramstyle="format"))
+            compiled = stmt.compile(dialect=postgresql.psycopg.dialect(paramstyle="format"))  # type: ignore[no-untyped-call]
         else:
             compiled = stmt.compile(dialect=self.engine.dialect)
         return str(compiled), list(compiled.positiontup or [])
@@ -230,33 +232,34 @@ class SqlStore:
 
     def _row_batches(
         self, table: Table, frame: pd.DataFrame, columns: Sequence[str]
-    ) -> Iterator[list[tuple]]:
+    ) -> Iterator[list[tuple[Any, ...]]]:
         converted = [self._column_values(table.c[name], frame[name]) for name in columns]
         n = len(frame)
         for lo in range(0, n, BATCH_ROWS):
             hi = min(lo + BATCH_ROWS, n)
             yield list(zip(*(col[lo:hi].tolist() for col in converted), strict=True))
 
-    def _column_values(self, column, series: pd.Series) -> np.ndarray:
+    def _column_values(self, column: Column[Any], series: pd.Series) -> npt.NDArray[Any]:
         """One column as an array of driver values (None for SQL NULL)."""
         if isinstance(column.type, schema.UTCDateTime):
             return self._time_values(series)
         python_type = column.type.python_type
         if python_type is float:
-            values = series.to_numpy(dtype=np.float64)
-            nan = np.isnan(values)
+            floats: npt.NDArray[np.float64] = series.to_numpy(dtype=np.float64)
+            nan = np.isnan(floats)
             if nan.any():
-                out = values.astype(object)
+                out = floats.astype(object)
                 out[nan] = None
                 return out
-            return values
+            return floats
         if python_type is int:
-            return series.to_numpy(dtype=np.int64)
-        values = series.to_numpy(dtype=object, copy=True)
+            ints: npt.NDArray[np.int64] = series.to_numpy(dtype=np.int64)
+            return ints
+        values: npt.NDArray[np.object_] = series.to_numpy(dtype=object, copy=True)
         values[pd.isna(values)] = None
         return values
 
-    def _time_values(self, series: pd.Series) -> np.ndarray:
+    def _time_values(self, series: pd.Series) -> npt.NDArray[np.object_]:
         codes, uniques = pd.factorize(series.astype("datetime64[ns, UTC]"))
         if self.dialect == "sqlite":  # SQLITE_TIME_FORMAT, built by numpy
             iso = np.datetime_as_string(
@@ -265,7 +268,8 @@ class SqlStore:
             texts = np.array([t.replace("T", " ") for t in iso.tolist()], dtype=object)
         else:
             texts = np.asarray(pd.DatetimeIndex(uniques).to_pydatetime(), dtype=object)
-        return texts[codes]
+        picked: npt.NDArray[np.object_] = texts[codes]
+        return picked
 
     # ------------------------------------------------------------------ reads
 
@@ -309,11 +313,15 @@ class SqlStore:
 
     def _time_param(self, value: datetime | pd.Timestamp | str) -> str | datetime:
         ts = utc_timestamp(value)
-        return ts.strftime(SQLITE_TIME_FORMAT) if self.dialect == "sqlite" else ts.to_pydatetime()
+        if self.dialect == "sqlite":
+            text: str = ts.strftime(SQLITE_TIME_FORMAT)
+            return text
+        moment: datetime = ts.to_pydatetime()
+        return moment
 
     # ------------------------------------------------------------------ checkpoints
 
-    def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict]:
+    def get_checkpoint(self, run_id: str, area: str) -> tuple[datetime | None, dict[str, Any]]:
         runs = schema.runs
         key = run_key(run_id)
         # A SQLite store written before names were cut holds a long name as it was.
@@ -331,7 +339,7 @@ class SqlStore:
         return row.checkpoint, json.loads(row.state)
 
     def set_checkpoint(
-        self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict
+        self, run_id: str, kind: str, area: str, checkpoint: datetime | None, state: dict[str, Any]
     ) -> None:
         runs = schema.runs
         values = {
@@ -407,7 +415,7 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
             )
 
 
-def _int_bounds(kind) -> tuple[int, int] | None:
+def _int_bounds(kind: object) -> tuple[int, int] | None:
     """The value range of an integer column type (as PostgreSQL enforces it), else None."""
     if isinstance(kind, SmallInteger):
         return -(2**15), 2**15 - 1
@@ -418,7 +426,7 @@ def _int_bounds(kind) -> tuple[int, int] | None:
     return None
 
 
-def _frame(rows: list, dtypes: dict[str, str]) -> pd.DataFrame:
+def _frame(rows: list[Any], dtypes: dict[str, str]) -> pd.DataFrame:
     """Driver rows to a frame with ``dtypes`` (NULL floats become NaN, NULL strings stay None)."""
     names = list(dtypes)
     table = np.array(rows, dtype=object).reshape(len(rows), len(names))
