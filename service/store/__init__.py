@@ -6,6 +6,10 @@ and to the SQL tables of :mod:`service.store.schema` (:mod:`service.store.sql`;
 SQLite by default, PostgreSQL by URL). Ingest counters and run checkpoints
 live in SQL only.
 
+The read side is :class:`service.store.read.Reader`: the named queries of the
+API, the reports and the metrics. Writer and readers of one database share
+the process's one engine on it (:func:`service.store.engines.engine_for`).
+
 Writes are idempotent upserts by key: writing the same rows again gives the
 same rows, and a later write of a key replaces the earlier one, in both
 backends. Parquet is written first, then SQL in one transaction, so whatever
