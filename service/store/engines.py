@@ -26,6 +26,7 @@ session time zone set to UTC and its ``lock_timeout`` to the busy timeout.
 
 from __future__ import annotations
 
+import os
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -64,6 +65,20 @@ class _Shared:
 
 _lock = threading.Lock()
 _engines: dict[tuple[str, int], _Shared] = {}
+_pid = os.getpid()
+
+
+def _this_process() -> None:
+    """In a forked child, forget the parent's engines (their connections belong to the parent).
+
+    Called with ``_lock`` held.
+    """
+    global _pid
+    if os.getpid() != _pid:
+        for shared in _engines.values():
+            shared.engine.dispose(close=False)
+        _engines.clear()
+        _pid = os.getpid()
 
 
 def check_url(url: str) -> URL:
@@ -122,6 +137,7 @@ def engine_for(url: str, *, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> E
     busy_ms = max(0, int(round(busy_timeout_s * 1000)))
     key = (url, busy_ms)
     with _lock:
+        _this_process()
         shared = _engines.get(key)
         if shared is None:
             shared = _engines[key] = _Shared(_make_engine(url, busy_ms), 0)
@@ -132,6 +148,7 @@ def engine_for(url: str, *, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> E
 def release(engine: Engine) -> None:
     """One user of ``engine`` fewer; the last one disposes its pool (a later :func:`engine_for` makes a new one)."""
     with _lock:
+        _this_process()
         for key, shared in _engines.items():
             if shared.engine is engine:
                 shared.users -= 1
@@ -145,6 +162,7 @@ def release(engine: Engine) -> None:
 def shared_engines() -> dict[str, list[int]]:
     """``{redacted url: [users of each open engine]}``: the pools this process holds, by database."""
     with _lock:
+        _this_process()
         out: dict[str, list[int]] = {}
         for (url, _), shared in _engines.items():
             out.setdefault(redact_url(url), []).append(shared.users)

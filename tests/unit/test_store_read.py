@@ -164,3 +164,21 @@ def test_the_stored_column_names_keep_one_meaning():
     assert set(SERIES_COLUMNS) < set(MINUTE_COLUMNS) and "area" not in SERIES_COLUMNS
     assert set(SHIP_DETAIL_COLUMNS) == set(SHIP_COLUMNS) - {"area", "minute"}
     assert np.all([isinstance(v, str) for v in MINUTE_COLUMNS.values()])
+
+
+
+def test_a_forked_child_makes_its_own_engine_and_leaves_the_parents_connections_alone(tmp_path, monkeypatch):
+    from service.store import engines
+
+    url = f"sqlite:///{tmp_path}/deci.sqlite"
+    with open_store(tmp_path) as store:
+        store.write(minutes_frame("messina", "2026-02-01 00:00", 3))
+        parent_engine = store.sql.engine
+        monkeypatch.setattr(engines, "_pid", -1)  # as seen from a forked child: another process made the cache
+        with Reader.open(url) as reader:
+            assert reader.engine is not parent_engine
+            assert len(reader.minutes_page("messina", start=None, end=None, after=None, limit=10)) == 3
+            assert shared_engines()[url] == [1]  # the child's own engine only
+        store.write(minutes_frame("messina", "2026-02-01 00:03", 2))  # the inherited engine still works
+        assert len(store.read_minutes("messina")) == 5
+    assert url not in shared_engines()
