@@ -148,9 +148,15 @@ class Episode:
         """Natural key ``area:rule:opened_minute`` (unique per episode: a unique index for the store)."""
         return f"{self.area}:{self.rule}:{minute_iso(self.opened_minute_ms)}"
 
+    @property
+    def id(self) -> str:
+        """The stored alert's id: ``al_`` + hex of sha256 of :attr:`key` (the same in every run)."""
+        return "al_" + hashlib.sha256(self.key.encode()).hexdigest()[:24]
+
     def as_dict(self) -> dict[str, Any]:
-        """JSON-able alert (the webhook ``data`` and the API item, without the store's ``id``)."""
+        """JSON-able alert (the webhook ``data`` and the API item)."""
         return {
+            "id": self.id,
             "key": self.key,
             "area": self.area,
             "rule": self.rule,

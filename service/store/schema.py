@@ -40,6 +40,7 @@ from sqlalchemy import (
     Integer,
     MetaData,
     SmallInteger,
+    UniqueConstraint,
     String,
     Table,
     Text,
@@ -49,12 +50,17 @@ from sqlalchemy.engine import Dialect
 
 from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 """Bumped on every change of the tables below; a store of another version is refused.
 
 History: 1 first tables; 2 ``minutes`` is a SQLite ``WITHOUT ROWID`` table; 3 a covering index for
-the aggregates, and ``ships`` is ``WITHOUT ROWID`` too.
+the aggregates, and ``ships`` is ``WITHOUT ROWID`` too; 4 the ``alerts``, ``alert_events`` and
+``webhook_outbox`` tables (a version-3 store is migrated on open: the new tables are created,
+nothing else changes; see ``MIGRATIONS``).
 """
+
+MIGRATIONS: dict[int, tuple[str, ...]] = {3: ("alerts", "alert_events", "webhook_outbox")}
+"""Versions the store upgrades in place on open: ``{old version: tables it creates}``."""
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -164,6 +170,59 @@ runs = Table(
     Column("state", Text, nullable=False),  # JSON: finished months, counters
     Column("updated_at", UTCDateTime(), nullable=False),
 )
+
+alerts = Table(
+    "alerts",
+    metadata,
+    # "al_" + hex of sha256("area:rule:opened_minute"): the same episode has the same id in every run
+    Column("id", String(40), primary_key=True),
+    Column("area", String(64), nullable=False),
+    Column("rule", String(64), nullable=False),
+    Column("state", String(8), nullable=False),  # open | closed
+    Column("opened_minute", UTCDateTime(), nullable=False),  # first minute of the run that opened it
+    Column("closed_minute", UTCDateTime()),  # null while open
+    Column("peak_minute", UTCDateTime(), nullable=False),
+    Column("peak_ln_deci", Float, nullable=False),
+    Column("peak_percentile", Float),  # null when the baseline was too short
+    Column("top", Text, nullable=False),  # JSON: the peak minute's top contributors
+    Column("updated_at", UTCDateTime(), nullable=False),
+    Index("ix_alerts_area_opened", "area", "opened_minute"),
+    Index("ix_alerts_state", "state", "area"),
+)
+
+alert_events = Table(
+    "alert_events",
+    metadata,
+    Column("seq", Integer, primary_key=True, autoincrement=True),  # the order of state changes
+    Column("event_id", String(64), nullable=False, unique=True),  # the webhook-id: one per state change
+    Column("alert_id", String(40), nullable=False),
+    Column("area", String(64), nullable=False),
+    Column("type", String(16), nullable=False),  # alert.opened | alert.peak | alert.closed
+    Column("minute", UTCDateTime(), nullable=False),  # the stored minute that caused it
+    Column("data", Text, nullable=False),  # JSON: the alert as of this change (with its id)
+    Column("created_at", UTCDateTime(), nullable=False),
+    Index("ix_alert_events_area_seq", "area", "seq"),
+)
+
+webhook_outbox = Table(
+    "webhook_outbox",
+    metadata,
+    Column("seq", Integer, primary_key=True, autoincrement=True),
+    Column("event_id", String(64), nullable=False),  # the webhook-id
+    Column("url", Text, nullable=False),
+    Column("body", Text, nullable=False),  # the JSON body as signed and sent
+    Column("state", String(10), nullable=False),  # pending | delivered | failed (given up)
+    Column("attempts", Integer, nullable=False),
+    Column("next_attempt_s", Float, nullable=False),  # Unix seconds
+    Column("last_error", Text),
+    Column("created_at", UTCDateTime(), nullable=False),
+    Column("delivered_at", UTCDateTime()),
+    UniqueConstraint("event_id", "url", name="uq_webhook_outbox_event_url"),
+    Index("ix_webhook_outbox_state_seq", "state", "seq"),
+)
+
+ALERT_STATE_KEY = "alert_state"
+"""The ``deci_meta`` key holding the alert engine's state (JSON) as of the last evaluated minute."""
 
 meta = Table(
     "deci_meta",

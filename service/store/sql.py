@@ -135,6 +135,9 @@ class SqlStore:
                     select(schema.meta.c.value).where(schema.meta.c.key == "schema_version")
                 ).first()
                 found = None if row is None else row[0]
+                if found is not None and found.isdigit() and int(found) in schema.MIGRATIONS:
+                    self._migrate(conn, int(found))
+                    found = str(SCHEMA_VERSION)
                 if found != str(SCHEMA_VERSION):
                     raise ConfigError(
                         f"database {safe_url} holds DECI store schema version {found}, this program needs "
@@ -157,6 +160,17 @@ class SqlStore:
             conn.execute(
                 schema.meta.insert().values(key="schema_version", value=str(SCHEMA_VERSION))
             )
+
+    def _migrate(self, conn: Connection, found: int) -> None:
+        """Upgrade a store of version ``found`` in place: create the tables added since (same transaction)."""
+        names = schema.MIGRATIONS[found]
+        tables = [t for t in schema.metadata.sorted_tables if t.name in names]
+        schema.metadata.create_all(conn, tables=tables)
+        conn.execute(
+            schema.meta.update()
+            .where(schema.meta.c.key == "schema_version")
+            .values(value=str(SCHEMA_VERSION))
+        )
 
     def get_meta(self, key: str) -> str | None:
         """A value of ``deci_meta`` (None when the key is absent)."""

@@ -170,6 +170,26 @@ def test_another_schema_version_is_refused_with_what_to_do(tmp_path, db):
     assert "new empty database" in message and "migrate" in message
 
 
+def test_a_version_3_store_is_migrated_in_place_keeping_its_rows(tmp_path, db):
+    with open_test_store(tmp_path) as s:
+        s.write(minutes_frame())
+    raw = sqlite3.connect(db)  # make it what a version-3 program left: no alert tables, version 3
+    for name in ("alerts", "alert_events", "webhook_outbox"):
+        raw.execute(f"DROP TABLE {name}")
+    raw.execute("UPDATE deci_meta SET value = '3' WHERE key = 'schema_version'")
+    raw.commit()
+    before = raw.execute("SELECT * FROM minutes ORDER BY area, minute").fetchall()
+    raw.close()
+    SqlStore(f"sqlite:///{db}").close()
+    raw = sqlite3.connect(db)
+    names = {r[0] for r in raw.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    version = raw.execute("SELECT value FROM deci_meta WHERE key = 'schema_version'").fetchone()[0]
+    after = raw.execute("SELECT * FROM minutes ORDER BY area, minute").fetchall()
+    raw.close()
+    assert {"alerts", "alert_events", "webhook_outbox"} <= names
+    assert version == "4" and before == after and len(after) > 0
+
+
 def test_a_database_with_our_tables_but_no_version_is_refused(db):
     raw = sqlite3.connect(db)
     raw.execute("CREATE TABLE minutes (area TEXT, minute TEXT)")
