@@ -40,11 +40,11 @@ from sqlalchemy import (
     Integer,
     MetaData,
     SmallInteger,
-    UniqueConstraint,
     String,
     Table,
     Text,
     TypeDecorator,
+    UniqueConstraint,
 )
 from sqlalchemy.engine import Dialect
 

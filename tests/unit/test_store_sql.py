@@ -172,7 +172,7 @@ def test_another_schema_version_is_refused_with_what_to_do(tmp_path, db):
 
 def test_a_version_3_store_is_migrated_in_place_keeping_its_rows(tmp_path, db):
     with open_test_store(tmp_path) as s:
-        s.write(minutes_frame())
+        s.write(minutes_frame("messina", datetime(2026, 1, 1, tzinfo=UTC), 5))
     raw = sqlite3.connect(db)  # make it what a version-3 program left: no alert tables, version 3
     for name in ("alerts", "alert_events", "webhook_outbox"):
         raw.execute(f"DROP TABLE {name}")
