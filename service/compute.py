@@ -6,24 +6,75 @@ them and returns the ``minutes`` rows (one per area and minute) and the
 ``ships`` rows (the snapshot rows with ``k``, ``entropy`` and ``deci``).
 The live worker calls it with one minute, the backfill with a month: both get
 the numbers :func:`service.engine.compute_deci` gives for each snapshot.
+
+An area's optional position noise (``engine.position_noise_m`` or its own
+``position_noise_m``, docs/method.md §11) reaches the engine as a standard
+deviation in engine coordinates: :func:`position_noise_deg` converts the
+settings, :func:`compute_minutes` takes the result.
 """
 
 from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pandas as pd
 
 from ingest.groups import group_by_key
 from ingest.schema import empty_frame
-from ingest.units import MINUTE_MS
+from ingest.units import MINUTE_MS, metres_to_degrees
 from service.engine import compute_deci_batch, ln_deci_array
 from service.store.schema import MINUTE_INPUT_COLUMNS as MINUTE_COLUMNS
 from service.store.schema import SHIP_COLUMNS as SHIP_RESULT_COLUMNS
 
+if TYPE_CHECKING:
+    from service.settings import Settings
+
 MINUTE_NS = MINUTE_MS * 1_000_000
 
 
-def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tuple[pd.DataFrame, pd.DataFrame]:
+def position_noise_deg(settings: Settings, area_names: Iterable[str] | None = None) -> dict[str, float]:
+    """Each configured area's position noise ``σ`` in engine coordinates, for :func:`compute_minutes`.
+
+    ``σ`` is the area's ``position_noise_m``, else ``engine.position_noise_m``
+    (metres), converted like every length (``deg(σ)`` on the sphere of
+    ``engine.earth_radius_m``, METHOD.md §3). Both coordinate modes give
+    degrees of arc: ``degrees`` takes lon/lat as they are, ``local`` expresses
+    the azimuthal equidistant metres with the same ``deg()``.
+
+    Parameters
+    ----------
+    settings : Settings
+    area_names : iterable of str, optional
+        Only these areas (default: every configured area).
+
+    Returns
+    -------
+    dict
+        Area name to ``σ`` in degrees (0.0 where the noise is off).
+
+    Examples
+    --------
+    >>> from service.settings import Settings
+    >>> s = Settings.model_validate({"engine": {"position_noise_m": 10.0},
+    ...     "areas": [{"name": "a", "bbox": [0, 0, 1, 1]},
+    ...               {"name": "b", "bbox": [0, 0, 1, 1], "position_noise_m": 0.0}]})
+    >>> {k: round(v * 111_194.92664455873, 9) for k, v in position_noise_deg(s).items()}
+    {'a': 10.0, 'b': 0.0}
+    """
+    wanted = None if area_names is None else set(area_names)
+    radius_m = settings.engine.earth_radius_m
+    return {
+        a.name: float(metres_to_degrees(settings.position_noise_m_of(a), earth_radius_m=radius_m))
+        for a in settings.areas
+        if wanted is None or a.name in wanted
+    }
+
+
+def compute_minutes(
+    snapshots: pd.DataFrame, coord_modes: dict[str, str], *, position_noise_deg: Mapping[str, float] | None = None,
+) -> tuple[pd.DataFrame, pd.DataFrame]:
     """DECI of every (area, minute) snapshot in ``snapshots``.
 
     Parameters
@@ -33,6 +84,11 @@ def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tup
         ``minute`` form one snapshot.
     coord_modes : dict
         Coordinate mode of each area, recorded with every result.
+    position_noise_deg : mapping, optional
+        Area name to position noise ``σ`` in engine coordinates (the unit of
+        ``x_deg``; see :func:`position_noise_deg`), added as ``σ² I`` to
+        every neighbourhood's covariance (docs/method.md §11). Areas not in
+        it, and the default ``None``, use 0: the thesis's index.
 
     Returns
     -------
@@ -49,8 +105,9 @@ def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tup
     minute_ns = pd.DatetimeIndex(snapshots["minute"]).tz_convert("UTC").as_unit("ns").asi8
     minute_no = minute_ns // MINUTE_NS
     keys = area_code.astype(np.int64) * (1 << 40) + minute_no
+    noise = 0.0 if not position_noise_deg else _per_row(area_names, area_code, position_noise_deg)
     res = compute_deci_batch(keys, snapshots["x_deg"].to_numpy(), snapshots["y_deg"].to_numpy(),
-                             snapshots["radius_deg"].to_numpy())
+                             snapshots["radius_deg"].to_numpy(), position_noise=noise)
 
     ships = snapshots.copy()
     ships["k"] = res.neighbours
@@ -77,3 +134,9 @@ def compute_minutes(snapshots: pd.DataFrame, coord_modes: dict[str, str]) -> tup
     )
     minutes = minutes.sort_values(["area", "minute"], kind="stable").reset_index(drop=True)
     return minutes.astype(MINUTE_COLUMNS), ships.astype(SHIP_RESULT_COLUMNS)
+
+
+def _per_row(area_names: np.ndarray, area_code: np.ndarray, sigma: Mapping[str, float]) -> np.ndarray:
+    """Each row's ``σ``: its area's value in ``sigma`` (0 when absent)."""
+    per_area = np.array([float(sigma.get(str(a), 0.0)) for a in area_names], dtype=np.float64)
+    return per_area[area_code]

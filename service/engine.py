@@ -10,6 +10,14 @@ For a 2-D point cloud where point ``i`` has its own search radius ``r_i``:
 * ``deci_i = 1 / h_i`` if ``h_i > 0`` else ``0``; ``DECI = mean(deci)`` over all points;
 * ``n = 0`` has no index: :attr:`DeciResult.index` is ``None``.
 
+Optional position noise (docs/method.md §11, not the thesis's): with
+``position_noise = σ`` (in the coordinates' unit) and ``s = σ²``, every
+neighbourhood's covariance becomes ``Σ_i + s I`` before the trace or the
+determinant is taken, i.e. ``(Σxx + Σyy + 2 s)²`` for ``k_i = 2`` and
+``det Σ_i + s (Σxx + Σyy) + s²`` for ``k_i >= 3``; ``k_i = 1`` and
+``r_i <= 0`` still give ``h_i = 0``. ``σ = 0`` (the default) is the thesis's
+index, the same bits as without the keyword.
+
 Entropies are in nats (natural logarithm). The log-scale index is
 ``ln_deci = ln(DECI)`` when ``DECI > 0``, else ``0`` (thesis footnote 9).
 
@@ -28,6 +36,14 @@ that raw sums of squares of coordinates near 38 lose. A determinant that is not
 larger than its own rounding-error bound is taken as 0 (collinear, ``h = 0``):
 see :func:`_resolved_det`. ``log1p`` keeps the tiny ``C det Σ`` (1e-10 to
 1e-18 in degree units) that ``log(1 + x)`` would round to zero.
+
+The noisy determinant is never formed as ``(Σxx + s)(Σyy + s) - Σxy²``,
+whose subtraction would cancel for a near-collinear neighbourhood exactly as
+the plain one does. It is ``det Σ + s (tr Σ + s)`` from the same moments,
+with ``det Σ`` the resolved determinant above: every term is non-negative
+(``Σxx, Σyy >= 0`` because ``p_i`` is in its own neighbourhood), so the sum
+has the relative error of a few roundings, and replacing an unresolvable
+``det Σ`` by 0 changes it by at most that determinant's own error bound.
 
 Layout of the computation
 -------------------------
@@ -191,6 +207,26 @@ def _check_radii(radii: npt.ArrayLike, n: int, name: str = "radii") -> FloatArra
     return arr
 
 
+def _check_noise(position_noise: npt.ArrayLike, n: int, name: str = "position_noise") -> FloatArray | None:
+    """Per-point ``s = σ²`` of a scalar or ``(n,)`` σ; ``None`` when every σ is 0 (nothing to add)."""
+    arr = np.asarray(position_noise, dtype=np.float64)
+    if arr.ndim == 0:
+        arr = np.full(n, float(arr))
+    if arr.shape != (n,):
+        raise InputError(
+            f"{name} must be a scalar or have shape ({n},), got {arr.shape}",
+            details={"parameter": name, "shape": list(arr.shape)},
+        )
+    if not np.all(np.isfinite(arr)) or np.any(arr < 0):
+        raise InputError(
+            f"{name} must be finite and >= 0 (a standard deviation in the coordinates' unit; 0 = off)",
+            details={"parameter": name},
+        )
+    if not np.any(arr > 0):
+        return None
+    return arr * arr
+
+
 # --------------------------------------------------------------------------- the formula
 
 
@@ -202,6 +238,7 @@ def entropy_from_moments(
     syy: FloatArray,
     sxy: FloatArray,
     radius: FloatArray,
+    noise_var: FloatArray | None = None,
 ) -> FloatArray:
     """Per-point ``h`` (nats) from neighbourhood moments of offsets ``p_j - p_i``.
 
@@ -214,6 +251,9 @@ def entropy_from_moments(
         ``dx·dy`` where ``(dx, dy) = p_j - p_i``.
     radius : ndarray
         Search radii; ``h = 0`` where ``radius <= 0``.
+    noise_var : ndarray, optional
+        Per-point position variance ``s = σ²`` added to the neighbourhood's
+        covariance as ``s I`` (docs/method.md §11); ``None`` or 0 adds nothing.
 
     Returns
     -------
@@ -234,6 +274,11 @@ def entropy_from_moments(
     two = k[live] == 2
     trace = cxx + cyy
     det = _resolved_det(kl, sxx[live], syy[live], cxx, cyy, cxy)
+    if noise_var is not None and np.any(noise_var[live] > 0):
+        s = noise_var[live]
+        # tr(Σ + sI) and det(Σ + sI) = det Σ + s tr Σ + s², all terms >= 0 (module docstring).
+        det = det + s * (trace + s)
+        trace = trace + 2.0 * s
     arg = np.where(two, trace * trace, det)
     h[live] = 0.5 * np.log1p(ENTROPY_CONSTANT * arg)
     return h
@@ -375,10 +420,11 @@ def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray) -> Moments:
 
 
 def _finish(
-    k: IntArray, sx: FloatArray, sy: FloatArray, sxx: FloatArray, syy: FloatArray, sxy: FloatArray, r: FloatArray
+    k: IntArray, sx: FloatArray, sy: FloatArray, sxx: FloatArray, syy: FloatArray, sxy: FloatArray, r: FloatArray,
+    noise_var: FloatArray | None = None,
 ) -> tuple[FloatArray, FloatArray]:
-    """Entropy and deci from the six moments ``k, sx, sy, sxx, syy, sxy`` and the radii ``r``."""
-    h = entropy_from_moments(k, sx, sy, sxx, syy, sxy, r)
+    """Entropy and deci from the six moments ``k, sx, sy, sxx, syy, sxy``, the radii ``r`` and ``s = σ²``."""
+    h = entropy_from_moments(k, sx, sy, sxx, syy, sxy, r, noise_var)
     return h, deci_from_entropy(h)
 
 
@@ -390,7 +436,7 @@ def _mean(values: FloatArray) -> float:
 # --------------------------------------------------------------------------- public API
 
 
-def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
+def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike, *, position_noise: npt.ArrayLike = 0.0) -> DeciResult:
     """DECI of one 2-D point cloud with per-point search radii.
 
     Parameters
@@ -401,6 +447,12 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
     radii : float or array_like, shape (n,)
         Search radius of each point (a scalar applies to all). ``inf`` means
         every point; ``0`` gives ``h = 0``. Must not be NaN or negative.
+    position_noise : float or array_like, shape (n,), optional
+        Position uncertainty ``σ`` (a standard deviation, in the unit of
+        ``points``) of each point's neighbourhood: ``σ² I`` is added to its
+        covariance before the trace (``k = 2``) or the determinant
+        (``k >= 3``) is taken (docs/method.md §11). Default 0, the thesis's
+        index (bit for bit the result without the keyword). Finite, ``>= 0``.
 
     Returns
     -------
@@ -411,8 +463,9 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
     Raises
     ------
     InputError
-        (a ``ValueError``) for a non-``(n, 2)`` or non-finite ``points``, or
-        NaN, negative or mis-shaped ``radii``.
+        (a ``ValueError``) for a non-``(n, 2)`` or non-finite ``points``,
+        NaN, negative or mis-shaped ``radii``, or a negative, non-finite or
+        mis-shaped ``position_noise``.
 
     Examples
     --------
@@ -427,6 +480,16 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
     >>> bool(np.isclose(res.index, 2 / h / 3))
     True
 
+    Three collinear points have ``h = 0``; a position noise ``σ`` gives them
+    ``det(Σ + σ² I) = σ² tr Σ + σ⁴``:
+
+    >>> line = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]
+    >>> compute_deci(line, 5.0).entropy.tolist()
+    [0.0, 0.0, 0.0]
+    >>> h = 0.5 * math.log1p(ENTROPY_CONSTANT * (0.1 ** 2 * 1.0 + 0.1 ** 4))   # tr Σ = var x = 1
+    >>> bool(np.allclose(compute_deci(line, 5.0, position_noise=0.1).entropy, h))
+    True
+
     An empty cloud has no index:
 
     >>> compute_deci(np.empty((0, 2)), 1.0).index is None
@@ -435,6 +498,7 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
     pts = _check_points(points)
     n = pts.shape[0]
     r = _check_radii(radii, n)
+    noise_var = _check_noise(position_noise, n)
     if n == 0:
         empty = np.zeros(0)
         return DeciResult(None, empty, empty.copy(), np.zeros(0, dtype=np.int64))
@@ -446,12 +510,13 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike) -> DeciResult:
         moments = (k[0], sx[0], sy[0], sxx[0], syy[0], sxy[0])
     else:
         moments = _moments_large(x, y, r)
-    h, values = _finish(*moments, r)
+    h, values = _finish(*moments, r, noise_var)
     return DeciResult(_mean(values), values, h, moments[0])
 
 
 def compute_deci_batch(
-    keys: npt.ArrayLike, x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike
+    keys: npt.ArrayLike, x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike,
+    *, position_noise: npt.ArrayLike = 0.0,
 ) -> BatchResult:
     """DECI of many snapshots at once from columnar input.
 
@@ -467,6 +532,10 @@ def compute_deci_batch(
         Finite coordinates.
     radius : array_like, shape (N,)
         Per-row search radius (``inf`` allowed; not NaN, not negative).
+    position_noise : float or array_like, shape (N,), optional
+        Position uncertainty ``σ`` per row (a scalar applies to all), as in
+        :func:`compute_deci`; rows of one snapshot usually share one value
+        (their area's). Default 0: the thesis's index.
 
     Returns
     -------
@@ -495,6 +564,7 @@ def compute_deci_batch(
         name="x/y",
     )
     r_all = _check_radii(radius, total, name="radius")
+    s_all = _check_noise(position_noise, total)
 
     values = np.zeros(total)
     entropy = np.zeros(total)
@@ -507,6 +577,7 @@ def compute_deci_batch(
     ys = pts[order, 1]
     rs = r_all[order]
     r2s = rs * rs
+    ss = None if s_all is None else s_all[order]
     v_sorted = np.zeros(total)
     h_sorted = np.zeros(total)
     k_sorted = np.zeros(total, dtype=np.int64)
@@ -522,7 +593,7 @@ def compute_deci_batch(
                 flat = idx.reshape(-1)
                 rr = rs[flat]
                 h, v = _finish(k.reshape(-1), sx.reshape(-1), sy.reshape(-1), sxx.reshape(-1),
-                               syy.reshape(-1), sxy.reshape(-1), rr)
+                               syy.reshape(-1), sxy.reshape(-1), rr, None if ss is None else ss[flat])
                 h_sorted[flat] = h
                 v_sorted[flat] = v
                 k_sorted[flat] = k.reshape(-1)
@@ -530,7 +601,7 @@ def compute_deci_batch(
             for s in group_starts:
                 sl = slice(int(s), int(s) + size)
                 moments = _moments_large(xs[sl], ys[sl], rs[sl])
-                h, v = _finish(*moments, rs[sl])
+                h, v = _finish(*moments, rs[sl], None if ss is None else ss[sl])
                 h_sorted[sl] = h
                 v_sorted[sl] = v
                 k_sorted[sl] = moments[0]

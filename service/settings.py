@@ -44,6 +44,8 @@ class EngineSettings(_Section):
     coeff: float = Field(1000.0, ge=0)
     coord_mode: CoordMode = "degrees"
     earth_radius_m: float = Field(EARTH_RADIUS_M, gt=0)
+    position_noise_m: float = Field(0.0, ge=0, allow_inf_nan=False)
+    """AIS position uncertainty σ (metres) added as σ² I to every neighbourhood's covariance (method §11); 0 = thesis."""
 
 
 class SnapshotSettings(_Section):
@@ -174,6 +176,7 @@ class AreaSettings(_Section):
     geojson: str | None = None
     timezone: str = "UTC"
     coord_mode: CoordMode | None = None
+    position_noise_m: float | None = Field(None, ge=0, allow_inf_nan=False)
     context: AreaContextSettings = AreaContextSettings()
 
     @field_validator("timezone")
@@ -315,6 +318,10 @@ class Settings(_Section):
     def coord_mode_of(self, area: AreaSettings) -> str:
         """The coordinate mode used for ``area`` (its own, else ``engine.coord_mode``)."""
         return area.coord_mode or self.engine.coord_mode
+
+    def position_noise_m_of(self, area: AreaSettings) -> float:
+        """The position noise σ in metres used for ``area`` (its own, else ``engine.position_noise_m``)."""
+        return self.engine.position_noise_m if area.position_noise_m is None else area.position_noise_m
 
     @property
     def config_dir(self) -> Path:
