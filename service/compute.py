@@ -39,7 +39,7 @@ def position_noise_deg(settings: Settings, area_names: Iterable[str] | None = No
 
     ``σ`` is the area's ``position_noise_m``, else ``engine.position_noise_m``
     (metres), converted like every length (``deg(σ)`` on the sphere of
-    ``engine.earth_radius_m``, METHOD.md §3). Both coordinate modes give
+    ``engine.earth_radius_m``, docs/method.md §3). Both coordinate modes give
     degrees of arc: ``degrees`` takes lon/lat as they are, ``local`` expresses
     the azimuthal equidistant metres with the same ``deg()``.
 

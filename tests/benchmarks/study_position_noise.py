@@ -134,6 +134,33 @@ def nested_boxes(half_widths_deg: Iterable[float] = NESTED_HALF_WIDTHS_DEG) -> d
 
 # --------------------------------------------------------------------------- output
 
+FOCUS_MINUTE = pd.Timestamp("2016-01-10 23:30", tz="UTC")
+"""The minute of issue 14 (ln DECI 21.25, one ship carrying 99.9999 %)."""
+
+COMPLETE_MINUTES = pd.date_range("2016-01-10 23:30", "2016-01-10 23:35", freq="min", tz="UTC")
+"""The simpleais log's complete minutes (23:29 and 23:36 are partial)."""
+
+
+def nested_table(nested: pd.DataFrame) -> pd.DataFrame:
+    """Per box: ships, moving, ln DECI of 23:30 and the mean over the complete minutes, per ``σ``."""
+    focus = nested[nested["minute"] == FOCUS_MINUTE]
+    full = nested[nested["minute"].isin(COMPLETE_MINUTES)]
+    zero = focus[focus["sigma_m"] == 0].set_index("half_width_deg")
+    out = pd.DataFrame({
+        "half-width (deg)": zero.index.to_numpy(),
+        "ships 23:30": zero["n_ships"].to_numpy(),
+        "moving": zero["n_moving"].to_numpy(),
+        "top k (σ=0)": zero["top_k"].to_numpy(),
+    })
+    for sigma in sorted(nested["sigma_m"].unique()):
+        at = focus[focus["sigma_m"] == sigma].set_index("half_width_deg")["ln_deci"]
+        out[f"ln DECI 23:30, σ={sigma:g}"] = at.reindex(zero.index).to_numpy()
+    for sigma in (0.0, max(nested["sigma_m"])):
+        mean = full[full["sigma_m"] == sigma].groupby("half_width_deg")["ln_deci"].mean()
+        out[f"mean 23:30-35, σ={sigma:g}"] = mean.reindex(zero.index).to_numpy()
+    return out
+
+
 
 def _summary(table: pd.DataFrame) -> pd.DataFrame:
     """Per ``σ``: ln DECI min/mean/max over the minutes and the top share's median and max."""
@@ -178,12 +205,12 @@ def _plots(cal: pd.DataFrame, sol: pd.DataFrame, nested: pd.DataFrame) -> list[P
     written.append(path)
 
     fig, ax = plt.subplots(figsize=(5, 3.6), constrained_layout=True)
-    for sigma, g in nested.groupby("sigma_m"):
+    for sigma, g in nested[nested["minute"].isin(COMPLETE_MINUTES)].groupby("sigma_m"):
         m = g.groupby("half_width_deg")["ln_deci"].mean()
         ax.plot(m.index, m.to_numpy(), marker="o", label=f"σ = {sigma:g} m")
     ax.set_xscale("log")
     ax.set_xlabel("half-width of the box (degrees)")
-    ax.set_ylabel("mean ln DECI over the minutes")
+    ax.set_ylabel("mean ln DECI, 23:30-23:35 UTC")
     ax.set_title("Nested boxes, same California traffic", fontsize=9)
     ax.legend(fontsize=7)
     path = DOCS / "position-noise-extent.png"
@@ -221,13 +248,8 @@ def main(argv: Sequence[str]) -> int:
     print("## Solent, default length 50 m\n")
     print(_markdown(_summary(sol).reset_index()), "\n")
 
-    print("## Nested boxes around the California box's centre: mean ln DECI over the minutes\n")
-    mean = nested.groupby(["half_width_deg", "sigma_m"])["ln_deci"].mean().unstack("sigma_m")
-    ships = nested[nested["sigma_m"] == 0].groupby("half_width_deg")[["n_ships", "n_moving"]].mean()
-    top = nested.groupby(["half_width_deg", "sigma_m"])["top_share"].median().unstack("sigma_m")
-    out = ships.join(mean.add_prefix("ln σ=")).join(top.add_prefix("share σ=")).reset_index()
-    out.columns = [str(c) for c in out.columns]
-    print(_markdown(out, ".2f"), "\n")
+    print("## Nested boxes around the California box's centre\n")
+    print(_markdown(nested_table(nested), ".2f"), "\n")
 
     if args.plots:
         for path in _plots(cal, sol, nested):
