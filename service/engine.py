@@ -224,7 +224,11 @@ def _check_noise(position_noise: npt.ArrayLike, n: int, name: str = "position_no
         )
     if not np.any(arr > 0):
         return None
-    return arr * arr
+    with np.errstate(over="ignore"):
+        variance = arr * arr
+    if not np.all(np.isfinite(variance)):
+        raise InputError(f"{name} is too large: its square overflows", details={"parameter": name})
+    return variance
 
 
 # --------------------------------------------------------------------------- the formula

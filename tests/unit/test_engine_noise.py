@@ -242,7 +242,7 @@ def test_batch_equals_single_with_noise_bit_for_bit():
     assert np.array_equal(a.values, b.values) and np.array_equal(a.index, b.index)
 
 
-@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), [1.0, 2.0]])
+@pytest.mark.parametrize("bad", [-1.0, float("nan"), float("inf"), 1e200, [1.0, 2.0]])
 def test_bad_noise_is_refused_with_the_parameter(bad):
     with pytest.raises(InputError) as info:
         compute_deci([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], 2.0, position_noise=bad)
