@@ -144,7 +144,10 @@ def create_app(
             "Send `Authorization: Bearer <token>` when API keys are configured."
         ),
         lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
     )
+    _install_docs(app)
     app.state.deci = ctx
     install_error_handlers(app)
     for module in (areas, config, minutes, aggregates, reports, stream):
@@ -169,6 +172,49 @@ def create_app(
     if (static / "index.html").is_file():
         app.mount("/", StaticFiles(directory=static, html=True), name="dashboard")
     return app
+
+
+DOCS_ASSETS = DASHBOARD_DIR / "vendor"
+"""Swagger UI and ReDoc, vendored from their npm packages (with licences), so /docs works offline."""
+
+
+def _install_docs(app: FastAPI) -> None:
+    """``/docs`` and ``/redoc`` served with the package's own assets (FastAPI's self-hosted docs)."""
+    from fastapi.openapi.docs import (
+        get_redoc_html,
+        get_swagger_ui_html,
+        get_swagger_ui_oauth2_redirect_html,
+    )
+    from fastapi.responses import HTMLResponse
+
+    assets = "/docs/assets"
+    openapi_url = app.openapi_url or "/openapi.json"
+
+    @app.get("/docs", include_in_schema=False)
+    async def swagger_ui() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=openapi_url, title=f"{app.title} - Swagger UI",
+            oauth2_redirect_url="/docs/oauth2-redirect",
+            swagger_js_url=f"{assets}/swagger-ui/swagger-ui-bundle.js",
+            swagger_css_url=f"{assets}/swagger-ui/swagger-ui.css",
+            swagger_favicon_url=f"{assets}/swagger-ui/favicon-32x32.png",
+        )
+
+    @app.get("/docs/oauth2-redirect", include_in_schema=False)
+    async def swagger_ui_redirect() -> HTMLResponse:
+        return get_swagger_ui_oauth2_redirect_html()
+
+    @app.get("/redoc", include_in_schema=False)
+    async def redoc() -> HTMLResponse:
+        return get_redoc_html(
+            openapi_url=openapi_url, title=f"{app.title} - ReDoc",
+            redoc_js_url=f"{assets}/redoc/redoc.standalone.js",
+            redoc_favicon_url=f"{assets}/swagger-ui/favicon-32x32.png",
+            with_google_fonts=False,
+        )
+
+    if DOCS_ASSETS.is_dir():
+        app.mount(assets, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
 
 
 def _check_timezones(engine: Engine, settings: Settings) -> None:

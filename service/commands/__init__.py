@@ -3,6 +3,7 @@ happen inside the command so that ``deci --help`` stays fast."""
 
 from service.commands import (
     backfill,
+    coastline,
     decode,
     ingest,
     point_cloud,
@@ -12,4 +13,4 @@ from service.commands import (
     simulate,
 )
 
-COMMANDS = (run, point_cloud, decode, simulate, backfill, ingest, serve, report)
+COMMANDS = (run, point_cloud, decode, simulate, backfill, ingest, serve, report, coastline)

@@ -1,39 +1,54 @@
-/* DECI dashboard: plain JavaScript and SVG over the public REST API (/api/v1) and its SSE feed.
+/* DECI dashboard: plain JavaScript over the public REST API (/api/v1) and its SSE feed, Leaflet
+ * (vendored) for the map, SVG for the charts.
  *
- * Panels: the live minute (SSE /areas/{area}/stream), the ships of the minute with their search
- * radii (/areas/{area}/minutes/{minute}, thesis Figure 21), the last 24 h (/minutes), the hour of
- * day by month (/hourly, Figure 20) and the monthly table (/monthly, Table 10).
- * No external assets; map tiles only when the service is configured with a tile URL.
- * Errors are shown in the page's status line, never thrown to the console.
+ * Parts: the overview of every area (/overview), the headline of the latest minute with its level,
+ * percentile, trend and explanation (/live, its `context` and `top`), the feed's honest state (stale
+ * banner), open alerts (/alerts and the `alert` SSE event), the map of the minute's ships
+ * (/areas/{area}/minutes/{minute}) over an offline coastline (coastlines/<area>.geojson), the last
+ * 24 h, the typical day by month (/hourly) and the monthly table (/monthly).
+ * Fields and routes the API does not offer yet are left out quietly ("unknown" level); routes are
+ * looked up in the OpenAPI document first so that no request fails. Errors go to the status line.
  */
 (function () {
   "use strict";
 
   var SVG_NS = "http://www.w3.org/2000/svg";
-  var LN_LABEL = "ln DECI (natural log; DECI = 0 shown as 0)";
   var SERIES_HOURS = 24;
   var HEAT_MONTHS = 12;
+  var MINUTE_S = 60;
+  var STALE_AFTER_S = 2 * MINUTE_S;
   var AGG_REFRESH_MS = 10 * 60 * 1000;
+  var OVERVIEW_REFRESH_MS = 15 * 1000;
   var M_PER_DEG = 6371000 * Math.PI / 180;   // METHOD.md §3: sphere of 6 371 km
+  var M_PER_NM = 1852;
+  var LEVELS = { normal: "●", elevated: "▲", high: "◆", unknown: "?" };
+  var LEVEL_RANK = { high: 0, elevated: 1, normal: 2, unknown: 3 };
 
   var state = {
     areas: [],
-    area: null,        // the /areas item
+    area: null,
     config: {},
+    routes: {},        // path -> true for the API's routes (from /openapi.json)
+    coastlines: {},    // area name -> true when the package has its coastline
     es: null,
+    feed: "idle",      // idle | connecting | open | reconnecting
     lastMinute: null,  // ISO string of the newest minute shown
+    arrivedAt: null,   // ms (browser clock) when the newest minute became known to the page
     live: null,
-    series: [],        // /minutes items within the last 24 h of lastMinute
+    snapshot: null,
+    series: [],
+    scale: null,       // fixed colour scale of the area: {lo, hi, note}
+    selected: null,    // MMSI of the ship whose panel is open
+    alerts: [],
+    overview: null,
     aggAt: 0,
-    generation: 0      // bumped when the area changes, so late answers of the old one are ignored
+    generation: 0
   };
 
   // ------------------------------------------------------------------ helpers
 
   function $(id) { return document.getElementById(id); }
 
-  // API keys: a browser's EventSource cannot send headers, so a token given to the page as
-  // ?access_token=... is passed on to every request as the same query parameter.
   var TOKEN = new URLSearchParams(location.search).get("access_token");
 
   function apiUrl(path, params) {
@@ -58,6 +73,8 @@
     });
   }
 
+  function has(route) { return !!state.routes["/api/v1/" + route]; }
+
   function status(text) { $("status").textContent = text || ""; }
 
   function el(name, attrs, parent) {
@@ -75,12 +92,20 @@
 
   function titled(node, content) { el("title", null, node).textContent = content; return node; }
 
-  // Text in viewBox-scaled SVG: set the font size in user units so that it renders at `px` CSS pixels.
-  function fitFont(svg, viewWidth, px) {
+  function html(tag, attrs, content) {
+    var n = document.createElement(tag);
+    if (attrs) Object.keys(attrs).forEach(function (k) { n.setAttribute(k, attrs[k]); });
+    if (content !== undefined) n.textContent = content;
+    return n;
+  }
+
+  // The font size in SVG user units that renders at `px` CSS pixels (scaled with the page's type).
+  function fontUnits(svg, viewWidth, px) {
     var shown = svg.getBoundingClientRect().width || viewWidth;
     var root = parseFloat(getComputedStyle(document.documentElement).fontSize) || 16;
-    px = px * root / 16;   // follow the page's type scale (larger on a wall display)
-    svg.style.fontSize = (px * viewWidth / shown).toFixed(2) + "px";
+    var units = px * root / 16 * viewWidth / shown;
+    svg.style.fontSize = units.toFixed(2) + "px";
+    return units;
   }
 
   function clear(node) { while (node.firstChild) node.removeChild(node.firstChild); }
@@ -88,6 +113,29 @@
   function fmt(v, digits) {
     if (v === null || v === undefined || !isFinite(v)) return "–";
     return Number(v).toFixed(digits === undefined ? 3 : digits);
+  }
+
+  function pct(share) {
+    if (share === null || share === undefined || !isFinite(share)) return "–";
+    var p = share * 100;
+    return (p >= 99.95 && p < 100 ? ">99.9" : p > 0 && p < 0.1 ? "<0.1" : p.toFixed(p >= 10 ? 0 : 1)) + " %";
+  }
+
+  function km(m) {
+    if (m === null || m === undefined || !isFinite(m)) return "–";
+    return m < 1000 ? Math.round(m) + " m" : (m / 1000).toFixed(m < 10000 ? 2 : 1) + " km";
+  }
+
+  function kmNm(m) {
+    if (m === null || m === undefined || !isFinite(m)) return "–";
+    return km(m) + " (" + (m / M_PER_NM).toFixed(m < M_PER_NM * 10 ? 2 : 1) + " NM)";
+  }
+
+  function ageText(s) {
+    if (s === null || s === undefined || !isFinite(s)) return "–";
+    if (s < 0) s = 0;
+    return s < 120 ? Math.round(s) + " s" : s < 7200 ? Math.round(s / 60) + " min" :
+      s < 172800 ? Math.round(s / 3600) + " h" : Math.round(s / 86400) + " days";
   }
 
   function showEmpty(id, empty, message) {
@@ -117,6 +165,19 @@
 
   function isoZ(date) { return date.toISOString().replace(".000Z", "Z"); }
 
+  function tz() { return (state.area && state.area.timezone) || "UTC"; }
+
+  function minuteLabel(iso) {
+    if (!iso) return "";
+    return tzFormat(tz(), { dateStyle: "medium", timeStyle: "short" }).format(new Date(iso)) + " " + tz();
+  }
+
+  function hourLabel(iso) {
+    var h = parseInt(tzFormat(tz(), { hour: "2-digit", hourCycle: "h23" }).format(new Date(iso)), 10);
+    var p = function (x) { return String(x % 24).padStart(2, "0") + ":00"; };
+    return p(h) + "–" + p(h + 1);
+  }
+
   // viridis, 9 stops (matplotlib's), linear in between
   var VIRIDIS = ["#440154", "#472d7b", "#3b528b", "#2c728e", "#21918c", "#28ae80", "#5ec962", "#addc30", "#fde725"];
   function hexRgb(h) { return [parseInt(h.slice(1, 3), 16), parseInt(h.slice(3, 5), 16), parseInt(h.slice(5, 7), 16)]; }
@@ -129,18 +190,17 @@
   var RAMP_CSS = "linear-gradient(to right," + VIRIDIS.join(",") + ")";
   var ZERO_COLOUR = "#8a8f98";
 
+  function scaleColour(v) {
+    var s = state.scale;
+    if (!s || v === null || v === undefined || !isFinite(v)) return ZERO_COLOUR;
+    return viridis((v - s.lo) / (s.hi - s.lo));
+  }
+
   function niceStep(span, target) {
     var raw = span / Math.max(target, 1), p = Math.pow(10, Math.floor(Math.log10(raw)));
     var steps = [1, 2, 2.5, 5, 10];
     for (var i = 0; i < steps.length; i++) if (steps[i] * p >= raw) return steps[i] * p;
     return 10 * p;
-  }
-
-  // ------------------------------------------------------------------ projection (Web Mercator, in degrees)
-
-  function mercY(lat) {
-    var phi = Math.max(-85, Math.min(85, lat)) * Math.PI / 180;
-    return Math.log(Math.tan(Math.PI / 4 + phi / 2)) * 180 / Math.PI;
   }
 
   function geometryBounds(geom) {
@@ -155,35 +215,326 @@
     return isFinite(b[0]) ? b : null;
   }
 
-  function geometryRings(geom) {
-    var g = geom && (geom.geometry || geom);
-    if (!g || !g.coordinates) return [];
-    if (g.type === "Polygon") return g.coordinates;
-    if (g.type === "MultiPolygon") return [].concat.apply([], g.coordinates);
-    return [];
+  function haversineM(lat1, lon1, lat2, lon2) {
+    var r = Math.PI / 180, dlat = (lat2 - lat1) * r, dlon = (lon2 - lon1) * r;
+    var a = Math.sin(dlat / 2) * Math.sin(dlat / 2) + Math.cos(lat1 * r) * Math.cos(lat2 * r) * Math.sin(dlon / 2) * Math.sin(dlon / 2);
+    return 2 * 6371000 * Math.asin(Math.min(1, Math.sqrt(a)));
   }
 
-  function invMercY(y) { return (2 * Math.atan(Math.exp(y * Math.PI / 180)) - Math.PI / 2) * 180 / Math.PI; }
+  function latLabel(lat) { return Math.abs(lat).toFixed(2) + (lat < 0 ? " S" : " N"); }
+  function lonLabel(lon) { return Math.abs(lon).toFixed(2) + (lon < 0 ? " W" : " E"); }
 
-  // Fit `bounds` (lon/lat) into a width x height box, centred; the visible extent fills the whole box.
-  function makeProjection(bounds, width, height) {
-    var padX = (bounds[2] - bounds[0]) * 0.04 || 0.01, padY = (bounds[3] - bounds[1]) * 0.04 || 0.01;
-    var x0 = bounds[0] - padX, x1 = bounds[2] + padX;
-    var y0 = mercY(bounds[1] - padY), y1 = mercY(bounds[3] + padY);
-    var k = Math.min(width / (x1 - x0), height / (y1 - y0));
-    var lonMin = (x0 + x1) / 2 - width / 2 / k, yTop = (y0 + y1) / 2 + height / 2 / k;
-    return {
-      width: width, height: height, k: k,
-      x: function (lon) { return (lon - lonMin) * k; },
-      y: function (lat) { return (yTop - mercY(lat)) * k; },
-      X: function (mx) { return (mx - lonMin) * k; },          // from a Mercator x (degrees of lon)
-      Y: function (my) { return (yTop - my) * k; },            // from a Mercator y (degrees)
-      lon0: lonMin, lon1: lonMin + width / k,
-      lat0: invMercY(yTop - height / k), lat1: invMercY(yTop)
-    };
+  // ------------------------------------------------------------------ the feed's honest state
+
+  function ageOfNewest() {
+    if (!state.arrivedAt) return null;
+    return (Date.now() - state.arrivedAt) / 1000;
   }
 
-  // ------------------------------------------------------------------ the map (Figure 21)
+  // live: the stream is open and a minute arrived within 2 x minute. Everything else is said in the banner.
+  function feedState() {
+    if (state.feed === "reconnecting" || state.feed === "closed") return "reconnecting";
+    if (!state.lastMinute) return "no-source";
+    var age = ageOfNewest();
+    if (age === null || age > STALE_AFTER_S) return "stale";
+    return state.feed === "open" ? "live" : "connecting";
+  }
+
+  function renderFeedState() {
+    var s = feedState(), pill = $("feed"), banner = $("stale-banner"), name = state.area ? state.area.name : "";
+    var words = { live: "feed: live", reconnecting: "feed: reconnecting", "no-source": "feed: no source",
+      stale: "feed: not live", connecting: "feed: connecting" };
+    pill.dataset.state = s;
+    pill.textContent = words[s] || "feed: " + s;
+    var age = state.live ? minuteAge(state.live.minute) : null;
+    var msg = "";
+    if (s === "reconnecting") {
+      msg = "Not live: the connection to the server is lost and being retried. The values below are from " +
+        (state.live ? ageText(age) + " ago." : "before the loss.");
+    } else if (s === "no-source") {
+      msg = "Not live: nothing has fed " + name + " yet (no minute stored). Values will appear when a source sends AIS data for this area.";
+    } else if (s === "stale") {
+      msg = "Not live: no new minute for " + ageText(ageOfNewest()) + " (expected one every " + MINUTE_S +
+        " s). The newest minute shown closed " + ageText(age) + " ago.";
+    }
+    banner.hidden = !msg;
+    banner.textContent = msg;
+    banner.dataset.state = s;
+    $("headline").classList.toggle("stale", s !== "live" && s !== "connecting");
+  }
+
+  function minuteAge(iso) {
+    if (!iso) return null;
+    return (Date.now() - (new Date(iso).getTime() + MINUTE_S * 1000)) / 1000;
+  }
+
+  function tick() {
+    $("live-age").textContent = state.live ? ageText(minuteAge(state.live.minute)) : "–";
+    renderFeedState();
+  }
+
+  // ------------------------------------------------------------------ headline
+
+  function topOf(source) {
+    // `top` from the API when it is there; else the shares computed from the snapshot's ships.
+    if (source && Array.isArray(source.top)) return source.top;
+    var rows = shipRows(state.snapshot);
+    var total = rows.reduce(function (s, r) { return s + (r.deci > 0 ? r.deci : 0); }, 0);
+    if (!(total > 0)) return [];
+    return rows.filter(function (r) { return r.deci > 0; })
+      .map(function (r) { return Object.assign({}, r, { share: r.share !== undefined ? r.share : r.deci / total }); })
+      .sort(function (a, b) { return b.share - a.share; }).slice(0, 5);
+  }
+
+  function explanation(top) {
+    if (!top.length) return "";
+    var rows = shipRows(state.snapshot), byMmsi = {};
+    rows.forEach(function (r) { byMmsi[r.mmsi] = r; });
+    var picked = [], sum = 0;
+    for (var i = 0; i < top.length && sum < 0.8; i++) { picked.push(top[i]); sum += top[i].share || 0; }
+    var pos = picked.map(function (t) { return byMmsi[t.mmsi] || t; }).filter(function (r) { return isFinite(r.lat) && isFinite(r.lon); });
+    var where = "";
+    if (pos.length) {
+      var lat = pos.reduce(function (s, r) { return s + r.lat; }, 0) / pos.length;
+      var lon = pos.reduce(function (s, r) { return s + r.lon; }, 0) / pos.length;
+      where = " near " + latLabel(lat) + " " + lonLabel(lon);
+    }
+    if (picked.length === 1) {
+      var t = picked[0], r = byMmsi[t.mmsi] || t;
+      var near = t.nearest_m !== undefined ? t.nearest_m : r.nearest_m;
+      return pct(t.share) + " of this minute's DECI comes from one ship (MMSI " + t.mmsi + ", " +
+        fmt(r.sog_knots, 1) + " kn" + (isFinite(near) && near !== null ? ", nearest other ship " + km(near) : "") + ")" + where + ".";
+    }
+    var apart = 0;
+    for (var a = 0; a < pos.length; a++) for (var b = a + 1; b < pos.length; b++) apart = Math.max(apart, haversineM(pos[a].lat, pos[a].lon, pos[b].lat, pos[b].lon));
+    return pct(sum) + " of this minute's DECI comes from " + picked.length + " ships" +
+      (pos.length > 1 ? " at most " + km(apart) + " apart" : "") + where + ".";
+  }
+
+  function showLive(item) {
+    state.live = item;
+    var v = $("live-ln");
+    v.textContent = fmt(item.ln_deci, 3);
+    v.setAttribute("data-minute", item.minute);
+    v.title = "ln DECI = " + item.ln_deci + " (DECI " + item.deci + ")";
+    v.classList.remove("flash"); void v.offsetWidth; v.classList.add("flash");
+    $("live-deci").textContent = fmt(item.deci, 4);
+    $("live-ships").textContent = String(item.n_ships);
+    $("live-moving").textContent = String(item.n_moving);
+    $("live-minute").textContent = minuteLabel(item.minute);
+    showContext(item);
+    tick();
+  }
+
+  function showContext(item) {
+    var ctx = (item && item.context) || {};
+    var level = LEVELS[ctx.level] ? ctx.level : "unknown";
+    var lv = $("level");
+    lv.dataset.level = level;
+    lv.querySelector(".level-icon").textContent = LEVELS[level];
+    lv.querySelector(".level-word").textContent = level;
+    var sentence;
+    if (ctx.percentile !== undefined && ctx.percentile !== null && isFinite(ctx.percentile)) {
+      sentence = "Higher than " + Math.round(ctx.percentile) + " % of the " + (ctx.baseline_minutes || "") +
+        " stored " + hourLabel(item.minute) + " minutes (local time) of the last weeks.";
+      $("percentile").title = "percentile " + ctx.percentile + " (mid-rank) among " + ctx.baseline_minutes + " baseline minutes";
+    } else if (ctx.level === "unknown" && ctx.baseline_minutes !== undefined) {
+      sentence = "Not enough history to compare yet (" + ctx.baseline_minutes + " minutes of this hour of day stored).";
+    } else {
+      sentence = "How this compares with the usual traffic is not known yet (no baseline from the server).";
+    }
+    $("percentile").textContent = sentence;
+    var tr = $("trend"), t = ctx.trend_15m;
+    if (t !== undefined && t !== null && isFinite(t)) {
+      var arrow = t > 0.05 ? "↑" : t < -0.05 ? "↓" : "→";
+      tr.textContent = arrow + " " + (t >= 0 ? "+" : "−") + fmt(Math.abs(t), 2) + " in 15 min";
+      tr.title = "ln DECI minus the mean of the previous 15 stored minutes: " + t;
+    } else {
+      tr.textContent = "trend unknown";
+      tr.title = "no trend from the server yet";
+    }
+    $("explain").textContent = explanation(topOf(item));
+  }
+
+  function clearLive() {
+    state.live = null;
+    ["live-deci", "live-ships", "live-moving", "live-minute", "live-age"].forEach(function (id) { $(id).textContent = "–"; });
+    $("live-ln").textContent = "–";
+    $("live-ln").setAttribute("data-minute", "");
+    showContext(null);
+    $("explain").textContent = "";
+  }
+
+  // ------------------------------------------------------------------ overview of every area
+
+  function loadOverview() {
+    var src = has("overview") ? getJSON("overview") : getJSON("areas").then(function (areas) {
+      return { items: (areas || []).map(function (a) {
+        return { area: a.name, minute: a.last_minute, age_s: minuteAge(a.last_minute), context: null };
+      }) };
+    });
+    return src.then(function (body) { state.overview = (body && body.items) || body || []; drawOverview(); },
+      function () { /* the strip keeps its last state */ });
+  }
+
+  function drawOverview() {
+    var nav = $("overview");
+    clear(nav);
+    var items = (state.overview || []).slice();
+    var names = {};
+    items.forEach(function (it) { names[it.area] = true; });
+    state.areas.forEach(function (a) { if (!names[a.name]) items.push({ area: a.name }); });
+    items.forEach(function (it) {
+      var ctx = it.context || {}, level = LEVELS[ctx.level] ? ctx.level : "unknown";
+      var b = html("button", { type: "button", class: "ov-item", "data-area": it.area, "data-level": level });
+      if (state.area && it.area === state.area.name) b.setAttribute("aria-current", "true");
+      b.appendChild(html("span", { class: "ov-name" }, it.area));
+      b.appendChild(html("span", { class: "ov-level" }, LEVELS[level] + " " + level));
+      var trend = ctx.trend_15m, arrow = trend > 0.05 ? "↑" : trend < -0.05 ? "↓" : isFinite(trend) && trend !== null ? "→" : "";
+      b.appendChild(html("span", { class: "ov-meta" }, (it.ln_deci !== undefined ? fmt(it.ln_deci, 2) + " " + arrow : "no value")));
+      var meta = [];
+      if (it.n_ships !== undefined) meta.push(it.n_ships + " ships");
+      meta.push(it.minute ? ageText(it.age_s !== undefined && it.age_s !== null ? it.age_s : minuteAge(it.minute)) + " old" : "no data");
+      if (it.open_alerts) meta.push(it.open_alerts + " alert" + (it.open_alerts > 1 ? "s" : ""));
+      b.appendChild(html("span", { class: "ov-meta" }, meta.join(", ")));
+      b.title = it.area + ": level " + level + (it.ln_deci !== undefined ? ", ln DECI " + it.ln_deci : "") +
+        (isFinite(trend) && trend !== null ? ", trend " + trend + " over 15 min" : "");
+      b.addEventListener("click", function () { selectArea(it.area); });
+      nav.appendChild(b);
+    });
+  }
+
+  // ------------------------------------------------------------------ alerts
+
+  function acked() {
+    try { return JSON.parse(localStorage.getItem("deci.acknowledged") || "{}"); } catch (e) { return {}; }
+  }
+
+  function acknowledge(id) {
+    var a = acked();
+    a[id] = Date.now();
+    try { localStorage.setItem("deci.acknowledged", JSON.stringify(a)); } catch (e) { /* private mode */ }
+    drawAlerts();
+  }
+
+  function loadAlerts(gen) {
+    if (!has("alerts")) { state.alerts = []; drawAlerts(); return Promise.resolve(); }
+    return getJSON("alerts", { area: state.area.name }).then(function (body) {
+      if (gen !== state.generation) return;
+      state.alerts = (body && body.items) || [];
+      drawAlerts();
+    }, function () { /* keep the list */ });
+  }
+
+  function alertText(a) {
+    return (a.rule || "alert") + ": since " + minuteLabel(a.opened_minute) +
+      (a.peak_ln_deci !== undefined && a.peak_ln_deci !== null ? ", peak ln DECI " + fmt(a.peak_ln_deci, 2) : "") +
+      (a.peak_percentile !== undefined && a.peak_percentile !== null ? " (higher than " + Math.round(a.peak_percentile) + " % of the baseline)" : "");
+  }
+
+  function drawAlerts() {
+    var list = $("alert-list"), banner = $("alert-banner"), ack = acked();
+    clear(list); clear(banner);
+    if (!has("alerts")) {
+      $("alerts-sub").textContent = "";
+      list.appendChild(html("li", { class: "closed" }, "Alerts are not offered by this server yet."));
+      banner.hidden = true;
+      return;
+    }
+    var open = state.alerts.filter(function (a) { return a.state === "open"; });
+    $("alerts-sub").textContent = open.length ? open.length + " open" : "none open";
+    if (!state.alerts.length) list.appendChild(html("li", { class: "closed" }, "No alert for this area."));
+    state.alerts.forEach(function (a) {
+      var li = html("li", { class: a.state === "open" ? "open" : "closed", "data-alert": a.id },
+        (a.state === "open" ? "OPEN " : "closed ") + alertText(a) + (a.closed_minute ? ", closed " + minuteLabel(a.closed_minute) : ""));
+      list.appendChild(li);
+    });
+    var shown = open.filter(function (a) { return !ack[a.id]; });
+    banner.hidden = !shown.length;
+    shown.forEach(function (a) {
+      var span = html("span", null, "Alert on " + a.area + " — " + alertText(a));
+      var btn = html("button", { type: "button", "data-ack": a.id }, "acknowledge");
+      btn.addEventListener("click", function () { acknowledge(a.id); });
+      banner.appendChild(span); banner.appendChild(btn);
+    });
+  }
+
+  // ------------------------------------------------------------------ the map (Leaflet)
+
+  var map = null, layers = {}, markers = {};
+
+  function initMap() {
+    map = L.map("map", { zoomSnap: 0.25, zoomDelta: 0.5, attributionControl: true, tap: true });
+    map.attributionControl.setPrefix(false);
+    var pane = map.createPane("coastline");
+    pane.setAttribute("data-testid", "coastline");
+    pane.style.zIndex = 350;
+    map.createPane("rings").style.zIndex = 380;
+    layers.coast = L.layerGroup().addTo(map);
+    layers.outline = L.layerGroup().addTo(map);
+    layers.rings = L.layerGroup().addTo(map);
+    layers.ships = L.layerGroup().addTo(map);
+    ScaleControl().addTo(map);
+    if (state.config.tile_url) {
+      L.tileLayer(state.config.tile_url, { maxZoom: 18, attribution: "map tiles: " + new URL(state.config.tile_url, location.href).host })
+        .addTo(map);
+    }
+    map.on("click", function () { selectShip(null); });
+    $("all-radii").addEventListener("change", drawShips);
+  }
+
+  // A scale bar in km and in nautical miles.
+  function ScaleControl() {
+    var C = L.Control.extend({
+      options: { position: "bottomleft" },
+      onAdd: function (m) {
+        var div = L.DomUtil.create("div", "scale-nm");
+        div.setAttribute("data-testid", "scale");
+        function update() {
+          var y = m.getSize().y / 2, maxPx = Math.min(120, m.getSize().x / 3);
+          var a = m.containerPointToLatLng([0, y]), b = m.containerPointToLatLng([maxPx, y]);
+          var mPerPx = m.distance(a, b) / maxPx;
+          var kmLen = niceStep(mPerPx * maxPx / 1000, 1); if (kmLen * 1000 / mPerPx > maxPx) kmLen = niceStep(kmLen / 2, 1);
+          var nmLen = niceStep(mPerPx * maxPx / M_PER_NM, 1); if (nmLen * M_PER_NM / mPerPx > maxPx) nmLen = niceStep(nmLen / 2, 1);
+          div.innerHTML = "";
+          [[kmLen * 1000, (kmLen >= 1 ? kmLen + " km" : kmLen * 1000 + " m")], [nmLen * M_PER_NM, nmLen + " NM"]].forEach(function (p) {
+            var row = L.DomUtil.create("div", "", div);
+            row.textContent = p[1];
+            var bar = L.DomUtil.create("div", "bar-line", div);
+            bar.style.width = Math.round(p[0] / mPerPx) + "px";
+          });
+          div.title = "scale at the map's centre latitude";
+        }
+        m.on("zoomend moveend resize", update);
+        update();
+        return div;
+      }
+    });
+    return new C();
+  }
+
+  function showCoastline(area) {
+    layers.coast.clearLayers();
+    if (!state.coastlines[area.name]) return;
+    var gen = state.generation;
+    fetch(apiUrl("/coastlines/" + encodeURIComponent(area.name) + ".geojson")).then(function (r) { return r.json(); }).then(function (gj) {
+      if (gen !== state.generation) return;
+      L.geoJSON(gj, { pane: "coastline", interactive: false,
+        style: { className: "coast", weight: 1, fillOpacity: 1, color: "#6d8a74", fillColor: "#34463a" } }).addTo(layers.coast);
+    }, function () { status("no coastline for " + area.name); });
+  }
+
+  function showArea(area) {
+    layers.outline.clearLayers();
+    if (area.geometry) {
+      L.geoJSON(area.geometry, { interactive: false, style: { color: "#8fa8c0", weight: 1.2, dashArray: "5 4", fill: false } })
+        .addTo(layers.outline);
+    }
+    var b = geometryBounds(area.geometry) || [-1, -1, 1, 1];
+    map.invalidateSize();
+    map.fitBounds([[b[1], b[0]], [b[3], b[2]]], { padding: [8, 8] });
+    showCoastline(area);
+  }
 
   function shipRows(snapshot) {
     var s = snapshot && snapshot.ships;
@@ -197,172 +548,126 @@
     });
   }
 
-  function drawTiles(svg, proj, tileUrl) {
-    if (!tileUrl) return;
-    var pxWidth = svg.getBoundingClientRect().width || proj.width;
-    var z = Math.round(Math.log2(360 * proj.k * (pxWidth / proj.width) / 256));
-    z = Math.max(0, Math.min(18, z));
-    var n = Math.pow(2, z), size = 360 / n;
-    var tx0 = Math.floor((proj.lon0 + 180) / size), tx1 = Math.floor((proj.lon1 + 180) / size);
-    var ty0 = Math.floor((180 - mercY(proj.lat1)) / size), ty1 = Math.floor((180 - mercY(proj.lat0)) / size);
-    if ((tx1 - tx0 + 1) * (ty1 - ty0 + 1) > 64) return;
-    var g = el("g", { class: "tiles", opacity: "0.75" }, svg);
-    for (var tx = tx0; tx <= tx1; tx++) {
-      for (var ty = ty0; ty <= ty1; ty++) {
-        var url = tileUrl.replace("{z}", z).replace("{x}", ((tx % n) + n) % n).replace("{y}", ty).replace("{s}", "a");
-        var img = el("image", {
-          x: proj.X(-180 + tx * size), y: proj.Y(180 - ty * size),
-          width: size * proj.k + 0.5, height: size * proj.k + 0.5, preserveAspectRatio: "none"
-        }, g);
-        img.setAttribute("href", url);
-        img.addEventListener("error", function () { this.remove(); });
-      }
-    }
+  function radiusDeg(r) { return r.radius_deg !== undefined ? r.radius_deg : r.radius; }
+
+  function lnOfShip(r) { return r.deci > 0 ? Math.log(r.deci) : null; }
+
+  function shipIcon(r, isTop, isSelected) {
+    var course = isFinite(r.heading_deg) && r.heading_deg !== null && r.heading_deg < 360 ? r.heading_deg :
+      isFinite(r.cog_deg) && r.cog_deg !== null && r.cog_deg < 360 ? r.cog_deg : null;
+    var fill = scaleColour(lnOfShip(r));
+    var shape = course === null || !(r.sog_knots > 0.5)
+      ? "<circle class='hull' cx='11' cy='11' r='5.5' fill='" + fill + "' stroke='#0b1118' stroke-width='1.2'/>"
+      : "<path class='hull' d='M11 2 L17 19 L11 15.5 L5 19 Z' fill='" + fill + "' stroke='#0b1118' stroke-width='1.2' transform='rotate(" + course.toFixed(0) + " 11 11)'/>";
+    return L.divIcon({
+      className: "ship-icon" + (isTop ? " top" : "") + (isSelected ? " selected" : ""),
+      html: "<svg viewBox='0 0 22 22' aria-hidden='true'>" + shape + "</svg>",
+      iconSize: [22, 22], iconAnchor: [11, 11]
+    });
   }
 
-  function drawGraticule(svg, proj) {
-    var g = el("g", { class: "graticule" }, svg);
-    var step = niceStep(Math.max(proj.lon1 - proj.lon0, proj.lat1 - proj.lat0), 6);
-    var digits = Math.max(0, -Math.floor(Math.log10(step) + 1e-9));
-    for (var lon = Math.ceil(proj.lon0 / step) * step; lon <= proj.lon1; lon += step) {
-      var x = proj.x(lon);
-      el("line", { class: "grat", x1: x, x2: x, y1: 0, y2: proj.height }, g);
-      if (x < proj.width - 70) text(g, x + 3, proj.height - 5, Math.abs(lon).toFixed(digits) + "°" + (lon < 0 ? "W" : "E"));
-    }
-    for (var lat = Math.ceil(proj.lat0 / step) * step; lat <= proj.lat1; lat += step) {
-      var y = proj.y(lat);
-      el("line", { class: "grat", x1: 0, x2: proj.width, y1: y, y2: y }, g);
-      if (y > 20) text(g, 4, y - 3, Math.abs(lat).toFixed(digits) + "°" + (lat < 0 ? "S" : "N"));
-    }
+  function ringOf(r, local) {
+    var rad = radiusDeg(r);
+    if (!(rad > 0) || !isFinite(rad)) return null;
+    if (local) return L.circle([r.lat, r.lon], { radius: rad * M_PER_DEG, pane: "rings", interactive: false, weight: 1.2, fill: false, color: scaleColour(lnOfShip(r)) });
+    var pts = [];   // degrees mode: the engine's circle in (lon, lat) degrees
+    for (var i = 0; i < 72; i++) { var t = i / 72 * 2 * Math.PI; pts.push([r.lat + rad * Math.sin(t), r.lon + rad * Math.cos(t)]); }
+    return L.polygon(pts, { pane: "rings", interactive: false, weight: 1.2, fill: false, color: scaleColour(lnOfShip(r)) });
   }
 
-  function drawScaleBar(svg, proj) {
-    var latC = (proj.lat0 + proj.lat1) / 2;
-    var mPerUnit = M_PER_DEG * Math.cos(latC * Math.PI / 180) / proj.k;   // metres per SVG unit at mid-latitude
-    var target = proj.width * 0.22 * mPerUnit, len = niceStep(target, 1);
-    if (len > target * 1.01) len = niceStep(target / 2, 1);
-    var w = len / mPerUnit, x = proj.width - w - 18, y = proj.height - 26;
-    var g = el("g", { class: "scalebar" }, svg);
-    el("rect", { x: x, y: y, width: w, height: 4 }, g);
-    el("rect", { x: x, y: y - 4, width: 1.5, height: 12 }, g);
-    el("rect", { x: x + w - 1.5, y: y - 4, width: 1.5, height: 12 }, g);
-    var label = len >= 1000 ? (len / 1000) + " km" : len + " m";
-    text(g, x + w / 2, y - 7, label + " (at " + fmt(latC, 2) + "°)", { "text-anchor": "middle" });
+  function drawShips() {
+    var snap = state.snapshot, rows = shipRows(snap);
+    layers.ships.clearLayers(); layers.rings.clearLayers(); markers = {};
+    var top = topOf(snap), topSet = {};
+    top.forEach(function (t) { topSet[t.mmsi] = true; });
+    var local = (snap && snap.coord_mode || state.area && state.area.coord_mode) === "local";
+    var all = $("all-radii").checked;
+    rows.forEach(function (r) {
+      if (!isFinite(r.lat) || !isFinite(r.lon)) return;
+      var isSel = String(r.mmsi) === String(state.selected);
+      var m = L.marker([r.lat, r.lon], { icon: shipIcon(r, topSet[r.mmsi], isSel), keyboard: true,
+        title: "MMSI " + r.mmsi, riseOnHover: true, zIndexOffset: topSet[r.mmsi] ? 500 : 0 });
+      m.on("click", function (ev) { L.DomEvent.stopPropagation(ev); selectShip(r.mmsi); });
+      m.on("add", function () { var e = m.getElement(); if (e) { e.setAttribute("data-mmsi", r.mmsi); e.setAttribute("role", "button"); } });
+      m.addTo(layers.ships);
+      markers[r.mmsi] = m;
+      if (all || isSel) { var ring = ringOf(r, local); if (ring) ring.addTo(layers.rings); }
+    });
+    $("map-count").textContent = rows.length + " ship" + (rows.length === 1 ? "" : "s") + (snap ? ", minute " + minuteLabel(snap.minute) : "");
+    drawMapLegend(rows.length, top.length);
+    var still = rows.find(function (r) { return String(r.mmsi) === String(state.selected); });
+    if (state.selected !== null && !still) selectShip(null); else if (still) drawPanel(still);
+  }
+
+  function drawMapLegend(n, nTop) {
+    var legend = $("map-legend");
+    legend.innerHTML = "";
+    legend.hidden = !n;
+    var s = state.scale;
+    var item = html("span", { title: s ? s.note : "" });
+    item.innerHTML = "ship colour: the ship's own risk (ln of its deci) <span class='ramp' style='background:" + RAMP_CSS + "'></span> " +
+      (s ? fmt(s.lo, 1) + " … " + fmt(s.hi, 1) + " (fixed for this area)" : "scale not known yet");
+    legend.appendChild(item);
+    var zero = html("span", { title: "deci = 0: the ship is not moving, has no known length, or has no neighbour" });
+    zero.innerHTML = "<span class='dot' style='display:inline-block;width:0.7rem;height:0.7rem;border-radius:50%;vertical-align:middle;background:" + ZERO_COLOUR + "'></span> no contribution";
+    legend.appendChild(zero);
+    if (nTop) legend.appendChild(html("span", null, "white outline: the " + nTop + " largest contributors"));
+    legend.appendChild(html("span", null, "arrow: heading or course; dot: stopped or unknown"));
+  }
+
+  function selectShip(mmsi) {
+    state.selected = mmsi;
+    drawShips();
+    if (mmsi === null) { $("ship-panel").hidden = true; $("ship-panel").removeAttribute("data-mmsi"); }
+  }
+
+  function drawPanel(r) {
+    var p = $("ship-panel"), rad = radiusDeg(r), local = (state.snapshot && state.snapshot.coord_mode) === "local";
+    var top = topOf(state.snapshot).find(function (t) { return String(t.mmsi) === String(r.mmsi); });
+    var share = r.share !== undefined ? r.share : top ? top.share : (function () {
+      var rows = shipRows(state.snapshot), total = rows.reduce(function (s, x) { return s + (x.deci > 0 ? x.deci : 0); }, 0);
+      return total > 0 ? (r.deci > 0 ? r.deci : 0) / total : 0;
+    })();
+    var neighbours = r.neighbours !== undefined ? r.neighbours : top && top.neighbours;
+    clear(p);
+    p.hidden = false;
+    p.setAttribute("data-mmsi", r.mmsi);
+    var h = html("h3", null);
+    h.appendChild(html("span", null, (r.name ? r.name + " · " : "") + "MMSI " + r.mmsi));
+    var close = html("button", { type: "button", "aria-label": "close" }, "×");
+    close.addEventListener("click", function (ev) { ev.stopPropagation(); selectShip(null); });
+    h.appendChild(close);
+    p.appendChild(h);
+    var dl = html("dl");
+    var radM = rad > 0 && isFinite(rad) ? rad * M_PER_DEG : (rad === 0 ? 0 : null);
+    [
+      ["MMSI", String(r.mmsi), "mmsi"],
+      ["name", r.name || "not known", "name"],
+      ["speed", fmt(r.sog_knots, 1) + " kn", "sog_knots", "speed over ground " + r.sog_knots + " knots"],
+      ["length", r.length_m ? fmt(r.length_m, 0) + " m" : "not known", "length_m"],
+      ["report interval", fmt(r.interval_s, 1) + " s", "interval_s", "mean time between its AIS reports: " + r.interval_s + " s"],
+      ["search radius", radM === null ? "–" : kmNm(radM), "radius", "radius " + rad + "° " + (local ? "(on the ground)" : "of latitude (the engine works in lon/lat degrees)") + " = " + radM + " m"],
+      ["ships counted (k)", r.k !== undefined && r.k !== null ? String(r.k) : "–", "k", "points inside the search radius, the ship itself included"],
+      ["share of the minute", pct(share), "share", "deci_i / sum of deci = " + share],
+      ["nearest ship", r.nearest_m !== undefined && r.nearest_m !== null ? kmNm(r.nearest_m) : "–", "nearest_m"],
+      ["neighbours", Array.isArray(neighbours) ? (neighbours.length ? neighbours.join(", ") : "none") : "not given by the server", "neighbours"],
+      ["ship's deci", fmt(r.deci, 4), "deci", "deci of the ship: " + r.deci]
+    ].forEach(function (row) {
+      var dt = html("dt", null, row[0]), dd = html("dd", { "data-field": row[2] }, row[1]);
+      if (row[3]) dd.title = row[3];
+      dl.appendChild(dt); dl.appendChild(dd);
+    });
+    p.appendChild(dl);
   }
 
   function drawMap(snapshot) {
-    var svg = $("map"), area = state.area;
     state.snapshot = snapshot;
-    clear(svg);
-    var rows = shipRows(snapshot);
-    var bounds = geometryBounds(area && area.geometry);
-    if (!bounds) {
-      bounds = rows.length ? rows.reduce(function (b, r) {
-        return [Math.min(b[0], r.lon), Math.min(b[1], r.lat), Math.max(b[2], r.lon), Math.max(b[3], r.lat)];
-      }, [Infinity, Infinity, -Infinity, -Infinity]) : [-1, -1, 1, 1];
-    }
-    var rect = svg.getBoundingClientRect();
-    var aspect = rect.width > 0 && rect.height > 0 ? rect.height / rect.width : 1;
-    var proj = makeProjection(bounds, 1000, Math.round(1000 * aspect));
-    svg.setAttribute("viewBox", "0 0 " + proj.width + " " + proj.height);
-    fitFont(svg, proj.width, 12);
-    var defs = el("defs", null, svg);
-    var clip = el("clipPath", { id: "map-clip" }, defs);
-    el("rect", { x: 0, y: 0, width: proj.width, height: proj.height }, clip);
-
-    drawTiles(svg, proj, state.config.tile_url);
-    drawGraticule(svg, proj);
-    var outline = el("g", { class: "outline" }, svg);
-    geometryRings(area && area.geometry).forEach(function (ring) {
-      var d = ring.map(function (c, i) { return (i ? "L" : "M") + proj.x(c[0]).toFixed(1) + "," + proj.y(c[1]).toFixed(1); }).join("") + "Z";
-      el("path", { class: "area-outline", d: d }, outline);
-    });
-
-    var lnVals = rows.filter(function (r) { return r.deci > 0; }).map(function (r) { return Math.log(r.deci); });
-    var lo = lnVals.length ? Math.min.apply(null, lnVals) : 0, hi = lnVals.length ? Math.max.apply(null, lnVals) : 1;
-    if (hi - lo < 1e-9) { lo -= 0.5; hi += 0.5; }
-    function colour(r) { return r.deci > 0 ? viridis((Math.log(r.deci) - lo) / (hi - lo)) : ZERO_COLOUR; }
-
-    var local = (snapshot && snapshot.coord_mode || area && area.coord_mode) === "local";
-    var radii = el("g", { class: "radii", "clip-path": "url(#map-clip)" }, svg);
-    var ships = el("g", { class: "ships" }, svg);
-    var dot = 6 * proj.width / (rect.width || proj.width);   // about 6 px on screen
-    rows.forEach(function (r) {
-      var x = proj.x(r.lon), y = proj.y(r.lat), c = colour(r);
-      var rad = r.radius_deg !== undefined ? r.radius_deg : r.radius;
-      if (rad > 0 && isFinite(rad)) {
-        // degrees mode: a circle in (lon, lat) degrees; local mode: a circle on the ground.
-        var sec = 1 / Math.cos(r.lat * Math.PI / 180);
-        var rx = (local ? rad * sec : rad) * proj.k, ry = rad * sec * proj.k;
-        el("ellipse", { class: "radius", cx: x, cy: y, rx: rx, ry: ry, stroke: c }, radii);
-      }
-      var circle = el("circle", { class: "ship", cx: x, cy: y, r: dot, fill: c, "data-mmsi": r.mmsi }, ships);
-      titled(circle, "MMSI " + r.mmsi +
-        "\nSOG " + fmt(r.sog_knots, 1) + " kn, length " + fmt(r.length_m, 0) + " m" +
-        "\nreport interval " + fmt(r.interval_s, 1) + " s" +
-        "\nsearch radius " + fmt(rad, 5) + "° (" + fmt(rad * M_PER_DEG / 1000, 2) + " km)" +
-        "\nk = " + (r.k !== undefined ? r.k : "–") + ", h = " + fmt(r.entropy !== undefined ? r.entropy : r.h, 3) + " nats" +
-        "\ndeci " + fmt(r.deci, 4));
-    });
-    drawScaleBar(svg, proj);
-
-    var legend = $("map-legend");
-    legend.innerHTML = "";
-    legend.hidden = !rows.length;
-    var item = document.createElement("span");
-    item.innerHTML = "ship colour: ln deci of the ship <span class='ramp' style='background:" + RAMP_CSS + "'></span> " +
-      fmt(lo, 2) + " … " + fmt(hi, 2);
-    legend.appendChild(item);
-    var zero = document.createElement("span");
-    zero.innerHTML = "<span class='dot' style='background:" + ZERO_COLOUR + "'></span> deci = 0 (not moving or alone)";
-    legend.appendChild(zero);
-    var rings = document.createElement("span");
-    rings.textContent = "rings: search radius r (" + (local ? "on the ground" : "in lon/lat degrees, as the engine") + ")";
-    legend.appendChild(rings);
-    var n = document.createElement("span");
-    n.id = "map-count";
-    n.textContent = rows.length + " ships";
-    legend.appendChild(n);
-
+    var mapEl = $("map");
+    if (snapshot) mapEl.setAttribute("data-minute", snapshot.minute); else mapEl.removeAttribute("data-minute");
     $("map-minute").textContent = snapshot ? minuteLabel(snapshot.minute) : "";
-    if (snapshot) svg.setAttribute("data-minute", snapshot.minute); else svg.removeAttribute("data-minute");
-    $("map-empty").hidden = !!snapshot;   // the empty map still shows the area and its graticule
-  }
-
-  // ------------------------------------------------------------------ live value
-
-  function minuteLabel(iso) {
-    if (!iso) return "";
-    var tz = (state.area && state.area.timezone) || "UTC";
-    var d = new Date(iso);
-    return tzFormat(tz, { dateStyle: "medium", timeStyle: "short" }).format(d) + " " + tz;
-  }
-
-  function showLive(item) {
-    state.live = item;
-    var v = $("live-ln");
-    v.textContent = fmt(item.ln_deci, 3);
-    v.setAttribute("data-minute", item.minute);
-    v.classList.remove("flash"); void v.offsetWidth; v.classList.add("flash");
-    $("live-deci").textContent = fmt(item.deci, 4);
-    $("live-ships").textContent = item.n_ships + " ships";
-    $("live-moving").textContent = item.n_moving + " ships";
-    $("live-minute").textContent = minuteLabel(item.minute);
-    tickAge();
-  }
-
-  function tickAge() {
-    if (!state.live) { $("live-age").textContent = "–"; return; }
-    var age = (Date.now() - (new Date(state.live.minute).getTime() + 60000)) / 1000;
-    $("live-age").textContent = age < 0 ? "0 s" : age < 120 ? Math.round(age) + " s" :
-      age < 7200 ? Math.round(age / 60) + " min" : age < 172800 ? Math.round(age / 3600) + " h" : Math.round(age / 86400) + " d";
-  }
-
-  function clearLive() {
-    state.live = null;
-    ["live-deci", "live-ships", "live-moving", "live-minute", "live-age"].forEach(function (id) { $(id).textContent = "–"; });
-    $("live-ln").textContent = "–";
-    $("live-ln").setAttribute("data-minute", "");
+    $("map-empty").hidden = !!(snapshot && shipRows(snapshot).length) || !!snapshot;
+    drawShips();
+    if (state.live) $("explain").textContent = explanation(topOf(state.live));
   }
 
   // ------------------------------------------------------------------ last 24 h series
@@ -370,12 +675,22 @@
   function drawSeries() {
     var svg = $("series"), items = state.series;
     clear(svg);
-    if (!items.length) { showEmpty("series", true, "No data yet."); return; }
+    var legend = $("series-legend");
+    legend.innerHTML = "<span><span class='swatch ln'></span>risk index (ln DECI, left axis)</span>" +
+      "<span><span class='swatch ships'></span>ships in the area (right axis)</span>";
+    if (!items.length) { showEmpty("series", true, "No data yet."); legend.hidden = true; return; }
+    legend.hidden = false;
     showEmpty("series", false);
-    var W = 720, H = 300, m = { l: 52, r: 52, t: 20, b: 40 };
+    var W = 720, H = 300;
     svg.setAttribute("viewBox", "0 0 " + W + " " + H);
-    fitFont(svg, W, 12);
-    var tEnd = new Date(state.lastMinute).getTime() + 60000, tStart = tEnd - SERIES_HOURS * 3600000;
+    var fu = fontUnits(svg, W, 12);
+    var m = { l: fu * 4.2, r: fu * 3.8, t: fu * 1, b: fu * 3.4 };
+    var HOUR = 3600000;
+    var tLast = new Date(items[items.length - 1].minute).getTime() + 60000;
+    var tFirst = new Date(items[0].minute).getTime();
+    var tEnd = Math.ceil(tLast / HOUR) * HOUR;
+    var tStart = Math.max(Math.floor(tFirst / HOUR) * HOUR, tEnd - SERIES_HOURS * HOUR);
+    if (tEnd - tStart < HOUR) tStart = tEnd - HOUR;
     var lns = items.map(function (d) { return d.ln_deci; });
     var lo = Math.min(0, Math.min.apply(null, lns)), hi = Math.max.apply(null, lns);
     if (hi - lo < 1e-9) hi = lo + 1;
@@ -389,41 +704,41 @@
     var step = niceStep(hi - lo, 5);
     for (var v = Math.ceil(lo / step) * step; v <= hi; v += step) {
       el("line", { class: "gridline", x1: m.l, x2: W - m.r, y1: Y(v), y2: Y(v) }, axis);
-      text(axis, m.l - 6, Y(v) + 4, fmt(v, step < 0.1 ? 2 : 1), { "text-anchor": "end" });
+      text(axis, m.l - fu * 0.4, Y(v) + fu * 0.35, fmt(v, step < 0.1 ? 2 : 1), { "text-anchor": "end" });
     }
-    var sStep = niceStep(maxShips, 4);
-    for (var s = 0; s <= maxShips * 1.1; s += sStep) text(axis, W - m.r + 6, YS(s) + 4, String(Math.round(s)));
-    var tz = (state.area && state.area.timezone) || "UTC", hm = tzFormat(tz, { hour: "2-digit", minute: "2-digit" });
-    for (var h = 0; h <= SERIES_HOURS; h += 3) {
-      var t = tStart + h * 3600000;
-      el("line", { x1: X(t), x2: X(t), y1: H - m.b, y2: H - m.b + 4 }, axis);
-      text(axis, X(t), H - m.b + 16, hm.format(new Date(t)), { "text-anchor": "middle" });
+    var sStep = Math.max(1, niceStep(maxShips, 4));
+    for (var s = 0; s <= maxShips * 1.1; s += sStep) text(axis, W - m.r + fu * 0.4, YS(s) + fu * 0.35, String(Math.round(s)));
+    var hm = tzFormat(tz(), { hour: "2-digit", minute: "2-digit", hourCycle: "h23" });
+    var spanH = (tEnd - tStart) / HOUR, maxTicks = Math.max(2, Math.floor((W - m.l - m.r) / (fu * 4)));
+    var hStep = [1, 2, 3, 4, 6, 12, 24].find(function (k) { return spanH / k <= maxTicks; }) || 24;
+    for (var t = tStart; t <= tEnd; t += HOUR) {
+      var localHour = parseInt(tzFormat(tz(), { hour: "2-digit", hourCycle: "h23" }).format(new Date(t)), 10);
+      if (localHour % hStep !== 0) continue;
+      el("line", { x1: X(t), x2: X(t), y1: H - m.b, y2: H - m.b + fu * 0.3 }, axis);
+      text(axis, X(t), H - m.b + fu * 1.3, hm.format(new Date(t)), { "text-anchor": "middle" });
     }
     el("line", { x1: m.l, x2: W - m.r, y1: H - m.b, y2: H - m.b }, axis);
-    text(axis, (m.l + W - m.r) / 2, H - 4, "local time (" + tz + ")", { "text-anchor": "middle" });
-    text(axis, 12, (m.t + H - m.b) / 2, "ln DECI", { "text-anchor": "middle", transform: "rotate(-90 12 " + (m.t + H - m.b) / 2 + ")" });
-    text(axis, W - 4, (m.t + H - m.b) / 2, "ships", { "text-anchor": "middle", transform: "rotate(90 " + (W - 4) + " " + (m.t + H - m.b) / 2 + ")" });
+    text(axis, (m.l + W - m.r) / 2, H - fu * 0.4, "local time (" + tz() + ")", { "text-anchor": "middle" });
+    var midY = (m.t + H - m.b) / 2;
+    text(axis, fu * 0.9, midY, "ln DECI", { "text-anchor": "middle", transform: "rotate(-90 " + fu * 0.9 + " " + midY + ")" });
+    text(axis, W - fu * 0.6, midY, "ships", { "text-anchor": "middle", transform: "rotate(90 " + (W - fu * 0.6) + " " + midY + ")" });
 
     function path(valueOf, yOf) {
       var d = "", prev = null;
       items.forEach(function (it) {
-        var t = new Date(it.minute).getTime();
-        var xy = X(t).toFixed(1) + "," + yOf(valueOf(it)).toFixed(1);
-        // a new segment after a gap starts with a dot, so that isolated minutes stay visible
-        d += prev === null || t - prev > 180000 ? "M" + xy + "h0.01" : "L" + xy;
-        prev = t;
+        var tt = new Date(it.minute).getTime();
+        if (tt < tStart) return;
+        var xy = X(tt).toFixed(1) + "," + yOf(valueOf(it)).toFixed(1);
+        d += prev === null || tt - prev > 180000 ? "M" + xy + "h0.01" : "L" + xy;
+        prev = tt;
       });
       return d;
     }
     el("path", { class: "line-ships", d: path(function (d) { return d.n_ships; }, YS) }, svg);
     el("path", { class: "line-ln", d: path(function (d) { return d.ln_deci; }, Y) }, svg);
-    var key = el("g", { class: "axis" }, svg);
-    el("line", { class: "line-ln", x1: m.l + 6, x2: m.l + 26, y1: 10, y2: 10 }, key);
-    text(key, m.l + 30, 14, "ln DECI");
-    el("line", { class: "line-ships", x1: m.l + 100, x2: m.l + 120, y1: 10, y2: 10 }, key);
-    text(key, m.l + 124, 14, "ships (right axis)");
     var last = items[items.length - 1];
-    el("circle", { cx: X(new Date(last.minute).getTime()), cy: Y(last.ln_deci), r: 3.5, fill: "var(--accent)" }, svg);
+    titled(el("circle", { cx: X(new Date(last.minute).getTime()), cy: Y(last.ln_deci), r: fu * 0.3, fill: "var(--accent)" }, svg),
+      minuteLabel(last.minute) + ": ln DECI " + last.ln_deci + ", " + last.n_ships + " ships");
   }
 
   function trimSeries() {
@@ -437,8 +752,8 @@
     var start = new Date(end.getTime() - SERIES_HOURS * 3600000);
     var items = [];
     function page(cursor, n) {
-      var params = cursor ? { cursor: cursor } : { start: isoZ(start), end: isoZ(end), limit: 1440 };
-      if (cursor) { params.start = isoZ(start); params.end = isoZ(end); params.limit = 1440; }
+      var params = { start: isoZ(start), end: isoZ(end), limit: 1440 };
+      if (cursor) params.cursor = cursor;
       return getJSON("areas/" + encodeURIComponent(state.area.name) + "/minutes", params).then(function (body) {
         items = items.concat(body.items || []);
         if (body.next_cursor && n < 10) return page(body.next_cursor, n + 1);
@@ -458,45 +773,63 @@
 
   // ------------------------------------------------------------------ hour of day by month (heat map)
 
+  function monthShort(mo) {
+    var names = ["Jan", "Feb", "Mar", "Apr", "May", "Jun", "Jul", "Aug", "Sep", "Oct", "Nov", "Dec"];
+    return names[parseInt(mo.slice(5, 7), 10) - 1] + " " + mo.slice(0, 4);
+  }
+
   function drawHeat(body) {
     var svg = $("heat");
     state.hourly = body;
     clear(svg);
     var items = (body && body.items) || [];
-    $("heat-tz").textContent = "mean ln DECI, hours in " + ((body && body.timezone) || (state.area && state.area.timezone) || "UTC");
-    if (!items.length) { showEmpty("heat", true, "No data yet."); return; }
+    $("heat-tz").textContent = "average risk index, hours in " + ((body && body.timezone) || tz());
+    if (!items.length || !state.scale) { showEmpty("heat", true, "No data yet."); return; }
     showEmpty("heat", false);
     var months = Array.from(new Set(items.map(function (d) { return d.month; }))).sort();
-    var vals = items.map(function (d) { return d.mean; });
-    var lo = Math.min.apply(null, vals), hi = Math.max.apply(null, vals);
-    if (hi - lo < 1e-9) { lo -= 0.5; hi += 0.5; }
-    var W = 720, m = { l: 74, r: 10, t: 8, b: 62 }, cw = (W - m.l - m.r) / 24;
-    var ch = Math.max(12, Math.min(28, 240 / months.length)), H = m.t + ch * months.length + m.b;
+    var W = 720;
+    svg.setAttribute("viewBox", "0 0 " + W + " 100");
+    var fu = fontUnits(svg, W, 11);
+    var m = { l: fu * 5.2, r: fu * 0.6, t: fu * 0.6, b: fu * 5.2 }, cw = (W - m.l - m.r) / 24;
+    var ch = Math.max(fu * 1.4, Math.min(fu * 2.6, 240 / months.length)), H = m.t + ch * months.length + m.b;
     svg.setAttribute("viewBox", "0 0 " + W + " " + H);
     svg.style.aspectRatio = W + " / " + H;
-    fitFont(svg, W, 11);
     var g = el("g", { class: "cells" }, svg);
     items.forEach(function (d) {
       var row = months.indexOf(d.month);
       var rect = el("rect", {
         x: m.l + d.hour * cw + 0.5, y: m.t + row * ch + 0.5, width: cw - 1, height: ch - 1,
-        fill: viridis((d.mean - lo) / (hi - lo)), class: "cell"
+        fill: scaleColour(d.mean), class: "cell"
       }, g);
-      titled(rect, d.month + " " + String(d.hour).padStart(2, "0") + ":00: mean ln DECI " + fmt(d.mean, 3) + " over " + d.minutes + " minutes");
+      titled(rect, d.month + " " + String(d.hour).padStart(2, "0") + ":00–" + String((d.hour + 1) % 24).padStart(2, "0") +
+        ":00: average ln DECI " + fmt(d.mean, 3) + " over " + d.minutes + " minutes");
     });
     var axis = el("g", { class: "axis" }, svg);
-    months.forEach(function (mo, i) { text(axis, m.l - 6, m.t + i * ch + ch / 2 + 4, mo, { "text-anchor": "end" }); });
-    for (var h = 0; h < 24; h += 2) text(axis, m.l + h * cw + cw / 2, m.t + months.length * ch + 14, String(h).padStart(2, "0"), { "text-anchor": "middle" });
-    var yb = m.t + months.length * ch + 22;
-    text(axis, m.l, yb + 24, "hour of day", {});
+    months.forEach(function (mo, i) { text(axis, m.l - fu * 0.4, m.t + i * ch + ch / 2 + fu * 0.35, monthShort(mo), { "text-anchor": "end" }); });
+    var hStep = cw < fu * 1.6 ? 3 : 2;
+    for (var h = 0; h < 24; h += hStep) text(axis, m.l + h * cw + cw / 2, m.t + months.length * ch + fu * 1.2, String(h).padStart(2, "0"), { "text-anchor": "middle" });
+    var yb = m.t + months.length * ch + fu * 1.5;
+    text(axis, m.l, yb + fu * 1.5, "hour of day", {});
     var gid = "heat-ramp";
     var defs = el("defs", null, svg), lg = el("linearGradient", { id: gid }, defs);
     VIRIDIS.forEach(function (c, i) { el("stop", { offset: (i / (VIRIDIS.length - 1) * 100) + "%", "stop-color": c }, lg); });
-    var rx = W - m.r - 190;
-    el("rect", { x: rx, y: yb + 6, width: 150, height: 10, fill: "url(#" + gid + ")" }, axis);
-    text(axis, rx - 6, yb + 15, fmt(lo, 2), { "text-anchor": "end" });
-    text(axis, rx + 156, yb + 15, fmt(hi, 2), {});
-    text(axis, W - m.r, yb + 32, "mean " + LN_LABEL, { "text-anchor": "end" });
+    var rw = Math.min(150, W * 0.25), rx = W - m.r - rw - fu * 2.2;
+    el("rect", { x: rx, y: yb + fu * 0.6, width: rw, height: fu * 0.8, fill: "url(#" + gid + ")" }, axis);
+    text(axis, rx - fu * 0.4, yb + fu * 1.35, fmt(state.scale.lo, 1), { "text-anchor": "end" });
+    text(axis, rx + rw + fu * 0.4, yb + fu * 1.35, fmt(state.scale.hi, 1), {});
+    text(axis, W - m.r, yb + fu * 3, "ln DECI, scale fixed for this area", { "text-anchor": "end" });
+  }
+
+  // A colour scale that stays the same all day: the range of the area's hour-by-month averages
+  // (its usual levels), widened to whole numbers; values outside are shown at the ends.
+  function fixScale(hourly) {
+    var vals = ((hourly && hourly.items) || []).map(function (d) { return d.mean; }).filter(isFinite);
+    if (!vals.length) { state.scale = { lo: 0, hi: 10, note: "no history yet: 0 … 10 until this area has hourly averages" }; return; }
+    vals.sort(function (a, b) { return a - b; });
+    var q = function (p) { return vals[Math.min(vals.length - 1, Math.floor(p * vals.length))]; };
+    var lo = Math.floor(q(0.02) - 1), hi = Math.ceil(q(0.98) + 1);
+    state.scale = { lo: lo, hi: hi, note: "fixed for this area: the 2nd to 98th percentile of its hour-by-month averages (" +
+      vals.length + " cells), widened by 1 and rounded; brighter = higher ln DECI" };
   }
 
   // ------------------------------------------------------------------ monthly table
@@ -504,24 +837,21 @@
   function drawMonthly(logBody, linBody, reportsBody) {
     var tbody = $("monthly").querySelector("tbody");
     tbody.innerHTML = "";
-    var items = ((logBody && logBody.items) || []).slice().reverse().slice(0, 24);   // the newest two years
+    var items = ((logBody && logBody.items) || []).slice().reverse().slice(0, 24);
     var linear = {};
     ((linBody && linBody.items) || []).forEach(function (d) { linear[d.month] = d.mean; });
-    var reports = {};   // month -> URL of the report deci report wrote (GET /areas/{area}/reports)
+    var reports = {};
     ((reportsBody && reportsBody.items) || []).forEach(function (f) { if (f.html) reports[f.period] = f.html; });
     if (!items.length) { showEmpty("monthly", true, "No data yet."); return; }
     showEmpty("monthly", false);
     items.forEach(function (d) {
       var tr = document.createElement("tr");
-      [d.month, fmt(d.max), fmt(d.min), fmt(d.mean), fmt(linear[d.month]), String(d.minutes) + " min"].forEach(function (c, i) {
+      [d.month, fmt(d.max, 2), fmt(d.min, 2), fmt(d.mean, 2), fmt(linear[d.month], 2), String(d.minutes) + " min"].forEach(function (c, i) {
         var td = document.createElement("td");
+        var exact = [d.month, d.max, d.min, d.mean, linear[d.month], d.minutes][i];
+        if (i > 0) td.title = String(exact);
         if (i === 0 && reports[d.month]) {
-          var a = document.createElement("a");
-          a.href = apiUrl(reports[d.month]);
-          a.textContent = c;
-          a.title = "monthly report of " + c;
-          a.target = "_blank";
-          a.rel = "noopener";
+          var a = html("a", { href: apiUrl(reports[d.month]), title: "monthly report of " + c, target: "_blank", rel: "noopener" }, c);
           td.appendChild(a);
         } else {
           td.textContent = c;
@@ -541,11 +871,14 @@
       getJSON("areas/" + name + "/hourly", { start: startMonth, end: endMonth }),
       getJSON("areas/" + name + "/monthly", {}),
       getJSON("areas/" + name + "/monthly", { scale: "linear" }),
-      getJSON("areas/" + name + "/reports", {}).catch(function () { return null; })   // links only
+      has("areas/{area}/reports") ? getJSON("areas/" + name + "/reports", {}).catch(function () { return null; }) : null
     ]).then(function (r) {
       if (gen !== state.generation) return;
+      var first = !state.scale;
+      fixScale(r[0]);
       drawHeat(r[0]);
       drawMonthly(r[1], r[2], r[3]);
+      if (first) drawShips();
     });
   }
 
@@ -565,12 +898,12 @@
     if (state.lastMinute && item.minute <= state.lastMinute) return;   // replayed or duplicate
     var first = !state.lastMinute;
     state.lastMinute = item.minute;
-    showLive(item);
-    if (first) { loadAll(gen, item); return; }
+    state.arrivedAt = Date.now();
+    if (first) { loadAll(gen, item).then(function () { showLive(item); }); return; }
     state.series.push({ minute: item.minute, deci: item.deci, ln_deci: item.ln_deci, n_ships: item.n_ships, n_moving: item.n_moving });
     trimSeries();
     drawSeries();
-    var jobs = [loadSnapshot(item.minute, gen)];
+    var jobs = [loadSnapshot(item.minute, gen).then(function () { if (gen === state.generation && state.lastMinute === item.minute) showLive(item); })];
     if (Date.now() - state.aggAt > AGG_REFRESH_MS) jobs.push(loadAggregates(gen));
     Promise.all(jobs).then(function () { status("updated " + minuteLabel(item.minute)); }, report);
   }
@@ -580,8 +913,7 @@
     if (typeof EventSource === "undefined") return;
     var es = new EventSource(apiUrl("areas/" + encodeURIComponent(state.area.name) + "/stream"));
     state.es = es;
-    var feed = $("feed");
-    feed.dataset.state = "connecting"; feed.textContent = "feed: connecting";
+    state.feed = "connecting";
     function handle(ev) {
       var item;
       try { item = JSON.parse(ev.data); } catch (e) { return; }
@@ -590,11 +922,14 @@
     }
     es.onmessage = handle;
     es.addEventListener("minute", handle);
-    es.onopen = function () { feed.dataset.state = "open"; feed.textContent = "feed: live"; };
+    es.addEventListener("alert", function () { if (gen === state.generation) { loadAlerts(gen); loadOverview(); } });
+    es.onopen = function () { if (gen === state.generation) { state.feed = "open"; renderFeedState(); } };
     es.onerror = function () {
       if (gen !== state.generation) return;
-      feed.dataset.state = "error"; feed.textContent = es.readyState === 2 ? "feed: closed" : "feed: reconnecting";
+      state.feed = es.readyState === 2 ? "closed" : "reconnecting";
+      renderFeedState();
     };
+    renderFeedState();
   }
 
   // ------------------------------------------------------------------ loading an area
@@ -606,23 +941,29 @@
   function showNoData() {
     clearLive();
     state.series = [];
+    state.scale = null;
     drawMap(null);
     showEmpty("series", true, "No data yet.");
+    $("series-legend").hidden = true;
     showEmpty("heat", true, "No data yet.");
     showEmpty("monthly", true, "No data yet.");
     $("heat-tz").textContent = "";
   }
 
   function loadAll(gen, liveItem) {
-    var jobs = [loadSnapshot(state.lastMinute, gen), loadSeries(gen), loadAggregates(gen)];
-    if (!liveItem) {
-      jobs.push(getJSON("areas/" + encodeURIComponent(state.area.name) + "/live").then(function (live) {
-        if (gen !== state.generation || live.minute < state.lastMinute) return;
-        state.lastMinute = live.minute;
-        showLive(live);
-      }));
-    }
-    return Promise.all(jobs).then(function () { status("loaded " + state.area.name); }, report);
+    // the live row first, so that header and map name the same minute
+    var livePromise = liveItem ? Promise.resolve(liveItem) : getJSON("areas/" + encodeURIComponent(state.area.name) + "/live");
+    return livePromise.then(function (live) {
+      if (gen !== state.generation) return;
+      if (live.minute > state.lastMinute || !state.lastMinute) state.lastMinute = live.minute;
+      return Promise.all([loadAggregates(gen), loadSeries(gen)]).then(function () {
+        return loadSnapshot(state.lastMinute, gen);
+      }).then(function () {
+        if (gen !== state.generation) return;
+        if (live.minute === state.lastMinute) showLive(live);
+        status("loaded " + state.area.name);
+      });
+    }).catch(report);
   }
 
   function selectArea(name) {
@@ -631,45 +972,55 @@
     var gen = state.generation;
     state.area = area;
     state.lastMinute = null;
+    state.arrivedAt = null;
     state.series = [];
-    if (history.replaceState) history.replaceState(null, "", "#area=" + encodeURIComponent(area.name));
+    state.selected = null;
+    $("ship-panel").hidden = true;
+    if (history.replaceState) history.replaceState(null, "", location.search + "#area=" + encodeURIComponent(area.name));
     $("area").value = area.name;
     showNoData();
+    showArea(area);
+    drawOverview();
+    loadAlerts(gen);
     if (area.last_minute) {
       state.lastMinute = area.last_minute;
+      state.arrivedAt = new Date(area.last_minute).getTime() + MINUTE_S * 1000;
       loadAll(gen, null);
     } else {
-      status("no minutes stored yet for " + area.name + "; waiting for the live feed");
+      status("no minutes stored yet for " + area.name);
     }
     openStream(gen);
+    renderFeedState();
   }
 
   function init() {
-    setInterval(tickAge, 1000);
-    // The tile URL (settings.dashboard.tile_url) comes from GET /api/v1/config when the API offers it;
-    // the OpenAPI document says whether it does, so an older API costs no failed request.
-    var cfg = getJSON("/openapi.json").then(function (doc) {
-      return doc && doc.paths && doc.paths["/api/v1/config"] ? getJSON("config") : {};
-    }).catch(function () { return {}; });
-    Promise.all([getJSON("areas"), cfg]).then(function (r) {
+    var doc = getJSON("/openapi.json").catch(function () { return {}; });
+    var coast = fetch(apiUrl("/coastlines/index.json")).then(function (r) { return r.ok ? r.json() : {}; }).catch(function () { return {}; });
+    Promise.all([getJSON("areas"), doc, coast]).then(function (r) {
       state.areas = r[0] || [];
-      state.config = (r[1] && r[1].dashboard) || r[1] || {};
+      Object.keys((r[1] && r[1].paths) || {}).forEach(function (p) { state.routes[p] = true; });
+      ((r[2] && r[2].areas) || []).forEach(function (a) { state.coastlines[a] = true; });
+      return has("config") ? getJSON("config").catch(function () { return {}; }) : {};
+    }).then(function (cfg) {
+      state.config = (cfg && cfg.dashboard) || {};
+      initMap();
       var sel = $("area");
-      state.areas.forEach(function (a) {
-        var o = document.createElement("option"); o.value = a.name; o.textContent = a.name; sel.appendChild(o);
-      });
+      state.areas.forEach(function (a) { sel.appendChild(html("option", { value: a.name }, a.name)); });
       if (!state.areas.length) { status("no areas configured"); showNoData(); return; }
       sel.addEventListener("change", function () { selectArea(sel.value); });
       var m = /area=([^&]+)/.exec(location.hash);
       selectArea(m ? decodeURIComponent(m[1]) : state.areas[0].name);
-    }, report);
+      loadOverview();
+      setInterval(loadOverview, OVERVIEW_REFRESH_MS);
+      setInterval(tick, 1000);
+    }).catch(report);
     var resizeTimer = null;
     window.addEventListener("resize", function () {
       clearTimeout(resizeTimer);
       resizeTimer = setTimeout(function () {
         if (state.series.length) drawSeries();
-        if (state.snapshot !== undefined) drawMap(state.snapshot);
         if (state.hourly) drawHeat(state.hourly);
+        if (map) map.invalidateSize();
       }, 200);
     });
   }
