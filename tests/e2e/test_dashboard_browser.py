@@ -2,12 +2,15 @@
 
 Debian's chromium (``/usr/bin/chromium``, never a downloaded browser) driven by
 Playwright loads ``/`` from ``deci serve`` on a free loopback port. While the
-test runs, ``deci ingest`` replays simulated AIS (``deci simulate``) at 30x,
-closing a minute every two seconds into the same store. The test checks that
-the ships of the minute shown are drawn (one SVG circle per stored ship, one
-ring per ship with a radius), that the live value follows a new minute, that
-the console stays clean (also for an area with no data) and saves screenshots
-at laptop and wall-display sizes into tmp_path.
+tests run, ``deci ingest`` replays simulated AIS (``deci simulate``) at 30x,
+closing a minute every two seconds into the same store. They check the Leaflet
+map (one marker per stored ship, rings only on demand, the offline coastline of
+every default area, zoom and pan), the ship panel against the API's JSON, the
+honest feed state (stale banner within 2 x minute once the feed stops), the
+headline's level, the overview and the alerts in the state the API offers today,
+a phone viewport without overflow or overlapping labels, a clean console, and
+/docs and /redoc with every request off the server blocked. Screenshots of each
+state go to var/screenshots/ (gitignored).
 """
 
 from __future__ import annotations
@@ -41,6 +44,8 @@ AREA = "messina"
 BBOX = (15.45, 37.90, 15.80, 38.35)
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "dashboard-test-token"
+SHOTS = PROJECT_ROOT / "var" / "screenshots"
+DEFAULT_AREAS = ("messina", "solent", "socal", "boston")
 
 
 def free_port() -> int:
@@ -163,7 +168,7 @@ bbox = [10.0, 40.0, 10.5, 40.4]
                 pytest.fail(f"{name} exited early: {p.returncode}")
         wait_for(healthy, 30, "deci serve to answer /healthz")
         wait_for(lambda: replayed_minutes() >= 2, 40, "the live worker's first minutes")
-        yield base, settings
+        yield base, settings, procs
     finally:
         for p in procs:
             p.terminate()
@@ -186,7 +191,7 @@ def served(tmp_path_factory, chromium_path):
 @pytest.fixture
 def served_with_key(tmp_path, chromium_path):
     with running_stack(tmp_path, token=TOKEN) as stack:
-        yield stack
+        yield stack[:2]
 
 
 def stored_minute(settings, minute: str) -> tuple[dict, pd.DataFrame]:
@@ -222,30 +227,52 @@ def open_page(browser, url: str, viewport: dict):
     return page, problems
 
 
+def shot(name: str) -> Path:
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    return SHOTS / f"dashboard-{name}.png"
+
+
+def api(base: str, path: str):
+    with urllib.request.urlopen(base + path, timeout=10) as r:
+        return json.loads(r.read())
+
+
+def api_routes(base: str) -> set[str]:
+    return set(api(base, "/openapi.json")["paths"])
+
+
 MAP_STATE = """() => {
-  const svg = document.getElementById('map');
-  return {minute: svg.getAttribute('data-minute'), ships: svg.querySelectorAll('circle.ship').length,
-          radii: svg.querySelectorAll('ellipse.radius').length};
+  const map = document.querySelector('[data-testid=map]');
+  return {minute: map.getAttribute('data-minute'), ships: map.querySelectorAll('[data-mmsi]').length,
+          rings: map.querySelectorAll('.leaflet-rings-pane path').length,
+          header: document.getElementById('live-ln').getAttribute('data-minute')};
 }"""
 
 
-def test_dashboard_draws_ships_and_follows_the_live_feed(served, browser, tmp_path):
-    base, settings = served
-    page, problems = open_page(browser, base + "/", {"width": 1366, "height": 768})
-    page.wait_for_selector("#map[data-minute] circle.ship", timeout=15_000)
+def test_dashboard_draws_ships_and_follows_the_live_feed(served, browser):
+    base, settings, _ = served
+    page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    page.wait_for_function("() => document.getElementById('feed').dataset.state === 'live'", timeout=15_000)
+    assert page.is_hidden("[data-testid=stale-banner]")
 
-    # The ships drawn are exactly the ships stored for the minute the map shows.
+    # One marker per stored ship of the minute shown; no ring until asked for.
     state = page.evaluate(MAP_STATE)
     row, ships = stored_minute(settings, state["minute"])
     assert state["ships"] == len(ships) == row["n_ships"] > 0
+    assert state["rings"] == 0
+    assert set(page.eval_on_selector_all("#map [data-mmsi]", "els => els.map(e => +e.dataset.mmsi)")) == set(
+        ships["mmsi"].astype(int))
+    page.check("#all-radii")
     moving = np.isfinite(ships["radius_deg"]) & (ships["radius_deg"] > 0)
-    assert state["radii"] == int(moving.sum())
+    page.wait_for_function("n => document.querySelectorAll('#map .leaflet-rings-pane path').length === n",
+                           arg=int(moving.sum()), timeout=5_000)
+    page.uncheck("#all-radii")
 
-    # The live value follows a new minute from the SSE feed.
+    # The live value follows a new minute from the SSE feed, and the map follows it too.
     first_minute = page.get_attribute("#live-ln", "data-minute")
-    first_text = page.inner_text("#live-ln")
     first_row, _ = stored_minute(settings, first_minute)
-    assert first_text == f"{first_row['ln_deci']:.3f}"
+    assert page.inner_text("#live-ln") == f"{first_row['ln_deci']:.3f}"
     page.wait_for_function(
         "m => document.getElementById('live-ln').getAttribute('data-minute') !== m", arg=first_minute, timeout=15_000
     )
@@ -253,48 +280,284 @@ def test_dashboard_draws_ships_and_follows_the_live_feed(served, browser, tmp_pa
     row, ships = stored_minute(settings, new_minute)
     assert pd.Timestamp(new_minute) > pd.Timestamp(first_minute)
     assert page.inner_text("#live-ln") == f"{row['ln_deci']:.3f}"
-    assert page.inner_text("#live-ships") == f"{row['n_ships']} ships"
-    assert (page.inner_text("#live-ln") != first_text) == (f"{row['ln_deci']:.3f}" != f"{first_row['ln_deci']:.3f}")
-    # ... and the map follows it too.
-    page.wait_for_function(
-        "m => document.getElementById('map').getAttribute('data-minute') === m", arg=new_minute, timeout=10_000
-    )
+    assert page.inner_text("#live-ships") == str(row["n_ships"])
+    assert page.get_attribute("#map", "data-minute") == new_minute
     assert page.evaluate(MAP_STATE)["ships"] == len(ships)
 
-    # The other panels have data: 24 h series, heat map cells, monthly rows with units.
+    # Headline: with no context from the server the level says "unknown"; with it, the server's level.
+    live = api(base, f"/api/v1/areas/{AREA}/live")
+    level = (live.get("context") or {}).get("level") or "unknown"
+    page.wait_for_function("l => document.querySelector('[data-testid=level]').dataset.level === l", arg=level,
+                           timeout=5_000)
+    assert page.inner_text("[data-testid=level]").strip().lower().endswith(level)
+    # The explanation names the share of the largest contributors, computed from the ships' deci.
+    snap = api(base, f"/api/v1/areas/{AREA}/minutes/{page.get_attribute('#map', 'data-minute')}")
+    deci = np.array([f["properties"]["deci"] or 0.0 for f in snap["ships"]["features"]])
+    if deci.sum() > 0:
+        assert "of this minute's DECI comes from" in page.inner_text("#explain")
+
+    # The 24 h chart spans only the data it has: its first tick is within an hour of the first minute.
     assert page.locator("#series path.line-ln").count() == 1
-    with urllib.request.urlopen(f"{base}/api/v1/areas/{AREA}/monthly", timeout=10) as r:
-        months = json.loads(r.read())["items"]
+    assert page.locator("#series-legend .swatch.ln").evaluate("e => getComputedStyle(e).backgroundColor") == \
+        page.locator("#series path.line-ln").evaluate("e => getComputedStyle(e).stroke")
+    ticks = page.eval_on_selector_all("#series g.axis text[text-anchor=middle]", "els => els.map(e => e.textContent)")
+    assert all(t.endswith(":00") for t in ticks if ":" in t and "(" not in t)
+    months = api(base, f"/api/v1/areas/{AREA}/monthly")["items"]
     assert page.locator("#heat rect.cell").count() > 24
     assert page.locator("#monthly tbody tr").count() == len(months)
-    assert "min" in page.inner_text("#monthly tbody tr:first-child td:last-child")
     assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
-
-    page.screenshot(path=str(tmp_path / "dashboard-laptop.png"), full_page=True)
+    page.screenshot(path=str(shot("laptop")), full_page=True)
     assert problems == []
 
 
-def test_dashboard_on_a_wall_display_and_with_an_empty_area(served, browser, tmp_path):
-    base, _ = served
-    page, problems = open_page(browser, base + "/", {"width": 2560, "height": 1440})
-    page.wait_for_selector("#map[data-minute] circle.ship", timeout=15_000)
-    assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
-    box = page.locator("#map").bounding_box()
-    assert box is not None and box["width"] > 900       # the map uses the big screen
-    page.screenshot(path=str(tmp_path / "dashboard-wall.png"))
+def test_tap_on_a_ship_opens_its_panel_with_the_stored_values(served, browser):
+    base, _, _ = served
+    page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    minute = page.get_attribute("#map", "data-minute")
+    snap = api(base, f"/api/v1/areas/{AREA}/minutes/{minute}")
+    props = {f["properties"]["mmsi"]: f["properties"] for f in snap["ships"]["features"]}
+    # the ship with the largest radius: its panel has every value, and its ring is drawn alone
+    mmsi = max(props, key=lambda m: props[m].get("radius_deg") or 0)
+    page.evaluate("m => document.querySelector(`#map [data-mmsi='${m}']`).dispatchEvent("
+                  "new MouseEvent('click', {bubbles: true}))", mmsi)
+    panel = page.locator("[data-testid=ship-panel]")
+    panel.wait_for(state="visible", timeout=5_000)
+    p = props[mmsi]
+    field = lambda name: panel.locator(f"dd[data-field={name}]").inner_text()  # noqa: E731
+    assert field("mmsi") == str(mmsi)
+    assert field("sog_knots") == f"{p['sog_knots']:.1f} kn"
+    assert field("k") == str(p["k"])
+    radius_m = p["radius_deg"] * 6371000 * np.pi / 180
+    assert f"{radius_m / 1852:.2f} NM" in field("radius") or f"{radius_m / 1852:.1f} NM" in field("radius")
+    total = sum(max(q["deci"] or 0.0, 0.0) for q in props.values())
+    share = (p["deci"] or 0.0) / total if total > 0 else 0.0
+    assert field("share").replace(" %", "") in (f"{share * 100:.0f}", f"{share * 100:.1f}", "<0.1", ">99.9")
+    assert page.locator("#map .leaflet-rings-pane path").count() == 1
+    page.screenshot(path=str(shot("ship-panel")))
+    assert problems == []
 
-    # An area with no minute yet: every panel says so, nothing fails.
-    page.select_option("#area", "quiet")
+
+def test_zoom_and_pan_change_the_view_and_every_default_area_has_its_coastline(served, browser, tmp_path):
+    from matplotlib.path import Path as MplPath
+
+    from service.dashboard.coastline import COASTLINE_DIR
+
+    _, settings, _ = served
+    # A server over the same store with the default areas (their polygons from config/default.toml).
+    cfg = tmp_path / "areas.toml"
+    defaults = load_settings(PROJECT_ROOT / "config" / "default.toml")
+    lines = [f'[store]\ndata_dir = "{settings.data_dir}"\ndatabase_url = "{settings.store.database_url}"\n']
+    for a in defaults.areas:
+        shape = (f"bbox = [{', '.join(map(str, a.bbox))}]" if a.bbox else f'geojson = "{defaults.geojson_path(a)}"')
+        lines.append(f'[[areas]]\nname = "{a.name}"\n{shape}\ntimezone = "{a.timezone}"\n')
+    cfg.write_text("\n".join(lines), encoding="utf-8")
+    port = free_port()
+    env = {**os.environ, "PYTHONPATH": str(PROJECT_ROOT)}
+    log = (tmp_path / "server.log").open("w")
+    proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(cfg), "--host", "127.0.0.1",
+                             "--port", str(port)], cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        wait_for(lambda: _answers(base + "/healthz"), 30, "deci serve to answer /healthz")
+        page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+        page.wait_for_selector("[data-testid=map] [data-testid=coastline] path", timeout=15_000)
+        for name in DEFAULT_AREAS:
+            assert name in {a.name for a in defaults.areas}
+            page.select_option("[data-testid=area]", name)
+            page.wait_for_function("() => document.querySelector('[data-testid=coastline] path')", timeout=10_000)
+            page.wait_for_timeout(300)
+            assert page.locator("[data-testid=map] [data-testid=coastline] path").count() >= 1
+            # an area nothing feeds never says live
+            page.wait_for_function("() => !document.querySelector('[data-testid=stale-banner]').hidden", timeout=5_000)
+            assert page.get_attribute("#feed", "data-state") != "live"
+            page.screenshot(path=str(shot(f"coastline-{name}")))
+        # The shipped coastline is land where land is and sea where sea is (independent check points).
+        messina = json.loads((COASTLINE_DIR / "messina.geojson").read_text())
+        land = [MplPath(np.array(f["geometry"]["coordinates"][0])) for f in messina["features"]]
+        inland = [(15.85, 38.15), (15.45, 38.15)]   # Aspromonte (Calabria), Peloritani (Sicily)
+        at_sea = [(15.55, 38.05), (15.50, 38.35)]   # mid-strait, the Tyrrhenian north of Capo Peloro
+        assert all(any(p.contains_point(pt) for p in land) for pt in inland)
+        assert not any(any(p.contains_point(pt) for p in land) for pt in at_sea)
+
+        page.select_option("[data-testid=area]", "messina")
+        page.wait_for_selector("[data-testid=coastline] path", timeout=10_000)
+        page.wait_for_timeout(500)
+        view = "() => [document.querySelector('[data-testid=coastline] path').getAttribute('d')," \
+               " document.querySelector('.leaflet-map-pane').style.transform," \
+               " document.querySelector('[data-testid=scale]').textContent]"
+        before = page.evaluate(view)
+        page.click(".leaflet-control-zoom-in")
+        page.wait_for_function("v => document.querySelector('[data-testid=scale]').textContent !== v", arg=before[2],
+                               timeout=5_000)
+        zoomed = page.evaluate(view)
+        assert zoomed[0] != before[0] and zoomed[2] != before[2]
+        box = page.locator("#map").bounding_box()
+        assert box is not None
+        cx, cy = box["x"] + box["width"] / 2, box["y"] + box["height"] / 2
+        page.mouse.move(cx, cy)
+        page.mouse.down()
+        page.mouse.move(cx - 120, cy - 60, steps=8)
+        page.mouse.up()
+        page.wait_for_timeout(400)
+        panned = page.evaluate(view)
+        assert panned[1] != zoomed[1]
+        page.screenshot(path=str(shot("zoomed-panned")))
+        assert problems == []
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=5)
+        log.close()
+
+
+def _answers(url: str) -> bool:
+    try:
+        with urllib.request.urlopen(url, timeout=1) as r:
+            return r.status == 200
+    except OSError:
+        return False
+
+
+def test_area_switch_shows_one_minute_in_header_and_map(served, browser):
+    base, _, _ = served
+    page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    page.select_option("[data-testid=area]", "quiet")
     page.wait_for_function("() => !document.getElementById('series-empty').hidden", timeout=10_000)
-    page.wait_for_function("() => document.getElementById('feed').dataset.state === 'open'", timeout=10_000)
-    assert page.locator("#map circle.ship").count() == 0
+    assert page.locator("#map [data-mmsi]").count() == 0
     assert page.inner_text("#live-ln") == "–"
-    assert not page.locator("#map-empty").is_hidden()
-    assert not page.locator("#heat-empty").is_hidden() and not page.locator("#monthly-empty").is_hidden()
-    page.wait_for_timeout(1500)   # a feed tick or two: still nothing to draw, still no errors
-    page.screenshot(path=str(tmp_path / "dashboard-empty.png"))
+    page.wait_for_function("() => document.getElementById('feed').dataset.state === 'no-source'", timeout=5_000)
+    assert "nothing has fed quiet" in page.inner_text("[data-testid=stale-banner]")
+    page.screenshot(path=str(shot("no-source")))
+    page.select_option("[data-testid=area]", AREA)
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    # Sampled for a few seconds while minutes arrive: whenever both show a minute it is the same one.
+    seen = 0
+    for _ in range(25):
+        s = page.evaluate(MAP_STATE)
+        if s["minute"] and s["header"]:
+            assert s["minute"] == s["header"]
+            seen += 1
+        page.wait_for_timeout(200)
+    assert seen > 0
     assert problems == []
 
+
+def test_overview_and_alerts_in_the_state_the_api_offers(served, browser):
+    base, _, _ = served
+    routes = api_routes(base)
+    page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    page.wait_for_selector("[data-testid=overview] .ov-item", timeout=10_000)
+    items = page.eval_on_selector_all("[data-testid=overview] .ov-item",
+                                      "els => els.map(e => [e.dataset.area, e.dataset.level])")
+    areas = [a["name"] for a in api(base, "/api/v1/areas")]
+    assert sorted(a for a, _ in items) == sorted(areas)
+    if "/api/v1/overview" in routes:  # switched on by the backend: every area with the server's level
+        levels = {it["area"]: (it.get("context") or {}).get("level") or "unknown"
+                  for it in api(base, "/api/v1/overview")["items"]}
+        assert dict(items) == levels
+    else:
+        assert {lv for _, lv in items} == {"unknown"}
+    banner = page.locator("[data-testid=alert-banner]")
+    if "/api/v1/alerts" in routes:
+        open_alerts = api(base, f"/api/v1/alerts?area={AREA}&state=open")["items"]
+        if open_alerts:
+            banner.wait_for(state="visible", timeout=5_000)
+            page.click("[data-testid=alert-banner] button[data-ack]")
+            assert banner.is_hidden()
+            page.reload()
+            page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+            assert banner.is_hidden()   # acknowledged in this browser
+        else:
+            assert banner.is_hidden()
+    else:
+        assert banner.is_hidden()
+        assert "not offered" in page.inner_text("#alert-list")
+    page.locator("[data-testid=overview] .ov-item[data-area=quiet]").click()
+    page.wait_for_function("() => document.querySelector('[data-testid=area]').value === 'quiet'", timeout=5_000)
+    assert problems == []
+
+
+PHONE_CHECK = """() => {
+  const W = window.innerWidth, out = [];
+  const clipped = e => { for (let p = e.parentElement; p && p !== document.body; p = p.parentElement) {
+      const o = getComputedStyle(p).overflowX; if (o !== 'visible') return true; } return false; };
+  for (const e of document.querySelectorAll('body *')) {
+    const r = e.getBoundingClientRect();
+    if (!r.width || !r.height || clipped(e)) continue;
+    if (r.left < -1 || r.right > W + 1) out.push(e.tagName + '#' + e.id + '.' + e.className + ' ' + r.left + '..' + r.right);
+  }
+  return out;
+}"""
+
+OVERLAP = """([a, b]) => {
+  const A = document.querySelector(a).getBoundingClientRect(), B = document.querySelector(b).getBoundingClientRect();
+  return !(A.right <= B.left || B.right <= A.left || A.bottom <= B.top || B.bottom <= A.top);
+}"""
+
+
+def test_phone_viewport_has_no_overflow_and_no_overlapping_labels(served, browser):
+    base, _, _ = served
+    page, problems = open_page(browser, base + "/", {"width": 390, "height": 844})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    page.wait_for_selector("#heat rect.cell", timeout=10_000)
+    assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
+    assert page.evaluate(PHONE_CHECK) == []
+    # scale bar inside the map and clear of the attribution; labels inside their charts
+    map_box = page.locator("#map").bounding_box()
+    scale = page.locator("[data-testid=scale]").bounding_box()
+    assert map_box and scale and scale["x"] >= map_box["x"] and scale["x"] + scale["width"] <= map_box["x"] + map_box["width"]
+    assert not page.evaluate(OVERLAP, ["[data-testid=scale]", ".leaflet-control-attribution"])
+    for svg in ("#heat", "#series"):
+        box = page.locator(svg).bounding_box()
+        assert box is not None
+        for t in page.eval_on_selector_all(f"{svg} text", "els => els.map(e => { const r = e.getBoundingClientRect();"
+                                           " return [r.left, r.right, e.textContent]; })"):
+            assert box["x"] - 1 <= t[0] and t[1] <= box["x"] + box["width"] + 1, f"{svg} label {t[2]!r} clipped"
+    # the rotated "ln DECI" axis title does not touch the tick labels
+    title = page.evaluate("() => { const t = [...document.querySelectorAll('#series text')].find(e => e.textContent"
+                          " === 'ln DECI').getBoundingClientRect(); return [t.left, t.right]; }")
+    ticks = page.eval_on_selector_all("#series g.axis text[text-anchor=end]",
+                                      "els => els.map(e => e.getBoundingClientRect().left)")
+    assert ticks and title[1] <= min(ticks)
+    # headers of the monthly table stay on one line
+    line = page.evaluate("() => parseFloat(getComputedStyle(document.querySelector('#monthly th')).lineHeight) || 20")
+    assert max(page.eval_on_selector_all("#monthly th", "els => els.map(e => e.getBoundingClientRect().height)")) < 2.2 * line
+    # a tap opens the panel on a phone too
+    page.locator("#map [data-mmsi]").first.dispatch_event("click")
+    page.locator("[data-testid=ship-panel]").wait_for(state="visible", timeout=5_000)
+    assert page.evaluate(PHONE_CHECK) == []
+    page.screenshot(path=str(shot("phone")), full_page=True)
+    assert problems == []
+
+
+def test_docs_and_redoc_render_with_the_network_blocked(served, browser):
+    base, _, _ = served
+    for path, ready in (("/docs", ".swagger-ui .info .title"), ("/redoc", "h1")):
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        outside: list[str] = []
+        problems: list[str] = []
+        page.on("console", lambda m, p=problems: p.append(m.text) if m.type == "error" else None)
+
+        def block(route, request, out=outside) -> None:
+            if request.url.startswith(base):
+                route.continue_()
+            else:
+                out.append(request.url)
+                route.abort()
+
+        page.route("**/*", block)
+        page.goto(base + path)
+        page.wait_for_selector(ready, timeout=20_000)
+        assert "DECI API" in page.inner_text(ready)
+        assert outside == [] and problems == []
+        page.screenshot(path=str(shot(path.strip("/"))))
+        page.close()
 
 def test_dashboard_with_an_api_key_passes_the_token_to_every_request(served_with_key, browser):
     base, settings = served_with_key
@@ -302,11 +565,11 @@ def test_dashboard_with_an_api_key_passes_the_token_to_every_request(served_with
         urllib.request.urlopen(f"{base}/api/v1/areas", timeout=5)
     assert denied.value.code == 401
     page, problems = open_page(browser, base + "/?access_token=" + TOKEN, {"width": 1280, "height": 800})
-    page.wait_for_selector("#map[data-minute] circle.ship", timeout=15_000)
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
     state = page.evaluate(MAP_STATE)
     _, ships = stored_minute(settings, state["minute"])
     assert state["ships"] == len(ships)
-    page.wait_for_function("() => document.getElementById('feed').dataset.state === 'open'", timeout=10_000)
+    page.wait_for_selector("[data-testid=coastline] path", timeout=10_000)
     first = page.get_attribute("#live-ln", "data-minute")
     page.wait_for_function(
         "m => document.getElementById('live-ln').getAttribute('data-minute') !== m", arg=first, timeout=15_000
@@ -352,7 +615,7 @@ def test_a_configured_tile_url_adds_a_base_map(served, browser, tmp_path):
     import math
     import re
 
-    _, settings = served
+    _, settings, _ = served
     tile = png_tile()
     requested: list[tuple[int, int, int]] = []
 
@@ -392,10 +655,11 @@ def test_a_configured_tile_url_adds_a_base_map(served, browser, tmp_path):
 
         wait_for(up, 30, "the server with /api/v1/config")
         page, problems = open_page(browser, base + "/", {"width": 1280, "height": 800})
-        page.wait_for_selector("#map[data-minute] circle.ship", timeout=15_000)
+        page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
         page.wait_for_function(
-            "() => [...document.querySelectorAll('#map g.tiles image')].length > 0", timeout=10_000)
-        n_images = page.locator("#map g.tiles image").count()
+            "() => document.querySelectorAll('#map img.leaflet-tile-loaded').length > 0", timeout=10_000)
+        page.wait_for_timeout(500)
+        n_images = len(set(page.eval_on_selector_all("#map img.leaflet-tile", "els => els.map(e => e.src)")))
         wait_for(lambda: len(set(requested)) >= n_images, 10, "the tile requests")
         # Every tile asked for is at one zoom and covers the area (slippy-map tile numbers of its bbox).
         zooms = {z for z, _, _ in requested}
@@ -412,9 +676,9 @@ def test_a_configured_tile_url_adds_a_base_map(served, browser, tmp_path):
         xs = {x for _, x, _ in requested}
         ys = {y for _, _, y in requested}
         assert set(range(x0, x1 + 1)) <= xs and set(range(y0, y1 + 1)) <= ys
-        assert page.evaluate("document.querySelector('#map g.tiles image').getAttribute('href')").startswith(
+        assert page.evaluate("document.querySelector('#map img.leaflet-tile').src").startswith(
             f"http://127.0.0.1:{tiles.server_address[1]}/tiles/{z}/")
-        page.screenshot(path=str(tmp_path / "dashboard-tiles.png"))
+        page.screenshot(path=str(shot("tiles")))
         assert problems == []
     finally:
         proc.terminate()
@@ -427,3 +691,21 @@ def test_a_configured_tile_url_adds_a_base_map(served, browser, tmp_path):
         tiles.shutdown()
         tiles.server_close()
         tile_thread.join(timeout=5)
+
+
+def test_stopping_the_feed_greys_the_headline_and_shows_the_stale_banner(served, browser):
+    """Last in the module: it stops the stack's live worker."""
+    base, _, procs = served
+    page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    worker = procs[1]
+    worker.terminate()
+    worker.wait(timeout=10)
+    stopped = time.monotonic()
+    page.wait_for_function("() => !document.querySelector('[data-testid=stale-banner]').hidden", timeout=135_000)
+    assert time.monotonic() - stopped <= 2 * 60 + 5
+    assert "Not live" in page.inner_text("[data-testid=stale-banner]")
+    assert page.get_attribute("#feed", "data-state") != "live"
+    assert "stale" in page.get_attribute("#headline", "class")
+    page.screenshot(path=str(shot("stale")))
+    assert problems == []

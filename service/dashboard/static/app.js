@@ -505,8 +505,7 @@
           });
           div.title = "scale at the map's centre latitude";
         }
-        m.on("zoomend moveend resize", update);
-        update();
+        m.on("load zoomend moveend resize", function () { if (m._loaded) update(); });
         return div;
       }
     });
