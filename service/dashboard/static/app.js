@@ -720,7 +720,7 @@
     text(axis, (m.l + W - m.r) / 2, H - fu * 0.4, "local time (" + tz() + ")", { "text-anchor": "middle" });
     var midY = (m.t + H - m.b) / 2;
     text(axis, fu * 0.9, midY, "ln DECI", { "text-anchor": "middle", transform: "rotate(-90 " + fu * 0.9 + " " + midY + ")" });
-    text(axis, W - fu * 0.6, midY, "ships", { "text-anchor": "middle", transform: "rotate(90 " + (W - fu * 0.6) + " " + midY + ")" });
+    text(axis, W - fu * 1.1, midY, "ships", { "text-anchor": "middle", transform: "rotate(90 " + (W - fu * 1.1) + " " + midY + ")" });
 
     function path(valueOf, yOf) {
       var d = "", prev = null;
@@ -983,7 +983,7 @@
     loadAlerts(gen);
     if (area.last_minute) {
       state.lastMinute = area.last_minute;
-      state.arrivedAt = new Date(area.last_minute).getTime() + MINUTE_S * 1000;
+      state.arrivedAt = Math.min(Date.now(), new Date(area.last_minute).getTime() + MINUTE_S * 1000);
       loadAll(gen, null);
     } else {
       status("no minutes stored yet for " + area.name);
