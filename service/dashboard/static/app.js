@@ -323,6 +323,7 @@
     $("live-moving").textContent = String(item.n_moving);
     $("live-minute").textContent = minuteLabel(item.minute);
     showContext(item);
+    drawOverview();
     tick();
   }
 
@@ -385,6 +386,11 @@
     items.forEach(function (it) { names[it.area] = true; });
     state.areas.forEach(function (a) { if (!names[a.name]) items.push({ area: a.name }); });
     items.forEach(function (it) {
+      if (state.live && state.area && it.area === state.area.name && it.ln_deci === undefined && (!it.minute || it.minute <= state.live.minute)) {
+        // no /overview yet: the open area's own live minute fills its tile
+        it = Object.assign({}, it, { minute: state.live.minute, ln_deci: state.live.ln_deci, n_ships: state.live.n_ships,
+          age_s: minuteAge(state.live.minute), context: state.live.context || it.context });
+      }
       var ctx = it.context || {}, level = LEVELS[ctx.level] ? ctx.level : "unknown";
       var b = html("button", { type: "button", class: "ov-item", "data-area": it.area, "data-level": level });
       if (state.area && it.area === state.area.name) b.setAttribute("aria-current", "true");
@@ -826,9 +832,9 @@
     if (!vals.length) { state.scale = { lo: 0, hi: 10, note: "no history yet: 0 … 10 until this area has hourly averages" }; return; }
     vals.sort(function (a, b) { return a - b; });
     var q = function (p) { return vals[Math.min(vals.length - 1, Math.floor(p * vals.length))]; };
-    var lo = Math.floor(q(0.02) - 1), hi = Math.ceil(q(0.98) + 1);
+    var lo = Math.floor(q(0.02) - 2), hi = Math.ceil(q(0.98) + 2);
     state.scale = { lo: lo, hi: hi, note: "fixed for this area: the 2nd to 98th percentile of its hour-by-month averages (" +
-      vals.length + " cells), widened by 1 and rounded; brighter = higher ln DECI" };
+      vals.length + " cells), widened by 2 and rounded; brighter = higher ln DECI" };
   }
 
   // ------------------------------------------------------------------ monthly table
