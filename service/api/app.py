@@ -186,12 +186,13 @@ def _install_docs(app: FastAPI) -> None:
         get_swagger_ui_oauth2_redirect_html,
     )
     from fastapi.responses import HTMLResponse
+    from starlette.requests import Request
 
     assets = "/docs/assets"
     openapi_url = app.openapi_url or "/openapi.json"
 
-    @app.get("/docs", include_in_schema=False)
-    async def swagger_ui() -> HTMLResponse:
+    # add_route as FastAPI's own docs routes (GET and HEAD)
+    async def swagger_ui(_: Request) -> HTMLResponse:
         return get_swagger_ui_html(
             openapi_url=openapi_url, title=f"{app.title} - Swagger UI",
             oauth2_redirect_url="/docs/oauth2-redirect",
@@ -200,12 +201,10 @@ def _install_docs(app: FastAPI) -> None:
             swagger_favicon_url=f"{assets}/swagger-ui/favicon-32x32.png",
         )
 
-    @app.get("/docs/oauth2-redirect", include_in_schema=False)
-    async def swagger_ui_redirect() -> HTMLResponse:
+    async def swagger_ui_redirect(_: Request) -> HTMLResponse:
         return get_swagger_ui_oauth2_redirect_html()
 
-    @app.get("/redoc", include_in_schema=False)
-    async def redoc() -> HTMLResponse:
+    async def redoc(_: Request) -> HTMLResponse:
         return get_redoc_html(
             openapi_url=openapi_url, title=f"{app.title} - ReDoc",
             redoc_js_url=f"{assets}/redoc/redoc.standalone.js",
@@ -213,6 +212,9 @@ def _install_docs(app: FastAPI) -> None:
             with_google_fonts=False,
         )
 
+    app.add_route("/docs", swagger_ui, include_in_schema=False)
+    app.add_route("/docs/oauth2-redirect", swagger_ui_redirect, include_in_schema=False)
+    app.add_route("/redoc", redoc, include_in_schema=False)
     if DOCS_ASSETS.is_dir():
         app.mount(assets, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
 
