@@ -9,7 +9,12 @@ Two kinds of figures:
 * read from the store at scrape time, for a worker that runs elsewhere:
   :class:`StoreCollector` sums the ``ingest_stats`` of the last hour
   (``deci_store_ingest_*_last_hour``, rejects by reason) and gives each
-  area's newest minute and its age (queries of :class:`service.store.read.Reader`); :class:`StatusCollector` gives the state
+  area's newest minute and its age (queries of :class:`service.store.read.Reader`); with the API's
+  :class:`service.api.risk.RiskViews`, each area's newest ``ln_deci``, its percentile and level
+  (``deci_area_ln_deci``, ``deci_area_percentile``, ``deci_area_level``: 0 normal, 1 elevated,
+  2 high, -1 unknown); the open alerts by area and rule (``deci_alerts_open``) and the webhook
+  outbox by state (``deci_webhook_deliveries_total{result}``), counted in the tables, so the
+  figures are true whichever process delivers; :class:`StatusCollector` gives the state
   of every component (feed sources, the store writer) of :mod:`service.status`.
 
 Everything is registered on :data:`REGISTRY` (not the process-global default
@@ -113,8 +118,17 @@ def http_observed(method: str, route: str, status: int, duration_s: float) -> No
 class StoreCollector(Collector):
     """Figures read from the store at scrape time (a worker in another process)."""
 
-    def __init__(self, reader: Reader, *, window_s: float = 3600.0, areas: Sequence[str] | None = None) -> None:
+    def __init__(
+        self,
+        reader: Reader,
+        *,
+        window_s: float = 3600.0,
+        areas: Sequence[str] | None = None,
+        risk: Any = None,
+    ) -> None:
         self.reader = reader
+        # risk: a service.api.risk.RiskViews (its context() of an area's minute, memoised); None = no area gauges
+        self.risk = risk
         self.window_s = window_s
         # Areas whose newest minute is reported, one primary-key look-up each; None = every stored
         # area, found by a scan of the whole minutes table (tens of ms a year of minutes).
@@ -123,7 +137,7 @@ class StoreCollector(Collector):
     def describe(self) -> Iterator[GaugeMetricFamily]:
         return iter(())
 
-    def collect(self) -> Iterator[GaugeMetricFamily]:
+    def collect(self) -> Iterator[Metric]:
         now = datetime.now(UTC)
         try:
             yield from self._collect(now)
@@ -133,7 +147,7 @@ class StoreCollector(Collector):
             up.add_metric([], 0)
             yield up
 
-    def _collect(self, now: datetime) -> Iterator[GaugeMetricFamily]:
+    def _collect(self, now: datetime) -> Iterator[Metric]:
         since = now - timedelta(seconds=self.window_s)
         reader = self.reader
         totals = reader.ingest_totals(since)
@@ -179,6 +193,59 @@ class StoreCollector(Collector):
             age.add_metric([area], max(0.0, now.timestamp() - t.timestamp() - 60.0))
         yield last
         yield age
+        yield from self._collect_risk(newest)
+
+    def _collect_risk(self, newest: list[tuple[Any, Any]]) -> Iterator[Metric]:
+        """The area gauges, the open alerts and the webhook outbox (each part skipped when unreadable,
+        e.g. a store of an older schema: the scrape goes on)."""
+        from service.risk.context import LEVEL_CODES
+
+        reader = self.reader
+        if self.risk is not None:
+            ln = GaugeMetricFamily("deci_area_ln_deci", "ln DECI of the area's newest stored minute", labels=["area"])
+            pct = GaugeMetricFamily("deci_area_percentile",
+                                    "percentile of that minute among its baseline (same local hour, "
+                                    "context.baseline_days); absent while the baseline is empty", labels=["area"])
+            lvl = GaugeMetricFamily("deci_area_level", "level of that minute: 0 normal, 1 elevated, 2 high, -1 unknown",
+                                    labels=["area"])
+            try:
+                for area, _ in newest:
+                    if area not in self.risk.params:
+                        continue  # stored but no longer configured: no context settings
+                    row = reader.latest_minute(area)
+                    if row is None:
+                        continue
+                    ctx = self.risk.context(area, row["minute"], float(row["ln_deci"]))
+                    ln.add_metric([area], float(row["ln_deci"]))
+                    if ctx.percentile is not None:
+                        pct.add_metric([area], float(ctx.percentile))
+                    lvl.add_metric([area], float(LEVEL_CODES[ctx.level]))
+            except Exception as exc:
+                log.warning("metrics: area context unreadable: %s", exc)
+            yield ln
+            yield pct
+            yield lvl
+        try:
+            counts = reader.open_alert_counts()
+        except Exception as exc:
+            log.warning("metrics: alerts unreadable: %s", exc)
+        else:
+            opened = GaugeMetricFamily("deci_alerts_open", "alerts in state open, by area and rule",
+                                       labels=["area", "rule"])
+            for (area, rule), n in sorted(counts.items()):
+                opened.add_metric([area, rule], float(n))
+            yield opened
+        try:
+            states = reader.webhook_counts()
+        except Exception as exc:
+            log.warning("metrics: webhook outbox unreadable: %s", exc)
+        else:
+            hooks = CounterMetricFamily("deci_webhook_deliveries",
+                                        "webhook deliveries in the outbox by result: delivered, failed (given up), "
+                                        "pending (waiting or being retried)", labels=["result"])
+            for state, n in sorted(states.items()):
+                hooks.add_metric([state], float(n))
+            yield hooks
 
 
 SOURCE_FIGURES = {
@@ -241,18 +308,19 @@ def attach_status(folder: Path | None) -> StatusCollector:
 _store_collectors: dict[int, StoreCollector] = {}
 
 
-def attach_store(reader: Reader, *, areas: Sequence[str] | None = None) -> StoreCollector:
-    """Register (once per reader) a :class:`StoreCollector` on :data:`REGISTRY` (``areas``: see it)."""
+def attach_store(reader: Reader, *, areas: Sequence[str] | None = None, risk: Any = None) -> StoreCollector:
+    """Register (once per reader) a :class:`StoreCollector` on :data:`REGISTRY` (``areas``, ``risk``: see it)."""
     key = id(reader)
     if key not in _store_collectors:
         for old in list(_store_collectors.values()):
             REGISTRY.unregister(old)
         _store_collectors.clear()
-        coll = StoreCollector(reader, areas=areas)
+        coll = StoreCollector(reader, areas=areas, risk=risk)
         REGISTRY.register(coll)
         _store_collectors[key] = coll
     else:
         _store_collectors[key].areas = list(areas) if areas is not None else None
+        _store_collectors[key].risk = risk
     return _store_collectors[key]
 
 

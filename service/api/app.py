@@ -36,7 +36,18 @@ from service.api.context import ApiContext
 from service.api.db import ResultCache, StoreVersion
 from service.api.errors import install_error_handlers
 from service.api.feed import KEEPALIVE_S, FeedHub
-from service.api.routes import aggregates, areas, config, health, minutes, reports, stream
+from service.api.risk import RiskViews
+from service.api.routes import (
+    aggregates,
+    alerts,
+    areas,
+    config,
+    health,
+    minutes,
+    overview,
+    reports,
+    stream,
+)
 from service.settings import Settings
 from service.store import check_area_timezones
 from service.store.read import Reader
@@ -117,8 +128,11 @@ def create_app(
     version = StoreVersion(reader, refresh_s=settings.api.stream_poll_s)
     hub = FeedHub(reader, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
                   keepalive_s=keepalive_s)
-    ctx = ApiContext(settings=settings, reader=reader, version=version, cache=ResultCache(version), hub=hub)
-    metrics.attach_store(reader, areas=[a.name for a in settings.areas])  # newest minutes by key, no scan
+    risk = RiskViews(reader, settings)
+    ctx = ApiContext(settings=settings, reader=reader, version=version, cache=ResultCache(version), hub=hub,
+                     risk=risk)
+    # newest minutes by key, no scan; their context memoised with the API's
+    metrics.attach_store(reader, areas=[a.name for a in settings.areas], risk=risk)
     metrics.attach_status(status.status_dir(settings))
 
     @asynccontextmanager
@@ -146,7 +160,7 @@ def create_app(
     )
     app.state.deci = ctx
     install_error_handlers(app)
-    for module in (areas, config, minutes, aggregates, reports, stream):
+    for module in (areas, overview, config, minutes, aggregates, alerts, reports, stream):
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(health.router)
 

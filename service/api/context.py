@@ -12,6 +12,7 @@ from starlette.requests import HTTPConnection
 from ingest.errors import NotFound
 from service.api.db import ResultCache, StoreVersion
 from service.api.feed import FeedHub
+from service.api.risk import RiskViews
 from service.settings import AreaSettings, Settings
 from service.store.read import Reader
 
@@ -23,6 +24,7 @@ class ApiContext:
     version: StoreVersion
     cache: ResultCache
     hub: FeedHub
+    risk: RiskViews
     _areas: dict[str, AreaSettings] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

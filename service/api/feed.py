@@ -14,6 +14,14 @@ served every stored minute after that one, in batches, then follows live.
 A minute written later than a newer one (a backfill filling an old gap) is not
 sent by the live feed: ``/minutes`` has it.
 
+Alerts: the hub also polls each area's newest ``alert_events.seq`` (written by
+the worker's alert monitor on every open, new peak and close) and wakes the
+area's clients when it moves. Each client keeps the last ``seq`` it was sent
+and receives the events after it in ``seq`` order, each right after the minute
+that caused it (an event whose minute is not stored, a close after a gap, comes
+after the minutes of its batch). A new client starts after the newest event; a
+client resuming after a minute first gets the events of the minutes after it.
+
 Every loop is bounded: clients end when the hub stops (server shutdown,
 :meth:`FeedHub.stop` / :meth:`FeedHub.stop_threadsafe`), and between minutes
 they wake every ``keepalive_s`` to send a keep-alive.
@@ -33,6 +41,7 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import anyio
+from sqlalchemy.exc import SQLAlchemyError
 
 from service import metrics
 from service.api.params import utc
@@ -71,6 +80,23 @@ def sse_event(area: str, row: Mapping[str, Any]) -> str:
     return f"id: {payload['minute']}\nevent: minute\ndata: {json.dumps(payload)}\n\n"
 
 
+ALERT_EVENT = "alert"
+"""The ``event`` of an alert item yielded by :meth:`FeedHub.follow` (and the SSE event name)."""
+
+
+def alert_payload(event: Mapping[str, Any]) -> dict[str, Any]:
+    """The JSON of an SSE ``alert`` event: the event row's ``data`` (the alert as of the change) and its ``type``."""
+    data = event["data"]
+    payload = dict(data) if isinstance(data, Mapping) else {"data": data}
+    payload["type"] = event["type"]
+    return payload
+
+
+def sse_alert_event(event: Mapping[str, Any]) -> str:
+    """One SSE ``alert`` event (no ``id``: a reconnecting client's Last-Event-ID stays its last minute)."""
+    return f"event: {ALERT_EVENT}\ndata: {json.dumps(alert_payload(event))}\n\n"
+
+
 def publish(area: str, minute_row: Mapping[str, Any]) -> None:
     """Push a just-written minute to every live feed of this process (thread-safe).
 
@@ -106,6 +132,7 @@ class FeedHub:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._events: dict[str, asyncio.Event] = {}
         self._newest: dict[str, datetime | None] = {}
+        self._alert_seq: dict[str, int] = {}
         self._pushed: dict[str, deque[dict[str, Any]]] = {a: deque(maxlen=RECENT_PUSHED) for a in self.areas}
         self._stop: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
@@ -184,8 +211,37 @@ class FeedHub:
                 if minute is not None and minute != self._newest.get(area):
                     self._newest[area] = minute
                     self._wake(area)
+            seqs = await anyio.to_thread.run_sync(self._alert_seqs)
+            for area, seq in seqs.items():
+                if seq != self._alert_seq.get(area, 0):
+                    self._alert_seq[area] = seq
+                    self._wake(area)
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), timeout=self.poll_s)
+
+    def _alert_seqs(self) -> dict[str, int]:
+        try:
+            return self.reader.alert_seqs(self.areas)
+        except SQLAlchemyError as exc:  # an old store without alert_events, or briefly unavailable
+            log.debug("live feed: alert poll failed: %s", exc)
+            return {}
+
+    def _first_alert_seq(self, area: str, after: datetime | None) -> int:
+        try:
+            return self.reader.alert_seq(area, upto=after)
+        except SQLAlchemyError:
+            return 0
+
+    def _alerts_after(self, area: str, seq: int) -> list[dict[str, Any]]:
+        try:
+            events = self.reader.alert_events_after(area, seq, limit=CATCH_UP_BATCH)
+        except SQLAlchemyError as exc:
+            log.debug("live feed: alert events unreadable: %s", exc)
+            return []
+        for e in events:
+            e["minute"] = utc(e["minute"])
+            e["event"] = ALERT_EVENT
+        return events
 
     def _newest_minutes(self) -> dict[str, datetime | None]:
         newest = self.reader.newest_minutes(self.areas)
@@ -196,11 +252,14 @@ class FeedHub:
     async def follow(self, area: str, after: datetime | None) -> AsyncGenerator[dict[str, Any] | None, None]:
         """Minute rows of ``area`` after ``after`` in order, then live ones; ``None`` = keep-alive.
 
-        With ``after=None`` the newest stored minute comes first. Ends when the
-        hub stops.
+        Alert events come among them as dicts with ``event = "alert"`` (see the
+        module docstring; :func:`alert_payload` gives their JSON). With
+        ``after=None`` the newest stored minute comes first. Ends when the hub
+        stops.
         """
         assert self._stop is not None, "FeedHub.start() first"
         stop = self._stop
+        alert_seq = await anyio.to_thread.run_sync(self._first_alert_seq, area, after)
         if after is None:
             latest = await anyio.to_thread.run_sync(self.reader.latest_minute, area)
             if latest is not None:
@@ -216,15 +275,28 @@ class FeedHub:
                 full = len(rows) >= CATCH_UP_BATCH
                 if not full:
                     rows = self._merge_pushed(area, last, rows)
+                events = deque(await anyio.to_thread.run_sync(self._alerts_after, area, alert_seq))
+                had_events = bool(events)
                 for row in rows:
                     if stop.is_set():
                         return
                     last = row["minute"]
                     metrics.feed_lag(area, (datetime.now(UTC) - last).total_seconds() - 60.0)
                     yield row
+                    while events and events[0]["minute"] <= last:  # the events this minute caused
+                        event = events.popleft()
+                        alert_seq = event["seq"]
+                        yield event
+                if not full:  # the rest: events of minutes not stored (a close after a gap) or not yet seen
+                    while events:
+                        if stop.is_set():
+                            return
+                        event = events.popleft()
+                        alert_seq = event["seq"]
+                        yield event
                 if full:
                     continue
-                if not rows:
+                if not rows and not had_events:
                     waiter = asyncio.ensure_future(woken.wait())
                     stopper = asyncio.ensure_future(stop.wait())
                     try:

@@ -37,12 +37,66 @@ class AreaOut(_Model):
     last_minute: Time | None = Field(description="last stored minute (null when none)")
 
 
+class ContextOut(_Model):
+    """Where a minute stands against its own history (service.risk.context)."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"percentile": 97.25, "level": "elevated", "baseline_minutes": 1680,
+                                         "trend_15m": 0.42}]},
+    )
+
+    percentile: float | None = Field(
+        description="mid-rank of the minute's ln_deci among the baseline: the area's stored minutes of the same "
+        "local hour in the context.baseline_days days before it, 100 (count below + count equal / 2) / N; "
+        "null when the baseline is empty"
+    )
+    level: Literal["unknown", "normal", "elevated", "high"] = Field(
+        description="high: percentile >= context.levels_high (or ln_deci >= the area's high_ln_deci); elevated "
+        "likewise; unknown while the baseline holds fewer than context.min_baseline_minutes minutes"
+    )
+    baseline_minutes: int = Field(description="N, the minutes in the baseline")
+    trend_15m: float | None = Field(
+        description="ln_deci minus the mean ln_deci of the stored minutes of the 15 minutes before; null when none"
+    )
+
+
+class TopShipOut(_Model):
+    """One of the ships carrying most of a minute's DECI."""
+
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{"mmsi": 247123456, "share": 0.93, "deci": 1520.4, "k": 3,
+                                         "neighbours": [247000111, 247000222], "nearest_m": 85.2,
+                                         "sog_knots": 0.5, "length_m": 120.0}]},
+    )
+
+    mmsi: int
+    share: float = Field(description="deci_i / the sum of every ship's deci (0..1)")
+    deci: float = Field(description="the ship's 1/h")
+    k: int = Field(description="neighbourhood size (len(neighbours) + 1)")
+    neighbours: list[int] = Field(description="MMSIs inside the ship's search radius, in engine coordinates")
+    nearest_m: float | None = Field(description="great-circle metres to the nearest other ship; null when alone")
+    sog_knots: float | None = Field(description="speed over ground, knots (null: not available)")
+    length_m: float | None = Field(description="length, metres (null: unknown)")
+
+
+EXPLANATION = Field(
+    description="one plain sentence on where the minute's DECI comes from, e.g. \"93 % of this minute's DECI "
+    "comes from 2 ships 85 m apart near 38.19 N 15.56 E\"; null when the store keeps no per-ship rows",
+    examples=["93 % of this minute's DECI comes from 2 ships 85 m apart near 38.19 N 15.56 E"],
+)
+TOP = Field(description="up to 5 ships of largest share, largest first (empty when no ship contributes or the store "
+            "keeps no per-ship rows)")
+
+
 class MinuteOut(_Model):
     minute: Time = Field(description="start of the minute, UTC")
     deci: float = Field(description="DECI of the minute (mean of the ships' 1/h; 0 when every h is 0)")
     ln_deci: float = Field(description="ln(DECI), 0 when DECI is 0")
     n_ships: int = Field(description="ships in the snapshot")
     n_moving: int = Field(description="ships with a search radius > 0")
+    context: ContextOut | None = Field(None, description="with ?context=true only")
 
 
 class ShipOut(_Model):
@@ -71,6 +125,9 @@ class LiveOut(_Model):
     n_moving: int
     coord_mode: str
     age_s: float = Field(description="seconds since the minute closed (now - (minute + 60 s))")
+    context: ContextOut
+    top: list[TopShipOut] = TOP
+    explanation: str | None = EXPLANATION
     ships: list[ShipOut] | None = Field(None, description="per-ship rows, with ?ships=true only")
 
 
@@ -85,7 +142,8 @@ class ShipFeature(_Model):
     geometry: dict[str, Any] = Field(description="GeoJSON Point [lon, lat]")
     properties: dict[str, Any] = Field(
         description="mmsi, sog_knots, ship_class, length_m, interval_s, d_min_deg, radius_deg, k, entropy (h), "
-        "deci, x_deg, y_deg"
+        "deci, x_deg, y_deg; share (deci / the minute's sum of deci), neighbours (MMSIs inside the search radius, "
+        "k = len(neighbours) + 1), nearest_m (great-circle metres to the nearest other ship, null when alone)"
     )
 
 
@@ -103,6 +161,67 @@ class SnapshotOut(_Model):
     n_moving: int
     coord_mode: str
     ships: ShipCollection = Field(description="the ships of the minute as GeoJSON points (thesis Figure 21)")
+    top: list[TopShipOut] = TOP
+    explanation: str | None = EXPLANATION
+
+
+class AlertOut(_Model):
+    """An alert: an episode of an area's minutes at or above a rule's level or threshold."""
+
+    model_config = ConfigDict(
+        extra="allow",
+        json_schema_extra={"examples": [{
+            "id": "al_3f2a9c0d1e", "area": "messina", "rule": "high-any", "state": "closed",
+            "opened_minute": "2026-03-01T12:00:00+00:00", "closed_minute": "2026-03-01T12:25:00+00:00",
+            "peak_minute": "2026-03-01T12:07:00+00:00", "peak_ln_deci": 10.18, "peak_percentile": 99.9,
+            "top": [{"mmsi": 247123456, "share": 0.93, "deci": 1520.4, "k": 3, "neighbours": [247000111],
+                     "nearest_m": 85.2, "sog_knots": 0.5, "length_m": 120.0}],
+            "updated_at": "2026-03-01T12:25:04+00:00"}]},
+    )
+
+    id: str = Field(description="stable id of the episode (the same in every run over the same minutes)")
+    area: str
+    rule: str = Field(description="the [[alerts.rules]] name")
+    state: Literal["open", "closed"]
+    opened_minute: Time = Field(description="first minute of the run that opened it")
+    closed_minute: Time | None = Field(description="the minute it closed (null while open)")
+    peak_minute: Time = Field(description="the minute of its highest ln_deci")
+    peak_ln_deci: float
+    peak_percentile: float | None = Field(description="percentile of the peak minute (null: baseline too short)")
+    top: list[dict[str, Any]] = Field(description="the peak minute's top contributors (as /live's top)")
+    updated_at: Time = Field(description="last change of the row")
+
+
+class AlertsPage(_Model):
+    items: list[AlertOut] = Field(description="alerts, newest first (by opened_minute)")
+    next_cursor: str | None = Field(description="pass as ?cursor= for the next page; null on the last page")
+
+
+class OverviewItem(_Model):
+    model_config = ConfigDict(
+        extra="forbid",
+        json_schema_extra={"examples": [{
+            "area": "messina", "minute": "2026-03-01T12:07:00+00:00", "ln_deci": 10.18, "n_ships": 41,
+            "n_moving": 30, "age_s": 4.2, "context": {"percentile": 99.9, "level": "high",
+                                                        "baseline_minutes": 1680, "trend_15m": 3.1},
+            "open_alerts": 1}]},
+    )
+
+    area: str
+    minute: Time | None = Field(description="the newest stored minute (null: no data yet)")
+    ln_deci: float | None
+    n_ships: int | None
+    n_moving: int | None
+    age_s: float | None = Field(description="seconds since that minute closed")
+    context: ContextOut | None = Field(description="the newest minute's context (null: no data yet)")
+    open_alerts: int = Field(description="alerts of the area in state open")
+
+
+class OverviewOut(_Model):
+    items: list[OverviewItem] = Field(
+        description="every configured area, by level (high, elevated, normal, unknown, no data) then percentile, "
+        "highest first"
+    )
 
 
 class MonthOut(_Model):
@@ -199,10 +318,20 @@ class ComponentOut(_Model):
     process: str = Field(description="the process that reported it")
 
 
+class WebhooksOut(_Model):
+    pending: int = Field(description="webhook deliveries waiting in the outbox (new or being retried)")
+    failed: int = Field(description="deliveries given up after alerts.max_attempts")
+    delivered: int = Field(description="deliveries a receiver accepted")
+    last_error: dict[str, Any] | None = Field(
+        description="the newest delivery error: url (without query), state, attempts, error, created_at"
+    )
+
+
 class ReadyOut(_Model):
     status: Literal["ready"] = "ready"
     store: Literal["ok"] = "ok"
     areas: dict[str, ReadyAreaOut]
+    webhooks: WebhooksOut | None = Field(None, description="the webhook outbox (null: the store has no outbox)")
     components: dict[str, ComponentOut] = Field(
         default_factory=dict,
         description="feed sources, the store writer, ... as reported by the worker(s) and this process",

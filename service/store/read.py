@@ -27,9 +27,19 @@ from sqlalchemy import Connection, Engine, distinct, func, inspect, select, text
 
 from service import aggregates
 from service.store.engines import BUSY_TIMEOUT_MS, READ_ONLY, engine_for, release
-from service.store.schema import TIMEZONES_KEY, WRITES_KEY, ingest_stats, meta, minutes, ships
+from service.store.schema import (
+    TIMEZONES_KEY,
+    WRITES_KEY,
+    alert_events,
+    alerts,
+    ingest_stats,
+    meta,
+    minutes,
+    ships,
+    webhook_outbox,
+)
 
-__all__ = ["SERIES_COLUMNS", "SHIP_DETAIL_COLUMNS", "Reader", "Span"]
+__all__ = ["ALERT_COLUMNS", "SERIES_COLUMNS", "SHIP_DETAIL_COLUMNS", "Reader", "Span"]
 
 SERIES_COLUMNS = ("minute", "deci", "ln_deci", "n_ships", "n_moving")
 """The per-minute series one area serves (``/minutes``, the live feed, the reports): a row of ``minutes``
@@ -52,6 +62,21 @@ SHIP_DETAIL_COLUMNS = (
     "deci",
 )
 """The per-ship detail of one minute: a row of ``ships`` without its key (area, minute)."""
+
+ALERT_COLUMNS = (
+    "id",
+    "area",
+    "rule",
+    "state",
+    "opened_minute",
+    "closed_minute",
+    "peak_minute",
+    "peak_ln_deci",
+    "peak_percentile",
+    "top",
+    "updated_at",
+)
+"""A row of ``alerts`` (``top`` is JSON text; :meth:`Reader.alerts_page` and :meth:`Reader.alert` decode it)."""
 
 Span = tuple[datetime | None, datetime | None]
 """First and last stored minute of an area (``(None, None)`` when it has none)."""
@@ -330,3 +355,167 @@ class Reader:
         s = ingest_stats.c
         with self.connect() as conn:
             return list(conn.execute(select(s.rejects_json).where(s.minute >= since, s.rejected > 0)).scalars())
+
+    # ------------------------------------------------------------------ context of minutes (service.risk.context)
+
+    def minute_values(self, area: str, start: datetime, end: datetime) -> tuple[list[datetime], list[float]]:
+        """``(minutes, ln_deci)`` of ``area`` with ``start <= minute < end``, in time order (the history a
+        :func:`service.risk.context.context_frame` call needs)."""
+        c = minutes.c
+        stmt = (
+            select(c.minute, c.ln_deci)
+            .where(c.area == area, c.minute >= start, c.minute < end)
+            .order_by(c.minute)
+        )
+        with self.connect() as conn:
+            rows = conn.execute(stmt).all()
+        return [r[0] for r in rows], [float(r[1]) for r in rows]
+
+    def baseline_values(
+        self, area: str, minute: datetime, *, start: datetime, local_hour: int, trend_start: datetime
+    ) -> tuple[list[datetime], list[float]]:
+        """The history one minute's context needs: ``(minutes, ln_deci)`` of ``area`` before ``minute``
+        that are either in ``[start, minute)`` with the stored ``local_hour`` (the baseline) or in
+        ``[trend_start, minute)`` (the trend window); in time order.
+
+        The stored ``local_hour`` is the wall-clock hour in the area's time zone (the same one
+        :mod:`service.risk.context` uses), so the baseline is read by the ``(area, minute)`` key
+        without sending the other 23 hours over the connection.
+        """
+        c = minutes.c
+        stmt = (
+            select(c.minute, c.ln_deci)
+            .where(
+                c.area == area,
+                c.minute < minute,
+                ((c.minute >= start) & (c.local_hour == local_hour)) | (c.minute >= trend_start),
+            )
+            .order_by(c.minute)
+        )
+        with self.connect() as conn:
+            rows = conn.execute(stmt).all()
+        return [r[0] for r in rows], [float(r[1]) for r in rows]
+
+    # ------------------------------------------------------------------ alerts
+
+    @staticmethod
+    def _alert_row(row: Any) -> dict[str, Any]:
+        out = dict(row)
+        try:
+            out["top"] = json.loads(out["top"] or "[]")
+        except ValueError:
+            out["top"] = []
+        return out
+
+    def alerts_page(
+        self,
+        *,
+        area: str | None = None,
+        state: str | None = None,
+        since: datetime | None = None,
+        until: datetime | None = None,
+        before: tuple[datetime, str] | None = None,
+        limit: int,
+    ) -> list[dict[str, Any]]:
+        """Up to ``limit`` alerts, newest first (by ``opened_minute``, then ``id``), as dicts of
+        :data:`ALERT_COLUMNS` with ``top`` decoded.
+
+        ``since``/``until``: alerts that overlap ``[since, until)`` (opened before ``until``, and
+        still open or closed at or after ``since``). ``before``: the ``(opened_minute, id)`` of the
+        last alert of the previous page (keyset pagination).
+        """
+        c = alerts.c
+        stmt = select(*(c[k] for k in ALERT_COLUMNS))
+        if area is not None:
+            stmt = stmt.where(c.area == area)
+        if state is not None:
+            stmt = stmt.where(c.state == state)
+        if until is not None:
+            stmt = stmt.where(c.opened_minute < until)
+        if since is not None:
+            stmt = stmt.where(c.closed_minute.is_(None) | (c.closed_minute >= since))
+        if before is not None:
+            at, ident = before
+            stmt = stmt.where((c.opened_minute < at) | ((c.opened_minute == at) & (c.id < ident)))
+        stmt = stmt.order_by(c.opened_minute.desc(), c.id.desc()).limit(limit)
+        with self.connect() as conn:
+            return [self._alert_row(r) for r in conn.execute(stmt).mappings()]
+
+    def alert(self, alert_id: str) -> dict[str, Any] | None:
+        """One alert (as :meth:`alerts_page` gives them), or None."""
+        c = alerts.c
+        with self.connect() as conn:
+            row = conn.execute(select(*(c[k] for k in ALERT_COLUMNS)).where(c.id == alert_id)).mappings().first()
+        return self._alert_row(row) if row else None
+
+    def open_alert_counts(self) -> dict[tuple[str, str], int]:
+        """``{(area, rule): open alerts}`` (only pairs with at least one open alert)."""
+        c = alerts.c
+        stmt = select(c.area, c.rule, func.count()).where(c.state == "open").group_by(c.area, c.rule)
+        with self.connect() as conn:
+            return {(str(a), str(r)): int(n) for a, r, n in conn.execute(stmt)}
+
+    def alert_seq(self, area: str, *, upto: datetime | None = None) -> int:
+        """The highest ``alert_events.seq`` of ``area`` (0 when none); with ``upto``, of the events
+        whose minute is at or before it (where a feed resuming after that minute starts)."""
+        c = alert_events.c
+        stmt = select(func.max(c.seq)).where(c.area == area)
+        if upto is not None:
+            stmt = stmt.where(c.minute <= upto)
+        with self.connect() as conn:
+            value = conn.execute(stmt).scalar()
+        return int(value or 0)
+
+    def alert_seqs(self, areas: Sequence[str]) -> dict[str, int]:
+        """:meth:`alert_seq` of several areas on one connection (an index look-up each)."""
+        c = alert_events.c
+        with self.connect() as conn:
+            return {
+                area: int(conn.execute(select(func.max(c.seq)).where(c.area == area)).scalar() or 0)
+                for area in areas
+            }
+
+    def alert_events_after(self, area: str, seq: int, *, limit: int) -> list[dict[str, Any]]:
+        """Up to ``limit`` alert events of ``area`` with ``seq`` above ``seq``, in ``seq`` order:
+        dicts of ``seq``, ``event_id``, ``alert_id``, ``type``, ``minute`` and ``data`` (decoded JSON)."""
+        c = alert_events.c
+        stmt = (
+            select(c.seq, c.event_id, c.alert_id, c.type, c.minute, c.data)
+            .where(c.area == area, c.seq > seq)
+            .order_by(c.seq)
+            .limit(limit)
+        )
+        with self.connect() as conn:
+            rows = [dict(r) for r in conn.execute(stmt).mappings()]
+        for r in rows:
+            try:
+                r["data"] = json.loads(r["data"])
+            except ValueError:
+                r["data"] = {"unreadable": True}
+        return rows
+
+    # ------------------------------------------------------------------ webhook outbox
+
+    def webhook_counts(self) -> dict[str, int]:
+        """``{state: rows}`` of ``webhook_outbox`` (pending, delivered, failed; absent states are 0)."""
+        c = webhook_outbox.c
+        out = {"pending": 0, "delivered": 0, "failed": 0}
+        with self.connect() as conn:
+            for state, n in conn.execute(select(c.state, func.count()).group_by(c.state)):
+                out[str(state)] = int(n)
+        return out
+
+    def webhook_last_error(self) -> dict[str, Any] | None:
+        """The newest outbox row with an error: ``{url, state, attempts, error, created_at}``, or None."""
+        c = webhook_outbox.c
+        stmt = (
+            select(c.url, c.state, c.attempts, c.last_error, c.created_at)
+            .where(c.last_error.is_not(None))
+            .order_by(c.seq.desc())
+            .limit(1)
+        )
+        with self.connect() as conn:
+            row = conn.execute(stmt).first()
+        if row is None:
+            return None
+        return {"url": row[0], "state": row[1], "attempts": int(row[2]), "error": row[3], "created_at": row[4]}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from urllib.parse import urlsplit, urlunsplit
 
 from fastapi import APIRouter
 from fastapi.responses import Response
@@ -11,7 +12,15 @@ from service import metrics, status
 from service.api.context import Ctx
 from service.api.errors import NotReady
 from service.api.params import iso, utc
-from service.api.schemas import ComponentOut, ErrorOut, HealthOut, JSONBytes, ReadyAreaOut, ReadyOut
+from service.api.schemas import (
+    ComponentOut,
+    ErrorOut,
+    HealthOut,
+    JSONBytes,
+    ReadyAreaOut,
+    ReadyOut,
+    WebhooksOut,
+)
 from service.store.faults import check_store_folders
 from service.store.queue import COMPONENT as STORE_COMPONENT
 
@@ -35,7 +44,9 @@ async def healthz() -> JSONBytes:
     "store.min_free_mb), at least one area's newest minute closed less than api.live_fresh_s seconds ago "
     "and no component (feed source, store writer) reported by a running worker or this process is down; "
     "otherwise 503 (code not_ready) with the same facts in details: details.store names the store's fault "
-    "(error = unreachable, read_only, permission, disk_full, locked, io_error, ...).",
+    "(error = unreachable, read_only, permission, disk_full, locked, io_error, ...). details.webhooks gives the "
+    "webhook outbox (pending, failed, delivered, last_error); undelivered webhooks never fail readiness (the "
+    "API serves without them; deci_webhook_deliveries_total{result} is the figure to alert on).",
     responses={503: {"model": ErrorOut, "description": "store unreachable, not writable or down, or no area fresh"}},
 )
 def readyz(ctx: Ctx) -> ReadyOut:
@@ -76,14 +87,39 @@ def readyz(ctx: Ctx) -> ReadyOut:
         age = None if last is None else (now - utc(last)).total_seconds() - 60.0
         fresh = age is not None and age <= ctx.settings.api.live_fresh_s
         areas[a.name] = ReadyAreaOut(last_minute=iso(last), age_s=age, fresh=fresh)
+    webhooks = webhook_status(ctx)
     if not any(r.fresh for r in areas.values()):
         raise NotReady(
             f"live feed stale: no area has a minute closed within api.live_fresh_s = "
             f"{ctx.settings.api.live_fresh_s:g} s",
             details={"store": "ok", "areas": {k: v.model_dump() for k, v in areas.items()},
-                     "components": comp_details},
+                     "components": comp_details, "webhooks": webhooks.model_dump() if webhooks else None},
         )
-    return ReadyOut(areas=areas, components=components)
+    return ReadyOut(areas=areas, components=components, webhooks=webhooks)
+
+
+def _redacted_url(url: str) -> str:
+    """A receiver's URL without credentials, query or fragment (they may carry tokens)."""
+    try:
+        parts = urlsplit(url)
+        host = parts.hostname or ""
+        netloc = host + (f":{parts.port}" if parts.port else "")
+        return urlunsplit((parts.scheme, netloc, parts.path, "", ""))
+    except ValueError:
+        return "(unparsable url)"
+
+
+def webhook_status(ctx: Ctx) -> WebhooksOut | None:
+    """The webhook outbox's figures, or None when the store has no outbox (an older schema)."""
+    try:
+        counts = ctx.reader.webhook_counts()
+        last = ctx.reader.webhook_last_error()
+    except Exception:
+        return None
+    if last is not None:
+        last = {**last, "url": _redacted_url(str(last["url"])), "created_at": iso(last["created_at"])}
+    return WebhooksOut(pending=counts.get("pending", 0), failed=counts.get("failed", 0),
+                       delivered=counts.get("delivered", 0), last_error=last)
 
 
 @router.get(

@@ -27,6 +27,7 @@ from service.api.params import (
     parse_time,
     utc,
 )
+from service.api.risk import explain_rows
 from service.api.routes import api_router
 from service.api.schemas import (
     JSONBytes,
@@ -61,7 +62,10 @@ def _ship(row: dict) -> dict:
     response_model=LiveOut,
     summary="Latest closed minute",
     description="The newest stored minute of the area: deci, ln_deci, n_ships, n_moving and age_s, the seconds "
-    "since the minute closed. `?ships=true` adds the per-ship rows. 404 when the area has no minute yet.",
+    "since the minute closed; its context (percentile among the same local hour of the last "
+    "context.baseline_days days, level, trend over 15 minutes), the up-to-5 ships carrying most of its DECI "
+    "(top) and one sentence saying so (explanation). `?ships=true` adds the per-ship rows. 404 when the area "
+    "has no minute yet.",
     tags=["minutes"],
 )
 async def live(
@@ -74,6 +78,12 @@ async def live(
     if row is _NO_MINUTE:
         raise NotFound(f"area {area!r} has no stored minute yet", details={"area": area})
     out = live_dict(area, row)
+    risk = ctx.risk.summary_cached(area, row["minute"], float(row["ln_deci"]))
+    if risk is None:  # the first request after a new minute: computed once (single-flight), then memoised
+        risk = await ctx.cache.get(("risk", area, row["minute"], float(row["ln_deci"])),
+                                   lambda: ctx.risk.summary(area, row["minute"], float(row["ln_deci"]),
+                                                            int(row["n_ships"])))
+    out.update(risk)
     if ships:
         rows = await anyio.to_thread.run_sync(ctx.reader.minute_ships, area, row["minute"])
         out["ships"] = [_ship(s) for s in rows]
@@ -83,13 +93,16 @@ async def live(
 _NO_MINUTE: dict = {}
 
 
+
+
 @router.get(
     "/areas/{area}/minutes",
     response_model=MinutesPage,
     summary="Per-minute series",
     description="Stored minutes in [start, end), in time order, one page at a time: pass `next_cursor` back as "
     "`cursor` for the next page (null on the last). `?format=csv` streams the whole range as CSV "
-    "(minute,deci,ln_deci,n_ships,n_moving) instead, up to `limit` rows when given.",
+    "(minute,deci,ln_deci,n_ships,n_moving) instead, up to `limit` rows when given. `?context=true` adds each "
+    "minute's context (as /live's; JSON only, it costs a read of the baseline_days before the page).",
     tags=["minutes"],
     responses={200: {"content": {"text/csv": {}}, "description": "JSON page, or CSV with ?format=csv"}},
 )
@@ -101,6 +114,8 @@ async def list_minutes(
     limit: int | None = Query(None, description="page size: 1..api.max_page_size (default api.default_page_size)"),
     cursor: str | None = Query(None, description="next_cursor of the previous page (opaque)"),
     format: Literal["json", "csv"] = Query("json", description="json (paged) or csv (streamed)"),
+    context: bool = Query(False, description="add each minute's context (percentile, level, baseline_minutes, "
+                          "trend_15m); JSON only"),
 ):
     ctx.area(area)
     t0, t1 = parse_time("start", start), parse_time("end", end)
@@ -111,6 +126,8 @@ async def list_minutes(
     if limit is not None and not 1 <= limit <= api.max_page_size:
         raise invalid_parameter("limit", f"{limit} is out of range; give 1..{api.max_page_size} (api.max_page_size)")
     if format == "csv":
+        if context:
+            raise invalid_parameter("context", "context=true is for JSON pages; leave it out with format=csv")
         if t0 is None or t1 is None:  # an open CSV range is the stored span: bounded like any other
             lo, hi = await ctx.stored_span(area)
             check_range("start", t0 or (utc(lo) if lo else None), "end",
@@ -131,10 +148,13 @@ async def list_minutes(
             {"minute": utc(m).isoformat(), "deci": d, "ln_deci": ln, "n_ships": ns, "n_moving": nm}
             for m, d, ln, ns, nm in rows
         ]
+        if context:
+            for item, ctx_item in zip(items, ctx.risk.context_page(area, rows), strict=True):
+                item["context"] = ctx_item
         body = {"area": area, "items": items, "next_cursor": encode_cursor(rows[-1][0]) if more else None}
         return json.dumps(body, separators=(",", ":")).encode()
 
-    return JSONBytes(await ctx.cache.get(("minutes", area, t0, t1, after, size), page))
+    return JSONBytes(await ctx.cache.get(("minutes", area, t0, t1, after, size, context), page))
 
 
 def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:
@@ -163,8 +183,10 @@ def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:
     response_model=SnapshotOut,
     summary="One minute in full",
     description="One stored minute with its ships as a GeoJSON FeatureCollection of points (position, sog, "
-    "length, interval, d_min, radius, k, entropy h, deci): the thesis's Figure 21. `minute` is the minute's "
-    "start in ISO 8601 (no offset = UTC; URL-encode '+' as %2B).",
+    "length, interval, d_min, radius, k, entropy h, deci; share of the minute's DECI, neighbours inside its "
+    "search radius, nearest_m): the thesis's Figure 21, with the up-to-5 ships of largest share (top) and one "
+    "sentence on them (explanation). `minute` is the minute's start in ISO 8601 (no offset = UTC; URL-encode "
+    "'+' as %2B).",
     tags=["minutes"],
 )
 async def snapshot(
@@ -180,13 +202,15 @@ async def snapshot(
         if row is None:
             return b""  # cached too: the next write may store it
         features = []
-        for s in ctx.reader.minute_ships(area, at):
-            s = _ship(s)
+        ship_rows = ctx.reader.minute_ships(area, at)
+        explained = explain_rows(ship_rows, int(row["n_ships"]), earth_radius_m=ctx.risk.earth_radius_m)
+        ex = explained["ships"]
+        for i, raw in enumerate(ship_rows):
+            s = _ship(raw)
+            props = {k: v for k, v in s.items() if k not in ("lon", "lat")}
+            props.update(ex.ship_properties(i))
             features.append(
-                ShipFeature(
-                    geometry={"type": "Point", "coordinates": [s["lon"], s["lat"]]},
-                    properties={k: v for k, v in s.items() if k not in ("lon", "lat")},
-                )
+                ShipFeature(geometry={"type": "Point", "coordinates": [s["lon"], s["lat"]]}, properties=props)
             )
         live_row = live_dict(area, row)
         return encode(SnapshotOut(
@@ -198,6 +222,8 @@ async def snapshot(
             n_moving=live_row["n_moving"],
             coord_mode=live_row["coord_mode"],
             ships=ShipCollection(features=features),
+            top=explained["top"],
+            explanation=explained["explanation"],
         ))
 
     # Every client of the live dashboard asks for the newest minute: built once per store version.

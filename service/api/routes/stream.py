@@ -1,10 +1,14 @@
 """The live feed over HTTP: ``/areas/{area}/stream`` (Server-Sent Events) and ``/areas/{area}/ws``.
 
 SSE: one event per closed minute, ``id: <minute ISO>``, ``event: minute``,
-``data: <the /live JSON>``; keep-alive comments (``: keep-alive``) between
-minutes. A client reconnecting with ``Last-Event-ID`` (or giving ``?after=``)
-first gets every stored minute after that one. WebSocket: the same JSON
-objects as text messages, resuming with ``?after=``.
+``data: <the /live JSON>``; an ``event: alert`` (``data``: the alert as of the
+change, with ``type`` ``alert.opened`` | ``alert.peak`` | ``alert.closed``) on
+every open, new peak and close of an alert of the area, in the order of the
+changes; keep-alive comments (``: keep-alive``) between minutes. A client
+reconnecting with ``Last-Event-ID`` (or giving ``?after=``) first gets every
+stored minute after that one, and the alert events of those minutes.
+WebSocket: the same JSON objects as text messages (an alert's with ``"event":
+"alert"``), resuming with ``?after=``.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from fastapi.responses import StreamingResponse
 
 from ingest.errors import DeciError
 from service.api.context import AREA_PATH, Ctx
-from service.api.feed import live_dict, sse_event
+from service.api.feed import ALERT_EVENT, alert_payload, live_dict, sse_alert_event, sse_event
 from service.api.params import parse_time
 from service.api.routes import api_router
 
@@ -34,9 +38,12 @@ AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every st
     summary="Live feed (Server-Sent Events)",
     description="One `minute` event per closed minute, id = the minute (ISO 8601), data = the /live JSON. "
     "Reconnect with Last-Event-ID (or ?after=) to get the minutes missed; without either, the newest stored "
-    "minute comes first. Browsers' EventSource cannot send headers: use ?access_token= when keys are set. "
+    "minute comes first. An `alert` event (no id; data = the alert as of the change with its type "
+    "alert.opened | alert.peak | alert.closed, as /api/v1/alerts/{id} and the webhooks give it) on every open, "
+    "new peak and close of an alert of the area, right after the minute that caused it. "
+    "Browsers' EventSource cannot send headers: use ?access_token= when keys are set. "
     "The WebSocket twin is /api/v1/areas/{area}/ws (?after= to resume; one text message of the /live JSON "
-    "per minute).",
+    "per minute, and the alert JSON with \"event\": \"alert\" per alert change).",
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}},
     tags=["feed"],
@@ -59,6 +66,8 @@ async def stream(
             async for row in rows:
                 if row is None:
                     yield ": keep-alive\n\n"
+                elif row.get("event") == ALERT_EVENT:
+                    yield sse_alert_event(row)
                 else:
                     yield sse_event(area, row)
 
@@ -100,7 +109,11 @@ async def websocket_feed(
         try:
             async with aclosing(hub.follow(area, resume)) as rows:
                 async for row in rows:
-                    if row is not None:
+                    if row is None:
+                        continue
+                    if row.get("event") == ALERT_EVENT:
+                        await websocket.send_text(json.dumps({**alert_payload(row), "event": ALERT_EVENT}))
+                    else:
                         await websocket.send_text(json.dumps(live_dict(area, row)))
         except (WebSocketDisconnect, RuntimeError):
             pass

@@ -1,0 +1,188 @@
+"""What the API says about a minute beyond its number: context, top contributors, explanation.
+
+:class:`RiskViews` computes, from the store (:class:`service.store.read.Reader`)
+with :mod:`service.risk.context` and :mod:`service.risk.explain`:
+
+* :meth:`RiskViews.context` of one stored minute: its baseline (same local
+  hour, ``baseline_days`` before it) and trend window read by key, then
+  :func:`~service.risk.context.minute_context`; memoised per ``(area, minute,
+  ln_deci)``, so ``/live``, ``/overview`` and ``/metrics`` compute it once per
+  new minute of an area, not once per request;
+* :meth:`RiskViews.explain` of one minute's stored ships (``top`` and the
+  sentence), memoised the same way;
+* :meth:`RiskViews.context_page` of a page of ``/minutes``: one
+  :func:`~service.risk.context.context_frame` call over the page and the
+  ``baseline_days`` before its first minute.
+
+Everything here is synchronous (run it in a worker thread) and thread-safe.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Sequence
+from datetime import datetime, timedelta
+from typing import Any
+from zoneinfo import ZoneInfo
+
+import pandas as pd
+
+from ingest.units import EARTH_RADIUS_M
+from service.api.params import utc
+from service.risk.context import (
+    TREND_MS,
+    ContextParams,
+    MinuteContext,
+    context_frame,
+    context_of_row,
+    local_hour,
+    minute_context,
+)
+from service.risk.explain import explain_ships
+from service.settings import Settings
+from service.store.read import Reader
+
+MEMO_SIZE = 512
+"""Entries kept by each memo (a few per area: the newest minutes asked for)."""
+
+
+def minute_ms(minute: datetime) -> int:
+    """Epoch milliseconds of a stored (UTC) minute."""
+    return int(utc(minute).timestamp() * 1000)
+
+
+class _Memo:
+    """A small thread-safe LRU of computed values."""
+
+    def __init__(self, size: int = MEMO_SIZE) -> None:
+        self._size = size
+        self._items: OrderedDict[tuple, Any] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, key: tuple) -> Any:
+        with self._lock:
+            value = self._items.get(key)
+            if value is not None:
+                self._items.move_to_end(key)
+            return value
+
+    def put(self, key: tuple, value: Any) -> None:
+        with self._lock:
+            self._items[key] = value
+            self._items.move_to_end(key)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+
+
+class RiskViews:
+    """Context and explanation of stored minutes, per area (see the module docstring)."""
+
+    def __init__(self, reader: Reader, settings: Settings) -> None:
+        self.reader = reader
+        self.timezones = {a.name: a.timezone for a in settings.areas}
+        self.params = {a.name: ContextParams.from_settings(settings, a.name) for a in settings.areas}
+        self.earth_radius_m = float(settings.engine.earth_radius_m)
+        self._contexts = _Memo()
+        self._explanations = _Memo()
+        self._summaries = _Memo()
+
+    # ------------------------------------------------------------------ /live
+
+    def summary(self, area: str, minute: datetime, ln_deci: float, n_ships: int) -> dict[str, Any]:
+        """``{"context": {...}, "top": [...], "explanation": ...}`` of a stored minute: what ``/live`` adds."""
+        context = self.context(area, minute, ln_deci)
+        explained = self.explain(area, minute, n_ships)
+        out = {"context": context.as_dict(), "top": explained["top"], "explanation": explained["explanation"]}
+        self._summaries.put((area, utc(minute), float(ln_deci)), out)
+        return out
+
+    def summary_cached(self, area: str, minute: datetime, ln_deci: float) -> dict[str, Any] | None:
+        """:meth:`summary` when already computed, else None (no store read: safe on the event loop)."""
+        found: dict[str, Any] | None = self._summaries.get((area, utc(minute), float(ln_deci)))
+        return found
+
+    # ------------------------------------------------------------------ context
+
+    def context(self, area: str, minute: datetime, ln_deci: float) -> MinuteContext:
+        """The context of one stored minute of ``area`` (memoised; see the module docstring)."""
+        at = utc(minute)
+        key = (area, at, float(ln_deci))
+        found = self._contexts.get(key)
+        if found is not None:
+            return found
+        params = self.params[area]
+        tz = self.timezones[area]
+        start = at - timedelta(milliseconds=params.baseline_ms)
+        trend_start = at - timedelta(milliseconds=TREND_MS)
+        hour = local_hour(minute_ms(at), ZoneInfo(tz))
+        times, values = self.reader.baseline_values(area, at, start=start, local_hour=hour, trend_start=trend_start)
+        ctx = minute_context(minute_ms(at), float(ln_deci), [minute_ms(t) for t in times], values, tz, params)
+        self._contexts.put(key, ctx)
+        return ctx
+
+    def context_cached(self, area: str, minute: datetime, ln_deci: float) -> MinuteContext | None:
+        """:meth:`context` when already computed, else None (no store read: safe on the event loop)."""
+        found: MinuteContext | None = self._contexts.get((area, utc(minute), float(ln_deci)))
+        return found
+
+    def context_page(self, area: str, rows: Sequence[tuple[Any, ...]]) -> list[dict[str, Any]]:
+        """The ``context`` objects of a page of ``/minutes`` rows (tuples, minute then deci, ln_deci, ...).
+
+        One read of the stored minutes from ``baseline_days`` before the page's
+        first minute to its last, and one vectorised
+        :func:`~service.risk.context.context_frame` call.
+        """
+        if not rows:
+            return []
+        params = self.params[area]
+        first = utc(rows[0][0])
+        last = utc(rows[-1][0])
+        lookback = max(params.baseline_ms, TREND_MS)
+        times, values = self.reader.minute_values(area, first - timedelta(milliseconds=lookback), last)
+        history = pd.DataFrame(
+            {
+                "minute": [minute_ms(t) for t in times] + [minute_ms(r[0]) for r in rows],
+                "ln_deci": values + [float(r[2]) for r in rows],
+            }
+        ).drop_duplicates("minute", keep="last")
+        frame = context_frame(history, self.timezones[area], params, since=pd.Timestamp(first))
+        by_minute = {int(ts.value // 1_000_000): i for i, ts in enumerate(frame["minute"])}
+        out = []
+        for r in rows:
+            row = frame.iloc[by_minute[minute_ms(r[0])]]
+            out.append(context_of_row(row).as_dict())
+        return out
+
+    # ------------------------------------------------------------------ explanation
+
+    def explain(self, area: str, minute: datetime, n_ships: int) -> dict[str, Any]:
+        """``{"top": [...], "explanation": str | None, "ships": Explanation | None}`` of a stored minute.
+
+        ``explanation`` is None (and ``top`` empty) when the minute has ships
+        but the store keeps no per-ship rows (``store.write_ships = false``).
+        """
+        at = utc(minute)
+        key = (area, at)
+        found = self._explanations.get(key)
+        if found is not None:
+            return found
+        rows = self.reader.minute_ships(area, at)
+        out = explain_rows(rows, n_ships, earth_radius_m=self.earth_radius_m)
+        self._explanations.put(key, out)
+        return out
+
+
+def explain_rows(rows: list[dict[str, Any]], n_ships: int, *, earth_radius_m: float = EARTH_RADIUS_M) -> dict[str, Any]:
+    """:func:`RiskViews.explain` of already-read ``ships`` rows (the snapshot route reads them itself)."""
+    if not rows and n_ships > 0:
+        return {"top": [], "explanation": None, "ships": None}
+    frame = pd.DataFrame(rows, columns=list(rows[0]) if rows else
+                         ["mmsi", "x_deg", "y_deg", "radius_deg", "deci", "k", "lon", "lat", "sog_knots", "length_m"])
+    for col in ("radius_deg", "sog_knots", "length_m"):
+        if col in frame:
+            frame[col] = pd.to_numeric(frame[col], errors="coerce").astype("float64")
+    if "radius_deg" in frame:
+        frame["radius_deg"] = frame["radius_deg"].fillna(float("inf"))  # stored null = infinite radius
+    ex = explain_ships(frame, earth_radius_m=earth_radius_m)
+    return {"top": ex.top(), "explanation": ex.sentence(), "ships": ex}
