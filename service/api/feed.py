@@ -280,6 +280,10 @@ class FeedHub:
                 for row in rows:
                     if stop.is_set():
                         return
+                    while events and events[0]["minute"] < row["minute"]:  # events of earlier minutes, late
+                        event = events.popleft()
+                        alert_seq = event["seq"]
+                        yield event
                     last = row["minute"]
                     metrics.feed_lag(area, (datetime.now(UTC) - last).total_seconds() - 60.0)
                     yield row
