@@ -388,6 +388,7 @@ class Reader:
             .where(
                 c.area == area,
                 c.minute < minute,
+                c.minute >= min(start, trend_start),  # a key range: the OR below alone would scan every older row
                 ((c.minute >= start) & (c.local_hour == local_hour)) | (c.minute >= trend_start),
             )
             .order_by(c.minute)

@@ -4,12 +4,18 @@ A SQLite store holds a year of minutes (525,600 rows) for one area, written
 through :class:`service.store.Store`. 50 concurrent loopback clients (keep-alive
 connections, a bare asyncio client) hit each endpoint for 60 s (10 s with ``DECI_BENCH_QUICK=1``):
 ``/healthz`` (the baseline: the cost of the HTTP stack alone), ``/monthly``,
-``/hourly``, ``/minutes`` (one day, 1440 rows) and ``/live``. Then a writer
-appends one minute a second while an SSE client follows the feed: the delay
-is from the write's commit to the event's arrival.
+``/hourly``, ``/minutes`` (one day, 1440 rows), ``/minutes?context=true`` (one
+page of 1000 minutes with their context), ``/live`` (with its context over the
+28-day baseline and the explanation of the newest minute's 40 stored ships) and
+``/overview`` (every configured area: the one with a year of minutes and one
+with none). Then a writer appends one minute a second while an SSE client
+follows the feed: the delay is from the write's commit to the event's arrival.
 
-Targets: p99 < 100 ms for the aggregates, < 50 ms for /live, feed delay < 1 s,
-no errors. Run: ``python -m tests.benchmarks api``.
+To compare ``/live`` before and after a change, run this file of both versions
+on the same machine: the ``live`` line is measured the same way in both.
+
+Targets: p99 < 100 ms for the aggregates and /overview, < 50 ms for /live, feed
+delay < 1 s, no errors. Run: ``python -m tests.benchmarks api``.
 """
 
 from __future__ import annotations
@@ -31,6 +37,7 @@ import httpx
 import numpy as np
 import pandas as pd
 
+from service.compute import compute_minutes
 from service.store import Store
 
 AREA = "messina"
@@ -56,11 +63,26 @@ def _minutes(start: datetime, n: int, seed: int) -> pd.DataFrame:
     })
 
 
+def _snapshot(minute: pd.Timestamp, n: int, seed: int) -> pd.DataFrame:
+    """One snapshot of ``n`` ships in the strait (the engine's input), for the newest minute's explanation."""
+    rng = np.random.default_rng(seed)
+    lon = 15.55 + rng.random(n) * 0.1
+    lat = 38.10 + rng.random(n) * 0.1
+    return pd.DataFrame({
+        "area": AREA, "minute": minute, "mmsi": 247_000_000 + np.arange(n, dtype=np.int64), "lon": lon, "lat": lat,
+        "x_deg": lon, "y_deg": lat, "sog_knots": rng.random(n) * 15, "ship_class": "A",
+        "length_m": rng.integers(20, 300, n).astype(float), "interval_s": 10.0, "d_min_deg": 0.001,
+        "radius_deg": 0.005 + rng.random(n) * 0.02,
+    })
+
+
 def build_store(folder: Path, n: int) -> tuple[str, float]:
     url = f"sqlite:///{folder / 'deci.sqlite'}"
     started = time.perf_counter()
     with Store.open(data_dir=folder, database_url=url, area_timezones={AREA: TZ}) as store:
-        store.write(_minutes(YEAR_START, n, seed=1))
+        minutes = _minutes(YEAR_START, n, seed=1)
+        last_minute, ships = compute_minutes(_snapshot(minutes["minute"].iloc[-1], 40, seed=3), {AREA: "degrees"})
+        store.write(pd.concat([minutes.iloc[:-1], last_minute], ignore_index=True), ships)
     return url, time.perf_counter() - started
 
 
@@ -203,7 +225,8 @@ def main(argv: list[str]) -> None:
         config = folder / "bench.toml"
         config.write_text(
             f'[store]\ndata_dir = "{folder}"\ndatabase_url = "{url}"\n'
-            f'[[areas]]\nname = "{AREA}"\nbbox = [15.45, 37.90, 15.80, 38.35]\ntimezone = "{TZ}"\n',
+            f'[[areas]]\nname = "{AREA}"\nbbox = [15.45, 37.90, 15.80, 38.35]\ntimezone = "{TZ}"\n'
+            '[[areas]]\nname = "solent"\nbbox = [-1.60, 50.50, -0.70, 50.95]\ntimezone = "Europe/London"\n',
             encoding="utf-8",
         )
         port = _free_port()
@@ -216,7 +239,9 @@ def main(argv: list[str]) -> None:
                 "monthly": f"/api/v1/areas/{AREA}/monthly",
                 "hourly (year)": f"/api/v1/areas/{AREA}/hourly?start=2025-01&end=2025-12",
                 "minutes (one day)": f"/api/v1/areas/{AREA}/minutes?start={day}T00:00:00Z&end=2025-06-16T00:00:00Z",
+                "minutes+context (1000)": f"/api/v1/areas/{AREA}/minutes?start={day}T00:00:00Z&limit=1000&context=true",
                 "live": f"/api/v1/areas/{AREA}/live",
+                "overview": "/api/v1/overview",
             }
             for path in paths.values():  # warm up (first aggregate fills the cache)
                 httpx.get(base + path, timeout=30)
