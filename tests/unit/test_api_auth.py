@@ -16,18 +16,26 @@ import pytest
 from service.api.app import create_app
 from service.api.auth import key_matches
 from service.settings import load_settings
+from service.store import schema
 from tests.api_helpers import Served, TestClient, assert_api_error, fill_store, simulated_minutes
 
 AREA = "messina"
 TOKEN = "s3cret-token"
 ORIGIN = "https://dashboard.example.org"
+ALERT_ID = "al_auth"
 
 
 @pytest.fixture(scope="module")
 def url(tmp_path_factory):
     url = f"sqlite:///{tmp_path_factory.mktemp('auth') / 'deci.sqlite'}"
     frame = simulated_minutes(AREA, datetime(2026, 3, 1, tzinfo=UTC), datetime(2026, 3, 1, 6, tzinfo=UTC))
-    fill_store(url, frame, {AREA: "Europe/Rome"}).dispose()
+    engine = fill_store(url, frame, {AREA: "Europe/Rome"})
+    t = datetime(2026, 3, 1, 1, tzinfo=UTC)
+    with engine.begin() as conn:  # one alert, so that GET /alerts/{alert_id} has something to serve
+        conn.execute(schema.alerts.insert().values(
+            id=ALERT_ID, area=AREA, rule="high-any", state="closed", opened_minute=t, closed_minute=t,
+            peak_minute=t, peak_ln_deci=1.0, top="[]", updated_at=t))
+    engine.dispose()
     return url
 
 
@@ -38,7 +46,8 @@ def _app(url, **api):
 PUBLIC = {"/healthz", "/"}
 """Open without a key: the liveness probe and the dashboard's static files (mounted at ``/``)."""
 
-FILL = {"area": AREA, "minute": "2026-03-01T00:00:00Z", "period": "2026-03", "file": "report.json"}
+FILL = {"area": AREA, "minute": "2026-03-01T00:00:00Z", "period": "2026-03", "file": "report.json",
+        "alert_id": ALERT_ID}
 QUERY = {"/daily": "?date=2026-03-01"}
 
 
