@@ -19,6 +19,7 @@ Everything here is synchronous (run it in a worker thread) and thread-safe.
 
 from __future__ import annotations
 
+import math
 import threading
 from collections import OrderedDict
 from collections.abc import Sequence
@@ -35,7 +36,6 @@ from service.risk.context import (
     ContextParams,
     MinuteContext,
     context_frame,
-    context_of_row,
     local_hour,
     minute_context,
 )
@@ -147,11 +147,20 @@ class RiskViews:
             }
         ).drop_duplicates("minute", keep="last")
         frame = context_frame(history, self.timezones[area], params, since=pd.Timestamp(first))
-        by_minute = {int(ts.value // 1_000_000): i for i, ts in enumerate(frame["minute"])}
+        index = {int(ms): i for i, ms in enumerate(pd.DatetimeIndex(frame["minute"]).as_unit("ms").asi8)}
+        pct = frame["percentile"].to_numpy()
+        level = frame["level"].to_numpy()
+        n = frame["baseline_minutes"].to_numpy()
+        trend = frame["trend_15m"].to_numpy()
         out = []
         for r in rows:
-            row = frame.iloc[by_minute[minute_ms(r[0])]]
-            out.append(context_of_row(row).as_dict())
+            i = index[minute_ms(r[0])]
+            out.append({
+                "percentile": None if math.isnan(pct[i]) else float(pct[i]),
+                "level": str(level[i]),
+                "baseline_minutes": int(n[i]),
+                "trend_15m": None if math.isnan(trend[i]) else float(trend[i]),
+            })
         return out
 
     # ------------------------------------------------------------------ explanation

@@ -2,7 +2,8 @@
 
 Minutes and ships are written through :class:`service.store.Store` (the ships' ``k`` and ``deci``
 by the real engine, :func:`service.compute.compute_minutes`); alert and outbox rows are inserted
-directly, as the worker's monitor would write them. Every expected value is recomputed here by
+directly, as the worker's monitor would write them. Every test runs on a SQLite file and on a
+real PostgreSQL server. Every expected value is recomputed here by
 brute force from the rows themselves: percentiles by counting, neighbours by testing every pair,
 distances by the haversine formula written out.
 """
@@ -26,8 +27,9 @@ from service.compute import compute_minutes
 from service.settings import load_settings
 from service.store import Store
 from service.store import schema as store_schema
-from tests.api_helpers import TestClient, assert_api_error, simulated_minutes
+from tests.api_helpers import TestClient, assert_api_error, bump_writes, simulated_minutes
 from tests.config_files import MESSINA_BBOX, SOLENT_BBOX
+from tests.pgserver import BACKENDS, create_database, postgres_url  # noqa: F401
 
 TZ = {"messina": "Europe/Rome", "socal": "America/Los_Angeles", "boston": "America/New_York",
       "solent": "Europe/London", "gulf": "UTC", "baltic": "Europe/Stockholm"}
@@ -66,10 +68,13 @@ def _snapshot(area: str, minute: pd.Timestamp, n: int, seed: int) -> pd.DataFram
     })
 
 
-@pytest.fixture(scope="module")
-def served(tmp_path_factory):
+@pytest.fixture(scope="module", params=BACKENDS)
+def served(request, tmp_path_factory):
     folder = tmp_path_factory.mktemp("risk")
-    url = f"sqlite:///{folder / 'deci.sqlite'}"
+    if request.param == "sqlite":
+        url = f"sqlite:///{folder / 'deci.sqlite'}"
+    else:
+        url = create_database(request.getfixturevalue("postgres_url"))
     store = Store.open(data_dir=folder, database_url=url, area_timezones=TZ)
     frames = [
         simulated_minutes("messina", START, END, seed=21, keep_fraction=0.85),
@@ -281,6 +286,7 @@ def with_alerts(served):
              "created_at": T_ALERT + timedelta(seconds=i), "delivered_at": None}
             for i, state in enumerate(["delivered", "delivered", "pending", "failed", "delivered", "pending"])
         ])
+        bump_writes(conn)  # as every store write does: the API's cache follows the write counter
     return client, engine
 
 
