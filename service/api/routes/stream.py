@@ -1,7 +1,8 @@
 """The live feed over HTTP: ``/areas/{area}/stream`` (Server-Sent Events) and ``/areas/{area}/ws``.
 
 SSE: one event per closed minute, ``id: <minute ISO>``, ``event: minute``,
-``data: <the /live JSON>``; an ``event: alert`` (``data``: the alert as of the
+``data: <the /live JSON>`` (its minute fields: the context, top ships and
+explanation are /live's, fetched when an event arrives); an ``event: alert`` (``data``: the alert as of the
 change, with ``type`` ``alert.opened`` | ``alert.peak`` | ``alert.closed``) on
 every open, new peak and close of an alert of the area, in the order of the
 changes; keep-alive comments (``: keep-alive``) between minutes. A client
@@ -36,7 +37,8 @@ AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every st
 @router.get(
     "/areas/{area}/stream",
     summary="Live feed (Server-Sent Events)",
-    description="One `minute` event per closed minute, id = the minute (ISO 8601), data = the /live JSON. "
+    description="One `minute` event per closed minute, id = the minute (ISO 8601), data = the /live JSON "
+    "without context, top and explanation (GET /live on an event for those). "
     "Reconnect with Last-Event-ID (or ?after=) to get the minutes missed; without either, the newest stored "
     "minute comes first. An `alert` event (no id; data = the alert as of the change with its type "
     "alert.opened | alert.peak | alert.closed, as /api/v1/alerts/{id} and the webhooks give it) on every open, "
