@@ -8,8 +8,10 @@ import json
 import threading
 import time
 from datetime import UTC, datetime, timedelta
+from zoneinfo import ZoneInfo
 
 import httpx
+import numpy as np
 import pandas as pd
 import pytest
 import sqlalchemy as sa
@@ -180,3 +182,38 @@ def test_websocket_sends_alert_messages(feed):
     assert [m.get("event", "minute") for m in messages] == ["minute", "alert", "minute", "alert"]
     assert [m["minute"] for m in messages if "event" not in m] == [_iso(t[5]), _iso(t[6])]
     assert [{k: v for k, v in m.items() if k != "event"} for m in messages if "event" in m] == [opened, closed]
+
+
+def test_live_context_follows_each_new_minute(tmp_path):
+    """/live's context is memoised per minute: a newly stored minute gets its own, against the baseline
+    that now holds the previous one (counted here from the rows written)."""
+    f = Feed(tmp_path)
+    rows: list[tuple[datetime, float]] = []
+    start = T0 - timedelta(days=2)
+    frame = simulated_minutes(AREA, start, T0, keep_fraction=1.0, zero_fraction=0.0, seed=4)
+    f.store.write(frame[list(store_schema.MINUTE_INPUT_COLUMNS)])
+    rows += [(t.to_pydatetime(), float(v)) for t, v in zip(frame["minute"], frame["ln_deci"], strict=True)]
+    settings = _settings(f.url).with_overrides(context={"min_baseline_minutes": 30})
+    try:
+        with TestClient(create_app(settings), client=("127.0.0.1", 40000)) as c:
+            for i in range(3):
+                t = T0 + timedelta(minutes=i)
+                one = _minute(AREA, t)
+                one["ln_deci"] = 10.0 - i  # far above the simulated baseline, then less so
+                one["deci"] = float(np.exp(10.0 - i))
+                f.store.write(one)
+                body = c.get(f"/api/v1/areas/{AREA}/live").json()
+                assert body["minute"] == _iso(t)
+                hour = t.astimezone(ZoneInfo(TZ[AREA])).hour
+                base = [v for s, v in rows
+                        if t - timedelta(days=28) <= s < t and s.astimezone(ZoneInfo(TZ[AREA])).hour == hour]
+                x = 10.0 - i
+                pct = 100.0 * (sum(v < x for v in base) + 0.5 * sum(v == x for v in base)) / len(base)
+                recent = [v for s, v in rows if t - timedelta(minutes=15) <= s < t]
+                assert body["context"]["baseline_minutes"] == len(base)
+                assert body["context"]["percentile"] == pytest.approx(pct, abs=1e-9)
+                assert body["context"]["trend_15m"] == pytest.approx(x - sum(recent) / len(recent), abs=1e-9)
+                assert body["context"]["level"] == ("high" if pct >= 99.0 else "elevated" if pct >= 90.0 else "normal")
+                rows.append((t, x))
+    finally:
+        f.close()
