@@ -90,9 +90,11 @@ import pandas as pd
 from pyais.bit_vector import bit_vector
 from pyais.messages import MSG_CLASS, MessageType5, MessageType19, MessageType24PartB
 
+from ingest.counts import MinuteCounts
 from ingest.errors import InputError, SourceError
 from ingest.records import MAX_TIME_MS, MMSI_MAX, MMSI_MIN, Reason, RejectCounter, check_position
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS
+from ingest.units import MINUTE_MS
 
 __all__ = [
     "DecodeResult",
@@ -379,7 +381,7 @@ class NmeaDecoder:
     -----
     :meth:`feed` never raises on bad input: every line that gives no record
     is counted by reason. Rejects of a line without its own time go to the
-    minute of the latest time seen on the feed in :meth:`take_minute_stats`
+    minute of the latest time seen on the feed in :meth:`take_minute_counts`
     (before any time is seen they are in the counts only).
     """
 
@@ -411,7 +413,6 @@ class NmeaDecoder:
         self._seen: dict[str, int] = {}
         self._seen_old: dict[str, int] = {}
         self._seen_since_ms: int | None = None
-        self._type24: dict[int, list] = {}
 
         self._lines = 0
         self._time_lines = 0
@@ -423,23 +424,24 @@ class NmeaDecoder:
         self._untimed = 0
         self._ignored: Counter[int] = Counter()
         self._rejected: Counter[str] = Counter()
-        # per minute: [messages, positions, statics, duplicates, rejected, Counter(reason)]
-        self._minutes: dict[int, list] = {}
-        self._minute_key = -1
-        self._minute_row: list = []
+        # per minute of report time (minute index = time_ms // MINUTE_MS), and the last one used
+        self._minutes: dict[int, MinuteCounts] = {}
+        self._minute_key: int | None = None
+        self._minute_row = MinuteCounts()
 
-        self._p_cols: tuple[list, ...] = tuple([] for _ in POSITION_COLUMNS)
-        self._s_cols: tuple[list, ...] = tuple([] for _ in STATIC_COLUMNS)
-        self._records: list[tuple] = []
+        self._p_cols = _PositionColumns()
+        self._s_cols = _StaticColumns()
+        self._type24: dict[int, _Type24Parts] = {}
+        self._records: list[dict[str, Any]] = []
 
     # ------------------------------------------------------------------ counts
 
-    def _minute(self, time_ms: int) -> list:
-        key = time_ms // 60_000
+    def _minute(self, time_ms: int) -> MinuteCounts:
+        key = time_ms // MINUTE_MS
         if key != self._minute_key:
             row = self._minutes.get(key)
             if row is None:
-                row = self._minutes[key] = [0, 0, 0, 0, 0, Counter()]
+                row = self._minutes[key] = MinuteCounts()
             self._minute_key = key
             self._minute_row = row
         return self._minute_row
@@ -450,8 +452,8 @@ class NmeaDecoder:
         when = time_ms if time_ms is not None else self._latest_ms
         if when is not None:
             row = self._minute(when)
-            row[4] += 1
-            row[5][str(reason)] += 1
+            row.rejected += 1
+            row.rejects[str(reason)] += 1
 
     def reject(self, reason: Reason | str, raw: Any = None) -> None:
         """Count input dropped before it reached :meth:`feed` (an over-long line a source cut off).
@@ -669,9 +671,9 @@ class NmeaDecoder:
         row = None
         if time_ms is not None:
             row = (
-                self._minute_row if time_ms // 60_000 == self._minute_key else self._minute(time_ms)
+                self._minute_row if time_ms // MINUTE_MS == self._minute_key else self._minute(time_ms)
             )
-            row[0] += 1
+            row.messages += 1
             # duplicates: generations of dedup_window_ms keep the memo bounded
             since = self._seen_since_ms
             if since is None or abs(time_ms - since) > self.dedup_window_ms:
@@ -683,7 +685,7 @@ class NmeaDecoder:
                 first = self._seen_old.get(payload)
             if first is not None and abs(time_ms - first) <= self.dedup_window_ms:
                 self._duplicates += 1
-                row[3] += 1
+                row.duplicates += 1
                 return
             self._seen[payload] = time_ms
 
@@ -709,7 +711,13 @@ class NmeaDecoder:
             self._ignored[ais_id] += 1
 
     def _position(
-        self, msg: Any, ais_id: int, mmsi: Any, time_ms: int | None, raw: str, row: list | None
+        self,
+        msg: Any,
+        ais_id: int,
+        mmsi: Any,
+        time_ms: int | None,
+        raw: str,
+        row: MinuteCounts | None,
     ) -> None:
         if mmsi is None:
             self._reject(Reason.BAD_MMSI, raw, time_ms)
@@ -737,7 +745,7 @@ class NmeaDecoder:
         self._positions += 1
         if self.keep_records:
             self._records.append(
-                ("position", time_ms, mmsi, ais_id, lat, lon, sog_f, cog_f, hdg_f, nav, ship_class)
+                _position_record(time_ms, mmsi, ais_id, lat, lon, sog_f, cog_f, hdg_f, nav, ship_class)
             )
         if time_ms is None:
             self._untimed += 1
@@ -745,18 +753,18 @@ class NmeaDecoder:
                 self._reject(Reason.NO_TIME, raw, None)
             return
         assert row is not None  # a timed report has its minute's row
-        row[1] += 1
+        row.positions += 1
         cols = self._p_cols
-        cols[0].append(time_ms)
-        cols[1].append(mmsi)
-        cols[2].append(ais_id)
-        cols[3].append(lat)
-        cols[4].append(lon)
-        cols[5].append(sog_f)
-        cols[6].append(cog_f)
-        cols[7].append(hdg_f)
-        cols[8].append(nav)
-        cols[9].append(ship_class)
+        cols.time_ms.append(time_ms)
+        cols.mmsi.append(mmsi)
+        cols.msg_type.append(ais_id)
+        cols.lat.append(lat)
+        cols.lon.append(lon)
+        cols.sog_knots.append(sog_f)
+        cols.cog_deg.append(cog_f)
+        cols.heading_deg.append(hdg_f)
+        cols.nav_status.append(nav)
+        cols.ship_class.append(ship_class)
 
     def _static(
         self,
@@ -766,7 +774,7 @@ class NmeaDecoder:
         ship_code: int | None,
         time_ms: int | None,
         raw: str,
-        row: list | None,
+        row: MinuteCounts | None,
     ) -> None:
         if mmsi is None or not MMSI_MIN <= mmsi <= MMSI_MAX:
             if ais_id != 19:  # a type 19 with a bad MMSI was counted once, as a position
@@ -775,19 +783,18 @@ class NmeaDecoder:
         if ais_id == 24:
             known = self._type24.get(mmsi)
             if known is None:
-                known = self._type24[mmsi] = [None, _NAN, _NAN, _NAN, _NAN, _NAN]
+                known = self._type24[mmsi] = _Type24Parts()
             if msg.partno == 0:
-                known[0] = (msg.shipname or "").strip() or None
+                known.name = (msg.shipname or "").strip() or None
             else:
-                known[1] = _ship_type(ship_code)
+                known.ship_type = _ship_type(ship_code)
                 if hasattr(msg, "to_bow"):
-                    known[2:6] = [
-                        _dim(msg.to_bow),
-                        _dim(msg.to_stern),
-                        _dim(msg.to_port),
-                        _dim(msg.to_starboard),
-                    ]
-            name, ship_type, bow, stern, port, stbd = known
+                    known.to_bow_m = _dim(msg.to_bow)
+                    known.to_stern_m = _dim(msg.to_stern)
+                    known.to_port_m = _dim(msg.to_port)
+                    known.to_starboard_m = _dim(msg.to_starboard)
+            name, ship_type = known.name, known.ship_type
+            bow, stern, port, stbd = known.to_bow_m, known.to_stern_m, known.to_port_m, known.to_starboard_m
         else:
             name = (msg.shipname or "").strip() or None
             ship_type = _ship_type(ship_code)
@@ -804,19 +811,8 @@ class NmeaDecoder:
         self._statics += 1
         if self.keep_records:
             self._records.append(
-                (
-                    "static",
-                    time_ms,
-                    mmsi,
-                    ais_id,
-                    ship_class,
-                    name,
-                    ship_type,
-                    bow,
-                    stern,
-                    port,
-                    stbd,
-                    length,
+                _static_record(
+                    time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length
                 )
             )
         if time_ms is None:
@@ -825,26 +821,32 @@ class NmeaDecoder:
                 self._reject(Reason.NO_TIME, raw, None)
             return
         assert row is not None  # a timed report has its minute's row
-        row[2] += 1
-        for col, value in zip(
-            self._s_cols,
-            (time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length),
-            strict=True,
-        ):
-            col.append(value)
+        row.statics += 1
+        cols = self._s_cols
+        cols.time_ms.append(time_ms)
+        cols.mmsi.append(mmsi)
+        cols.msg_type.append(ais_id)
+        cols.ship_class.append(ship_class)
+        cols.name.append(name)
+        cols.ship_type.append(ship_type)
+        cols.to_bow_m.append(bow)
+        cols.to_stern_m.append(stern)
+        cols.to_port_m.append(port)
+        cols.to_starboard_m.append(stbd)
+        cols.length_m.append(length)
 
     # ------------------------------------------------------------------ output
 
     def take_positions(self) -> pd.DataFrame:
         """Valid timed position reports since the last call (``POSITION_COLUMNS``)."""
-        frame = _frame(self._p_cols, POSITION_COLUMNS)
-        self._p_cols = tuple([] for _ in POSITION_COLUMNS)
+        frame = self._p_cols.frame()
+        self._p_cols = _PositionColumns()
         return frame
 
     def take_statics(self) -> pd.DataFrame:
         """Timed static reports since the last call (``STATIC_COLUMNS``)."""
-        frame = _frame(self._s_cols, STATIC_COLUMNS)
-        self._s_cols = tuple([] for _ in STATIC_COLUMNS)
+        frame = self._s_cols.frame()
+        self._s_cols = _StaticColumns()
         return frame
 
     def take_records(self) -> list[dict[str, Any]]:
@@ -853,7 +855,7 @@ class NmeaDecoder:
             raise InputError(
                 "take_records needs NmeaDecoder(records=True): records are not kept otherwise"
             )
-        out = [_record_dict(r) for r in self._records]
+        out = self._records
         self._records = []
         return out
 
@@ -873,20 +875,26 @@ class NmeaDecoder:
             rejected={str(k): v for k, v in self._rejected.items()},
         )
 
-    def take_minute_stats(self) -> pd.DataFrame:
-        """Counts per UTC minute of report time since the last call (``MINUTE_STATS_COLUMNS``)."""
+    def take_minute_counts(self) -> dict[int, MinuteCounts]:
+        """Counts per UTC minute of report time since the last call, by minute start (unix ms), in time order."""
         rows = sorted(self._minutes.items())
         self._minutes = {}
-        self._minute_key = -1
+        self._minute_key = None
+        self._minute_row = MinuteCounts()
+        return {k * MINUTE_MS: counts for k, counts in rows}
+
+    def take_minute_stats(self) -> pd.DataFrame:
+        """:meth:`take_minute_counts` as a frame (``MINUTE_STATS_COLUMNS``)."""
+        counts = self.take_minute_counts()
         frame = pd.DataFrame(
             {
-                "minute_ms": [k * 60_000 for k, _ in rows],
-                "messages": [r[0] for _, r in rows],
-                "positions": [r[1] for _, r in rows],
-                "statics": [r[2] for _, r in rows],
-                "duplicates": [r[3] for _, r in rows],
-                "rejected": [r[4] for _, r in rows],
-                "rejects_json": [json.dumps(dict(sorted(r[5].items()))) for _, r in rows],
+                "minute_ms": list(counts),
+                "messages": [c.messages for c in counts.values()],
+                "positions": [c.positions for c in counts.values()],
+                "statics": [c.statics for c in counts.values()],
+                "duplicates": [c.duplicates for c in counts.values()],
+                "rejected": [c.rejected for c in counts.values()],
+                "rejects_json": [c.rejects_json() for c in counts.values()],
             }
         )
         return frame.astype(MINUTE_STATS_COLUMNS)
@@ -903,7 +911,7 @@ def _dim(value: Any) -> float:
     return _NAN if value is None else float(value)
 
 
-def _frame(cols: tuple[list, ...], columns: dict[str, str]) -> pd.DataFrame:
+def _frame(cols: list[list[Any]], columns: dict[str, str]) -> pd.DataFrame:
     data = {}
     for (name, dtype), values in zip(columns.items(), cols, strict=True):
         data[name] = (
@@ -912,33 +920,108 @@ def _frame(cols: tuple[list, ...], columns: dict[str, str]) -> pd.DataFrame:
     return pd.DataFrame(data)
 
 
-_RECORD_KEYS = (
-    "kind", "mmsi", "msg_type", "time", "lat", "lon", "sog_knots", "cog_deg", "heading_deg", "nav_status",
-    "ship_class", "name", "ship_type", "to_bow_m", "to_stern_m", "to_port_m", "to_starboard_m", "length_m",
-)  # fmt: skip
+class _PositionColumns:
+    """Buffers of the timed position records, one list per ``POSITION_COLUMNS`` column."""
+
+    __slots__ = (
+        "time_ms", "mmsi", "msg_type", "lat", "lon", "sog_knots", "cog_deg", "heading_deg",
+        "nav_status", "ship_class",
+    )  # fmt: skip
+    time_ms: list[int]
+    mmsi: list[int]
+    msg_type: list[int]
+    lat: list[float]
+    lon: list[float]
+    sog_knots: list[float]
+    cog_deg: list[float]
+    heading_deg: list[float]
+    nav_status: list[int]
+    ship_class: list[str]
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, [])
+
+    def frame(self) -> pd.DataFrame:
+        return _frame([getattr(self, name) for name in POSITION_COLUMNS], POSITION_COLUMNS)
 
 
-def _record_dict(r: tuple) -> dict[str, Any]:
-    out = dict.fromkeys(_RECORD_KEYS)
-    out["kind"] = r[0]
-    out["time"] = _iso(r[1])
-    out["mmsi"] = r[2]
-    out["msg_type"] = r[3]
-    if r[0] == "position":
-        _, _, _, _, lat, lon, sog, cog, hdg, nav, ship_class = r
-        out.update(
-            lat=lat, lon=lon, sog_knots=_num(sog), cog_deg=_num(cog), heading_deg=_num(hdg),
-            nav_status=None if nav < 0 else nav, ship_class=ship_class,
-        )  # fmt: skip
-    else:
-        _, _, _, _, ship_class, name, ship_type, bow, stern, port, stbd, length = r
-        out.update(
-            ship_class=ship_class, name=name,
-            ship_type=None if ship_type != ship_type else int(ship_type),
-            to_bow_m=_num(bow), to_stern_m=_num(stern), to_port_m=_num(port), to_starboard_m=_num(stbd),
-            length_m=_num(length),
-        )  # fmt: skip
-    return out
+class _StaticColumns:
+    """Buffers of the timed static records, one list per ``STATIC_COLUMNS`` column."""
+
+    __slots__ = (
+        "time_ms", "mmsi", "msg_type", "ship_class", "name", "ship_type", "to_bow_m", "to_stern_m",
+        "to_port_m", "to_starboard_m", "length_m",
+    )  # fmt: skip
+    time_ms: list[int]
+    mmsi: list[int]
+    msg_type: list[int]
+    ship_class: list[str]
+    name: list[str | None]
+    ship_type: list[float]
+    to_bow_m: list[float]
+    to_stern_m: list[float]
+    to_port_m: list[float]
+    to_starboard_m: list[float]
+    length_m: list[float]
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, [])
+
+    def frame(self) -> pd.DataFrame:
+        return _frame([getattr(self, name) for name in STATIC_COLUMNS], STATIC_COLUMNS)
+
+
+class _Type24Parts:
+    """What the type 24 parts of one MMSI gave so far (part A: name; part B: type, dimensions)."""
+
+    __slots__ = ("name", "ship_type", "to_bow_m", "to_stern_m", "to_port_m", "to_starboard_m")
+
+    def __init__(self) -> None:
+        self.name: str | None = None
+        self.ship_type = _NAN
+        self.to_bow_m = _NAN
+        self.to_stern_m = _NAN
+        self.to_port_m = _NAN
+        self.to_starboard_m = _NAN
+
+
+def _position_record(
+    time_ms: int | None, mmsi: int, msg_type: int, lat: float, lon: float, sog: float, cog: float,
+    heading: float, nav: int, ship_class: str,
+) -> dict[str, Any]:  # fmt: skip
+    """A position as a ``deci decode`` JSON object.
+
+    Positions and statics have the same keys in the same order (the other kind's are null):
+
+    >>> pos = _position_record(0, 211000001, 1, 38.0, 15.6, _NAN, _NAN, _NAN, -1, "A")
+    >>> st = _static_record(0, 211000001, 5, "A", None, _NAN, 10.0, 5.0, 2.0, 2.0, 15.0)
+    >>> list(pos) == list(st)
+    True
+    """
+    return {
+        "kind": "position", "mmsi": mmsi, "msg_type": msg_type, "time": _iso(time_ms),
+        "lat": lat, "lon": lon, "sog_knots": _num(sog), "cog_deg": _num(cog), "heading_deg": _num(heading),
+        "nav_status": None if nav < 0 else nav, "ship_class": ship_class,
+        "name": None, "ship_type": None, "to_bow_m": None, "to_stern_m": None, "to_port_m": None,
+        "to_starboard_m": None, "length_m": None,
+    }  # fmt: skip
+
+
+def _static_record(
+    time_ms: int | None, mmsi: int, msg_type: int, ship_class: str, name: str | None, ship_type: float,
+    bow: float, stern: float, port: float, stbd: float, length: float,
+) -> dict[str, Any]:  # fmt: skip
+    """A static report as a ``deci decode`` JSON object (the keys of :func:`_position_record`)."""
+    return {
+        "kind": "static", "mmsi": mmsi, "msg_type": msg_type, "time": _iso(time_ms),
+        "lat": None, "lon": None, "sog_knots": None, "cog_deg": None, "heading_deg": None,
+        "nav_status": None, "ship_class": ship_class, "name": name,
+        "ship_type": None if ship_type != ship_type else int(ship_type),
+        "to_bow_m": _num(bow), "to_stern_m": _num(stern), "to_port_m": _num(port), "to_starboard_m": _num(stbd),
+        "length_m": _num(length),
+    }  # fmt: skip
 
 
 def record_to_json(record: dict[str, Any]) -> str:

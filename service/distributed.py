@@ -1,9 +1,10 @@
 """The backfill on a Dask cluster: ``deci backfill --scheduler URL`` or ``--workers N``.
 
 :func:`backfill_distributed` writes the same rows to the same stores as
-:func:`service.worker.backfill`, with the same monthly checkpoints (the run id
-does not depend on where the work runs, so either kind of run resumes the
-other), while the reading and the computing run on Dask workers:
+:func:`service.backfill.backfill`, with the same monthly checkpoints (one
+:class:`service.backfill.BackfillRun`: the run id does not depend on where the
+work runs, so either kind of run resumes the other), while the reading and the
+computing run on Dask workers:
 
 Ingest: one task per input file
     Each CSV/Parquet export is read on a worker by its own task
@@ -44,7 +45,7 @@ Memory
 
 Writes
     The client writes each finished month to both stores and checkpoints it
-    (:func:`service.worker.write_checkpointed_month`); the frames it writes
+    (:meth:`service.backfill.BackfillRun.submit_month`); the frames it writes
     are those of the single-process run (minutes sorted by area and minute,
     ships by area in the config's order, minute and MMSI), so the SQL and
     Parquet results are the same row for row.
@@ -65,8 +66,6 @@ import time
 import uuid
 from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import Future as ThreadFuture
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
@@ -80,33 +79,31 @@ from ingest.errors import ConfigError, DeciError, InputError, SourceError
 from ingest.records import RejectCounter
 from ingest.schema import STATIC_COLUMNS, empty_frame
 from ingest.snapshots import SnapshotParams, build_snapshots, history_ms
+from ingest.units import DAY_MS
 from ingest.vessels import latest_statics
-from service.compute import compute_minutes
-from service.progress import Progress
-from service.settings import Settings
-from service.store import Store
-from service.store.schema import MINUTE_INPUT_COLUMNS, SHIP_COLUMNS
-from service.worker import (
-    ALL_AREAS,
+from service.backfill import (
     BackfillReport,
-    Pipeline,
-    _run_id,
-    _to_ms,
-    backfill_months,
+    BackfillRun,
     classify_inputs,
     expand_inputs,
-    export_mapping,
+    explicit_inputs,
     merge_inputs,
+    minute_range,
+    month_label,
     nmea_source,
     read_export_file,
     read_nmea_logs,
     store_faults_explained,
-    submit_month_write,
 )
+from service.compute import compute_minutes
+from service.pipeline import Pipeline, export_mapping
+from service.progress import Progress
+from service.settings import Settings
+from service.store import Store
+from service.store.schema import MINUTE_INPUT_COLUMNS, SHIP_COLUMNS
 
 log = logging.getLogger("deci.distributed")
 
-DAY_MS = 86_400_000
 DEFAULT_CONNECT_TIMEOUT_S = 10.0
 """How long ``--scheduler`` waits for the scheduler (and for its first worker)."""
 DAYS_IN_FLIGHT_PER_THREAD = 2
@@ -152,7 +149,7 @@ def _ingest(read: Callable[[RejectCounter, BackfillReport], tuple[pd.DataFrame, 
 
 
 def read_export_task(path: str, source: str, mapping: dict[str, str], keep_rejects: bool) -> IngestPart:
-    """Read one CSV/Parquet export on a worker (:func:`service.worker.read_export_file`).
+    """Read one CSV/Parquet export on a worker (:func:`service.backfill.read_export_file`).
 
     Parameters
     ----------
@@ -174,14 +171,14 @@ def read_nmea_task(paths: Sequence[str], source: str, settings: Settings, keep_r
 
     They stay one task on purpose: a report heard by two stations (one log each) is a
     duplicate only when both lines meet in the same decoder (METHOD.md §5), so decoding the
-    logs in separate tasks would count it twice (see :func:`service.worker.read_nmea_logs`).
+    logs in separate tasks would count it twice (see :func:`service.backfill.read_nmea_logs`).
 
     Parameters
     ----------
     paths : sequence of str
         Absolute paths of the logs, in the order given to the command.
     source : str
-        Their name in ``ingest_stats`` (:func:`service.worker.nmea_source` of the paths as given).
+        Their name in ``ingest_stats`` (:func:`service.backfill.nmea_source` of the paths as given).
     settings : Settings
         For the decoder's settings (deduplication window, fragment expiry, trailing epochs).
     keep_rejects : bool
@@ -457,7 +454,7 @@ def backfill_distributed(
     store: Store | None = None,
     on_month: Callable[[int, int], None] | None = None,
 ) -> BackfillReport:
-    """:func:`service.worker.backfill` with the reading and computing on a Dask cluster.
+    """:func:`service.backfill.backfill` with the reading and computing on a Dask cluster.
 
     Parameters
     ----------
@@ -502,9 +499,7 @@ def backfill_distributed(
     files = expand_inputs(inputs)
     if not files:
         raise SourceError("backfill: no input files given")
-    start_ms, end_ms = _to_ms(start), _to_ms(end)
-    if start_ms is not None and end_ms is not None and end_ms <= start_ms:
-        raise InputError("--to must be after --from", details={"parameter": "to"})
+    start_ms, end_ms = minute_range(start, end)
     own_store = store is None
     pipeline = Pipeline.open(settings, area_names=area_names, store=store)
     report = BackfillReport()
@@ -514,19 +509,15 @@ def backfill_distributed(
             report.timings["cluster_s"] = time.perf_counter() - t_cluster
             t_read = time.perf_counter()
             with Progress(None, unit="file", desc="reading", enabled=progress) as bar:
-                explicit = frozenset(Path(i) for i in inputs if Path(i).is_file())
-                positions, statics, stats = _read_on_cluster(client, files, settings, report, explicit, bar)
+                positions, statics, stats = _read_on_cluster(client, files, settings, report,
+                                                             explicit_inputs(inputs), bar)
             report.timings["read_s"] = time.perf_counter() - t_read
             if positions.empty:
                 log.warning("backfill: the inputs hold no timed position report")
                 return report
-            run_id = _run_id(files, pipeline, start_ms, end_ms)
-            _, state = pipeline.store.get_checkpoint(run_id, ALL_AREAS)
-            done = set(state.get("months", []))
+            run = BackfillRun.resume(pipeline, files, report, start_ms=start_ms, end_ms=end_ms, on_month=on_month)
             t_compute = time.perf_counter()
-            _compute_and_write(client, pipeline, report, run_id, files, done, positions, statics, stats,
-                               backfill_months(positions["time_ms"].to_numpy(dtype=np.int64), start_ms, end_ms),
-                               progress, on_month)
+            _compute_and_write(client, run, positions, statics, stats, progress=progress)
             report.timings["compute_s"] = time.perf_counter() - t_compute
         return report
     finally:
@@ -535,27 +526,22 @@ def backfill_distributed(
             pipeline.store.close()
 
 
-def _compute_and_write(
-    client: Any, pipeline: Pipeline, report: BackfillReport, run_id: str, files: Sequence[Path],
-    done: set[str], positions: pd.DataFrame, statics: pd.DataFrame, stats: pd.DataFrame,
-    months: list[tuple[int, int]], progress: bool, on_month: Callable[[int, int], None] | None,
-) -> None:
-    """Submit the partitions a few days ahead, collect them in order, write each month when complete."""
-    areas = pipeline.areas
-    params = pipeline.params
-    back = history_ms(params)
-    hold_ms = int(round(params.hold_s * 1000.0))
-    t = positions["time_ms"].to_numpy(dtype=np.int64)
-    by_day = _StaticsByDay(statics if not statics.empty else empty_frame(STATIC_COLUMNS))
+def _plan(run: BackfillRun, t: np.ndarray) -> tuple[list[_Month], list[tuple[_Month, int, int, int, int]]]:
+    """The months of ``run`` not yet done, and their days with reports: ``(month, d0, d1, a, b)``.
 
+    ``t`` holds the positions' times in order; ``[a, b)`` are the rows a day needs (its history
+    included). A day without a report (nor a held one) makes no snapshot and is left out;
+    finished months are counted as skipped in the run's report.
+    """
+    params = run.pipeline.params
+    back = history_ms(params)
     todo: list[_Month] = []
-    plan: list[tuple[_Month, int, int, int, int]] = []  # month, d0, d1, first and end row of the slice
-    for m0, m1 in months:
-        label = pd.Timestamp(m0, unit="ms", tz="UTC").strftime("%Y-%m")
-        if label in done:
-            report.months_skipped += 1
+    plan: list[tuple[_Month, int, int, int, int]] = []
+    for m0, m1 in run.months(t):
+        if run.finished(m0):
+            run.report.months_skipped += 1
             continue
-        month = _Month(label, m0, m1)
+        month = _Month(month_label(m0), m0, m1)
         todo.append(month)
         for d0, d1 in days_of(m0, m1):
             a, b = (int(i) for i in np.searchsorted(t, [d0 - back, d1], side="left"))
@@ -563,6 +549,21 @@ def _compute_and_write(
                 continue  # no report in the day (nor a held one): no snapshot
             plan.append((month, d0, d1, a, b))
             month.days_left += 1
+    return todo, plan
+
+
+def _compute_and_write(
+    client: Any, run: BackfillRun, positions: pd.DataFrame, statics: pd.DataFrame, stats: pd.DataFrame, *,
+    progress: bool = True,
+) -> None:
+    """Submit the partitions a few days ahead, collect them in order, write each month when complete."""
+    areas = run.pipeline.areas
+    params = run.pipeline.params
+    report = run.report
+    hold_ms = int(round(params.hold_s * 1000.0))
+    t = positions["time_ms"].to_numpy(dtype=np.int64)
+    by_day = _StaticsByDay(statics if not statics.empty else empty_frame(STATIC_COLUMNS))
+    todo, plan = _plan(run, t)
 
     def submit(month: _Month, d0: int, d1: int, a: int, b: int) -> _Day:
         # Statics at exactly d1 decide the length of the day's last minute, as they do in the
@@ -589,11 +590,10 @@ def _compute_and_write(
 
     in_flight: deque[tuple[_Month, int, _Day]] = deque()
     window = DAYS_IN_FLIGHT_PER_THREAD * _worker_threads(client)
-    pending: ThreadFuture[None] | None = None
     upcoming = iter(plan)
     todo_left = deque(todo)
     with Progress(len(plan) * len(areas), unit="partition", desc="backfill", enabled=progress) as bar, \
-            ThreadPoolExecutor(max_workers=1, thread_name_prefix="deci-store") as writer:
+            run.writing():
 
         def fill() -> None:
             while len(in_flight) < window:
@@ -604,13 +604,11 @@ def _compute_and_write(
                 in_flight.append((month, d0, submit(month, d0, d1, a, b)))
 
         def write_ready() -> None:
-            nonlocal pending
             while todo_left and todo_left[0].days_left == 0:
                 month = todo_left.popleft()
                 minutes, ships = _month_frames(month)
                 month.results.clear()
-                pending = submit_month_write(writer, pending, on_month, pipeline, report, run_id, files, done,
-                                             month.label, month.m0, month.m1, minutes, ships, stats)
+                run.submit_month(month.m0, month.m1, minutes, ships, stats)
 
         fill()
         write_ready()  # months with no report at all are written (empty) and checkpointed too
@@ -626,5 +624,3 @@ def _compute_and_write(
             month.days_left -= 1
             fill()
             write_ready()
-        if pending is not None:
-            pending.result()

@@ -198,7 +198,7 @@ SOURCE_FIGURES = {
                  "Feed source: seconds without data after it had worked, the current outage included"),
     "too_long": ("deci_source_lines_too_long", "Feed source: lines longer than ingest.max_line_bytes, dropped"),
 }
-"""Details of ``source:*`` components (:func:`service.worker.source_details`) exported as counters
+"""Details of ``source:*`` components (:func:`service.live.source_details`) exported as counters
 (``<name>_total{component}``): figures of a worker that may run in another process."""
 
 

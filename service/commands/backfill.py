@@ -70,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
         )
     else:
-        from service.worker import backfill
+        from service.backfill import backfill
 
         report = backfill(
             settings, args.inputs, start=args.start, end=args.end, area_names=args.area,

@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from service.worker import run_live
+    from service.live import run_live
 
     settings = load(args)
     stop = threading.Event()

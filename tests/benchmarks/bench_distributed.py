@@ -4,7 +4,7 @@ Input: five areas of Messina's size (a config with five ``[[areas]]`` in a
 temporary folder), each with its own simulated month of Messina-scale
 traffic (:func:`tests.benchmarks.bench_snapshots.synthetic_positions`, moved
 into the area), as one Parquet export per area. The same files go through
-:func:`service.worker.backfill` (the baseline, in this process) and
+:func:`service.backfill.backfill` (the baseline, in this process) and
 :func:`service.distributed.backfill_distributed` on a ``LocalCluster`` of two
 worker processes with one thread each, into fresh stores. Printed: seconds
 of each (the cluster's start-up apart), the speed-up ratio, the stages, and
@@ -33,9 +33,9 @@ import psutil
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from service.backfill import backfill
 from service.distributed import backfill_distributed
 from service.settings import load_settings
-from service.worker import backfill
 from tests.benchmarks.bench_snapshots import MESSINA, synthetic_positions
 
 AREAS = 5

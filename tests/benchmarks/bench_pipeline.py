@@ -6,7 +6,7 @@ Prints reports/s and minutes/s, the time of each stage, and the ratio against
 the baseline of the same run: reading the same Parquet file with pyarrow plus
 the engine alone on the same snapshots (the least any pipeline must do).
 
-Live: simulated NMEA (pyais-encoded) fed to :class:`service.worker.LiveWorker`
+Live: simulated NMEA (pyais-encoded) fed to :class:`service.live.LiveWorker`
 as fast as it takes it: sustained input rate in messages/s and the
 minute-close latency (from the line that closes a minute to the minute being
 written), against the bare decode rate of the same lines.
@@ -28,8 +28,10 @@ import pyarrow.parquet as pq
 
 from ingest.nmea import NmeaDecoder
 from ingest.simulate import simulate
+from service.backfill import backfill
+from service.live import LiveWorker
+from service.pipeline import Pipeline
 from service.settings import load_settings
-from service.worker import LiveWorker, Pipeline, backfill
 from tests.benchmarks.bench_snapshots import MESSINA, synthetic_positions
 
 

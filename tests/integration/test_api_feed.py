@@ -225,7 +225,8 @@ def test_websocket_twin_resumes_after(store):
 
 def test_replay_source_through_the_live_worker_to_sse(tmp_path):
     """A replayed real AIS file -> LiveWorker (store + in-process publish) -> SSE: each minute once, in order."""
-    from service.worker import LiveWorker, Pipeline, source_lines
+    from service.live import LiveWorker, source_lines
+    from service.pipeline import Pipeline
     from tests.conftest import ais_corpus
 
     path = ais_corpus("simpleais") / "sample.ais"

@@ -28,8 +28,8 @@ import pytest
 from ingest.errors import DeciError
 from ingest.nmea import NmeaDecoder
 from ingest.simulate import simulate
+from service.backfill import backfill
 from service.settings import load_settings
-from service.worker import backfill
 from tests import config_files
 
 distributed = pytest.importorskip("dask.distributed", reason="dask is not installed: pip install 'deci[dask]'")

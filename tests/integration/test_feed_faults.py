@@ -1,7 +1,7 @@
 """A TCP feed that drops, stalls, sends garbage or floods: the live worker reconnects and loses nothing.
 
 A real TCP server on 127.0.0.1 (a thread of this test) plays simulated AIS traffic to a real live
-worker (:func:`service.worker.run_live`, SQLite + Parquet in tmp_path) and breaks in one of four
+worker (:func:`service.live.run_live`, SQLite + Parquet in tmp_path) and breaks in one of four
 ways part-way. During the outage a real app on the same store (TestClient) answers ``/readyz`` 503
 naming the source ``down``, and ``/metrics`` shows it; after it the source is ``ok`` again with its
 reconnect and outage figures. At the end the stored minutes equal a backfill of exactly the lines
@@ -31,8 +31,9 @@ from ingest.simulate import simulate
 from ingest.sources import REJECT_HEAD_BYTES, FileSource, TcpSource
 from service import status
 from service.api.app import create_app
+from service.backfill import backfill
+from service.live import run_live
 from service.settings import load_settings
-from service.worker import backfill, run_live
 from tests import config_files
 from tests.api_helpers import TestClient
 from tests.integration.test_sources_network import ScriptedServer

@@ -31,10 +31,10 @@ import pytest
 
 from ingest.nmea import line_time_ms
 from ingest.simulate import simulate
+from service.backfill import backfill
 from service.settings import load_settings
 from service.store.parquet import ParquetStore
 from service.store.schema import KEYS
-from service.worker import backfill
 from tests import config_files
 from tests.integration.test_backfill_resume import make_export, months_done
 from tests.unit.test_store_roundtrip import minutes_frame, open_store

@@ -24,9 +24,11 @@ import pytest
 import sqlalchemy as sa
 
 from ingest.simulate import nmea_checksum, simulate
+from service.backfill import backfill
+from service.live import LiveWorker
+from service.pipeline import Pipeline
 from service.settings import load_settings
 from service.store import Store
-from service.worker import LiveWorker, Pipeline, backfill
 from tests.conftest import ais_corpus
 from tests.pgserver import new_store_url, postgres_url  # noqa: F401
 

@@ -31,13 +31,16 @@ import pytest
 
 from ingest.errors import StoreError
 from ingest.simulate import simulate
+from ingest.units import MINUTE_MS
 from service import status
 from service.api.app import create_app
+from service.backfill import backfill
 from service.cli import main as cli_main
+from service.live import LiveWorker
+from service.pipeline import Pipeline
 from service.settings import Settings, load_settings
 from service.store import open_store
 from service.store.queue import COMPONENT
-from service.worker import MINUTE_MS, LiveWorker, Pipeline, backfill
 from tests import config_files
 from tests.api_helpers import TestClient, assert_api_error
 

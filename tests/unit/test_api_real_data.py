@@ -32,7 +32,7 @@ CORPORA = {
 
 @pytest.fixture(scope="module")
 def real(tmp_path_factory):
-    from service.worker import backfill
+    from service.backfill import backfill
 
     files = [str(ais_corpus(corpus) / name) for corpus, name, _ in CORPORA.values()]
     folder = tmp_path_factory.mktemp("real")

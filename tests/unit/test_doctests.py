@@ -7,7 +7,7 @@ import importlib
 
 import pytest
 
-MODULES = ["service.engine", "ingest.units", "ingest.radius"]
+MODULES = ["service.engine", "ingest.units", "ingest.radius", "ingest.counts"]
 
 
 @pytest.mark.parametrize("name", MODULES)
