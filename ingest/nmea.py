@@ -77,7 +77,7 @@ import sys
 import zipfile
 import zlib
 from collections import Counter
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from functools import reduce
@@ -432,7 +432,8 @@ class NmeaDecoder:
         self._p_cols = _PositionColumns()
         self._s_cols = _StaticColumns()
         self._type24: dict[int, _Type24Parts] = {}
-        self._records: list[dict[str, Any]] = []
+        # the records kept for take_records: (maker, its arguments), made into JSON objects on take
+        self._records: list[tuple[Callable[..., dict[str, Any]], tuple[Any, ...]]] = []
 
     # ------------------------------------------------------------------ counts
 
@@ -745,7 +746,7 @@ class NmeaDecoder:
         self._positions += 1
         if self.keep_records:
             self._records.append(
-                _position_record(time_ms, mmsi, ais_id, lat, lon, sog_f, cog_f, hdg_f, nav, ship_class)
+                (_position_record, (time_ms, mmsi, ais_id, lat, lon, sog_f, cog_f, hdg_f, nav, ship_class))
             )
         if time_ms is None:
             self._untimed += 1
@@ -811,8 +812,9 @@ class NmeaDecoder:
         self._statics += 1
         if self.keep_records:
             self._records.append(
-                _static_record(
-                    time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length
+                (
+                    _static_record,
+                    (time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length),
                 )
             )
         if time_ms is None:
@@ -855,7 +857,7 @@ class NmeaDecoder:
             raise InputError(
                 "take_records needs NmeaDecoder(records=True): records are not kept otherwise"
             )
-        out = self._records
+        out = [make(*args) for make, args in self._records]
         self._records = []
         return out
 
