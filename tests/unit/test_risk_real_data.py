@@ -27,7 +27,7 @@ BOX = {"name": "lab", "bbox": [-118.5, 33.5, -117.9, 33.9], "timezone": "America
 
 @pytest.fixture(scope="module")
 def store(tmp_path_factory):
-    from service.worker import backfill
+    from service.backfill import backfill
 
     path = ais_corpus("simpleais") / "sample.ais"
     folder = tmp_path_factory.mktemp("risk_real")
