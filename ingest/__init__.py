@@ -1,4 +1,4 @@
-"""From raw AIS to per-minute snapshots of ships (METHOD.md §3-6).
+"""From raw AIS to per-minute snapshots of ships (docs/method.md §3-6).
 
 This package knows AIS, NMEA, CSV exports, sea areas, units and the search
 radius. It never imports ``service``, writes no store and imports no database

@@ -1,4 +1,4 @@
-"""Sea areas: named polygons in lon/lat, membership tests and engine coordinates (METHOD.md §3, §6).
+"""Sea areas: named polygons in lon/lat, membership tests and engine coordinates (docs/method.md §3, §6).
 
 An :class:`Area` is one or more polygons (each an exterior ring and optional
 holes, vertices as ``(lon, lat)`` degrees), a time zone for hour-of-day
@@ -8,7 +8,7 @@ aggregates, and a coordinate mode:
     ``x = lon``, ``y = lat`` (the thesis's choice).
 ``local``
     an azimuthal equidistant projection centred on the area's centroid (pyproj,
-    on the sphere of radius ``earth_radius_m`` of METHOD.md §3, so that
+    on the sphere of radius ``earth_radius_m`` of docs/method.md §3, so that
     distances agree with :func:`ingest.units.metres_to_degrees`), the metres
     then expressed in degrees with ``deg(L) = L / R * 180 / pi``.
 
@@ -302,7 +302,7 @@ class Area:
         return Transformer.from_crs(f"+proj=longlat +R={r!r} +no_defs", proj, always_xy=True)
 
     def to_xy(self, lon: npt.ArrayLike, lat: npt.ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """Engine coordinates ``(x_deg, y_deg)`` of lon/lat points in this area's mode (METHOD.md §3).
+        """Engine coordinates ``(x_deg, y_deg)`` of lon/lat points in this area's mode (docs/method.md §3).
 
         ``degrees``: ``x = lon``, ``y = lat``. ``local``: azimuthal equidistant
         metres from the centroid, expressed in degrees with ``deg()``.

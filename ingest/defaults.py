@@ -1,4 +1,4 @@
-"""Default parameters of the snapshot and the search radius, in one place (METHOD.md §9).
+"""Default parameters of the snapshot and the search radius, in one place (docs/method.md §9).
 
 The keyword defaults of :func:`ingest.radius.search_radii` and its batch
 form and the fields of :class:`ingest.snapshots.SnapshotParams` all come from

@@ -1,4 +1,4 @@
-"""Historical AIS exports (CSV, Parquet, compressed) into position and static frames (METHOD.md §5-6).
+"""Historical AIS exports (CSV, Parquet, compressed) into position and static frames (docs/method.md §5-6).
 
 Known formats, recognised by their header (:func:`detect_format`):
 
@@ -38,7 +38,7 @@ Rules
   :func:`ingest.records.validate_position_frame` says.
 * Times without a zone are UTC. A numeric time column (generic mapping) is
   unix seconds, or unix ms when above 1e11.
-* Duplicates: rows with the same MMSI, time and position (METHOD.md §5); the
+* Duplicates: rows with the same MMSI, time and position (docs/method.md §5); the
   first is kept and the others counted. In block reading, a duplicate is
   found within its block and against the previous block.
 * Class: ``TransceiverClass``/``transceiver``/``Type of mobile`` (``A``,

@@ -1,4 +1,4 @@
-"""NMEA 0183 AIVDM/AIVDO lines to position and static records (METHOD.md §5–6).
+"""NMEA 0183 AIVDM/AIVDO lines to position and static records (docs/method.md §5–6).
 
 Framing, time and validation are ours; the bits are pyais's: every payload is
 decoded with ``pyais.messages.MSG_CLASS[type].from_vector`` (the same
@@ -26,7 +26,7 @@ One line, in order:
 
 The time of a report is, in this order, the tag block's ``c:``, the leading
 epoch, the last ``$PGHP`` line (used once), the trailing USCG/AISHub unix
-time (only with ``trailing_epoch=True``: METHOD.md §6 does not list it, and
+time (only with ``trailing_epoch=True``: docs/method.md §6 does not list it, and
 in the USCG format it is the logger's receive time, often on a different
 clock from the station's; off by default), the receive time a live source
 passes to :meth:`NmeaDecoder.feed`, else none.
@@ -46,14 +46,14 @@ Message types come from pyais (types 28-63 have no decoder there: they are
 ``decode_error``; type 0, which pyais reads as a type 1 layout, is ignored as
 type 0). An empty payload is a ``malformed_sentence``.
 
-Duplicates (METHOD.md §5): the same payload (hence the same MMSI) within
+Duplicates (docs/method.md §5): the same payload (hence the same MMSI) within
 ``dedup_window_s`` of its first reception is one report, at the first
 reception's time; talker and channel do not matter. Messages without a time
 are never deduplicated (there is no window to compare against).
 
 Classes: ``A`` for types 1, 2, 3, 5 and 27 (27 is the long-range broadcast of
 Class A and Class B "SO" sets; it carries no class bit, and 27 reports are
-taken as A, whose nominal intervals METHOD.md §5 then applies), ``B`` for 18,
+taken as A, whose nominal intervals docs/method.md §5 then applies), ``B`` for 18,
 19 and 24. Type 27 sends SOG in whole knots (63 = not available) and COG in
 whole degrees (511 = not available); both are mapped to NaN before
 :func:`ingest.records.check_position`.

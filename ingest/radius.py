@@ -1,4 +1,4 @@
-"""The search radius of each ship in one snapshot (METHOD.md §4, thesis Eq. 25-26).
+"""The search radius of each ship in one snapshot (docs/method.md §4, thesis Eq. 25-26).
 
 .. math::
 
@@ -229,7 +229,7 @@ def search_radii(
     sog_knots : array_like, shape (n,)
         Speed over ground in knots; NaN means unknown.
     interval_s : array_like, shape (n,)
-        Mean report interval in seconds (METHOD.md §5); NaN means unknown.
+        Mean report interval in seconds (docs/method.md §5); NaN means unknown.
     length_m : array_like, shape (n,)
         Ship length (AIS ``to_bow + to_stern``) in metres; NaN or 0 means unknown.
     coeff : float, optional

@@ -1,4 +1,4 @@
-"""Validation of position reports and the counting of everything rejected (METHOD.md §6).
+"""Validation of position reports and the counting of everything rejected (docs/method.md §6).
 
 One vocabulary of reject reasons serves every input (NMEA lines, CSV and
 Parquet rows): :class:`Reason`. Nothing is dropped silently: whatever is not

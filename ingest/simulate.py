@@ -7,7 +7,7 @@ crossings), and ships at anchor or moored. Ships leave the area at the end of
 their lane and are replaced by new ones entering it, so the area holds about
 ``ships`` ships at any time.
 
-Reporting follows the nominal rates of ITU-R M.1371 (METHOD.md §5):
+Reporting follows the nominal rates of ITU-R M.1371 (docs/method.md §5):
 
 =========================================  ==============
 Class A, anchored or moored, SOG <= 3 kn   180 s
@@ -82,7 +82,7 @@ _DESTINATIONS = ("MESSINA", "GIOIA TAURO", "PIRAEUS", "GENOVA", "VALLETTA", "NAP
 
 
 def itu_interval_s(ship_class: str, sog_knots: float, nav_status: int) -> float:
-    """Nominal report interval of ITU-R M.1371 as METHOD.md §5 states it.
+    """Nominal report interval of ITU-R M.1371 as docs/method.md §5 states it.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""The per-minute snapshot: which ships are in an area in a minute, and their radii (METHOD.md §4-6).
+"""The per-minute snapshot: which ships are in an area in a minute, and their radii (docs/method.md §4-6).
 
 :func:`build_snapshots` turns position and static frames into
 ``SNAPSHOT_COLUMNS`` rows, one per ship of each (area, minute) with at least
@@ -8,7 +8,7 @@ are over areas and over distinct snapshot sizes), and causal, so the live
 worker (one minute at a time, with :func:`history_ms` of positions kept) and
 a batch backfill (many minutes at once) give the same numbers.
 
-The rules (METHOD.md §6):
+The rules (docs/method.md §6):
 
 * minutes are UTC, ``[m, m + 60 s)``, named by their start;
 * a ship is in area ``A`` in minute ``m`` when it has a valid report in the
@@ -24,8 +24,8 @@ The rules (METHOD.md §6):
 * ``x_deg``/``y_deg`` from :meth:`ingest.areas.Area.to_xy` (the area's mode),
   radii from :func:`ingest.radius.radius_terms_batch`.
 
-Choices where METHOD.md is silent
----------------------------------
+Choices where the thesis is silent
+----------------------------------
 * A position with no area is outside every area: it never makes a row, but
   it still counts for the ship's report interval (§5: "whatever area").
 * A ship inside two overlapping areas is a ship of both.
@@ -60,7 +60,7 @@ IntArray = npt.NDArray[np.int64]
 
 @dataclass(frozen=True)
 class SnapshotParams:
-    """Parameters of the snapshot and its radii (defaults of METHOD.md §9, :mod:`ingest.defaults`).
+    """Parameters of the snapshot and its radii (defaults of docs/method.md §9, :mod:`ingest.defaults`).
 
     Attributes
     ----------

@@ -22,7 +22,7 @@ Options can be given as keyword arguments of :func:`open_source` or in the
 spec's query string (``tcp://feed:5631?silence_timeout_s=20``, the query wins).
 
 ``live`` says whether ``receive_time_ms`` is a usable report time for lines
-that carry none (METHOD.md §6: "for a live source, the receive time"). It is
+that carry none (docs/method.md §6: "for a live source, the receive time"). It is
 ``True`` for stdin, tail, TCP, UDP and replay, and ``False`` for files, whose
 lines were received long before they are read: a bare NMEA file has no time.
 

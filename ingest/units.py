@@ -1,4 +1,4 @@
-"""Units of METHOD.md §3: metres and knots expressed in degrees (Eq. 24).
+"""Units of docs/method.md §3: metres and knots expressed in degrees (Eq. 24).
 
 The Earth is a sphere of radius ``EARTH_RADIUS_M``; one degree of longitude is
 taken equal to one degree of latitude (the thesis's small-area approximation).
@@ -20,7 +20,7 @@ import numpy as np
 import numpy.typing as npt
 
 EARTH_RADIUS_M: float = 6_371_000.0
-"""Mean Earth radius in metres (METHOD.md §9)."""
+"""Mean Earth radius in metres (docs/method.md §9)."""
 
 METRES_PER_NAUTICAL_MILE: float = 1852.0
 SECONDS_PER_HOUR: float = 3600.0

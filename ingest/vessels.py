@@ -1,4 +1,4 @@
-"""Per-ship state over time: the report interval ``t`` and the latest static data (METHOD.md §5, §6).
+"""Per-ship state over time: the report interval ``t`` and the latest static data (docs/method.md §5, §6).
 
 Both are *causal*: a question asked "at time ``E``" uses only reports before
 ``E`` (positions) or at or before ``E`` (statics), so a live worker that keeps
@@ -11,8 +11,8 @@ stable sort so that ties keep the order received) and answers many
 ``(mmsi, time)`` questions with :func:`numpy.searchsorted` on a combined
 ``(ship, time)`` key and prefix sums.
 
-Choices where METHOD.md is silent
----------------------------------
+Choices where the thesis is silent
+----------------------------------
 * A gap counts when both its reports have timestamps in the window
   ``[E - interval_window_s, E)``; a gap is used when ``0 < gap <= max_gap_s``
   (equal timestamps give no gap; a gap of exactly ``max_gap_s`` is kept).
@@ -23,7 +23,7 @@ Choices where METHOD.md is silent
   Class B 30 s (its moving rate). Such a ship has ``r = 0`` anyway (unknown
   speed), so the choice only shows in the stored ``interval_s``.
   A report with no class (neither "A" nor "B") is treated as Class A.
-* Length (METHOD.md §6): the most recent *length report* at or before ``E``:
+* Length (docs/method.md §6): the most recent *length report* at or before ``E``:
   a static with a length, or one that sends dimensions (``to_bow`` and
   ``to_stern``) even if they are 0, which then means "unknown" and does
   replace an older length. A static that carries no dimensions at all (a
@@ -52,7 +52,7 @@ MOORED_NAV_STATUS = (1, 5)
 def nominal_interval_s(
     ship_class: npt.ArrayLike, sog_knots: npt.ArrayLike, nav_status: npt.ArrayLike
 ) -> FloatArray:
-    """Nominal reporting interval of ITU-R M.1371 (METHOD.md §5), vectorised.
+    """Nominal reporting interval of ITU-R M.1371 (docs/method.md §5), vectorised.
 
     Parameters
     ----------
@@ -182,7 +182,7 @@ class PositionHistory:
         max_gap_s: float = 600.0,
         fallback: bool = True,
     ) -> FloatArray:
-        """Mean report interval ``t`` of each ship at each time (METHOD.md §5).
+        """Mean report interval ``t`` of each ship at each time (docs/method.md §5).
 
         Parameters
         ----------

@@ -1,4 +1,4 @@
-"""Monthly, hour-of-day and daily aggregates of the per-minute index (METHOD.md §8).
+"""Monthly, hour-of-day and daily aggregates of the per-minute index (docs/method.md §8).
 
 All aggregates run in SQL over the ``minutes`` table (SQLite or PostgreSQL),
 grouping on the stored ``local_month`` / ``local_date`` / ``local_hour``
@@ -82,7 +82,7 @@ class HourFirst:
 
 
 def ln0(value: float | None) -> float:
-    """``ln(value)`` for ``value > 0``, else ``0`` (METHOD.md §2, thesis footnote 9): :func:`ln_deci`."""
+    """``ln(value)`` for ``value > 0``, else ``0`` (docs/method.md §2, thesis footnote 9): :func:`ln_deci`."""
     return 0.0 if value is None else ln_deci(value)
 
 

@@ -149,7 +149,7 @@ def read_nmea_logs(
     """Positions, statics and per-minute ingest counters of all NMEA logs, through ONE decoder.
 
     The logs are merged in time order into one decoder, so that a report heard by several
-    stations (one log each) counts once (METHOD.md §5): they cannot be decoded apart.
+    stations (one log each) counts once (docs/method.md §5): they cannot be decoded apart.
     ``source`` names them in ``ingest_stats`` (default :func:`nmea_source`).
     """
     source = nmea_source(nmea) if source is None else source

@@ -11,7 +11,7 @@ Ingest: one task per input file
     (:func:`read_export_task`). The NMEA logs are the exception: all of them
     go through ONE decoder, merged in time order, so that a report heard by
     two stations (one log each) is recognised as a duplicate and counts once
-    (METHOD.md §5); decoded apart they would count it twice. So all NMEA logs
+    (docs/method.md §5); decoded apart they would count it twice. So all NMEA logs
     of a run are one task (:func:`read_nmea_task`). The client merges the
     parts in the order the single-process backfill reads them (the exports
     as given, then the NMEA logs), so ties in time break the same way.
@@ -170,7 +170,7 @@ def read_nmea_task(paths: Sequence[str], source: str, settings: Settings, keep_r
     """Decode ALL NMEA logs of a run on one worker, merged in time order through one decoder.
 
     They stay one task on purpose: a report heard by two stations (one log each) is a
-    duplicate only when both lines meet in the same decoder (METHOD.md §5), so decoding the
+    duplicate only when both lines meet in the same decoder (docs/method.md §5), so decoding the
     logs in separate tasks would count it twice (see :func:`service.backfill.read_nmea_logs`).
 
     Parameters

@@ -1,4 +1,4 @@
-"""The DECI engine: differential entropy of each point's neighbourhood (METHOD.md §1-2).
+"""The DECI engine: differential entropy of each point's neighbourhood (docs/method.md §1-2).
 
 For a 2-D point cloud where point ``i`` has its own search radius ``r_i``:
 
@@ -302,7 +302,7 @@ def _resolved_det(
     be told from zero at double precision: such a neighbourhood is collinear
     as far as the data can say (two ships at one spot plus a third, for
     example, whose exact determinant is 0 but whose rounded one is ±1e-35),
-    and METHOD.md §1 gives collinear neighbourhoods ``h = 0``. Without this,
+    and docs/method.md §1 gives collinear neighbourhoods ``h = 0``. Without this,
     rounding noise of 1e-19 would become a deci of 1e18.
     """
     gamma = 2.0 * (kl + 4.0) * np.finfo(np.float64).eps / (kl - 1.0)

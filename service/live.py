@@ -468,7 +468,7 @@ def source_lines(spec: str, settings: Settings, stop: threading.Event, *, speed:
     component.append(f"source:{name}")
 
     def lines() -> Iterator[tuple[str, int | None]]:
-        # A file's receive time is not a report time (METHOD.md §6): only live sources stamp lines.
+        # A file's receive time is not a report time (docs/method.md §6): only live sources stamp lines.
         live = bool(getattr(source, "live", True))
         done = threading.Event()
 

@@ -1,7 +1,7 @@
 """The monthly (and yearly) report job: numbers, charts and one self-contained HTML page.
 
 A report covers one area and a period of whole calendar months in the area's
-time zone (one month, or a year). Its numbers are the aggregates of METHOD.md
+time zone (one month, or a year). Its numbers are the aggregates of docs/method.md
 §8 over the per-minute ``ln_deci`` of the minutes that exist:
 
 * the thesis's Table 10 row of each month (max, min, mean ``ln_deci`` and the
@@ -216,7 +216,7 @@ def _local(minutes: pd.Series, timezone: str) -> pd.Series:
 
 
 def aggregate_minutes(frame: pd.DataFrame, timezone: str) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
-    """Table 10, Figure 20 and Figure 22 of METHOD.md §8 from per-minute rows, with pandas.
+    """Table 10, Figure 20 and Figure 22 of docs/method.md §8 from per-minute rows, with pandas.
 
     Parameters
     ----------
@@ -264,7 +264,7 @@ def data_from_rows(
     ships: pd.DataFrame | None = None,
     ingest_stats: pd.DataFrame | None = None,
 ) -> ReportData:
-    """A report's data from stored rows, aggregated with pandas (METHOD.md §8).
+    """A report's data from stored rows, aggregated with pandas (docs/method.md §8).
 
     Parameters
     ----------

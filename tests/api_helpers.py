@@ -7,7 +7,7 @@
   SQLAlchemy Core, computing ``local_month``/``local_date``/``local_hour``
   with :mod:`zoneinfo` (independently of the store's own code).
 * ``pandas_monthly`` / ``pandas_hourly`` / ``pandas_daily`` restate
-  METHOD.md §8 in pandas from the UTC minute and the area's time zone;
+  docs/method.md §8 in pandas from the UTC minute and the area's time zone;
   :func:`compare_aggregates` checks :mod:`service.aggregates` against them
   on any store (a URL and an area), simulated or filled by the pipeline.
 """
@@ -209,7 +209,7 @@ def fill_store(
     return engine
 
 
-# --------------------------------------------------------------------------- pandas references (METHOD.md §8)
+# --------------------------------------------------------------------------- pandas references (docs/method.md §8)
 
 
 def _local(frame: pd.DataFrame, tz: str) -> pd.DataFrame:

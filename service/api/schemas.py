@@ -2,7 +2,7 @@
 
 Times are ISO 8601 strings in UTC with an explicit ``+00:00`` offset; a
 minute is named by its start. ``ln_deci`` is ``ln(DECI)`` (natural log), or
-``0`` when ``DECI`` is ``0`` (METHOD.md §2).
+``0`` when ``DECI`` is ``0`` (docs/method.md §2).
 """
 
 from __future__ import annotations
@@ -108,7 +108,7 @@ class ShipOut(_Model):
     sog_knots: float | None = Field(description="speed over ground, knots (null: not available)")
     ship_class: str | None = Field(description="AIS class A or B")
     length_m: float | None = Field(description="length (to_bow + to_stern), metres; null: unknown")
-    interval_s: float | None = Field(description="mean report interval t, seconds (METHOD.md §5)")
+    interval_s: float | None = Field(description="mean report interval t, seconds (docs/method.md §5)")
     d_min_deg: float | None = Field(description="distance to the nearest other ship, degrees (floored)")
     radius_deg: float | None = Field(description="search radius r, degrees (0: not moving or unknown; null: infinite)")
     k: int = Field(description="neighbourhood size")

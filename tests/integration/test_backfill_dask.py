@@ -107,7 +107,7 @@ def write_edge_export(folder: Path) -> Path:
 
     One is in the Solent every 20 s from 23:50 to 00:10 and its only length arrives at 00:00:00
     exactly. A minute's length is the latest length report at or before the minute's end
-    (METHOD.md §6), so the minute 23:59 already has it: the partition of January 30 must see
+    (docs/method.md §6), so the minute 23:59 already has it: the partition of January 30 must see
     that static of January 31, 00:00:00.
 
     The other reports every 12 s just west of the area from 23:52:00 to 23:59:48, then inside it

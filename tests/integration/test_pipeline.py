@@ -1,7 +1,7 @@
 """The pipeline end to end: real and simulated AIS -> snapshots -> engine -> SQLite + Parquet.
 
 DECI is recomputed here from the stored per-ship rows with a plain loop per
-ship (an implementation of METHOD.md §1-2 written in this file), and the
+ship (an implementation of docs/method.md §1-2 written in this file), and the
 live worker fed a file in time order must write exactly what the backfill
 of the same file writes. The tests that take ``new_store_url`` run twice: on
 SQLite and on a real PostgreSQL server (tests.pgserver).
@@ -72,7 +72,7 @@ def write_config(tmp: Path, *, default_length_m: float = 0.0, areas: str | None 
 
 
 def loop_deci(x: np.ndarray, y: np.ndarray, r: np.ndarray) -> float:
-    """DECI of one snapshot, one point at a time (METHOD.md §1-2)."""
+    """DECI of one snapshot, one point at a time (docs/method.md §1-2)."""
     total = 0.0
     for i in range(len(x)):
         if r[i] <= 0:

@@ -1,4 +1,4 @@
-"""SQL aggregates (service.aggregates) against the pandas restatement of METHOD.md §8."""
+"""SQL aggregates (service.aggregates) against the pandas restatement of docs/method.md §8."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Every endpoint against a store the pipeline filled from real AIS (stonesoup_solent, simpleais).
 
-Values are checked against pandas on the stored rows and against METHOD.md §2 (DECI = mean of the
+Values are checked against pandas on the stored rows and against docs/method.md §2 (DECI = mean of the
 ships' deci; n_moving = ships with r > 0), never against numbers printed by the API.
 """
 

@@ -1,4 +1,4 @@
-"""service.engine against METHOD.md §1-2: hand-computed cases, precision, bad input, references.
+"""service.engine against docs/method.md §1-2: hand-computed cases, precision, bad input, references.
 
 Every expected number here is computed in the test itself: by hand with
 ``fractions.Fraction`` (exact covariances), with ``mpmath`` at 50 digits (the
@@ -36,7 +36,7 @@ def exact_cov(points: list[tuple[float, float]]) -> tuple[Fraction, Fraction, Fr
 
 
 def h_of(points: list[tuple[float, float]]) -> float:
-    """h of one neighbourhood by METHOD.md §1, from the exact covariance."""
+    """h of one neighbourhood by docs/method.md §1, from the exact covariance."""
     if len(points) < 2:
         return 0.0
     cxx, cyy, cxy = exact_cov(points)

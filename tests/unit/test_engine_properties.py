@@ -136,7 +136,7 @@ def test_rotation_leaves_every_deci_unchanged(cloud, angle):
 )
 def test_collinear_clouds_stay_at_zero_after_rotation_and_translation(steps, angle, shift):
     # Points on a line through the origin, then turned and moved: exactly collinear before,
-    # collinear up to rounding after. Both must give h = 0 for every point (METHOD.md §1).
+    # collinear up to rounding after. Both must give h = 0 for every point (docs/method.md §1).
     t = np.asarray(steps, dtype=float) / 7.0
     line = np.column_stack((t, 0.5 * t))
     c, s = math.cos(angle), math.sin(angle)

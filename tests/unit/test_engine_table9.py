@@ -1,7 +1,7 @@
 """The thesis's Table 9: DECI of 100 uniform points in a 500 x 500 box over radii 10...70 and inf.
 
 The thesis reports one random cloud, so only the statistics can be matched
-(METHOD.md §2). 1000 clouds are drawn with a seeded generator and computed in
+(docs/method.md §2). 1000 clouds are drawn with a seeded generator and computed in
 one :func:`compute_deci_batch` call (one snapshot per cloud and radius).
 
 Plausibility test for the thesis's single-cloud values: for each radius, the

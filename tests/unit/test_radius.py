@@ -1,4 +1,4 @@
-"""ingest.radius.search_radii: Eq. 25-26 with the floors and unknowns of METHOD.md §4."""
+"""ingest.radius.search_radii: Eq. 25-26 with the floors and unknowns of docs/method.md §4."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ R_EARTH = 6_371_000.0
 
 
 def deg(metres: float) -> float:
-    """METHOD.md §3, written out here independently of ingest.units."""
+    """docs/method.md §3, written out here independently of ingest.units."""
     return metres / R_EARTH * 180.0 / math.pi
 
 

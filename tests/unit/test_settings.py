@@ -10,7 +10,7 @@ import pytest
 from ingest.errors import ConfigError
 from service.settings import DEFAULT_CONFIG, Settings, load_settings
 
-# METHOD.md §9, row by row: (section, key) in config/default.toml -> the default.
+# docs/method.md §9, row by row: (section, key) in config/default.toml -> the default.
 # The covariance divisor (k - 1) is fixed by the method and has no key.
 METHOD_DEFAULTS = {
     ("engine", "earth_radius_m"): 6_371_000.0,

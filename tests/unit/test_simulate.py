@@ -68,7 +68,7 @@ def decode_all(lines: list[tuple[int, str]]) -> list[dict]:
 
 
 def expected_interval_s(ship_class: str, sog: float, status: int | None) -> float:
-    """ITU-R M.1371 nominal rates as METHOD.md §5 states them (written out here on purpose)."""
+    """ITU-R M.1371 nominal rates as docs/method.md §5 states them (written out here on purpose)."""
     if ship_class == "B":
         return 30.0 if sog > 2 else 180.0
     if status in (1, 5) and sog <= 3:

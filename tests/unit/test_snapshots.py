@@ -1,4 +1,4 @@
-"""The per-minute snapshot builder (METHOD.md §6) on hand-made positions."""
+"""The per-minute snapshot builder (docs/method.md §6) on hand-made positions."""
 
 from __future__ import annotations
 

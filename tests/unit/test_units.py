@@ -1,4 +1,4 @@
-"""ingest.units: metres and knots to degrees on a sphere of radius 6 371 000 m (METHOD.md §3)."""
+"""ingest.units: metres and knots to degrees on a sphere of radius 6 371 000 m (docs/method.md §3)."""
 
 from __future__ import annotations
 

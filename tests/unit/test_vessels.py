@@ -1,4 +1,4 @@
-"""The report-interval tracker and the static lookup (METHOD.md §5-6) on hand-made sequences."""
+"""The report-interval tracker and the static lookup (docs/method.md §5-6) on hand-made sequences."""
 
 from __future__ import annotations
 
@@ -153,7 +153,7 @@ def test_queries_before_the_first_row_find_nothing() -> None:
 
 
 def test_a_later_static_with_zero_dimensions_makes_the_length_unknown() -> None:
-    """METHOD.md §6: the most recent static report gives the length; 0 means unknown."""
+    """docs/method.md §6: the most recent static report gives the length; 0 means unknown."""
     statics = pd.DataFrame({
         "time_ms": [1_000, 2_000, 3_000, 4_000],
         "mmsi": [211111111, 211111111, 222222222, 222222222],

@@ -1,4 +1,4 @@
-"""Aggregates of METHOD.md §8: ``/monthly`` (Table 10), ``/hourly`` (Figure 20), ``/daily`` (Figure 22).
+"""Aggregates of docs/method.md §8: ``/monthly`` (Table 10), ``/hourly`` (Figure 20), ``/daily`` (Figure 22).
 
 Computed in SQL by :mod:`service.aggregates` (through the store's
 :class:`~service.store.read.Reader`) and cached until the store is

@@ -19,7 +19,7 @@
   var STALE_AFTER_S = 2 * MINUTE_S;
   var AGG_REFRESH_MS = 10 * 60 * 1000;
   var OVERVIEW_REFRESH_MS = 15 * 1000;
-  var M_PER_DEG = 6371000 * Math.PI / 180;   // METHOD.md §3: sphere of 6 371 km
+  var M_PER_DEG = 6371000 * Math.PI / 180;   // docs/method.md §3: sphere of 6 371 km
   var M_PER_NM = 1852;
   var LEVELS = { normal: "●", elevated: "▲", high: "◆", unknown: "?" };
   var LEVEL_RANK = { high: 0, elevated: 1, normal: 2, unknown: 3 };
