@@ -36,6 +36,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from collections.abc import Mapping, Sequence
 from contextlib import AbstractContextManager
 from datetime import datetime
 from typing import TYPE_CHECKING, Any, Literal
@@ -60,7 +61,9 @@ from service.store.schema import (
 from service.store.sql import SqlStore
 
 if TYPE_CHECKING:
+    from service.risk.alerts import AlertEvent, Episode
     from service.settings import Settings
+    from service.store.alerts import SqlOutbox
 
 __all__ = ["SCHEMA_VERSION", "TIMEZONES_KEY", "Store", "StoreError", "local_time_columns", "open_store"]
 
@@ -300,6 +303,48 @@ class Store:
         except StoreError:
             self.sql.reset()
             raise
+
+    # ------------------------------------------------------------------ alerts
+
+    def record_alert_changes(
+        self,
+        episodes: Sequence[Episode],
+        events: Sequence[AlertEvent],
+        outbox_rows: Sequence[tuple[str, str, bytes]],
+        state_json: str | Mapping[str, Any],
+    ) -> None:
+        """Upsert ``alerts``, add ``alert_events`` and ``webhook_outbox`` rows (duplicates skipped) and
+        save the alert state, in one transaction (:meth:`service.store.alerts.AlertStore.record_alert_changes`)."""
+        try:
+            with self._sql_guard("writing alerts"):
+                self.sql.alerts.record_alert_changes(episodes, events, outbox_rows, state_json)
+        except StoreError:
+            self.sql.reset()
+            raise
+
+    def alert_state(self) -> dict[str, Any] | None:
+        """The saved alert engine state, ``None`` when none was saved."""
+        with self._sql_guard("reading the alert state"):
+            return self.sql.alerts.alert_state()
+
+    def open_alerts(self, area: str | None = None) -> list[Episode]:
+        """The stored open alert episodes (of ``area`` when given)."""
+        with self._sql_guard("reading open alerts"):
+            return self.sql.alerts.open_alerts(area)
+
+    def latest_alerts(self) -> list[Episode]:
+        """The latest stored episode of every area and rule, and every open one."""
+        with self._sql_guard("reading alerts"):
+            return self.sql.alerts.latest_alerts()
+
+    def newest_minute_ms(self, area: str, before_ms: int | None = None) -> int | None:
+        """The newest stored minute of ``area`` (before ``before_ms`` when given; epoch ms), ``None`` when none."""
+        with self._sql_guard("reading the newest minute"):
+            return self.sql.alerts.newest_minute_ms(area, before_ms)
+
+    def outbox(self) -> SqlOutbox:
+        """The webhook outbox (thread-safe; its calls raise the driver's errors, which the deliverer counts)."""
+        return self.sql.outbox()
 
     # ------------------------------------------------------------------ lifetime
 

@@ -26,7 +26,7 @@ import json
 from collections.abc import Iterable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -51,6 +51,9 @@ from service.settings import redact_url
 from service.store import schema
 from service.store.engines import BUSY_TIMEOUT_MS, check_url, engine_for, release
 from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, WRITES_KEY, utc_timestamp
+
+if TYPE_CHECKING:
+    from service.store.alerts import AlertStore, SqlOutbox
 
 __all__ = ["BATCH_ROWS", "BUSY_TIMEOUT_MS", "WRITES_KEY", "SqlStore", "run_key"]
 
@@ -103,6 +106,7 @@ class SqlStore:
             self._insert = postgresql.insert  # type: ignore[assignment]
         self.engine = engine_for(url, busy_timeout_s=busy_timeout_s)
         self._released = False
+        self._alerts: AlertStore | None = None
         self._upserts = {name: self._compile_upsert(table) for name, table in _TABLES.items()}
         # ``deci_meta.writes`` counts committed writes: readers (the API's cache) watch one row
         # instead of scanning tables, and an upsert that rewrites existing rows still moves it.
@@ -371,6 +375,23 @@ class SqlStore:
         )
         with self._writer() as conn, conn.begin():
             conn.execute(stmt)
+
+    # ------------------------------------------------------------------ alerts
+
+    @property
+    def alerts(self) -> AlertStore:
+        """The alert tables and their writer (:class:`service.store.alerts.AlertStore`), on this engine."""
+        if self._alerts is None:
+            from service.store.alerts import AlertStore
+
+            self._alerts = AlertStore(self.engine)
+        return self._alerts
+
+    def outbox(self) -> SqlOutbox:
+        """The webhook outbox on this engine (:class:`service.store.alerts.SqlOutbox`)."""
+        from service.store.alerts import SqlOutbox
+
+        return SqlOutbox(self.engine)
 
     def reset(self) -> None:
         """Drop the pooled connections (after a fault: a connection opened while the file was
