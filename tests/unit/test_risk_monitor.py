@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import sqlite3
 import time
 from pathlib import Path
 from typing import Any
@@ -13,6 +14,7 @@ import pandas as pd
 import pytest
 import sqlalchemy as sa
 
+from ingest.errors import StoreError
 from ingest.units import MINUTE_MS
 from service.risk.context import ContextParams, minute_context
 from service.risk.monitor import RiskMonitor
@@ -44,11 +46,14 @@ def make_settings(
     context: dict[str, Any] | None = None,
     alerts: dict[str, Any] | None = None,
     database_url: str | None = None,
+    busy_timeout_s: float | None = None,
 ) -> Settings:
     """A config file with two areas, ``rules`` and ``webhooks``, its store under ``folder/var``."""
     folder.mkdir(parents=True, exist_ok=True)
     url = database_url or f"sqlite:///{folder / 'var' / 'deci.sqlite'}"
-    lines = ["[store]", f"data_dir = {_toml(str(folder / 'var'))}", f"database_url = {_toml(url)}", ""]
+    lines = ["[store]", f"data_dir = {_toml(str(folder / 'var'))}", f"database_url = {_toml(url)}"]
+    lines += [] if busy_timeout_s is None else [f"busy_timeout_s = {busy_timeout_s}"]
+    lines += [""]
     lines += ["[context]", *(f"{k} = {_toml(v)}" for k, v in (context or {}).items()), ""]
     lines += ["[alerts]", *(f"{k} = {_toml(v)}" for k, v in (alerts or {}).items()), ""]
     for rule in rules:
@@ -375,6 +380,32 @@ def test_observing_the_same_minutes_again_changes_nothing(tmp_path):
         assert again.observe(frame, None, until=T0 + 60 * MIN) == []
         assert alert_rows(store) == before
         assert again.counters.snapshot()["ignored"] == len(frame)
+
+
+def test_a_store_error_loses_nothing_and_the_next_call_catches_up(tmp_path):
+    settings = make_settings(tmp_path, [RULE_HOT], busy_timeout_s=0.2)
+    offsets, values, ships = hand_made()
+    frame = minutes_df("messina", [T0 + m * MIN for m in offsets], values, ships)
+    with open_store(settings) as store:
+        monitor = RiskMonitor(settings, store, deliver=False).start()
+        for m in range(61):
+            rows = frame.loc[frame["minute"] == pd.Timestamp(T0 + m * MIN, unit="ms", tz="UTC")]
+            store.write(rows, ships_df(rows))
+            if m in (4, 5):  # the opening and the peak: another connection holds the write lock
+                other = sqlite3.connect(tmp_path / "var" / "deci.sqlite", isolation_level=None)
+                other.execute("BEGIN IMMEDIATE")
+                try:
+                    with pytest.raises(StoreError) as info:
+                        monitor.observe(rows, ships_df(rows), until=T0 + (m + 1) * MIN)
+                    assert info.value.kind == "locked"
+                finally:
+                    other.execute("ROLLBACK")
+                    other.close()
+                continue  # the caller gives up on this minute: the next call evaluates it from the store
+            monitor.observe(rows, ships_df(rows), until=T0 + (m + 1) * MIN)
+        assert events_of(store) == EXPECTED_EVENTS
+        assert episodes_of(store) == EXPECTED_EPISODES
+        assert monitor.counters.snapshot()["store_errors"] == 2
 
 
 def test_a_bad_batch_is_logged_and_counted_not_raised(tmp_path, caplog):
