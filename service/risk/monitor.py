@@ -422,6 +422,8 @@ class RiskMonitor:
             old = rows["minute_ms"].to_numpy() <= last
             if old.any():
                 self._count(ignored=int(old.sum()))
+                log.info("%d minute(s) of %s at or before its last evaluated minute %s: not evaluated again",
+                         int(old.sum()), area, pd.Timestamp(last, unit="ms", tz="UTC").isoformat())
                 rows = rows.loc[~old]
         if rows.empty:
             return []
