@@ -42,6 +42,7 @@ from ingest.units import MINUTE_MS, floor_minute_ms
 from service.compute import position_noise_deg
 from service.pipeline import Pipeline, export_mapping, export_stats, input_kind, stats_frame
 from service.progress import Progress
+from service.risk.monitor import RiskMonitor
 from service.settings import Settings
 from service.store import Store, StoreError
 from service.store.schema import STATS_COLUMNS
@@ -69,6 +70,8 @@ class BackfillReport:
     months_skipped: int = 0
     skipped: list[str] = field(default_factory=list)
     minutes: int = 0
+    alert_events: int = 0
+    """Alert state changes (opened, peak, closed) the run's minutes caused (docs/method.md §10)."""
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
     """Seconds spent reading, building snapshots, in the engine and writing the stores."""
@@ -313,6 +316,8 @@ class BackfillRun:
         The range of minutes (unix ms), as given.
     on_month : callable, optional
         Called with each written month's bounds (ms) after its checkpoint (in the writer thread).
+    monitor : RiskMonitor, optional
+        Evaluates context and alert rules on each month once written (the live worker's rules).
     """
 
     pipeline: Pipeline
@@ -323,6 +328,7 @@ class BackfillRun:
     start_ms: int | None = None
     end_ms: int | None = None
     on_month: Callable[[int, int], None] | None = None
+    monitor: RiskMonitor | None = None
     _writer: ThreadPoolExecutor | None = field(default=None, init=False, repr=False)
     _pending: Future[None] | None = field(default=None, init=False, repr=False)
 
@@ -330,12 +336,13 @@ class BackfillRun:
     def resume(
         cls, pipeline: Pipeline, files: Sequence[Path], report: BackfillReport, *,
         start_ms: int | None = None, end_ms: int | None = None, on_month: Callable[[int, int], None] | None = None,
+        monitor: RiskMonitor | None = None,
     ) -> BackfillRun:
         """The run of ``files`` over ``[start_ms, end_ms)``, with the months its checkpoint lists as done."""
         run_id = backfill_run_id(files, pipeline, start_ms, end_ms)
         _, state = pipeline.store.get_checkpoint(run_id, ALL_AREAS)
         return cls(pipeline, list(files), run_id, set(state.get("months", [])), report,
-                   start_ms=start_ms, end_ms=end_ms, on_month=on_month)
+                   start_ms=start_ms, end_ms=end_ms, on_month=on_month, monitor=monitor)
 
     @property
     def store(self) -> Store:
@@ -353,6 +360,9 @@ class BackfillRun:
         """Write one month's rows to both stores, then checkpoint it as done (its label added to ``done``)."""
         t_store = time.perf_counter()
         self.store.write(minutes, ships, stats)
+        if self.monitor is not None:  # before the checkpoint: a month is done once its alerts are too
+            events = self.monitor.observe(minutes, ships, until=m1, areas=[a.name for a in self.pipeline.areas])
+            self.report.alert_events += len(events)
         self.report.timings["store_s"] = self.report.timings.get("store_s", 0.0) + time.perf_counter() - t_store
         self.done.add(month_label(m0))
         self.store.set_checkpoint(
@@ -426,6 +436,7 @@ def backfill(
     progress: bool = True,
     store: Store | None = None,
     on_month: Callable[[int, int], None] | None = None,
+    deliver_alerts: bool = False,
 ) -> BackfillReport:
     """Files -> snapshots -> batch engine -> both stores, a month at a time, resumable.
 
@@ -444,6 +455,9 @@ def backfill(
         Write here instead of the settings' store (left open).
     on_month : callable, optional
         Called with each written month's bounds (ms) after its checkpoint.
+    deliver_alerts : bool
+        Send the alert episodes found to the configured webhooks. Off by default: they are
+        stored (``alerts``, ``alert_events``) but a backfill of the past notifies nobody.
 
     Returns
     -------
@@ -468,8 +482,10 @@ def backfill(
             if positions.empty:
                 log.warning("backfill: the inputs hold no timed position report")
                 return report
-            run = BackfillRun.resume(pipeline, files, report, start_ms=start_ms, end_ms=end_ms, on_month=on_month)
-            _compute_months(run, positions, statics, stats, progress=progress)
+            with RiskMonitor(settings, pipeline.store, deliver=deliver_alerts).start() as monitor:
+                run = BackfillRun.resume(pipeline, files, report, start_ms=start_ms, end_ms=end_ms,
+                                         on_month=on_month, monitor=monitor)
+                _compute_months(run, positions, statics, stats, progress=progress)
             return report
     finally:
         rejects.close()

@@ -98,6 +98,7 @@ from service.backfill import (
 from service.compute import compute_minutes, position_noise_deg
 from service.pipeline import Pipeline, export_mapping
 from service.progress import Progress
+from service.risk.monitor import RiskMonitor
 from service.settings import Settings
 from service.store import Store
 from service.store.schema import MINUTE_INPUT_COLUMNS, SHIP_COLUMNS
@@ -457,6 +458,7 @@ def backfill_distributed(
     progress: bool = True,
     store: Store | None = None,
     on_month: Callable[[int, int], None] | None = None,
+    deliver_alerts: bool = False,
 ) -> BackfillReport:
     """:func:`service.backfill.backfill` with the reading and computing on a Dask cluster.
 
@@ -482,6 +484,8 @@ def backfill_distributed(
         Write here instead of the settings' store (left open).
     on_month : callable, optional
         Called with each written month's bounds (ms) after its checkpoint.
+    deliver_alerts : bool
+        Send the alert episodes found to the configured webhooks (as :func:`service.backfill.backfill`).
 
     Returns
     -------
@@ -519,10 +523,12 @@ def backfill_distributed(
             if positions.empty:
                 log.warning("backfill: the inputs hold no timed position report")
                 return report
-            run = BackfillRun.resume(pipeline, files, report, start_ms=start_ms, end_ms=end_ms, on_month=on_month)
-            t_compute = time.perf_counter()
-            _compute_and_write(client, run, positions, statics, stats, progress=progress)
-            report.timings["compute_s"] = time.perf_counter() - t_compute
+            with RiskMonitor(settings, pipeline.store, deliver=deliver_alerts).start() as monitor:
+                run = BackfillRun.resume(pipeline, files, report, start_ms=start_ms, end_ms=end_ms,
+                                         on_month=on_month, monitor=monitor)
+                t_compute = time.perf_counter()
+                _compute_and_write(client, run, positions, statics, stats, progress=progress)
+                report.timings["compute_s"] = time.perf_counter() - t_compute
         return report
     finally:
         report.seconds = time.monotonic() - started

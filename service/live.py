@@ -46,6 +46,7 @@ from ingest.units import HOUR_MS, MINUTE_MS, floor_minute_ms
 from ingest.vessels import latest_statics
 from service import status
 from service.pipeline import Pipeline, record_metrics, stats_frame
+from service.risk.monitor import RiskMonitor
 from service.settings import Settings, redact_url
 from service.store import StoreError
 from service.store.queue import Batch, WriteQueue
@@ -135,6 +136,13 @@ class LiveWorker:
         self._resume_from_ms: int | None = None
         self._stop: threading.Event | None = None
         self._quarantined_seen = len(pipeline.store.parquet.quarantined)
+        self._area_names = [a.name for a in pipeline.areas]
+        self.monitor = RiskMonitor(s, pipeline.store, deliver=True)
+        try:
+            self.monitor.start()
+        except StoreError as exc:  # a storage fault never stops the worker: the first write starts it
+            log.error("alerts: the saved alert state could not be read (%s); evaluating from the first "
+                      "minute written", exc.message)
         self._queue = WriteQueue(
             self._write_batches, board=board or status.board(),
             retry_min_s=s.store.retry_min_s, retry_max_s=s.store.retry_max_s,
@@ -338,6 +346,8 @@ class LiveWorker:
         if stats is not None and len(batches) > 1:  # each close rewrites the last hour's counts: the last wins
             stats = stats.drop_duplicates(["source", "minute"], keep="last")
         self.pipeline.store.write(minutes, ships, stats)
+        # a StoreError here retries the whole batch: the monitor skips the minutes it already evaluated
+        self.monitor.observe(minutes, ships, until=batches[-1].end_ms, areas=self._area_names)
         checkpoint = pd.Timestamp(batches[-1].end_ms - MINUTE_MS, unit="ms", tz="UTC").to_pydatetime()
         for area in self.pipeline.areas:
             self.pipeline.store.set_checkpoint(self.run_id, "live", area.name, checkpoint,
@@ -379,6 +389,7 @@ class LiveWorker:
                 break
         self.drain(final=stop is None or not stop.is_set())
         self.finish_writes()
+        self.monitor.stop()
         self.rejects.flush()
         self.status.rejected = self.rejects.as_dict()
         return self.status

@@ -32,6 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--area", action="append", metavar="NAME", help="only this area (repeatable); default: all")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress log lines")
     p.add_argument("--summary", metavar="FILE", help="also write the run's summary as JSON to FILE")
+    p.add_argument("--deliver-alerts", action="store_true",
+                   help="send the alert episodes found to the configured webhooks (default: store them only)")
     dist = p.add_argument_group(
         "distributed (Dask)",
         "Read the inputs and compute one task per area and UTC day on Dask workers; without either "
@@ -67,14 +69,14 @@ def run(args: argparse.Namespace) -> int:
         report = backfill_distributed(
             settings, args.inputs, scheduler=args.scheduler, workers=args.workers,
             connect_timeout_s=args.connect_timeout, start=args.start, end=args.end, area_names=args.area,
-            progress=not args.no_progress,
+            progress=not args.no_progress, deliver_alerts=args.deliver_alerts,
         )
     else:
         from service.backfill import backfill
 
         report = backfill(
             settings, args.inputs, start=args.start, end=args.end, area_names=args.area,
-            progress=not args.no_progress,
+            progress=not args.no_progress, deliver_alerts=args.deliver_alerts,
         )
     summary = report.as_dict()
     text = json.dumps(summary, indent=2, default=str)
@@ -85,7 +87,7 @@ def run(args: argparse.Namespace) -> int:
         f"backfill: {report.files} file(s), {report.positions:,} positions, {report.statics:,} statics, "
         f"{report.duplicates:,} duplicates, {sum(report.rejected.values()):,} rejected "
         f"{json.dumps(report.rejected)}; {report.months} month(s) written, {report.months_skipped} already done, "
-        f"{report.minutes:,} minutes in {report.seconds:.1f} s",
+        f"{report.minutes:,} minutes, {report.alert_events:,} alert change(s) in {report.seconds:.1f} s",
         file=sys.stderr,
     )
     return 0

@@ -335,3 +335,90 @@ def test_a_restart_that_re_sends_part_of_a_closed_minute_keeps_its_counters(tmp_
     closed = [r for r in before if r[0] <= last]
     assert len(closed) >= 3
     assert [r for r in after if r[0] <= last] == closed
+
+
+ALERT_ROWS = ("SELECT id, area, rule, state, opened_minute, closed_minute, peak_minute, peak_ln_deci, "
+              "peak_percentile, top FROM alerts ORDER BY id")
+EVENT_ROWS = "SELECT seq, event_id, alert_id, area, type, minute, data FROM alert_events ORDER BY seq"
+
+
+def expected_episodes(minutes: pd.DataFrame, threshold: float, for_n: int, clear_n: int) -> list[tuple]:
+    """(opened, closed or None, peak ln_deci) of docs/method.md §10 over every minute, unstored ones below."""
+    stored = dict(zip(minutes["minute"], minutes["ln_deci"], strict=True))
+    t = pd.date_range(minutes["minute"].min(), minutes["minute"].max(), freq="60s")
+    out, run, episode, below = [], [], None, 0
+    for m in t:
+        above = m in stored and stored[m] > threshold
+        if episode is None:
+            run = [*run, m] if above else []
+            if len(run) == for_n:
+                episode = [run[0], None, max(stored[x] for x in run), run[-1]]
+        elif above:
+            below, episode[2], episode[3] = 0, max(episode[2], stored[m]), m
+        else:
+            below += 1
+            if below == clear_n:
+                episode[1] = episode[3] + pd.Timedelta(minutes=clear_n)
+                out.append(tuple(episode[:3]))
+                episode, run, below = None, [], 0
+    if episode is not None:
+        out.append(tuple(episode[:3]))
+    return out
+
+
+def test_live_and_backfill_find_the_same_alert_episodes_and_a_restart_loses_or_repeats_none(
+    tmp_path: Path, new_store_url  # noqa: F811 - the fixture imported above
+) -> None:
+    start_ms = 1_514_764_800_000  # 2018-01-01T00:00Z
+    lines = [line for _, line in simulate(MESSINA_BBOX, ships=25, seed=11, start_ms=start_ms, duration_s=40 * 60)]
+    feed = tmp_path / "sim.nmea"
+    feed.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    dirs = {name: tmp_path / name for name in ("probe", "batch", "live")}
+    for d in dirs.values():
+        d.mkdir()
+    # The threshold: the median stored ln DECI of the same traffic, so that the rule opens and closes.
+    probe_url = new_store_url(dirs["probe"])
+    backfill(load_settings(write_config(dirs["probe"], database_url=probe_url)), [str(feed)], progress=False)
+    probe = sql_minutes(probe_url)
+    probe = probe[probe["area"] == "messina"].assign(minute=lambda f: f["minute"].map(utc))
+    threshold = float(np.median(probe["ln_deci"]))
+    rule = textwrap.dedent(f"""
+        [[alerts.rules]]
+        name = "busy"
+        area = "messina"
+        above_ln_deci = {threshold!r}
+        for_minutes = 2
+        clear_minutes = 2
+        cooldown_minutes = 0
+    """)
+
+    def settings_of(name: str, url: str):
+        path = write_config(dirs[name], database_url=url)
+        path.write_text(path.read_text(encoding="utf-8") + rule, encoding="utf-8")
+        return load_settings(path)
+
+    batch_url, live_url = new_store_url(dirs["batch"]), new_store_url(dirs["live"])
+    report = backfill(settings_of("batch", batch_url), [str(feed)], progress=False)
+    live = settings_of("live", live_url)
+    live_replay(live, feed, name="replay:feed", stop_after=len(lines) // 2)  # stopped mid-run, then restarted
+    live_replay(live, feed, name="replay:feed")
+
+    batch_alerts, live_alerts = sql_rows(batch_url, ALERT_ROWS), sql_rows(live_url, ALERT_ROWS)
+    batch_events, live_events = sql_rows(batch_url, EVENT_ROWS), sql_rows(live_url, EVENT_ROWS)
+    assert batch_alerts == live_alerts and batch_events == live_events
+    assert report.alert_events == len(batch_events) > 0
+    assert len({e[1] for e in live_events}) == len(live_events)  # no state change twice
+
+    want = expected_episodes(probe, threshold, for_n=2, clear_n=2)
+    end = probe["minute"].max()
+    got = sorted((utc(a[4]), None if a[5] is None else utc(a[5]), a[7]) for a in batch_alerts)
+    # an episode still open when the feed ended has no close in the store; the brute force's last one neither
+    assert len(want) > 0
+    assert [(o, c if c is not None and c <= end else None, p) for o, c, p in got] == [
+        (o, c if c is not None and c <= end else None, p) for o, c, p in want]
+
+
+def utc(value) -> pd.Timestamp:
+    """A stored time (SQLite text or a PostgreSQL datetime) as a UTC Timestamp."""
+    t = pd.Timestamp(value)
+    return t.tz_localize("UTC") if t.tzinfo is None else t.tz_convert("UTC")
