@@ -70,7 +70,7 @@ def write_config(folder: Path) -> Path:
 def traffic(bbox: list[float], seed: int, **options: float) -> Iterator[tuple[int, str]]:
     """Simulated NMEA lines of the :data:`SEGMENTS`, in time order."""
     for i, (start, hours) in enumerate(SEGMENTS):
-        yield from simulate(bbox, ships=4, seed=seed + i, start_ms=ms(start), duration_s=hours * 3600, **options)
+        yield from simulate(bbox, ships=10, seed=seed + i, start_ms=ms(start), duration_s=hours * 3600, **options)
 
 
 def write_station_logs(folder: Path) -> list[Path]:
