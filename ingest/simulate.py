@@ -32,7 +32,7 @@ Wrong navigational status          10 % of moored or anchored class A ships repo
                                    ("under way using engine") while still: a round guess;
                                    wrong manual fields are common (Harati-Mokhtari et al.,
                                    J. Navigation 60(3), 2007).
-GPS position noise when still      σ = 3 m per axis, white between reports: 95 % of fixes
+GPS position noise                 σ = 3 m per axis on every fix, white between reports: 95 % of fixes
                                    within 7.3 m, about the GPS SPS performance standard's
                                    global 95 % horizontal accuracy (<= 7.8 m, US DoD GPS SPS
                                    PS 2008/2020); IEC 61108-1 asks <= 10 m (95 %).
@@ -61,14 +61,15 @@ Berth occupancy                    stay lognormal, median 18 h (σ_ln 0.6): UNCT
                                    (container) to 2 d (dry bulk); idle gap between calls
                                    exponential, mean 5 h (occupancy ~0.8). Calls go on day and
                                    night (ports work round the clock).
-Harbour manoeuvres                arrival: lane -> pilot boarding point at 6 kn with the pilot
-                                   boat alongside (6 m off the hull) -> harbour mouth ->
-                                   3 kn -> last 80 m sideways at 0.4 kn; departures the same
+Harbour manoeuvres                 arrival: lane -> pilot boarding point at 10 kn -> 6 kn
+                                   with the pilot boat alongside (6 m off the hull) -> harbour
+                                   mouth -> 3 kn -> last 80 m sideways at 0.4 kn; departures the same
                                    in reverse. One tug (ships up to 150 m) or two, alongside
                                    on the offshore side (8 m off the hull), from the harbour
                                    mouth to the berth (and back out); tugs wait rafted at
-                                   their base 15 m apart, run at 8 kn.
-Anchorage                          anchor spots on a grid 2 x (swing radius + 100 m) apart,
+                                   their base 15 m apart, run at 8 kn; pilot boats at 13 kn.
+Anchorage                          anchor spots on a grid, 900 m apart in a row and rows
+                                   720 m apart, so that two swing circles never overlap;
                                    swing radius = half a length + 100-200 m of chain; the
                                    ship swings with the tide (semidiurnal, 12.42 h, ±90°);
                                    stay lognormal, median 18 h; arrive and leave via the lane.
@@ -94,7 +95,8 @@ Ferries (other areas)              hourly from 06:00 to 22:00 local solar time a
 Day / night and week               class B leisure trips only from May to October (full from
                                    June to September; months shifted by six in the southern
                                    hemisphere), leaving between 09:00 and 16:00 local solar
-                                   time for 1-5 h at 4-7 kn, twice as many on Saturdays and
+                                   time for 1-5 h at 4-7 kn within 8 km of the marina (AIS
+                                   on 2 min before, off 2 min after), twice as many on Saturdays and
                                    Sundays; through traffic ±15 % over the day (peak 14:00
                                    solar) and 10 % less on Sundays; local solar time is UTC +
                                    longitude / 15.
