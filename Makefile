@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup run test test-all bench load fuzz lint typecheck check check-long browser clean audit
+.PHONY: setup promtool run test test-all bench load fuzz lint typecheck check check-long browser clean audit
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -23,16 +23,29 @@ browser:
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
 	  || echo "chromium could not be installed: the browser test will be skipped"; }
 
+# promtool (Prometheus's rule checker, from Debian's prometheus package) for the alert-rule test,
+# unpacked into the virtual environment; nothing is installed system-wide.
+promtool: $(VENV)/bin/promtool
+$(VENV)/bin/promtool: | $(STAMP)
+	@if command -v promtool >/dev/null 2>&1; then ln -sf "$$(command -v promtool)" $@; else \
+	  echo "fetching Debian's prometheus package for promtool (the alert-rule check)"; \
+	  tmp=$$(mktemp -d); \
+	  ( cd $$tmp && { apt-get download -qq prometheus >/dev/null 2>&1 || \
+	    { apt-get update -qq >/dev/null 2>&1 && apt-get download -qq prometheus >/dev/null 2>&1; }; } \
+	    && dpkg -x prometheus_*.deb root ) && cp $$tmp/root/usr/bin/promtool $@ \
+	  || echo "promtool could not be installed: the alert-rule check by promtool will be skipped"; \
+	  rm -rf $$tmp; fi
+
 # The main job on the embedded default: simulator -> live worker -> SQLite + Parquet under var/, API on 127.0.0.1:8000.
 run: setup
 	$(BIN)/deci run --config $(CONFIG)
 
 # ruff and mypy first (about 25 s), then the suite.
-test: setup browser lint typecheck
+test: setup browser promtool lint typecheck
 	$(BIN)/python -m pytest
 
 # Long runs (a simulated year, large corpora) as well.
-test-all: setup browser
+test-all: setup browser promtool
 	$(BIN)/python -m pytest --run-slow
 
 bench: setup

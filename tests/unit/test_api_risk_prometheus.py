@@ -6,6 +6,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+import sys
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
@@ -79,7 +80,7 @@ def test_every_metric_in_the_rules_is_exposed(tmp_path):
 
 
 def test_promtool_accepts_the_rules():
-    promtool = shutil.which("promtool")
+    promtool = shutil.which("promtool") or shutil.which("promtool", path=str(Path(sys.executable).parent))
     if promtool is None:
         pytest.skip("promtool is not installed (Prometheus's own checker); the structure test above still runs")
     out = subprocess.run([promtool, "check", "rules", str(RULES)], capture_output=True, text=True, timeout=60)
