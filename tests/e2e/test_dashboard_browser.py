@@ -25,6 +25,7 @@ import sys
 import threading
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -46,6 +47,8 @@ PROJECT_ROOT = Path(__file__).resolve().parents[2]
 TOKEN = "dashboard-test-token"
 SHOTS = PROJECT_ROOT / "var" / "screenshots"
 DEFAULT_AREAS = ("messina", "solent", "socal", "boston")
+MIN_BASELINE_MINUTES = 10   # the sparse history (a minute every 37 min) gives about 45 per local hour
+BASELINE_DAYS = 28          # the default context.baseline_days
 
 
 def free_port() -> int:
@@ -99,6 +102,9 @@ database_url = "sqlite:///{var / 'deci.sqlite'}"
 stream_poll_s = 0.2
 {keys}
 
+[context]
+min_baseline_minutes = {MIN_BASELINE_MINUTES}
+
 [simulate]
 ships = 25
 
@@ -118,7 +124,10 @@ bbox = [10.0, 40.0, 10.5, 40.4]
     now = pd.Timestamp(datetime.now(UTC)).floor("min")
     replay_start = now - pd.Timedelta(minutes=30)
     history = pd.date_range(now - pd.Timedelta(days=92), replay_start - pd.Timedelta(hours=1), freq="37min")
-    hist_deci = rng.lognormal(0.8 + 0.5 * np.sin(history.hour.to_numpy() / 24 * 2 * np.pi), 0.2)
+    # ln DECI around the simulated traffic's (about 5.4 to 6.2), so the replayed minutes land inside
+    # their baseline and the levels vary
+    hist_ln = rng.normal(5.9 + 0.4 * np.sin(history.hour.to_numpy() / 24 * 2 * np.pi), 0.35)
+    hist_deci = np.exp(hist_ln)
     rows = [
         {"area": AREA, "minute": t, "deci": d, "ln_deci": float(np.log(d)), "n_ships": 12, "n_moving": 8,
          "coord_mode": "degrees"}
@@ -284,18 +293,6 @@ def test_dashboard_draws_ships_and_follows_the_live_feed(served, browser):
     assert page.get_attribute("#map", "data-minute") == new_minute
     assert page.evaluate(MAP_STATE)["ships"] == len(ships)
 
-    # Headline: with no context from the server the level says "unknown"; with it, the server's level.
-    live = api(base, f"/api/v1/areas/{AREA}/live")
-    level = (live.get("context") or {}).get("level") or "unknown"
-    page.wait_for_function("l => document.querySelector('[data-testid=level]').dataset.level === l", arg=level,
-                           timeout=5_000)
-    assert page.inner_text("[data-testid=level]").strip().lower().endswith(level)
-    # The explanation names the share of the largest contributors, computed from the ships' deci.
-    snap = api(base, f"/api/v1/areas/{AREA}/minutes/{page.get_attribute('#map', 'data-minute')}")
-    deci = np.array([f["properties"]["deci"] or 0.0 for f in snap["ships"]["features"]])
-    if deci.sum() > 0:
-        assert "of this minute's DECI comes from" in page.inner_text("#explain")
-
     # The 24 h chart spans only the data it has: its first tick is within an hour of the first minute.
     assert page.locator("#series path.line-ln").count() == 1
     assert page.locator("#series-legend .swatch.ln").evaluate("e => getComputedStyle(e).backgroundColor") == \
@@ -330,12 +327,47 @@ def test_tap_on_a_ship_opens_its_panel_with_the_stored_values(served, browser):
     assert field("k") == str(p["k"])
     radius_m = p["radius_deg"] * 6371000 * np.pi / 180
     assert f"{radius_m / 1852:.2f} NM" in field("radius") or f"{radius_m / 1852:.1f} NM" in field("radius")
-    total = sum(max(q["deci"] or 0.0, 0.0) for q in props.values())
-    share = (p["deci"] or 0.0) / total if total > 0 else 0.0
-    assert field("share").replace(" %", "") in (f"{share * 100:.0f}", f"{share * 100:.1f}", "<0.1", ">99.9")
+    # share, neighbours and nearest ship: the snapshot's properties, which are checked here too
+    deci = {m: max(q["deci"] or 0.0, 0.0) for m, q in props.items()}
+    total = sum(deci.values())
+    assert p["share"] == pytest.approx(deci[mmsi] / total if total > 0 else 0.0)
+    assert field("share").split(" %")[0] == share_words(p["share"])
+    top = [t["mmsi"] for t in snap["top"]]
+    assert ("(no. " in field("share")) == (mmsi in top)
+    xs = np.array([q["x_deg"] for q in props.values()])
+    ys = np.array([q["y_deg"] for q in props.values()])
+    inside = (xs - p["x_deg"]) ** 2 + (ys - p["y_deg"]) ** 2 <= p["radius_deg"] ** 2
+    assert sorted(p["neighbours"]) == sorted(m for m, hit in zip(props, inside, strict=True) if hit and m != mmsi)
+    assert field("neighbours") == (", ".join(map(str, p["neighbours"])) or "none")
+    lon = {f["properties"]["mmsi"]: f["geometry"]["coordinates"] for f in snap["ships"]["features"]}
+    near = min(haversine_m(lon[mmsi], c) for m, c in lon.items() if m != mmsi)
+    assert p["nearest_m"] == pytest.approx(near, rel=1e-9)
+    assert field("nearest_m") == km_nm_words(p["nearest_m"])
+    # the largest contributors of the minute (its `top`) are the highlighted markers
+    assert sorted(int(m) for m in page.eval_on_selector_all("#map .ship-icon.top[data-mmsi]",
+                                                            "els => els.map(e => e.dataset.mmsi)")) == sorted(top)
     assert page.locator("#map .leaflet-rings-pane path").count() == 1
     page.screenshot(path=str(shot("ship-panel")))
     assert problems == []
+
+
+def haversine_m(a: list[float], b: list[float]) -> float:
+    """Great-circle metres between two (lon, lat) points on a sphere of 6 371 km."""
+    lon1, lat1, lon2, lat2 = map(np.radians, (a[0], a[1], b[0], b[1]))
+    h = np.sin((lat2 - lat1) / 2) ** 2 + np.cos(lat1) * np.cos(lat2) * np.sin((lon2 - lon1) / 2) ** 2
+    return float(2 * 6_371_000 * np.arcsin(np.sqrt(h)))
+
+
+def share_words(share: float) -> str:
+    """A share as the panel writes it (before " %")."""
+    p = share * 100
+    return ">99.9" if 99.95 <= p < 100 else "<0.1" if 0 < p < 0.1 else f"{p:.{0 if p >= 10 else 1}f}"
+
+
+def km_nm_words(m: float) -> str:
+    """A distance as the panel writes it: metres or km, and nautical miles (1 852 m)."""
+    metric = f"{js_round(m)} m" if m < 1000 else f"{m / 1000:.{2 if m < 10_000 else 1}f} km"
+    return f"{metric} ({m / 1852:.{2 if m < 18_520 else 1}f} NM)"
 
 
 def test_zoom_and_pan_change_the_view_and_every_default_area_has_its_coastline(served, browser, tmp_path):
@@ -447,40 +479,190 @@ def test_area_switch_shows_one_minute_in_header_and_map(served, browser):
     assert problems == []
 
 
-def test_overview_and_alerts_in_the_state_the_api_offers(served, browser):
-    base, _, _ = served
-    routes = api_routes(base)
+def independent_context(settings, minute: str) -> dict:
+    """The context of a stored minute computed here from the store's rows (issue 12's definition).
+
+    Baseline: the area's stored minutes of the same Europe/Rome hour in ``[m - 28 d, m)``; percentile
+    the mid-rank of m's ln DECI among them; level by ``min_baseline_minutes`` and 90 / 99; trend: m's
+    ln DECI minus the mean of the stored minutes in ``[m - 15 min, m)``.
+    """
+    m = pd.Timestamp(minute)
+    with open_store(settings, create=False) as store:
+        rows = store.read_minutes(AREA, start=(m - pd.Timedelta(days=BASELINE_DAYS)).to_pydatetime(),
+                                  end=(m + pd.Timedelta(minutes=1)).to_pydatetime())
+    t = pd.to_datetime(rows["minute"], utc=True)
+    ln = rows["ln_deci"].to_numpy(dtype=float)
+    x = float(ln[(t == m).to_numpy()][0])
+    earlier = (t < m).to_numpy()
+    hours = t.dt.tz_convert("Europe/Rome").dt.hour.to_numpy()
+    hour = m.tz_convert("Europe/Rome").hour
+    base = ln[earlier & (hours == hour)]
+    n = int(base.size)
+    pct = 100.0 * (np.sum(base < x) + 0.5 * np.sum(base == x)) / n if n else None
+    level = ("unknown" if n < MIN_BASELINE_MINUTES else "high" if pct >= 99 else "elevated" if pct >= 90 else "normal")
+    recent = ln[earlier & (t >= m - pd.Timedelta(minutes=15)).to_numpy()]
+    trend = x - float(recent.mean()) if recent.size else None
+    return {"percentile": pct, "level": level, "baseline_minutes": n, "trend_15m": trend, "hour": hour}
+
+
+def api_context(base: str, minute: str) -> dict:
+    """The context /minutes?context=true gives for one minute."""
+    m = pd.Timestamp(minute)
+    q = urllib.parse.urlencode({"start": m.isoformat(), "end": (m + pd.Timedelta(minutes=1)).isoformat(), "context": "true"})
+    items = api(base, f"/api/v1/areas/{AREA}/minutes?{q}")["items"]
+    assert len(items) == 1
+    return items[0]["context"]
+
+
+def js_round(x: float) -> int:
+    return int(np.floor(x + 0.5))
+
+
+def trend_words(t: float) -> str:
+    arrow = "↑" if t > 0.05 else "↓" if t < -0.05 else "→"
+    return f"{arrow} {'+' if t >= 0 else '−'}{abs(t):.2f}"
+
+
+HEADLINE = """() => ({minute: document.getElementById('live-ln').getAttribute('data-minute'),
+  level: document.querySelector('[data-testid=level]').dataset.level,
+  word: document.querySelector('[data-testid=level] .level-word').textContent,
+  percentile: document.getElementById('percentile').textContent,
+  trend: document.getElementById('trend').textContent,
+  explain: document.getElementById('explain').textContent})"""
+
+
+def test_headline_says_the_level_percentile_and_trend_of_the_minute_shown(served, browser):
+    base, settings, _ = served
     page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
     page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
-    page.wait_for_selector("[data-testid=overview] .ov-item", timeout=10_000)
-    items = page.eval_on_selector_all("[data-testid=overview] .ov-item",
-                                      "els => els.map(e => [e.dataset.area, e.dataset.level])")
-    areas = [a["name"] for a in api(base, "/api/v1/areas")]
-    assert sorted(a for a, _ in items) == sorted(areas)
-    if "/api/v1/overview" in routes:  # switched on by the backend: every area with the server's level
-        levels = {it["area"]: (it.get("context") or {}).get("level") or "unknown"
-                  for it in api(base, "/api/v1/overview")["items"]}
-        assert dict(items) == levels
-    else:
-        assert {lv for _, lv in items} == {"unknown"}
-    banner = page.locator("[data-testid=alert-banner]")
-    if "/api/v1/alerts" in routes:
-        open_alerts = api(base, f"/api/v1/alerts?area={AREA}&state=open")["items"]
-        if open_alerts:
-            banner.wait_for(state="visible", timeout=5_000)
-            page.click("[data-testid=alert-banner] button[data-ack]")
-            assert banner.is_hidden()
-            page.reload()
-            page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
-            assert banner.is_hidden()   # acknowledged in this browser
+    checked = set()
+    levels = set()
+    # several minutes as they arrive: each one's headline read at once, then checked
+    for _ in range(3):
+        page.wait_for_function("seen => { const m = document.getElementById('live-ln').getAttribute('data-minute');"
+                               " return m && !seen.includes(m); }", arg=sorted(checked), timeout=15_000)
+        h = page.evaluate(HEADLINE)
+        checked.add(h["minute"])
+        want = independent_context(settings, h["minute"])
+        got = api_context(base, h["minute"])
+        assert got["level"] == want["level"] and got["baseline_minutes"] == want["baseline_minutes"]
+        assert h["level"] == want["level"] == h["word"]
+        levels.add(h["level"])
+        hours = f"{want['hour']:02d}:00–{(want['hour'] + 1) % 24:02d}:00"
+        if want["level"] == "unknown":
+            assert h["percentile"] == (f"Not enough history to compare yet: {want['baseline_minutes']} stored {hours} "
+                                       "minutes on earlier days.")
         else:
-            assert banner.is_hidden()
-    else:
-        assert banner.is_hidden()
-        assert "not offered" in page.inner_text("#alert-list")
+            assert got["percentile"] == pytest.approx(want["percentile"])
+            assert h["percentile"] == f"Higher than {js_round(want['percentile'])} % of {hours} minutes on earlier days."
+        assert got["trend_15m"] == pytest.approx(want["trend_15m"])
+        assert h["trend"] == trend_words(want["trend_15m"]) + " in 15 min"
+        snap = api(base, f"/api/v1/areas/{AREA}/minutes/{h['minute']}")
+        assert snap["explanation"] and h["explain"] == snap["explanation"]
+    page.screenshot(path=str(shot("headline")))
+    assert levels <= {"normal", "elevated", "high"}
+    assert problems == []
+
+
+def test_overview_lists_every_area_with_the_level_the_api_reports(served, browser):
+    base, settings, _ = served
+    page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    page.wait_for_selector("[data-testid=overview] .ov-item[data-minute]:not([data-minute=''])", timeout=10_000)
+    items = page.eval_on_selector_all(
+        "[data-testid=overview] .ov-item",
+        "els => els.map(e => ({area: e.dataset.area, level: e.dataset.level, minute: e.dataset.minute,"
+        " text: e.innerText}))")
+    assert sorted(it["area"] for it in items) == sorted(a.name for a in settings.areas)
+    by_area = {it["area"]: it for it in items}
+    fed = by_area[AREA]
+    assert fed["level"] == api_context(base, fed["minute"])["level"] == independent_context(settings, fed["minute"])["level"]
+    row, _ = stored_minute(settings, fed["minute"])
+    assert f"{row['ln_deci']:.2f}" in fed["text"] and f"{row['n_ships']} ships" in fed["text"]
+    quiet = by_area["quiet"]
+    assert quiet["level"] == "unknown" and quiet["minute"] == "" and "nothing stored" in quiet["text"]
+    assert [i for i in api(base, "/api/v1/overview")["items"] if i["area"] == "quiet"][0]["context"] is None
+    page.screenshot(path=str(shot("overview")))
     page.locator("[data-testid=overview] .ov-item[data-area=quiet]").click()
     page.wait_for_function("() => document.querySelector('[data-testid=area]').value === 'quiet'", timeout=5_000)
+    page.wait_for_function("() => document.querySelector('.ov-item[aria-current=true]').dataset.area === 'quiet'",
+                           timeout=5_000)
+    assert page.get_attribute("[data-testid=level]", "data-level") == "unknown"
+    page.locator(f"[data-testid=overview] .ov-item[data-area={AREA}]").click()
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
     assert problems == []
+
+
+def insert_alert(settings, alert: dict, event_type: str | None) -> None:
+    """An ``alerts`` row (and an ``alert_events`` row of ``event_type``) as the worker's monitor writes them."""
+    import sqlalchemy as sa
+
+    from service.store import schema as store_schema
+
+    t = {k: (pd.Timestamp(v).to_pydatetime() if v else None)
+         for k, v in alert.items() if k in ("opened_minute", "closed_minute", "peak_minute", "updated_at")}
+    engine = sa.create_engine(settings.store.database_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(store_schema.alerts.insert().values(
+                id=alert["id"], area=alert["area"], rule=alert["rule"], state=alert["state"],
+                peak_ln_deci=alert["peak_ln_deci"], peak_percentile=alert["peak_percentile"],
+                top=json.dumps(alert["top"]), **t))
+            if event_type:
+                conn.execute(store_schema.alert_events.insert().values(
+                    event_id=f"evt_{alert['id']}_{event_type}", alert_id=alert["id"], area=alert["area"],
+                    type=event_type, minute=t["peak_minute"], data=json.dumps(alert),
+                    created_at=datetime.now(UTC)))
+    finally:
+        engine.dispose()
+
+
+def test_an_alert_stored_while_the_page_is_open_shows_its_banner_within_2_s(served, browser):
+    base, settings, _ = served
+    now = pd.Timestamp(datetime.now(UTC)).floor("min")
+    old = {"id": "al_history0001", "area": AREA, "rule": "messina-high", "state": "closed",
+           "opened_minute": (now - pd.Timedelta(days=2)).isoformat(), "closed_minute": (now - pd.Timedelta(days=2, minutes=-20)).isoformat(),
+           "peak_minute": (now - pd.Timedelta(days=2, minutes=-5)).isoformat(), "peak_ln_deci": 6.8,
+           "peak_percentile": 99.6, "top": [], "updated_at": now.isoformat()}
+    insert_alert(settings, old, None)
+    page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    page.wait_for_function("() => document.getElementById('feed').dataset.state === 'live'", timeout=15_000)
+    page.wait_for_selector(f"#alert-list li[data-alert={old['id']}].closed", timeout=5_000)
+    banner = page.locator("[data-testid=alert-banner]")
+    assert banner.is_hidden()   # a closed alert is history, not a banner
+
+    minute = page.get_attribute("#map", "data-minute")
+    alert = {"id": "al_live00000001", "area": AREA, "rule": "messina-elevated", "state": "open",
+             "opened_minute": minute, "closed_minute": None, "peak_minute": minute, "peak_ln_deci": 6.25,
+             "peak_percentile": 97.5, "top": [], "updated_at": datetime.now(UTC).isoformat()}
+    started = time.monotonic()
+    insert_alert(settings, alert, "alert.opened")
+    page.wait_for_selector(f"[data-testid=alert-banner] [data-alert={alert['id']}]", state="visible", timeout=5_000)
+    elapsed = time.monotonic() - started
+    assert elapsed <= 2.0, f"banner after {elapsed:.2f} s"
+    text = banner.inner_text()
+    assert "messina-elevated" in text and "peak ln DECI 6.25" in text and "higher than 98 %" in text
+    page.wait_for_selector(f"#alert-list li[data-alert={alert['id']}].open", timeout=5_000)
+    assert page.locator("#alert-list li").count() == 2
+    page.wait_for_selector(f"[data-testid=overview] .ov-item[data-area={AREA}][data-alerts='1']", timeout=20_000)
+    page.screenshot(path=str(shot("alert-banner")))
+
+    page.click(f"[data-testid=alert-banner] button[data-ack={alert['id']}]")
+    assert banner.is_hidden()
+    page.reload()
+    page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    page.wait_for_selector(f"#alert-list li[data-alert={alert['id']}].open", timeout=5_000)
+    page.wait_for_selector(f"[data-testid=overview] .ov-item[data-area={AREA}][data-alerts='1']", timeout=10_000)
+    assert banner.is_hidden()   # acknowledged in this browser; the alert itself is still open
+    assert "acknowledged here" in page.inner_text(f"#alert-list li[data-alert={alert['id']}]")
+    assert api(base, f"/api/v1/alerts/{alert['id']}")["state"] == "open"
+    page.screenshot(path=str(shot("alert-acknowledged")))
+    # another browser has not acknowledged it
+    other, more = open_page(browser, base + "/", {"width": 1400, "height": 900})
+    other.wait_for_selector(f"[data-testid=alert-banner] [data-alert={alert['id']}]", state="visible", timeout=10_000)
+    other.close()
+    assert problems == [] and more == []
 
 
 PHONE_CHECK = """() => {
@@ -498,6 +680,17 @@ PHONE_CHECK = """() => {
 OVERLAP = """([a, b]) => {
   const A = document.querySelector(a).getBoundingClientRect(), B = document.querySelector(b).getBoundingClientRect();
   return !(A.right <= B.left || B.right <= A.left || A.bottom <= B.top || B.bottom <= A.top);
+}"""
+
+
+NO_OVERLAP = """sel => {
+  const els = [...document.querySelectorAll(sel)].filter(e => e.getBoundingClientRect().width > 0), out = [];
+  for (let i = 0; i < els.length; i++) for (let j = i + 1; j < els.length; j++) {
+    const A = els[i].getBoundingClientRect(), B = els[j].getBoundingClientRect();
+    if (!(A.right <= B.left + 0.5 || B.right <= A.left + 0.5 || A.bottom <= B.top + 0.5 || B.bottom <= A.top + 0.5))
+      out.push((els[i].id || els[i].className) + ' / ' + (els[j].id || els[j].className));
+  }
+  return out;
 }"""
 
 
@@ -525,6 +718,11 @@ def test_phone_viewport_has_no_overflow_and_no_overlapping_labels(served, browse
     ticks = page.eval_on_selector_all("#series g.axis text[text-anchor=end]",
                                       "els => els.map(e => e.getBoundingClientRect().left)")
     assert ticks and title[1] <= min(ticks)
+    # the headline's labels, the overview's tiles and an alert banner's parts do not overlap each other
+    for group in ("#headline .head-row [data-testid=level], #headline .big > *",
+                  "[data-testid=overview] .ov-item",
+                  "[data-testid=alert-banner] .alert-row > *"):
+        assert page.evaluate(NO_OVERLAP, group) == [], group
     # headers of the monthly table stay on one line
     line = page.evaluate("() => parseFloat(getComputedStyle(document.querySelector('#monthly th')).lineHeight) || 20")
     assert max(page.eval_on_selector_all("#monthly th", "els => els.map(e => e.getBoundingClientRect().height)")) < 2.2 * line

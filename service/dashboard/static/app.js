@@ -2,12 +2,15 @@
  * (vendored) for the map, SVG for the charts.
  *
  * Parts: the overview of every area (/overview), the headline of the latest minute with its level,
- * percentile, trend and explanation (/live, its `context` and `top`), the feed's honest state (stale
- * banner), open alerts (/alerts and the `alert` SSE event), the map of the minute's ships
- * (/areas/{area}/minutes/{minute}) over an offline coastline (coastlines/<area>.geojson), the last
- * 24 h, the typical day by month (/hourly) and the monthly table (/monthly).
- * Fields and routes the API does not offer yet are left out quietly ("unknown" level); routes are
- * looked up in the OpenAPI document first so that no request fails. Errors go to the status line.
+ * percentile, trend and explanation (/live: `context`, `top`, `explanation`), the feed's honest state
+ * (stale banner), open alerts (/alerts and the SSE `alert` event; acknowledged ones hidden in this
+ * browser), the map of the minute's ships (/areas/{area}/minutes/{minute}: per ship `share`,
+ * `neighbours`, `nearest_m`, and the collection's `top`) over an offline coastline
+ * (coastlines/<area>.geojson), the last 24 h, the typical day by month (/hourly) and the monthly table
+ * (/monthly). Colours of ships and heat map use one scale per area: the 5th to 99th percentile of its
+ * stored minutes' ln DECI over the last SCALE_DAYS days (/minutes?format=csv).
+ * Nulls the API gives on purpose are said in words (level "unknown" while the baseline is short, no
+ * explanation when the store keeps no ships); any failed request is shown on the status line.
  */
 (function () {
   "use strict";
@@ -19,6 +22,9 @@
   var STALE_AFTER_S = 2 * MINUTE_S;
   var AGG_REFRESH_MS = 10 * 60 * 1000;
   var OVERVIEW_REFRESH_MS = 15 * 1000;
+  var SCALE_DAYS = 28;                       // window of the fixed colour scale (the default context.baseline_days)
+  var SCALE_LO_PCT = 5, SCALE_HI_PCT = 99;   // its ends: these percentiles of the window's ln DECI
+  var TREND_FLAT = 0.05;                     // |trend_15m| below this (ln units) is drawn as a flat arrow
   var M_PER_DEG = 6371000 * Math.PI / 180;   // METHOD.md §3: sphere of 6 371 km
   var M_PER_NM = 1852;
   var LEVELS = { normal: "●", elevated: "▲", high: "◆", unknown: "?" };
@@ -28,7 +34,7 @@
     areas: [],
     area: null,
     config: {},
-    routes: {},        // path -> true for the API's routes (from /openapi.json)
+    context: {},       // area name -> its context settings, when /config gives them (baseline_days)
     coastlines: {},    // area name -> true when the package has its coastline
     es: null,
     feed: "idle",      // idle | connecting | open | reconnecting
@@ -41,6 +47,8 @@
     selected: null,    // MMSI of the ship whose panel is open
     alerts: [],
     overview: null,
+    overviewAt: 0,     // ms (browser clock) of the last /overview answer
+    openAlerts: [],    // open alerts of every area (the banner)
     aggAt: 0,
     generation: 0
   };
@@ -72,8 +80,6 @@
       });
     });
   }
-
-  function has(route) { return !!state.routes["/api/v1/" + route]; }
 
   function status(text) { $("status").textContent = text || ""; }
 
@@ -275,40 +281,29 @@
 
   // ------------------------------------------------------------------ headline
 
-  function topOf(source) {
-    // `top` from the API when it is there; else the shares computed from the snapshot's ships.
-    if (source && Array.isArray(source.top)) return source.top;
-    var rows = shipRows(state.snapshot);
-    var total = rows.reduce(function (s, r) { return s + (r.deci > 0 ? r.deci : 0); }, 0);
-    if (!(total > 0)) return [];
-    return rows.filter(function (r) { return r.deci > 0; })
-      .map(function (r) { return Object.assign({}, r, { share: r.share !== undefined ? r.share : r.deci / total }); })
-      .sort(function (a, b) { return b.share - a.share; }).slice(0, 5);
+  function trendArrow(t) {
+    if (t === null || t === undefined || !isFinite(t)) return "";
+    return t > TREND_FLAT ? "↑" : t < -TREND_FLAT ? "↓" : "→";
   }
 
-  function explanation(top) {
-    if (!top.length) return "";
-    var rows = shipRows(state.snapshot), byMmsi = {};
-    rows.forEach(function (r) { byMmsi[r.mmsi] = r; });
-    var picked = [], sum = 0;
-    for (var i = 0; i < top.length && sum < 0.8; i++) { picked.push(top[i]); sum += top[i].share || 0; }
-    var pos = picked.map(function (t) { return byMmsi[t.mmsi] || t; }).filter(function (r) { return isFinite(r.lat) && isFinite(r.lon); });
-    var where = "";
-    if (pos.length) {
-      var lat = pos.reduce(function (s, r) { return s + r.lat; }, 0) / pos.length;
-      var lon = pos.reduce(function (s, r) { return s + r.lon; }, 0) / pos.length;
-      where = " near " + latLabel(lat) + " " + lonLabel(lon);
+  function trendText(t) {
+    return trendArrow(t) + " " + (t >= 0 ? "+" : "−") + fmt(Math.abs(t), 2);
+  }
+
+  function baselineDays() {
+    var c = state.area && state.context[state.area.name];
+    return c && isFinite(c.baseline_days) ? c.baseline_days : null;
+  }
+
+  // "Higher than 97 % of 14:00–15:00 minutes in the last 28 days" (the hour in the area's local time).
+  function percentileSentence(ctx, minute) {
+    var days = baselineDays();
+    var span = days ? " in the last " + days + " day" + (days === 1 ? "" : "s") : " on earlier days";
+    if (ctx.level === "unknown" || ctx.percentile === null) {
+      return "Not enough history to compare yet: " + ctx.baseline_minutes + " stored " + hourLabel(minute) +
+        " minute" + (ctx.baseline_minutes === 1 ? "" : "s") + span + ".";
     }
-    if (picked.length === 1) {
-      var t = picked[0], r = byMmsi[t.mmsi] || t;
-      var near = t.nearest_m !== undefined ? t.nearest_m : r.nearest_m;
-      return pct(t.share) + " of this minute's DECI comes from one ship (MMSI " + t.mmsi + ", " +
-        fmt(r.sog_knots, 1) + " kn" + (isFinite(near) && near !== null ? ", nearest other ship " + km(near) : "") + ")" + where + ".";
-    }
-    var apart = 0;
-    for (var a = 0; a < pos.length; a++) for (var b = a + 1; b < pos.length; b++) apart = Math.max(apart, haversineM(pos[a].lat, pos[a].lon, pos[b].lat, pos[b].lon));
-    return pct(sum) + " of this minute's DECI comes from " + picked.length + " ships" +
-      (pos.length > 1 ? " at most " + km(apart) + " apart" : "") + where + ".";
+    return "Higher than " + Math.round(ctx.percentile) + " % of " + hourLabel(minute) + " minutes" + span + ".";
   }
 
   function showLive(item) {
@@ -323,38 +318,41 @@
     $("live-moving").textContent = String(item.n_moving);
     $("live-minute").textContent = minuteLabel(item.minute);
     showContext(item);
-    drawOverview();
     tick();
   }
 
+  function setLevel(node, level, word) {
+    node.dataset.level = level;
+    node.querySelector(".level-icon").textContent = LEVELS[level];
+    node.querySelector(".level-word").textContent = word || level;
+  }
+
   function showContext(item) {
-    var ctx = (item && item.context) || {};
-    var level = LEVELS[ctx.level] ? ctx.level : "unknown";
-    var lv = $("level");
-    lv.dataset.level = level;
-    lv.querySelector(".level-icon").textContent = LEVELS[level];
-    lv.querySelector(".level-word").textContent = level;
-    var sentence;
-    if (ctx.percentile !== undefined && ctx.percentile !== null && isFinite(ctx.percentile)) {
-      sentence = "Higher than " + Math.round(ctx.percentile) + " % of the " + (ctx.baseline_minutes || "") +
-        " stored " + hourLabel(item.minute) + " minutes (local time) of the last weeks.";
-      $("percentile").title = "percentile " + ctx.percentile + " (mid-rank) among " + ctx.baseline_minutes + " baseline minutes";
-    } else if (ctx.level === "unknown" && ctx.baseline_minutes !== undefined) {
-      sentence = "Not enough history to compare yet (" + ctx.baseline_minutes + " minutes of this hour of day stored).";
-    } else {
-      sentence = "How this compares with the usual traffic is not known yet (no baseline from the server).";
+    var lv = $("level"), pc = $("percentile"), tr = $("trend"), ex = $("explain");
+    if (!item) {
+      setLevel(lv, "unknown", "no data");
+      pc.textContent = "No minute stored for this area yet.";
+      pc.title = "";
+      tr.textContent = ""; tr.title = "";
+      ex.textContent = "";
+      return;
     }
-    $("percentile").textContent = sentence;
-    var tr = $("trend"), t = ctx.trend_15m;
-    if (t !== undefined && t !== null && isFinite(t)) {
-      var arrow = t > 0.05 ? "↑" : t < -0.05 ? "↓" : "→";
-      tr.textContent = arrow + " " + (t >= 0 ? "+" : "−") + fmt(Math.abs(t), 2) + " in 15 min";
+    var ctx = item.context;
+    setLevel(lv, ctx.level);
+    lv.title = "level of this minute against the same local hour of day on earlier days: " + ctx.level +
+      (ctx.percentile !== null ? " (percentile " + ctx.percentile + ")" : "");
+    pc.textContent = percentileSentence(ctx, item.minute);
+    pc.title = "percentile " + ctx.percentile + " (mid-rank) among " + ctx.baseline_minutes + " baseline minutes";
+    var t = ctx.trend_15m;
+    if (t !== null && isFinite(t)) {
+      tr.textContent = trendText(t) + " in 15 min";
       tr.title = "ln DECI minus the mean of the previous 15 stored minutes: " + t;
     } else {
-      tr.textContent = "trend unknown";
-      tr.title = "no trend from the server yet";
+      tr.textContent = "no trend yet";
+      tr.title = "no stored minute in the 15 minutes before this one";
     }
-    $("explain").textContent = explanation(topOf(item));
+    ex.textContent = item.explanation !== null && item.explanation !== undefined ? item.explanation :
+      "Which ships make this minute is not known: the store keeps no per-ship rows for it.";
   }
 
   function clearLive() {
@@ -363,48 +361,46 @@
     $("live-ln").textContent = "–";
     $("live-ln").setAttribute("data-minute", "");
     showContext(null);
-    $("explain").textContent = "";
   }
 
   // ------------------------------------------------------------------ overview of every area
 
   function loadOverview() {
-    var src = has("overview") ? getJSON("overview") : getJSON("areas").then(function (areas) {
-      return { items: (areas || []).map(function (a) {
-        return { area: a.name, minute: a.last_minute, age_s: minuteAge(a.last_minute), context: null };
-      }) };
-    });
-    return src.then(function (body) { state.overview = (body && body.items) || body || []; drawOverview(); },
-      function () { /* the strip keeps its last state */ });
+    return Promise.all([getJSON("overview"), getJSON("alerts", { state: "open" })]).then(function (r) {
+      state.overview = r[0].items;
+      state.overviewAt = Date.now();
+      state.openAlerts = r[1].items;
+      drawOverview();
+      drawBanner();
+    }, report);
   }
 
   function drawOverview() {
     var nav = $("overview");
     clear(nav);
-    var items = (state.overview || []).slice();
-    var names = {};
-    items.forEach(function (it) { names[it.area] = true; });
-    state.areas.forEach(function (a) { if (!names[a.name]) items.push({ area: a.name }); });
-    items.forEach(function (it) {
-      if (state.live && state.area && it.area === state.area.name && it.ln_deci === undefined && (!it.minute || it.minute <= state.live.minute)) {
-        // no /overview yet: the open area's own live minute fills its tile
-        it = Object.assign({}, it, { minute: state.live.minute, ln_deci: state.live.ln_deci, n_ships: state.live.n_ships,
-          age_s: minuteAge(state.live.minute), context: state.live.context || it.context });
-      }
-      var ctx = it.context || {}, level = LEVELS[ctx.level] ? ctx.level : "unknown";
-      var b = html("button", { type: "button", class: "ov-item", "data-area": it.area, "data-level": level });
+    var elapsed = (Date.now() - state.overviewAt) / 1000;
+    (state.overview || []).forEach(function (it) {
+      var ctx = it.context, level = ctx ? ctx.level : "unknown";
+      var b = html("button", { type: "button", class: "ov-item", "data-area": it.area, "data-level": level,
+        "data-minute": it.minute || "" });
       if (state.area && it.area === state.area.name) b.setAttribute("aria-current", "true");
       b.appendChild(html("span", { class: "ov-name" }, it.area));
-      b.appendChild(html("span", { class: "ov-level" }, LEVELS[level] + " " + level));
-      var trend = ctx.trend_15m, arrow = trend > 0.05 ? "↑" : trend < -0.05 ? "↓" : isFinite(trend) && trend !== null ? "→" : "";
-      b.appendChild(html("span", { class: "ov-meta" }, (it.ln_deci !== undefined ? fmt(it.ln_deci, 2) + " " + arrow : "no value")));
+      b.appendChild(html("span", { class: "ov-level" }, LEVELS[level] + " " + (ctx ? level : "no data")));
+      var trend = ctx ? ctx.trend_15m : null;
+      b.appendChild(html("span", { class: "ov-value" }, it.ln_deci !== null ? fmt(it.ln_deci, 2) +
+        (trend !== null ? " " + trendText(trend) : "") : "no value"));
       var meta = [];
-      if (it.n_ships !== undefined) meta.push(it.n_ships + " ships");
-      meta.push(it.minute ? ageText(it.age_s !== undefined && it.age_s !== null ? it.age_s : minuteAge(it.minute)) + " old" : "no data");
-      if (it.open_alerts) meta.push(it.open_alerts + " alert" + (it.open_alerts > 1 ? "s" : ""));
+      if (it.minute) {
+        meta.push(it.n_ships + " ship" + (it.n_ships === 1 ? "" : "s"));
+        meta.push(ageText(it.age_s + elapsed) + " old");
+      } else {
+        meta.push("nothing stored");
+      }
+      if (it.open_alerts) meta.push(it.open_alerts + " open alert" + (it.open_alerts > 1 ? "s" : ""));
       b.appendChild(html("span", { class: "ov-meta" }, meta.join(", ")));
-      b.title = it.area + ": level " + level + (it.ln_deci !== undefined ? ", ln DECI " + it.ln_deci : "") +
-        (isFinite(trend) && trend !== null ? ", trend " + trend + " over 15 min" : "");
+      if (it.open_alerts) b.setAttribute("data-alerts", it.open_alerts);
+      b.title = it.area + ": level " + level + (ctx && ctx.percentile !== null ? " (percentile " + ctx.percentile + ")" : "") +
+        (it.ln_deci !== null ? ", ln DECI " + it.ln_deci : "") + (trend !== null ? ", change over 15 min " + trend : "");
       b.addEventListener("click", function () { selectArea(it.area); });
       nav.appendChild(b);
     });
@@ -412,56 +408,90 @@
 
   // ------------------------------------------------------------------ alerts
 
+  var ACK_KEY = "deci.acknowledged";
+
   function acked() {
-    try { return JSON.parse(localStorage.getItem("deci.acknowledged") || "{}"); } catch (e) { return {}; }
+    try { return JSON.parse(localStorage.getItem(ACK_KEY) || "{}"); } catch (e) { return {}; }
   }
 
   function acknowledge(id) {
     var a = acked();
     a[id] = Date.now();
-    try { localStorage.setItem("deci.acknowledged", JSON.stringify(a)); } catch (e) { /* private mode */ }
+    try { localStorage.setItem(ACK_KEY, JSON.stringify(a)); } catch (e) { /* private mode: hidden until reload */ }
+    state.ackedNow = Object.assign(state.ackedNow || {}, a);
+    drawBanner();
     drawAlerts();
   }
 
+  function isAcked(id) { return !!(acked()[id] || (state.ackedNow && state.ackedNow[id])); }
+
+  // The history of the open area (newest first), one page of /alerts.
   function loadAlerts(gen) {
-    if (!has("alerts")) { state.alerts = []; drawAlerts(); return Promise.resolve(); }
     return getJSON("alerts", { area: state.area.name }).then(function (body) {
       if (gen !== state.generation) return;
-      state.alerts = (body && body.items) || [];
+      state.alerts = body.items;
       drawAlerts();
-    }, function () { /* keep the list */ });
+    }, report);
+  }
+
+  // An SSE `alert` event: the alert as of the change; shown at once, then the lists are read again.
+  function onAlertEvent(alert, gen) {
+    if (gen !== state.generation || !alert || !alert.id) return;
+    function upsert(list, keep) {
+      var out = list.filter(function (a) { return a.id !== alert.id; });
+      if (keep) out.unshift(alert);
+      return out;
+    }
+    state.openAlerts = upsert(state.openAlerts, alert.state === "open");
+    state.alerts = upsert(state.alerts, true).sort(function (a, b) { return a.opened_minute < b.opened_minute ? 1 : -1; });
+    drawBanner();
+    drawAlerts();
+    loadAlerts(gen);
+    loadOverview();
   }
 
   function alertText(a) {
     return (a.rule || "alert") + ": since " + minuteLabel(a.opened_minute) +
-      (a.peak_ln_deci !== undefined && a.peak_ln_deci !== null ? ", peak ln DECI " + fmt(a.peak_ln_deci, 2) : "") +
-      (a.peak_percentile !== undefined && a.peak_percentile !== null ? " (higher than " + Math.round(a.peak_percentile) + " % of the baseline)" : "");
+      (a.peak_ln_deci !== null && a.peak_ln_deci !== undefined ? ", peak ln DECI " + fmt(a.peak_ln_deci, 2) : "") +
+      (a.peak_percentile !== null && a.peak_percentile !== undefined ? " (higher than " + Math.round(a.peak_percentile) +
+        " % of its baseline)" : "");
   }
 
   function drawAlerts() {
-    var list = $("alert-list"), banner = $("alert-banner"), ack = acked();
-    clear(list); clear(banner);
-    if (!has("alerts")) {
-      $("alerts-sub").textContent = "";
-      list.appendChild(html("li", { class: "closed" }, "Alerts are not offered by this server yet."));
-      banner.hidden = true;
-      return;
-    }
+    var list = $("alert-list");
+    clear(list);
     var open = state.alerts.filter(function (a) { return a.state === "open"; });
-    $("alerts-sub").textContent = open.length ? open.length + " open" : "none open";
-    if (!state.alerts.length) list.appendChild(html("li", { class: "closed" }, "No alert for this area."));
+    $("alerts-sub").textContent = (open.length ? open.length + " open" : "none open") + ", newest first";
+    if (!state.alerts.length) list.appendChild(html("li", { class: "closed" }, "No alert for this area yet."));
     state.alerts.forEach(function (a) {
-      var li = html("li", { class: a.state === "open" ? "open" : "closed", "data-alert": a.id },
-        (a.state === "open" ? "OPEN " : "closed ") + alertText(a) + (a.closed_minute ? ", closed " + minuteLabel(a.closed_minute) : ""));
+      var li = html("li", { class: a.state === "open" ? "open" : "closed", "data-alert": a.id });
+      li.appendChild(html("strong", null, a.state === "open" ? "open" : "closed"));
+      li.appendChild(document.createTextNode(" " + alertText(a) + (a.closed_minute ? ", closed " + minuteLabel(a.closed_minute) : "") +
+        (a.state === "open" && isAcked(a.id) ? " (acknowledged here)" : "")));
       list.appendChild(li);
     });
-    var shown = open.filter(function (a) { return !ack[a.id]; });
+  }
+
+  // Open alerts of every area not acknowledged in this browser.
+  function drawBanner() {
+    var banner = $("alert-banner");
+    clear(banner);
+    var shown = state.openAlerts.filter(function (a) { return a.state === "open" && !isAcked(a.id); });
     banner.hidden = !shown.length;
     shown.forEach(function (a) {
-      var span = html("span", null, "Alert on " + a.area + " — " + alertText(a));
-      var btn = html("button", { type: "button", "data-ack": a.id }, "acknowledge");
+      var row = html("div", { class: "alert-row", "data-alert": a.id });
+      row.appendChild(html("span", { class: "alert-icon", "aria-hidden": "true" }, "⚠"));
+      row.appendChild(html("span", null, "Alert on " + a.area + ": " + alertText(a)));
+      var btn = html("button", { type: "button", "data-ack": a.id, title: "hide this alert in this browser (others still see it)" },
+        "acknowledge");
       btn.addEventListener("click", function () { acknowledge(a.id); });
-      banner.appendChild(span); banner.appendChild(btn);
+      row.appendChild(btn);
+      if (state.area && a.area !== state.area.name) {
+        var go = html("button", { type: "button", "data-open-area": a.area }, "open " + a.area);
+        go.addEventListener("click", function () { selectArea(a.area); });
+        row.appendChild(go);
+      }
+      banner.appendChild(row);
     });
   }
 
@@ -583,7 +613,7 @@
   function drawShips() {
     var snap = state.snapshot, rows = shipRows(snap);
     layers.ships.clearLayers(); layers.rings.clearLayers(); markers = {};
-    var top = topOf(snap), topSet = {};
+    var top = snap ? snap.top : [], topSet = {};
     top.forEach(function (t) { topSet[t.mmsi] = true; });
     var local = (snap && snap.coord_mode || state.area && state.area.coord_mode) === "local";
     var all = $("all-radii").checked;
@@ -609,9 +639,11 @@
     legend.innerHTML = "";
     legend.hidden = !n;
     var s = state.scale;
-    var item = html("span", { title: s ? s.note : "" });
+    var item = html("span", { title: s ? s.note : "", "data-testid": "colour-scale" });
+    if (s) { item.dataset.lo = s.lo; item.dataset.hi = s.hi; }
     item.innerHTML = "ship colour: the ship's own risk (ln of its deci) <span class='ramp' style='background:" + RAMP_CSS + "'></span> " +
-      (s ? fmt(s.lo, 1) + " … " + fmt(s.hi, 1) + " (fixed for this area)" : "scale not known yet");
+      (s ? fmt(s.lo, 2) + " … " + fmt(s.hi, 2) + ", fixed: the " + SCALE_LO_PCT + "th–" + SCALE_HI_PCT + "th percentile of this area's " +
+        "minutes in the last " + s.days + " days" : "scale not known yet");
     legend.appendChild(item);
     var zero = html("span", { title: "deci = 0: the ship is not moving, has no known length, or has no neighbour" });
     zero.innerHTML = "<span class='dot' style='display:inline-block;width:0.7rem;height:0.7rem;border-radius:50%;vertical-align:middle;background:" + ZERO_COLOUR + "'></span> no contribution";
@@ -628,12 +660,7 @@
 
   function drawPanel(r) {
     var p = $("ship-panel"), rad = radiusDeg(r), local = (state.snapshot && state.snapshot.coord_mode) === "local";
-    var top = topOf(state.snapshot).find(function (t) { return String(t.mmsi) === String(r.mmsi); });
-    var share = r.share !== undefined ? r.share : top ? top.share : (function () {
-      var rows = shipRows(state.snapshot), total = rows.reduce(function (s, x) { return s + (x.deci > 0 ? x.deci : 0); }, 0);
-      return total > 0 ? (r.deci > 0 ? r.deci : 0) / total : 0;
-    })();
-    var neighbours = r.neighbours !== undefined ? r.neighbours : top && top.neighbours;
+    var rank = state.snapshot.top.findIndex(function (t) { return String(t.mmsi) === String(r.mmsi); });
     clear(p);
     p.hidden = false;
     p.setAttribute("data-mmsi", r.mmsi);
@@ -653,9 +680,12 @@
       ["report interval", fmt(r.interval_s, 1) + " s", "interval_s", "mean time between its AIS reports: " + r.interval_s + " s"],
       ["search radius", radM === null ? "–" : kmNm(radM), "radius", "radius " + rad + "° " + (local ? "(on the ground)" : "of latitude (the engine works in lon/lat degrees)") + " = " + radM + " m"],
       ["ships counted (k)", r.k !== undefined && r.k !== null ? String(r.k) : "–", "k", "points inside the search radius, the ship itself included"],
-      ["share of the minute", pct(share), "share", "deci_i / sum of deci = " + share],
-      ["nearest ship", r.nearest_m !== undefined && r.nearest_m !== null ? kmNm(r.nearest_m) : "–", "nearest_m"],
-      ["neighbours", Array.isArray(neighbours) ? (neighbours.length ? neighbours.join(", ") : "none") : "not given by the server", "neighbours"],
+      ["share of the minute", pct(r.share) + (rank >= 0 ? " (no. " + (rank + 1) + " of the minute)" : ""), "share",
+        "this ship's deci / the sum over the minute's ships = " + r.share],
+      ["nearest ship", r.nearest_m !== null ? kmNm(r.nearest_m) : "none (alone)", "nearest_m",
+        "great-circle distance to the nearest other ship: " + r.nearest_m + " m"],
+      ["neighbours", r.neighbours.length ? r.neighbours.join(", ") : "none", "neighbours",
+        "MMSIs of the ships inside its search radius (k counts them and the ship itself)"],
       ["ship's deci", fmt(r.deci, 4), "deci", "deci of the ship: " + r.deci]
     ].forEach(function (row) {
       var dt = html("dt", null, row[0]), dd = html("dd", { "data-field": row[2] }, row[1]);
@@ -672,7 +702,6 @@
     $("map-minute").textContent = snapshot ? minuteLabel(snapshot.minute) : "";
     $("map-empty").hidden = !!(snapshot && shipRows(snapshot).length) || !!snapshot;
     drawShips();
-    if (state.live) $("explain").textContent = explanation(topOf(state.live));
   }
 
   // ------------------------------------------------------------------ last 24 h series
@@ -820,21 +849,45 @@
     VIRIDIS.forEach(function (c, i) { el("stop", { offset: (i / (VIRIDIS.length - 1) * 100) + "%", "stop-color": c }, lg); });
     var rw = Math.min(150, W * 0.25), rx = W - m.r - rw - fu * 2.2;
     el("rect", { x: rx, y: yb + fu * 0.6, width: rw, height: fu * 0.8, fill: "url(#" + gid + ")" }, axis);
-    text(axis, rx - fu * 0.4, yb + fu * 1.35, fmt(state.scale.lo, 1), { "text-anchor": "end" });
-    text(axis, rx + rw + fu * 0.4, yb + fu * 1.35, fmt(state.scale.hi, 1), {});
-    text(axis, W - m.r, yb + fu * 3, "ln DECI, scale fixed for this area", { "text-anchor": "end" });
+    text(axis, rx - fu * 0.4, yb + fu * 1.35, fmt(state.scale.lo, 2), { "text-anchor": "end" });
+    text(axis, rx + rw + fu * 0.4, yb + fu * 1.35, fmt(state.scale.hi, 2), {});
+    titled(text(axis, W - m.r, yb + fu * 3, "ln DECI; fixed: " + SCALE_LO_PCT + "th–" + SCALE_HI_PCT + "th pct., last " +
+      state.scale.days + " days", { "text-anchor": "end", class: "scale-note" }), state.scale.note);
   }
 
-  // A colour scale that stays the same all day: the range of the area's hour-by-month averages
-  // (its usual levels), widened to whole numbers; values outside are shown at the ends.
-  function fixScale(hourly) {
-    var vals = ((hourly && hourly.items) || []).map(function (d) { return d.mean; }).filter(isFinite);
-    if (!vals.length) { state.scale = { lo: 0, hi: 10, note: "no history yet: 0 … 10 until this area has hourly averages" }; return; }
-    vals.sort(function (a, b) { return a - b; });
-    var q = function (p) { return vals[Math.min(vals.length - 1, Math.floor(p * vals.length))]; };
-    var lo = Math.floor(q(0.02) - 2), hi = Math.ceil(q(0.98) + 2);
-    state.scale = { lo: lo, hi: hi, note: "fixed for this area: the 2nd to 98th percentile of its hour-by-month averages (" +
-      vals.length + " cells), widened by 2 and rounded; brighter = higher ln DECI" };
+  // The percentile p (0..100) of sorted values, linear between closest ranks (numpy's default).
+  function quantile(sorted, p) {
+    var h = (sorted.length - 1) * p / 100, i = Math.floor(h);
+    return i + 1 < sorted.length ? sorted[i] + (h - i) * (sorted[i + 1] - sorted[i]) : sorted[i];
+  }
+
+  // A colour scale that stays the same while the page is open: the 5th to 99th percentile of the area's
+  // stored minutes' ln DECI over the last SCALE_DAYS days (days: context.baseline_days when /config says
+  // it), read once per area; values outside are drawn at the ends.
+  function loadScale(gen) {
+    var days = baselineDays() || SCALE_DAYS;
+    var end = new Date(new Date(state.lastMinute).getTime() + 60000), start = new Date(end.getTime() - days * 86400000);
+    var url = apiUrl("areas/" + encodeURIComponent(state.area.name) + "/minutes", { start: isoZ(start), end: isoZ(end), format: "csv" });
+    return fetch(url).then(function (resp) {
+      if (!resp.ok) throw new Error("colour scale: HTTP " + resp.status);
+      return resp.text();
+    }).then(function (csv) {
+      if (gen !== state.generation) return;
+      var lines = csv.split("\n"), col = lines[0].split(",").indexOf("ln_deci"), vals = [];
+      for (var i = 1; i < lines.length; i++) {
+        if (!lines[i]) continue;
+        var v = parseFloat(lines[i].split(",")[col]);
+        if (isFinite(v)) vals.push(v);
+      }
+      vals.sort(function (x, y) { return x - y; });
+      if (!vals.length) throw new Error("colour scale: no stored minute of " + state.area.name + " in the last " + days + " days");
+      var lo = quantile(vals, SCALE_LO_PCT), hi = quantile(vals, SCALE_HI_PCT);
+      if (!(hi - lo > 1e-6)) { lo -= 0.5; hi += 0.5; }
+      state.scale = { lo: lo, hi: hi, minutes: vals.length, days: days,
+        note: "fixed for " + state.area.name + ": the " + SCALE_LO_PCT + "th to " + SCALE_HI_PCT + "th percentile of the ln DECI of its " +
+          vals.length + " stored minutes in the last " + days + " days (" + fmt(lo, 2) + " … " + fmt(hi, 2) +
+          "); values outside are drawn at the ends; brighter = higher" };
+    });
   }
 
   // ------------------------------------------------------------------ monthly table
@@ -876,23 +929,34 @@
       getJSON("areas/" + name + "/hourly", { start: startMonth, end: endMonth }),
       getJSON("areas/" + name + "/monthly", {}),
       getJSON("areas/" + name + "/monthly", { scale: "linear" }),
-      has("areas/{area}/reports") ? getJSON("areas/" + name + "/reports", {}).catch(function () { return null; }) : null
+      getJSON("areas/" + name + "/reports", {}),
+      state.scale ? null : loadScale(gen)
     ]).then(function (r) {
       if (gen !== state.generation) return;
-      var first = !state.scale;
-      fixScale(r[0]);
       drawHeat(r[0]);
       drawMonthly(r[1], r[2], r[3]);
-      if (first) drawShips();
+      drawShips();
     });
   }
 
-  // ------------------------------------------------------------------ snapshot of a minute
+  // ------------------------------------------------------------------ the newest minute (header and map together)
 
-  function loadSnapshot(minute, gen) {
-    return getJSON("areas/" + encodeURIComponent(state.area.name) + "/minutes/" + encodeURIComponent(minute)).then(function (snap) {
-      if (gen !== state.generation || minute !== state.lastMinute) return;
-      drawMap(snap);
+  // /live (level, percentile, trend, explanation) and the snapshot of the same minute, drawn in one go so
+  // that header and map always name one minute. `want`: the minute an SSE event announced; a /live that
+  // is still older (a worker may push before the store shows it) is asked again, a few times.
+  function refreshLive(gen, want, tries) {
+    var name = encodeURIComponent(state.area.name);
+    return getJSON("areas/" + name + "/live").then(function (live) {
+      if (gen !== state.generation) return null;
+      if (want && live.minute < want && (tries || 0) < 3) {
+        return new Promise(function (ok) { setTimeout(ok, 1000); }).then(function () { return refreshLive(gen, want, (tries || 0) + 1); });
+      }
+      if (state.live && live.minute <= state.live.minute) return null;
+      return getJSON("areas/" + name + "/minutes/" + encodeURIComponent(live.minute)).then(function (snap) {
+        if (gen !== state.generation || (state.live && live.minute <= state.live.minute)) return;
+        drawMap(snap);
+        showLive(live);
+      });
     });
   }
 
@@ -904,13 +968,13 @@
     var first = !state.lastMinute;
     state.lastMinute = item.minute;
     state.arrivedAt = Date.now();
-    if (first) { loadAll(gen, item).then(function () { showLive(item); }); return; }
+    if (first) { loadAll(gen); return; }
     state.series.push({ minute: item.minute, deci: item.deci, ln_deci: item.ln_deci, n_ships: item.n_ships, n_moving: item.n_moving });
     trimSeries();
     drawSeries();
-    var jobs = [loadSnapshot(item.minute, gen).then(function () { if (gen === state.generation && state.lastMinute === item.minute) showLive(item); })];
+    var jobs = [refreshLive(gen, item.minute), loadOverview()];
     if (Date.now() - state.aggAt > AGG_REFRESH_MS) jobs.push(loadAggregates(gen));
-    Promise.all(jobs).then(function () { status("updated " + minuteLabel(item.minute)); }, report);
+    Promise.all(jobs).then(function () { if (gen === state.generation) status("updated " + minuteLabel(item.minute)); }, report);
   }
 
   function openStream(gen) {
@@ -927,7 +991,11 @@
     }
     es.onmessage = handle;
     es.addEventListener("minute", handle);
-    es.addEventListener("alert", function () { if (gen === state.generation) { loadAlerts(gen); loadOverview(); } });
+    es.addEventListener("alert", function (ev) {
+      var alert;
+      try { alert = JSON.parse(ev.data); } catch (e) { report(new Error("an alert event that is not JSON")); return; }
+      onAlertEvent(alert, gen);
+    });
     es.onopen = function () { if (gen === state.generation) { state.feed = "open"; renderFeedState(); } };
     es.onerror = function () {
       if (gen !== state.generation) return;
@@ -955,20 +1023,18 @@
     $("heat-tz").textContent = "";
   }
 
-  function loadAll(gen, liveItem) {
-    // the live row first, so that header and map name the same minute
-    var livePromise = liveItem ? Promise.resolve(liveItem) : getJSON("areas/" + encodeURIComponent(state.area.name) + "/live");
-    return livePromise.then(function (live) {
-      if (gen !== state.generation) return;
-      if (live.minute > state.lastMinute || !state.lastMinute) state.lastMinute = live.minute;
-      return Promise.all([loadAggregates(gen), loadSeries(gen)]).then(function () {
-        return loadSnapshot(state.lastMinute, gen);
-      }).then(function () {
-        if (gen !== state.generation) return;
-        if (live.minute === state.lastMinute) showLive(live);
-        status("loaded " + state.area.name);
-      });
+  function loadAll(gen) {
+    return Promise.all([loadAggregates(gen), loadSeries(gen)]).then(function () {
+      return refreshLive(gen, state.lastMinute);
+    }).then(function () {
+      if (gen === state.generation) status("loaded " + state.area.name);
     }).catch(report);
+  }
+
+  // The newest stored minute of an area as far as the page knows (/overview, else /areas at start).
+  function knownLastMinute(area) {
+    var it = (state.overview || []).find(function (o) { return o.area === area.name; });
+    return it ? it.minute : area.last_minute;
   }
 
   function selectArea(name) {
@@ -979,6 +1045,7 @@
     state.lastMinute = null;
     state.arrivedAt = null;
     state.series = [];
+    state.alerts = [];
     state.selected = null;
     $("ship-panel").hidden = true;
     if (history.replaceState) history.replaceState(null, "", location.search + "#area=" + encodeURIComponent(area.name));
@@ -986,11 +1053,13 @@
     showNoData();
     showArea(area);
     drawOverview();
+    drawBanner();
     loadAlerts(gen);
-    if (area.last_minute) {
-      state.lastMinute = area.last_minute;
-      state.arrivedAt = Math.min(Date.now(), new Date(area.last_minute).getTime() + MINUTE_S * 1000);
-      loadAll(gen, null);
+    var last = knownLastMinute(area);
+    if (last) {
+      state.lastMinute = last;
+      state.arrivedAt = Math.min(Date.now(), new Date(last).getTime() + MINUTE_S * 1000);
+      loadAll(gen);
     } else {
       status("no minutes stored yet for " + area.name);
     }
@@ -999,15 +1068,11 @@
   }
 
   function init() {
-    var doc = getJSON("/openapi.json").catch(function () { return {}; });
-    var coast = fetch(apiUrl("/coastlines/index.json")).then(function (r) { return r.ok ? r.json() : {}; }).catch(function () { return {}; });
-    Promise.all([getJSON("areas"), doc, coast]).then(function (r) {
-      state.areas = r[0] || [];
-      Object.keys((r[1] && r[1].paths) || {}).forEach(function (p) { state.routes[p] = true; });
-      ((r[2] && r[2].areas) || []).forEach(function (a) { state.coastlines[a] = true; });
-      return has("config") ? getJSON("config").catch(function () { return {}; }) : {};
-    }).then(function (cfg) {
-      state.config = (cfg && cfg.dashboard) || {};
+    Promise.all([getJSON("areas"), getJSON("/coastlines/index.json"), getJSON("config")]).then(function (r) {
+      state.areas = r[0];
+      r[1].areas.forEach(function (a) { state.coastlines[a] = true; });
+      state.config = r[2].dashboard;
+      state.context = r[2].context || {};   // per-area context settings, when the server gives them
       initMap();
       var sel = $("area");
       state.areas.forEach(function (a) { sel.appendChild(html("option", { value: a.name }, a.name)); });
