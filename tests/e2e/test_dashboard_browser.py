@@ -7,10 +7,13 @@ closing a minute every two seconds into the same store. They check the Leaflet
 map (one marker per stored ship, rings only on demand, the offline coastline of
 every default area, zoom and pan), the ship panel against the API's JSON, the
 honest feed state (stale banner within 2 x minute once the feed stops), the
-headline's level, the overview and the alerts in the state the API offers today,
-a phone viewport without overflow or overlapping labels, a clean console, and
-/docs and /redoc with every request off the server blocked. Screenshots of each
-state go to var/screenshots/ (gitignored).
+headline's level, percentile sentence and trend against a context computed here
+from the stored minutes, the overview of every area with the API's level, the
+fixed colour scale against the stored minutes' percentiles, an alert inserted
+into the store while the page is open (banner within 2 s, acknowledged per
+browser), a phone viewport without overflow or overlapping labels, a clean
+console, and /docs and /redoc with every request off the server blocked.
+Screenshots of each state go to var/screenshots/ (gitignored).
 """
 
 from __future__ import annotations
@@ -225,13 +228,20 @@ def browser(chromium_path):
             b.close()
 
 
+def wait_live(page) -> None:
+    """Until the page has had a minute from the SSE feed (the replay's minutes are older than the wall clock,
+    so until then the page rightly says the newest minute is not live)."""
+    page.wait_for_function("() => document.getElementById('feed').dataset.state === 'live'", timeout=15_000)
+
+
 def open_page(browser, url: str, viewport: dict):
     page = browser.new_page(viewport=viewport)
     problems: list[str] = []
     page.on("console", lambda m: problems.append(f"console.{m.type}: {m.text}") if m.type in ("error", "warning") else None)
     page.on("pageerror", lambda e: problems.append(f"pageerror: {e}"))
+    # a request cut by a reload or close of the page (net::ERR_ABORTED; the page itself aborts none) is no fault
     page.on("requestfailed", lambda r: problems.append(f"requestfailed: {r.url} {r.failure}")
-            if not r.url.endswith("/stream") else None)
+            if not r.url.endswith("/stream") and "ERR_ABORTED" not in (r.failure or "") else None)
     page.goto(url)
     return page, problems
 
@@ -293,6 +303,18 @@ def test_dashboard_draws_ships_and_follows_the_live_feed(served, browser):
     assert page.get_attribute("#map", "data-minute") == new_minute
     assert page.evaluate(MAP_STATE)["ships"] == len(ships)
 
+    # The colour scale is fixed per area: the 5th to 99th percentile of its stored ln DECI over the
+    # 28 days before the window's end, stated in the legend.
+    legend = page.locator("[data-testid=colour-scale]")
+    end = pd.Timestamp(legend.get_attribute("data-end"))
+    with open_store(settings, create=False) as store:
+        window = store.read_minutes(AREA, start=(end - pd.Timedelta(days=BASELINE_DAYS)).to_pydatetime(),
+                                    end=end.to_pydatetime())["ln_deci"].to_numpy(dtype=float)
+    lo, hi = np.percentile(window, [5, 99])
+    assert float(legend.get_attribute("data-lo")) == pytest.approx(lo, rel=1e-9)
+    assert float(legend.get_attribute("data-hi")) == pytest.approx(hi, rel=1e-9)
+    assert f"{lo:.2f} … {hi:.2f}" in legend.inner_text()
+    assert "5th–99th percentile of this area's minutes in the last 28 days" in legend.inner_text()
     # The 24 h chart spans only the data it has: its first tick is within an hour of the first minute.
     assert page.locator("#series path.line-ln").count() == 1
     assert page.locator("#series-legend .swatch.ln").evaluate("e => getComputedStyle(e).backgroundColor") == \
@@ -311,6 +333,7 @@ def test_tap_on_a_ship_opens_its_panel_with_the_stored_values(served, browser):
     base, _, _ = served
     page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
     page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
+    wait_live(page)
     minute = page.get_attribute("#map", "data-minute")
     snap = api(base, f"/api/v1/areas/{AREA}/minutes/{minute}")
     props = {f["properties"]["mmsi"]: f["properties"] for f in snap["ships"]["features"]}
@@ -320,8 +343,16 @@ def test_tap_on_a_ship_opens_its_panel_with_the_stored_values(served, browser):
                   "new MouseEvent('click', {bubbles: true}))", mmsi)
     panel = page.locator("[data-testid=ship-panel]")
     panel.wait_for(state="visible", timeout=5_000)
+    # the panel follows each new minute: its fields and the map's minute are read at once
+    shown = page.evaluate("""() => ({minute: document.getElementById('map').getAttribute('data-minute'),
+      top: [...document.querySelectorAll('#map .ship-icon.top[data-mmsi]')].map(e => +e.dataset.mmsi),
+      fields: Object.fromEntries([...document.querySelectorAll('[data-testid=ship-panel] dd[data-field]')]
+        .map(d => [d.dataset.field, d.innerText]))})""")
+    if shown["minute"] != minute:
+        snap = api(base, f"/api/v1/areas/{AREA}/minutes/{shown['minute']}")
+        props = {f["properties"]["mmsi"]: f["properties"] for f in snap["ships"]["features"]}
     p = props[mmsi]
-    field = lambda name: panel.locator(f"dd[data-field={name}]").inner_text()  # noqa: E731
+    field = shown["fields"].__getitem__
     assert field("mmsi") == str(mmsi)
     assert field("sog_knots") == f"{p['sog_knots']:.1f} kn"
     assert field("k") == str(p["k"])
@@ -344,8 +375,7 @@ def test_tap_on_a_ship_opens_its_panel_with_the_stored_values(served, browser):
     assert p["nearest_m"] == pytest.approx(near, rel=1e-9)
     assert field("nearest_m") == km_nm_words(p["nearest_m"])
     # the largest contributors of the minute (its `top`) are the highlighted markers
-    assert sorted(int(m) for m in page.eval_on_selector_all("#map .ship-icon.top[data-mmsi]",
-                                                            "els => els.map(e => e.dataset.mmsi)")) == sorted(top)
+    assert sorted(shown["top"]) == sorted(top)
     assert page.locator("#map .leaflet-rings-pane path").count() == 1
     page.screenshot(path=str(shot("ship-panel")))
     assert problems == []
@@ -559,6 +589,7 @@ def test_headline_says_the_level_percentile_and_trend_of_the_minute_shown(served
         assert h["trend"] == trend_words(want["trend_15m"]) + " in 15 min"
         snap = api(base, f"/api/v1/areas/{AREA}/minutes/{h['minute']}")
         assert snap["explanation"] and h["explain"] == snap["explanation"]
+    wait_live(page)
     page.screenshot(path=str(shot("headline")))
     assert levels <= {"normal", "elevated", "high"}
     assert problems == []
@@ -582,6 +613,7 @@ def test_overview_lists_every_area_with_the_level_the_api_reports(served, browse
     quiet = by_area["quiet"]
     assert quiet["level"] == "unknown" and quiet["minute"] == "" and "nothing stored" in quiet["text"]
     assert [i for i in api(base, "/api/v1/overview")["items"] if i["area"] == "quiet"][0]["context"] is None
+    wait_live(page)
     page.screenshot(path=str(shot("overview")))
     page.locator("[data-testid=overview] .ov-item[data-area=quiet]").click()
     page.wait_for_function("() => document.querySelector('[data-testid=area]').value === 'quiet'", timeout=5_000)
@@ -729,6 +761,7 @@ def test_phone_viewport_has_no_overflow_and_no_overlapping_labels(served, browse
     # a tap opens the panel on a phone too
     page.locator("#map [data-mmsi]").first.dispatch_event("click")
     page.locator("[data-testid=ship-panel]").wait_for(state="visible", timeout=5_000)
+    wait_live(page)
     assert page.evaluate(PHONE_CHECK) == []
     page.screenshot(path=str(shot("phone")), full_page=True)
     assert problems == []
@@ -790,7 +823,9 @@ app = create_app(settings)
 
 @app.get("/api/v1/config")
 def config() -> dict:
-    return {"dashboard": {"tile_url": settings.dashboard.tile_url}}
+    # the per-area context settings as proposed for /config (baseline_days says the percentile's window)
+    return {"dashboard": {"tile_url": settings.dashboard.tile_url},
+            "context": {a.name: {"baseline_days": 21} for a in settings.areas}}
 
 app.router.routes.insert(0, app.router.routes.pop())
 uvicorn.run(app, host="127.0.0.1", port=int(sys.argv[2]), log_level="warning")
@@ -878,6 +913,11 @@ def test_a_configured_tile_url_adds_a_base_map(served, browser, tmp_path):
         assert set(range(x0, x1 + 1)) <= xs and set(range(y0, y1 + 1)) <= ys
         assert page.evaluate("document.querySelector('#map img.leaflet-tile').src").startswith(
             f"http://127.0.0.1:{tiles.server_address[1]}/tiles/{z}/")
+        # with the context settings in /config the percentile sentence names its window
+        sentence = page.inner_text("#percentile")
+        assert re.fullmatch(r"(Higher than \d+ % of|Not enough history to compare yet: \d+ stored) "
+                            r"\d\d:00–\d\d:00 minutes? in the last 21 days\.", sentence), sentence
+        assert "last 21 days" in page.inner_text("[data-testid=colour-scale]")
         page.screenshot(path=str(shot("tiles")))
         assert problems == []
     finally:

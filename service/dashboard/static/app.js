@@ -640,7 +640,7 @@
     legend.hidden = !n;
     var s = state.scale;
     var item = html("span", { title: s ? s.note : "", "data-testid": "colour-scale" });
-    if (s) { item.dataset.lo = s.lo; item.dataset.hi = s.hi; }
+    if (s) { item.dataset.lo = s.lo; item.dataset.hi = s.hi; item.dataset.end = s.end; item.dataset.days = s.days; }
     item.innerHTML = "ship colour: the ship's own risk (ln of its deci) <span class='ramp' style='background:" + RAMP_CSS + "'></span> " +
       (s ? fmt(s.lo, 2) + " … " + fmt(s.hi, 2) + ", fixed: the " + SCALE_LO_PCT + "th–" + SCALE_HI_PCT + "th percentile of this area's " +
         "minutes in the last " + s.days + " days" : "scale not known yet");
@@ -684,7 +684,7 @@
         "this ship's deci / the sum over the minute's ships = " + r.share],
       ["nearest ship", r.nearest_m !== null ? kmNm(r.nearest_m) : "none (alone)", "nearest_m",
         "great-circle distance to the nearest other ship: " + r.nearest_m + " m"],
-      ["neighbours", r.neighbours.length ? r.neighbours.join(", ") : "none", "neighbours",
+      ["neighbours (" + r.neighbours.length + ")", r.neighbours.length ? r.neighbours.join(", ") : "none", "neighbours",
         "MMSIs of the ships inside its search radius (k counts them and the ship itself)"],
       ["ship's deci", fmt(r.deci, 4), "deci", "deci of the ship: " + r.deci]
     ].forEach(function (row) {
@@ -883,7 +883,7 @@
       if (!vals.length) throw new Error("colour scale: no stored minute of " + state.area.name + " in the last " + days + " days");
       var lo = quantile(vals, SCALE_LO_PCT), hi = quantile(vals, SCALE_HI_PCT);
       if (!(hi - lo > 1e-6)) { lo -= 0.5; hi += 0.5; }
-      state.scale = { lo: lo, hi: hi, minutes: vals.length, days: days,
+      state.scale = { lo: lo, hi: hi, minutes: vals.length, days: days, end: isoZ(end),
         note: "fixed for " + state.area.name + ": the " + SCALE_LO_PCT + "th to " + SCALE_HI_PCT + "th percentile of the ln DECI of its " +
           vals.length + " stored minutes in the last " + days + " days (" + fmt(lo, 2) + " … " + fmt(hi, 2) +
           "); values outside are drawn at the ends; brighter = higher" };
