@@ -391,8 +391,10 @@
         (trend !== null ? " " + trendText(trend) : "") : "no value"));
       var meta = [];
       if (it.minute) {
+        var age = it.age_s + elapsed;
         meta.push(it.n_ships + " ship" + (it.n_ships === 1 ? "" : "s"));
-        meta.push(ageText(it.age_s + elapsed) + " old");
+        meta.push(ageText(age) + " old" + (age > STALE_AFTER_S ? " (not live)" : ""));
+        if (age > STALE_AFTER_S) b.setAttribute("data-stale", "true");
       } else {
         meta.push("nothing stored");
       }
@@ -571,19 +573,15 @@
     showCoastline(area);
   }
 
+  // The snapshot's ship features as flat rows (properties with lon, lat).
   function shipRows(snapshot) {
-    var s = snapshot && snapshot.ships;
-    if (!s) return [];
-    if (Array.isArray(s)) return s;
-    return (s.features || []).map(function (f) {
-      var p = Object.assign({}, f.properties || {});
-      var c = f.geometry && f.geometry.coordinates;
-      if (c) { p.lon = c[0]; p.lat = c[1]; }
-      return p;
+    if (!snapshot) return [];
+    return snapshot.ships.features.map(function (f) {
+      return Object.assign({ lon: f.geometry.coordinates[0], lat: f.geometry.coordinates[1] }, f.properties);
     });
   }
 
-  function radiusDeg(r) { return r.radius_deg !== undefined ? r.radius_deg : r.radius; }
+  function radiusDeg(r) { return r.radius_deg; }
 
   function lnOfShip(r) { return r.deci > 0 ? Math.log(r.deci) : null; }
 
@@ -789,7 +787,7 @@
       var params = { start: isoZ(start), end: isoZ(end), limit: 1440 };
       if (cursor) params.cursor = cursor;
       return getJSON("areas/" + encodeURIComponent(state.area.name) + "/minutes", params).then(function (body) {
-        items = items.concat(body.items || []);
+        items = items.concat(body.items);
         if (body.next_cursor && n < 10) return page(body.next_cursor, n + 1);
         return items;
       });
@@ -983,14 +981,11 @@
     var es = new EventSource(apiUrl("areas/" + encodeURIComponent(state.area.name) + "/stream"));
     state.es = es;
     state.feed = "connecting";
-    function handle(ev) {
+    es.addEventListener("minute", function (ev) {
       var item;
-      try { item = JSON.parse(ev.data); } catch (e) { return; }
-      if (item && item.items) item.items.forEach(function (it) { onMinute(it, gen); });
-      else onMinute(item, gen);
-    }
-    es.onmessage = handle;
-    es.addEventListener("minute", handle);
+      try { item = JSON.parse(ev.data); } catch (e) { report(new Error("a minute event that is not JSON")); return; }
+      onMinute(item, gen);
+    });
     es.addEventListener("alert", function (ev) {
       var alert;
       try { alert = JSON.parse(ev.data); } catch (e) { report(new Error("an alert event that is not JSON")); return; }
