@@ -3,7 +3,7 @@
 Debian's chromium (``/usr/bin/chromium``, never a downloaded browser) driven by
 Playwright loads ``/`` from ``deci serve`` on a free loopback port. While the
 tests run, ``deci ingest`` replays simulated AIS (``deci simulate``) at 30x,
-closing a minute every two seconds into the same store. They check the Leaflet
+closing a minute every two seconds (for three minutes) into the same store. They check the Leaflet
 map (one marker per stored ship, rings only on demand, the offline coastline of
 every default area, zoom and pan), the ship panel against the API's JSON, the
 honest feed state (stale banner within 2 x minute once the feed stops), the
@@ -143,7 +143,7 @@ bbox = [10.0, 40.0, 10.5, 40.4]
     nmea = tmp_path / "sim.nmea"
     sim = subprocess.run(
         [sys.executable, "-m", "service", "simulate", "--config", str(cfg), "--area", AREA, "--seed", "3",
-         "--start", replay_start.isoformat(), "--minutes", "60", "--speed", "0", "--out", str(nmea), "--quiet"],
+         "--start", replay_start.isoformat(), "--minutes", "90", "--speed", "0", "--out", str(nmea), "--quiet"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
     )
     assert sim.returncode == 0, sim.stderr
