@@ -689,6 +689,8 @@ def test_an_alert_stored_while_the_page_is_open_shows_its_banner_within_2_s(serv
     assert banner.is_hidden()   # acknowledged in this browser; the alert itself is still open
     assert "acknowledged here" in page.inner_text(f"#alert-list li[data-alert={alert['id']}]")
     assert api(base, f"/api/v1/alerts/{alert['id']}")["state"] == "open"
+    wait_live(page)
+    assert banner.is_hidden()
     page.screenshot(path=str(shot("alert-acknowledged")))
     # another browser has not acknowledged it
     other, more = open_page(browser, base + "/", {"width": 1400, "height": 900})
