@@ -296,9 +296,20 @@ class ReportsOut(_Model):
     items: list[ReportFolderOut] = Field(description="report folders, oldest period first")
 
 
+class AreaContextConfigOut(_Model):
+    baseline_days: int = Field(description="days of same-hour minutes the percentile compares with")
+    min_baseline_minutes: int = Field(description="fewer baseline minutes than this: level unknown")
+    levels_elevated: float = Field(description="percentile at or above which a minute is elevated")
+    levels_high: float = Field(description="percentile at or above which a minute is high")
+    elevated_ln_deci: float | None = Field(description="fixed ln DECI limit for elevated (overrides the percentile)")
+    high_ln_deci: float | None = Field(description="fixed ln DECI limit for high (overrides the percentile)")
+
+
 class ConfigOut(_Model):
     dashboard: DashboardConfigOut
     api: FeedConfigOut
+    context: dict[str, AreaContextConfigOut] = Field(
+        default_factory=dict, description="each area's context settings ([context] with its per-area overrides)")
 
 
 class HealthOut(_Model):

@@ -444,3 +444,14 @@ def test_openapi_describes_the_new_routes(served):
     assert schemas["ContextOut"].get("examples")
     params = {p["name"] for p in doc["paths"]["/api/v1/alerts"]["get"]["parameters"]}
     assert {"area", "state", "since", "until", "limit", "cursor"} <= params
+
+
+def test_config_gives_each_areas_context_settings_with_its_overrides(served):
+    client, *_ = served
+    context = client.get("/api/v1/config").json()["context"]
+    assert set(context) == {a["name"] for a in AREAS}
+    assert context["messina"] == {"baseline_days": BASELINE_DAYS, "min_baseline_minutes": MIN_BASELINE,
+                                  "levels_elevated": 90.0, "levels_high": 99.0,
+                                  "elevated_ln_deci": None, "high_ln_deci": None}
+    assert context["socal"]["high_ln_deci"] == -50.0 and context["socal"]["elevated_ln_deci"] is None
+    assert context["gulf"]["min_baseline_minutes"] == 100000 and context["gulf"]["baseline_days"] == BASELINE_DAYS
