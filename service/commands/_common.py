@@ -1,8 +1,17 @@
-"""Options shared by subcommands."""
+"""Options shared by subcommands: --config, -v/-q and the log set-up, times given on the command line."""
 
 from __future__ import annotations
 
 import argparse
+import logging
+import re
+import sys
+from datetime import UTC, datetime, timedelta
+
+from ingest.errors import ConfigError, InputError
+
+PROJECT_LOGGERS = ("deci", "service", "ingest")
+"""Logger names of this project; other libraries' loggers (httpx, dask, ...) stay quieter."""
 
 
 def add_config(parser: argparse.ArgumentParser) -> None:
@@ -18,4 +27,118 @@ def add_config(parser: argparse.ArgumentParser) -> None:
 def load(args: argparse.Namespace):
     from service.settings import load_settings
 
-    return load_settings(args.config)
+    try:
+        return load_settings(args.config)
+    except OSError as exc:  # a folder, unreadable, ...: load_settings handles only a missing file
+        raise ConfigError(f"--config {args.config}: cannot read it ({exc.strerror or exc})") from None
+
+
+# ----------------------------------------------------------------------------- logging
+
+
+def add_verbosity(parser: argparse.ArgumentParser, *, top: bool = False) -> None:
+    """``-v``/``-q`` (repeatable); before the subcommand (``top``) or after it, they add up."""
+    prefix = "top_" if top else ""
+    group = parser.add_argument_group("log output")
+    group.add_argument("-v", "--verbose", dest=f"{prefix}verbose", action="count", default=0,
+                       help="more log output: -v adds other libraries' INFO lines and DEBUG lines, -vv all DEBUG")
+    group.add_argument("-q", "--quiet", dest=f"{prefix}quiet", action="count", default=0,
+                       help="less log output: -q only warnings and errors, -qq only errors")
+
+
+def log_levels(verbosity: int) -> tuple[int, int]:
+    """``(project level, other libraries' level)`` for ``-v`` minus ``-q`` counts.
+
+    ==========  ==========  ===============
+    verbosity   deci        other libraries
+    ==========  ==========  ===============
+    <= -2       ERROR       ERROR
+    -1          WARNING     WARNING
+    0           INFO        WARNING
+    1           DEBUG       INFO
+    >= 2        DEBUG       DEBUG
+    ==========  ==========  ===============
+    """
+    if verbosity <= -2:
+        return logging.ERROR, logging.ERROR
+    if verbosity == -1:
+        return logging.WARNING, logging.WARNING
+    if verbosity == 0:
+        return logging.INFO, logging.WARNING
+    if verbosity == 1:
+        return logging.DEBUG, logging.INFO
+    return logging.DEBUG, logging.DEBUG
+
+
+def setup_logging(verbosity: int) -> None:
+    """Log lines to stderr: INFO for routine progress, WARNING for what needs attention."""
+    own, others = log_levels(verbosity)
+    logging.basicConfig(level=others, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr, force=True)
+    for name in PROJECT_LOGGERS:
+        logging.getLogger(name).setLevel(own)
+
+
+def uvicorn_log_level(args: argparse.Namespace) -> str:
+    """uvicorn's own log level for the command's -v/-q (it configures its loggers itself)."""
+    verbosity = getattr(args, "verbosity", 0)
+    return {-2: "error", -1: "warning", 0: "info", 1: "info"}.get(max(-2, min(verbosity, 2)), "debug")
+
+
+# ----------------------------------------------------------------------------- times
+
+TIME_FORMS = (
+    "an ISO 8601 date or time (2024-05-01, 2024-05-01T12:00, 2024-05-01T12:00:00+02:00; UTC when no "
+    "offset), today or yesterday (00:00 UTC), now, or a time relative to one of these such as now-2h, "
+    "now-30m, now-1d, today+6h (units s, m, h, d, w)"
+)
+"""What :func:`parse_time` accepts, for help texts and error messages."""
+
+_RELATIVE = re.compile(r"^(now|today|yesterday)\s*(?:([+-])\s*(\d+(?:\.\d+)?)\s*([smhdw]))?$")
+_UNIT_S = {"s": 1, "m": 60, "h": 3600, "d": 86400, "w": 7 * 86400}
+
+
+def parse_time(text: str, *, option: str, now: datetime | None = None) -> datetime:
+    """A command-line time as an aware UTC datetime: ISO 8601, ``today``, ``yesterday``, ``now-2h``...
+
+    Parameters
+    ----------
+    text : str
+        The option's value; one of the forms in :data:`TIME_FORMS`.
+    option : str
+        The option's name, for the error message (``--from``).
+    now : datetime, optional
+        The current time (aware); ``datetime.now(UTC)`` by default.
+
+    Raises
+    ------
+    InputError
+        Naming the option, the value and the accepted forms.
+
+    Examples
+    --------
+    >>> t = datetime(2026, 12, 16, 18, 30, tzinfo=UTC)
+    >>> parse_time("yesterday", option="--from", now=t).isoformat()
+    '2026-12-15T00:00:00+00:00'
+    >>> parse_time("now-2h", option="--from", now=t).isoformat()
+    '2026-12-16T16:30:00+00:00'
+    >>> parse_time("2024-05-01T12:00+02:00", option="--from").isoformat()
+    '2024-05-01T10:00:00+00:00'
+    """
+    value = text.strip()
+    now = (now or datetime.now(UTC)).astimezone(UTC)
+    match = _RELATIVE.match(value.lower())
+    if match:
+        base, sign, amount, unit = match.groups()
+        midnight = now.replace(hour=0, minute=0, second=0, microsecond=0)
+        at = {"now": now, "today": midnight, "yesterday": midnight - timedelta(days=1)}[base]
+        if amount is not None:
+            offset = timedelta(seconds=float(amount) * _UNIT_S[unit])
+            at = at - offset if sign == "-" else at + offset
+        return at
+    try:
+        dt = datetime.fromisoformat(value[:-1] + "+00:00" if value[-1:] in ("Z", "z") else value)
+    except ValueError:
+        raise InputError(f"{option}: {text!r} is not a time; use {TIME_FORMS}",
+                         details={"parameter": option}) from None
+    return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)

@@ -6,7 +6,8 @@ import argparse
 import json
 import sys
 
-from service.commands._common import add_config, load
+from ingest.errors import InputError
+from service.commands._common import TIME_FORMS, add_config, load, parse_time
 
 DEFAULT_CONNECT_TIMEOUT_S = 10.0  # service.distributed.DEFAULT_CONNECT_TIMEOUT_S, not imported: --help stays fast
 
@@ -27,8 +28,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_config(p)
     p.add_argument("inputs", nargs="+", metavar="INPUT", help="files, directories or globs (quote globs)")
-    p.add_argument("--from", dest="start", metavar="TIME", help="first minute to compute (ISO 8601, UTC if no offset)")
-    p.add_argument("--to", dest="end", metavar="TIME", help="end of the range, exclusive (ISO 8601)")
+    p.add_argument("--from", dest="start", metavar="TIME",
+                   help=f"first minute to compute: {TIME_FORMS}; relative times count from the command's start")
+    p.add_argument("--to", dest="end", metavar="TIME", help="end of the range, exclusive (the same forms as --from)")
     p.add_argument("--area", action="append", metavar="NAME", help="only this area (repeatable); default: all")
     p.add_argument("--no-progress", action="store_true", help="no progress bar or progress log lines")
     p.add_argument("--summary", metavar="FILE", help="also write the run's summary as JSON to FILE")
@@ -60,6 +62,14 @@ def _positive_int(text: str) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    from datetime import UTC, datetime
+
+    now = datetime.now(UTC)  # one "now" for both ends
+    args.start = None if args.start is None else parse_time(args.start, option="--from", now=now)
+    args.end = None if args.end is None else parse_time(args.end, option="--to", now=now)
+    if args.start is not None and args.end is not None and args.end <= args.start:
+        raise InputError(f"--to ({args.end.isoformat()}) must be after --from ({args.start.isoformat()})",
+                         details={"parameter": "to"})
     settings = load(args)
     if args.scheduler is not None or args.workers is not None:
         from service.distributed import backfill_distributed

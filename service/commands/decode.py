@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from ingest.errors import InputError
 from service.commands._common import add_config
 
 DESCRIPTION = """\
@@ -19,7 +20,16 @@ to_port_m, to_starboard_m, length_m (null where unknown or "not available").
 Duplicates (same payload within snapshot.dedup_window_s of its first
 reception) are printed once. Every line that gives no record is counted by
 reason; --stats writes the counts, --keep-rejects the lines themselves.
+
+When nothing decodes and an input looks like a CSV or Parquet export (a
+header row naming columns such as MMSI, LAT, LON), the command says "this
+looks like an export; use deci backfill" and exits with status 2, after
+writing --stats and --keep-rejects: exports are read by deci backfill, not
+decoded here.
 """
+
+EXPORT_COLUMNS = frozenset({"mmsi", "lat", "lon", "latitude", "longitude", "basedatetime", "timestamp", "sog"})
+"""Header names (lower case) that mark a CSV export; with ingest.exports' known formats."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -75,9 +85,12 @@ def run(args: argparse.Namespace) -> int:
             records=True,
             trailing_epoch=args.trailing_epoch or settings.ingest.trailing_epoch,
         )
+        heads: dict[str, str] = {}
         for path in args.paths:
             decoder.source = str(path)
             for n, line in enumerate(iter_lines(path), 1):
+                if str(path) not in heads and line.strip():
+                    heads[str(path)] = line.strip()
                 decoder.feed(line)
                 if n % 4096 == 0:
                     _write(out, decoder.take_records(), record_to_json)
@@ -91,7 +104,28 @@ def run(args: argparse.Namespace) -> int:
         else:
             with open(args.stats, "w", encoding="utf-8") as fh:
                 fh.write(text)
+    if not decoder.stats.positions and not decoder.stats.statics:
+        exports = [p for p in map(str, args.paths) if looks_like_export(p, heads.get(p, ""))]
+        if exports:
+            raise InputError(
+                f"{', '.join(exports)}: no AIS sentence decoded ({decoder.stats.lines:,} lines); this looks like "
+                f"an export; use deci backfill {exports[0]} to read it (CSV/Parquet exports are read there, "
+                "not decoded as NMEA)",
+                details={"parameter": "paths"},
+            )
     return 0
+
+
+def looks_like_export(path: str, head: str) -> bool:
+    """Whether a file whose first line is ``head`` is a CSV (or Parquet) export rather than NMEA."""
+    from ingest.exports import detect_format
+
+    if path.lower().endswith(".parquet") or head.startswith("PAR1"):
+        return True
+    if head.startswith(("!", "$", "\\")) or head.count(",") < 2:
+        return False
+    header = [h.strip().strip('"').lstrip("# ") for h in head.split(",")]
+    return detect_format(header) is not None or len({h.lower() for h in header} & EXPORT_COLUMNS) >= 2
 
 
 def _write(out, records: list[dict], to_json) -> None:

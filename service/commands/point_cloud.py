@@ -37,8 +37,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         description=(
             "Compute the DECI of a CSV of 2-D points (columns x,y by default) for a radius, "
             "a comma-separated sweep of radii (as the thesis's Table 9: 10,20,...,70,inf), "
-            "or per-point radii from a column. Prints 'radius,deci' lines; --per-point "
-            "prints the per-point h (nats), k and deci as CSV instead."
+            "or per-point radii from a column. Prints CSV with the header 'radius,deci,ln_deci,n' and "
+            "one row per radius (ln_deci: natural log, n: the number of points; deci and ln_deci empty "
+            "when undefined); --per-point prints 'radius,x,y,k,h,deci' (h in nats) per point instead. "
+            "A file without data rows is an error."
         ),
     )
     add_config(p)
@@ -65,6 +67,9 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"{args.file}: no such file") from None
     except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise InputError(f"{args.file}: not a readable CSV ({exc})") from None
+    if frame.empty:
+        raise InputError(f"{args.file}: no points (the file has a header but no data rows); "
+                         "give at least one x,y row")
     for col in (args.x_column, args.y_column) + ((args.radius_column,) if args.radius_column else ()):
         if col not in frame.columns:
             raise InputError(

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
+from ingest.errors import InputError
 from service.commands._common import add_config
 
 DEFAULT_OUT = "{reports_dir}/{area}/{period}"
@@ -31,14 +33,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     when.add_argument(
         "--month",
         metavar="YYYY-MM",
-        help="the month to report, or 'previous' for the month before the current one (in the area's time zone)",
+        help="the month to report, 'previous' for the month before the current one, or 'current' for the "
+        "month so far (partial: its minutes are counted against the whole month); in the area's time zone",
     )
     when.add_argument("--year", metavar="YYYY", help="report the twelve months of a year")
     p.add_argument(
         "--out",
         metavar="DIR",
         default=None,
-        help="output directory; {area} and {period} are filled in (default: <api.reports_dir>/{area}/{period}, "
+        help="output directory, created if missing (an existing file is refused); {area} and {period} are filled in (default: <api.reports_dir>/{area}/{period}, "
         "i.e. reports/{area}/{period}, where GET /api/v1/areas/{area}/reports finds it)",
     )
     p.add_argument(
@@ -71,11 +74,17 @@ def run(args: argparse.Namespace) -> int:
         period = reports.Period.year(args.year)
     elif args.month.strip().lower() == "previous":
         period = reports.Period.previous_month(datetime.now(UTC), area.timezone)
+    elif args.month.strip().lower() == "current":
+        from zoneinfo import ZoneInfo
+
+        local = datetime.now(UTC).astimezone(ZoneInfo(area.timezone))
+        period = reports.Period.month(f"{local.year:04d}-{local.month:02d}")
     else:
         period = reports.Period.month(args.month.strip())
 
     template = args.out or DEFAULT_OUT.replace("{reports_dir}", settings.api.reports_dir.replace("{", "{{").replace("}", "}}"))
     out = reports.output_dir(template, area=area.name, period=period)
+    check_out_dir(out)
     try:
         if args.api:
             import httpx
@@ -97,10 +106,43 @@ def run(args: argparse.Namespace) -> int:
     except reports.NoData as exc:
         print(f"deci report: no data: {exc.message}", file=sys.stderr)
         return 3
+    except OSError as exc:  # full disk, a folder made read-only meanwhile, ...
+        raise InputError(f"--out {out}: cannot write the report ({exc.strerror or exc}); choose another folder "
+                         "with --out DIR", details={"parameter": "out"}) from None
     tot = summary["total"]
+    partial = (f" (partial: {tot['minutes']:,} of {tot['minutes_in_period']:,} minutes)"
+               if tot["minutes"] < tot["minutes_in_period"] else "")
     print(
-        f"deci report: {area.name} {period.label}: {tot['minutes']} minutes, mean ln DECI {tot['mean']:.4f} "
-        f"-> {out}/report.html",
+        f"deci report: {area.name} {period.label}{partial}: {tot['minutes']} minutes, mean ln DECI "
+        f"{tot['mean']:.4f} -> {out}/report.html",
         file=sys.stderr,
     )
     return 0
+
+
+def check_out_dir(out: Path) -> None:
+    """Refuse an ``--out`` that cannot become a folder of report files, before anything is computed.
+
+    Raises
+    ------
+    InputError
+        ``out`` is an existing file, lies below a file, or below a folder this user cannot write.
+    """
+    import os
+
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--out {out}: is an existing file, not a folder; the report writes report.json, "
+                         "report.csv, report.html and the charts into a folder: give a folder path",
+                         details={"parameter": "out"})
+    parent = out
+    while not parent.exists():
+        if parent.parent == parent:
+            break
+        parent = parent.parent
+    if parent.exists() and not parent.is_dir():
+        raise InputError(f"--out {out}: {parent} is a file, so no folder can be made below it; give another path",
+                         details={"parameter": "out"})
+    target = out if out.exists() else parent
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise InputError(f"--out {out}: {target} is not writable by this user; give a folder you can write",
+                         details={"parameter": "out"})

@@ -29,7 +29,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup", type=int, default=60, metavar="MIN",
                    help="simulated minutes before now, computed at start (default 60)")
     p.add_argument("--host", default=None, help="API bind address (default: api.host)")
-    p.add_argument("--port", type=int, default=None, help="API port (default: api.port)")
+    p.add_argument("--port", type=int, default=None,
+                   help="API port (default: api.port, 8000; also DECI_API__PORT); 0 picks a free one")
     p.add_argument("--no-api", action="store_true", help="run the worker only")
     p.set_defaults(func=run)
 
@@ -38,6 +39,11 @@ def run(args: argparse.Namespace) -> int:
     from service.worker import run_live
 
     settings = load(args)
+    sock = None
+    if not args.no_api:  # a busy port is an error before the worker starts or anything is printed
+        from service.commands.serve import listen
+
+        sock = listen(args.host or settings.api.host, settings.api.port if args.port is None else args.port)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     stop = threading.Event()
     failure: list[BaseException] = []
@@ -50,7 +56,7 @@ def run(args: argparse.Namespace) -> int:
             failure.append(exc)
             log.exception("live worker stopped")
 
-    if args.no_api:
+    if sock is None:
         import signal
 
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -60,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
         import uvicorn
 
         from service.api.app import create_app
+        from service.commands._common import uvicorn_log_level
         from service.commands.serve import GRACEFUL_SHUTDOWN_S, _make_server_class
 
         # The store (and its schema) exists before the API opens it.
@@ -70,15 +77,16 @@ def run(args: argparse.Namespace) -> int:
         worker.start()
         app = create_app(settings)
         host = args.host or settings.api.host
-        port = settings.api.port if args.port is None else args.port
+        port = sock.getsockname()[1]
         config = uvicorn.Config(app, host=host, port=port, lifespan="on", access_log=False,
-                                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, log_level="info")
+                                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, log_level=uvicorn_log_level(args))
         server = _make_server_class()(config, stop_feed=app.state.deci.hub.stop_threadsafe)
         print(f"DECI: dashboard and API on http://{host}:{port}/ (docs at /docs); data in {settings.data_dir}; "
               "Ctrl-C stops", flush=True)
         try:
-            server.run()
+            server.run(sockets=[sock])
         finally:
+            sock.close()
             stop.set()
             worker.join(timeout=10)
     if failure:

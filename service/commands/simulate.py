@@ -40,10 +40,13 @@ HOST:PORT serves every client that connects (the feed starts when the first
 client connects; later ones join the running feed); --udp HOST:PORT sends one
 datagram per line.
 
+-q (--quiet) leaves out the summary line on stderr.
+
 examples:
   deci simulate --minutes 60 --speed 0 --out var/messina-hour.nmea
-  deci simulate --area solent --start 2024-05-01T00:00 --end 2024-05-02T00:00 --speed 0 --out day.nmea.gz
-  deci simulate --tcp-listen 127.0.0.1:5631          # then: deci ingest tcp://127.0.0.1:5631
+  deci simulate --area solent --start 2024-05-01T00:00 --end 2024-05-01T02:00 --speed 0 --out solent.nmea.gz
+  deci simulate --tcp-listen 127.0.0.1:5631 --speed 1    # a live feed; in another shell:
+  deci ingest --source tcp://127.0.0.1:5631
 """
 
 
@@ -73,7 +76,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     out.add_argument("--out", metavar="FILE", help="write to FILE (.gz compressed) instead of stdout")
     out.add_argument("--tcp-listen", metavar="HOST:PORT", help="serve the feed to every TCP client (port 0: any free)")
     out.add_argument("--udp", metavar="HOST:PORT", help="send each line as a UDP datagram to HOST:PORT")
-    p.add_argument("--quiet", action="store_true", help="no summary on stderr")
     p.set_defaults(func=run)
 
 
@@ -265,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
 
     def say(text: str) -> None:
-        if not args.quiet:
+        if getattr(args, "verbosity", 0) >= 0:  # -q/--quiet: no summary on stderr
             print(f"deci simulate: {text}", file=sys.stderr, flush=True)
 
     span = "endless" if duration_s is None else f"{duration_s / 60:g} min"

@@ -113,12 +113,13 @@ def test_reads_stdin():
     assert float(out["deci"][0]) == pytest.approx(1 / h, rel=1e-14)
 
 
-def test_empty_cloud_prints_no_index(tmp_path):
+def test_header_only_cloud_is_a_no_points_error(tmp_path):
     path = tmp_path / "empty.csv"
     path.write_text("x,y\n", encoding="utf-8")
-    out = summary(deci(str(path), "--radius", "1"))
-    assert out["n"].tolist() == [0]
-    assert out["deci"].tolist() == [""]
+    proc = deci(str(path), "--radius", "1")
+    assert proc.returncode == 2
+    assert proc.stdout == ""
+    assert "no points" in proc.stderr and "Traceback" not in proc.stderr
 
 
 @pytest.mark.parametrize(
