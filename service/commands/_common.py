@@ -33,6 +33,17 @@ def load(args: argparse.Namespace):
         raise ConfigError(f"--config {args.config}: cannot read it ({exc.strerror or exc})") from None
 
 
+def positive_seconds(text: str) -> float:
+    """argparse type: a number of seconds > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not value > 0 or value == float("inf"):
+        raise argparse.ArgumentTypeError(f"must be a number of seconds > 0, got {text!r}")
+    return value
+
+
 # ----------------------------------------------------------------------------- logging
 
 

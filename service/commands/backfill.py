@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from ingest.errors import InputError
 from service.commands._common import TIME_FORMS, add_config, load, parse_time
@@ -70,6 +71,9 @@ def run(args: argparse.Namespace) -> int:
     if args.start is not None and args.end is not None and args.end <= args.start:
         raise InputError(f"--to ({args.end.isoformat()}) must be after --from ({args.start.isoformat()})",
                          details={"parameter": "to"})
+    if args.summary and not Path(args.summary).resolve().parent.is_dir():
+        raise InputError(f"--summary {args.summary}: {Path(args.summary).parent} is not a folder; "
+                         "give a file path in an existing folder", details={"parameter": "summary"})
     settings = load(args)
     if args.scheduler is not None or args.workers is not None:
         from service.distributed import backfill_distributed

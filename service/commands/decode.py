@@ -77,7 +77,13 @@ def run(args: argparse.Namespace) -> int:
     settings = load(args)
     rejects_path = args.keep_rejects or settings.ingest.rejects_file or None
     out = sys.stdout
-    with RejectCounter(rejects_path) as rejects:
+    try:
+        counter = RejectCounter(rejects_path)
+    except OSError as exc:
+        option = "--keep-rejects" if args.keep_rejects else "ingest.rejects_file"
+        raise InputError(f"{option} {rejects_path}: cannot write it ({exc.strerror or exc}); "
+                         "give a file path in a folder you can write") from None
+    with counter as rejects:
         decoder = NmeaDecoder(
             dedup_window_s=settings.snapshot.dedup_window_s,
             fragment_expiry_s=settings.ingest.fragment_expiry_s,

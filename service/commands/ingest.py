@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from service.commands._common import add_config, load
+from service.commands._common import add_config, load, positive_seconds
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--area", action="append", metavar="NAME", help="only this area (repeatable); default: all")
     p.add_argument("--speed", type=float, default=None,
                    help="replay/simulator speed: 1 = real time, 60 = a minute a second, 0 = as fast as possible")
-    p.add_argument("--status-every", type=float, default=60.0, metavar="S", help="seconds between status log lines")
+    p.add_argument("--status-every", type=positive_seconds, default=60.0, metavar="S",
+                   help="seconds between status log lines (> 0; default 60)")
     p.set_defaults(func=run)
 
 
@@ -36,6 +37,9 @@ def run(args: argparse.Namespace) -> int:
     from service.worker import run_live
 
     settings = load(args)
+    from service.commands.run import check_live_options
+
+    check_live_options(args, settings)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

@@ -58,8 +58,10 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     import pandas as pd
 
+    from service.commands._common import load
     from service.engine import compute_deci
 
+    load(args)  # nothing here depends on the settings, but a wrong --config is an error in every subcommand
     source = sys.stdin if args.file == "-" else args.file
     try:
         frame = pd.read_csv(source)

@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
+from typing import Any
 
+from ingest.errors import DeciError, InputError
 from service.commands._common import add_config, load
 
 log = logging.getLogger("deci.run")
@@ -39,6 +41,7 @@ def run(args: argparse.Namespace) -> int:
     from service.worker import run_live
 
     settings = load(args)
+    check_live_options(args, settings)
     sock = None
     if not args.no_api:  # a busy port is an error before the worker starts or anything is printed
         from service.commands.serve import listen
@@ -48,13 +51,19 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     failure: list[BaseException] = []
 
+    servers: list[Any] = []
+
     def work() -> None:
         try:
             run_live(settings, args.source, area_names=args.area, stop=stop, speed=args.speed,
                      warmup_minutes=args.warmup)
+        except DeciError as exc:  # a bad --source, say: the command's error, without a traceback
+            failure.append(exc)
         except BaseException as exc:  # reported by the main thread  # noqa: BLE001
             failure.append(exc)
             log.exception("live worker stopped")
+        if failure and servers:
+            servers[0].should_exit = True  # the API stops too: the service is the worker and the API
 
     if sock is None:
         import signal
@@ -81,6 +90,9 @@ def run(args: argparse.Namespace) -> int:
         config = uvicorn.Config(app, host=host, port=port, lifespan="on", access_log=False,
                                 timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, log_level=uvicorn_log_level(args))
         server = _make_server_class()(config, stop_feed=app.state.deci.hub.stop_threadsafe)
+        servers.append(server)
+        if failure:
+            server.should_exit = True
         print(f"DECI: dashboard and API on http://{host}:{port}/ (docs at /docs); data in {settings.data_dir}; "
               "Ctrl-C stops", flush=True)
         try:
@@ -92,3 +104,22 @@ def run(args: argparse.Namespace) -> int:
     if failure:
         raise failure[0]
     return 0
+
+
+def check_live_options(args: argparse.Namespace, settings: Any) -> None:
+    """Refuse wrong --area, --speed (and --warmup) values before anything starts.
+
+    Raises
+    ------
+    ConfigError
+        An --area that is not configured (the message lists the configured ones).
+    InputError
+        A negative --speed or --warmup.
+    """
+    for name in args.area or ():
+        settings.area(name)
+    if args.speed is not None and not args.speed >= 0:
+        raise InputError(f"--speed must be >= 0 (0 = as fast as possible, 1 = real time); got {args.speed:g}",
+                         details={"parameter": "speed"})
+    if getattr(args, "warmup", 0) < 0:
+        raise InputError(f"--warmup must be >= 0 minutes; got {args.warmup}", details={"parameter": "warmup"})

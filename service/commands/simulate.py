@@ -302,9 +302,13 @@ def run(args: argparse.Namespace) -> int:
         else:
             if args.out:
                 path = Path(args.out)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                out = (gzip.open(path, "wt", encoding="ascii", newline="\n") if path.suffix == ".gz"
-                       else path.open("w", encoding="ascii", newline="\n"))
+                try:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                    out = (gzip.open(path, "wt", encoding="ascii", newline="\n") if path.suffix == ".gz"
+                           else path.open("w", encoding="ascii", newline="\n"))
+                except OSError as exc:
+                    raise InputError(f"--out {args.out}: cannot write it ({exc.strerror or exc}: {exc.filename}); "
+                                     "give a file path in a folder you can write") from None
             else:
                 out = sys.stdout
             write = out.write
