@@ -32,12 +32,15 @@ def build_parser() -> argparse.ArgumentParser:
         module.register(sub)
     for command in sub.choices.values():
         add_verbosity(command)
+        command.set_defaults(subparser=command)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # said by the subcommand, whose --help lists its options
+        args.subparser.error(f"unrecognized arguments: {' '.join(unknown)}")
     args.verbosity = args.verbose + args.top_verbose - args.quiet - args.top_quiet
     setup_logging(args.verbosity)
     try:
