@@ -51,7 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"deci {args.command}: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
+    except BrokenPipeError:  # the reader went away (| head): what it wanted it got
+        from service.commands.decode import silence_stdout
+
+        silence_stdout()
         return 0
     except OSError as exc:  # a path given on the command line that cannot be used
         where = f": {exc.filename}" if exc.filename else ""

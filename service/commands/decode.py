@@ -76,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
 
     settings = load(args)
     rejects_path = args.keep_rejects or settings.ingest.rejects_file or None
-    out = sys.stdout
+    out = _Output(sys.stdout, keep_counting=bool(args.stats))
     try:
         counter = RejectCounter(rejects_path)
     except OSError as exc:
@@ -132,6 +132,44 @@ def looks_like_export(path: str, head: str) -> bool:
         return False
     header = [h.strip().strip('"').lstrip("# ") for h in head.split(",")]
     return detect_format(header) is not None or len({h.lower() for h in header} & EXPORT_COLUMNS) >= 2
+
+
+class _Output:
+    """stdout that, when ``keep_counting``, outlives its reader: after ``| head`` closes the pipe
+    the records go nowhere, and the input is still read to the end so that --stats counts all of it."""
+
+    def __init__(self, stream, *, keep_counting: bool) -> None:
+        self.stream = stream
+        self.keep_counting = keep_counting
+        self.closed = False
+
+    def _guard(self, call, *args) -> None:
+        if self.closed:
+            return
+        try:
+            call(*args)
+        except BrokenPipeError:
+            if not self.keep_counting:
+                raise
+            self.closed = True
+            silence_stdout()
+
+    def write(self, text: str) -> None:
+        self._guard(self.stream.write, text)
+
+    def flush(self) -> None:
+        self._guard(self.stream.flush)
+
+
+def silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the exit's flush of a closed pipe says nothing."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    finally:
+        os.close(devnull)
 
 
 def _write(out, records: list[dict], to_json) -> None:
