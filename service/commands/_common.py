@@ -7,6 +7,7 @@ import logging
 import re
 import sys
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 from ingest.errors import ConfigError, InputError
 
@@ -31,6 +32,25 @@ def load(args: argparse.Namespace):
         return load_settings(args.config)
     except OSError as exc:  # a folder, unreadable, ...: load_settings handles only a missing file
         raise ConfigError(f"--config {args.config}: cannot read it ({exc.strerror or exc})") from None
+
+
+def check_live_options(args: argparse.Namespace, settings: Any) -> None:
+    """Refuse wrong --area, --speed (and --warmup) values before anything starts.
+
+    Raises
+    ------
+    ConfigError
+        An --area that is not configured (the message lists the configured ones).
+    InputError
+        A negative --speed or --warmup.
+    """
+    for name in args.area or ():
+        settings.area(name)
+    if args.speed is not None and not args.speed >= 0:
+        raise InputError(f"--speed must be >= 0 (0 = as fast as possible, 1 = real time); got {args.speed:g}",
+                         details={"parameter": "speed"})
+    if getattr(args, "warmup", 0) < 0:
+        raise InputError(f"--warmup must be >= 0 minutes; got {args.warmup}", details={"parameter": "warmup"})
 
 
 def positive_seconds(text: str) -> float:

@@ -8,7 +8,7 @@ import signal
 import sys
 import threading
 
-from service.commands._common import add_config, load, positive_seconds
+from service.commands._common import add_config, check_live_options, load, positive_seconds
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -37,8 +37,6 @@ def run(args: argparse.Namespace) -> int:
     from service.worker import run_live
 
     settings = load(args)
-    from service.commands.run import check_live_options
-
     check_live_options(args, settings)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -7,8 +7,8 @@ import logging
 import threading
 from typing import Any
 
-from ingest.errors import DeciError, InputError
-from service.commands._common import add_config, load
+from ingest.errors import DeciError
+from service.commands._common import add_config, check_live_options, load
 
 log = logging.getLogger("deci.run")
 
@@ -104,22 +104,3 @@ def run(args: argparse.Namespace) -> int:
     if failure:
         raise failure[0]
     return 0
-
-
-def check_live_options(args: argparse.Namespace, settings: Any) -> None:
-    """Refuse wrong --area, --speed (and --warmup) values before anything starts.
-
-    Raises
-    ------
-    ConfigError
-        An --area that is not configured (the message lists the configured ones).
-    InputError
-        A negative --speed or --warmup.
-    """
-    for name in args.area or ():
-        settings.area(name)
-    if args.speed is not None and not args.speed >= 0:
-        raise InputError(f"--speed must be >= 0 (0 = as fast as possible, 1 = real time); got {args.speed:g}",
-                         details={"parameter": "speed"})
-    if getattr(args, "warmup", 0) < 0:
-        raise InputError(f"--warmup must be >= 0 minutes; got {args.warmup}", details={"parameter": "warmup"})
