@@ -74,6 +74,15 @@ def test_command_line_times(text, expected) -> None:
     assert got == expected and got.utcoffset() == timedelta(0)
 
 
+def test_the_time_examples_of_the_docstring_hold() -> None:
+    import doctest
+
+    from service.commands import _common
+
+    result = doctest.testmod(_common, verbose=False, report=True)
+    assert result.attempted >= 3 and result.failed == 0
+
+
 @pytest.mark.parametrize("text", ["yesterdy", "now-2", "now-2y", "tomorrow", "2024-13-01", "", "now+-1h"])
 def test_a_wrong_time_is_refused_with_the_accepted_forms(text) -> None:
     with pytest.raises(InputError) as err:

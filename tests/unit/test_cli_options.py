@@ -158,3 +158,11 @@ def test_a_wrong_value_is_one_error_line_and_exit_2(files, command, option, argv
     # The line names the option or repeats the wrong value (a positional argument: the path).
     wrong = argv[argv.index(option) + 1] if option.startswith("-") else next(a for a in argv if "missing" in a)
     assert option in line or wrong.format(**values) in line, line
+
+
+@pytest.mark.parametrize("argv", [[], ["nosuch"], ["-v"], ["--verbose=x", "decode"]], ids=repr)
+def test_a_wrong_command_line_before_any_subcommand_is_one_error_line(tmp_path, argv) -> None:
+    proc = deci(argv, cwd=str(tmp_path))
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert proc.stderr.startswith("deci: error: ") and proc.stderr.count("\n") == 1, proc.stderr
+    assert proc.stderr.rstrip().endswith("(see deci --help)")
