@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from ingest.errors import InputError
 from service.commands._common import add_config
 
 DESCRIPTION = """\
@@ -19,7 +20,16 @@ to_port_m, to_starboard_m, length_m (null where unknown or "not available").
 Duplicates (same payload within snapshot.dedup_window_s of its first
 reception) are printed once. Every line that gives no record is counted by
 reason; --stats writes the counts, --keep-rejects the lines themselves.
+
+When nothing decodes and an input looks like a CSV or Parquet export (a
+header row naming columns such as MMSI, LAT, LON), the command says "this
+looks like an export; use deci backfill" and exits with status 2, after
+writing --stats and --keep-rejects: exports are read by deci backfill, not
+decoded here.
 """
+
+EXPORT_COLUMNS = frozenset({"mmsi", "lat", "lon", "latitude", "longitude", "basedatetime", "timestamp", "sog"})
+"""Header names (lower case) that mark a CSV export; with ingest.exports' known formats."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -66,8 +76,14 @@ def run(args: argparse.Namespace) -> int:
 
     settings = load(args)
     rejects_path = args.keep_rejects or settings.ingest.rejects_file or None
-    out = sys.stdout
-    with RejectCounter(rejects_path) as rejects:
+    out = _Output(sys.stdout, keep_counting=bool(args.stats))
+    try:
+        counter = RejectCounter(rejects_path)
+    except OSError as exc:
+        option = "--keep-rejects" if args.keep_rejects else "ingest.rejects_file"
+        raise InputError(f"{option} {rejects_path}: cannot write it ({exc.strerror or exc}); "
+                         "give a file path in a folder you can write") from None
+    with counter as rejects:
         decoder = NmeaDecoder(
             dedup_window_s=settings.snapshot.dedup_window_s,
             fragment_expiry_s=settings.ingest.fragment_expiry_s,
@@ -75,9 +91,12 @@ def run(args: argparse.Namespace) -> int:
             records=True,
             trailing_epoch=args.trailing_epoch or settings.ingest.trailing_epoch,
         )
+        heads: dict[str, str] = {}
         for path in args.paths:
             decoder.source = str(path)
             for n, line in enumerate(iter_lines(path), 1):
+                if str(path) not in heads and line.strip():
+                    heads[str(path)] = line.strip()
                 decoder.feed(line)
                 if n % 4096 == 0:
                     _write(out, decoder.take_records(), record_to_json)
@@ -91,7 +110,66 @@ def run(args: argparse.Namespace) -> int:
         else:
             with open(args.stats, "w", encoding="utf-8") as fh:
                 fh.write(text)
+    if not decoder.stats.positions and not decoder.stats.statics:
+        exports = [p for p in map(str, args.paths) if looks_like_export(p, heads.get(p, ""))]
+        if exports:
+            raise InputError(
+                f"{', '.join(exports)}: no AIS sentence decoded ({decoder.stats.lines:,} lines); this looks like "
+                f"an export; use deci backfill {exports[0]} to read it (CSV/Parquet exports are read there, "
+                "not decoded as NMEA)",
+                details={"parameter": "paths"},
+            )
     return 0
+
+
+def looks_like_export(path: str, head: str) -> bool:
+    """Whether a file whose first line is ``head`` is a CSV (or Parquet) export rather than NMEA."""
+    from ingest.exports import detect_format
+
+    if path.lower().endswith(".parquet") or head.startswith("PAR1"):
+        return True
+    if head.startswith(("!", "$", "\\")) or head.count(",") < 2:
+        return False
+    header = [h.strip().strip('"').lstrip("# ") for h in head.split(",")]
+    return detect_format(header) is not None or len({h.lower() for h in header} & EXPORT_COLUMNS) >= 2
+
+
+class _Output:
+    """stdout that, when ``keep_counting``, outlives its reader: after ``| head`` closes the pipe
+    the records go nowhere, and the input is still read to the end so that --stats counts all of it."""
+
+    def __init__(self, stream, *, keep_counting: bool) -> None:
+        self.stream = stream
+        self.keep_counting = keep_counting
+        self.closed = False
+
+    def _guard(self, call, *args) -> None:
+        if self.closed:
+            return
+        try:
+            call(*args)
+        except BrokenPipeError:
+            if not self.keep_counting:
+                raise
+            self.closed = True
+            silence_stdout()
+
+    def write(self, text: str) -> None:
+        self._guard(self.stream.write, text)
+
+    def flush(self) -> None:
+        self._guard(self.stream.flush)
+
+
+def silence_stdout() -> None:
+    """Point stdout at /dev/null, so that the exit's flush of a closed pipe says nothing."""
+    import os
+
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, sys.stdout.fileno())
+    finally:
+        os.close(devnull)
 
 
 def _write(out, records: list[dict], to_json) -> None:

@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import logging
 import threading
+from typing import Any
 
-from service.commands._common import add_config, load
+from ingest.errors import DeciError
+from service.commands._common import add_config, check_live_options, load
 
 log = logging.getLogger("deci.run")
 
@@ -29,7 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--warmup", type=int, default=60, metavar="MIN",
                    help="simulated minutes before now, computed at start (default 60)")
     p.add_argument("--host", default=None, help="API bind address (default: api.host)")
-    p.add_argument("--port", type=int, default=None, help="API port (default: api.port)")
+    p.add_argument("--port", type=int, default=None,
+                   help="API port (default: api.port, 8000; also DECI_API__PORT); 0 picks a free one")
     p.add_argument("--no-api", action="store_true", help="run the worker only")
     p.set_defaults(func=run)
 
@@ -38,19 +41,31 @@ def run(args: argparse.Namespace) -> int:
     from service.live import run_live
 
     settings = load(args)
+    check_live_options(args, settings)
+    sock = None
+    if not args.no_api:  # a busy port is an error before the worker starts or anything is printed
+        from service.commands.serve import listen
+
+        sock = listen(args.host or settings.api.host, settings.api.port if args.port is None else args.port)
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     stop = threading.Event()
     failure: list[BaseException] = []
+
+    servers: list[Any] = []
 
     def work() -> None:
         try:
             run_live(settings, args.source, area_names=args.area, stop=stop, speed=args.speed,
                      warmup_minutes=args.warmup)
+        except DeciError as exc:  # a bad --source, say: the command's error, without a traceback
+            failure.append(exc)
         except BaseException as exc:  # reported by the main thread  # noqa: BLE001
             failure.append(exc)
             log.exception("live worker stopped")
+        if failure and servers:
+            servers[0].should_exit = True  # the API stops too: the service is the worker and the API
 
-    if args.no_api:
+    if sock is None:
         import signal
 
         for sig in (signal.SIGINT, signal.SIGTERM):
@@ -60,6 +75,7 @@ def run(args: argparse.Namespace) -> int:
         import uvicorn
 
         from service.api.app import create_app
+        from service.commands._common import uvicorn_log_level
         from service.commands.serve import GRACEFUL_SHUTDOWN_S, _make_server_class
 
         # The store (and its schema) exists before the API opens it.
@@ -70,15 +86,19 @@ def run(args: argparse.Namespace) -> int:
         worker.start()
         app = create_app(settings)
         host = args.host or settings.api.host
-        port = settings.api.port if args.port is None else args.port
+        port = sock.getsockname()[1]
         config = uvicorn.Config(app, host=host, port=port, lifespan="on", access_log=False,
-                                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, log_level="info")
+                                timeout_graceful_shutdown=GRACEFUL_SHUTDOWN_S, log_level=uvicorn_log_level(args))
         server = _make_server_class()(config, stop_feed=app.state.deci.hub.stop_threadsafe)
+        servers.append(server)
+        if failure:
+            server.should_exit = True
         print(f"DECI: dashboard and API on http://{host}:{port}/ (docs at /docs); data in {settings.data_dir}; "
               "Ctrl-C stops", flush=True)
         try:
-            server.run()
+            server.run(sockets=[sock])
         finally:
+            sock.close()
             stop.set()
             worker.join(timeout=10)
     if failure:
