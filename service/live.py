@@ -161,7 +161,7 @@ class LiveWorker:
             nxt = int(pd.Timestamp(last).value // 1_000_000) + MINUTE_MS
             self.next_minute_ms = nxt
             self._resume_from_ms = nxt
-            log.warning("live worker %s resumes after %s", self.run_id, pd.Timestamp(last).isoformat())
+            log.info("live worker %s resumes after %s", self.run_id, pd.Timestamp(last).isoformat())
 
     # ------------------------------------------------------------ input
 
@@ -547,7 +547,7 @@ def run_live(
             name, lines = source_lines(spec, settings, stop, speed=speed, on_reject=on_reject, board=board)
             worker = LiveWorker(pipeline, name, publish=publish)
             decoders.append(worker.decoder)
-        log.warning("live worker %s: writing %s and %s", worker.run_id, redact_url(settings.store.database_url),
+        log.info("live worker %s: writing %s and %s", worker.run_id, redact_url(settings.store.database_url),
                     settings.parquet_dir)
         reporter = threading.Thread(target=_report_status, args=(worker, stop, status_every_s), daemon=True)
         reporter.start()
@@ -568,6 +568,6 @@ def _report_status(worker: LiveWorker, stop: threading.Event, every_s: float) ->
         last_log = time.monotonic()
         s = worker.status
         last = "none" if s.last_closed_ms is None else pd.Timestamp(s.last_closed_ms, unit="ms", tz="UTC").isoformat()
-        log.warning("live %s: %d lines, %d positions, %d minutes closed (last %s), %d late, rejects %s",
+        log.info("live %s: %d lines, %d positions, %d minutes closed (last %s), %d late, rejects %s",
                     worker.run_id, s.lines, s.positions, s.minutes_closed, last, s.late,
                     json.dumps(worker.rejects.as_dict()))

@@ -71,7 +71,7 @@ class Progress:
         now = time.monotonic()
         if now - self._last_log >= self._every_s:
             self._last_log = now
-            log.warning("%s", self.line())
+            log.info("%s", self.line())
 
     def line(self) -> str:
         elapsed = max(time.monotonic() - self.started, 1e-9)

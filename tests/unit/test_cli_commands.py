@@ -236,8 +236,6 @@ def test_ingest_quiet_prints_no_routine_line_and_default_prints_the_summary(tmp_
     assert logged == []
 
 
-@pytest.mark.xfail(strict=True, reason="service/worker.py still logs 'writing ...' and the status line at "
-                   "WARNING; the split of the worker (live.py) makes them INFO: then remove this mark")
 def test_ingest_quiet_hides_the_workers_routine_progress(tmp_path) -> None:
     cfg = config_files.write_config(tmp_path)
     nmea = write_nmea(tmp_path / "m.nmea", datetime(2024, 5, 1, tzinfo=UTC), 3, ships=3)
@@ -246,4 +244,4 @@ def test_ingest_quiet_hides_the_workers_routine_progress(tmp_path) -> None:
     assert quiet.returncode == 0, quiet.stderr
     assert "writing" not in quiet.stderr and "positions," not in quiet.stderr.split("\n{")[0]
     default = deci("ingest", "--config", str(cfg), "--source", str(nmea), cwd=tmp_path)
-    assert " INFO deci.worker: live worker" in default.stderr
+    assert " INFO deci.live: live worker" in default.stderr
