@@ -10,8 +10,19 @@ time zone (one month, or a year). Its numbers are the aggregates of docs/method.
   months before them (the comparison profile);
 * the Figure 22 series: for each hour of each day, ``ln_deci`` and
   ``n_ships`` at the first stored minute of the hour;
-* the busiest and quietest hours of the day and days, ship counts, and the
-  ingest quality figures of the ``ingest_stats`` table.
+* the busiest and quietest hours of the day and days (never the same hour or
+  day in both lists), ship counts, and the ingest quality figures of the
+  ``ingest_stats`` table;
+* the alert episodes of the ``alerts`` table that overlap the period (opened,
+  closed, rule, peak ln DECI and percentile, the peak minute's top
+  contributors, also in words).
+
+A period with fewer stored minutes than it has minutes is *partial*; the page
+says so in a banner ("partial: 74 of 44,640 minutes"). The page opens with two
+plain sentences on what DECI is and how to read ln DECI, has a print
+stylesheet (A4, no chart split across pages, no dark backgrounds) and fits a
+phone's width (tables scroll inside their box, charts scale to the width).
+The comparison of every area in one month is :mod:`service.reports_areas`.
 
 The numbers come from one of two places, which must agree (a test checks):
 
@@ -39,9 +50,10 @@ import io
 import json
 import math
 import re
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, date, datetime, timedelta
+from itertools import zip_longest
 from pathlib import Path
 from typing import Any, Literal
 from zoneinfo import ZoneInfo
@@ -185,6 +197,10 @@ class ReportData:
         Ships seen in the period (``None`` when the store keeps no ship rows).
     ingest : dict or None
         Sums of ``ingest_stats`` over the period (every source feeding the store).
+    alerts : list of dict
+        The ``alerts`` rows of the area that overlap the period, oldest first
+        (:meth:`service.store.read.Reader.alerts_overlapping`; times as
+        datetimes or ISO 8601 text, ``top`` decoded).
     """
 
     area: str
@@ -197,6 +213,7 @@ class ReportData:
     minutes: pd.DataFrame
     distinct_mmsi: int | None = None
     ingest: dict[str, Any] | None = None
+    alerts: list[dict[str, Any]] = field(default_factory=list)
     source: str = "store"
     extras: dict[str, Any] = field(default_factory=dict)
 
@@ -263,6 +280,7 @@ def data_from_rows(
     coord_mode: str = "degrees",
     ships: pd.DataFrame | None = None,
     ingest_stats: pd.DataFrame | None = None,
+    alerts: Iterable[Mapping[str, Any]] = (),
 ) -> ReportData:
     """A report's data from stored rows, aggregated with pandas (docs/method.md §8).
 
@@ -275,6 +293,8 @@ def data_from_rows(
         Ship rows (``minute, mmsi``) of the period, for the distinct MMSIs.
     ingest_stats : DataFrame, optional
         ``ingest_stats`` rows of the period.
+    alerts : iterable of dict, optional
+        ``alerts`` rows of the area overlapping the period.
     """
     rows = _minutes_frame(minutes)
     start, end = period.utc_bounds(timezone)
@@ -299,6 +319,7 @@ def data_from_rows(
         minutes=in_period,
         distinct_mmsi=distinct,
         ingest=summarise_ingest(ingest_stats) if ingest_stats is not None else None,
+        alerts=[dict(a) for a in alerts],
         source="store",
     )
 
@@ -400,6 +421,14 @@ def read_store_rows(settings: Any, area: str, start: datetime, end: datetime) ->
     return {"minutes": minutes, "ships": ships, "ingest_stats": stats}
 
 
+def read_alerts(settings: Any, area: str, start: datetime, end: datetime) -> list[dict[str, Any]]:
+    """The ``alerts`` rows of ``area`` that overlap ``[start, end)``, oldest first (empty without a store)."""
+    with _reader(settings) as reader:
+        if not reader.has_store():
+            return []
+        return reader.alerts_overlapping(area, start, end)
+
+
 def data_from_store(settings: Any, area: str, period: Period, *,
                     source: Literal["sql", "parquet"] = "sql") -> ReportData:
     """A report's data from the store's rows, aggregated here with pandas (:func:`data_from_rows`).
@@ -420,6 +449,7 @@ def data_from_store(settings: Any, area: str, period: Period, *,
         minutes = store.read_minutes(area, start, end, source=source)
         ships = store.read_ships(area, start=p_start, end=p_end, source=source)
         stats = store.read_stats(start=p_start, end=p_end)
+    alerts = read_alerts(settings, area, p_start, p_end)
     return data_from_rows(
         minutes,
         area=area,
@@ -428,6 +458,7 @@ def data_from_store(settings: Any, area: str, period: Period, *,
         coord_mode=settings.coord_mode_of(a),
         ships=ships if len(ships) else None,
         ingest_stats=stats,
+        alerts=alerts,
     )
 
 
@@ -481,6 +512,7 @@ def data_from_aggregates(settings: Any, area: str, period: Period) -> ReportData
                       {"hour": "int64", "minutes": "int64"}),
         hour_points=_typed(hour_points, {"hour": "int64", "n_ships": "int64"}),
         minutes=minutes,
+        alerts=read_alerts(settings, area, start, end),
         source="sql",
     )
     _add_store_extras(data, settings, rows_period=rows)
@@ -517,6 +549,20 @@ def _api_minutes(client: Any, area: str, start: datetime, end: datetime) -> pd.D
 
     frame = pd.DataFrame(items, columns=list(SERIES_COLUMNS))
     return frame
+
+
+def _api_alerts(client: Any, area: str, start: datetime, end: datetime) -> list[dict[str, Any]]:
+    """``GET /api/v1/alerts`` of ``area`` overlapping ``[start, end)``, every page, oldest first."""
+    items: list[dict] = []
+    params: dict[str, Any] = {"area": area, "since": _iso(start), "until": _iso(end)}
+    for _ in range(100_000):
+        page = _get(client, "/api/v1/alerts", params)
+        items.extend(page["items"])
+        cursor = page.get("next_cursor")
+        if not cursor:
+            break
+        params = {"area": area, "since": _iso(start), "until": _iso(end), "cursor": cursor}
+    return sorted(items, key=lambda a: (_utc_of(a["opened_minute"]), a["id"]))
 
 
 def data_from_api(client: Any, area: str, period: Period, *, settings: Any = None) -> ReportData:
@@ -573,6 +619,7 @@ def data_from_api(client: Any, area: str, period: Period, *, settings: Any = Non
         hourly=_typed(hourly, {"hour": "int64", "minutes": "int64"}),
         hour_points=_typed(hour_points, {"hour": "int64", "n_ships": "int64"}),
         minutes=minutes,
+        alerts=_api_alerts(client, area, start, end),
         source="api",
     )
     if settings is not None:
@@ -595,6 +642,122 @@ def _f(x: Any) -> float | None:
         return None
     v = float(x)
     return None if math.isnan(v) else v
+
+
+def _utc_of(value: Any) -> datetime:
+    """A stored or served time (aware or naive UTC datetime, ISO 8601 text) as an aware UTC datetime."""
+    ts = pd.Timestamp(value)
+    ts = ts.tz_localize("UTC") if ts.tzinfo is None else ts.tz_convert("UTC")
+    out: datetime = ts.to_pydatetime()
+    return out
+
+
+def _share_words(share: float) -> str:
+    """``62 %``; ``over 99 %`` just under 1; ``100 %`` only when exact; ``under 1 %`` above 0."""
+    if share >= 1.0:
+        return "100 %"
+    if share > 0.99:
+        return "over 99 %"
+    if share < 0.01:
+        return "under 1 %"
+    return f"{math.floor(share * 100)} %"
+
+
+def _ship_words(t: Mapping[str, Any]) -> str:
+    parts = [_share_words(float(t.get("share") or 0.0))]
+    sog = _f(t.get("sog_knots"))
+    if sog is not None:
+        parts.append(f"{sog:.1f} kn")
+    length = _f(t.get("length_m"))
+    if length is not None:
+        parts.append(f"{length:.0f} m long")
+    n = len(t.get("neighbours") or [])
+    parts.append(f"{n} ship{'' if n == 1 else 's'} within its search radius")
+    near = _f(t.get("nearest_m"))
+    if near is not None:
+        parts.append(f"nearest ship {near / 1000:.1f} km away" if near >= 10_000 else f"nearest ship {near:.0f} m away")
+    return f"MMSI {int(t['mmsi'])} ({', '.join(parts)})"
+
+
+def contributors_in_words(top: Iterable[Mapping[str, Any]]) -> str:
+    """The peak minute's top contributors of an alert as one plain sentence.
+
+    Names the fewest of the top ships that carry at least
+    :data:`service.risk.explain.SENTENCE_SHARE` of the minute's DECI (all of
+    them when they carry less), each with its share, speed, length, the
+    ships inside its search radius and its nearest ship.
+
+    >>> print(contributors_in_words([{"mmsi": 1, "share": 0.93, "sog_knots": 0.5, "neighbours": [2, 3], "nearest_m": 85.0}]))
+    1 ship carries 93 % of the peak minute's DECI: MMSI 1 (93 %, 0.5 kn, 2 ships within its search radius, nearest ship 85 m away).
+    """
+    from service.risk.explain import SENTENCE_SHARE
+
+    ships = [t for t in top if float(t.get("share") or 0.0) > 0]
+    if not ships:
+        return "No contributing ship was recorded for the peak minute."
+    chosen: list[Mapping[str, Any]] = []
+    carried = 0.0
+    for t in ships:
+        chosen.append(t)
+        carried += float(t["share"])
+        if carried >= SENTENCE_SHARE:
+            break
+    n = len(chosen)
+    who = f"{n} ship{'' if n == 1 else 's'} carr{'ies' if n == 1 else 'y'}"
+    if carried < SENTENCE_SHARE:
+        who = f"the top {n} ships carry" if n > 1 else "the top ship carries"
+    listed = [_ship_words(t) for t in chosen]
+    names = listed[0] if n == 1 else ", ".join(listed[:-1]) + " and " + listed[-1]
+    text = f"{who} {_share_words(min(carried, 1.0))} of the peak minute's DECI: {names}."
+    return text[0].upper() + text[1:]
+
+
+def alert_item(row: Mapping[str, Any]) -> dict[str, Any]:
+    """One ``alerts`` row (the store's or the API's) as a report item: times as ISO 8601 UTC, the episode's
+    length in minutes (``closed_minute - opened_minute``; None while open) and its contributors in words."""
+    opened = _utc_of(row["opened_minute"])
+    closed = None if row.get("closed_minute") is None else _utc_of(row["closed_minute"])
+    top = [dict(t) for t in row.get("top") or []]
+    return {
+        "id": str(row["id"]),
+        "rule": str(row["rule"]),
+        "state": str(row["state"]),
+        "opened_minute": _iso(opened),
+        "closed_minute": None if closed is None else _iso(closed),
+        "duration_minutes": None if closed is None else int((closed - opened) / timedelta(minutes=1)),
+        "peak_minute": _iso(_utc_of(row["peak_minute"])),
+        "peak_ln_deci": float(row["peak_ln_deci"]),
+        "peak_percentile": _f(row.get("peak_percentile")),
+        "top": top,
+        "contributors": contributors_in_words(top),
+    }
+
+
+def split_extremes(frame: pd.DataFrame, key: str, label: str, n: int = TOP_N) -> tuple[list[dict], list[dict]]:
+    """The busiest and the quietest rows of ``frame`` by ``key`` (ties by ``label``), never the same row in both.
+
+    With ``m`` rows, the busiest list has ``min(n, ceil(m / 2))`` rows and the
+    quietest ``min(n, m - len(busiest))`` of the others: one day of data is a
+    busiest day and no quietest one.
+
+    >>> f = pd.DataFrame({"date": ["2016-02-01"], "mean": [1.5], "minutes": [10]})
+    >>> [len(x) for x in split_extremes(f, "mean", "date")]
+    [1, 0]
+    """
+    m = len(frame)
+    n_busy = min(n, (m + 1) // 2)
+    n_quiet = min(n, m - n_busy)
+    busy = frame.sort_values([key, label], ascending=[False, True], kind="stable").head(n_busy)
+    rest = frame.drop(index=busy.index)
+    quiet = rest.sort_values([key, label], ascending=[True, True], kind="stable").head(n_quiet)
+
+    def rows(part: pd.DataFrame) -> list[dict]:
+        return [
+            {label: (int(r[label]) if label == "hour" else r[label]), "mean": float(r[key]), "minutes": int(r["minutes"])}
+            for _, r in part.iterrows()
+        ]
+
+    return rows(busy), rows(quiet)
 
 
 def summarise(data: ReportData) -> dict[str, Any]:
@@ -644,14 +807,11 @@ def summarise(data: ReportData) -> dict[str, Any]:
     days = day.groupby("date").agg(mean=("ln_deci", "mean"), minutes=("ln_deci", "size"), mean_ships=("n_ships", "mean"))
     days = days.reset_index()
 
-    def top(frame: pd.DataFrame, key: str, label: str, largest: bool) -> list[dict]:
-        ordered = frame.sort_values([key, label], ascending=[not largest, True], kind="stable").head(TOP_N)
-        return [
-            {label: (int(r[label]) if label == "hour" else r[label]), "mean": float(r[key]), "minutes": int(r["minutes"])}
-            for _, r in ordered.iterrows()
-        ]
-
     hours_frame = by_hour.reset_index()[["hour", "mean", "minutes"]]
+    busiest_hours, quietest_hours = split_extremes(hours_frame, "mean", "hour")
+    busiest_days, quietest_days = split_extremes(days, "mean", "date")
+    all_dates = data.period.dates()
+    with_data = set(days["date"])
     ships_at_max = m.loc[m["n_ships"].idxmax()]
     ships = {
         "mean_n_ships": float(m["n_ships"].mean()),
@@ -668,16 +828,20 @@ def summarise(data: ReportData) -> dict[str, Any]:
         "timezone": data.timezone,
         "coord_mode": data.coord_mode,
         "scale": "ln DECI: natural log of the per-minute DECI; a minute with DECI = 0 counts as 0",
+        "partial": total["minutes"] < period_minutes,
+        "days_in_period": len(all_dates),
+        "days_with_data": len(with_data),
+        "missing_days": [d for d in all_dates if d not in with_data],
         "first_minute": _iso(m["minute"].iloc[0].to_pydatetime()),
         "last_minute": _iso(m["minute"].iloc[-1].to_pydatetime()),
         "table10": table10,
         "total": total,
         "hour_of_day": hour_of_day,
         "hour_of_day_by_month": profiles,
-        "busiest_hours": top(hours_frame, "mean", "hour", True),
-        "quietest_hours": top(hours_frame, "mean", "hour", False),
-        "busiest_days": top(days, "mean", "date", True),
-        "quietest_days": top(days, "mean", "date", False),
+        "busiest_hours": busiest_hours,
+        "quietest_hours": quietest_hours,
+        "busiest_days": busiest_days,
+        "quietest_days": quietest_days,
         "daily": [
             {"date": r.date, "mean": float(r.mean), "minutes": int(r.minutes), "mean_n_ships": float(r.mean_ships)}
             for r in days.itertuples(index=False)
@@ -689,6 +853,7 @@ def summarise(data: ReportData) -> dict[str, Any]:
         ],
         "ships": ships,
         "ingest": data.ingest,
+        "alerts": [alert_item(a) for a in data.alerts],
     }
 
 
@@ -723,6 +888,15 @@ def _csv_rows(summary: Mapping[str, Any]) -> Iterator[tuple[str, str, str, Any, 
     units = {"distinct_mmsi": "ships", "max_n_ships_minute": "UTC"}
     for k, v in summary["ships"].items():
         yield "ships", k, "", v, units.get(k, "ships")
+    yield "total", summary["period"], "days_with_data", summary["days_with_data"], "days"
+    yield "total", summary["period"], "days_in_period", summary["days_in_period"], "days"
+    units = {"opened_minute": "UTC", "closed_minute": "UTC", "peak_minute": "UTC", "duration_minutes": "minutes",
+             "peak_ln_deci": ln, "peak_percentile": "percent"}
+    for a in summary["alerts"]:
+        for k in ("rule", "state", "opened_minute", "closed_minute", "duration_minutes", "peak_minute",
+                  "peak_ln_deci", "peak_percentile", "contributors"):
+            yield "alerts", a["id"], k, a[k], units.get(k, "")
+        yield "alerts", a["id"], "top_mmsi", " ".join(str(t["mmsi"]) for t in a["top"]), "MMSI"
     ing = summary["ingest"]
     if ing:
         for k in ("messages", "positions", "statics", "duplicates", "late", "rejected"):
@@ -793,26 +967,28 @@ def chart_daily(summary: Mapping[str, Any]):
     fig = _figure(9.0, 4.4)
     ax = fig.add_subplot()
     tz = ZoneInfo(summary["timezone"])
-    pts = summary["hour_points"]
-    t = [datetime.fromisoformat(p["minute"]).astimezone(tz).replace(tzinfo=None) for p in pts]
-    days = summary["daily"]
-    dt = [datetime.fromisoformat(d["date"]) + timedelta(hours=12) for d in days]
+    t, ln_pts, ships_pts = _hour_series(summary["hour_points"], tz)
+    dt, day_mean, day_ships = _day_series(summary)
     long_period = len(summary["months"]) > 1
     ax2 = ax.twinx()
     if long_period:   # a year: daily mean ships, hourly values faint
-        ax2.fill_between(dt, [d["mean_n_ships"] for d in days], step="mid", color="#9ecae1", alpha=0.6,
+        ax2.fill_between(dt, day_ships, step="mid", color="#9ecae1", alpha=0.6,
                          linewidth=0, label="ships (daily mean n_ships)", zorder=1)
     else:
-        ax2.fill_between(t, [p["n_ships"] for p in pts], step="mid", color="#9ecae1", alpha=0.6, linewidth=0,
+        ax2.fill_between(t, ships_pts, step="mid", color="#9ecae1", alpha=0.6, linewidth=0,
                          label="ships (n_ships)", zorder=1)
     ax2.set_ylim(bottom=0)
     ax2.set_ylabel("ships in the area (count)")
     ax.set_zorder(ax2.get_zorder() + 1)
     ax.patch.set_visible(False)
-    ax.plot(t, [p["ln_deci"] for p in pts], color="#c0392b", linewidth=0.5 if long_period else 0.9,
+    ax.plot(t, ln_pts, color="#c0392b", linewidth=0.5 if long_period else 0.9,
             alpha=0.45 if long_period else 1.0, marker="" if long_period else ".", markersize=2.5,
             label="ln DECI at the first minute of each hour")
-    ax.plot(dt, [d["mean"] for d in days], color="black", linewidth=1.8, label="daily mean ln DECI")
+    ax.plot(dt, day_mean, color="black", linewidth=1.8, marker="" if long_period else "o", markersize=3,
+            label="daily mean ln DECI")
+    first = datetime.fromisoformat(summary["months"][0] + "-01")
+    last = datetime.fromisoformat(_month_name(_month_index(summary["months"][-1]) + 1) + "-01")
+    ax.set_xlim(first, last)   # the whole period, whatever part of it has data
     ax.set_xlabel(f"local time ({summary['timezone']})")
     ax.set_ylabel(LN_LABEL)
     ax.set_title(f"{summary['area']}: ln DECI and ships, {summary['period']}")
@@ -826,6 +1002,37 @@ def chart_daily(summary: Mapping[str, Any]):
     h2, l2 = ax2.get_legend_handles_labels()
     ax.legend(h1 + h2, l1 + l2, fontsize="small", loc="upper left")
     return fig
+
+
+def _hour_series(points: Sequence[Mapping[str, Any]], tz: ZoneInfo) -> tuple[list[datetime], list[float], list[float]]:
+    """Local times, ln DECI and ships of the hour points, with a NaN point inside every gap of more than an hour
+    (so that the lines break where no minute is stored)."""
+    t: list[datetime] = []
+    ln: list[float] = []
+    ships: list[float] = []
+    for p in points:
+        at = datetime.fromisoformat(p["minute"]).astimezone(tz).replace(tzinfo=None)
+        if t and at - t[-1] > timedelta(hours=1):
+            t.append(t[-1] + (at - t[-1]) / 2)
+            ln.append(math.nan)
+            ships.append(math.nan)
+        t.append(at)
+        ln.append(float(p["ln_deci"]))
+        ships.append(float(p["n_ships"]))
+    return t, ln, ships
+
+
+def _day_series(summary: Mapping[str, Any]) -> tuple[list[datetime], list[float], list[float]]:
+    """Noon of every local date of the period, its mean ln DECI and mean ships (NaN on a day with no minute)."""
+    by_date = {d["date"]: d for d in summary["daily"]}
+    dates: list[str] = []
+    for m in summary["months"]:
+        y, mo = int(m[:4]), int(m[5:])
+        dates.extend(f"{m}-{d:02d}" for d in range(1, calendar.monthrange(y, mo)[1] + 1))
+    noon = [datetime.fromisoformat(d) + timedelta(hours=12) for d in dates]
+    mean = [float(by_date[d]["mean"]) if d in by_date else math.nan for d in dates]
+    ships = [float(by_date[d]["mean_n_ships"]) if d in by_date else math.nan for d in dates]
+    return noon, mean, ships
 
 
 def chart_distribution(summary: Mapping[str, Any], ln_values: np.ndarray):
@@ -872,15 +1079,117 @@ def _num(v: Any, digits: int = 3) -> str:
     return html.escape(str(v))
 
 
+PAGE_CSS = """
+body{font-family:system-ui,sans-serif;margin:1.5rem auto;max-width:70rem;padding:0 1rem;color:#222;background:#fff}
+h1{font-size:1.6rem;overflow-wrap:anywhere} p{overflow-wrap:break-word}
+.scroll{overflow-x:auto;max-width:100%;margin:.5rem 0 1.2rem}
+table{border-collapse:collapse} th,td{border:1px solid #ccc;padding:.25rem .6rem;text-align:right}
+th{background:#f3f3f3} td:first-child{text-align:left} td.text{text-align:left;min-width:16rem}
+figure{margin:1rem 0;max-width:100%} figure h3{font-size:1rem;margin:0 0 .3rem}
+figure svg{display:block;width:100%;max-width:100%;height:auto}
+.lead{font-size:1.05rem;line-height:1.45} .note{color:#555;font-size:.9rem}
+.banner{border:2px solid #b7791f;background:#fff8e1;color:#5f370e;padding:.5rem .8rem;font-weight:600}
+.caveat{border-left:4px solid #b7791f;padding:.3rem .8rem;background:#fffdf5}
+.cols{display:flex;flex-wrap:wrap;gap:2rem} .cols>div{max-width:100%}
+@media print{
+@page{size:A4;margin:14mm 12mm}
+body{max-width:none;margin:0;padding:0;color:#000;background:#fff;font-size:10pt}
+.scroll{overflow:visible} table{font-size:8pt} th,td{padding:.1rem .3rem}
+th,.banner,.caveat{background:#fff;color:#000}
+h2,h3{break-after:avoid;page-break-after:avoid} tr{break-inside:avoid;page-break-inside:avoid}
+figure{break-inside:avoid;page-break-inside:avoid} figure svg{max-height:230mm}
+figcaption a{display:none} .cols{display:block}
+}
+"""
+"""The stylesheet of every report page: screen, phone (tables scroll in their box, charts scale to the
+width) and print (A4, no chart split across pages, no dark backgrounds)."""
+
+INTRO_HTML = (
+    '<p class="lead" id="what-is-deci">DECI, the Differential Entropy-based Compactness Index, measures how '
+    "compact the traffic in a sea area is each minute: the closer the ships are to one another for their "
+    "speed and size, the higher it is, and the higher the risk. "
+    "It is shown as ln DECI, its natural logarithm, where each step of 1 means about 2.7 times the DECI; read "
+    "a value against the same area's other minutes, since the usual range depends on the area.</p>"
+)
+"""The two plain sentences every report opens with (what DECI is, how to read ln DECI)."""
+
+def thesis_note(tail: str) -> str:
+    """The page's one reference to the thesis the method comes from, ending with ``tail``."""
+    return (
+        '<p class="note" id="method">Method: sections 3.2 and 3.4 of the doctoral thesis <i>Differential '
+        f"entropy-based analysis of point clouds: novel applications and methods</i>; {html.escape(tail)}.</p>"
+    )
+
+
+THESIS_HTML = thesis_note("the monthly table and the hour-of-day chart follow its Table 10 and Figure 20")
+"""The thesis reference of the single-area report (once per page)."""
+
+
+def html_table(head: Iterable[str], rows: Iterable[Iterable[str]], *, text_columns: Iterable[int] = ()) -> str:
+    """A table inside a box that scrolls sideways on a narrow screen; cells are HTML (escape them first)."""
+    e = html.escape
+    wide = set(text_columns)
+    h = "".join(f"<th>{e(x)}</th>" for x in head)
+    body = "".join(
+        "<tr>" + "".join(f"<td class='text'>{c}</td>" if i in wide else f"<td>{c}</td>" for i, c in enumerate(r)) + "</tr>"
+        for r in rows
+    )
+    return f"<div class='scroll'><table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table></div>"
+
+
+def html_chart(stem: str, title: str, caption: str, svg: str, png_path: Path) -> str:
+    """A chart as a figure: a title, the SVG inline, a caption with a base64 PNG download link."""
+    e = html.escape
+    body = re.sub(r"^<\?xml[^>]*>\s*(<!DOCTYPE[^>]*>\s*)?", "", svg)
+    png = base64.b64encode(png_path.read_bytes()).decode("ascii")
+    return (f"<figure id='chart-{e(stem)}'><h3>{e(title)}</h3>{body}<figcaption>{e(caption)} "
+            f"<a download='{e(stem)}.png' href='data:image/png;base64,{png}'>PNG</a></figcaption></figure>")
+
+
+def local_text(iso: str | None, timezone: str) -> str:
+    """``2016-02-03 11:15 CET``: an ISO 8601 UTC minute on the area's wall clock (``–`` for None)."""
+    if iso is None:
+        return "–"
+    t = datetime.fromisoformat(iso).astimezone(ZoneInfo(timezone))
+    return f"{t:%Y-%m-%d %H:%M} {t.tzname()}"
+
+
+def partial_banner(summary: Mapping[str, Any]) -> str:
+    """The "partial: N of M minutes" banner of a period with fewer stored minutes than minutes ("" otherwise)."""
+    if not summary["partial"]:
+        return ""
+    tot = summary["total"]
+    return (
+        f"<p class='banner' role='status' id='partial'>partial: {tot['minutes']:,} of {tot['minutes_in_period']:,} "
+        f"minutes ({100 * tot['coverage']:.1f} %), on {summary['days_with_data']} of {summary['days_in_period']} days. "
+        "Minutes with no ship in the area are not stored, and the feed may not have covered the whole period; "
+        "the figures below are of the stored minutes only.</p>"
+    )
+
+
+def alerts_table(items: Sequence[Mapping[str, Any]], timezone: str, *, area_column: bool = False) -> str:
+    """The alert episodes as a table (or a sentence when there is none)."""
+    e = html.escape
+    if not items:
+        return "<p class='note'>No alert episode is stored for this period.</p>"
+    head = (["area"] if area_column else []) + [
+        f"opened ({timezone})" if not area_column else "opened (local)", "closed", "rule",
+        "peak ln DECI", "peak percentile", "top contributors at the peak"]
+    rows = []
+    for a in items:
+        tz = a.get("timezone", timezone)
+        closed = "still open" if a["closed_minute"] is None else e(local_text(a["closed_minute"], tz))
+        pct = "–" if a["peak_percentile"] is None else f"{a['peak_percentile']:.1f}"
+        rows.append(([e(a["area"])] if area_column else []) + [
+            e(local_text(a["opened_minute"], tz)), closed, e(a["rule"]), _num(a["peak_ln_deci"]), pct, e(a["contributors"])])
+    return html_table(head, rows, text_columns=[len(head) - 1])
+
+
 def render_html(summary: Mapping[str, Any], svgs: Mapping[str, str], png_paths: Mapping[str, Path]) -> str:
     """One self-contained page: tables, and the charts inline (SVG, with a base64 PNG fallback link)."""
     e = html.escape
     tot = summary["total"]
-
-    def table(head: list[str], rows: Iterable[list[str]]) -> str:
-        h = "".join(f"<th>{e(x)}</th>" for x in head)
-        body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in r) + "</tr>" for r in rows)
-        return f"<table><thead><tr>{h}</tr></thead><tbody>{body}</tbody></table>"
+    table = html_table
 
     t10 = table(
         ["month", "max ln DECI", "min ln DECI", "mean ln DECI", "minutes covered"],
@@ -892,13 +1201,17 @@ def render_html(summary: Mapping[str, Any], svgs: Mapping[str, str], png_paths: 
         ["hour (" + summary["timezone"] + ")", "mean ln DECI", "minutes"],
         [[f"{r['hour']:02d}:00", _num(r["mean"]), str(r["minutes"])] for r in summary["hour_of_day"]],
     )
-    busy = table(
-        ["", "busiest", "mean ln DECI", "quietest", "mean ln DECI"],
-        [[f"hour #{i + 1}", f"{b['hour']:02d}:00", _num(b["mean"]), f"{q['hour']:02d}:00", _num(q["mean"])]
-         for i, (b, q) in enumerate(zip(summary["busiest_hours"], summary["quietest_hours"], strict=False))]
-        + [[f"day #{i + 1}", e(b["date"]), _num(b["mean"]), e(q["date"]), _num(q["mean"])]
-           for i, (b, q) in enumerate(zip(summary["busiest_days"], summary["quietest_days"], strict=False))],
-    )
+    none = "–"
+    busy_rows = []
+    for i, (b, q) in enumerate(zip_longest(summary["busiest_hours"], summary["quietest_hours"])):
+        busy_rows.append([f"hour #{i + 1}", f"{b['hour']:02d}:00" if b else none, _num(b["mean"]) if b else none,
+                          f"{q['hour']:02d}:00" if q else none, _num(q["mean"]) if q else none])
+    for i, (b, q) in enumerate(zip_longest(summary["busiest_days"], summary["quietest_days"])):
+        busy_rows.append([f"day #{i + 1}", e(b["date"]) if b else none, _num(b["mean"]) if b else none,
+                          e(q["date"]) if q else none, _num(q["mean"]) if q else none])
+    busy = table(["", "busiest", "mean ln DECI", "quietest", "mean ln DECI"], busy_rows)
+    if summary["days_with_data"] == 1:
+        busy += "<p class='note'>Only one day has data: it is the busiest day, and there is no quietest day.</p>"
     s = summary["ships"]
     ships = table(
         ["mean ships per minute", "max ships in a minute", "mean moving ships", "distinct MMSIs"],
@@ -916,38 +1229,38 @@ def render_html(summary: Mapping[str, Any], svgs: Mapping[str, str], png_paths: 
         ) + f"<p class='note'>Sources: {e(', '.join(ing['sources']) or 'none')} (all sources feeding the store, not only this area).</p>"
     else:
         ingest = "<p class='note'>No ingest statistics are stored for this period.</p>"
+    alerts = alerts_table(summary["alerts"], summary["timezone"])
+    missing = summary["missing_days"]
+    gaps = (f" {len(missing)} of {summary['days_in_period']} days have no stored minute; they are gaps in the chart."
+            if missing else "")
 
-    def chart(stem: str, caption: str) -> str:
-        svg = re.sub(r"^<\?xml[^>]*>\s*(<!DOCTYPE[^>]*>\s*)?", "", svgs[stem])
-        png = base64.b64encode(png_paths[stem].read_bytes()).decode("ascii")
-        return (f"<figure>{svg}<figcaption>{e(caption)} "
-                f"<a download='{stem}.png' href='data:image/png;base64,{png}'>PNG</a></figcaption></figure>")
+    def chart(stem: str, title: str, caption: str) -> str:
+        return html_chart(stem, title, caption, svgs[stem], png_paths[stem])
 
     return f"""<!DOCTYPE html>
 <html lang="en"><head><meta charset="utf-8">
 <meta name="viewport" content="width=device-width, initial-scale=1">
 <title>DECI report {e(summary['area'])} {e(summary['period'])}</title>
-<style>
-body{{font-family:system-ui,sans-serif;margin:1.5rem auto;max-width:70rem;padding:0 1rem;color:#222}}
-table{{border-collapse:collapse;margin:.5rem 0 1.2rem}} th,td{{border:1px solid #ccc;padding:.25rem .6rem;text-align:right}}
-th{{background:#f3f3f3}} td:first-child{{text-align:left}} figure{{margin:1rem 0}} figure svg{{max-width:100%;height:auto}}
-.note{{color:#555;font-size:.9rem}} .cols{{display:flex;flex-wrap:wrap;gap:2rem}}
-</style></head><body>
+<style>{PAGE_CSS}</style></head><body>
 <h1>DECI report: {e(summary['area'])}, {e(summary['period'])}</h1>
+{INTRO_HTML}
+{partial_banner(summary)}
 <p>Minutes {e(summary['first_minute'])} to {e(summary['last_minute'])} (UTC);
 months, days and hours in {e(summary['timezone'])}; coordinates: {e(summary['coord_mode'])}.
 {tot['minutes']} of {tot['minutes_in_period']} minutes covered ({100 * tot['coverage']:.1f} %).</p>
 <p class="note">ln DECI is the natural logarithm of the per-minute DECI; a minute with DECI = 0 counts as 0.
 Means are means of ln DECI over the stored minutes (minutes with no ship have no row).
 ln of the period's mean DECI (linear scale): {_num(tot['ln_of_mean_deci'])}.</p>
-<h2>Monthly ln DECI (Table 10)</h2>{t10}
+{THESIS_HTML}
+<h2>Monthly ln DECI</h2>{t10}
+<h2>Alert episodes</h2>{alerts}
 <h2>Busiest and quietest</h2>{busy}
 <h2>Ships</h2>{ships}
 <h2>Ingest quality</h2>{ingest}
 <h2>Charts</h2>
-{chart('hourly_profile', 'Mean ln DECI by hour of day (Figure 20).')}
-{chart('daily_trend', 'ln DECI and ship count at the first minute of each hour, with the daily mean (Figure 22).')}
-{chart('distribution', 'Distribution of per-minute ln DECI.')}
+{chart('hourly_profile', 'Mean ln DECI by hour of day', 'Mean ln DECI by local hour of day, this period against the months before.')}
+{chart('daily_trend', 'ln DECI and ships over the period', 'ln DECI and ship count at the first minute of each hour, with the daily mean, over the whole period.' + gaps)}
+{chart('distribution', 'Distribution of per-minute ln DECI', 'Distribution of per-minute ln DECI.')}
 <div class="cols"><div><h2>Hour of day</h2>{hod}</div></div>
 </body></html>
 """

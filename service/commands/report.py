@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from typing import Any
 
 from service.commands._common import add_config
 
@@ -26,7 +27,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     add_config(p)
-    p.add_argument("--area", required=True, metavar="NAME", help="a configured area")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--area", metavar="NAME", help="a configured area")
+    who.add_argument(
+        "--all-areas",
+        action="store_true",
+        help="compare every configured area instead: ranked by minutes at elevated/high level and by mean "
+        "ln DECI, their alert episodes and hour-of-day profiles ({area} of --out is 'all-areas')",
+    )
     when = p.add_mutually_exclusive_group(required=True)
     when.add_argument(
         "--month",
@@ -66,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
     from service.commands._common import load
 
     settings = load(args)
+    if args.all_areas:
+        return _run_all_areas(args, settings)
     area = settings.area(args.area)
     if args.year:
         period = reports.Period.year(args.year)
@@ -101,6 +111,37 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"deci report: {area.name} {period.label}: {tot['minutes']} minutes, mean ln DECI {tot['mean']:.4f} "
         f"-> {out}/report.html",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def _run_all_areas(args: argparse.Namespace, settings: Any) -> int:
+    """`deci report --all-areas`: the comparison report of every configured area (service.reports_areas)."""
+    from datetime import UTC, datetime
+
+    from service import reports, reports_areas
+
+    now = datetime.now(UTC)   # 'previous' and 'current' are UTC months here: the areas' zones differ
+    month = (args.month or "").strip().lower()
+    if args.year:
+        period = reports.Period.year(args.year)
+    elif month == "previous":
+        period = reports.Period.previous_month(now, "UTC")
+    elif month == "current":
+        period = reports.Period.month(f"{now:%Y-%m}")
+    else:
+        period = reports.Period.month(args.month.strip())
+    template = args.out or DEFAULT_OUT.replace("{reports_dir}", settings.api.reports_dir.replace("{", "{{").replace("}", "}}"))
+    out = reports_areas.output_dir(template, period=period, settings=settings)
+    try:
+        summary = reports_areas.write_comparison(reports_areas.areas_from_store(settings, period), period, out)
+    except reports.NoData as exc:
+        print(f"deci report: no data: {exc.message}", file=sys.stderr)
+        return 3
+    print(
+        f"deci report: {len(summary['areas'])} areas {period.label}: most minutes at elevated/high level: "
+        f"{summary['ranking_by_level'][0]} -> {out}/report.html",
         file=sys.stderr,
     )
     return 0

@@ -442,6 +442,19 @@ class Reader:
         with self.connect() as conn:
             return [self._alert_row(r) for r in conn.execute(stmt).mappings()]
 
+    def alerts_overlapping(self, area: str, start: datetime, end: datetime) -> list[dict[str, Any]]:
+        """Every alert of ``area`` that overlaps ``[start, end)`` (opened before ``end``, and still open or
+        closed at or after ``start``), oldest first (by ``opened_minute``, then ``id``), as dicts of
+        :data:`ALERT_COLUMNS` with ``top`` decoded: the episodes of a report's period."""
+        c = alerts.c
+        stmt = (
+            select(*(c[k] for k in ALERT_COLUMNS))
+            .where(c.area == area, c.opened_minute < end, c.closed_minute.is_(None) | (c.closed_minute >= start))
+            .order_by(c.opened_minute, c.id)
+        )
+        with self.connect() as conn:
+            return [self._alert_row(r) for r in conn.execute(stmt).mappings()]
+
     def alert(self, alert_id: str) -> dict[str, Any] | None:
         """One alert (as :meth:`alerts_page` gives them), or None."""
         c = alerts.c
