@@ -22,6 +22,10 @@ browser:
 	  echo "installing Debian's chromium for the browser test"; \
 	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null) \
 	  || echo "chromium could not be installed: the browser test will be skipped"; }
+	@command -v pdftoppm >/dev/null 2>&1 || { \
+	  echo "installing Debian's poppler-utils for the report's print test"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq poppler-utils >/dev/null) \
+	  || echo "poppler-utils could not be installed: the report's print test will be skipped"; }
 
 # The main job on the embedded default: simulator -> live worker -> SQLite + Parquet under var/, API on 127.0.0.1:8000.
 run: setup

@@ -1005,14 +1005,14 @@ def chart_daily(summary: Mapping[str, Any]):
 
 
 def _hour_series(points: Sequence[Mapping[str, Any]], tz: ZoneInfo) -> tuple[list[datetime], list[float], list[float]]:
-    """Local times, ln DECI and ships of the hour points, with a NaN point inside every gap of more than an hour
-    (so that the lines break where no minute is stored)."""
+    """Local times, ln DECI and ships of the hour points, with a NaN point inside every gap of a whole hour or
+    more with no stored minute (so that the lines break there)."""
     t: list[datetime] = []
     ln: list[float] = []
     ships: list[float] = []
     for p in points:
         at = datetime.fromisoformat(p["minute"]).astimezone(tz).replace(tzinfo=None)
-        if t and at - t[-1] > timedelta(hours=1):
+        if t and at.replace(minute=0, second=0, microsecond=0) - t[-1].replace(minute=0, second=0, microsecond=0) > timedelta(hours=1):
             t.append(t[-1] + (at - t[-1]) / 2)
             ln.append(math.nan)
             ships.append(math.nan)
