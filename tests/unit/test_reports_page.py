@@ -258,3 +258,25 @@ def test_the_daily_chart_spans_the_whole_month_with_missing_days_as_gaps(month_s
     # one break inside each run of missing days: 4-6 February and 16-20 February
     assert len(gaps) == 2
     assert all(mdates.num2date(x[i]).day in (5, 17, 18, 19) for i in gaps)
+
+
+@pytest.mark.parametrize("name", ["service.reports", "service.reports_areas"])
+def test_examples_pass(name):
+    import doctest
+    import importlib
+
+    result = doctest.testmod(importlib.import_module(name), optionflags=doctest.NORMALIZE_WHITESPACE, report=True)
+    assert result.attempted > 0 and result.failed == 0
+
+
+def test_the_api_path_lists_the_same_alert_episodes(month_store):
+    from starlette.testclient import TestClient
+
+    from service.api.app import create_app
+
+    settings, _ = month_store
+    with TestClient(create_app(settings), client=("127.0.0.1", 40000)) as client:
+        via_api = reports.summarise(reports.data_from_api(client, AREA, FEB, settings=settings))
+    from_store = reports.summarise(reports.data_from_store(settings, AREA, FEB))
+    assert via_api["alerts"] == from_store["alerts"]
+    assert len(via_api["alerts"]) == 3
