@@ -120,8 +120,11 @@ def _run_all_areas(args: argparse.Namespace, settings: Any) -> int:
     """`deci report --all-areas`: the comparison report of every configured area (service.reports_areas)."""
     from datetime import UTC, datetime
 
+    from ingest.errors import InputError
     from service import reports, reports_areas
 
+    if args.api or args.method != "sql":
+        raise InputError("--all-areas reads the store itself: leave out --api and --method")
     now = datetime.now(UTC)   # 'previous' and 'current' are UTC months here: the areas' zones differ
     month = (args.month or "").strip().lower()
     if args.year:

@@ -199,5 +199,8 @@ def test_deci_report_all_areas_writes_the_comparison(store, tmp_path):
     assert json.loads((folder / "report.json").read_text()) == json.loads(json.dumps(expected))
     both = deci("report", "--config", str(cfg), "--all-areas", "--area", "messina", "--month", "2016-02", cwd=tmp_path)
     assert both.returncode == 2 and "not allowed with argument" in both.stderr
+    api = deci("report", "--config", str(cfg), "--all-areas", "--month", "2016-02", "--api", "http://127.0.0.1:9",
+               cwd=tmp_path)
+    assert api.returncode == 2 and "leave out --api" in api.stderr and "Traceback" not in api.stderr
     empty = deci("report", "--config", str(cfg), "--all-areas", "--month", "2015-06", "--out", str(out), cwd=tmp_path)
     assert empty.returncode == 3 and "no area has stored minutes" in empty.stderr
