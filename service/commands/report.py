@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import Any
 
 from ingest.errors import InputError
 from service.commands._common import add_config
@@ -28,7 +29,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     add_config(p)
-    p.add_argument("--area", required=True, metavar="NAME", help="a configured area")
+    who = p.add_mutually_exclusive_group(required=True)
+    who.add_argument("--area", metavar="NAME", help="a configured area")
+    who.add_argument(
+        "--all-areas",
+        action="store_true",
+        help="compare every configured area instead: ranked by minutes at elevated/high level and by mean "
+        "ln DECI, their alert episodes and hour-of-day profiles ({area} of --out is 'all-areas')",
+    )
     when = p.add_mutually_exclusive_group(required=True)
     when.add_argument(
         "--month",
@@ -69,6 +77,8 @@ def run(args: argparse.Namespace) -> int:
     from service.commands._common import load
 
     settings = load(args)
+    if args.all_areas:
+        return _run_all_areas(args, settings)
     area = settings.area(args.area)
     if args.year:
         period = reports.Period.year(args.year)
@@ -146,3 +156,37 @@ def check_out_dir(out: Path) -> None:
     if not os.access(target, os.W_OK | os.X_OK):
         raise InputError(f"--out {out}: {target} is not writable by this user; give a folder you can write",
                          details={"parameter": "out"})
+
+
+def _run_all_areas(args: argparse.Namespace, settings: Any) -> int:
+    """`deci report --all-areas`: the comparison report of every configured area (service.reports_areas)."""
+    from datetime import UTC, datetime
+
+    from service import reports, reports_areas
+
+    if args.api or args.method != "sql":
+        raise InputError("--all-areas reads the store itself: leave out --api and --method")
+    now = datetime.now(UTC)   # 'previous' and 'current' are UTC months here: the areas' zones differ
+    month = (args.month or "").strip().lower()
+    if args.year:
+        period = reports.Period.year(args.year)
+    elif month == "previous":
+        period = reports.Period.previous_month(now, "UTC")
+    elif month == "current":
+        period = reports.Period.month(f"{now:%Y-%m}")
+    else:
+        period = reports.Period.month(args.month.strip())
+    template = args.out or DEFAULT_OUT.replace("{reports_dir}", settings.api.reports_dir.replace("{", "{{").replace("}", "}}"))
+    out = reports_areas.output_dir(template, period=period, settings=settings)
+    check_out_dir(out)
+    try:
+        summary = reports_areas.write_comparison(reports_areas.areas_from_store(settings, period), period, out)
+    except reports.NoData as exc:
+        print(f"deci report: no data: {exc.message}", file=sys.stderr)
+        return 3
+    print(
+        f"deci report: {len(summary['areas'])} areas {period.label}: most minutes at elevated/high level: "
+        f"{summary['ranking_by_level'][0]} -> {out}/report.html",
+        file=sys.stderr,
+    )
+    return 0

@@ -83,6 +83,13 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("point-cloud", "--x-column", ["point-cloud", "--config", "{cfg}", "{csv}", "--radius", "1", "--x-column", "lon"]),
     ("point-cloud", "--y-column", ["point-cloud", "--config", "{cfg}", "{csv}", "--radius", "1", "--y-column", "lat"]),
     ("point-cloud", "--config", ["point-cloud", "--config", "{tmp}/missing.toml", "{csv}", "--radius", "1"]),
+    ("coastline", "--config", ["coastline", "--config", "{tmp}/missing.toml", "--area", "messina"]),
+    ("coastline", "--area", ["coastline", "--config", "{cfg}", "--area", "atlantis", "--out", "{tmp}/coast"]),
+    ("coastline", "--source", ["coastline", "--config", "{cfg}", "--area", "messina", "--source", "{tmp}/none.json",
+                               "--out", "{tmp}/coast"]),
+    ("coastline", "--out", ["coastline", "--config", "{cfg}", "--area", "messina", "--out", "{file}/coast"]),
+    ("coastline", "--margin", ["coastline", "--config", "{cfg}", "--area", "messina", "--margin", "-1",
+                               "--out", "{tmp}/coast"]),
 ]
 
 
