@@ -31,7 +31,9 @@ class MinuteCounts:
     ``messages`` counts complete AIS messages (duplicates included), ``positions`` and
     ``statics`` the records made, ``duplicates`` the repeated receptions, ``late`` the reports
     that reached a live worker after their minute was closed, ``rejected`` every reject and
-    ``rejects`` the same by reason (so ``rejected == sum(rejects.values())``).
+    ``rejects`` the same by reason (so ``rejected == sum(rejects.values())``), and ``warnings``
+    the field warnings by reason (reports kept with a field set to null, not in ``rejected``;
+    :data:`ingest.records.FIELD_WARNINGS`).
     """
 
     messages: int = 0
@@ -41,6 +43,11 @@ class MinuteCounts:
     late: int = 0
     rejected: int = 0
     rejects: Counter[str] = field(default_factory=Counter)
+    warnings: Counter[str] = field(default_factory=Counter)
+
+    def warn(self, reason: str, n: int = 1) -> None:
+        """Count ``n`` field warnings of ``reason`` (the report was kept)."""
+        self.warnings[reason] += n
 
     def reject(self, reason: str, n: int = 1) -> None:
         """Count ``n`` rejects of ``reason``."""
@@ -56,20 +63,27 @@ class MinuteCounts:
         self.late += other.late
         self.rejected += other.rejected
         self.rejects.update(other.rejects)
+        self.warnings.update(other.warnings)
 
     def rejects_json(self) -> str:
         """The rejects by reason as the stored JSON object (reasons in name order)."""
         return json.dumps(dict(sorted(self.rejects.items())))
+
+    def warnings_json(self) -> str:
+        """The field warnings by reason as the stored JSON object (reasons in name order)."""
+        return json.dumps(dict(sorted(self.warnings.items())))
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]) -> MinuteCounts:
         """The counts of a stored ``ingest_stats`` row (``rejects_json`` as text or as a mapping)."""
         rejects = row["rejects_json"]
         by_reason = json.loads(rejects) if isinstance(rejects, str) else dict(rejects or {})
+        warned = row.get("warnings_json", "{}")
+        warnings = json.loads(warned) if isinstance(warned, str) else dict(warned or {})
         return cls(
             messages=int(row["messages"]), positions=int(row["positions"]), statics=int(row["statics"]),
             duplicates=int(row["duplicates"]), late=int(row["late"]), rejected=int(row["rejected"]),
-            rejects=Counter(by_reason),
+            rejects=Counter(by_reason), warnings=Counter(warnings),
         )
 
 

@@ -161,6 +161,9 @@ class ExportResult:
         Rows rejected (counted by reason in the :class:`RejectCounter`).
     format : str
         The detected format's name, or ``"mapping"``.
+    warnings : int
+        Field warnings of kept rows (a COG or heading out of range, set to null; counted by
+        reason in the :class:`RejectCounter`'s ``warnings``).
     """
 
     positions: pd.DataFrame
@@ -169,6 +172,7 @@ class ExportResult:
     duplicates: int = 0
     rejected: int = 0
     format: str = ""
+    warnings: int = 0
 
 
 # --------------------------------------------------------------------------- format detection
@@ -405,7 +409,11 @@ class _Normaliser:
         pre[not_vessel] = NOT_A_VESSEL
         pre[malformed] = str(Reason.MALFORMED_ROW)
         first_pass = pre == ""
-        clean, reasons = validate_position_frame(frame.loc[first_pass])
+        clean, reasons, warned = validate_position_frame(frame.loc[first_pass])
+        if not warned.empty:  # kept rows with a COG or heading set to null: counted, not rejected
+            warned = warned.sort_index(kind="stable")
+            warn_rows = block.take(pa.array(warned.index.to_numpy(dtype=np.int64))).to_pandas()
+            self.rejects.warn_frame(warned.reset_index(drop=True), warn_rows, source=self.source)
         all_reasons = pd.concat([pd.Series(pre[~first_pass], index=frame.index[~first_pass], dtype=object),
                                  reasons])
         if not all_reasons.empty:
@@ -426,7 +434,8 @@ class _Normaliser:
         clean = clean.loc[~dup]
         positions = clean[list(POSITION_COLUMNS)].astype(POSITION_COLUMNS).reset_index(drop=True)
         statics = self._statics(clean, cols.get("name"))
-        return ExportResult(positions, statics, n, int(dup.sum()), int(len(all_reasons)), fmt.name)
+        return ExportResult(positions, statics, n, int(dup.sum()), int(len(all_reasons)), fmt.name,
+                            warnings=int(len(warned)))
 
     @staticmethod
     def _statics(clean: pd.DataFrame, name_col: pa.Array | None) -> pd.DataFrame:
@@ -705,7 +714,7 @@ def read_export(
     return ExportResult(
         positions.astype(POSITION_COLUMNS), statics.astype(STATIC_COLUMNS),
         sum(r.rows for r in parts), sum(r.duplicates for r in parts), sum(r.rejected for r in parts),
-        parts[0].format,
+        parts[0].format, warnings=sum(r.warnings for r in parts),
     )
 
 

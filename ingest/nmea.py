@@ -303,7 +303,8 @@ class DecodeStats:
     ``positions``/``statics`` the records made; ``untimed`` those of them
     without a time (kept as records with ``records=True``, else rejected as
     ``no_time``); ``ignored`` the messages of other types by type;
-    ``rejected`` every reject by reason.
+    ``rejected`` every reject by reason; ``warnings`` the field warnings by
+    reason (kept reports with a COG or heading out of range set to null).
     """
 
     lines: int = 0
@@ -316,6 +317,7 @@ class DecodeStats:
     untimed: int = 0
     ignored: dict[int, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
+    warnings: dict[str, int] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         """The ``deci decode --stats`` JSON object."""
@@ -330,6 +332,7 @@ class DecodeStats:
             "untimed": self.untimed,
             "ignored": {str(k): v for k, v in sorted(self.ignored.items())},
             "rejected": dict(sorted(self.rejected.items())),
+            "warnings": dict(sorted(self.warnings.items())),
         }
 
 
@@ -420,6 +423,7 @@ class NmeaDecoder:
         self._untimed = 0
         self._ignored: Counter[int] = Counter()
         self._rejected: Counter[str] = Counter()
+        self._warned: Counter[str] = Counter()
         # per minute of report time (minute index = time_ms // MINUTE_MS), and the last one used
         self._minutes: dict[int, MinuteCounts] = {}
         self._minute_key: int | None = None
@@ -451,6 +455,14 @@ class NmeaDecoder:
             row = self._minute(when)
             row.rejected += 1
             row.rejects[str(reason)] += 1
+
+    def _warn(self, reason: Reason, raw: Any, time_ms: int | None) -> None:
+        """Count a field warning (:data:`ingest.records.FIELD_WARNINGS`) of a kept report."""
+        self.rejects.warn(reason, raw, source=self.source)
+        self._warned[str(reason)] += 1
+        when = time_ms if time_ms is not None else self._latest_ms
+        if when is not None:
+            self._minute(when).warn(str(reason))
 
     def reject(self, reason: Reason | str, raw: Any = None) -> None:
         """Count input dropped before it reached :meth:`feed` (an over-long line a source cut off).
@@ -726,16 +738,18 @@ class NmeaDecoder:
                 sog = None
             if cog == TYPE27_COG_NOT_AVAILABLE:
                 cog = None
-            reason, lat, lon, sog_f, cog_f, hdg_f = check_position(
+            reason, lat, lon, sog_f, cog_f, hdg_f, warnings = check_position(
                 mmsi, msg.lat, msg.lon, sog, cog, None
             )
         else:
-            reason, lat, lon, sog_f, cog_f, hdg_f = check_position(
+            reason, lat, lon, sog_f, cog_f, hdg_f, warnings = check_position(
                 mmsi, msg.lat, msg.lon, msg.speed, msg.course, msg.heading
             )
         if reason is not None:
             self._reject(reason, raw, time_ms)
             return
+        for why in warnings:  # the report is kept, the field is null: counted, not rejected
+            self._warn(why, raw, time_ms)
         status = msg.status if ais_id != 18 and ais_id != 19 else None
         nav = -1 if status is None else int(status)
         ship_class = CLASS_OF_TYPE[ais_id]
@@ -871,6 +885,7 @@ class NmeaDecoder:
             untimed=self._untimed,
             ignored=dict(self._ignored),
             rejected={str(k): v for k, v in self._rejected.items()},
+            warnings=dict(self._warned),
         )
 
     def take_minute_counts(self) -> dict[int, MinuteCounts]:

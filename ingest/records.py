@@ -10,6 +10,15 @@ per line: ``{"reason", "source", "input"}``).
 ``cog 360``, ``heading 511``. A position of ``lat 91`` / ``lon 181`` is "not
 available" too, and a report without a usable position is rejected as
 ``no_position`` (it cannot be a point of a snapshot).
+
+Field warnings: a COG or heading outside ``[0, 360)`` (other than its "not
+available" value) does not reject the report. The position is kept, the field
+becomes null, and the case is counted under its own reason
+(``cog_out_of_range``, ``heading_out_of_range``: :data:`FIELD_WARNINGS`) as a
+*warning*: :meth:`RejectCounter.warn`, ``MinuteCounts.warnings`` and the
+``ingest_stats.warnings_json`` column, never in ``rejected``. Neither field
+is used by the index, and rejecting the report would take the ship out of its
+minute. A SOG out of range still rejects the report (the radius needs it).
 """
 
 from __future__ import annotations
@@ -66,6 +75,10 @@ class Reason(StrEnum):
     FUTURE_TIME = "future_time"              # live: stamped minutes after the wall clock (a bad clock)
 
 
+FIELD_WARNINGS: frozenset[Reason] = frozenset({Reason.COG_OUT_OF_RANGE, Reason.HEADING_OUT_OF_RANGE})
+"""Reasons that null one field of a report and keep the report (counted as warnings, not rejects)."""
+
+
 class RejectCounter:
     """Counts rejects by reason and optionally keeps them in a JSON-lines file.
 
@@ -80,6 +93,8 @@ class RejectCounter:
 
     def __init__(self, path: str | Path | None = None) -> None:
         self.counts: Counter[str] = Counter()
+        self.warnings: Counter[str] = Counter()
+        """Field warnings by reason (:data:`FIELD_WARNINGS`): reports kept with a field set to null."""
         self._lock = threading.Lock()
         self._file: IO[str] | None = None
         if path:
@@ -106,6 +121,33 @@ class RejectCounter:
                 records = rows.to_dict(orient="records") if rows is not None else [None] * len(reasons)
                 for reason, row in zip(reasons.astype(str), records, strict=True):
                     self._file.write(json.dumps({"reason": reason, "source": source, "input": row}, default=str) + "\n")
+
+    def warn(self, reason: Reason | str, raw: Any = None, *, source: str = "", n: int = 1) -> None:
+        """Count ``n`` field warnings for ``reason`` (the report was kept); kept in the file with ``"kept": true``."""
+        key = str(reason)
+        with self._lock:
+            self.warnings[key] += n
+            if self._file is not None:
+                self._file.write(json.dumps({"reason": key, "source": source, "input": raw, "kept": True},
+                                            default=str) + "\n")
+
+    def warn_frame(self, reasons: pd.Series, rows: pd.DataFrame | None = None, *, source: str = "") -> None:
+        """Count a vector of field warnings (one per warning; ``rows`` aligned with it when keeping)."""
+        if reasons.empty:
+            return
+        with self._lock:
+            for key, n in reasons.astype(str).value_counts().items():
+                self.warnings[str(key)] += int(n)
+            if self._file is not None:
+                records = rows.to_dict(orient="records") if rows is not None else [None] * len(reasons)
+                for reason, row in zip(reasons.astype(str), records, strict=True):
+                    self._file.write(json.dumps({"reason": reason, "source": source, "input": row, "kept": True},
+                                                default=str) + "\n")
+
+    def warnings_dict(self) -> dict[str, int]:
+        """The field warnings by reason, in name order."""
+        with self._lock:
+            return dict(sorted(self.warnings.items()))
 
     @property
     def total(self) -> int:
@@ -141,50 +183,60 @@ def _nan_if(value: float | None, sentinel: float) -> float:
 
 def check_position(
     mmsi: int, lat: float | None, lon: float | None, sog: float | None, cog: float | None, heading: float | None
-) -> tuple[Reason | None, float, float, float, float, float]:
+) -> tuple[Reason | None, float, float, float, float, float, tuple[Reason, ...]]:
     """Validate one decoded position report.
 
     Returns
     -------
-    (reason, lat, lon, sog_knots, cog_deg, heading_deg)
+    (reason, lat, lon, sog_knots, cog_deg, heading_deg, warnings)
         ``reason`` is ``None`` for a valid report; values have "not
-        available" mapped to NaN.
+        available" mapped to NaN. ``warnings`` are the field warnings of a
+        valid report (:data:`FIELD_WARNINGS`): a COG or heading out of range,
+        returned as NaN.
+
+    Examples
+    --------
+    >>> check_position(211000001, 50.8, -1.3, 5.0, 90.0, 360.0)
+    (None, 50.8, -1.3, 5.0, 90.0, nan, (<Reason.HEADING_OUT_OF_RANGE: 'heading_out_of_range'>,))
     """
     nan = math.nan
     if not (MMSI_MIN <= int(mmsi) <= MMSI_MAX):
-        return Reason.BAD_MMSI, nan, nan, nan, nan, nan
+        return Reason.BAD_MMSI, nan, nan, nan, nan, nan, ()
     if lat is None or lon is None:
-        return Reason.NO_POSITION, nan, nan, nan, nan, nan
+        return Reason.NO_POSITION, nan, nan, nan, nan, nan, ()
     lat_f, lon_f = float(lat), float(lon)
     if lat_f == LAT_NOT_AVAILABLE or lon_f == LON_NOT_AVAILABLE or math.isnan(lat_f) or math.isnan(lon_f):
-        return Reason.NO_POSITION, nan, nan, nan, nan, nan
+        return Reason.NO_POSITION, nan, nan, nan, nan, nan, ()
     if not -90.0 <= lat_f <= 90.0:
-        return Reason.LAT_OUT_OF_RANGE, nan, nan, nan, nan, nan
+        return Reason.LAT_OUT_OF_RANGE, nan, nan, nan, nan, nan, ()
     if not -180.0 <= lon_f <= 180.0:
-        return Reason.LON_OUT_OF_RANGE, nan, nan, nan, nan, nan
+        return Reason.LON_OUT_OF_RANGE, nan, nan, nan, nan, nan, ()
     sog_f = _nan_if(sog, SOG_NOT_AVAILABLE)
     if not math.isnan(sog_f) and not 0.0 <= sog_f < SOG_NOT_AVAILABLE:
-        return Reason.SOG_OUT_OF_RANGE, nan, nan, nan, nan, nan
+        return Reason.SOG_OUT_OF_RANGE, nan, nan, nan, nan, nan, ()
+    warnings: tuple[Reason, ...] = ()
     cog_f = _nan_if(cog, COG_NOT_AVAILABLE)
     if not math.isnan(cog_f) and not 0.0 <= cog_f < 360.0:
-        return Reason.COG_OUT_OF_RANGE, nan, nan, nan, nan, nan
+        cog_f, warnings = nan, (Reason.COG_OUT_OF_RANGE,)
     hdg_f = _nan_if(heading, HEADING_NOT_AVAILABLE)
     if not math.isnan(hdg_f) and not 0.0 <= hdg_f < 360.0:
-        return Reason.HEADING_OUT_OF_RANGE, nan, nan, nan, nan, nan
-    return None, lat_f, lon_f, sog_f, cog_f, hdg_f
+        hdg_f, warnings = nan, (*warnings, Reason.HEADING_OUT_OF_RANGE)
+    return None, lat_f, lon_f, sog_f, cog_f, hdg_f, warnings
 
 
-def validate_position_frame(frame: pd.DataFrame) -> tuple[pd.DataFrame, pd.Series]:
+def validate_position_frame(frame: pd.DataFrame) -> tuple[pd.DataFrame, pd.Series, pd.Series]:
     """Vectorised :func:`check_position` for export rows.
 
     ``frame`` has at least ``time_ms`` (nullable), ``mmsi`` (nullable), ``lat``,
     ``lon``, ``sog_knots``, ``cog_deg``, ``heading_deg`` as floats (NaN where
     missing). Returns the valid rows (sentinels mapped to NaN, ``mmsi`` and
-    ``time_ms`` as int64) and, for the rejected rows, a Series of reasons
-    indexed like ``frame``. The first failing rule names the reason, in the
-    order of :func:`check_position`. A time outside the years 1-9999
-    (:data:`MIN_TIME_MS`, :data:`MAX_TIME_MS`) is a ``bad_time``, like a
-    missing one.
+    ``time_ms`` as int64), for the rejected rows a Series of reasons
+    indexed like ``frame``, and the field warnings of the valid rows (a COG
+    or heading out of range, returned as NaN): a Series of reasons, one per
+    warning, indexed by the row's label in ``frame``. The first failing rule
+    names the reason, in the order of :func:`check_position`. A time outside
+    the years 1-9999 (:data:`MIN_TIME_MS`, :data:`MAX_TIME_MS`) is a
+    ``bad_time``, like a missing one.
     """
     n = len(frame)
     reason = np.full(n, "", dtype=object)
@@ -211,10 +263,16 @@ def validate_position_frame(frame: pd.DataFrame) -> tuple[pd.DataFrame, pd.Serie
         cog = np.where(cog == COG_NOT_AVAILABLE, np.nan, cog)
         hdg = np.where(hdg == HEADING_NOT_AVAILABLE, np.nan, hdg)
         mark(~np.isnan(sog) & ~((sog >= 0) & (sog < SOG_NOT_AVAILABLE)), Reason.SOG_OUT_OF_RANGE)
-        mark(~np.isnan(cog) & ~((cog >= 0) & (cog < 360)), Reason.COG_OUT_OF_RANGE)
-        mark(~np.isnan(hdg) & ~((hdg >= 0) & (hdg < 360)), Reason.HEADING_OUT_OF_RANGE)
+        bad_cog = ~np.isnan(cog) & ~((cog >= 0) & (cog < 360))
+        bad_hdg = ~np.isnan(hdg) & ~((hdg >= 0) & (hdg < 360))
 
     ok = reason == ""
+    cog = np.where(bad_cog, np.nan, cog)
+    hdg = np.where(bad_hdg, np.nan, hdg)
+    warn_rows = np.concatenate([np.flatnonzero(ok & bad_cog), np.flatnonzero(ok & bad_hdg)])
+    warn_why = [str(Reason.COG_OUT_OF_RANGE)] * int(np.count_nonzero(ok & bad_cog)) + \
+        [str(Reason.HEADING_OUT_OF_RANGE)] * int(np.count_nonzero(ok & bad_hdg))
+    warned = pd.Series(warn_why, index=frame.index[warn_rows], dtype=object)
     clean = frame.loc[ok].copy()
     clean["time_ms"] = time_ms[ok].astype(np.int64)
     clean["mmsi"] = mmsi[ok].astype(np.int64)
@@ -224,4 +282,4 @@ def validate_position_frame(frame: pd.DataFrame) -> tuple[pd.DataFrame, pd.Serie
     clean["cog_deg"] = cog[ok]
     clean["heading_deg"] = hdg[ok]
     rejected = pd.Series(reason[~ok], index=frame.index[~ok], dtype=object)
-    return clean, rejected
+    return clean, rejected, warned

@@ -39,7 +39,7 @@ from ingest.records import RejectCounter
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
 from ingest.snapshots import history_ms
 from ingest.units import MINUTE_MS, floor_minute_ms
-from service.compute import position_noise_deg
+from service.compute import LengthCoverage, position_noise_deg
 from service.pipeline import Pipeline, export_mapping, export_stats, input_kind, stats_frame
 from service.progress import Progress
 from service.risk.monitor import RiskMonitor
@@ -75,9 +75,38 @@ class BackfillReport:
     seconds: float = 0.0
     timings: dict[str, float] = field(default_factory=dict)
     """Seconds spent reading, building snapshots, in the engine and writing the stores."""
+    field_warnings: dict[str, int] = field(default_factory=dict)
+    """Reports kept with a field set to null, by reason (a COG or heading out of range)."""
+    ship_minutes: int = 0
+    """Ships summed over the minutes written (``SUM(n_ships)``)."""
+    no_length: int = 0
+    """Of them, ships of unknown length (``SUM(n_no_length)``): their radius is 0."""
+    no_interval: int = 0
+    """Of them, ships with no report interval (``SUM(n_no_interval)``)."""
+    moving_ship_minutes: int = 0
+    """Ship-minutes moving at a speed the radius uses (SOG > 0)."""
+    moving_no_length: int = 0
+    """Of them, those with no length (:class:`service.compute.LengthCoverage`)."""
+    length_warning: str | None = None
+    """The warning given (logged once) when more than 20 % of the moving ship-minutes have no length."""
 
     def as_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
+
+    def count_minutes(self, minutes: pd.DataFrame, ships: pd.DataFrame) -> None:
+        """Add one written month's data-quality counts (then :attr:`length_warning` is up to date)."""
+        self.ship_minutes += int(minutes["n_ships"].sum())
+        self.no_length += int(minutes["n_no_length"].sum())
+        self.no_interval += int(minutes["n_no_interval"].sum())
+        coverage = LengthCoverage(self.moving_ship_minutes, self.moving_no_length)
+        coverage.add(ships)
+        self.moving_ship_minutes, self.moving_no_length = coverage.moving, coverage.moving_no_length
+        self.length_warning = coverage.warning("backfill")
+
+    def warn_lengths(self) -> None:
+        """Log :attr:`length_warning` (once, at the end of the run), if any."""
+        if self.length_warning is not None:
+            log.warning("%s", self.length_warning)
 
 
 def explicit_inputs(inputs: Iterable[str]) -> frozenset[Path]:
@@ -372,6 +401,7 @@ class BackfillRun:
         )
         self.report.months += 1
         self.report.minutes += len(minutes)
+        self.report.count_minutes(minutes, ships)
 
     @contextlib.contextmanager
     def writing(self) -> Iterator[BackfillRun]:
@@ -479,6 +509,7 @@ def backfill(
                 positions, statics, stats = read_inputs(files, settings, rejects, report, bar, explicit_inputs(inputs))
             report.timings["read_s"] = time.perf_counter() - t_read
             report.rejected = rejects.as_dict()
+            report.field_warnings = rejects.warnings_dict()
             if positions.empty:
                 log.warning("backfill: the inputs hold no timed position report")
                 return report
@@ -486,6 +517,7 @@ def backfill(
                 run = BackfillRun.resume(pipeline, files, report, start_ms=start_ms, end_ms=end_ms,
                                          on_month=on_month, monitor=monitor)
                 _compute_months(run, positions, statics, stats, progress=progress)
+            report.warn_lengths()
             return report
     finally:
         rejects.close()

@@ -529,6 +529,7 @@ def backfill_distributed(
                 t_compute = time.perf_counter()
                 _compute_and_write(client, run, positions, statics, stats, progress=progress)
                 report.timings["compute_s"] = time.perf_counter() - t_compute
+            report.warn_lengths()
         return report
     finally:
         report.seconds = time.monotonic() - started

@@ -45,7 +45,8 @@ from ingest.snapshots import history_ms
 from ingest.units import HOUR_MS, MINUTE_MS, floor_minute_ms
 from ingest.vessels import latest_statics
 from service import status
-from service.pipeline import Pipeline, record_metrics, stats_frame
+from service.compute import LengthCoverage
+from service.pipeline import Pipeline, StoredMeter, stats_frame
 from service.risk.monitor import RiskMonitor
 from service.settings import Settings, redact_url
 from service.store import StoreError
@@ -55,6 +56,12 @@ log = logging.getLogger("deci.live")
 
 FUTURE_TOLERANCE_MS = 5 * MINUTE_MS
 """Live reports stamped further than this after the wall clock are rejected as ``future_time``."""
+
+LENGTH_WARMUP_MINUTES = 6
+"""Closed minutes left out of the run's length coverage: class A ships send their static (type 5)
+report every 6 minutes, so a fresh feed's first minutes lack lengths that are on their way."""
+LENGTH_CHECK_MINUTES = 10
+"""Minutes counted (after the warm-up) before the live worker judges the run's length coverage."""
 
 
 @dataclass
@@ -73,6 +80,10 @@ class LiveStatus:
     pending_minutes: int = 0
     """Closed minutes waiting for the store (a storage fault)."""
     store_failures: int = 0
+    length_coverage: LengthCoverage = field(default_factory=LengthCoverage)
+    """Moving-speed ship-minutes of the run (after the warm-up) and how many had no length."""
+    length_warning: str | None = None
+    """The run's warning on ships with no length (logged once), or None."""
 
 
 class LiveWorker:
@@ -137,6 +148,9 @@ class LiveWorker:
         self._stop: threading.Event | None = None
         self._quarantined_seen = len(pipeline.store.parquet.quarantined)
         self._area_names = [a.name for a in pipeline.areas]
+        self._meter = StoredMeter(source_name)
+        self._board = board or status.board()
+        self._coverage_minutes = 0
         self.monitor = RiskMonitor(s, pipeline.store, deliver=True)
         try:
             self.monitor.start()
@@ -244,6 +258,7 @@ class LiveWorker:
                 if m < self.next_minute_ms and m not in self._per_minute:
                     try:
                         self._per_minute[m] = self._stored_stats(m)
+                        self._meter.known(m, self._per_minute[m])
                     except StoreError as exc:  # a partial count would replace the stored one: skip
                         unreadable.add(m)
                         log.warning("live %s: late counts of %s not added to ingest_stats (%s)", self.run_id,
@@ -296,7 +311,7 @@ class LiveWorker:
                 [latest_statics(self._statics, at_ms=end_ms), self._statics.loc[newer]], ignore_index=True)
         done = sorted(m for m in self._per_minute if m < end_ms)
         stats = stats_frame(self.source_name, self._per_minute, done)
-        record_metrics(self.source_name, minutes, stats)
+        self._check_lengths(ships, (end_ms - start_ms) // MINUTE_MS)
         self._queue.put(Batch(start_ms, end_ms, minutes, ships, stats))
         self.status.pending_minutes = self._queue.pending_minutes
         keep_from = end_ms - self.history_ms - MINUTE_MS
@@ -317,6 +332,33 @@ class LiveWorker:
         if len(self.status.close_latency_s) > 10_000:
             del self.status.close_latency_s[:5_000]
         return stored
+
+    def _check_lengths(self, ships: pd.DataFrame, n_minutes: int) -> None:
+        """Count the run's moving-speed ships without a length; warn once (log, health board) past the share."""
+        seen = self.status.minutes_closed
+        if seen + n_minutes <= LENGTH_WARMUP_MINUTES:
+            return
+        if seen < LENGTH_WARMUP_MINUTES:  # the first counted minutes of this close only
+            first = pd.Timestamp(ships["minute"].min()) if not ships.empty else None
+            if first is not None:
+                skip_to = first + pd.Timedelta(minutes=LENGTH_WARMUP_MINUTES - seen)
+                ships = ships.loc[ships["minute"] >= skip_to]
+            n_minutes -= LENGTH_WARMUP_MINUTES - seen
+        cov = self.status.length_coverage
+        cov.add(ships)
+        self._coverage_minutes += n_minutes
+        if self._coverage_minutes < LENGTH_CHECK_MINUTES:
+            return
+        message = cov.warning(f"live {self.run_id}")
+        component = f"data_quality:{self.source_name}"
+        if message is not None:
+            if self.status.length_warning is None:
+                log.warning("%s", message)
+            self.status.length_warning = message
+            self._board.set(component, "degraded", message, **cov.as_dict())
+        elif self.status.length_warning is not None:
+            self.status.length_warning = None
+            self._board.ok(component, "ship lengths known for the moving ships", **cov.as_dict())
 
     # ------------------------------------------------------------ storing
 
@@ -346,6 +388,8 @@ class LiveWorker:
         if stats is not None and len(batches) > 1:  # each close rewrites the last hour's counts: the last wins
             stats = stats.drop_duplicates(["source", "minute"], keep="last")
         self.pipeline.store.write(minutes, ships, stats)
+        self._meter.stored(minutes, stats)  # /metrics: what is stored, each row's counts once
+        self._meter.forget_before(batches[-1].end_ms - HOUR_MS, keep=lambda m: m in self._per_minute)
         # a StoreError here retries the whole batch: the monitor skips the minutes it already evaluated
         self.monitor.observe(minutes, ships, until=batches[-1].end_ms, areas=self._area_names)
         checkpoint = pd.Timestamp(batches[-1].end_ms - MINUTE_MS, unit="ms", tz="UTC").to_pydatetime()

@@ -57,18 +57,26 @@ HTTP_LATENCY = Histogram(
     registry=REGISTRY,
 )
 MINUTES_COMPUTED = Counter(
-    "deci_minutes_computed", "Minutes computed by the worker in this process", ["area"], registry=REGISTRY
+    "deci_minutes_computed", "Minutes computed and stored by the worker in this process (minutes rows written)",
+    ["area"], registry=REGISTRY
 )
 INGEST_MESSAGES = Counter(
-    "deci_ingest_messages", "Input messages (lines or rows) read by the worker in this process", ["source"],
+    "deci_ingest_messages", "Complete AIS messages (or export rows) of the ingest_stats rows the worker in this "
+    "process stored: SUM(messages) of what it wrote (a two-line message is one)", ["source"],
     registry=REGISTRY,
 )
 INGEST_POSITIONS = Counter(
-    "deci_ingest_positions", "Valid position reports read by the worker in this process", ["source"],
-    registry=REGISTRY,
+    "deci_ingest_positions", "Valid position reports of the ingest_stats rows the worker in this process stored",
+    ["source"], registry=REGISTRY,
 )
 INGEST_REJECTS = Counter(
-    "deci_ingest_rejects", "Rejected input by reason (ingest.records.Reason), in this process", ["reason"],
+    "deci_ingest_rejects", "Rejected input by reason (ingest.records.Reason) of the ingest_stats rows the worker "
+    "in this process stored (rejects_json, and late)", ["reason"],
+    registry=REGISTRY,
+)
+INGEST_WARNINGS = Counter(
+    "deci_ingest_field_warnings", "Reports kept with a field set to null (a COG or heading out of range), by "
+    "reason, of the ingest_stats rows the worker in this process stored (warnings_json)", ["reason"],
     registry=REGISTRY,
 )
 FEED_LAG = Gauge(
@@ -85,13 +93,18 @@ def minute_computed(area: str, n: int = 1) -> None:
     MINUTES_COMPUTED.labels(area=area).inc(n)
 
 
-def ingest_counted(source: str, *, messages: int, positions: int, rejects: Mapping[str, int]) -> None:
-    """The worker read ``messages`` inputs from ``source``, ``positions`` valid, and these rejects."""
+def ingest_counted(source: str, *, messages: int, positions: int, rejects: Mapping[str, int],
+                   warnings: Mapping[str, int] | None = None) -> None:
+    """The worker stored ``messages`` more inputs of ``source``, ``positions`` valid, these rejects
+    (``late`` included) and these field warnings (see :class:`service.pipeline.StoredMeter`)."""
     INGEST_MESSAGES.labels(source=source).inc(messages)
     INGEST_POSITIONS.labels(source=source).inc(positions)
     for reason, n in rejects.items():
-        if n:
+        if n > 0:
             INGEST_REJECTS.labels(reason=str(reason)).inc(n)
+    for reason, n in (warnings or {}).items():
+        if n > 0:
+            INGEST_WARNINGS.labels(reason=str(reason)).inc(n)
 
 
 def feed_lag(area: str, lag_s: float) -> None:

@@ -11,14 +11,13 @@ in time order (:mod:`service.live`) and a backfill of the same file
 This module holds the steps both paths take: :class:`Pipeline` (areas,
 snapshot parameters, store, and the compute step), the ``ingest_stats`` rows
 of per-minute :class:`ingest.counts.MinuteCounts`, the metrics of closed
-minutes and the classification of input files.
+minutes (:class:`StoredMeter`) and the classification of input files.
 """
 
 from __future__ import annotations
 
-import json
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,6 +102,7 @@ def stats_frame(source: str, per_minute: Mapping[int, MinuteCounts], minutes_ms:
             "minute": pd.Timestamp(m, unit="ms", tz="UTC"),
             "messages": c.messages, "positions": c.positions, "statics": c.statics, "duplicates": c.duplicates,
             "late": c.late, "rejected": c.rejected, "rejects_json": c.rejects_json(),
+            "warnings_json": c.warnings_json(),
         })
     if not rows:
         return empty_frame(STATS_COLUMNS)
@@ -122,25 +122,83 @@ def export_stats(source: str, pos: pd.DataFrame, st: pd.DataFrame) -> pd.DataFra
         "source": source, "minute": pd.to_datetime(per.index.to_numpy(), unit="ms", utc=True),
         "messages": per["positions"].to_numpy(), "positions": per["positions"].to_numpy(),  # one row, one message
         "statics": per["statics"].to_numpy(), "duplicates": 0, "late": 0, "rejected": 0, "rejects_json": "{}",
+        "warnings_json": "{}",  # an export's rejects and field warnings are counted per file (the backfill report)
     }).astype(STATS_COLUMNS)
 
 
 # --------------------------------------------------------------------------- metrics
 
 
-def record_metrics(source: str, minutes: pd.DataFrame, stats: pd.DataFrame) -> None:
-    """Count closed minutes per area and ``source``'s ingest counters in :mod:`service.metrics`."""
-    from service import metrics
+class StoredMeter:
+    """Adds what a write stored to the counters of :mod:`service.metrics`, each row once.
 
-    for area, n in minutes["area"].value_counts().items():
-        metrics.minute_computed(str(area), int(n))
-    if not stats.empty:
+    The live worker rewrites the ``ingest_stats`` rows of the last hour on every close (late
+    reports still add to them), so adding every written row to the counters would count a minute
+    once per close (the counters read ~17 times the stored sums). This meter remembers, per
+    minute, the counts it has already added and adds only the difference: after any sequence of
+    writes ``deci_ingest_messages_total{source}`` equals ``SUM(messages)`` of the rows this process
+    wrote (likewise positions, rejects by reason with ``late``, and field warnings), and
+    ``deci_minutes_computed_total{area}`` the ``minutes`` rows it wrote.
+    """
+
+    def __init__(self, source: str) -> None:
+        self.source = source
+        self._counted: dict[int, MinuteCounts] = {}
+        self._minutes: set[tuple[str, int]] = set()  # (area, minute ms) already counted: a retried write
+
+    def known(self, minute_ms: int, counts: MinuteCounts) -> None:
+        """``counts`` of ``minute_ms`` are in the store already (read back, not written by this run)."""
+        self._counted.setdefault(minute_ms, _copy(counts))
+
+    def forget_before(self, minute_ms: int, *, keep: Callable[[int], bool] = lambda m: False) -> None:
+        """Drop the memory of minutes before ``minute_ms`` except where ``keep(minute)``.
+
+        Forget only minutes no later write can hold again without reading their stored row
+        first (:meth:`known`), else a rewrite would be counted in full.
+        """
+        for m in [m for m in self._counted if m < minute_ms and not keep(m)]:
+            del self._counted[m]
+        self._minutes = {k for k in self._minutes if k[1] >= minute_ms}
+
+    def stored(self, minutes: pd.DataFrame | None, stats: pd.DataFrame | None) -> None:
+        """Count the rows of one successful write."""
+        from service import metrics
+
+        if minutes is not None and not minutes.empty:
+            keys = zip(minutes["area"].astype(str), pd.DatetimeIndex(minutes["minute"]).as_unit("ms").asi8.tolist(),
+                       strict=True)
+            new = [k for k in keys if k not in self._minutes]
+            self._minutes.update(new)
+            for area, n in pd.Series([a for a, _ in new], dtype=object).value_counts().items():
+                metrics.minute_computed(str(area), int(n))
+        if stats is None or stats.empty:
+            return
+        messages = positions = 0
         rejects: dict[str, int] = {}
-        for text in stats["rejects_json"]:
-            for k, v in json.loads(text).items():
-                rejects[k] = rejects.get(k, 0) + int(v)
-        metrics.ingest_counted(source, messages=int(stats["messages"].sum()),
-                               positions=int(stats["positions"].sum()), rejects=rejects)
+        warnings: dict[str, int] = {}
+        for row in stats.to_dict(orient="records"):
+            m = int(pd.Timestamp(row["minute"]).value // 1_000_000)
+            now = MinuteCounts.from_row(row)
+            before = self._counted.get(m, MinuteCounts())
+            messages += now.messages - before.messages
+            positions += now.positions - before.positions
+            for k, v in (now.rejects - before.rejects).items():
+                rejects[k] = rejects.get(k, 0) + v
+            if now.late > before.late:
+                rejects["late"] = rejects.get("late", 0) + now.late - before.late
+            for k, v in (now.warnings - before.warnings).items():
+                warnings[k] = warnings.get(k, 0) + v
+            self._counted[m] = now
+        metrics.ingest_counted(self.source, messages=max(messages, 0), positions=max(positions, 0),
+                               rejects=rejects, warnings=warnings)
+
+
+def _copy(c: MinuteCounts) -> MinuteCounts:
+    out = MinuteCounts()
+    out.add(c)
+    return out
+
+
 
 
 # --------------------------------------------------------------------------- input files

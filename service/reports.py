@@ -312,6 +312,8 @@ def _minutes_frame(frame: pd.DataFrame) -> pd.DataFrame:
                 "ln_deci": pd.Series([], dtype="float64"),
                 "n_ships": pd.Series([], dtype="int64"),
                 "n_moving": pd.Series([], dtype="int64"),
+                "n_no_length": pd.Series([], dtype="int64"),
+                "n_no_interval": pd.Series([], dtype="int64"),
             }
         )
     out = pd.DataFrame(
@@ -321,6 +323,7 @@ def _minutes_frame(frame: pd.DataFrame) -> pd.DataFrame:
             "ln_deci": frame["ln_deci"].astype("float64"),
             "n_ships": frame["n_ships"].astype("int64"),
             "n_moving": frame["n_moving"].astype("int64"),
+            **{k: frame[k].astype("int64") for k in ("n_no_length", "n_no_interval") if k in frame},
         }
     )
     return out.sort_values("minute", kind="stable").reset_index(drop=True)
@@ -336,6 +339,11 @@ def summarise_ingest(stats: pd.DataFrame) -> dict[str, Any]:
             for reason, n in (json.loads(text) if isinstance(text, str) else dict(text)).items():
                 reasons[reason] = reasons.get(reason, 0) + int(n)
     out["rejects_by_reason"] = dict(sorted(reasons.items()))
+    warnings: dict[str, int] = {}
+    for text in stats["warnings_json"].dropna() if "warnings_json" in stats else ():
+        for reason, n in (json.loads(text) if isinstance(text, str) else dict(text)).items():
+            warnings[reason] = warnings.get(reason, 0) + int(n)
+    out["warnings_by_reason"] = dict(sorted(warnings.items()))  # field warnings: reports kept, a field nulled
     out["sources"] = sorted(map(str, stats["source"].unique())) if "source" in stats and len(stats) else []
     out["reject_rate"] = out["rejected"] / out["messages"] if out["messages"] else None
     return out
@@ -660,6 +668,8 @@ def summarise(data: ReportData) -> dict[str, Any]:
         "mean_n_moving": float(m["n_moving"].mean()),
         "max_n_moving": int(m["n_moving"].max()),
         "distinct_mmsi": data.distinct_mmsi,
+        "ship_minutes": int(m["n_ships"].sum()),
+        **{f"{k}_ship_minutes": int(m[k].sum()) if k in m else None for k in ("n_no_length", "n_no_interval")},
     }
     return {
         "area": data.area,
@@ -720,7 +730,8 @@ def _csv_rows(summary: Mapping[str, Any]) -> Iterator[tuple[str, str, str, Any, 
     for row in summary["daily"]:
         yield "daily", row["date"], "mean", row["mean"], ln
         yield "daily", row["date"], "mean_n_ships", row["mean_n_ships"], "ships"
-    units = {"distinct_mmsi": "ships", "max_n_ships_minute": "UTC"}
+    units = {"distinct_mmsi": "ships", "max_n_ships_minute": "UTC", "ship_minutes": "ship-minutes",
+             "n_no_length_ship_minutes": "ship-minutes", "n_no_interval_ship_minutes": "ship-minutes"}
     for k, v in summary["ships"].items():
         yield "ships", k, "", v, units.get(k, "ships")
     ing = summary["ingest"]
@@ -730,6 +741,15 @@ def _csv_rows(summary: Mapping[str, Any]) -> Iterator[tuple[str, str, str, Any, 
         yield "ingest", "reject_rate", "", ing["reject_rate"], "fraction"
         for reason, n in ing["rejects_by_reason"].items():
             yield "ingest", "rejected", reason, n, "messages"
+        for reason, n in ing.get("warnings_by_reason", {}).items():
+            yield "ingest", "field_warning", reason, n, "messages"
+
+
+def _of(n: int | None, total: int) -> str:
+    """``n of total (share)`` for the ingest table; "–" when not counted."""
+    if n is None:
+        return "–"
+    return f"{n} of {total} ({100 * n / total:.1f} %)" if total else str(n)
 
 
 def _fmt(v: Any) -> str:
@@ -910,9 +930,13 @@ def render_html(summary: Mapping[str, Any], svgs: Mapping[str, str], png_paths: 
         reasons = ", ".join(f"{e(k)}: {v}" for k, v in ing["rejects_by_reason"].items()) or "none"
         rate = "–" if ing["reject_rate"] is None else f"{100 * ing['reject_rate']:.2f} %"
         ingest = table(
-            ["messages", "positions", "statics", "duplicates", "late", "rejected", "reject rate", "rejects by reason"],
+            ["messages", "positions", "statics", "duplicates", "late", "rejected", "reject rate", "rejects by reason",
+             "field warnings", "ship-minutes without length", "without interval"],
             [[str(ing["messages"]), str(ing["positions"]), str(ing["statics"]), str(ing["duplicates"]),
-              str(ing["late"]), str(ing["rejected"]), rate, reasons]],
+              str(ing["late"]), str(ing["rejected"]), rate, reasons,
+              ", ".join(f"{e(k)}: {v}" for k, v in ing.get("warnings_by_reason", {}).items()) or "none",
+              _of(s["n_no_length_ship_minutes"], s["ship_minutes"]),
+              _of(s["n_no_interval_ship_minutes"], s["ship_minutes"])]],
         ) + f"<p class='note'>Sources: {e(', '.join(ing['sources']) or 'none')} (all sources feeding the store, not only this area).</p>"
     else:
         ingest = "<p class='note'>No ingest statistics are stored for this period.</p>"

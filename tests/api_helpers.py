@@ -92,6 +92,8 @@ def simulated_minutes(
             "ln_deci": ln_deci,
             "n_ships": n_ships.astype(np.int64),
             "n_moving": n_moving,
+            "n_no_length": (n_ships - n_moving) // 2,
+            "n_no_interval": (n_ships - n_moving) // 3,
             "coord_mode": coord_mode,
         }
     )

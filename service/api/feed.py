@@ -69,6 +69,8 @@ def live_dict(area: str, row: Mapping[str, Any], *, now: datetime | None = None)
         "ln_deci": float(row["ln_deci"]),
         "n_ships": int(row["n_ships"]),
         "n_moving": int(row["n_moving"]),
+        "n_no_length": int(row["n_no_length"]),
+        "n_no_interval": int(row["n_no_interval"]),
         "coord_mode": str(row.get("coord_mode") or ""),
         "age_s": round((now - minute - timedelta(seconds=60)).total_seconds(), 3),
     }
@@ -106,7 +108,7 @@ def publish(area: str, minute_row: Mapping[str, Any]) -> None:
         The area's name.
     minute_row : mapping
         At least ``minute`` (aware UTC datetime), ``deci``, ``ln_deci``,
-        ``n_ships``, ``n_moving``; ``coord_mode`` optional.
+        ``n_ships``, ``n_moving``, ``n_no_length``, ``n_no_interval``; ``coord_mode`` optional.
     """
     with _HUBS_LOCK:
         hubs = list(_HUBS)

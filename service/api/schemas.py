@@ -90,12 +90,19 @@ TOP = Field(description="up to 5 ships of largest share, largest first (empty wh
             "keeps no per-ship rows)")
 
 
+NO_LENGTH_DOC = ("ships whose length is unknown (no static report with dimensions, no length column, no "
+                 "snapshot.default_length_m): their search radius is 0; 0 in minutes stored before it was counted")
+NO_INTERVAL_DOC = "ships with no report interval (fewer than two reports in the interval window): radius 0"
+
+
 class MinuteOut(_Model):
     minute: Time = Field(description="start of the minute, UTC")
     deci: float = Field(description="DECI of the minute (mean of the ships' 1/h; 0 when every h is 0)")
     ln_deci: float = Field(description="ln(DECI), 0 when DECI is 0")
     n_ships: int = Field(description="ships in the snapshot")
     n_moving: int = Field(description="ships with a search radius > 0")
+    n_no_length: int = Field(description=NO_LENGTH_DOC)
+    n_no_interval: int = Field(description=NO_INTERVAL_DOC)
     context: ContextOut | None = Field(None, description="with ?context=true only")
 
 
@@ -123,6 +130,8 @@ class LiveOut(_Model):
     ln_deci: float
     n_ships: int
     n_moving: int
+    n_no_length: int = Field(description=NO_LENGTH_DOC)
+    n_no_interval: int = Field(description=NO_INTERVAL_DOC)
     coord_mode: str
     age_s: float = Field(description="seconds since the minute closed (now - (minute + 60 s))")
     context: ContextOut
@@ -159,6 +168,8 @@ class SnapshotOut(_Model):
     ln_deci: float
     n_ships: int
     n_moving: int
+    n_no_length: int = Field(description=NO_LENGTH_DOC)
+    n_no_interval: int = Field(description=NO_INTERVAL_DOC)
     coord_mode: str
     ships: ShipCollection = Field(description="the ships of the minute as GeoJSON points (thesis Figure 21)")
     top: list[TopShipOut] = TOP
@@ -309,6 +320,12 @@ class ReadyAreaOut(_Model):
     last_minute: Time | None
     age_s: float | None
     fresh: bool
+    n_ships: int | None = Field(None, description="ships of the last minute")
+    n_no_length: int | None = Field(None, description="of them, ships of unknown length (radius 0)")
+    n_no_interval: int | None = Field(None, description="of them, ships with no report interval (radius 0)")
+    data_quality: str | None = Field(
+        None, description="a warning when more than 20 % of the last minute's ships have no length (their "
+        "radius is 0, DECI undercounts) and what to do; null otherwise. Never fails readiness.")
 
 
 class ComponentOut(_Model):

@@ -87,7 +87,12 @@ def run(args: argparse.Namespace) -> int:
         f"backfill: {report.files} file(s), {report.positions:,} positions, {report.statics:,} statics, "
         f"{report.duplicates:,} duplicates, {sum(report.rejected.values()):,} rejected "
         f"{json.dumps(report.rejected)}; {report.months} month(s) written, {report.months_skipped} already done, "
-        f"{report.minutes:,} minutes, {report.alert_events:,} alert change(s) in {report.seconds:.1f} s",
+        f"{report.minutes:,} minutes, {report.alert_events:,} alert change(s) in {report.seconds:.1f} s; "
+        f"ships without length {report.no_length:,} of {report.ship_minutes:,} ship-minutes "
+        f"(moving: {report.moving_no_length:,} of {report.moving_ship_minutes:,}), without interval "
+        f"{report.no_interval:,}, field warnings {json.dumps(report.field_warnings)}",
         file=sys.stderr,
     )
+    if report.length_warning:
+        print(f"backfill: WARNING: {report.length_warning}", file=sys.stderr)
     return 0

@@ -189,7 +189,8 @@ class Store:
             ``SHIP_COLUMNS`` (the snapshot columns plus k, entropy, deci);
             ignored when the store was opened with ``write_ships=False``.
         stats : DataFrame, optional
-            ``STATS_COLUMNS``; ``rejects_json`` may hold dicts (stored as JSON).
+            ``STATS_COLUMNS``; ``rejects_json`` and ``warnings_json`` may hold dicts (stored
+            as JSON); without ``warnings_json`` the rows have no field warnings (``{}``).
 
         Raises
         ------
@@ -494,9 +495,12 @@ def _conform(frame: pd.DataFrame, columns: dict[str, str], name: str) -> pd.Data
 
 def _prepare_stats(stats: pd.DataFrame) -> pd.DataFrame:
     frame = stats.copy()
-    if "rejects_json" in frame.columns:
-        frame["rejects_json"] = [
-            v if isinstance(v, str) else json.dumps(v or {}, sort_keys=True)
-            for v in frame["rejects_json"]
-        ]
+    if "warnings_json" not in frame.columns:  # a producer that checks no fields: no field warnings
+        frame["warnings_json"] = "{}"
+    for name in ("rejects_json", "warnings_json"):
+        if name in frame.columns:
+            frame[name] = [
+                v if isinstance(v, str) else json.dumps(v or {}, sort_keys=True)
+                for v in frame[name]
+            ]
     return _conform(frame, STATS_COLUMNS, "stats")

@@ -32,6 +32,11 @@ dataset readers) and logs an error naming both paths. A read of such a file
 raises :class:`~ingest.errors.StoreError` (kind ``corrupt_parquet``) naming
 the file and the fix.
 
+A day file written before the data-quality columns ``n_no_length`` and
+``n_no_interval`` (``ADDED_COLUMNS``) reads them as 0, as SQL rows migrated from
+version 3 do: 0 there means "not counted", not "every ship had a length". The
+next write of that day rewrites the file with the columns (old rows keep 0).
+
 NaN and nulls, as in SQL: a NaN in a nullable float column is stored as a
 Parquet null and read back as NaN; ``+inf``/``-inf`` are stored as they are;
 a null string is a null and reads back as ``None``. Columns that must be known
@@ -70,6 +75,8 @@ MINUTES_SCHEMA = pa.schema(
         pa.field("ln_deci", pa.float64(), nullable=False),
         pa.field("n_ships", pa.int64(), nullable=False),
         pa.field("n_moving", pa.int64(), nullable=False),
+        pa.field("n_no_length", pa.int64(), nullable=False),
+        pa.field("n_no_interval", pa.int64(), nullable=False),
         pa.field("coord_mode", pa.string(), nullable=False),
         pa.field("local_month", pa.string(), nullable=False),
         pa.field("local_date", pa.string(), nullable=False),
@@ -77,6 +84,10 @@ MINUTES_SCHEMA = pa.schema(
     ]
 )
 """The per-minute file schema (the columns of the SQL ``minutes`` table)."""
+
+ADDED_COLUMNS: dict[str, dict[str, int]] = {"minutes": {"n_no_length": 0, "n_no_interval": 0}}
+"""Columns a day file written before them lacks, and the value they read as: 0, like the rows of a
+SQL store migrated from version 3 (``ALTER TABLE ... DEFAULT 0``); 0 there means "not counted"."""
 
 SHIPS_SCHEMA = pa.schema(
     [
@@ -367,10 +378,13 @@ def read_day(path: Path, table: str) -> pa.Table:
     try:
         pf = pq.ParquetFile(path)
         found = pf.schema_arrow
+        added = ADDED_COLUMNS.get(table, {})
         missing = [name for name in schema.names if found.get_field_index(name) < 0]
-        if missing:
+        if [name for name in missing if name not in added]:
             raise CorruptFile(f"foreign schema: no column {', '.join(missing)}")
-        data = pf.read(columns=list(schema.names))
+        data = pf.read(columns=[name for name in schema.names if name not in missing])
+        for name in missing:  # written before the column existed: its ADDED_COLUMNS value
+            data = data.append_column(name, pa.array(np.full(data.num_rows, added[name]), type=schema.field(name).type))
         nulls = [f.name for f in schema if not f.nullable and data[f.name].null_count]
         if nulls:
             raise CorruptFile(f"nulls in column {', '.join(nulls)}")

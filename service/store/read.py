@@ -41,9 +41,9 @@ from service.store.schema import (
 
 __all__ = ["ALERT_COLUMNS", "SERIES_COLUMNS", "SHIP_DETAIL_COLUMNS", "Reader", "Span"]
 
-SERIES_COLUMNS = ("minute", "deci", "ln_deci", "n_ships", "n_moving")
+SERIES_COLUMNS = ("minute", "deci", "ln_deci", "n_ships", "n_moving", "n_no_length", "n_no_interval")
 """The per-minute series one area serves (``/minutes``, the live feed, the reports): a row of ``minutes``
-without its area and local-time columns."""
+without its area and local-time columns (``n_no_length``, ``n_no_interval``: the data-quality counts)."""
 
 SHIP_DETAIL_COLUMNS = (
     "mmsi",

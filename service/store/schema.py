@@ -27,6 +27,7 @@ dtypes of the frames the store reads back (the Parquet schemas in
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import overload
 
@@ -55,12 +56,36 @@ SCHEMA_VERSION = 4
 
 History: 1 first tables; 2 ``minutes`` is a SQLite ``WITHOUT ROWID`` table; 3 a covering index for
 the aggregates, and ``ships`` is ``WITHOUT ROWID`` too; 4 the ``alerts``, ``alert_events`` and
-``webhook_outbox`` tables (a version-3 store is migrated on open: the new tables are created,
-nothing else changes; see ``MIGRATIONS``).
+``webhook_outbox`` tables, the data-quality counts ``minutes.n_no_length`` and
+``minutes.n_no_interval`` and the field warnings ``ingest_stats.warnings_json`` (a version-3 store is
+migrated on open: the new tables are created and the new columns added, old rows getting 0 and ``{}``,
+which means "not counted"; nothing else changes; see ``MIGRATIONS``).
 """
 
-MIGRATIONS: dict[int, tuple[str, ...]] = {3: ("alerts", "alert_events", "webhook_outbox")}
-"""Versions the store upgrades in place on open: ``{old version: tables it creates}``."""
+
+@dataclass(frozen=True)
+class Migration:
+    """What upgrading a store of one version in place does: tables it creates, columns it adds.
+
+    ``columns`` are ``(table, column, SQL type and default)``, run as
+    ``ALTER TABLE table ADD COLUMN column type`` (the same text on SQLite and PostgreSQL).
+    """
+
+    tables: tuple[str, ...] = ()
+    columns: tuple[tuple[str, str, str], ...] = ()
+
+
+MIGRATIONS: dict[int, Migration] = {
+    3: Migration(
+        tables=("alerts", "alert_events", "webhook_outbox"),
+        columns=(
+            ("minutes", "n_no_length", "INTEGER NOT NULL DEFAULT 0"),
+            ("minutes", "n_no_interval", "INTEGER NOT NULL DEFAULT 0"),
+            ("ingest_stats", "warnings_json", "TEXT NOT NULL DEFAULT '{}'"),
+        ),
+    ),
+}
+"""Versions the store upgrades in place on open: ``{old version: Migration}``."""
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -116,6 +141,9 @@ minutes = Table(
     Column("local_month", String(7), nullable=False),  # YYYY-MM in the area's time zone
     Column("local_date", String(10), nullable=False),  # YYYY-MM-DD in the area's time zone
     Column("local_hour", SmallInteger, nullable=False),  # 0-23 in the area's time zone
+    # Data quality (last, where a migrated store's ALTER TABLE puts them; 0 in rows migrated from version 3):
+    Column("n_no_length", Integer, nullable=False, server_default="0"),  # ships of unknown length, no default
+    Column("n_no_interval", Integer, nullable=False, server_default="0"),  # ships with no report interval
     # Covers the monthly and hour-of-day aggregates: they read the index, never the table.
     Index("ix_minutes_area_month", "area", "local_month", "local_hour", "ln_deci", "deci"),
     Index("ix_minutes_area_date", "area", "local_date"),
@@ -156,6 +184,8 @@ ingest_stats = Table(
     Column("late", Integer, nullable=False),
     Column("rejected", Integer, nullable=False),
     Column("rejects_json", Text, nullable=False),  # {"reason": count, ...}
+    # field warnings: reports kept with a field set to null, {"reason": count, ...} (not in rejected)
+    Column("warnings_json", Text, nullable=False, server_default="{}"),
 )
 
 runs = Table(
@@ -247,6 +277,8 @@ MINUTE_INPUT_COLUMNS: dict[str, str] = {
     "ln_deci": "float64",
     "n_ships": "int64",
     "n_moving": "int64",
+    "n_no_length": "int64",  # ships whose length is unknown (no static, no snapshot.default_length_m)
+    "n_no_interval": "int64",  # ships with no report interval (fewer than two reports in the window)
     "coord_mode": "object",
 }
 """The per-minute frame given to ``Store.write`` (the engine's output)."""
@@ -272,6 +304,7 @@ STATS_COLUMNS: dict[str, str] = {
     "late": "int64",
     "rejected": "int64",
     "rejects_json": "object",  # JSON object {"reason": count}
+    "warnings_json": "object",  # JSON object {"reason": count}: field warnings, the reports kept
 }
 """The stored ingest counters, one row per (source, minute)."""
 

@@ -166,10 +166,17 @@ class SqlStore:
             )
 
     def _migrate(self, conn: Connection, found: int) -> None:
-        """Upgrade a store of version ``found`` in place: create the tables added since (same transaction)."""
-        names = schema.MIGRATIONS[found]
-        tables = [t for t in schema.metadata.sorted_tables if t.name in names]
+        """Upgrade a store of version ``found`` in place (same transaction): create the tables added
+        since, and add the new columns to the old tables (``ALTER TABLE ... ADD COLUMN``, with their
+        default for the rows already there); a column already there is left as it is."""
+        step = schema.MIGRATIONS[found]
+        tables = [t for t in schema.metadata.sorted_tables if t.name in step.tables]
         schema.metadata.create_all(conn, tables=tables)
+        insp = inspect(conn)
+        for table, column, ddl in step.columns:
+            if column in {c["name"] for c in insp.get_columns(table)}:
+                continue
+            conn.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {column} {ddl}")
         conn.execute(
             schema.meta.update()
             .where(schema.meta.c.key == "schema_version")

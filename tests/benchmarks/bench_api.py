@@ -59,7 +59,8 @@ def _minutes(start: datetime, n: int, seed: int) -> pd.DataFrame:
     n_ships = rng.integers(1, 41, n)
     return pd.DataFrame({
         "area": AREA, "minute": minute, "deci": deci, "ln_deci": np.log(deci),
-        "n_ships": n_ships, "n_moving": n_ships // 2, "coord_mode": "degrees",
+        "n_ships": n_ships, "n_moving": n_ships // 2, "n_no_length": 0, "n_no_interval": 0,
+        "coord_mode": "degrees",
     })
 
 

@@ -42,6 +42,8 @@ def _minutes(n: int, rng: np.random.Generator) -> pd.DataFrame:
             "ln_deci": np.log(deci),
             "n_ships": n_ships,
             "n_moving": n_ships // 2,
+            "n_no_length": 0,
+            "n_no_interval": 0,
             "coord_mode": "degrees",
         }
     )

@@ -121,7 +121,7 @@ bbox = [10.0, 40.0, 10.5, 40.4]
     hist_deci = rng.lognormal(0.8 + 0.5 * np.sin(history.hour.to_numpy() / 24 * 2 * np.pi), 0.2)
     rows = [
         {"area": AREA, "minute": t, "deci": d, "ln_deci": float(np.log(d)), "n_ships": 12, "n_moving": 8,
-         "coord_mode": "degrees"}
+         "n_no_length": 0, "n_no_interval": 0, "coord_mode": "degrees"}
         for t, d in zip(history, hist_deci, strict=True)
     ]
     with open_store(settings) as store:

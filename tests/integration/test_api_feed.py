@@ -192,7 +192,7 @@ def test_in_process_publish_reaches_clients_before_the_store_poll(store):
         reader.start()
         time.sleep(0.3)
         pushed = [{"minute": T0 + timedelta(minutes=5 + k), "deci": 0.5 + k, "ln_deci": -0.5 + k, "n_ships": 3,
-                   "n_moving": 2, "coord_mode": "degrees"} for k in range(2)]
+                   "n_moving": 2, "n_no_length": 1, "n_no_interval": 0, "coord_mode": "degrees"} for k in range(2)]
         sent_at = time.monotonic()
         for row in pushed:
             feed.publish(AREA, row)

@@ -50,6 +50,8 @@ def _batch(area: str, b: int, version: int) -> tuple[pd.DataFrame, pd.DataFrame]
             "ln_deci": float(version),
             "n_ships": SHIPS_PER_MINUTE,
             "n_moving": b,
+            "n_no_length": 0,
+            "n_no_interval": 0,
             "coord_mode": "degrees",
         }
     )

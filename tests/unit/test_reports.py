@@ -46,6 +46,8 @@ def make_minutes(seed: int = 7, start: str = "2015-11-20", end: str = "2016-03-0
             "ln_deci": ln,
             "n_ships": n_ships.astype(np.int64),
             "n_moving": (n_ships // 3).astype(np.int64),
+            "n_no_length": (n_ships // 4).astype(np.int64),
+            "n_no_interval": (n_ships // 6).astype(np.int64),
             "coord_mode": "degrees",
         }
     )

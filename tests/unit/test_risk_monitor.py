@@ -79,6 +79,8 @@ def minutes_df(area: str, minute_ms: list[int] | np.ndarray, ln_deci: list[float
         "ln_deci": ln,
         "n_ships": n,
         "n_moving": n,
+        "n_no_length": 0,
+        "n_no_interval": 0,
         "coord_mode": "degrees",
     })
 

@@ -124,3 +124,26 @@ def test_create_false_on_a_missing_dataset_is_refused(tmp_path):
     with pytest.raises(ConfigError, match="no DECI Parquet dataset"):
         ParquetStore(tmp_path / "absent", create=False)
     assert not os.path.exists(tmp_path / "absent")
+
+
+def test_a_day_file_written_before_the_data_quality_columns_reads_them_as_0(tmp_path):
+    store = ParquetStore(tmp_path / "pq")
+    minutes = pd.date_range("2026-01-01", periods=3, freq="min", tz="UTC")
+    old_schema = pa.schema([f for f in MINUTES_SCHEMA if f.name not in ("n_no_length", "n_no_interval")])
+    table = pa.table({
+        "area": ["solent"] * 3, "minute": minutes, "deci": [1.0, 2.0, 3.0], "ln_deci": [0.0, 0.7, 1.1],
+        "n_ships": [4, 5, 6], "n_moving": [1, 2, 3], "coord_mode": ["degrees"] * 3,
+        "local_month": ["2026-01"] * 3, "local_date": ["2026-01-01"] * 3, "local_hour": [0, 0, 0],
+    }, schema=old_schema)
+    path = tmp_path / "pq" / "minutes" / "area=solent" / "month=2026-01" / "2026-01-01.parquet"
+    path.parent.mkdir(parents=True)
+    pq.write_table(table, path)
+    got = store.read("minutes", "solent")
+    assert got["n_ships"].tolist() == [4, 5, 6]
+    assert got["n_no_length"].tolist() == [0, 0, 0] and got["n_no_interval"].tolist() == [0, 0, 0]
+    assert str(got["n_no_length"].dtype) == "int64"
+    # the next write of the day rewrites the file with the columns; the old rows keep 0
+    new = got.iloc[[0]].assign(minute=minutes[[0]] + pd.Timedelta(minutes=10), n_no_length=4, n_no_interval=1)
+    store.write("minutes", new)
+    assert pq.ParquetFile(path).schema_arrow.get_field_index("n_no_length") >= 0
+    assert store.read("minutes", "solent")["n_no_length"].tolist() == [0, 0, 0, 4]

@@ -48,6 +48,8 @@ def minutes_frame(
             "ln_deci": ln,
             "n_ships": n_ships.astype(np.int64),
             "n_moving": (n_ships // 2).astype(np.int64),
+            "n_no_length": (n_ships // 3).astype(np.int64),
+            "n_no_interval": (n_ships // 5).astype(np.int64),
             "coord_mode": np.where(np.arange(n) % 2 == 0, "degrees", "local").astype(object),
         }
     )
@@ -108,6 +110,7 @@ def stats_frame(source: str, minutes: pd.Series) -> pd.DataFrame:
             "late": i % 2,
             "rejected": i % 5,
             "rejects_json": [{"bad_checksum": int(k % 5)} if k % 5 else {} for k in i],
+            "warnings_json": [{"heading_out_of_range": int(k % 3)} if k % 3 else {} for k in i],
         }
     )
 
@@ -207,9 +210,17 @@ def test_stats_round_trip_with_reject_counts(store):
     stats = stats_frame("file:a.nmea", mins["minute"])
     store.write(mins, stats=stats)
     got = store.read_stats("file:a.nmea")
-    want = stats.assign(rejects_json=[json.dumps(d, sort_keys=True) for d in stats["rejects_json"]])
+    want = stats.assign(rejects_json=[json.dumps(d, sort_keys=True) for d in stats["rejects_json"]],
+                        warnings_json=[json.dumps(d, sort_keys=True) for d in stats["warnings_json"]])
     assert_same_rows(got, want, STATS_COLUMNS, ["minute"])
     assert json.loads(got["rejects_json"].iloc[1]) == {"bad_checksum": 1}
+    assert json.loads(got["warnings_json"].iloc[2]) == {"heading_out_of_range": 2}
+
+
+def test_stats_without_warnings_json_are_stored_with_no_field_warnings(store):
+    mins = minutes_frame("messina", "2018-01-01", 3)
+    store.write(mins, stats=stats_frame("file:b.nmea", mins["minute"]).drop(columns="warnings_json"))
+    assert store.read_stats("file:b.nmea")["warnings_json"].tolist() == ["{}"] * 3
     assert store.read_stats("other").empty
 
 

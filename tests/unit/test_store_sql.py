@@ -190,6 +190,33 @@ def test_a_version_3_store_is_migrated_in_place_keeping_its_rows(tmp_path, db):
     assert version == "4" and before == after and len(after) > 0
 
 
+def test_a_version_3_store_gets_the_data_quality_columns_with_0_for_its_old_rows(tmp_path, db):
+    with open_test_store(tmp_path) as s:
+        s.write(minutes_frame("messina", datetime(2026, 1, 1, tzinfo=UTC), 5))
+    raw = sqlite3.connect(db)  # what a version-3 program left: no alert tables, no quality columns
+    for name in ("alerts", "alert_events", "webhook_outbox"):
+        raw.execute(f"DROP TABLE {name}")
+    for column in ("n_no_length", "n_no_interval"):
+        raw.execute(f"ALTER TABLE minutes DROP COLUMN {column}")
+    raw.execute("ALTER TABLE ingest_stats DROP COLUMN warnings_json")
+    raw.execute("UPDATE deci_meta SET value = '3' WHERE key = 'schema_version'")
+    raw.commit()
+    before = raw.execute("SELECT * FROM minutes ORDER BY area, minute").fetchall()
+    raw.close()
+    assert len(before[0]) == 10  # the version-3 columns only
+    with open_test_store(tmp_path) as s:
+        old = s.read_minutes("messina")
+        assert old["n_no_length"].tolist() == [0] * 5 and old["n_no_interval"].tolist() == [0] * 5
+        new = minutes_frame("messina", datetime(2026, 1, 2, tzinfo=UTC), 2)
+        s.write(new)  # and the migrated table takes the new rows with their counts
+        got = s.read_minutes("messina", start=datetime(2026, 1, 2, tzinfo=UTC))
+        assert got["n_no_length"].tolist() == new["n_no_length"].tolist()
+    raw = sqlite3.connect(db)
+    after = raw.execute("SELECT * FROM minutes WHERE minute < '2026-01-02' ORDER BY area, minute").fetchall()
+    raw.close()
+    assert [row[:10] for row in after] == before and {row[10:] for row in after} == {(0, 0)}
+
+
 def test_a_database_with_our_tables_but_no_version_is_refused(db):
     raw = sqlite3.connect(db)
     raw.execute("CREATE TABLE minutes (area TEXT, minute TEXT)")
@@ -263,7 +290,8 @@ def test_a_changed_area_time_zone_is_refused_with_the_fix(tmp_path):
     url = f"sqlite:///{tmp_path / 'tz.sqlite'}"
     minutes = pd.DataFrame({
         "area": ["messina"], "minute": pd.to_datetime([datetime(2026, 3, 1, tzinfo=UTC)]), "deci": [1.0],
-        "ln_deci": [0.0], "n_ships": [2], "n_moving": [1], "coord_mode": ["degrees"],
+        "ln_deci": [0.0], "n_ships": [2], "n_moving": [1], "n_no_length": [0], "n_no_interval": [0],
+        "coord_mode": ["degrees"],
     })
     with Store.open(data_dir=tmp_path, database_url=url, area_timezones={"messina": "UTC", "solent": "UTC"}) as s:
         s.write(minutes)
@@ -288,7 +316,8 @@ def test_the_api_refuses_a_store_binned_in_another_time_zone(tmp_path):
     with Store.open(data_dir=tmp_path, database_url=url, area_timezones={"messina": "UTC"}) as s:
         s.write(pd.DataFrame({
             "area": ["messina"], "minute": pd.to_datetime([datetime(2026, 3, 1, tzinfo=UTC)]), "deci": [1.0],
-            "ln_deci": [0.0], "n_ships": [2], "n_moving": [1], "coord_mode": ["degrees"],
+            "ln_deci": [0.0], "n_ships": [2], "n_moving": [1], "n_no_length": [0], "n_no_interval": [0],
+        "coord_mode": ["degrees"],
         }))
     settings = load_settings().with_overrides(store={"database_url": url})  # messina is Europe/Rome there
     with pytest.raises(ConfigError, match="binned in time zone 'UTC', the config now says 'Europe/Rome'"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
+from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
 from fastapi import APIRouter
@@ -21,6 +22,7 @@ from service.api.schemas import (
     ReadyOut,
     WebhooksOut,
 )
+from service.compute import NO_LENGTH_WARN_SHARE
 from service.store.faults import check_store_folders
 from service.store.queue import COMPONENT as STORE_COMPONENT
 
@@ -46,7 +48,10 @@ async def healthz() -> JSONBytes:
     "otherwise 503 (code not_ready) with the same facts in details: details.store names the store's fault "
     "(error = unreachable, read_only, permission, disk_full, locked, io_error, ...). details.webhooks gives the "
     "webhook outbox (pending, failed, delivered, last_error); undelivered webhooks never fail readiness (the "
-    "API serves without them; deci_webhook_deliveries_total{result} is the figure to alert on).",
+    "API serves without them; deci_webhook_deliveries_total{result} is the figure to alert on). Each area gives its "
+    "newest minute's n_ships, n_no_length and n_no_interval, and data_quality: a warning when more than 20 % of "
+    "its ships have no length (a live worker's own warning is its data_quality:<source> component, degraded); "
+    "neither fails readiness.",
     responses={503: {"model": ErrorOut, "description": "store unreachable, not writable or down, or no area fresh"}},
 )
 def readyz(ctx: Ctx) -> ReadyOut:
@@ -86,7 +91,8 @@ def readyz(ctx: Ctx) -> ReadyOut:
         last = spans.get(a.name, (None, None))[1]
         age = None if last is None else (now - utc(last)).total_seconds() - 60.0
         fresh = age is not None and age <= ctx.settings.api.live_fresh_s
-        areas[a.name] = ReadyAreaOut(last_minute=iso(last), age_s=age, fresh=fresh)
+        areas[a.name] = ReadyAreaOut(last_minute=iso(last), age_s=age, fresh=fresh,
+                                     **_quality(ctx, a.name) if last is not None else {})
     webhooks = webhook_status(ctx)
     if not any(r.fresh for r in areas.values()):
         raise NotReady(
@@ -96,6 +102,24 @@ def readyz(ctx: Ctx) -> ReadyOut:
                      "components": comp_details, "webhooks": webhooks.model_dump() if webhooks else None},
         )
     return ReadyOut(areas=areas, components=components, webhooks=webhooks)
+
+
+def _quality(ctx: Ctx, area: str) -> dict[str, Any]:
+    """The data-quality figures of ``area``'s newest minute and its warning (see :class:`ReadyAreaOut`)."""
+    try:
+        row = ctx.reader.latest_minute(area)
+    except Exception:  # an older store without the columns: readiness does not depend on them
+        return {}
+    if row is None:
+        return {}
+    n, no_length = int(row["n_ships"]), int(row["n_no_length"])
+    warning = None
+    if n and no_length / n > NO_LENGTH_WARN_SHARE:
+        warning = (f"{no_length} of the {n} ships of the last minute have no length: their search radius is 0 "
+                   "and DECI undercounts. Feed static data (AIS type 5/24 messages, or a length column in the "
+                   "export), or set snapshot.default_length_m")
+    return {"n_ships": n, "n_no_length": no_length, "n_no_interval": int(row["n_no_interval"]),
+            "data_quality": warning}
 
 
 def _redacted_url(url: str) -> str:

@@ -61,7 +61,8 @@ def _ship(row: dict) -> dict:
     "/areas/{area}/live",
     response_model=LiveOut,
     summary="Latest closed minute",
-    description="The newest stored minute of the area: deci, ln_deci, n_ships, n_moving and age_s, the seconds "
+    description="The newest stored minute of the area: deci, ln_deci, n_ships, n_moving, n_no_length and "
+    "n_no_interval (ships whose radius is 0 for want of a length or a report interval), and age_s, the seconds "
     "since the minute closed; its context (percentile among the same local hour of the last "
     "context.baseline_days days, level, trend over 15 minutes), the up-to-5 ships carrying most of its DECI "
     "(top) and one sentence saying so (explanation). `?ships=true` adds the per-ship rows. 404 when the area "
@@ -101,7 +102,7 @@ _NO_MINUTE: dict = {}
     summary="Per-minute series",
     description="Stored minutes in [start, end), in time order, one page at a time: pass `next_cursor` back as "
     "`cursor` for the next page (null on the last). `?format=csv` streams the whole range as CSV "
-    "(minute,deci,ln_deci,n_ships,n_moving) instead, up to `limit` rows when given. `?context=true` adds each "
+    "(minute,deci,ln_deci,n_ships,n_moving,n_no_length,n_no_interval) instead, up to `limit` rows when given. `?context=true` adds each "
     "minute's context (as /live's; JSON only, it costs a read of the baseline_days before the page).",
     tags=["minutes"],
     responses={200: {"content": {"text/csv": {}}, "description": "JSON page, or CSV with ?format=csv"}},
@@ -145,8 +146,9 @@ async def list_minutes(
         more = len(rows) > size
         rows = rows[:size]
         items = [
-            {"minute": utc(m).isoformat(), "deci": d, "ln_deci": ln, "n_ships": ns, "n_moving": nm}
-            for m, d, ln, ns, nm in rows
+            {"minute": utc(m).isoformat(), "deci": d, "ln_deci": ln, "n_ships": ns, "n_moving": nm,
+             "n_no_length": nl, "n_no_interval": ni}
+            for m, d, ln, ns, nm, nl, ni in rows
         ]
         if context:
             for item, ctx_item in zip(items, ctx.risk.context_page(area, rows), strict=True):
@@ -168,8 +170,8 @@ def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:
     writer = csv.writer(buf, lineterminator="\n")
     writer.writerow(SERIES_COLUMNS)
     n = 0
-    for m, d, ln, ns, nm in rows:
-        writer.writerow((utc(m).isoformat(), repr(float(d)), repr(float(ln)), ns, nm))
+    for m, d, ln, ns, nm, nl, ni in rows:
+        writer.writerow((utc(m).isoformat(), repr(float(d)), repr(float(ln)), ns, nm, nl, ni))
         n += 1
         if n % every == 0:
             yield buf.getvalue()
@@ -220,6 +222,8 @@ async def snapshot(
             ln_deci=live_row["ln_deci"],
             n_ships=live_row["n_ships"],
             n_moving=live_row["n_moving"],
+            n_no_length=live_row["n_no_length"],
+            n_no_interval=live_row["n_no_interval"],
             coord_mode=live_row["coord_mode"],
             ships=ShipCollection(features=features),
             top=explained["top"],
