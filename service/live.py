@@ -60,6 +60,10 @@ FUTURE_TOLERANCE_MS = 5 * MINUTE_MS
 LENGTH_WARMUP_MINUTES = 6
 """Closed minutes left out of the run's length coverage: class A ships send their static (type 5)
 report every 6 minutes, so a fresh feed's first minutes lack lengths that are on their way."""
+NO_LENGTH_BOARD_MESSAGE = (
+    "more than 20 % of the moving ships have no length: their search radius is 0 and DECI undercounts; feed "
+    "static data (AIS type 5/24, or a length column) or set snapshot.default_length_m")
+"""The health board's message of the ``data_quality:<source>`` component while the warning holds."""
 LENGTH_CHECK_MINUTES = 10
 """Minutes counted (after the warm-up) before the live worker judges the run's length coverage."""
 
@@ -355,7 +359,8 @@ class LiveWorker:
             if self.status.length_warning is None:
                 log.warning("%s", message)
             self.status.length_warning = message
-            self._board.set(component, "degraded", message, **cov.as_dict())
+            # one steady message (the figures in details), so the board logs the change once
+            self._board.set(component, "degraded", NO_LENGTH_BOARD_MESSAGE, **cov.as_dict())
         elif self.status.length_warning is not None:
             self.status.length_warning = None
             self._board.ok(component, "ship lengths known for the moving ships", **cov.as_dict())

@@ -154,10 +154,12 @@ def check_expected(rec: dict) -> None:
             ):
                 if field not in exp:
                     continue
-                if ours is None:
-                    assert exp[field] == sentinel(field, msg_type), (
-                        f"{field} null vs {exp[field]} in {where}"
-                    )
+                if ours is None:  # not available, or out of range: kept, nulled, counted as a field warning
+                    out_of_range = field in ("cog", "heading") and exp[field] != sentinel(field, msg_type) \
+                        and justified_reject(f"{field}_out_of_range", exp, msg_type, nmea)
+                    assert exp[field] == sentinel(field, msg_type) or (
+                        out_of_range and d.stats.warnings.get(f"{field}_out_of_range") == 1
+                    ), f"{field} null vs {exp[field]} in {where}"
                 else:
                     assert close(ours, exp[field], field, rec), (
                         f"{field} {ours} != {exp[field]} in {where}"

@@ -295,3 +295,32 @@ def test_a_header_only_csv_has_no_rows_and_a_binary_file_is_refused_clearly(tmp_
     binary.write_bytes(b"SQLite format 3\x00\xff\xfe\x00\x10" * 4)
     with pytest.raises(SourceError, match="not a text export"):
         read_export(binary)
+
+
+FIELD_WARNINGS_CSV = """MMSI,BaseDateTime,LAT,LON,SOG,COG,Heading,VesselName,IMO,CallSign,VesselType,Status,Length,Width,Draft,Cargo,TransceiverClass
+211000001,2023-01-11T00:00:00,38.1,15.6,10.0,90.0,360,A,,,70,0,100,20,5,70,A
+211000002,2023-01-11T00:00:05,38.2,15.6,10.0,400.0,45,B,,,70,0,,,,,A
+211000003,2023-01-11T00:00:07,38.3,15.6,10.0,-1,720,C,,,70,0,,,,,A
+211000004,2023-01-11T00:00:09,38.4,15.6,10.0,10.0,20,D,,,70,0,,,,,A
+"""
+
+
+def test_a_cog_or_heading_out_of_range_keeps_the_row_with_the_field_null_and_counts_a_warning(tmp_path):
+    path = tmp_path / "fields.csv"
+    path.write_text(FIELD_WARNINGS_CSV)
+    kept = tmp_path / "rejects.jsonl"
+    with RejectCounter(kept) as rc:
+        got = read_export(path, rejects=rc, source="fields")
+    assert got.rejected == 0 and rc.as_dict() == {}
+    p = got.positions.set_index("mmsi")
+    assert sorted(p.index) == [211000001, 211000002, 211000003, 211000004]  # every ship kept
+    assert np.isnan(p.loc[211000001, "heading_deg"]) and p.loc[211000001, "cog_deg"] == 90.0
+    assert np.isnan(p.loc[211000002, "cog_deg"]) and p.loc[211000002, "heading_deg"] == 45.0
+    assert np.isnan(p.loc[211000003, "cog_deg"]) and np.isnan(p.loc[211000003, "heading_deg"])
+    assert (p.loc[211000004, "cog_deg"], p.loc[211000004, "heading_deg"]) == (10.0, 20.0)
+    assert rc.warnings_dict() == {"cog_out_of_range": 2, "heading_out_of_range": 2} and got.warnings == 4
+    lines = [json.loads(x) for x in kept.read_text().splitlines()]
+    assert all(x["kept"] is True for x in lines) and len(lines) == 4
+    assert sorted((x["reason"], int(x["input"]["MMSI"])) for x in lines) == [
+        ("cog_out_of_range", 211000002), ("cog_out_of_range", 211000003),
+        ("heading_out_of_range", 211000001), ("heading_out_of_range", 211000003)]

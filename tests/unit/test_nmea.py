@@ -488,6 +488,35 @@ def test_not_available_values_become_null_and_bad_positions_are_rejected():
     assert d.stats.rejected == {"no_position": 1, "bad_mmsi": 1}
 
 
+@pytest.mark.parametrize(("over", "field", "reason"), [
+    ({"heading": 360}, "heading_deg", "heading_out_of_range"),
+    ({"heading": 400}, "heading_deg", "heading_out_of_range"),
+])
+def test_a_heading_out_of_range_keeps_the_report_with_a_null_heading_and_counts_a_warning(tmp_path, over, field,
+                                                                                             reason):
+    kept = tmp_path / "rejects.jsonl"
+    with RejectCounter(kept) as rc:
+        d = NmeaDecoder(dedup_window_s=0, rejects=rc)
+        data, fill = pos_payload(**over)
+        d.feed(sentence(data, fill), T0_MS)
+        good, gfill = pos_payload(mmsi=211234568)
+        d.feed(sentence(good, gfill), T0_MS + 1000)
+        d.finish()
+        pos = d.take_positions().set_index("mmsi")
+        counts = d.take_minute_counts()
+    assert sorted(pos.index) == [211234567, 211234568]  # the ship stays in its minute
+    assert math.isnan(pos.loc[211234567, field]) and pos.loc[211234568, field] == 44.0
+    assert pos.loc[211234567, "lat"] == pytest.approx(54.1, abs=1e-4)
+    assert pos.loc[211234567, "cog_deg"] == pytest.approx(45.6)
+    assert d.stats.rejected == {} and d.stats.warnings == {reason: 1}
+    assert rc.as_dict() == {} and rc.warnings_dict() == {reason: 1}
+    (minute,) = counts.values()
+    assert (minute.positions, minute.rejected, dict(minute.warnings)) == (2, 0, {reason: 1})
+    assert json.loads(minute.warnings_json()) == {reason: 1}
+    (line,) = [json.loads(x) for x in kept.read_text().splitlines()]
+    assert line["reason"] == reason and line["kept"] is True
+
+
 def test_type27_is_class_a_with_its_own_sentinels():
     data, fill = payload({"type": 27, "mmsi": 211234567, "lat": 54.1, "lon": 10.2, "speed": 63, "course": 511,
                           "status": 1})  # fmt: skip
