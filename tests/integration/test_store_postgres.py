@@ -93,7 +93,8 @@ def test_stats_round_trip(store):
     mins = minutes_frame("messina", "2018-01-01", 4)
     stats = stats_frame("live:tcp://127.0.0.1:4001", mins["minute"])
     store.write(mins, stats=stats)
-    want = stats.assign(rejects_json=[json.dumps(d, sort_keys=True) for d in stats["rejects_json"]])
+    want = stats.assign(rejects_json=[json.dumps(d, sort_keys=True) for d in stats["rejects_json"]],
+                        warnings_json=[json.dumps(d, sort_keys=True) for d in stats["warnings_json"]])
     assert_same_rows(store.read_stats("live:tcp://127.0.0.1:4001"), want, STATS_COLUMNS, ["minute"])
 
 
@@ -132,6 +133,27 @@ def test_another_schema_version_is_refused(pg_url):
     )
     with pytest.raises(ConfigError, match=r"schema version .*new empty database.*migrate"):
         SqlStore(pg_url)
+
+
+def test_a_version_3_store_is_migrated_keeping_its_rows_with_0_data_quality_counts(tmp_path, pg_url):
+    with open_store(tmp_path, pg_url) as s:
+        s.write(minutes_frame("messina", datetime(2026, 1, 1, tzinfo=UTC), 4),
+                stats=stats_frame("file:a.nmea", pd.date_range("2026-01-01", periods=2, freq="min", tz="UTC")))
+    for name in ("alerts", "alert_events", "webhook_outbox"):  # what a version-3 program left
+        _psql(pg_url, f"DROP TABLE {name}")
+    for column in ("n_no_length", "n_no_interval"):
+        _psql(pg_url, f"ALTER TABLE minutes DROP COLUMN {column}")
+    _psql(pg_url, "ALTER TABLE ingest_stats DROP COLUMN warnings_json")
+    _psql(pg_url, "UPDATE deci_meta SET value = '3' WHERE key = 'schema_version'")
+    before = _psql(pg_url, "SELECT area, minute, deci, n_ships, n_moving FROM minutes ORDER BY minute")
+    SqlStore(pg_url).close()
+    after = _psql(pg_url, "SELECT area, minute, deci, n_ships, n_moving, n_no_length, n_no_interval FROM minutes "
+                          "ORDER BY minute")
+    assert [r[:5] for r in after] == before and len(before) == 4 and {r[5:] for r in after} == {(0, 0)}
+    assert _psql(pg_url, "SELECT DISTINCT warnings_json FROM ingest_stats") == [("{}",)]
+    assert _psql(pg_url, "SELECT value FROM deci_meta WHERE key = 'schema_version'") == [(str(SCHEMA_VERSION),)]
+    names = {r[0] for r in _psql(pg_url, "SELECT tablename FROM pg_tables WHERE schemaname = 'public'")}
+    assert {"alerts", "alert_events", "webhook_outbox"} <= names
 
 
 def test_checkpoints(store):

@@ -83,6 +83,7 @@ def test_live_is_the_newest_minute(client, store):
     assert body["minute"] == _iso(last["minute"]) and body["minute"].endswith("+00:00")
     assert body["deci"] == last["deci"] and body["ln_deci"] == last["ln_deci"]
     assert (body["n_ships"], body["n_moving"]) == (last["n_ships"], last["n_moving"])
+    assert (body["n_no_length"], body["n_no_interval"]) == (last["n_no_length"], last["n_no_interval"])
     expected_age = (datetime.now(UTC) - last["minute"].to_pydatetime()).total_seconds() - 60
     assert abs(body["age_s"] - expected_age) < 5
     assert "ships" not in body
@@ -114,6 +115,8 @@ def test_minutes_pages_cover_the_range_exactly_once(client, store):
     assert [i["minute"] for i in items] == [_iso(t) for t in want["minute"]]
     assert [i["ln_deci"] for i in items] == want["ln_deci"].tolist()
     assert [i["n_moving"] for i in items] == want["n_moving"].tolist()
+    assert [i["n_no_length"] for i in items] == want["n_no_length"].tolist()
+    assert [i["n_no_interval"] for i in items] == want["n_no_interval"].tolist()
 
 
 def test_minutes_default_page_is_default_page_size(client, store):
@@ -133,6 +136,8 @@ def test_minutes_csv_streams_the_whole_range(client, store):
     assert [r["minute"] for r in rows] == [_iso(t) for t in want["minute"]]
     assert [float(r["deci"]) for r in rows] == want["deci"].tolist()
     assert [int(r["n_ships"]) for r in rows] == want["n_ships"].tolist()
+    assert [int(r["n_no_length"]) for r in rows] == want["n_no_length"].tolist()
+    assert [int(r["n_no_interval"]) for r in rows] == want["n_no_interval"].tolist()
 
 
 def test_snapshot_is_a_feature_collection(client, store):

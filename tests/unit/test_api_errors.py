@@ -126,6 +126,28 @@ def test_readyz_stale_then_fresh(settings, tmp_path):
         assert resp.json()["areas"]["solent"]["fresh"] is False
 
 
+@pytest.mark.parametrize(("no_length", "warns"), [(9, True), (2, False)])
+def test_readyz_says_when_most_ships_of_the_last_minute_have_no_length(tmp_path, no_length, warns):
+    url = f"sqlite:///{tmp_path / 'quality.sqlite'}"
+    now = datetime.now(UTC).replace(second=0, microsecond=0)
+    from datetime import timedelta
+
+    frame = simulated_minutes(AREA, now - timedelta(minutes=3), now, keep_fraction=1.0)
+    frame["n_ships"], frame["n_moving"], frame["n_no_length"], frame["n_no_interval"] = 10, 1, no_length, 1
+    fill_store(url, frame, {AREA: "Europe/Rome"}).dispose()
+    with TestClient(create_app(load_settings().with_overrides(store={"database_url": url})),
+                    client=("127.0.0.1", 40005)) as c:
+        resp = c.get("/readyz")
+    assert resp.status_code == 200, resp.text  # never fails readiness
+    area = resp.json()["areas"][AREA]
+    assert (area["n_ships"], area["n_no_length"], area["n_no_interval"]) == (10, no_length, 1)
+    if warns:  # 9 of 10 > 20 %
+        assert f"{no_length} of the 10 ships" in area["data_quality"]
+        assert "radius is 0" in area["data_quality"] and "snapshot.default_length_m" in area["data_quality"]
+    else:  # 2 of 10 = 20 %: not more than the share
+        assert area["data_quality"] is None
+
+
 def test_a_month_given_as_a_time_is_taken_in_the_area_time_zone(client):
     # 00:30 on 1 April in Rome is still 31 March in UTC: the month is April (the area's).
     r = client.get(f"/api/v1/areas/{AREA}/hourly", params={"month": "2026-04-01T00:30:00+02:00"})

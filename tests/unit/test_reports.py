@@ -216,6 +216,9 @@ def test_summary_from_the_store_matches_an_independent_computation(filled):
     assert s["ships"]["mean_n_ships"] == pytest.approx(f["n_ships"].mean())
     assert s["ships"]["max_n_ships"] == f["n_ships"].max()
     assert s["ships"]["distinct_mmsi"] == feb(ships)["mmsi"].nunique()
+    assert s["ships"]["ship_minutes"] == f["n_ships"].sum()
+    assert s["ships"]["n_no_length_ship_minutes"] == f["n_no_length"].sum() > 0
+    assert s["ships"]["n_no_interval_ship_minutes"] == f["n_no_interval"].sum() > 0
     assert s["hour_of_day_by_month"].keys() == {"2015-11", "2015-12", "2016-01", "2016-02"}
 
 
@@ -292,6 +295,10 @@ def test_report_files_are_complete_idempotent_and_self_contained(filled, tmp_pat
     hours = [r for r in rows if r["section"] == "hour_of_day" and r["sub"] == "mean"]
     assert len(hours) == 24 and all(r["unit"] == "ln DECI" for r in hours)
     assert any(r["section"] == "ingest" and r["sub"] == "bad_checksum" and r["value"] == "4" for r in rows)
+    no_length, total = summary["ships"]["n_no_length_ship_minutes"], summary["ships"]["ship_minutes"]
+    assert "ship-minutes without length" in page and f"{no_length} of {total} (" in page
+    assert any(r["section"] == "ships" and r["key"] == "n_no_length_ship_minutes" and r["value"] == str(no_length)
+               and r["unit"] == "ship-minutes" for r in rows)
 
 
 def test_charts_state_units_and_the_log_convention(filled):
