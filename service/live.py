@@ -155,6 +155,7 @@ class LiveWorker:
         self._meter = StoredMeter(source_name)
         self._board = board or status.board()
         self._coverage_minutes = 0
+        self._length_logged = False
         self.monitor = RiskMonitor(s, pipeline.store, deliver=True)
         try:
             self.monitor.start()
@@ -356,7 +357,8 @@ class LiveWorker:
         message = cov.warning(f"live {self.run_id}")
         component = f"data_quality:{self.source_name}"
         if message is not None:
-            if self.status.length_warning is None:
+            if not self._length_logged:  # once per run, even if the share dips below and comes back
+                self._length_logged = True
                 log.warning("%s", message)
             self.status.length_warning = message
             # one steady message (the figures in details), so the board logs the change once

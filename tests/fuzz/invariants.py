@@ -16,6 +16,9 @@ Decoder (after :meth:`~ingest.nmea.NmeaDecoder.finish`), with ``s`` its
 * untimed records are ``no_time`` rejects unless records are kept; the frames
   hold the timed records; the per-minute counts add up to the frames and
   duplicates; every reason is a :class:`~ingest.records.Reason`;
+* field warnings (a COG or heading out of range: the report is kept with the
+  field null) are not rejects: one ``"kept": true`` line each in the rejects
+  file, as many by reason as ``s.warnings``;
 * rejects file: one JSON line per reject with the same counts by reason;
   each framing reject keeps its line as fed, each message reject its line
   or its fragments' lines joined by newlines.
@@ -52,6 +55,7 @@ VOCABULARY = frozenset(str(r) for r in Reason)
 FRAMING = frozenset({"not_ais", "bad_checksum", "bad_tag_block", "malformed_sentence", "orphan_fragment"})
 CONTENT = frozenset({"bad_mmsi", "no_position", "lat_out_of_range", "lon_out_of_range", "sog_out_of_range",
                      "cog_out_of_range", "heading_out_of_range"})
+WARNING_REASONS = frozenset({"cog_out_of_range", "heading_out_of_range"})  # a field nulled, the report kept
 DECODER_REASONS = FRAMING | CONTENT | {"decode_error", "no_time"}
 EXPORT_REASONS = CONTENT | {"malformed_row", "bad_time", "not_a_vessel"}
 # times must be printable dates (years 1-9999), computed here rather than taken from the code under test
@@ -173,8 +177,12 @@ def check_decoder(
     m = s.messages - s.duplicates - sum(s.ignored.values()) - rej["decode_error"]
     content = sum(rej[r] for r in CONTENT)
     outcomes = s.positions + s.statics + content
-    if kept is not None:
-        _check_kept(kept, rej, lines)
+    if kept is not None:  # field warnings ("kept": true) are reports kept, not rejects
+        warned = Counter(k["reason"] for k in kept if k.get("kept"))
+        require(warned == Counter(s.warnings), "rejects file warnings != field warnings", kept=dict(warned),
+                warnings=s.warnings)
+        require(set(warned) <= WARNING_REASONS, "field warnings outside their reasons", warnings=sorted(warned))
+        _check_kept([k for k in kept if not k.get("kept")], rej, lines)
     if not full:
         require(m <= outcomes <= 2 * m, "messages do not add up", m=m, outcomes=outcomes, stats=s)
         if not d.keep_records:
@@ -326,7 +334,7 @@ def run_export(case: ExportCase, folder: Path, tap: RejectsTap | None = None) ->
         lengths = p.statics["length_m"].to_numpy()
         require(np.all(np.isfinite(lengths) & (lengths > 0)), "static lengths")
     if tap is not None:
-        kept = tap.take()
+        kept = [k for k in tap.take() if not k.get("kept")]  # field warnings are reports kept
         require(len(kept) == rejected, "rejects file records != rejected", kept=len(kept), rejected=rejected)
         require(Counter(k["reason"] for k in kept) == rej, "rejects file reasons != counts")
         for k in kept:
