@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import sqlite3
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -199,3 +202,25 @@ def test_the_live_worker_with_statics_or_a_default_length_does_not_warn(tmp_path
     assert cov.moving > 0 and cov.share_no_length is not None and cov.share_no_length <= 0.2
     assert worker.status.length_warning is None
     assert np.isfinite(cov.share_no_length)
+
+
+def test_deci_backfill_prints_the_counts_and_the_warning(tmp_path: Path, shared_ais) -> None:
+    csv = shared_ais("stonesoup_solent") / SOLENT_CSV
+    cfg = write_config(tmp_path)
+    summary = tmp_path / "summary.json"
+    result = subprocess.run(
+        [sys.executable, "-m", "service", "backfill", "--config", str(cfg), str(csv), "--area", "solent",
+         "--from", "2016-01-12T13:30", "--to", "2016-01-12T13:40", "--summary", str(summary), "--no-progress"],
+        capture_output=True, text=True, timeout=120, check=False,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])},
+    )
+    assert result.returncode == 0, result.stderr
+    with sqlite3.connect(tmp_path / "var" / "deci.sqlite") as con:
+        n_ships, n_no_length = con.execute("SELECT SUM(n_ships), SUM(n_no_length) FROM minutes").fetchone()
+    assert n_ships == n_no_length > 0
+    assert f"ships without length {n_no_length:,} of {n_ships:,} ship-minutes" in result.stderr
+    warning_lines = [ln for ln in result.stderr.splitlines() if ln.startswith("backfill: WARNING:")]
+    assert len(warning_lines) == 1 and "snapshot.default_length_m" in warning_lines[0]
+    data = json.loads(summary.read_text(encoding="utf-8"))
+    assert (data["ship_minutes"], data["no_length"]) == (n_ships, n_no_length)
+    assert data["length_warning"] in warning_lines[0]
