@@ -65,7 +65,8 @@ class Progress:
         if not self.enabled:
             return
         if self._bar is not None:
-            self._bar.set_postfix_str(f"{self.rows:,} reports, {self.minutes:,} minutes", refresh=False)
+            if self.rows or self.minutes:
+                self._bar.set_postfix_str(f"{self.rows:,} reports, {self.minutes:,} minutes", refresh=False)
             self._bar.update(units)
             return
         now = time.monotonic()
@@ -75,11 +76,14 @@ class Progress:
 
     def line(self) -> str:
         elapsed = max(time.monotonic() - self.started, 1e-9)
-        parts = [
-            f"{self.desc}: {self.done:,}" + (f"/{self.total:,}" if self.total else "") + f" {self.unit}",
-            f"{self.rows:,} reports ({self.rows / elapsed:,.0f}/s)",
-            f"{self.minutes:,} minutes ({self.minutes / elapsed:,.1f}/s)",
-        ]
+        parts = [f"{self.desc}: {self.done:,}" + (f"/{self.total:,}" if self.total else "") + f" {self.unit}"]
+        if self.rows or self.minutes:
+            parts += [
+                f"{self.rows:,} reports ({self.rows / elapsed:,.0f}/s)",
+                f"{self.minutes:,} minutes ({self.minutes / elapsed:,.1f}/s)",
+            ]
+        else:
+            parts.append(f"{self.done / elapsed:,.0f} {self.unit}/s")
         if self.total and self.done:
             eta = elapsed * (self.total - self.done) / self.done
             parts.append(f"ETA {eta:,.0f} s")

@@ -5,6 +5,7 @@ from service.commands import (
     backfill,
     coastline,
     decode,
+    deda,
     ingest,
     point_cloud,
     report,
@@ -13,4 +14,4 @@ from service.commands import (
     simulate,
 )
 
-COMMANDS = (run, point_cloud, decode, simulate, backfill, ingest, serve, report, coastline)
+COMMANDS = (run, point_cloud, decode, simulate, backfill, ingest, serve, report, coastline, deda)
