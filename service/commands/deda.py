@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 from ingest.errors import InputError
+from service.commands._common import add_config
 
 
 def parse_radii(text: str) -> list[float]:
@@ -42,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
             ".csv (a header naming x,y,z)."
         ),
     )
+    add_config(p)  # accepted like every subcommand; DEDA reads no setting
     p.add_argument("model", metavar="MODEL", help="reference cloud (.ply, .xyz, .csv)")
     p.add_argument("test", metavar="TEST", help="cloud to check against it (.ply, .xyz, .csv)")
     p.add_argument("--radius", required=True, metavar="R[,R2,...]",

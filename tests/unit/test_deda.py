@@ -290,3 +290,12 @@ def test_growing_print_error_grows_q_at_every_radius(kind: str, name: str) -> No
 def test_bad_input_is_refused(model, test, radius, match) -> None:
     with pytest.raises(InputError, match=match):
         deviation(model, test, radius)
+
+
+def test_doctests() -> None:
+    import doctest
+
+    import service.deda
+
+    result = doctest.testmod(service.deda, optionflags=doctest.ELLIPSIS)
+    assert result.attempted >= 8 and result.failed == 0
