@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import math
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -154,7 +155,10 @@ def _csv_widths_ok(p: Path, width: int) -> bool:
         return all(len(row) == width for row in csv.reader(fh) if row)
 
 
-def _scan_text(p: Path, split, *, skip: int = 0, width: int | None = None, columns=(0, 1, 2)) -> FloatArray:
+def _scan_text(
+    p: Path, split: Callable[[str], list[str]], *, skip: int = 0, width: int | None = None,
+    columns: Sequence[int] = (0, 1, 2),
+) -> FloatArray:
     """The exact, slow reader: every line checked, the first bad one named."""
     out: list[tuple[float, float, float]] = []
     with p.open(encoding="utf-8", errors="replace") as fh:

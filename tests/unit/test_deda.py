@@ -299,3 +299,11 @@ def test_doctests() -> None:
 
     result = doctest.testmod(service.deda, optionflags=doctest.ELLIPSIS)
     assert result.attempted >= 8 and result.failed == 0
+
+
+def test_progress_counts_every_joint_point_of_every_radius() -> None:
+    rng = np.random.default_rng(8)
+    a, b = sphere(rng), sphere(rng)
+    done: list[int] = []
+    deviation_sweep(a, b, (1.5, 2.5), progress=done.append)
+    assert sum(done) == 2 * (a.shape[0] + b.shape[0]) and len(done) >= 2

@@ -193,3 +193,17 @@ def test_missing_file(capsys, clouds: dict[str, Path], tmp_path: Path) -> None:
     code = main(["deda", str(tmp_path / "gone.ply"), str(clouds["test.csv"]), "--radius", "1"])
     _, err = capsys.readouterr()
     assert code == 2 and "gone.ply: no such file" in err
+
+
+def test_extra_xyz_columns_and_headerless_csv(capsys, clouds: dict[str, Path], tmp_path: Path) -> None:
+    model = _sphere(1)
+    normals = model / np.linalg.norm(model, axis=1)[:, None]
+    with_normals = tmp_path / "normals.xyz"
+    with_normals.write_text("".join(" ".join(repr(v) for v in row) + "\n" for row in np.hstack((model, normals)).tolist()))
+    bare = tmp_path / "bare.csv"
+    bare.write_text("".join(f"{x!r},{y!r},{z!r}\n" for x, y, z in model.tolist()))
+    reference = run(capsys, str(clouds["model.ply"]), str(clouds["test.xyz"]), "--radius", "1.5")[1]
+    for path in (with_normals, bare):
+        code, lines, err = run(capsys, str(path), str(clouds["test.xyz"]), "--radius", "1.5")
+        assert code == 0, err
+        assert lines == reference
