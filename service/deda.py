@@ -329,6 +329,19 @@ def _accumulate(i: IntArray, u: FloatArray, n: int) -> Moments3:
     return k, s, S
 
 
+def _first_step(joint: _Joint, search: float) -> int:
+    """Points of the first chunk: ``PAIRS_PER_CHUNK`` over the largest neighbourhood of a spread sample.
+
+    Later chunks follow the pairs per point actually met, so a radius that takes
+    in much of the cloud makes small chunks instead of a pair list too large
+    for memory.
+    """
+    n = joint.points.shape[0]
+    sample = joint.points[np.linspace(0, n - 1, num=min(n, 512)).astype(np.int64)]
+    counts = np.asarray(joint.tree.query_ball_point(sample, search, return_length=True))
+    return int(max(1, min(n, PAIRS_PER_CHUNK // max(1, int(counts.max())))))
+
+
 def _entropies(
     joint: _Joint, radius: float, progress: Callable[[int], None] | None = None
 ) -> tuple[FloatArray, IntArray, FloatArray, FloatArray]:
@@ -342,7 +355,7 @@ def _entropies(
     h_model = np.zeros(n)
     h_test = np.zeros(n)
     start = 0
-    step = max(1, min(n, 4096))
+    step = _first_step(joint, search)
     while start < n:
         stop = min(n, start + step)
         chunk = cKDTree(pts[start:stop])
@@ -369,7 +382,7 @@ def _entropies(
             progress(m)
         start = stop
         per_point = max(1.0, i.shape[0] / m)
-        step = int(max(256, min(n, PAIRS_PER_CHUNK / per_point)))
+        step = int(max(1, min(n, PAIRS_PER_CHUNK / per_point)))
     return h_joint, k_joint, h_model, h_test
 
 
