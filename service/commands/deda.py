@@ -68,11 +68,18 @@ def run(args: argparse.Namespace) -> int:
     from service.deda_io import read_cloud
     from service.progress import Progress
 
+    if getattr(args, "config", None):  # DEDA reads no setting, but a --config given must still be a valid one
+        from service.commands._common import load
+
+        load(args)
     radii = parse_radii(args.radius)
     if args.per_point and Path(args.per_point).suffix.lower() not in (".csv", ".ply"):
         raise InputError(f"--per-point {args.per_point}: use a .csv or .ply file name")
     if args.png and Path(args.png).suffix.lower() != ".png":
         raise InputError(f"--png {args.png}: use a .png file name")
+    for option, value in (("--per-point", args.per_point), ("--png", args.png)):
+        if value:
+            _check_writable(option, Path(value))
     model = read_cloud(args.model)
     test = read_cloud(args.test)
     total = len(radii) * (model.shape[0] + test.shape[0])  # joint points: at most this many
@@ -92,6 +99,17 @@ def run(args: argparse.Namespace) -> int:
                  f"Q = {res.Q:.4g}")
     sys.stdout.flush()
     return 0
+
+
+def _check_writable(option: str, path: Path) -> None:
+    """Refuse an output file whose folder cannot hold it, before any computing."""
+    folder = path.parent
+    if folder.exists() and not folder.is_dir():
+        raise InputError(f"{option} {path}: {folder} is a file, not a folder; give a file name in a folder")
+    if not folder.exists():
+        raise InputError(f"{option} {path}: the folder {folder} does not exist; create it or give another path")
+    if path.is_dir():
+        raise InputError(f"{option} {path}: is a folder; give a file name")
 
 
 def _write_per_point(path: Path, res) -> None:

@@ -63,6 +63,7 @@ def pages(tmp_path_factory) -> dict[str, Path]:
         deci = rng.lognormal(1.0 + seed, 0.5, len(t))
         frames.append(pd.DataFrame({"area": area, "minute": t, "deci": deci, "ln_deci": np.log(deci),
                                     "n_ships": rng.integers(2, 40, len(t)), "n_moving": rng.integers(0, 2, len(t)),
+                                    "n_no_length": 0, "n_no_interval": 0,
                                     "coord_mode": "degrees"}))
     stats = pd.DataFrame({"source": "replay:long-file-name-of-a-feed.nmea", "minute": pd.to_datetime(["2016-02-03T10:00Z"]),
                           "messages": [123456], "positions": [120000], "statics": [3000], "duplicates": [400],

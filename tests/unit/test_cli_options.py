@@ -83,6 +83,13 @@ CASES: list[tuple[str, str, list[str]]] = [
     ("point-cloud", "--x-column", ["point-cloud", "--config", "{cfg}", "{csv}", "--radius", "1", "--x-column", "lon"]),
     ("point-cloud", "--y-column", ["point-cloud", "--config", "{cfg}", "{csv}", "--radius", "1", "--y-column", "lat"]),
     ("point-cloud", "--config", ["point-cloud", "--config", "{tmp}/missing.toml", "{csv}", "--radius", "1"]),
+    ("deda", "model", ["deda", "--config", "{cfg}", "{tmp}/missing.ply", "{xyz}", "--radius", "1"]),
+    ("deda", "test", ["deda", "--config", "{cfg}", "{xyz}", "{tmp}/missing.xyz", "--radius", "1"]),
+    ("deda", "--radius", ["deda", "--config", "{cfg}", "{xyz}", "{xyz}", "--radius", "-2"]),
+    ("deda", "--per-point", ["deda", "--config", "{cfg}", "{xyz}", "{xyz}", "--radius", "1", "--per-point",
+                             "{file}/q.csv"]),
+    ("deda", "--png", ["deda", "--config", "{cfg}", "{xyz}", "{xyz}", "--radius", "1", "--png", "{file}/q.png"]),
+    ("deda", "--config", ["deda", "--config", "{tmp}/missing.toml", "{xyz}", "{xyz}", "--radius", "1"]),
     ("coastline", "--config", ["coastline", "--config", "{tmp}/missing.toml", "--area", "messina"]),
     ("coastline", "--area", ["coastline", "--config", "{cfg}", "--area", "atlantis", "--out", "{tmp}/coast"]),
     ("coastline", "--source", ["coastline", "--config", "{cfg}", "--area", "messina", "--source", "{tmp}/none.json",
@@ -128,9 +135,12 @@ def files(tmp_path_factory) -> dict[str, str]:
     nmea.write_text("".join(line + "\n" for _, line in lines), encoding="ascii")
     csv = tmp / "cloud.csv"
     csv.write_text("x,y\n0,0\n3,4\n", encoding="utf-8")
+    xyz = tmp / "cloud.xyz"
+    xyz.write_text("".join(f"{i % 3} {i // 3 % 3} {i // 9}\n" for i in range(27)), encoding="utf-8")
     plain = tmp / "plain.txt"
     plain.write_text("a plain file\n", encoding="utf-8")
-    return {"cfg": str(cfg), "nmea": str(nmea), "csv": str(csv), "file": str(plain), "tmp": str(tmp)}
+    return {"cfg": str(cfg), "nmea": str(nmea), "csv": str(csv), "xyz": str(xyz), "file": str(plain),
+            "tmp": str(tmp)}
 
 
 def free_port() -> int:

@@ -44,6 +44,7 @@ def area_minutes(area: str, start: str, end: str, *, every: str, seed: int, spik
     ln[hit] += rng.uniform(1.0, 3.0, spikes)
     return pd.DataFrame({"area": area, "minute": t, "deci": np.exp(ln), "ln_deci": ln,
                          "n_ships": np.full(len(t), 5, dtype=np.int64), "n_moving": np.full(len(t), 3, dtype=np.int64),
+                         "n_no_length": 0, "n_no_interval": 0,
                          "coord_mode": "degrees"})
 
 

@@ -44,6 +44,8 @@ def minutes_at(times: pd.DatetimeIndex, seed: int = 1, area: str = AREA) -> pd.D
             "ln_deci": np.log(deci),
             "n_ships": n_ships.astype(np.int64),
             "n_moving": (n_ships // 2).astype(np.int64),
+            "n_no_length": 0,
+            "n_no_interval": 0,
             "coord_mode": "degrees",
         }
     )
