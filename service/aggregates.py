@@ -226,3 +226,80 @@ def daily(conn: Connection, area: str, local_date: str) -> list[HourFirst]:
         HourFirst(int(h), m, float(ln), float(d), int(ns), int(nm)) for h, m, ln, d, ns, nm in conn.execute(stmt)
     ]
 
+
+
+DailyPoint = Literal["first", "mean"]
+DAILY_POINTS: tuple[str, ...] = ("first", "mean")
+
+
+@dataclass(frozen=True)
+class DayHour:
+    """One (local date, local hour) point of the daily series: its first minute's values, or the hour's means."""
+
+    date: str
+    hour: int
+    minute: object  # datetime, UTC: the first stored minute of the hour (naive from SQLite)
+    ln_deci: float
+    deci: float
+    n_ships: float
+    n_moving: float
+    minutes: int
+    """Stored minutes in the hour."""
+
+    def as_dict(self) -> dict[str, object]:
+        return asdict(self)
+
+
+def daily_range(conn: Connection, area: str, first_date: str, last_date: str, point: str = "first") -> list[DayHour]:
+    """Hour by hour over local dates ``first_date..last_date`` (inclusive), Figure 22 for each day.
+
+    Parameters
+    ----------
+    conn : sqlalchemy.Connection
+    area : str
+    first_date, last_date : str
+        ``YYYY-MM-DD`` in the area's time zone, both inclusive.
+    point : {"first", "mean"}
+        ``first``: the values of the first stored minute of each hour (the
+        thesis's Figure 22, as :func:`daily`). ``mean``: the means over the
+        hour's stored minutes of ``ln_deci`` (a mean of logs), ``deci``,
+        ``n_ships`` and ``n_moving``.
+
+    Returns
+    -------
+    list of DayHour
+        Ordered by date, then hour; hours without any stored minute are
+        absent. Hours are grouped by their number 0-23 as in :func:`daily`.
+    """
+    if point not in DAILY_POINTS:
+        raise InputError(f"point: {point!r} is not a point; use 'first' or 'mean'", details={"parameter": "point"})
+    c = minutes.c
+    where = and_(c.area == area, c.local_date >= first_date, c.local_date <= last_date)
+    if point == "mean":
+        stmt = (
+            select(c.local_date, c.local_hour, func.min(c.minute), func.avg(c.ln_deci), func.avg(c.deci),
+                   func.avg(c.n_ships), func.avg(c.n_moving), func.count())
+            .where(where)
+            .group_by(c.local_date, c.local_hour)
+            .order_by(c.local_date, c.local_hour)
+        )
+        return [
+            DayHour(str(d), int(h), m, float(ln), float(dv), float(ns), float(nm), int(n))
+            for d, h, m, ln, dv, ns, nm, n in conn.execute(stmt)
+        ]
+    first = (
+        select(c.local_date.label("date"), c.local_hour.label("hour"), func.min(c.minute).label("first_minute"),
+               func.count().label("n"))
+        .where(where)
+        .group_by(c.local_date, c.local_hour)
+        .subquery()
+    )
+    stmt = (
+        select(first.c.date, first.c.hour, c.minute, c.ln_deci, c.deci, c.n_ships, c.n_moving, first.c.n)
+        .join_from(first, minutes, and_(c.area == area, c.minute == first.c.first_minute))
+        .order_by(first.c.date, first.c.hour)
+    )
+    return [
+        DayHour(str(d), int(h), m, float(ln), float(dv), int(ns), int(nm), int(n))
+        for d, h, m, ln, dv, ns, nm, n in conn.execute(stmt)
+    ]

@@ -9,7 +9,8 @@ Layout of the URL space:
 
 Middleware, outermost first: CORS (``api.cors_origins``), request metrics,
 then :class:`~service.api.auth.GuardMiddleware` (API keys or loopback-only,
-request body limit). Errors of every kind leave in the one JSON shape of
+request body limit), then :class:`HeadMiddleware` (``HEAD`` answered as
+``GET`` without a body). Errors of every kind leave in the one JSON shape of
 :mod:`service.api.errors`.
 """
 
@@ -22,6 +23,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
 
+import anyio
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
@@ -91,6 +93,39 @@ class MetricsMiddleware:
                 metrics.HTTP_REQUESTS.labels(method=scope["method"], route=template, status=str(status)).inc()
             else:
                 metrics.http_observed(scope["method"], template, status, elapsed)
+
+
+class HeadMiddleware:
+    """``HEAD`` on any route answers as ``GET`` would (status and headers), without the body.
+
+    The request reaches the routes as a ``GET``; the response's first body
+    message is replaced by an empty last one, and a streaming response (the
+    SSE feed) is cancelled there instead of running on.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http" or scope["method"] != "HEAD":
+            await self.app(scope, receive, send)
+            return
+        done = False
+        with anyio.CancelScope() as cancel:
+
+            async def send_head(message: Message) -> None:
+                nonlocal done
+                if done:
+                    return
+                if message["type"] == "http.response.body":
+                    done = True
+                    await send({"type": "http.response.body", "body": b"", "more_body": False})
+                    if message.get("more_body", False):
+                        cancel.cancel()
+                    return
+                await send(message)
+
+            await self.app({**scope, "method": "GET"}, receive, send_head)
 
 
 def create_app(
@@ -167,6 +202,7 @@ def create_app(
         app.include_router(module.router, prefix=API_PREFIX)
     app.include_router(health.router)
 
+    app.add_middleware(HeadMiddleware)
     app.add_middleware(
         GuardMiddleware, api_keys=settings.api.api_keys, max_request_bytes=settings.api.max_request_bytes
     )

@@ -17,8 +17,10 @@ Errors the API adds to the tree live here: :class:`PayloadTooLarge`,
 
 from __future__ import annotations
 
+import difflib
 import json
 import logging
+from collections.abc import Sequence
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -83,6 +85,25 @@ class InvalidParameter(InputError):
 def invalid_parameter(name: str, message: str, **details: Any) -> InvalidParameter:
     """An :class:`InvalidParameter` naming the query or path parameter ``name``."""
     return InvalidParameter(f"{name}: {message}", details={"parameter": name, **details})
+
+
+def did_you_mean(word: str, known: Sequence[str]) -> str:
+    """``"did you mean 'x'? "`` for the closest of ``known`` (:mod:`difflib`, as the settings' hints), or ``""``."""
+    close = difflib.get_close_matches(word, list(known), n=1)
+    return f"did you mean {close[0]!r}? " if close else ""
+
+
+def unknown_parameters(unknown: Sequence[str], known: Sequence[str]) -> InvalidParameter:
+    """422 for query parameters a route does not take: names the first, hints the closest, lists the known."""
+    first = unknown[0]
+    listed = ", ".join(known) if known else "none"
+    more = f" (also unknown: {', '.join(unknown[1:])})" if len(unknown) > 1 else ""
+    return invalid_parameter(
+        first,
+        f"unknown query parameter{more}; {did_you_mean(first, known)}this route takes: {listed}",
+        unknown=list(unknown),
+        known=list(known),
+    )
 
 
 def error_body(status: int, code: str, message: str, details: dict[str, Any] | None = None) -> dict[str, Any]:

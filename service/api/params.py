@@ -4,13 +4,20 @@ Times in: ISO 8601, with an offset (``2026-03-01T12:00:00+01:00``, ``...Z``)
 or without (then UTC); a bare date means its midnight UTC. Times out: ISO 8601
 in UTC with an explicit ``+00:00``. Months are ``YYYY-MM``, dates
 ``YYYY-MM-DD``, both in the area's time zone. Every failure is an
-:class:`~ingest.errors.InputError` (422) naming the parameter.
+:class:`~ingest.errors.InputError` (422) naming the parameter, including
+times, months and dates outside years 1-9999 (before or after their offset or
+time zone is applied) and spans whose end would leave the calendar.
+
+A ``+`` in a URL's query means a space: an offset written ``+01:00`` without
+encoding it as ``%2B`` arrives as `` 01:00``; :func:`parse_time` recognises
+that case and says how to write it. Examples in messages are URL-safe.
 """
 
 from __future__ import annotations
 
 import base64
 import binascii
+import calendar
 import re
 from datetime import UTC, date, datetime
 from zoneinfo import ZoneInfo
@@ -18,6 +25,11 @@ from zoneinfo import ZoneInfo
 from service.api.errors import invalid_parameter
 
 _MONTH = re.compile(r"^(\d{4})-(\d{2})$")
+_SPACED_OFFSET = re.compile(r"^(\d{4}-\d{2}-\d{2}[T ]\d{2}(:?\d{2}){0,2}(\.\d+)?) +(\d{2}(:?\d{2})?)$")
+"""A time whose ``+HH:MM`` offset lost its ``+`` to URL decoding (``+`` in a query is a space)."""
+
+TIME_EXAMPLES = "2026-03-01T12:00:00Z or 2026-03-01T13:00:00%2B01:00 (a + in a URL is written %2B)"
+"""URL-safe examples of a time, for the messages."""
 
 
 def parse_time(name: str, raw: str | None) -> datetime | None:
@@ -25,12 +37,17 @@ def parse_time(name: str, raw: str | None) -> datetime | None:
     if raw is None or raw == "":
         return None
     text = raw.strip()
+    spaced = _SPACED_OFFSET.match(text)
+    if spaced:
+        fixed = f"{spaced.group(1)}+{spaced.group(4)}"
+        raise invalid_parameter(
+            name, f"{raw!r} looks like {fixed!r} whose + arrived as a space (a + in a URL means a space): "
+            f"write + as %2B, or use Z, e.g. {spaced.group(1)}%2B{spaced.group(4)}",
+        )
     try:
         value = datetime.fromisoformat(text)
     except ValueError:
-        raise invalid_parameter(
-            name, f"{raw!r} is not an ISO 8601 time; write e.g. 2026-03-01T12:00:00Z or 2026-03-01T13:00:00+01:00"
-        ) from None
+        raise invalid_parameter(name, f"{raw!r} is not an ISO 8601 time; write e.g. {TIME_EXAMPLES}") from None
     if value.tzinfo is None:
         value = value.replace(tzinfo=UTC)
     try:
@@ -43,7 +60,7 @@ def parse_minute(name: str, raw: str) -> datetime:
     """A minute's name: an ISO 8601 time on a whole minute (seconds 0)."""
     value = parse_time(name, raw)
     if value is None:
-        raise invalid_parameter(name, "a minute is required, e.g. 2026-03-01T12:00:00Z")
+        raise invalid_parameter(name, f"a minute is required, e.g. {TIME_EXAMPLES}")
     if value.second or value.microsecond:
         raise invalid_parameter(name, f"{raw!r} is not the start of a minute; give seconds 00")
     return value
@@ -57,13 +74,15 @@ def parse_month(name: str, raw: str | None, timezone: str = "UTC") -> str | None
     if m:
         if not 1 <= int(m.group(2)) <= 12:
             raise invalid_parameter(name, f"{raw!r}: month must be 01-12")
+        if int(m.group(1)) < 1:
+            raise invalid_parameter(name, f"{raw!r} is out of range: give a month of years 0001-9999")
         return raw.strip()
     value = parse_time(name, raw)
     assert value is not None
     try:
         local = value.astimezone(ZoneInfo(timezone))
     except OverflowError:
-        raise invalid_parameter(name, f"{raw!r} is out of range") from None
+        raise invalid_parameter(name, f"{raw!r} is out of range: give a month of years 0001-9999") from None
     return f"{local.year:04d}-{local.month:02d}"
 
 
@@ -102,11 +121,15 @@ def check_range(start_name: str, start: datetime | None, end_name: str, end: dat
 
 
 def month_span_days(first: str, last: str) -> int:
-    """Days from the first day of month ``first`` to the end of month ``last`` (both ``YYYY-MM``)."""
+    """Days from the first day of month ``first`` to the end of month ``last`` (both ``YYYY-MM``).
+
+    Counted on day ordinals, so a span ending in December 9999 (whose next
+    month is outside :class:`datetime.date`) has its length too.
+    """
     y0, m0 = map(int, first.split("-"))
     y1, m1 = map(int, last.split("-"))
-    y1, m1 = (y1 + 1, 1) if m1 == 12 else (y1, m1 + 1)
-    return (date(y1, m1, 1) - date(y0, m0, 1)).days
+    last_day = date(y1, m1, calendar.monthrange(y1, m1)[1])
+    return last_day.toordinal() + 1 - date(y0, m0, 1).toordinal()
 
 
 def check_month_range(start_name: str, first: str | None, end_name: str, last: str | None,
@@ -123,6 +146,24 @@ def check_month_range(start_name: str, first: str | None, end_name: str, last: s
             range_days=days,
             max_range_days=max_days,
         )
+
+
+def check_date_range(start_name: str, first: str, end_name: str, last: str, max_days: float) -> None:
+    """Dates ``first..last`` (inclusive, ``YYYY-MM-DD``) must cover at most ``max_days`` days."""
+    days = date.fromisoformat(last).toordinal() + 1 - date.fromisoformat(first).toordinal()
+    if days > max_days:
+        raise invalid_parameter(
+            end_name,
+            f"dates {first}..{last} cover {days:,} days, more than api.max_range_days = {max_days:g}; "
+            f"give {start_name} and {end_name} closer together",
+            range_days=days,
+            max_range_days=max_days,
+        )
+
+
+def local_date(value: datetime, timezone: str) -> str:
+    """The date ``YYYY-MM-DD`` of a stored (UTC) time in ``timezone``."""
+    return utc(value).astimezone(ZoneInfo(timezone)).date().isoformat()
 
 
 def utc(value: datetime) -> datetime:

@@ -258,19 +258,26 @@ class HourlyOut(_Model):
 
 
 class DayHourOut(_Model):
+    date: str = Field(description="YYYY-MM-DD in the area's time zone")
     hour: int = Field(ge=0, le=23, description="hour of day in the area's time zone")
     minute: Time = Field(description="the first stored minute of that hour, UTC")
-    ln_deci: float
-    deci: float
-    n_ships: int
-    n_moving: int
+    ln_deci: float = Field(description="point=first: the first minute's ln_deci; point=mean: the hour's mean of "
+                           "ln_deci")
+    deci: float = Field(description="point=first: the first minute's DECI; point=mean: the hour's mean DECI")
+    n_ships: int | float = Field(description="point=first: the first minute's count; point=mean: the hour's mean")
+    n_moving: int | float = Field(description="as n_ships")
+    minutes: int = Field(description="stored minutes in the hour")
 
 
 class DailyOut(_Model):
     area: str
     timezone: str
-    date: str = Field(description="YYYY-MM-DD in the area's time zone")
-    items: list[DayHourOut] = Field(description="hours with at least one stored minute, in order")
+    date: str | None = Field(description="the one date asked for (date=, or start = end), else null")
+    start: str = Field(description="first date, YYYY-MM-DD in the area's time zone")
+    end: str = Field(description="last date, inclusive")
+    point: Literal["first", "mean"] = Field(description="first: each hour's first stored minute; mean: the "
+                                            "means over each hour's stored minutes")
+    items: list[DayHourOut] = Field(description="by date, then hour; hours with no stored minute are absent")
 
 
 class DashboardConfigOut(_Model):

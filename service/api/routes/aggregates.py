@@ -11,9 +11,18 @@ from typing import Literal
 
 from fastapi import Query
 
+from service import aggregates
 from service.api.context import AREA_PATH, Ctx
 from service.api.errors import invalid_parameter
-from service.api.params import check_month_range, check_order, iso, parse_date, parse_month
+from service.api.params import (
+    check_date_range,
+    check_month_range,
+    check_order,
+    iso,
+    local_date,
+    parse_date,
+    parse_month,
+)
 from service.api.routes import api_router
 from service.api.schemas import (
     DailyOut,
@@ -111,26 +120,64 @@ async def hourly(
     return JSONBytes(await ctx.cache.get(("hourly", area, m0, m1, scale), compute))
 
 
+DATE_START_Q = Query(None, description="first date YYYY-MM-DD, inclusive, in the area's time zone (not with date)")
+DATE_END_Q = Query(None, description="last date YYYY-MM-DD, inclusive; start..end cover at most "
+                   "api.max_range_days days (an open bound: the area's first or last stored date)")
+
+
 @router.get(
     "/areas/{area}/daily",
     response_model=DailyOut,
-    summary="One day, hour by hour (Figure 22)",
-    description="For each hour of one date of the area's time zone: ln_deci and n_ships at the first minute of "
-    "that hour that has a row. Hours without minutes are absent; on the night clocks go back the repeated "
-    "hour's first minute is the earlier one.",
+    summary="Day by day, hour by hour (Figure 22)",
+    description="For each hour of each date of the area's time zone, one point: with `point=first` (the "
+    "default, the thesis's Figure 22) the ln_deci, deci, n_ships and n_moving of the *first* stored minute of "
+    "that hour, not a mean; with `point=mean` the means of those over the hour's stored minutes (ln_deci: a mean "
+    "of logs). Each point says how many minutes the hour stored. One date (`date`) or the dates `start`..`end` "
+    "(both inclusive, as /monthly and /hourly take months; one open bound is the area's first or last stored "
+    "date). Hours without minutes are absent; on the night clocks go back the repeated hour is one point (its "
+    "first minute the earlier one).",
     tags=["aggregates"],
 )
 async def daily(
     ctx: Ctx,
     area: str = AREA_PATH,
-    date: str = Query(description="YYYY-MM-DD in the area's time zone", examples=["2026-03-01"]),
+    date: str | None = Query(None, description="one date YYYY-MM-DD in the area's time zone (not with start/end)",
+                             examples=["2026-03-01"]),
+    start: str | None = DATE_START_Q,
+    end: str | None = DATE_END_Q,
+    point: Literal["first", "mean"] = Query("first", description="first: each hour's first stored minute "
+                                            "(Figure 22); mean: the means over each hour's stored minutes"),
 ) -> JSONBytes:
     a = ctx.area(area)
-    day = parse_date("date", date)
+    if date is not None and (start is not None or end is not None):
+        raise invalid_parameter("date", "give either date or start/end, not both")
+    if date is None and start is None and end is None:
+        raise invalid_parameter("date", "give date=YYYY-MM-DD, or start and/or end (dates YYYY-MM-DD)")
+    d0: str | None
+    d1: str | None
+    if date is not None:
+        d0 = d1 = parse_date("date", date)
+    else:
+        d0 = parse_date("start", start) if start is not None else None
+        d1 = parse_date("end", end) if end is not None else None
+        check_order("start", d0, "end", d1)
+        if d0 is None or d1 is None:
+            lo, hi = await ctx.stored_span(area)
+            if lo is None:  # nothing stored: an empty series of the one bound given
+                d0 = d1 = d0 or d1
+            else:
+                d0 = d0 or local_date(lo, a.timezone)
+                d1 = d1 or local_date(hi, a.timezone)
+                check_order("start", d0, "end", d1)
+    assert d0 is not None and d1 is not None
+    first, last = d0, d1
+    check_date_range("start", first, "end", last, ctx.settings.api.max_range_days)
 
     def compute() -> bytes:
-        rows = ctx.reader.daily(area, day)
+        with ctx.reader.connect() as conn:
+            rows = aggregates.daily_range(conn, area, first, last, point)
         items = [DayHourOut(**{**r.as_dict(), "minute": iso(r.minute)}) for r in rows]  # type: ignore[arg-type]
-        return encode(DailyOut(area=area, timezone=a.timezone, date=day, items=items))
+        return encode(DailyOut(area=area, timezone=a.timezone, date=first if first == last else None, start=first,
+                               end=last, point=point, items=items))
 
-    return JSONBytes(await ctx.cache.get(("daily", area, day), compute))
+    return JSONBytes(await ctx.cache.get(("daily", area, first, last, point), compute))

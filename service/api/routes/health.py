@@ -5,13 +5,14 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from urllib.parse import urlsplit, urlunsplit
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 
 from service import metrics, status
 from service.api.context import Ctx
 from service.api.errors import NotReady
 from service.api.params import iso, utc
+from service.api.routes import reject_unknown_query
 from service.api.schemas import (
     ComponentOut,
     ErrorOut,
@@ -24,7 +25,7 @@ from service.api.schemas import (
 from service.store.faults import check_store_folders
 from service.store.queue import COMPONENT as STORE_COMPONENT
 
-router = APIRouter(tags=["operations"])
+router = APIRouter(tags=["operations"], dependencies=[Depends(reject_unknown_query)])
 
 
 _HEALTHY = HealthOut().model_dump_json().encode()

@@ -11,7 +11,7 @@ from datetime import timedelta
 from typing import Literal
 
 import anyio
-from fastapi import Path, Query
+from fastapi import Path, Query, Request
 from fastapi.responses import StreamingResponse
 
 from ingest.errors import NotFound
@@ -42,7 +42,8 @@ from service.store.read import SERIES_COLUMNS
 
 router = api_router()
 
-START_Q = Query(None, description="first minute, inclusive: ISO 8601 (no offset = UTC), e.g. 2026-03-01T00:00:00Z")
+START_Q = Query(None, description="first minute, inclusive: ISO 8601 (no offset = UTC), e.g. 2026-03-01T00:00:00Z "
+                "or 2026-03-01T01:00:00%2B01:00 (write + as %2B)")
 END_Q = Query(None, description="end, exclusive: ISO 8601 (no offset = UTC); end - start at most "
               "api.max_range_days days (GET /api/v1/config)")
 MINUTE = timedelta(minutes=1)
@@ -101,13 +102,16 @@ _NO_MINUTE: dict = {}
     summary="Per-minute series",
     description="Stored minutes in [start, end), in time order, one page at a time: pass `next_cursor` back as "
     "`cursor` for the next page (null on the last). `?format=csv` streams the whole range as CSV "
-    "(minute,deci,ln_deci,n_ships,n_moving) instead, up to `limit` rows when given. `?context=true` adds each "
+    "(minute,deci,ln_deci,n_ships,n_moving) instead; with `limit` it is one page of at most `limit` rows, and "
+    "when more follow the response has a `Link: <URL of the next page>; rel=\"next\"` header (RFC 8288; the "
+    "URL is this one with `cursor` set, `access_token` left out). `?context=true` adds each "
     "minute's context (as /live's; JSON only, it costs a read of the baseline_days before the page).",
     tags=["minutes"],
     responses={200: {"content": {"text/csv": {}}, "description": "JSON page, or CSV with ?format=csv"}},
 )
 async def list_minutes(
     ctx: Ctx,
+    request: Request,
     area: str = AREA_PATH,
     start: str | None = START_Q,
     end: str | None = END_Q,
@@ -132,12 +136,19 @@ async def list_minutes(
             lo, hi = await ctx.stored_span(area)
             check_range("start", t0 or (utc(lo) if lo else None), "end",
                         t1 or (utc(hi) + MINUTE if hi else None), api.max_range_days, stored=True)
-        rows = ctx.reader.iter_minutes(area, start=t0, end=t1, after=after, chunk=api.max_page_size, limit=limit)
-        return StreamingResponse(
-            _csv(rows, every=api.max_page_size),
-            media_type="text/csv; charset=utf-8",
-            headers={"Content-Disposition": f'attachment; filename="{area}-minutes.csv"'},
-        )
+        headers = {"Content-Disposition": f'attachment; filename="{area}-minutes.csv"'}
+        rows: Iterator[tuple]
+        if limit is None:  # the whole range, streamed
+            rows = ctx.reader.iter_minutes(area, start=t0, end=t1, after=after, chunk=api.max_page_size)
+        else:  # one page of at most api.max_page_size rows; the next page's URL in the Link header
+            page_rows = await anyio.to_thread.run_sync(
+                lambda: ctx.reader.minutes_page(area, start=t0, end=t1, after=after, limit=limit + 1))
+            if len(page_rows) > limit:
+                page_rows = page_rows[:limit]
+                headers["Link"] = next_link(request, encode_cursor(page_rows[-1][0]))
+            rows = iter(page_rows)
+        return StreamingResponse(_csv(rows, every=api.max_page_size), media_type="text/csv; charset=utf-8",
+                                 headers=headers)
     size = limit or api.default_page_size
 
     def page() -> bytes:
@@ -155,6 +166,16 @@ async def list_minutes(
         return json.dumps(body, separators=(",", ":")).encode()
 
     return JSONBytes(await ctx.cache.get(("minutes", area, t0, t1, after, size, context), page))
+
+
+def next_link(request: Request, cursor: str) -> str:
+    """An RFC 8288 ``Link`` header value: this request's URL with ``cursor`` set, ``rel="next"``.
+
+    ``access_token`` is left out of it (a header is logged more readily than a
+    query): a client that sends its key in the query adds it again.
+    """
+    url = request.url.remove_query_params("access_token").include_query_params(cursor=cursor)
+    return f'<{url}>; rel="next"'
 
 
 def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:

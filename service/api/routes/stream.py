@@ -25,11 +25,17 @@ from fastapi.responses import StreamingResponse
 
 from ingest.errors import DeciError
 from service.api.context import AREA_PATH, Ctx
+from service.api.errors import error_bytes
 from service.api.feed import ALERT_EVENT, alert_payload, live_dict, sse_alert_event, sse_event
 from service.api.params import parse_time
-from service.api.routes import api_router
+from service.api.routes import api_router, check_query
 
 router = api_router()
+
+def ws_close_code(status: int) -> int:
+    """The WebSocket close code of a refusal with HTTP ``status``: ``4000 + status`` (4404, 4422)."""
+    return 4000 + status
+
 
 AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every stored minute after it comes first")
 
@@ -45,7 +51,8 @@ AFTER_Q = Query(None, description="resume after this minute (ISO 8601): every st
     "new peak and close of an alert of the area, right after the minute that caused it. "
     "Browsers' EventSource cannot send headers: use ?access_token= when keys are set. "
     "The WebSocket twin is /api/v1/areas/{area}/ws (?after= to resume; one text message of the /live JSON "
-    "per minute, and the alert JSON with \"event\": \"alert\" per alert change).",
+    "per minute, and the alert JSON with \"event\": \"alert\" per alert change); it refuses an unknown area "
+    "or a bad parameter with one message of the error shape and close code 4000 + status (4404, 4422).",
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}, "description": "an endless event stream"}},
     tags=["feed"],
@@ -87,12 +94,22 @@ async def websocket_feed(
     area: str,
     after: str | None = None,
 ) -> None:
-    """The SSE feed's twin: one text message (the /live JSON) per closed minute; ``?after=ISO`` resumes."""
+    """The SSE feed's twin: one text message (the /live JSON) per closed minute; ``?after=ISO`` resumes.
+
+    A refused connection (unknown area, bad or unknown parameter) is accepted,
+    gets one text message with the error shape, and is closed with code
+    ``4000 + status`` (4404 unknown area, 4422 bad parameter) and the message
+    as the reason: a browser sees why, where an HTTP 403 would read as an
+    authentication failure.
+    """
     try:
+        check_query(websocket)
         ctx.area(area)
         resume = parse_time("after", after)
     except DeciError as exc:
-        await websocket.close(code=1008, reason=exc.message[:120])
+        await websocket.accept()
+        await websocket.send_text(error_bytes(exc.status, exc.code, exc.message, exc.details).decode())
+        await websocket.close(code=ws_close_code(exc.status), reason=exc.message.encode()[:120].decode(errors="ignore"))
         return
     await websocket.accept()
     hub = ctx.hub
