@@ -1,8 +1,8 @@
 """The API's rough edges for a new user: far dates, unencoded '+', unknown parameters, /daily ranges, CSV pages,
 the WebSocket's refusal and HEAD.
 
-A simulated store of three days (Europe/Rome); expected values come from the rows through pandas, never from
-the API.
+A simulated store of three days (Europe/Rome), on a SQLite file and on a real PostgreSQL server
+(tests.pgserver); expected values come from the rows through pandas, never from the API.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ from tests.api_helpers import (
     pandas_daily,
     simulated_minutes,
 )
+from tests.pgserver import BACKENDS, create_database, postgres_url  # noqa: F401
 
 AREA = "messina"
 TZ = "Europe/Rome"
@@ -35,9 +36,12 @@ END = datetime(2026, 3, 30, 22, 0, tzinfo=UTC)  # local 2026-03-31 00:00 (summer
 BASE = f"/api/v1/areas/{AREA}"
 
 
-@pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    url = f"sqlite:///{tmp_path_factory.mktemp('params') / 'deci.sqlite'}"
+@pytest.fixture(scope="module", params=BACKENDS)
+def store(request, tmp_path_factory):
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path_factory.mktemp('params') / 'deci.sqlite'}"
+    else:
+        url = create_database(request.getfixturevalue("postgres_url"))
     frame = simulated_minutes(AREA, START, END, seed=5)
     fill_store(url, frame, {AREA: TZ}).dispose()
     return url, frame
