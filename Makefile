@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup run test test-all bench load fuzz lint typecheck check check-long browser clean audit
+.PHONY: setup run test test-all bench load fuzz lint typecheck check check-long browser clean audit deploy-test
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,9 +31,24 @@ run: setup
 test: setup browser lint typecheck
 	$(BIN)/python -m pytest
 
-# Long runs (a simulated year, large corpora) as well.
-test-all: setup browser
-	$(BIN)/python -m pytest --run-slow
+# Long runs (a simulated year, large corpora) as well, and the container deployment (deploy-test).
+test-all: setup browser deploy-test
+	$(BIN)/python -m pytest --run-slow --ignore=tests/deploy
+
+# docker/compose.yaml built and run for real with podman (no Docker daemon or image registry
+# needed): installs what is missing (Debian's podman, runc, debootstrap; podman-compose from PyPI),
+# builds the images from Debian packages (docker/local/build-images.sh, as root) and runs
+# tests/deploy. Without podman the test says so and skips.
+deploy-test: setup
+	@command -v podman >/dev/null 2>&1 && command -v runc >/dev/null 2>&1 && command -v debootstrap >/dev/null 2>&1 || { \
+	  echo "installing Debian's podman, runc and debootstrap for the deployment test"; \
+	  (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman runc debootstrap >/dev/null) \
+	  || echo "podman could not be installed: the deployment test will be skipped"; }
+	@test -x $(BIN)/podman-compose || $(BIN)/pip install --quiet podman-compose \
+	  || echo "podman-compose could not be installed: the deployment test will be skipped"
+	@if command -v podman >/dev/null 2>&1; then \
+	  CONTAINERS_CONF=$${CONTAINERS_CONF:-tests/deploy/containers.conf} sh docker/local/build-images.sh var/deploy; fi
+	$(BIN)/python -m pytest tests/deploy --run-slow -p no:cacheprovider
 
 bench: setup
 	$(BIN)/python -m tests.benchmarks

@@ -1,6 +1,9 @@
 # DECI service image: the `deci` command with the API, the live worker and the report job.
 # Build from the project root:  docker build -f docker/Dockerfile -t deci .
-FROM python:3.11-slim
+# BASE_IMAGE: any Debian-like image with Python 3.11+ and its venv module (docker/README.md builds
+# one from Debian's own packages where no image registry is reachable).
+ARG BASE_IMAGE=python:3.11-slim
+FROM ${BASE_IMAGE}
 
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
@@ -8,15 +11,19 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     MPLBACKEND=Agg \
     MPLCONFIGDIR=/tmp/matplotlib \
-    DECI_CONFIG=/srv/deci/config/default.toml
+    DECI_CONFIG=/srv/deci/config/default.toml \
+    PATH=/opt/deci/bin:$PATH
 
 WORKDIR /srv/deci
 
-# The project from the repository (its dependencies from pyproject.toml, psycopg for PostgreSQL included).
+# The project from the repository (its dependencies from pyproject.toml, psycopg for PostgreSQL
+# included) in its own virtual environment, /opt/deci (first on PATH): the same on python:3.11-slim
+# and on Debian's python3, whose system site is not pip's to change (PEP 668).
 COPY pyproject.toml README.md ./
 COPY ingest ./ingest
 COPY service ./service
-RUN pip install . && rm -rf build *.egg-info
+RUN python3 -m venv /opt/deci \
+    && pip install . && rm -rf build *.egg-info
 
 # Settings and area files; the store's folder (SQLite file or Parquet dataset, store.data_dir = "var")
 # and the reports are volumes. docker/compose.yaml puts the SQL tables in PostgreSQL.

@@ -17,6 +17,9 @@
 #   DECI_REPORT_AREAS  areas to report each month (default: messina)
 #   POSTGRES_PASSWORD  password of the `deci` database user (default: deci)
 #   DECI_PORT          host port of the API on 127.0.0.1 (default: 8000)
+#   DECI_IMAGE, DECI_BASE_IMAGE, DECI_POSTGRES_IMAGE, DECI_NGINX_IMAGE
+#                      the images (defaults: deci:latest built on python:3.11-slim, postgres:16,
+#                      nginx:1.27-alpine); docker/README.md builds local ones from Debian packages
 # Any other setting: DECI_<SECTION>__<KEY> lines in docker/deci.env (optional file), read by
 # every DECI service.
 
@@ -26,7 +29,9 @@ x-deci: &deci
   build:
     context: ..
     dockerfile: docker/Dockerfile
-  image: deci:latest
+    args:
+      BASE_IMAGE: ${DECI_BASE_IMAGE:-python:3.11-slim}
+  image: ${DECI_IMAGE:-deci:latest}
   restart: unless-stopped
   env_file:
     - path: deci.env
@@ -43,7 +48,7 @@ x-deci: &deci
 
 services:
   postgres:
-    image: postgres:16
+    image: ${DECI_POSTGRES_IMAGE:-postgres:16}
     restart: unless-stopped
     environment:
       POSTGRES_DB: deci
@@ -71,6 +76,7 @@ services:
     <<: *deci
     command: ["deci", "serve", "--host", "0.0.0.0", "--port", "8000"]
     deploy:
+      mode: replicated  # the default; podman-compose reads replicas only when it is written out
       replicas: 2
     expose:
       - "8000"
@@ -87,7 +93,7 @@ services:
   proxy:
     # One port for every replica of `api`: nginx re-resolves the service name through Docker's
     # DNS (one address per replica) and spreads the requests over them (docker/nginx.conf).
-    image: nginx:1.27-alpine
+    image: ${DECI_NGINX_IMAGE:-nginx:1.27-alpine}
     restart: unless-stopped
     volumes:
       - ./nginx.conf:/etc/nginx/conf.d/default.conf:ro

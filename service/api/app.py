@@ -7,8 +7,9 @@ Layout of the URL space:
 * ``/docs``, ``/redoc``, ``/openapi.json``: the OpenAPI description;
 * ``/``: the dashboard's static page, when ``service/dashboard/static/index.html`` exists.
 
-Middleware, outermost first: CORS (``api.cors_origins``), request metrics,
-then :class:`~service.api.auth.GuardMiddleware` (API keys or loopback-only,
+Middleware, outermost first: CORS (``api.cors_origins``), the replica's name
+(``X-DECI-Replica``), request metrics, then
+:class:`~service.api.auth.GuardMiddleware` (API keys or loopback-only,
 request body limit). Errors of every kind leave in the one JSON shape of
 :mod:`service.api.errors`.
 """
@@ -16,6 +17,7 @@ request body limit). Errors of every kind leave in the one JSON shape of
 from __future__ import annotations
 
 import logging
+import socket
 import time
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -91,6 +93,30 @@ class MetricsMiddleware:
                 metrics.HTTP_REQUESTS.labels(method=scope["method"], route=template, status=str(status)).inc()
             else:
                 metrics.http_observed(scope["method"], template, status, elapsed)
+
+
+class ReplicaMiddleware:
+    """Names the answering process on every HTTP response: ``X-DECI-Replica: <host name>``.
+
+    Behind a proxy over several replicas (docker/compose.yaml) it tells which one answered;
+    in a container the host name is the container's.
+    """
+
+    def __init__(self, app: ASGIApp, replica: str | None = None) -> None:
+        self.app = app
+        self.header = (b"x-deci-replica", (replica or socket.gethostname()).encode("latin-1", "replace"))
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def send_named(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message = {**message, "headers": [*message.get("headers", ()), self.header]}
+            await send(message)
+
+        await self.app(scope, receive, send_named)
 
 
 def create_app(
@@ -171,6 +197,7 @@ def create_app(
         GuardMiddleware, api_keys=settings.api.api_keys, max_request_bytes=settings.api.max_request_bytes
     )
     app.add_middleware(MetricsMiddleware)
+    app.add_middleware(ReplicaMiddleware)
     if settings.api.cors_origins:
         app.add_middleware(
             CORSMiddleware,

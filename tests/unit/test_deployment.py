@@ -238,7 +238,12 @@ def test_dockerfile_slim_python_non_root_with_healthcheck():
     steps = dockerfile_instructions()
     kinds = [k for k, _ in steps]
     base = [arg for k, arg in steps if k == "FROM"]
-    assert len(base) == 1 and re.fullmatch(r"python:3\.(1[1-9])-slim(-\w+)?", base[0]), base
+    assert len(base) == 1, base
+    # FROM ${BASE_IMAGE}: the default of its ARG is the official slim image (a local base may replace it)
+    args = dict(arg.partition("=")[::2] for k, arg in steps[: kinds.index("FROM")] if k == "ARG")
+    named = re.fullmatch(r"\$\{?(\w+)\}?", base[0])
+    image = args.get(named.group(1), "") if named else base[0]
+    assert re.fullmatch(r"python:3\.(1[1-9])-slim(-\w+)?", image), (base, args)
     users = [arg for k, arg in steps if k == "USER"]
     assert users and users[-1] not in ("root", "0") and not users[-1].startswith(("root:", "0:"))
     assert kinds.index("USER") > max(i for i, k in enumerate(kinds) if k == "RUN")  # runs as it
