@@ -37,7 +37,8 @@ BUILD_SCRIPT = ROOT / "docker" / "local" / "build-images.sh"
 CONTAINERS_CONF = Path(__file__).with_name("containers.conf")
 PROJECT = "decideploytest"
 AREA = "messina"  # the simulator's area (the first configured one)
-SIM_SPEED = 10  # the simulated feed at 10x: a minute closes every 6 s
+# The simulated feed in real time (a minute closes every 60 s): a live worker rejects reports
+# stamped after the wall clock (future_time), so a faster feed would outrun it.
 IMAGES = {
     "DECI_IMAGE": "localhost/deci:latest",
     "DECI_BASE_IMAGE": "localhost/deci-base:bookworm",
@@ -76,7 +77,7 @@ class Stack:
             **IMAGES,
             "DECI_PORT": str(port),
             "DECI_API_KEYS": hashlib.sha256(token.encode()).hexdigest(),
-            "DECI_INGEST_ARGS": f"--source sim --speed {SIM_SPEED}",
+            "DECI_INGEST_ARGS": "--source sim",
             "POSTGRES_PASSWORD": secrets.token_hex(12),
         }
         self.base = f"http://127.0.0.1:{port}"
@@ -143,7 +144,7 @@ class Stack:
         raise AssertionError(f"/readyz through the proxy not 200 within {timeout_s:g} s: {last}\n"
                              f"{self.logs('api')}\n{self.logs('worker')}\n{self.logs('proxy')}")
 
-    def wait_minutes(self, more_than: int, timeout_s: float = 120) -> list[int]:
+    def wait_minutes(self, more_than: int, timeout_s: float = 200) -> list[int]:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             stored = self.stored_minutes()
@@ -212,7 +213,7 @@ def test_both_api_replicas_answer_through_the_one_port(stack):
 
 
 def test_the_worker_writes_minutes_that_live_serves(stack):
-    stored = stack.wait_minutes(2)
+    stored = stack.wait_minutes(0)
     r = stack.get(f"/api/v1/areas/{AREA}/live")
     assert r.status_code == 200, r.text
     live = r.json()
@@ -228,18 +229,19 @@ def test_sse_passes_through_the_proxy_unbuffered(stack):
     ids: list[int] = []
     arrived: list[float] = []
     started = time.monotonic()
-    with httpx.stream("GET", f"{stack.base}/api/v1/areas/{AREA}/stream", timeout=30.0,
+    with httpx.stream("GET", f"{stack.base}/api/v1/areas/{AREA}/stream", timeout=100.0,
                       headers={"Authorization": f"Bearer {stack.token}", "Accept": "text/event-stream"}) as r:
         assert r.status_code == 200 and r.headers["content-type"].startswith("text/event-stream")
         for line in r.iter_lines():
             if line.startswith("id: "):
                 ids.append(int(datetime.fromisoformat(line[4:]).timestamp()))
                 arrived.append(time.monotonic() - started)
-                if len(ids) == 3:
+                if len(ids) == 2:
                     break
-    # an endless stream: buffered, nothing would arrive; unbuffered, each minute as it closes
-    assert ids == sorted(set(ids)) and len(ids) == 3
-    assert arrived[-1] < 60
+    # an endless stream: buffered, nothing would arrive; unbuffered, the newest stored minute at
+    # once and the next one as it closes (one a minute)
+    assert ids == sorted(set(ids)) and len(ids) == 2
+    assert arrived[0] < 10 and arrived[1] < 90
     stored = set(stack.stored_minutes())
     assert set(ids) <= stored
 
@@ -272,18 +274,31 @@ def test_the_image_runs_as_its_unprivileged_user(stack):
 
 
 def test_the_healthchecks_report_healthy(stack):
-    image = json.loads(stack.podman("image", "inspect", IMAGES["DECI_IMAGE"]).stdout)[0]
-    check = (image.get("Config") or {}).get("Healthcheck") or image.get("HealthCheck") or {}
-    assert "http://127.0.0.1:8000/healthz" in " ".join(check.get("Test", [])), check  # the Dockerfile's HEALTHCHECK
+    # podman here runs no healthcheck timers (they need systemd): each check is run once, by hand
     for service in ("postgres", "api", "proxy"):
         for name in stack.names(service):
             assert stack.healthcheck(name) == "healthy", (name, stack.inspect(name)["State"])
+    # the image's own HEALTHCHECK (docker/Dockerfile), on the image run alone (SQLite, no port published)
+    image = json.loads(stack.podman("image", "inspect", IMAGES["DECI_IMAGE"]).stdout)[0]
+    check = image.get("Healthcheck") or image.get("HealthCheck") or (image.get("Config") or {}).get("Healthcheck") or {}
+    assert "http://127.0.0.1:8000/healthz" in " ".join(check.get("Test", [])), check
+    alone = f"{PROJECT}-alone"
+    stack.podman("run", "-d", "--name", alone, IMAGES["DECI_IMAGE"])
+    try:
+        deadline = time.monotonic() + 90
+        state = stack.healthcheck(alone)
+        while state != "healthy" and time.monotonic() < deadline:
+            time.sleep(3)
+            state = stack.healthcheck(alone)
+        assert state == "healthy", stack.podman("logs", alone, check=False).stderr[-2000:]
+    finally:
+        stack.podman("rm", "-f", "-t", "5", alone, check=False)
 
 
 def test_killing_the_worker_loses_no_minute(stack):
     name = stack.names("worker")[0]
     before = stack.inspect(name)
-    stored = stack.wait_minutes(3)
+    stored = stack.wait_minutes(1)
     os.kill(before["State"]["Pid"], 9)  # a crash, not a stop: the restart policy applies
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
@@ -294,14 +309,14 @@ def test_killing_the_worker_loses_no_minute(stack):
     else:
         raise AssertionError(f"worker not restarted: {stack.inspect(name)['State']}")
     assert now["RestartCount"] > before["RestartCount"]
-    after = stack.wait_minutes(len(stack.stored_minutes()) + 3)  # it writes again after its restart
+    after = stack.wait_minutes(len(stack.stored_minutes()) + 1)  # it writes again after its restart
     assert set(stored) <= set(after)
     assert contiguous(after) == []  # every minute from the first to the newest, none lost at the kill
 
 
 def test_down_then_up_keeps_every_minute(stack):
     kept = stack.stored_minutes()
-    assert len(kept) >= 5
+    assert len(kept) >= 4
     stack.compose_run("down", timeout=300)  # containers and network go, the volumes stay
     assert stack.containers("postgres", all_states=True) == []
     stack.compose_run("up", "-d")

@@ -268,3 +268,32 @@ def test_dockerfile_installs_the_package_from_the_repository():
     ignore = (DOCKER / "Dockerfile.dockerignore").read_text(encoding="utf-8").splitlines()
     kept = {ln[1:].strip().rstrip("/") for ln in ignore if ln.startswith("!")}
     assert set(sources) <= kept, set(sources) - kept
+
+
+# --------------------------------------------------------------------------- replica header
+
+
+def test_every_http_response_names_its_replica():
+    # behind the proxy the replicas are told apart by this header (tests/deploy checks it through nginx)
+    import asyncio
+    import socket
+
+    from service.api.app import ReplicaMiddleware
+
+    sent: list[dict[str, Any]] = []
+
+    async def app(scope, receive, send):
+        await send({"type": "http.response.start", "status": 204, "headers": [(b"content-type", b"text/plain")]})
+        await send({"type": "http.response.body", "body": b""})
+
+    async def receive():
+        return {"type": "http.request"}
+
+    async def send(message):
+        sent.append(message)
+
+    asyncio.run(ReplicaMiddleware(app)({"type": "http"}, receive, send))
+    asyncio.run(ReplicaMiddleware(app, replica="api-2")({"type": "http"}, receive, send))
+    first, named = dict(sent[0]["headers"]), dict(sent[2]["headers"])
+    assert first == {b"content-type": b"text/plain", b"x-deci-replica": socket.gethostname().encode()}
+    assert named[b"x-deci-replica"] == b"api-2" and sent[1] == {"type": "http.response.body", "body": b""}
