@@ -292,7 +292,7 @@ def test_the_healthchecks_report_healthy(stack):
             state = stack.healthcheck(alone)
         assert state == "healthy", stack.podman("logs", alone, check=False).stderr[-2000:]
     finally:
-        stack.podman("rm", "-f", "-t", "5", alone, check=False)
+        stack.podman("rm", "-f", "-v", "-t", "5", alone, check=False)  # -v: its anonymous volumes too
 
 
 def test_killing_the_worker_loses_no_minute(stack):
