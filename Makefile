@@ -47,7 +47,7 @@ deploy-test: setup
 	@test -x $(BIN)/podman-compose || $(BIN)/pip install --quiet podman-compose \
 	  || echo "podman-compose could not be installed: the deployment test will be skipped"
 	@if command -v podman >/dev/null 2>&1; then \
-	  CONTAINERS_CONF=$${CONTAINERS_CONF:-tests/deploy/containers.conf} sh docker/local/build-images.sh var/deploy; fi
+	  CONTAINERS_CONF=$${CONTAINERS_CONF:-$(CURDIR)/tests/deploy/containers.conf} sh docker/local/build-images.sh $(CURDIR)/var/deploy; fi
 	$(BIN)/python -m pytest tests/deploy --run-slow -p no:cacheprovider
 
 bench: setup
