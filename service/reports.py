@@ -62,6 +62,7 @@ import numpy as np
 import pandas as pd
 
 from ingest.errors import InputError, NotFound
+from service.risk.explain import share_in_words
 
 LN_LABEL = "ln DECI (natural log; DECI = 0 shown as 0)"
 """Axis label of every log-scale quantity in the report."""
@@ -660,19 +661,8 @@ def _utc_of(value: Any) -> datetime:
     return out
 
 
-def _share_words(share: float) -> str:
-    """``62 %``; ``over 99 %`` just under 1; ``100 %`` only when exact; ``under 1 %`` above 0."""
-    if share >= 1.0:
-        return "100 %"
-    if share > 0.99:
-        return "over 99 %"
-    if share < 0.01:
-        return "under 1 %"
-    return f"{math.floor(share * 100)} %"
-
-
 def _ship_words(t: Mapping[str, Any]) -> str:
-    parts = [_share_words(float(t.get("share") or 0.0))]
+    parts = [share_in_words(float(t.get("share") or 0.0))]
     sog = _f(t.get("sog_knots"))
     if sog is not None:
         parts.append(f"{sog:.1f} kn")
@@ -716,7 +706,7 @@ def contributors_in_words(top: Iterable[Mapping[str, Any]]) -> str:
         who = f"the top {n} ships carry" if n > 1 else "the top ship carries"
     listed = [_ship_words(t) for t in chosen]
     names = listed[0] if n == 1 else ", ".join(listed[:-1]) + " and " + listed[-1]
-    text = f"{who} {_share_words(min(carried, 1.0))} of the peak minute's DECI: {names}."
+    text = f"{who} {share_in_words(min(carried, 1.0))} of the peak minute's DECI: {names}."
     return text[0].upper() + text[1:]
 
 

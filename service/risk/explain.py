@@ -198,7 +198,7 @@ class Explanation:
             carried += float(self.share[i])
             if carried >= SENTENCE_SHARE:
                 break
-        pct = _percent(carried)
+        pct = share_in_words(carried)
         lat = float(np.mean(self.lat[chosen]))
         lon = float(np.mean(self.lon[chosen]))
         where = f"near {abs(lat):.2f} {'N' if lat >= 0 else 'S'} {abs(lon):.2f} {'E' if lon >= 0 else 'W'}"
@@ -215,7 +215,7 @@ class Explanation:
         return text[0].upper() + text[1:]
 
 
-def _percent(share: float) -> str:
+def share_in_words(share: float) -> str:
     """``93 %``; ``over 99 %`` just under 1; ``100 %`` only when exact; ``under 1 %`` above 0."""
     if share >= 1.0:
         return "100 %"
