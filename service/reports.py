@@ -213,6 +213,8 @@ class ReportData:
     hour_points: pd.DataFrame
     minutes: pd.DataFrame
     distinct_mmsi: int | None = None
+    position_noise_m: float = 0.0
+    """The position noise σ (metres) the area's minutes were computed with (0 = the thesis's index)."""
     ingest: dict[str, Any] | None = None
     alerts: list[dict[str, Any]] = field(default_factory=list)
     source: str = "store"
@@ -279,6 +281,7 @@ def data_from_rows(
     timezone: str,
     period: Period,
     coord_mode: str = "degrees",
+    position_noise_m: float = 0.0,
     ships: pd.DataFrame | None = None,
     ingest_stats: pd.DataFrame | None = None,
     alerts: Iterable[Mapping[str, Any]] = (),
@@ -313,6 +316,7 @@ def data_from_rows(
         area=area,
         timezone=timezone,
         coord_mode=coord_mode,
+        position_noise_m=position_noise_m,
         period=period,
         monthly=monthly,
         hourly=hourly,
@@ -465,6 +469,7 @@ def data_from_store(settings: Any, area: str, period: Period, *,
         timezone=a.timezone,
         period=period,
         coord_mode=settings.coord_mode_of(a),
+        position_noise_m=settings.position_noise_m_of(a),
         ships=ships if len(ships) else None,
         ingest_stats=stats,
         alerts=alerts,
@@ -515,6 +520,7 @@ def data_from_aggregates(settings: Any, area: str, period: Period) -> ReportData
         area=area,
         timezone=a.timezone,
         coord_mode=settings.coord_mode_of(a),
+        position_noise_m=settings.position_noise_m_of(a),
         period=period,
         monthly=_typed(pd.DataFrame(monthly, columns=["month", "max", "min", "mean", "minutes"]), {"minutes": "int64"}),
         hourly=_typed(pd.DataFrame(hourly, columns=["month", "hour", "mean", "minutes"]),
@@ -623,6 +629,7 @@ def data_from_api(client: Any, area: str, period: Period, *, settings: Any = Non
         area=area,
         timezone=tz,
         coord_mode=meta.get("coord_mode", "degrees"),
+        position_noise_m=float(meta.get("position_noise_m") or 0.0),
         period=period,
         monthly=_typed(monthly, {"minutes": "int64"}),
         hourly=_typed(hourly, {"hour": "int64", "minutes": "int64"}),
@@ -827,6 +834,7 @@ def summarise(data: ReportData) -> dict[str, Any]:
         "months": data.period.months,
         "timezone": data.timezone,
         "coord_mode": data.coord_mode,
+        "position_noise_m": data.position_noise_m,
         "scale": "ln DECI: natural log of the per-minute DECI; a minute with DECI = 0 counts as 0",
         "partial": total["minutes"] < period_minutes,
         "days_in_period": len(all_dates),
@@ -1260,7 +1268,8 @@ def render_html(summary: Mapping[str, Any], svgs: Mapping[str, str], png_paths: 
 {INTRO_HTML}
 {partial_banner(summary)}
 <p>Minutes {e(summary['first_minute'])} to {e(summary['last_minute'])} (UTC);
-months, days and hours in {e(summary['timezone'])}; coordinates: {e(summary['coord_mode'])}.
+months, days and hours in {e(summary['timezone'])}; coordinates: {e(summary['coord_mode'])};
+position noise σ: {summary.get('position_noise_m', 0.0):g} m{' (the thesis&#8217;s index)' if not summary.get('position_noise_m') else ''}.
 {tot['minutes']} of {tot['minutes_in_period']} minutes covered ({100 * tot['coverage']:.1f} %).</p>
 <p class="note">ln DECI is the natural logarithm of the per-minute DECI; a minute with DECI = 0 counts as 0.
 Means are means of ln DECI over the stored minutes (minutes with no ship have no row).

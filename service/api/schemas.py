@@ -32,6 +32,9 @@ class AreaOut(_Model):
     name: str = Field(description="area name, as in the config")
     timezone: str = Field(description="IANA time zone used for monthly / hourly / daily binning")
     coord_mode: Literal["degrees", "local"] = Field(description="coordinate mode of the area's engine input")
+    position_noise_m: float = Field(
+        description="position noise σ (metres) added to every neighbourhood's covariance; 0 = the thesis's "
+        "index (engine.position_noise_m, or the area's own)")
     geometry: dict[str, Any] = Field(description="GeoJSON geometry of the area (Polygon or MultiPolygon), lon/lat")
     first_minute: Time | None = Field(description="first stored minute (null when none)")
     last_minute: Time | None = Field(description="last stored minute (null when none)")

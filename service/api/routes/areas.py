@@ -31,6 +31,7 @@ async def list_areas(ctx: Ctx) -> JSONBytes:
                     name=a.name,
                     timezone=a.timezone,
                     coord_mode=ctx.settings.coord_mode_of(a),
+                    position_noise_m=ctx.settings.position_noise_m_of(a),
                     geometry=ctx.geometries[a.name],
                     first_minute=iso(lo),
                     last_minute=iso(hi),
