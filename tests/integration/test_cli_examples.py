@@ -33,6 +33,7 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from zoneinfo import ZoneInfo
 
+import numpy as np
 import pytest
 
 from service.cli import build_parser
@@ -127,6 +128,27 @@ def _report_written(folder: Path, done: subprocess.CompletedProcess[str]) -> Non
     assert (folder / "reports" / "messina" / label / "report.html").is_file()
 
 
+def write_scans(folder: Path) -> None:
+    """model.ply and scan.ply: a sampled sphere of radius 20 (mm) and the same sphere 0.3 larger."""
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(4000, 3))
+    v /= np.linalg.norm(v, axis=1, keepdims=True)
+    for name, radius in (("model.ply", 20.0), ("scan.ply", 20.3)):
+        pts = v * radius
+        header = ("ply\nformat ascii 1.0\n"
+                  f"element vertex {len(pts)}\nproperty float x\nproperty float y\nproperty float z\nend_header\n")
+        (folder / name).write_text(header + "".join(f"{x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in pts),
+                                   encoding="ascii")
+
+
+def _deda_written(folder: Path, done: subprocess.CompletedProcess[str]) -> None:
+    rows = [json.loads(line) for line in done.stdout.splitlines()]
+    assert [r["radius"] for r in rows] == [1.5, 2, 2.5, 3, 3.5]
+    assert all(r["n_model"] == r["n_test"] == 4000 and r["Q"] != 0 for r in rows)
+    assert all((folder / f"q_r{r}.ply").is_file() and (folder / f"q_r{r}.png").is_file()
+               for r in ("1.5", "2", "2.5", "3", "3.5"))
+
+
 EXAMPLES: dict[str, Example] = {
     # README
     "deci point-cloud config/examples/cloud_100.csv --radius 10,20,30,40,50,60,70,inf": Example(check=_point_cloud),
@@ -140,6 +162,8 @@ EXAMPLES: dict[str, Example] = {
     "deci backfill 'exports/AIS_2018_*.csv.gz' --workers 2": Example(prepare=["exports"], check=_backfilled),
     "deci backfill 'exports/AIS_2018_*.csv.gz' --scheduler tcp://10.0.0.5:8786 --connect-timeout 30": Example(
         prepare=["exports", "scheduler:8786"], check=_backfilled),
+    "deci deda model.ply scan.ply --radius 1.5,2,2.5,3,3.5 --per-point q.ply --png q.png": Example(
+        prepare=["scans"], check=_deda_written),
     # deci simulate --help
     "deci simulate --minutes 60 --speed 0 --out var/messina-hour.nmea": Example(
         check=_nmea_file("var/messina-hour.nmea", 60)),
@@ -254,6 +278,8 @@ def prepare(step: str, folder: Path, ports: dict[str, int], background: Backgrou
         write_export(folder)
     elif step == "previous month":
         write_previous_month(folder)
+    elif step == "scans":
+        write_scans(folder)
     elif step.startswith("feed:"):
         port = ports[step.split(":")[1]]
         log = folder / "feed.log"
