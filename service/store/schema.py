@@ -67,8 +67,9 @@ which means "not counted"; nothing else changes; see ``MIGRATIONS``).
 class Migration:
     """What upgrading a store of one version in place does: tables it creates, columns it adds.
 
-    ``columns`` are ``(table, column, SQL type and default)``, run as
-    ``ALTER TABLE table ADD COLUMN column type`` (the same text on SQLite and PostgreSQL).
+    ``columns`` are ``(table, column, statement)``: the statement is the whole constant
+    ``ALTER TABLE table ADD COLUMN column type`` (the same text on SQLite and PostgreSQL),
+    run when the column is missing; no SQL is assembled from parts.
     """
 
     tables: tuple[str, ...] = ()
@@ -79,9 +80,10 @@ MIGRATIONS: dict[int, Migration] = {
     3: Migration(
         tables=("alerts", "alert_events", "webhook_outbox"),
         columns=(
-            ("minutes", "n_no_length", "INTEGER NOT NULL DEFAULT 0"),
-            ("minutes", "n_no_interval", "INTEGER NOT NULL DEFAULT 0"),
-            ("ingest_stats", "warnings_json", "TEXT NOT NULL DEFAULT '{}'"),
+            ("minutes", "n_no_length", "ALTER TABLE minutes ADD COLUMN n_no_length INTEGER NOT NULL DEFAULT 0"),
+            ("minutes", "n_no_interval", "ALTER TABLE minutes ADD COLUMN n_no_interval INTEGER NOT NULL DEFAULT 0"),
+            ("ingest_stats", "warnings_json",
+             "ALTER TABLE ingest_stats ADD COLUMN warnings_json TEXT NOT NULL DEFAULT '{}'"),
         ),
     ),
 }

@@ -173,10 +173,10 @@ class SqlStore:
         tables = [t for t in schema.metadata.sorted_tables if t.name in step.tables]
         schema.metadata.create_all(conn, tables=tables)
         insp = inspect(conn)
-        for table, column, ddl in step.columns:
+        for table, column, statement in step.columns:
             if column in {c["name"] for c in insp.get_columns(table)}:
                 continue
-            conn.exec_driver_sql(f"ALTER TABLE {table} ADD COLUMN {column} {ddl}")
+            conn.exec_driver_sql(statement)
         conn.execute(
             schema.meta.update()
             .where(schema.meta.c.key == "schema_version")
