@@ -579,12 +579,14 @@ def test_headline_says_the_level_percentile_and_trend_of_the_minute_shown(served
         assert h["level"] == want["level"] == h["word"]
         levels.add(h["level"])
         hours = f"{want['hour']:02d}:00–{(want['hour'] + 1) % 24:02d}:00"
+        days = api(base, "/api/v1/config")["context"][AREA]["baseline_days"]
+        window = f"in the last {days} days"
         if want["level"] == "unknown":
             assert h["percentile"] == (f"Not enough history to compare yet: {want['baseline_minutes']} stored {hours} "
-                                       "minutes on earlier days.")
+                                       f"minutes {window}.")
         else:
             assert got["percentile"] == pytest.approx(want["percentile"])
-            assert h["percentile"] == f"Higher than {js_round(want['percentile'])} % of {hours} minutes on earlier days."
+            assert h["percentile"] == f"Higher than {js_round(want['percentile'])} % of {hours} minutes {window}."
         assert got["trend_15m"] == pytest.approx(want["trend_15m"])
         assert h["trend"] == trend_words(want["trend_15m"]) + " in 15 min"
         snap = api(base, f"/api/v1/areas/{AREA}/minutes/{h['minute']}")
