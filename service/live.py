@@ -397,8 +397,11 @@ class LiveWorker:
         self.pipeline.store.write(minutes, ships, stats)
         self._meter.stored(minutes, stats)  # /metrics: what is stored, each row's counts once
         self._meter.forget_before(batches[-1].end_ms - HOUR_MS, keep=lambda m: m in self._per_minute)
-        # a StoreError here retries the whole batch: the monitor skips the minutes it already evaluated
-        self.monitor.observe(minutes, ships, until=batches[-1].end_ms, areas=self._area_names)
+        try:
+            self.monitor.observe(minutes, ships, until=batches[-1].end_ms, areas=self._area_names)
+        except StoreError as exc:  # the minutes are stored: the monitor evaluates them from the store next time
+            log.warning("alerts: evaluating minutes up to %s waits for the store (%s)",
+                        pd.Timestamp(batches[-1].end_ms, unit="ms", tz="UTC").isoformat(), exc.message)
         checkpoint = pd.Timestamp(batches[-1].end_ms - MINUTE_MS, unit="ms", tz="UTC").to_pydatetime()
         for area in self.pipeline.areas:
             self.pipeline.store.set_checkpoint(self.run_id, "live", area.name, checkpoint,

@@ -1269,7 +1269,7 @@ def render_html(summary: Mapping[str, Any], svgs: Mapping[str, str], png_paths: 
 {partial_banner(summary)}
 <p>Minutes {e(summary['first_minute'])} to {e(summary['last_minute'])} (UTC);
 months, days and hours in {e(summary['timezone'])}; coordinates: {e(summary['coord_mode'])};
-position noise σ: {summary.get('position_noise_m', 0.0):g} m{' (the thesis&#8217;s index)' if not summary.get('position_noise_m') else ''}.
+position noise σ: {summary.get('position_noise_m', 0.0):g} m{' (off)' if not summary.get('position_noise_m') else ''}.
 {tot['minutes']} of {tot['minutes_in_period']} minutes covered ({100 * tot['coverage']:.1f} %).</p>
 <p class="note">ln DECI is the natural logarithm of the per-minute DECI; a minute with DECI = 0 counts as 0.
 Means are means of ln DECI over the stored minutes (minutes with no ship have no row).

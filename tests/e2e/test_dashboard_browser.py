@@ -937,6 +937,7 @@ def test_a_configured_tile_url_adds_a_base_map(served, browser, tmp_path):
         tile_thread.join(timeout=5)
 
 
+@pytest.mark.slow  # waits 2 x minute of wall time for the feed to go stale
 def test_stopping_the_feed_greys_the_headline_and_shows_the_stale_banner(served, browser):
     """Last in the module: it stops the stack's live worker."""
     base, _, procs = served

@@ -311,10 +311,12 @@ def test_locked_database_is_degraded_then_down_with_backpressure_and_recovers(tm
         feeder.start()
         wait_until(lambda: worker.status.pending_minutes >= 2, "minutes to pile up")
         # Backpressure: the worker stops taking lines while the queue is full.
-        lines = worker.status.lines
+        lines, pending = worker.status.lines, worker.status.pending_minutes
         time.sleep(0.5)
         assert worker.status.lines == lines and feeder.is_alive()
-        assert worker.status.pending_minutes == 2
+        # it stopped at the bound: the close that crossed it may hold more than one minute (a quiet minute
+        # closes with the next), but nothing is added while the queue is full
+        assert worker.status.pending_minutes == pending >= 2
         wait_until(lambda: status.board().snapshot()[COMPONENT].state == "down", "the store to be down")
         state = status.board().snapshot()[COMPONENT]
         assert state.details["kind"] == "locked" and state.details["backpressure"] is True

@@ -168,6 +168,7 @@ def test_no_feed_resume_time_gets_a_5xx(client, after):
         check(client.get(f"{BASE}/stream", params={"after": after}), {"after"})
 
 
+@pytest.mark.slow  # a real server and a WebSocket per example
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(after=TIMES)
 def test_no_websocket_resume_time_is_refused_without_its_code(server, after):
