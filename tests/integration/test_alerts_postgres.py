@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import json
 
-import pandas as pd
 import pytest
 import sqlalchemy as sa
 
 from service.risk.alerts import AlertEngine, AlertMinute, AlertRule
-from service.risk.monitor import RiskMonitor
 from service.risk.webhooks import Webhook, outbox_messages
 from service.store import open_store
 from tests.pgserver import new_store_url, postgres_url  # noqa: F401
@@ -22,10 +20,9 @@ from tests.unit.test_risk_monitor import (
     T0,
     episodes_of,
     events_of,
-    hand_made,
     make_settings,
     minutes_df,
-    ships_df,
+    run_hand_made,
 )
 
 HOOKS = [Webhook("http://127.0.0.1:9/a", "whsec_" + "A" * 43), Webhook("http://127.0.0.1:9/b", "whsec_" + "B" * 43)]
@@ -104,19 +101,7 @@ def test_the_sql_outbox_keeps_order_attempts_and_states(tmp_path, new_store_url)
 @pytest.mark.parametrize("style", ["batch", "live"])
 def test_the_monitor_gives_the_hand_made_episodes_on_both_backends(tmp_path, new_store_url, style):  # noqa: F811
     settings = make_settings(tmp_path, [RULE_HOT], database_url=new_store_url(tmp_path))
-    offsets, values, ships = hand_made()
-    frame = minutes_df("messina", [T0 + m * MIN for m in offsets], values, ships)
     with open_store(settings) as store:
-        monitor = RiskMonitor(settings, store, deliver=False).start()
-        if style == "batch":
-            store.write(frame, ships_df(frame))
-            monitor.observe(frame, ships_df(frame), until=T0 + 60 * MIN)
-        else:
-            for m in range(61):
-                rows = frame.loc[frame["minute"] == pd.Timestamp(T0 + m * MIN, unit="ms", tz="UTC")]
-                store.write(rows, ships_df(rows))
-                monitor.observe(rows, ships_df(rows), until=T0 + (m + 1) * MIN)
-                if m == 20:  # a restart in the middle
-                    monitor = RiskMonitor(settings, store, deliver=False).start()
+        run_hand_made(settings, store, style, restart_at=20)  # live: a restart in the middle
         assert episodes_of(store) == EXPECTED_EPISODES
         assert events_of(store) == EXPECTED_EVENTS

@@ -163,21 +163,30 @@ EXPECTED_EVENTS = [("messina", k, m) for k, m in
                     ("opened", 42), ("closed", 46)]]
 
 
+def run_hand_made(settings, store, style: str, *, restart_at: int | None = None) -> RiskMonitor:
+    """Write the hand-made sequence and observe it: in one batch, or minute by minute (``live``),
+    with a new monitor over the same store after minute ``restart_at`` when given."""
+    offsets, values, ships = hand_made()
+    frame = minutes_df("messina", [T0 + m * MIN for m in offsets], values, ships)
+    monitor = RiskMonitor(settings, store, deliver=False).start()
+    if style == "batch":
+        store.write(frame, ships_df(frame))
+        monitor.observe(frame, ships_df(frame), until=T0 + 60 * MIN)
+        return monitor
+    for m in range(61):
+        rows = frame.loc[frame["minute"] == pd.Timestamp(T0 + m * MIN, unit="ms", tz="UTC")]
+        store.write(rows, ships_df(rows))
+        monitor.observe(rows, ships_df(rows), until=T0 + (m + 1) * MIN)
+        if m == restart_at:
+            monitor = RiskMonitor(settings, store, deliver=False).start()
+    return monitor
+
+
 @pytest.mark.parametrize("style", ["batch", "live"])
 def test_hand_made_sequence_gives_the_episodes_worked_out_by_hand(tmp_path, style):
     settings = make_settings(tmp_path, [RULE_HOT])
-    offsets, values, ships = hand_made()
-    frame = minutes_df("messina", [T0 + m * MIN for m in offsets], values, ships)
     with open_store(settings) as store:
-        monitor = RiskMonitor(settings, store, deliver=False).start()
-        if style == "batch":
-            store.write(frame, ships_df(frame))
-            monitor.observe(frame, ships_df(frame), until=T0 + 60 * MIN)
-        else:
-            for m in range(61):
-                rows = frame.loc[frame["minute"] == pd.Timestamp(T0 + m * MIN, unit="ms", tz="UTC")]
-                store.write(rows, ships_df(rows))
-                monitor.observe(rows, ships_df(rows), until=T0 + (m + 1) * MIN)
+        monitor = run_hand_made(settings, store, style)
         assert episodes_of(store) == EXPECTED_EPISODES
         assert events_of(store) == EXPECTED_EVENTS
         # the peak's top contributors: the two close ships, 75 % and 25 %, 88 m apart

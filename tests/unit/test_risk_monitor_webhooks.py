@@ -6,7 +6,6 @@ import json
 import time
 
 import pandas as pd
-import pytest
 import sqlalchemy as sa
 import standardwebhooks
 
@@ -25,20 +24,7 @@ from tests.unit.test_risk_monitor import (
     minutes_df,
     ships_df,
 )
-from tests.unit.test_risk_webhooks import Receiver, wait_for
-
-
-@pytest.fixture
-def receivers():
-    made: list[Receiver] = []
-
-    def make(**kw):
-        made.append(Receiver(**kw))
-        return made[-1]
-
-    yield make
-    for r in made:
-        r.close()
+from tests.unit.test_risk_webhooks import receivers, wait_for  # noqa: F401 - receivers is a fixture
 
 
 def feed(store, monitor, minutes: range) -> list[float]:
@@ -60,7 +46,7 @@ def outbox_states(store) -> list[tuple[str, str, int]]:
         return [tuple(r) for r in conn.execute(sa.text("SELECT event_id, state, attempts FROM webhook_outbox ORDER BY seq"))]
 
 
-def test_a_receiver_that_fails_twice_gets_each_change_once_signed_and_in_order(tmp_path, receivers):
+def test_a_receiver_that_fails_twice_gets_each_change_once_signed_and_in_order(tmp_path, receivers):  # noqa: F811 - the fixture imported above
     receiver = receivers(fail=2)
     secret = new_secret()
     settings = make_settings(
@@ -94,7 +80,7 @@ def test_a_receiver_that_fails_twice_gets_each_change_once_signed_and_in_order(t
         assert "HTTP Error 500" in (d["last_error"] or "")
 
 
-def test_a_hanging_receiver_never_slows_observe(tmp_path, receivers):
+def test_a_hanging_receiver_never_slows_observe(tmp_path, receivers):  # noqa: F811 - the fixture imported above
     receiver = receivers(hang=True)
     settings = make_settings(
         tmp_path, [RULE_HOT], webhooks=[{"url": receiver.url, "secret": new_secret()}],
@@ -114,7 +100,7 @@ def test_a_hanging_receiver_never_slows_observe(tmp_path, receivers):
         assert outbox_states(store)[0][0] == alert_rows(store)[1]["events"][0]["event_id"]
 
 
-def test_a_backfill_without_delivery_stores_episodes_and_queues_nothing(tmp_path, receivers):
+def test_a_backfill_without_delivery_stores_episodes_and_queues_nothing(tmp_path, receivers):  # noqa: F811 - the fixture imported above
     receiver = receivers()
     settings = make_settings(tmp_path, [RULE_HOT], webhooks=[{"url": receiver.url, "secret": new_secret()}])
     offsets, values, ships = hand_made()
