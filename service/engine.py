@@ -59,15 +59,26 @@ form gives bit-identical results.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass
+from types import ModuleType
 from typing import NoReturn
 
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
 
-from ingest.errors import InputError
+from ingest.errors import ConfigError, InputError
 from ingest.groups import group_by_key
+
+_compiled: ModuleType | None
+try:  # the compiled kernel is optional: without numba the numpy kernels do all the work
+    from service import engine_numba as _compiled
+except ImportError as exc:  # pragma: no cover - depends on the installation
+    _compiled = None
+    _COMPILED_MISSING = f"{exc}"
+else:
+    _COMPILED_MISSING = ""
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -82,6 +93,56 @@ SMALL_SNAPSHOT_MAX: int = 256
 
 BLOCK_ELEMENTS: int = 1 << 18
 """Pair elements per dense block: small enough to stay in cache."""
+
+KERNELS: tuple[str, ...] = ("auto", "numba", "numpy")
+"""Accepted kernel names: ``numba`` (compiled), ``numpy`` (the reference), ``auto`` (numba when installed)."""
+
+KERNEL_ENV: str = "DECI_ENGINE__KERNEL"
+"""Environment variable giving the process's kernel at import (the ``engine.kernel`` setting's override)."""
+
+
+def _resolve_kernel(name: str) -> str:
+    """``numba`` or ``numpy`` for an accepted kernel name; a clear error otherwise."""
+    if name not in KERNELS:
+        raise ConfigError(f"engine kernel must be one of {', '.join(KERNELS)}; got {name!r}")
+    if name == "auto":
+        return "numpy" if _compiled is None else "numba"
+    if name == "numba" and _compiled is None:
+        raise ConfigError(
+            f"engine kernel 'numba' was asked for but numba cannot be imported ({_COMPILED_MISSING}); "
+            "install it (pip install numba) or use kernel 'numpy' or 'auto'"
+        )
+    return name
+
+
+_default_kernel: str = _resolve_kernel(os.environ.get(KERNEL_ENV, "auto") or "auto")
+
+
+def use_kernel(name: str) -> str:
+    """Set the process's default kernel (``engine.kernel``); returns the one now in use.
+
+    Parameters
+    ----------
+    name : {"auto", "numba", "numpy"}
+        ``auto`` takes the compiled kernel when numba is installed, else numpy.
+
+    Raises
+    ------
+    ConfigError
+        For an unknown name, or ``numba`` when numba cannot be imported.
+    """
+    global _default_kernel
+    _default_kernel = _resolve_kernel(name)
+    return _default_kernel
+
+
+def kernel_in_use() -> str:
+    """The process's default kernel: ``numba`` or ``numpy``."""
+    return _default_kernel
+
+
+def _kernel_for(name: str | None) -> str:
+    return _default_kernel if name is None else _resolve_kernel(name)
 
 
 @dataclass(frozen=True)
@@ -395,7 +456,7 @@ def _moments_sparse(x: FloatArray, y: FloatArray, r: FloatArray, rows: IntArray,
     return k[rows], row_sums(dx), row_sums(dy), row_sums(dx * dx), row_sums(dy * dy), row_sums(dx * dy)
 
 
-def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray) -> Moments:
+def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray, kernel: str = "numpy") -> Moments:
     """Moments of one large snapshot: dense blocks, or KD-tree pairs when radii are small."""
     n = x.shape[0]
     r2 = r * r
@@ -416,11 +477,79 @@ def _moments_large(x: FloatArray, y: FloatArray, r: FloatArray) -> Moments:
     if infinite.size:
         groups.append((infinite, None))
     for rows, pairs_tree in groups:
-        res = _moments_rows(x, y, r2, rows) if pairs_tree is None else _moments_sparse(x, y, r, rows, pairs_tree)
+        if pairs_tree is not None:
+            res = _moments_sparse(x, y, r, rows, pairs_tree)
+        elif kernel == "numba":
+            res = _moments_compiled(x, y, r, r2, np.zeros(1, dtype=np.int64), np.array([n], dtype=np.int64), rows)
+        else:
+            res = _moments_rows(x, y, r2, rows)
         k[rows] = res[0]
         for s, v in zip(sums, res[1:], strict=True):
             s[rows] = v
     return k, sums[0], sums[1], sums[2], sums[3], sums[4]
+
+
+def _moments_compiled(
+    x: FloatArray, y: FloatArray, r: FloatArray, r2: FloatArray, starts: IntArray, sizes: IntArray,
+    rows: IntArray | None = None,
+) -> Moments:
+    """Moments from the compiled kernel (:mod:`service.engine_numba`), of ``rows`` (default: all)."""
+    assert _compiled is not None
+    total = x.shape[0]
+    if rows is None:
+        wanted = np.ones(total, dtype=bool)
+    else:
+        wanted = np.zeros(total, dtype=bool)
+        wanted[rows] = True
+    k = np.zeros(total, dtype=np.int64)
+    sx, sy, sxx, syy, sxy = (np.zeros(total) for _ in range(5))
+    _compiled.dense_moments(x, y, r, r2, starts, sizes, wanted, k, sx, sy, sxx, syy, sxy)
+    if rows is None:
+        return k, sx, sy, sxx, syy, sxy
+    return k[rows], sx[rows], sy[rows], sxx[rows], syy[rows], sxy[rows]
+
+
+def _sorted_moments(xs: FloatArray, ys: FloatArray, rs: FloatArray, starts: IntArray, sizes: IntArray,
+                    kernel: str) -> Moments:
+    """The six moments of every row of snapshots stored one after the other.
+
+    ``xs, ys, rs`` hold the rows sorted by snapshot, snapshot ``s`` being rows
+    ``starts[s]`` to ``starts[s] + sizes[s]``. :func:`compute_deci` (one
+    snapshot) and :func:`compute_deci_batch` (many) both come through here, so
+    each snapshot meets the same arithmetic either way.
+    """
+    total = xs.shape[0]
+    r2s = rs * rs
+    small = sizes <= SMALL_SNAPSHOT_MAX
+    k_out = np.zeros(total, dtype=np.int64)
+    out = [np.zeros(total) for _ in range(5)]
+
+    def put(rows: IntArray | slice, moments: Moments) -> None:
+        k_out[rows] = moments[0]
+        for o, v in zip(out, moments[1:], strict=True):
+            o[rows] = v
+
+    if kernel == "numba" and np.any(small):
+        # One call for every small snapshot; the rows of the large ones are skipped.
+        assert _compiled is not None
+        _compiled.dense_moments(xs, ys, rs, r2s, starts, sizes, np.repeat(small, sizes), k_out, *out)
+    for size in np.unique(sizes):
+        size = int(size)
+        group_starts = starts[sizes == size]
+        if size <= SMALL_SNAPSHOT_MAX:
+            if kernel == "numba":
+                continue
+            per_block = max(1, BLOCK_ELEMENTS // (size * size))
+            for b in range(0, group_starts.shape[0], per_block):
+                idx = group_starts[b : b + per_block, None] + np.arange(size)
+                k, sx, sy, sxx, syy, sxy = _moments_stacked(xs[idx], ys[idx], r2s[idx])
+                put(idx.reshape(-1), (k.reshape(-1), sx.reshape(-1), sy.reshape(-1), sxx.reshape(-1),
+                                      syy.reshape(-1), sxy.reshape(-1)))
+        else:
+            for s in group_starts:
+                sl = slice(int(s), int(s) + size)
+                put(sl, _moments_large(xs[sl], ys[sl], rs[sl], kernel))
+    return k_out, out[0], out[1], out[2], out[3], out[4]
 
 
 def _finish(
@@ -440,7 +569,9 @@ def _mean(values: FloatArray) -> float:
 # --------------------------------------------------------------------------- public API
 
 
-def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike, *, position_noise: npt.ArrayLike = 0.0) -> DeciResult:
+def compute_deci(
+    points: npt.ArrayLike, radii: npt.ArrayLike, *, position_noise: npt.ArrayLike = 0.0, kernel: str | None = None,
+) -> DeciResult:
     """DECI of one 2-D point cloud with per-point search radii.
 
     Parameters
@@ -457,6 +588,10 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike, *, position_noise:
         covariance before the trace (``k = 2``) or the determinant
         (``k >= 3``) is taken (docs/method.md §11). Default 0, the thesis's
         index (bit for bit the result without the keyword). Finite, ``>= 0``.
+    kernel : {"auto", "numba", "numpy"}, optional
+        Which moments kernel to run (module docstring, "Kernels"); default the
+        process's, :func:`kernel_in_use` (``engine.kernel``, or the
+        ``DECI_ENGINE__KERNEL`` environment variable at import).
 
     Returns
     -------
@@ -470,6 +605,8 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike, *, position_noise:
         (a ``ValueError``) for a non-``(n, 2)`` or non-finite ``points``,
         NaN, negative or mis-shaped ``radii``, or a negative, non-finite or
         mis-shaped ``position_noise``.
+    ConfigError
+        For an unknown ``kernel``, or ``numba`` when numba is not installed.
 
     Examples
     --------
@@ -503,24 +640,20 @@ def compute_deci(points: npt.ArrayLike, radii: npt.ArrayLike, *, position_noise:
     n = pts.shape[0]
     r = _check_radii(radii, n)
     noise_var = _check_noise(position_noise, n)
+    chosen = _kernel_for(kernel)
     if n == 0:
         empty = np.zeros(0)
         return DeciResult(None, empty, empty.copy(), np.zeros(0, dtype=np.int64))
     x = pts[:, 0].copy()
     y = pts[:, 1].copy()
-    moments: Moments
-    if n <= SMALL_SNAPSHOT_MAX:
-        k, sx, sy, sxx, syy, sxy = _moments_stacked(x[None, :], y[None, :], (r * r)[None, :])
-        moments = (k[0], sx[0], sy[0], sxx[0], syy[0], sxy[0])
-    else:
-        moments = _moments_large(x, y, r)
+    moments = _sorted_moments(x, y, r, np.zeros(1, dtype=np.int64), np.array([n], dtype=np.int64), chosen)
     h, values = _finish(*moments, r, noise_var)
     return DeciResult(_mean(values), values, h, moments[0])
 
 
 def compute_deci_batch(
     keys: npt.ArrayLike, x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike,
-    *, position_noise: npt.ArrayLike = 0.0,
+    *, position_noise: npt.ArrayLike = 0.0, kernel: str | None = None,
 ) -> BatchResult:
     """DECI of many snapshots at once from columnar input.
 
@@ -540,6 +673,8 @@ def compute_deci_batch(
         Position uncertainty ``σ`` per row (a scalar applies to all), as in
         :func:`compute_deci`; rows of one snapshot usually share one value
         (their area's). Default 0: the thesis's index.
+    kernel : {"auto", "numba", "numpy"}, optional
+        As in :func:`compute_deci`.
 
     Returns
     -------
@@ -569,6 +704,7 @@ def compute_deci_batch(
     )
     r_all = _check_radii(radius, total, name="radius")
     s_all = _check_noise(position_noise, total)
+    chosen = _kernel_for(kernel)
 
     values = np.zeros(total)
     entropy = np.zeros(total)
@@ -580,40 +716,14 @@ def compute_deci_batch(
     xs = pts[order, 0]
     ys = pts[order, 1]
     rs = r_all[order]
-    r2s = rs * rs
     ss = None if s_all is None else s_all[order]
-    v_sorted = np.zeros(total)
-    h_sorted = np.zeros(total)
-    k_sorted = np.zeros(total, dtype=np.int64)
-
-    for size in np.unique(sizes):
-        size = int(size)
-        group_starts = starts[sizes == size]
-        if size <= SMALL_SNAPSHOT_MAX:
-            per_block = max(1, BLOCK_ELEMENTS // (size * size))
-            for b in range(0, group_starts.shape[0], per_block):
-                idx = group_starts[b : b + per_block, None] + np.arange(size)
-                k, sx, sy, sxx, syy, sxy = _moments_stacked(xs[idx], ys[idx], r2s[idx])
-                flat = idx.reshape(-1)
-                rr = rs[flat]
-                h, v = _finish(k.reshape(-1), sx.reshape(-1), sy.reshape(-1), sxx.reshape(-1),
-                               syy.reshape(-1), sxy.reshape(-1), rr, None if ss is None else ss[flat])
-                h_sorted[flat] = h
-                v_sorted[flat] = v
-                k_sorted[flat] = k.reshape(-1)
-        else:
-            for s in group_starts:
-                sl = slice(int(s), int(s) + size)
-                moments = _moments_large(xs[sl], ys[sl], rs[sl])
-                h, v = _finish(*moments, rs[sl], None if ss is None else ss[sl])
-                h_sorted[sl] = h
-                v_sorted[sl] = v
-                k_sorted[sl] = moments[0]
+    moments = _sorted_moments(xs, ys, rs, starts, sizes, chosen)
+    h_sorted, v_sorted = _finish(*moments, rs, ss)
 
     index = np.add.reduceat(v_sorted, starts) / sizes
     values[order] = v_sorted
     entropy[order] = h_sorted
-    neighbours[order] = k_sorted
+    neighbours[order] = moments[0]
     return BatchResult(keys_arr[order[starts]], index, sizes, values, entropy, neighbours)
 
 
