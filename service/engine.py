@@ -325,25 +325,28 @@ def entropy_from_moments(
     ndarray
         ``h`` per Eq. 21-23 with the sample covariance (divisor ``k - 1``).
     """
-    kf = k.astype(np.float64)
     h = np.zeros(k.shape, dtype=np.float64)
-    live = (k >= 2) & (radius > 0)
-    if not np.any(live):
+    # Each input is gathered once, by index: a boolean mask per use cost more than the formula.
+    live = np.flatnonzero((k >= 2) & (radius > 0))
+    if live.shape[0] == 0:
         return h
-    kl = kf[live]
-    mx = sx[live] / kl
-    my = sy[live] / kl
-    cxx = (sxx[live] - sx[live] * mx) / (kl - 1.0)
-    cyy = (syy[live] - sy[live] * my) / (kl - 1.0)
-    cxy = (sxy[live] - sx[live] * my) / (kl - 1.0)
-    two = k[live] == 2
+    kk = k.take(live)
+    kl = kk.astype(np.float64)
+    sx_l, sy_l, sxx_l, syy_l = sx.take(live), sy.take(live), sxx.take(live), syy.take(live)
+    mx = sx_l / kl
+    my = sy_l / kl
+    cxx = (sxx_l - sx_l * mx) / (kl - 1.0)
+    cyy = (syy_l - sy_l * my) / (kl - 1.0)
+    cxy = (sxy.take(live) - sx_l * my) / (kl - 1.0)
+    two = kk == 2
     trace = cxx + cyy
-    det = _resolved_det(kl, sxx[live], syy[live], cxx, cyy, cxy)
-    if noise_var is not None and np.any(noise_var[live] > 0):
-        s = noise_var[live]
-        # tr(Σ + sI) and det(Σ + sI) = det Σ + s tr Σ + s², all terms >= 0 (module docstring).
-        det = det + s * (trace + s)
-        trace = trace + 2.0 * s
+    det = _resolved_det(kl, sxx_l, syy_l, cxx, cyy, cxy)
+    if noise_var is not None:
+        s = noise_var.take(live)
+        if np.any(s > 0):
+            # tr(Σ + sI) and det(Σ + sI) = det Σ + s tr Σ + s², all terms >= 0 (module docstring).
+            det = det + s * (trace + s)
+            trace = trace + 2.0 * s
     arg = np.where(two, trace * trace, det)
     h[live] = 0.5 * np.log1p(ENTROPY_CONSTANT * arg)
     return h
@@ -509,18 +512,44 @@ def _moments_compiled(
     return k[rows], sx[rows], sy[rows], sxx[rows], syy[rows], sxy[rows]
 
 
-def _sorted_moments(xs: FloatArray, ys: FloatArray, rs: FloatArray, starts: IntArray, sizes: IntArray,
-                    kernel: str) -> Moments:
-    """The six moments of every row of snapshots stored one after the other.
+def _sorted_results(
+    xs: FloatArray, ys: FloatArray, rs: FloatArray, ss: FloatArray | None, starts: IntArray, sizes: IntArray,
+    kernel: str,
+) -> tuple[IntArray, FloatArray, FloatArray]:
+    """``k``, ``h`` and ``deci`` of every row of snapshots stored one after the other.
 
-    ``xs, ys, rs`` hold the rows sorted by snapshot, snapshot ``s`` being rows
-    ``starts[s]`` to ``starts[s] + sizes[s]``. :func:`compute_deci` (one
-    snapshot) and :func:`compute_deci_batch` (many) both come through here, so
-    each snapshot meets the same arithmetic either way.
+    ``xs, ys, rs`` (and the noise variances ``ss``, or ``None``) hold the rows
+    sorted by snapshot, snapshot ``s`` being rows ``starts[s]`` to
+    ``starts[s] + sizes[s]``. :func:`compute_deci` (one snapshot) and
+    :func:`compute_deci_batch` (many) both come through here, so each snapshot
+    meets the same arithmetic either way.
     """
+    if kernel != "numba":
+        moments = _sorted_moments(xs, ys, rs, starts, sizes)
+        h, v = _finish(*moments, rs, ss)
+        return moments[0], h, v
+    assert _compiled is not None
+    total = xs.shape[0]
+    k_out = np.zeros(total, dtype=np.int64)
+    h_out = np.zeros(total)
+    v_out = np.zeros(total)
+    small = sizes <= SMALL_SNAPSHOT_MAX
+    if np.any(small):
+        # One call for every small snapshot; the rows of the large ones are skipped.
+        noise = np.zeros(total) if ss is None else ss
+        _compiled.dense_deci(xs, ys, rs, rs * rs, noise, starts, sizes, np.repeat(small, sizes), k_out, h_out, v_out)
+    for start, size in zip(starts[~small].tolist(), sizes[~small].tolist(), strict=True):
+        sl = slice(start, start + size)
+        moments = _moments_large(xs[sl], ys[sl], rs[sl], kernel)
+        h_out[sl], v_out[sl] = _finish(*moments, rs[sl], None if ss is None else ss[sl])
+        k_out[sl] = moments[0]
+    return k_out, h_out, v_out
+
+
+def _sorted_moments(xs: FloatArray, ys: FloatArray, rs: FloatArray, starts: IntArray, sizes: IntArray) -> Moments:
+    """The six moments of every row (as :func:`_sorted_results`) from the numpy kernels."""
     total = xs.shape[0]
     r2s = rs * rs
-    small = sizes <= SMALL_SNAPSHOT_MAX
     k_out = np.zeros(total, dtype=np.int64)
     out = [np.zeros(total) for _ in range(5)]
 
@@ -529,16 +558,10 @@ def _sorted_moments(xs: FloatArray, ys: FloatArray, rs: FloatArray, starts: IntA
         for o, v in zip(out, moments[1:], strict=True):
             o[rows] = v
 
-    if kernel == "numba" and np.any(small):
-        # One call for every small snapshot; the rows of the large ones are skipped.
-        assert _compiled is not None
-        _compiled.dense_moments(xs, ys, rs, r2s, starts, sizes, np.repeat(small, sizes), k_out, *out)
     for size in np.unique(sizes):
         size = int(size)
         group_starts = starts[sizes == size]
         if size <= SMALL_SNAPSHOT_MAX:
-            if kernel == "numba":
-                continue
             per_block = max(1, BLOCK_ELEMENTS // (size * size))
             for b in range(0, group_starts.shape[0], per_block):
                 idx = group_starts[b : b + per_block, None] + np.arange(size)
@@ -548,7 +571,7 @@ def _sorted_moments(xs: FloatArray, ys: FloatArray, rs: FloatArray, starts: IntA
         else:
             for s in group_starts:
                 sl = slice(int(s), int(s) + size)
-                put(sl, _moments_large(xs[sl], ys[sl], rs[sl], kernel))
+                put(sl, _moments_large(xs[sl], ys[sl], rs[sl]))
     return k_out, out[0], out[1], out[2], out[3], out[4]
 
 
@@ -646,9 +669,9 @@ def compute_deci(
         return DeciResult(None, empty, empty.copy(), np.zeros(0, dtype=np.int64))
     x = pts[:, 0].copy()
     y = pts[:, 1].copy()
-    moments = _sorted_moments(x, y, r, np.zeros(1, dtype=np.int64), np.array([n], dtype=np.int64), chosen)
-    h, values = _finish(*moments, r, noise_var)
-    return DeciResult(_mean(values), values, h, moments[0])
+    k, h, values = _sorted_results(x, y, r, noise_var, np.zeros(1, dtype=np.int64), np.array([n], dtype=np.int64),
+                                   chosen)
+    return DeciResult(_mean(values), values, h, k)
 
 
 def compute_deci_batch(
@@ -717,13 +740,12 @@ def compute_deci_batch(
     ys = pts[order, 1]
     rs = r_all[order]
     ss = None if s_all is None else s_all[order]
-    moments = _sorted_moments(xs, ys, rs, starts, sizes, chosen)
-    h_sorted, v_sorted = _finish(*moments, rs, ss)
+    k_sorted, h_sorted, v_sorted = _sorted_results(xs, ys, rs, ss, starts, sizes, chosen)
 
     index = np.add.reduceat(v_sorted, starts) / sizes
     values[order] = v_sorted
     entropy[order] = h_sorted
-    neighbours[order] = moments[0]
+    neighbours[order] = k_sorted
     return BatchResult(keys_arr[order[starts]], index, sizes, values, entropy, neighbours)
 
 

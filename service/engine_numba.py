@@ -32,7 +32,70 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["dense_moments"]
+__all__ = ["dense_moments", "dense_deci", "row_entropy"]
+
+ENTROPY_CONSTANT = (2.0 * np.pi * np.e) ** 2
+"""``C = (2 π e)^2``, as :data:`service.engine.ENTROPY_CONSTANT` (the same double)."""
+
+EPS = float(np.finfo(np.float64).eps)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # type: ignore[untyped-decorator,unused-ignore]
+def row_entropy(k: int, sx: float, sy: float, sxx: float, syy: float, sxy: float, r: float, s: float) -> float:
+    """``h`` of one row from its moments: :func:`service.engine.entropy_from_moments` for one point.
+
+    The same operations in the same order (including the resolved
+    determinant of :func:`service.engine._resolved_det` and the noise term
+    ``det Σ + s (tr Σ + s)``), so that the same moments give the same bits.
+    """
+    if k < 2 or not r > 0.0:
+        return 0.0
+    kl = float(k)
+    mx = sx / kl
+    my = sy / kl
+    cxx = (sxx - sx * mx) / (kl - 1.0)
+    cyy = (syy - sy * my) / (kl - 1.0)
+    cxy = (sxy - sx * my) / (kl - 1.0)
+    trace = cxx + cyy
+    gamma = 2.0 * (kl + 4.0) * EPS / (kl - 1.0)
+    exx = gamma * sxx
+    eyy = gamma * syy
+    exy = gamma * np.sqrt(sxx * syy)
+    det = cxx * cyy - cxy * cxy
+    bound = np.abs(cyy) * exx + np.abs(cxx) * eyy + 2.0 * np.abs(cxy) * exy
+    if not det > bound:
+        det = 0.0
+    if s > 0.0:
+        det = det + s * (trace + s)
+        trace = trace + 2.0 * s
+    arg = trace * trace if k == 2 else det
+    return 0.5 * np.log1p(ENTROPY_CONSTANT * arg)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # type: ignore[untyped-decorator,unused-ignore]
+def dense_deci(
+    x: np.ndarray, y: np.ndarray, r: np.ndarray, r2: np.ndarray, noise_var: np.ndarray,
+    starts: np.ndarray, sizes: np.ndarray, wanted: np.ndarray,
+    k: np.ndarray, h: np.ndarray, v: np.ndarray,
+) -> None:
+    """``k``, ``h`` and ``deci`` of every wanted row: :func:`dense_moments`, then :func:`row_entropy`.
+
+    ``noise_var`` is the per-row ``s = σ²`` (zeros for the thesis's index).
+    Outputs are written in place (``k`` int64, ``h`` and ``v`` float64); rows
+    not wanted are left untouched.
+    """
+    total = x.shape[0]
+    sx = np.zeros(total)
+    sy = np.zeros(total)
+    sxx = np.zeros(total)
+    syy = np.zeros(total)
+    sxy = np.zeros(total)
+    dense_moments(x, y, r, r2, starts, sizes, wanted, k, sx, sy, sxx, syy, sxy)
+    for i in range(total):
+        if wanted[i]:
+            hi = row_entropy(k[i], sx[i], sy[i], sxx[i], syy[i], sxy[i], r[i], noise_var[i])
+            h[i] = hi
+            v[i] = 1.0 / hi if hi > 0.0 else 0.0
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # type: ignore[untyped-decorator,unused-ignore]

@@ -1,16 +1,29 @@
 """Benchmark of the DECI engine on snapshots shaped like the thesis's Strait of Messina case.
 
-``python -m tests.benchmarks engine`` prints:
+``python -m tests.benchmarks engine`` prints, in one run:
 
-* the batch engine's throughput in snapshots per second over one year of
-  minutes (525,600 snapshots of 20-40 ships; ``DECI_BENCH_QUICK=1`` for a
-  tenth), fed one month (43,800 minutes) per call as a backfill would;
+* over one year of minutes (525,600 snapshots of 20-40 ships;
+  ``DECI_BENCH_QUICK=1`` for a tenth), fed one month (43,800 minutes) per call
+  as a backfill would, the time and snapshots per second of
+
+  - the *baseline*: the batch engine as it was before the compiled kernel
+    (:mod:`tests.benchmarks.engine_baseline`, a frozen copy);
+  - the engine with its default kernel (:func:`service.engine.kernel_in_use`,
+    the compiled one when numba is installed) and with the numpy kernel;
+  - the *floor*: the simplest numpy pass the baseline's algorithm must make
+    over the same snapshots (pairwise offsets and distances, the
+    neighbourhood mask, and the five masked sums; no validation, no sorting,
+    no entropy), run with the same stacking;
+
+  with the ratios baseline/engine and engine/floor, and how far the engine's
+  results are from the baseline's (neighbourhood sizes must be equal, values
+  within rounding);
 * for single snapshots of 1,000, 5,000 and 20,000 ships, the time and the peak
-  memory of :func:`compute_deci` (``tracemalloc``);
-* alongside each, the time of the *floor*: the simplest numpy pass any
-  implementation must make over the same snapshots (pairwise offsets and
-  distances, the neighbourhood mask, and the five masked sums; no validation,
-  no sorting, no entropy), run with the same stacking, and the ratio engine/floor.
+  memory of :func:`compute_deci` (``tracemalloc``) against the baseline and
+  the floor.
+
+The compiled kernel is compiled (or loaded from numba's cache) once, before
+any timing; that time is printed on its own.
 
 Positions are uniform in the area's bbox [15.45, 37.90, 15.80, 38.35] (degrees);
 radii come from :func:`ingest.radius.radius_terms_batch` (Eq. 25-26) with a
@@ -29,7 +42,8 @@ import tracemalloc
 import numpy as np
 
 from ingest.radius import radius_terms_batch
-from service.engine import BLOCK_ELEMENTS, compute_deci, compute_deci_batch
+from service.engine import BLOCK_ELEMENTS, compute_deci, compute_deci_batch, kernel_in_use
+from tests.benchmarks import engine_baseline
 
 BBOX = (15.45, 37.90, 15.80, 38.35)
 MINUTES_PER_YEAR = 525_600
@@ -125,27 +139,49 @@ def bench_year(rng: np.random.Generator, minutes: int) -> None:
         f"p90 {np.quantile(r_pos, 0.9):.3f})",
         flush=True,
     )
-    started = time.perf_counter()
-    total = 0
-    for keys, x, y, r in months:
-        res = compute_deci_batch(keys, x, y, r)
-        total += res.keys.shape[0]
-    engine_s = time.perf_counter() - started
-    assert total == minutes
+    kernel = kernel_in_use()
+    timings: dict[str, float] = {}
+    results: dict[str, list] = {}
+    runs = {
+        "baseline": lambda k, x, y, r: engine_baseline.compute_deci_batch(k, x, y, r),
+        kernel: lambda k, x, y, r: compute_deci_batch(k, x, y, r),
+        "numpy": lambda k, x, y, r: compute_deci_batch(k, x, y, r, kernel="numpy"),
+    }
+    for name, fn in runs.items():
+        started = time.perf_counter()
+        results[name] = [fn(*m) for m in months]
+        timings[name] = time.perf_counter() - started
+        assert sum(res.keys.shape[0] for res in results[name]) == minutes
     started = time.perf_counter()
     for keys, x, y, r in months:
         floor_moments(keys, x, y, r)
     floor_s = time.perf_counter() - started
     scale = MINUTES_PER_YEAR / minutes
-    print(
-        f"  batch engine: {engine_s:.2f} s, {minutes / engine_s:,.0f} snapshots/s "
-        f"(a year: {engine_s * scale:.1f} s; target < 20 s)"
-    )
-    print(
-        f"  floor pass:   {floor_s:.2f} s, {minutes / floor_s:,.0f} snapshots/s; "
-        f"ratio engine/floor {engine_s / floor_s:.2f} (target <= 3)",
-        flush=True,
-    )
+    base_s = timings["baseline"]
+    for name, seconds in timings.items():
+        label = {"baseline": "baseline engine", kernel: f"engine ({kernel})", "numpy": "engine (numpy)"}[name]
+        gap = _difference(results["baseline"], results[name])
+        print(
+            f"  {label + ':':18s}{seconds:6.2f} s, {minutes / seconds:9,.0f} snapshots/s (a year: "
+            f"{seconds * scale:5.1f} s); baseline/this {base_s / seconds:5.2f}, this/floor "
+            f"{seconds / floor_s:4.2f}; {gap}",
+            flush=True,
+        )
+    print(f"  {'floor pass:':18s}{floor_s:6.2f} s, {minutes / floor_s:9,.0f} snapshots/s (a year: "
+          f"{floor_s * scale:5.1f} s)", flush=True)
+
+
+def _difference(want: list, got: list) -> str:
+    """How far ``got`` is from ``want`` (lists of BatchResult): k must be equal, values within rounding."""
+    if got is want:
+        return "the reference"
+    same_k = all(np.array_equal(a.neighbours, b.neighbours) for a, b in zip(want, got, strict=True))
+    rel = 0.0
+    for a, b in zip(want, got, strict=True):
+        for u, v in ((a.values, b.values), (a.index, b.index)):
+            scale = np.maximum(np.abs(u), np.finfo(np.float64).tiny)
+            rel = max(rel, float(np.max(np.abs(u - v) / scale, initial=0.0)))
+    return f"k {'identical' if same_k else 'DIFFERENT'}, max relative difference {rel:.1e}"
 
 
 def bench_single(rng: np.random.Generator, n: int) -> None:
@@ -154,6 +190,7 @@ def bench_single(rng: np.random.Generator, n: int) -> None:
     points = np.column_stack((x, y))
     repeats = 3 if n <= 5_000 else 1
     engine_s = _best_of(repeats, compute_deci, points, r)
+    base_s = _best_of(repeats, _baseline_single, x, y, r)
     floor_s = _best_of(repeats, floor_single, x, y, r)
     tracemalloc.start()
     compute_deci(points, r)
@@ -162,10 +199,23 @@ def bench_single(rng: np.random.Generator, n: int) -> None:
     target = " (target < 0.5 s)" if n == 5_000 else ""
     print(
         f"single snapshot of {n:,} ships ({np.count_nonzero(r > 0) / n:.0%} moving): "
-        f"{engine_s:.3f} s{target}, peak memory {peak / 2**20:.1f} MiB; "
-        f"floor {floor_s:.3f} s, ratio {engine_s / floor_s:.2f}",
+        f"{engine_s:.3f} s{target} ({kernel_in_use()}), peak memory {peak / 2**20:.1f} MiB; "
+        f"baseline {base_s:.3f} s, baseline/engine {base_s / engine_s:.2f}; floor {floor_s:.3f} s, "
+        f"engine/floor {engine_s / floor_s:.2f}",
         flush=True,
     )
+
+
+def _baseline_single(x: np.ndarray, y: np.ndarray, r: np.ndarray) -> None:
+    engine_baseline.compute_deci_batch(np.zeros(x.shape[0], dtype=np.int64), x, y, r)
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the default kernel, and say how long it took."""
+    started = time.perf_counter()
+    compute_deci([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]], 2.0)
+    print(f"kernel: {kernel_in_use()}, ready in {time.perf_counter() - started:.2f} s "
+          "(compilation or numba's cache; DECI_ENGINE__KERNEL=numpy for the numpy one)", flush=True)
 
 
 def main(argv: list[str]) -> None:
@@ -173,6 +223,7 @@ def main(argv: list[str]) -> None:
     rng = np.random.default_rng(2016)
     minutes = MINUTES_PER_YEAR // 10 if quick else MINUTES_PER_YEAR
     print(f"mode: {'quick (a tenth of a year)' if quick else 'full year'}; DECI_BENCH_QUICK=1 for quick")
+    warm_up()
     bench_year(rng, minutes)
     for n in SINGLE_SIZES:
         bench_single(rng, n)
