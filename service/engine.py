@@ -524,15 +524,14 @@ def _sorted_results(
     :func:`compute_deci_batch` (many) both come through here, so each snapshot
     meets the same arithmetic either way.
     """
-    if kernel != "numba":
-        moments = _sorted_moments(xs, ys, rs, starts, sizes)
-        h, v = _finish(*moments, rs, ss)
-        return moments[0], h, v
-    assert _compiled is not None
     total = xs.shape[0]
     k_out = np.zeros(total, dtype=np.int64)
     h_out = np.zeros(total)
     v_out = np.zeros(total)
+    if kernel != "numba":
+        _numpy_results(xs, ys, rs, ss, starts, sizes, k_out, h_out, v_out)
+        return k_out, h_out, v_out
+    assert _compiled is not None
     small = sizes <= SMALL_SNAPSHOT_MAX
     if np.any(small):
         # One call for every small snapshot; the rows of the large ones are skipped.
@@ -546,18 +545,12 @@ def _sorted_results(
     return k_out, h_out, v_out
 
 
-def _sorted_moments(xs: FloatArray, ys: FloatArray, rs: FloatArray, starts: IntArray, sizes: IntArray) -> Moments:
-    """The six moments of every row (as :func:`_sorted_results`) from the numpy kernels."""
-    total = xs.shape[0]
+def _numpy_results(
+    xs: FloatArray, ys: FloatArray, rs: FloatArray, ss: FloatArray | None, starts: IntArray, sizes: IntArray,
+    k_out: IntArray, h_out: FloatArray, v_out: FloatArray,
+) -> None:
+    """:func:`_sorted_results` from the numpy kernels, finished block by block (while in cache)."""
     r2s = rs * rs
-    k_out = np.zeros(total, dtype=np.int64)
-    out = [np.zeros(total) for _ in range(5)]
-
-    def put(rows: IntArray | slice, moments: Moments) -> None:
-        k_out[rows] = moments[0]
-        for o, v in zip(out, moments[1:], strict=True):
-            o[rows] = v
-
     for size in np.unique(sizes):
         size = int(size)
         group_starts = starts[sizes == size]
@@ -566,13 +559,18 @@ def _sorted_moments(xs: FloatArray, ys: FloatArray, rs: FloatArray, starts: IntA
             for b in range(0, group_starts.shape[0], per_block):
                 idx = group_starts[b : b + per_block, None] + np.arange(size)
                 k, sx, sy, sxx, syy, sxy = _moments_stacked(xs[idx], ys[idx], r2s[idx])
-                put(idx.reshape(-1), (k.reshape(-1), sx.reshape(-1), sy.reshape(-1), sxx.reshape(-1),
-                                      syy.reshape(-1), sxy.reshape(-1)))
+                flat = idx.reshape(-1)
+                h, v = _finish(k.reshape(-1), sx.reshape(-1), sy.reshape(-1), sxx.reshape(-1), syy.reshape(-1),
+                               sxy.reshape(-1), rs[flat], None if ss is None else ss[flat])
+                k_out[flat] = k.reshape(-1)
+                h_out[flat] = h
+                v_out[flat] = v
         else:
             for s in group_starts:
                 sl = slice(int(s), int(s) + size)
-                put(sl, _moments_large(xs[sl], ys[sl], rs[sl]))
-    return k_out, out[0], out[1], out[2], out[3], out[4]
+                moments = _moments_large(xs[sl], ys[sl], rs[sl])
+                h_out[sl], v_out[sl] = _finish(*moments, rs[sl], None if ss is None else ss[sl])
+                k_out[sl] = moments[0]
 
 
 def _finish(
@@ -719,30 +717,45 @@ def compute_deci_batch(
             "keys must not be NaN: give every row the key of its snapshot", details={"parameter": "keys"}
         )
     total = keys_arr.shape[0]
-    pts = _check_points(
-        np.column_stack((np.asarray(x, dtype=np.float64).reshape(-1), np.asarray(y, dtype=np.float64).reshape(-1)))
-        if np.asarray(x).shape == (total,) and np.asarray(y).shape == (total,)
-        else _shape_error(total, x, y),
-        name="x/y",
-    )
+    x_all = np.asarray(x, dtype=np.float64)
+    y_all = np.asarray(y, dtype=np.float64)
+    if x_all.shape != (total,) or y_all.shape != (total,):
+        _shape_error(total, x, y)
+    finite = np.isfinite(x_all) & np.isfinite(y_all)
+    if not np.all(finite):
+        bad = int(np.count_nonzero(~finite))
+        raise InputError(f"x/y must be finite; {bad} row(s) hold NaN or infinity",
+                         details={"parameter": "x/y", "bad_rows": bad})
     r_all = _check_radii(radius, total, name="radius")
     s_all = _check_noise(position_noise, total)
     chosen = _kernel_for(kernel)
 
-    values = np.zeros(total)
-    entropy = np.zeros(total)
-    neighbours = np.zeros(total, dtype=np.int64)
     if total == 0:
-        return BatchResult(keys_arr[:0], np.zeros(0), np.zeros(0, dtype=np.int64), values, entropy, neighbours)
+        return BatchResult(keys_arr[:0], np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0),
+                           np.zeros(0, dtype=np.int64))
+
+    if keys_arr.dtype.kind in "biuf" and bool(np.all(keys_arr[1:] >= keys_arr[:-1])):
+        # Rows already sorted by key (a backfill's months are): the same snapshots in the same
+        # row order as after the stable sort, without the gathers and scatters.
+        starts = np.flatnonzero(np.r_[True, keys_arr[1:] != keys_arr[:-1]]).astype(np.int64, copy=False)
+        sizes = np.diff(np.r_[starts, total]).astype(np.int64, copy=False)
+        k_sorted, h_sorted, v_sorted = _sorted_results(
+            np.ascontiguousarray(x_all), np.ascontiguousarray(y_all), np.ascontiguousarray(r_all), s_all,
+            starts, sizes, chosen)
+        index = np.add.reduceat(v_sorted, starts) / sizes
+        return BatchResult(keys_arr[starts], index, sizes, v_sorted, h_sorted, k_sorted)
 
     order, starts, sizes = group_by_key(keys_arr)
-    xs = pts[order, 0]
-    ys = pts[order, 1]
+    xs = x_all[order]
+    ys = y_all[order]
     rs = r_all[order]
     ss = None if s_all is None else s_all[order]
     k_sorted, h_sorted, v_sorted = _sorted_results(xs, ys, rs, ss, starts, sizes, chosen)
 
     index = np.add.reduceat(v_sorted, starts) / sizes
+    values = np.zeros(total)
+    entropy = np.zeros(total)
+    neighbours = np.zeros(total, dtype=np.int64)
     values[order] = v_sorted
     entropy[order] = h_sorted
     neighbours[order] = k_sorted

@@ -199,13 +199,17 @@ def dense_moments(  # noqa: PLR0913, PLR0912, PLR0915  (one flat loop nest on pu
             for j in range(a, b):
                 dx = x[j] - xi
                 dy = y[j] - yi
-                if dx * dx + dy * dy <= ri2:
-                    count += 1
-                    a_x += dx
-                    a_y += dy
-                    a_xx += dx * dx
-                    a_yy += dy * dy
-                    a_xy += dx * dy
+                # The mask as a factor 0 or 1, as the numpy kernels apply it: no branch to
+                # mispredict, and the same products (adding a zero leaves a sum unchanged).
+                m = 1.0 if dx * dx + dy * dy <= ri2 else 0.0
+                dxm = dx * m
+                dym = dy * m
+                count += int(m)
+                a_x += dxm
+                a_y += dym
+                a_xx += dxm * dx
+                a_yy += dym * dy
+                a_xy += dxm * dy
             k[i] = count
             sx[i] = a_x
             sy[i] = a_y

@@ -140,48 +140,57 @@ def bench_year(rng: np.random.Generator, minutes: int) -> None:
         flush=True,
     )
     kernel = kernel_in_use()
-    timings: dict[str, float] = {}
-    results: dict[str, list] = {}
     runs = {
-        "baseline": lambda k, x, y, r: engine_baseline.compute_deci_batch(k, x, y, r),
-        kernel: lambda k, x, y, r: compute_deci_batch(k, x, y, r),
-        "numpy": lambda k, x, y, r: compute_deci_batch(k, x, y, r, kernel="numpy"),
+        "baseline engine": lambda k, x, y, r: engine_baseline.compute_deci_batch(k, x, y, r),
+        f"engine ({kernel})": lambda k, x, y, r: compute_deci_batch(k, x, y, r),
+        "engine (numpy)": lambda k, x, y, r: compute_deci_batch(k, x, y, r, kernel="numpy"),
+        "floor pass": floor_moments,
     }
-    for name, fn in runs.items():
-        started = time.perf_counter()
-        results[name] = [fn(*m) for m in months]
-        timings[name] = time.perf_counter() - started
-        assert sum(res.keys.shape[0] for res in results[name]) == minutes
-    started = time.perf_counter()
-    for keys, x, y, r in months:
-        floor_moments(keys, x, y, r)
-    floor_s = time.perf_counter() - started
+    timings = dict.fromkeys(runs, 0.0)
+    gaps = {name: Gap() for name in runs}
+    # Month by month, every variant in turn: a change of the machine's load hits them all alike.
+    for month in months:
+        want = None
+        for name, fn in runs.items():
+            started = time.perf_counter()
+            res = fn(*month)
+            timings[name] += time.perf_counter() - started
+            if name == "floor pass":
+                continue
+            assert int(res.n.sum()) == month[0].shape[0]
+            if want is None:
+                want = res
+            else:
+                gaps[name].add(want, res)
     scale = MINUTES_PER_YEAR / minutes
-    base_s = timings["baseline"]
+    base_s = timings["baseline engine"]
+    floor_s = timings["floor pass"]
     for name, seconds in timings.items():
-        label = {"baseline": "baseline engine", kernel: f"engine ({kernel})", "numpy": "engine (numpy)"}[name]
-        gap = _difference(results["baseline"], results[name])
+        versus = "" if name == "floor pass" else (
+            f"; baseline/this {base_s / seconds:5.2f}, this/floor {seconds / floor_s:4.2f}; "
+            + ("the reference" if name == "baseline engine" else gaps[name].text()))
         print(
-            f"  {label + ':':18s}{seconds:6.2f} s, {minutes / seconds:9,.0f} snapshots/s (a year: "
-            f"{seconds * scale:5.1f} s); baseline/this {base_s / seconds:5.2f}, this/floor "
-            f"{seconds / floor_s:4.2f}; {gap}",
+            f"  {name + ':':18s}{seconds:6.2f} s, {minutes / seconds:9,.0f} snapshots/s "
+            f"(a year: {seconds * scale:5.1f} s){versus}",
             flush=True,
         )
-    print(f"  {'floor pass:':18s}{floor_s:6.2f} s, {minutes / floor_s:9,.0f} snapshots/s (a year: "
-          f"{floor_s * scale:5.1f} s)", flush=True)
 
 
-def _difference(want: list, got: list) -> str:
-    """How far ``got`` is from ``want`` (lists of BatchResult): k must be equal, values within rounding."""
-    if got is want:
-        return "the reference"
-    same_k = all(np.array_equal(a.neighbours, b.neighbours) for a, b in zip(want, got, strict=True))
-    rel = 0.0
-    for a, b in zip(want, got, strict=True):
-        for u, v in ((a.values, b.values), (a.index, b.index)):
+class Gap:
+    """How far an engine's results are from the baseline's: k must be equal, values within rounding."""
+
+    def __init__(self) -> None:
+        self.same_k = True
+        self.rel = 0.0
+
+    def add(self, want, got) -> None:
+        self.same_k &= bool(np.array_equal(want.neighbours, got.neighbours))
+        for u, v in ((want.values, got.values), (want.index, got.index)):
             scale = np.maximum(np.abs(u), np.finfo(np.float64).tiny)
-            rel = max(rel, float(np.max(np.abs(u - v) / scale, initial=0.0)))
-    return f"k {'identical' if same_k else 'DIFFERENT'}, max relative difference {rel:.1e}"
+            self.rel = max(self.rel, float(np.max(np.abs(u - v) / scale, initial=0.0)))
+
+    def text(self) -> str:
+        return f"k {'identical' if self.same_k else 'DIFFERENT'}, max relative difference {self.rel:.1e}"
 
 
 def bench_single(rng: np.random.Generator, n: int) -> None:
