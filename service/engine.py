@@ -141,6 +141,11 @@ def kernel_in_use() -> str:
     return _default_kernel
 
 
+def available_kernels() -> tuple[str, ...]:
+    """The kernels this installation can run: ``numpy`` always, ``numba`` when it imports."""
+    return ("numpy",) if _compiled is None else ("numpy", "numba")
+
+
 def _kernel_for(name: str | None) -> str:
     return _default_kernel if name is None else _resolve_kernel(name)
 

@@ -46,6 +46,8 @@ class EngineSettings(_Section):
     earth_radius_m: float = Field(EARTH_RADIUS_M, gt=0)
     position_noise_m: float = Field(0.0, ge=0, allow_inf_nan=False)
     """AIS position uncertainty σ (metres) added as σ² I to every neighbourhood's covariance (method §11); 0 = thesis."""
+    kernel: Literal["auto", "numba", "numpy"] = "auto"
+    """Moments kernel of service.engine: compiled (numba), the numpy reference, or auto (numba when installed)."""
 
 
 class SnapshotSettings(_Section):

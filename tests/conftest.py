@@ -34,7 +34,14 @@ def pytest_report_header(config: pytest.Config) -> list[str]:
         f"sqlite {sqlite3.sqlite_version}, numpy {numpy.__version__}, scipy {scipy.__version__}, "
         f"pyarrow {pyarrow.__version__}",
         f"real AIS corpora: {SHARED_AIS if SHARED_AIS.is_dir() else 'absent (tests that need them skip)'}",
+        f"engine kernels: {', '.join(_available_kernels())} (DECI_ENGINE__KERNEL picks the default)",
     ]
+
+
+def _available_kernels() -> tuple[str, ...]:
+    from service import engine
+
+    return engine.available_kernels()
 
 
 def ais_corpus(name: str) -> Path:
@@ -49,3 +56,24 @@ def ais_corpus(name: str) -> Path:
 def shared_ais():
     """Callable returning a corpus folder, e.g. ``shared_ais('gpsd') / 'expected.jsonl'``."""
     return ais_corpus
+
+
+def _engine_kernels() -> list:
+    return [
+        pytest.param(name, marks=pytest.mark.skipif(name not in _available_kernels(),
+                                                     reason=f"the {name} kernel is not installed"))
+        for name in ("numpy", "numba")
+    ]
+
+
+@pytest.fixture(params=_engine_kernels())
+def engine_kernel(request: pytest.FixtureRequest):
+    """Run the test once per engine kernel (service.engine.use_kernel), restoring the default after."""
+    from service import engine
+
+    previous = engine.kernel_in_use()
+    engine.use_kernel(request.param)
+    try:
+        yield request.param
+    finally:
+        engine.use_kernel(previous)

@@ -29,9 +29,13 @@ def load(args: argparse.Namespace):
     from service.settings import load_settings
 
     try:
-        return load_settings(args.config)
+        settings = load_settings(args.config)
     except OSError as exc:  # a folder, unreadable, ...: load_settings handles only a missing file
         raise ConfigError(f"--config {args.config}: cannot read it ({exc.strerror or exc})") from None
+    from service.engine import use_kernel
+
+    use_kernel(settings.engine.kernel)  # engine.kernel holds for every computation of the command
+    return settings
 
 
 def check_live_options(args: argparse.Namespace, settings: Any) -> None:

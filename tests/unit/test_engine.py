@@ -22,6 +22,9 @@ from service.engine import ENTROPY_CONSTANT, compute_deci, compute_deci_batch, l
 
 C = (2 * math.pi * math.e) ** 2
 
+# Every test here runs with each engine kernel (numpy, the reference, and numba when installed).
+pytestmark = pytest.mark.usefixtures("engine_kernel")
+
 
 def exact_cov(points: list[tuple[float, float]]) -> tuple[Fraction, Fraction, Fraction]:
     """Sample covariance (divisor k - 1) of the points, exactly."""

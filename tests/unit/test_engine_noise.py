@@ -91,6 +91,7 @@ def _degenerate_clouds() -> list[tuple[np.ndarray, np.ndarray]]:
 # --------------------------------------------------------------------------- σ = 0 is the thesis's index
 
 
+@pytest.mark.usefixtures("engine_kernel")
 @pytest.mark.parametrize("seed", range(4))
 def test_zero_noise_is_bit_identical_on_small_and_degenerate_clouds(seed):
     rng = np.random.default_rng(seed)
@@ -107,6 +108,7 @@ def test_zero_noise_is_bit_identical_on_small_and_degenerate_clouds(seed):
         _same(plain, compute_deci(pts, radii, position_noise=np.zeros(pts.shape[0])))
 
 
+@pytest.mark.usefixtures("engine_kernel")
 @pytest.mark.parametrize("small_radii", [True, False], ids=["kdtree", "dense"])
 def test_zero_noise_is_bit_identical_on_large_snapshots(small_radii):
     rng = np.random.default_rng(7)
@@ -119,6 +121,7 @@ def test_zero_noise_is_bit_identical_on_large_snapshots(small_radii):
     _same(compute_deci(pts, radii), compute_deci(pts, radii, position_noise=0.0))
 
 
+@pytest.mark.usefixtures("engine_kernel")
 def test_zero_noise_is_bit_identical_in_the_batch():
     rng = np.random.default_rng(11)
     keys, xs, ys, rs = [], [], [], []
@@ -138,6 +141,7 @@ def test_zero_noise_is_bit_identical_in_the_batch():
 # --------------------------------------------------------------------------- σ > 0 against references
 
 
+@pytest.mark.usefixtures("engine_kernel")
 def test_hand_cases_of_the_formula():
     s = 0.1**2
     # Collinear, k = 3 at every point: var x = 1, var y = 0, so det(Σ + sI) = (1 + s) s.
@@ -154,6 +158,7 @@ def test_hand_cases_of_the_formula():
     assert res.entropy.tolist() == [0.0, 0.0] and res.index == 0.0
 
 
+@pytest.mark.usefixtures("engine_kernel")
 @pytest.mark.parametrize("seed", range(3))
 def test_noise_agrees_with_60_digit_arithmetic(seed):
     rng = np.random.default_rng(100 + seed)
@@ -176,6 +181,7 @@ def test_noise_agrees_with_60_digit_arithmetic(seed):
             assert np.array_equal(got.values > 0, np.array(want) > 0)
 
 
+@pytest.mark.usefixtures("engine_kernel")
 def test_noise_makes_the_degenerate_neighbourhood_finite_and_bounded():
     # Three ships a few centimetres off one line: without noise h is 0 or ruled by sub-metre geometry;
     # with σ = 10 m their deci is at most that of three ships at one spot, 2 / (C s²) to first order.
@@ -188,6 +194,7 @@ def test_noise_makes_the_degenerate_neighbourhood_finite_and_bounded():
     assert np.all(noisy.values < plain.values)
 
 
+@pytest.mark.usefixtures("engine_kernel")
 @pytest.mark.parametrize("sigma_m", [5.0, 25.0])
 def test_noise_agrees_with_a_numpy_loop(sigma_m):
     rng = np.random.default_rng(int(sigma_m))
@@ -200,6 +207,7 @@ def test_noise_agrees_with_a_numpy_loop(sigma_m):
         np.testing.assert_allclose(got.entropy, loop_entropy(pts, radii, sigma), rtol=1e-9, atol=0)
 
 
+@pytest.mark.usefixtures("engine_kernel")
 def test_large_snapshot_kernels_with_noise():
     rng = np.random.default_rng(3)
     n = 500
@@ -213,6 +221,7 @@ def test_large_snapshot_kernels_with_noise():
 # --------------------------------------------------------------------------- batch == single
 
 
+@pytest.mark.usefixtures("engine_kernel")
 def test_batch_equals_single_with_noise_bit_for_bit():
     rng = np.random.default_rng(21)
     keys, xs, ys, rs, ss, clouds = [], [], [], [], [], []
