@@ -45,15 +45,55 @@ with ``det Σ`` the resolved determinant above: every term is non-negative
 has the relative error of a few roundings, and replacing an unresolvable
 ``det Σ`` by 0 changes it by at most that determinant's own error bound.
 
+Whole-snapshot neighbourhoods (the compiled kernel below) are summed over
+offsets ``u_j = p_j - c`` from the snapshot's mean ``c`` (its coordinates
+summed in order and divided by ``n``), once per snapshot, instead of from each
+``p_i``. The formulas of :func:`entropy_from_moments` hold for any centre (the
+covariance does not depend on it), and this one is better than ``p_i``: ``c``
+lies inside the bounding box, so for degree-valued positions ``x_j - c`` is
+still exact (Sterbenz: ``c / 2 <= x_j <= 2 c``), and ``Σ u_j`` is a rounding
+residue, so ``S = Σ u u^T - k m m^T`` loses nothing to the subtraction. The
+error bound of :func:`_resolved_det` is stated for the offsets actually summed
+and holds for this centre too: a collinear snapshot (three ships on a meridian,
+two at one spot and a third) still gets ``h = 0``. Every ship whose
+neighbourhood is the snapshot then gets the same bits, where per-ship offsets
+gave values a few units in the last place apart; against them the compiled
+kernel differs by at most ~1e-13 relative on the benchmark's minutes (the
+benchmark prints the largest difference).
+
 Layout of the computation
 -------------------------
-Small snapshots (the thesis's 20-40 ships a minute) are stacked by size into
-``(B, n, n)`` blocks and processed with blocked dense arithmetic: pairwise
-offsets, one mask, five masked sums. Large snapshots are processed row block by
-row block; when their radii are small against the cloud, candidate pairs come
-from :class:`scipy.spatial.cKDTree` instead. :func:`compute_deci` and
-:func:`compute_deci_batch` run the same kernels on each snapshot, so the batch
-form gives bit-identical results.
+Two kernels compute the neighbourhoods' moments; ``engine.kernel`` (or the
+``kernel`` keyword) chooses, and :func:`compute_deci` and
+:func:`compute_deci_batch` run the same one on each snapshot, so the batch
+form gives bit-identical results for either.
+
+* ``numpy``, the reference: small snapshots (the thesis's 20-40 ships a
+  minute) are stacked by size into ``(B, n, n)`` blocks and processed with
+  blocked dense arithmetic: pairwise offsets, one mask, five masked sums,
+  finished block by block. Large snapshots are processed row block by row
+  block; when their radii are small against the cloud, candidate pairs come
+  from :class:`scipy.spatial.cKDTree` instead.
+* ``numba`` (:mod:`service.engine_numba`, used when numba is installed and
+  ``auto`` is asked for): one compiled pass per snapshot, a row at a time in
+  registers, with ``h`` and ``deci`` formed by the same operations as
+  :func:`entropy_from_moments` (the same moments give the same bits). Work the
+  method does not need is skipped: a row with ``r = 0`` only counts its
+  neighbours (``h = 0``), and a row whose radius reaches the farthest corner of
+  the snapshot's bounding box takes the whole-snapshot moments above. That
+  test is exact, not a tolerance: the kernel tests membership as
+  ``fl(fl(dx²) + fl(dy²)) <= fl(r²)``, rounding is monotone, and the corner's
+  rounded offsets bound every ship's, so a row that passes it has every ship in
+  its neighbourhood under the test as written (``<=``: a ship exactly at the
+  radius is in). Only the remaining rows sum pairs, with the mask applied as a
+  factor 0 or 1 as the numpy kernels apply it. Large snapshots with small radii
+  still take their pairs from the KD-tree. Against the numpy kernel: the same
+  ``k`` for every row, the values equal to rounding (the sums run in another
+  order), about 5x faster on a simulated year of minutes
+  (``python -m tests.benchmarks engine``).
+
+With numba missing, ``auto`` falls back to ``numpy``; asking for ``numba``
+then is a :class:`~ingest.errors.ConfigError` that says how to install it.
 """
 
 from __future__ import annotations
@@ -318,7 +358,9 @@ def entropy_from_moments(
         Neighbourhood sizes.
     sx, sy, sxx, syy, sxy : ndarray
         Sums over the neighbourhood of ``dx``, ``dy``, ``dx²``, ``dy²`` and
-        ``dx·dy`` where ``(dx, dy) = p_j - p_i``.
+        ``dx·dy`` where ``(dx, dy) = p_j - c``, from a centre ``c`` near the
+        neighbourhood: the point itself ``p_i``, or the snapshot's mean when
+        the neighbourhood is the whole snapshot (module docstring).
     radius : ndarray
         Search radii; ``h = 0`` where ``radius <= 0``.
     noise_var : ndarray, optional
