@@ -114,9 +114,9 @@ from ingest.groups import group_by_key
 _compiled: ModuleType | None
 try:  # the compiled kernel is optional: without numba the numpy kernels do all the work
     from service import engine_numba as _compiled
-except ImportError as exc:  # pragma: no cover - depends on the installation
+except Exception as exc:  # noqa: BLE001 - not installed, or unusable here (no cache folder, ...): numpy then
     _compiled = None
-    _COMPILED_MISSING = f"{exc}"
+    _COMPILED_MISSING = f"{type(exc).__name__}: {exc}"
 else:
     _COMPILED_MISSING = ""
 

@@ -214,9 +214,25 @@ def test_kernel_choice_and_its_errors(monkeypatch):
         engine.use_kernel(previous)
 
 
-def test_environment_sets_the_kernel_at_import():
-    env = {**os.environ, "DECI_ENGINE__KERNEL": "numpy"}
+def test_environment_sets_the_kernel_at_import_and_numpy_stands_in_without_numba():
     code = "from service import engine; print(engine.kernel_in_use())"
+    env = {**os.environ, "DECI_ENGINE__KERNEL": "numpy"}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "numpy"
+    # numba made unimportable: auto falls back, and asking for numba says how to get it.
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "from service import engine\n"
+        "print(engine.kernel_in_use(), ','.join(engine.available_kernels()))\n"
+        "print(engine.compute_deci([[0.0, 0.0], [3.0, 4.0]], 5.0).neighbours.tolist())\n"
+        "try:\n    engine.use_kernel('numba')\nexcept Exception as exc:\n    print(type(exc).__name__, exc)\n"
+    )
+    env["DECI_ENGINE__KERNEL"] = "auto"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert lines[0] == "numpy numpy"
+    assert lines[1] == "[2, 2]"
+    assert lines[2].startswith("ConfigError engine kernel 'numba' was asked for but numba cannot be imported")
+    assert "pip install numba" in lines[2]
