@@ -30,7 +30,12 @@ radii come from :func:`ingest.radius.radius_terms_batch` (Eq. 25-26) with a
 realistic mix of ships: 45 % stationary (r = 0), moving ones at 2-25 kn with
 the ITU-R M.1371 nominal report interval of their speed, lengths 15-300 m, 10 %
 of lengths unknown. Targets (2-core machine): a year in under 20 s, 5,000 ships
-in under 0.5 s, within 3x of the floor.
+in under 0.5 s, the engine at least 3x faster than the baseline in the same run.
+
+The machine's load changes from minute to minute on a shared machine: the year
+is measured month by month with every variant in turn, so read the ratios.
+Profiles of one month (43,800 snapshots): ``python -m cProfile -s tottime`` on
+a script calling :func:`compute_deci_batch` once per kernel.
 """
 
 from __future__ import annotations
