@@ -545,6 +545,7 @@ def _moments_compiled(
 ) -> Moments:
     """Moments from the compiled kernel (:mod:`service.engine_numba`), of ``rows`` (default: all)."""
     assert _compiled is not None
+    x, y, r = _plain(x), _plain(y), _plain(r)
     total = x.shape[0]
     if rows is None:
         wanted = np.ones(total, dtype=bool)
@@ -557,6 +558,26 @@ def _moments_compiled(
     if rows is None:
         return k, sx, sy, sxx, syy, sxy
     return k[rows], sx[rows], sy[rows], sxx[rows], syy[rows], sxy[rows]
+
+
+def _plain(a: FloatArray) -> FloatArray:
+    """``a`` as a C-contiguous, writable float64 array (one compiled signature for every caller)."""
+    if a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, dtype=np.float64, order="C")
+
+
+def warm_up() -> str:
+    """Compile the default kernel now (or load it from numba's cache), not at the first snapshot.
+
+    A long-running process (the live worker) calls it before its first minute closes, so
+    that minute's latency does not include the compilation. Returns the kernel in use.
+    """
+    compute_deci_batch(np.array([0, 0, 0, 1], dtype=np.int64), np.array([0.0, 1.0, 0.0, 5.0]),
+                       np.array([0.0, 0.0, 1.0, 5.0]), np.array([2.0, 0.0, np.inf, 1.0]))
+    compute_deci_batch(np.array([1, 0], dtype=np.int64), np.array([0.0, 1.0]), np.array([0.0, 0.0]),
+                       np.array([2.0, 2.0]), position_noise=1e-5)
+    return _default_kernel
 
 
 def _sorted_results(
@@ -582,8 +603,9 @@ def _sorted_results(
     small = sizes <= SMALL_SNAPSHOT_MAX
     if np.any(small):
         # One call for every small snapshot; the rows of the large ones are skipped.
-        noise = np.zeros(total) if ss is None else ss
-        _compiled.dense_deci(xs, ys, rs, rs * rs, noise, starts, sizes, np.repeat(small, sizes), k_out, h_out, v_out)
+        noise = np.zeros(total) if ss is None else _plain(ss)
+        _compiled.dense_deci(_plain(xs), _plain(ys), _plain(rs), rs * rs, noise, starts, sizes,
+                             np.repeat(small, sizes), k_out, h_out, v_out)
     for start, size in zip(starts[~small].tolist(), sizes[~small].tolist(), strict=True):
         sl = slice(start, start + size)
         moments = _moments_large(xs[sl], ys[sl], rs[sl], kernel)

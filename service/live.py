@@ -46,6 +46,7 @@ from ingest.units import HOUR_MS, MINUTE_MS, floor_minute_ms
 from ingest.vessels import latest_statics
 from service import status
 from service.compute import LengthCoverage
+from service.engine import warm_up
 from service.pipeline import Pipeline, StoredMeter, stats_frame
 from service.risk.monitor import RiskMonitor
 from service.settings import Settings, redact_url
@@ -432,6 +433,7 @@ class LiveWorker:
         (the checkpoint is before them: a restart on the same input computes them again).
         """
         self._stop = stop
+        warm_up()  # the engine's compiled kernel is ready before the first minute closes
         last_drain = time.monotonic()
         for line, received in lines:
             self.feed(line, received)

@@ -236,3 +236,8 @@ def test_environment_sets_the_kernel_at_import_and_numpy_stands_in_without_numba
     assert lines[1] == "[2, 2]"
     assert lines[2].startswith("ConfigError engine kernel 'numba' was asked for but numba cannot be imported")
     assert "pip install numba" in lines[2]
+
+
+@pytest.mark.usefixtures("engine_kernel")
+def test_warm_up_runs_the_default_kernel_and_says_which():
+    assert engine.warm_up() == engine.kernel_in_use()
