@@ -17,6 +17,7 @@ import sys
 from fractions import Fraction
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from ingest.errors import ConfigError
@@ -241,3 +242,24 @@ def test_environment_sets_the_kernel_at_import_and_numpy_stands_in_without_numba
 @pytest.mark.usefixtures("engine_kernel")
 def test_warm_up_runs_the_default_kernel_and_says_which():
     assert engine.warm_up() == engine.kernel_in_use()
+
+
+@needs_numba
+@pytest.mark.parametrize("corpus", ["simpleais", "stonesoup_solent"])
+def test_kernels_agree_on_real_snapshots(shared_ais, corpus):
+    """Real minutes (quantised positions, ships at one spot, in port and under way): the same
+    neighbourhoods, the values to 1e-9, with and without position noise."""
+    from tests.benchmarks import study_position_noise as study
+
+    folder = shared_ais(corpus)
+    snaps = study.california_snapshots(folder) if corpus == "simpleais" else study.solent_snapshots(folder)
+    assert len(snaps) > 100
+    keys = pd.factorize(snaps["area"].astype(str) + "|" + snaps["minute"].astype(str))[0]
+    columns = (keys, snaps["x_deg"].to_numpy(), snaps["y_deg"].to_numpy(), snaps["radius_deg"].to_numpy())
+    for sigma in (0.0, float(metres_to_degrees(10.0))):
+        fast = compute_deci_batch(*columns, position_noise=sigma, kernel="numba")
+        ref = compute_deci_batch(*columns, position_noise=sigma, kernel="numpy")
+        np.testing.assert_array_equal(fast.neighbours, ref.neighbours)
+        np.testing.assert_array_equal(fast.values == 0, ref.values == 0)
+        np.testing.assert_allclose(fast.values, ref.values, rtol=1e-9, atol=0)
+        np.testing.assert_allclose(fast.index, ref.index, rtol=1e-9, atol=0)
