@@ -88,7 +88,21 @@ from pyais.messages import MSG_CLASS, MessageType5, MessageType19, MessageType24
 from ingest import files
 from ingest.counts import MinuteCounts
 from ingest.errors import InputError
-from ingest.records import MAX_TIME_MS, MMSI_MAX, MMSI_MIN, Reason, RejectCounter, check_position
+from ingest.fastdecode import names as six_bit_names
+from ingest.fastdecode import slice_batch
+from ingest.records import (
+    COG_NOT_AVAILABLE,
+    HEADING_NOT_AVAILABLE,
+    LAT_NOT_AVAILABLE,
+    LON_NOT_AVAILABLE,
+    MAX_TIME_MS,
+    MMSI_MAX,
+    MMSI_MIN,
+    SOG_NOT_AVAILABLE,
+    Reason,
+    RejectCounter,
+    check_position,
+)
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS
 from ingest.units import MINUTE_MS
 
@@ -140,6 +154,10 @@ _TYPE_OF_FIRST = {
     chr(c): bit_vector(bytes([c]), 0).get(0, 6) for c in [*range(48, 88), *range(96, 120)]
 }
 _SMALL = {str(i): i for i in range(10)}
+DECODERS = ("fast", "pyais")
+"""The values of ``NmeaDecoder(decoder=...)`` and of the ``ingest.decoder`` setting."""
+FAST_BATCH = 4096
+"""Complete messages the fast path collects before slicing them (outputs flush earlier)."""
 _VDM = frozenset({"VDM", "VDO"})
 _NAN = math.nan
 
@@ -393,7 +411,10 @@ class NmeaDecoder:
         source: str = "",
         records: bool = False,
         trailing_epoch: bool = False,
+        decoder: str = "fast",
     ) -> None:
+        if decoder not in DECODERS:
+            raise InputError(f"decoder must be one of {', '.join(DECODERS)}, got {decoder!r}")
         if not dedup_window_s >= 0:
             raise InputError(f"dedup_window_s must be >= 0 seconds, got {dedup_window_s!r}")
         if not fragment_expiry_s > 0:
@@ -404,6 +425,14 @@ class NmeaDecoder:
         self.source = source
         self.keep_records = records
         self.trailing_epoch = trailing_epoch
+        self.decoder = decoder
+        self._fast = decoder == "fast"
+        # the fast path's batch of complete messages, in order: payload, fill, time, reject minute, raw
+        self._q_payload: list[str] = []
+        self._q_fill: list[int] = []
+        self._q_time: list[int | None] = []
+        self._q_when: list[int | None] = []
+        self._q_raw: list[str] = []
 
         self._pending: dict[tuple, _Pending] = {}
         self._pghp_ms: int | None = None
@@ -448,9 +477,12 @@ class NmeaDecoder:
         return self._minute_row
 
     def _reject(self, reason: Reason, raw: Any, time_ms: int | None) -> None:
+        self._reject_at(reason, raw, time_ms if time_ms is not None else self._latest_ms)
+
+    def _reject_at(self, reason: Reason, raw: Any, when: int | None) -> None:
+        """Count a reject in the minute of ``when`` (in no minute when None)."""
         self.rejects.add(reason, raw, source=self.source)
         self._rejected[reason] += 1
-        when = time_ms if time_ms is not None else self._latest_ms
         if when is not None:
             row = self._minute(when)
             row.rejected += 1
@@ -458,9 +490,11 @@ class NmeaDecoder:
 
     def _warn(self, reason: Reason, raw: Any, time_ms: int | None) -> None:
         """Count a field warning (:data:`ingest.records.FIELD_WARNINGS`) of a kept report."""
+        self._warn_at(reason, raw, time_ms if time_ms is not None else self._latest_ms)
+
+    def _warn_at(self, reason: Reason, raw: Any, when: int | None) -> None:
         self.rejects.warn(reason, raw, source=self.source)
         self._warned[str(reason)] += 1
-        when = time_ms if time_ms is not None else self._latest_ms
         if when is not None:
             self._minute(when).warn(str(reason))
 
@@ -667,6 +701,7 @@ class NmeaDecoder:
 
     def finish(self) -> None:
         """End of input: every pending fragment is an orphan."""
+        self._flush()
         for p in self._pending.values():
             self._orphan(p)
         self._pending.clear()
@@ -697,6 +732,16 @@ class NmeaDecoder:
                 row.duplicates += 1
                 return
             self._seen[payload] = time_ms
+
+        if self._fast:
+            self._q_payload.append(payload)
+            self._q_fill.append(fill)
+            self._q_time.append(time_ms)
+            self._q_when.append(time_ms if time_ms is not None else self._latest_ms)
+            self._q_raw.append(raw)
+            if len(self._q_payload) >= FAST_BATCH:
+                self._flush()
+            return
 
         try:
             bv = bit_vector(payload.encode("ascii"), fill)
@@ -847,22 +892,220 @@ class NmeaDecoder:
         cols.to_starboard_m.append(stbd)
         cols.length_m.append(length)
 
+    # ------------------------------------------------------------------ fast path
+
+    def _flush(self) -> None:
+        """Decode the fast path's batch: slice it with numpy, pyais for what it leaves, then count and keep.
+
+        Rejects, warnings and records come out in message order; a message's
+        reject minute is the one :meth:`_reject` would have used when it came.
+        """
+        n = len(self._q_payload)
+        if not n:
+            return
+        payloads, fills, times, whens, raws = (
+            self._q_payload, self._q_fill, self._q_time, self._q_when, self._q_raw,
+        )  # fmt: skip
+        self._q_payload, self._q_fill, self._q_time, self._q_when, self._q_raw = [], [], [], [], []
+        f = slice_batch(payloads, fills)
+        msg_type = f.msg_type
+        # 0: sliced or taken from pyais; 1: decode error; 2: a type the index does not use
+        outcome = np.zeros(n, dtype=np.int8)
+        slow_names: dict[int, str | None] = {}
+        has_dims = np.ones(n, dtype=bool)
+        for i in np.flatnonzero(~f.fast).tolist():
+            self._slow_fields(i, payloads[i], fills[i], f, outcome, slow_names, has_dims)
+
+        ok = outcome == 0
+        is_pos = ok & np.isin(msg_type, _POSITION_TYPE_LIST)
+        is_static = ok & np.isin(msg_type, _STATIC_TYPE_LIST)
+        t27 = msg_type == 27
+        sog = np.where(t27 & (f.sog == TYPE27_SOG_NOT_AVAILABLE), np.nan, f.sog)
+        cog = np.where(t27 & (f.cog == TYPE27_COG_NOT_AVAILABLE), np.nan, f.cog)
+        heading = np.where(t27, np.nan, f.heading)
+        reason, lat, lon, sog, cog, heading, cog_warn, hdg_warn = _check_positions(
+            f.mmsi, f.lat, f.lon, sog, cog, heading
+        )
+        reason = np.where(is_pos, reason, 0)
+        good = is_pos & (reason == 0)
+        cog_warn &= good
+        hdg_warn &= good
+        timed = np.fromiter((t is not None for t in times), dtype=bool, count=n)
+        time_ms = np.fromiter((-1 if t is None else t for t in times), dtype=np.int64, count=n)
+        nav = np.where(np.isin(msg_type, (18, 19)), -1, f.status)
+
+        # the timed positions, as columns
+        keep = good & timed
+        if keep.any():
+            k_type = msg_type[keep]
+            self._p_cols.chunks.append({
+                "time_ms": time_ms[keep], "mmsi": f.mmsi[keep], "msg_type": k_type, "lat": lat[keep],
+                "lon": lon[keep], "sog_knots": sog[keep], "cog_deg": cog[keep], "heading_deg": heading[keep],
+                "nav_status": nav[keep], "ship_class": _CLASS_LETTER[np.isin(k_type, (18, 19)).astype(np.int8)],
+            })  # fmt: skip
+            minutes, counts = np.unique(time_ms[keep] // MINUTE_MS, return_counts=True)
+            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
+                self._minute(key * MINUTE_MS).positions += count
+        n_good = int(good.sum())
+        self._positions += n_good
+        self._untimed += int((good & ~timed).sum())
+
+        # everything else goes message by message, in order: it is rare (rejects, warnings, statics,
+        # untimed reports, other types) or asked for (records)
+        events = ~good | cog_warn | hdg_warn | is_static | ~timed
+        if self.keep_records:
+            events[:] = True
+        mmsi_l = f.mmsi
+        for i in np.flatnonzero(events).tolist():
+            when = whens[i]
+            out = outcome[i]
+            if out == 1:
+                self._reject_at(Reason.DECODE_ERROR, raws[i], when)
+                continue
+            ais_id = int(msg_type[i])
+            if out == 2:
+                self._ignored[ais_id] += 1
+                continue
+            mmsi = int(mmsi_l[i])
+            if is_pos[i]:
+                why = int(reason[i])
+                if why:
+                    self._reject_at(_REASON_OF_CODE[why], raws[i], when)
+                else:
+                    if cog_warn[i]:
+                        self._warn_at(Reason.COG_OUT_OF_RANGE, raws[i], when)
+                    if hdg_warn[i]:
+                        self._warn_at(Reason.HEADING_OUT_OF_RANGE, raws[i], when)
+                    if self.keep_records:
+                        self._records.append((_position_record, (
+                            times[i], mmsi, ais_id, float(lat[i]), float(lon[i]), float(sog[i]),
+                            float(cog[i]), float(heading[i]), int(nav[i]), CLASS_OF_TYPE[ais_id],
+                        )))  # fmt: skip
+                    if not timed[i] and not self.keep_records:
+                        self._reject_at(Reason.NO_TIME, raws[i], when)
+            if is_static[i]:
+                self._fast_static(i, ais_id, mmsi, times[i], when, raws[i], f, slow_names, has_dims)
+
+    def _slow_fields(
+        self, i: int, payload: str, fill: int, f: Any, outcome: np.ndarray,
+        slow_names: dict[int, str | None], has_dims: np.ndarray,
+    ) -> None:  # fmt: skip
+        """Decode message ``i`` of a batch with pyais and write its fields where the sliced ones go."""
+        try:
+            bv = bit_vector(payload.encode("ascii"), fill)
+            ais_id = _TYPE_OF_FIRST.get(payload[0])
+            if ais_id is None:
+                ais_id = bv.get(0, 6)
+            msg = MSG_CLASS[ais_id].from_vector(bv)
+        except Exception:  # pyais raises many kinds on corrupt payloads
+            outcome[i] = 1
+            return
+        f.msg_type[i] = ais_id
+        if ais_id not in CLASS_OF_TYPE:
+            outcome[i] = 2
+            return
+        mmsi = msg.mmsi
+        f.mmsi[i] = -1 if mmsi is None else mmsi
+        if ais_id in POSITION_TYPES:
+            f.lat[i] = _float_or_nan(msg.lat)
+            f.lon[i] = _float_or_nan(msg.lon)
+            f.sog[i] = _float_or_nan(msg.speed)
+            f.cog[i] = _float_or_nan(msg.course)
+            if ais_id != 27:
+                f.heading[i] = _float_or_nan(msg.heading)
+            status = msg.status if ais_id != 18 and ais_id != 19 else None
+            f.status[i] = -1 if status is None else int(status)
+        if ais_id in STATIC_TYPES:
+            offset, width = SHIP_TYPE_FIELD[ais_id]
+            f.ship_code[i] = bv.get_num(offset, width, False) if offset + width <= len(bv) else 0
+            if ais_id == 24:
+                f.partno[i] = -1 if msg.partno is None else msg.partno
+                has_dims[i] = hasattr(msg, "to_bow")
+            if ais_id != 24 or msg.partno == 0:
+                slow_names[i] = (msg.shipname or "").strip() or None
+            if has_dims[i] and (ais_id != 24 or msg.partno != 0):
+                f.to_bow[i] = _float_or_nan(msg.to_bow)
+                f.to_stern[i] = _float_or_nan(msg.to_stern)
+                f.to_port[i] = _float_or_nan(msg.to_port)
+                f.to_starboard[i] = _float_or_nan(msg.to_starboard)
+
+    def _fast_static(
+        self, i: int, ais_id: int, mmsi: int, time_ms: int | None, when: int | None, raw: str, f: Any,
+        slow_names: dict[int, str | None], has_dims: np.ndarray,
+    ) -> None:  # fmt: skip
+        """:meth:`_static` on message ``i`` of a sliced batch."""
+        if not MMSI_MIN <= mmsi <= MMSI_MAX:
+            if ais_id != 19:  # a type 19 with a bad MMSI was counted once, as a position
+                self._reject_at(Reason.BAD_MMSI, raw, when)
+            return
+        name = slow_names[i] if i in slow_names else six_bit_names(f.name[i : i + 1])[0]
+        code = int(f.ship_code[i])
+        ship_type = _NAN if code == 0 else float(code)
+        if ais_id == 24:
+            known = self._type24.get(mmsi)
+            if known is None:
+                known = self._type24[mmsi] = _Type24Parts()
+            if f.partno[i] == 0:
+                known.name = name
+            else:
+                known.ship_type = ship_type
+                if has_dims[i]:
+                    known.to_bow_m = float(f.to_bow[i])
+                    known.to_stern_m = float(f.to_stern[i])
+                    known.to_port_m = float(f.to_port[i])
+                    known.to_starboard_m = float(f.to_starboard[i])
+            name, ship_type = known.name, known.ship_type
+            bow, stern, port, stbd = known.to_bow_m, known.to_stern_m, known.to_port_m, known.to_starboard_m
+        else:
+            bow, stern = float(f.to_bow[i]), float(f.to_stern[i])
+            port, stbd = float(f.to_port[i]), float(f.to_starboard[i])
+        length = bow + stern
+        if not length > 0:
+            length = _NAN
+        ship_class = CLASS_OF_TYPE[ais_id]
+        self._statics += 1
+        if self.keep_records:
+            self._records.append(
+                (_static_record, (time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length))
+            )
+        if time_ms is None:
+            self._untimed += 1
+            if not self.keep_records:
+                self._reject_at(Reason.NO_TIME, raw, when)
+            return
+        self._minute(time_ms).statics += 1
+        cols = self._s_cols
+        cols.time_ms.append(time_ms)
+        cols.mmsi.append(mmsi)
+        cols.msg_type.append(ais_id)
+        cols.ship_class.append(ship_class)
+        cols.name.append(name)
+        cols.ship_type.append(ship_type)
+        cols.to_bow_m.append(bow)
+        cols.to_stern_m.append(stern)
+        cols.to_port_m.append(port)
+        cols.to_starboard_m.append(stbd)
+        cols.length_m.append(length)
+
     # ------------------------------------------------------------------ output
 
     def take_positions(self) -> pd.DataFrame:
         """Valid timed position reports since the last call (``POSITION_COLUMNS``)."""
+        self._flush()
         frame = self._p_cols.frame()
         self._p_cols = _PositionColumns()
         return frame
 
     def take_statics(self) -> pd.DataFrame:
         """Timed static reports since the last call (``STATIC_COLUMNS``)."""
+        self._flush()
         frame = self._s_cols.frame()
         self._s_cols = _StaticColumns()
         return frame
 
     def take_records(self) -> list[dict[str, Any]]:
         """Every record since the last call as a ``deci decode`` JSON object (needs ``records=True``)."""
+        self._flush()
         if not self.keep_records:
             raise InputError(
                 "take_records needs NmeaDecoder(records=True): records are not kept otherwise"
@@ -874,6 +1117,7 @@ class NmeaDecoder:
     @property
     def stats(self) -> DecodeStats:
         """Counts so far (rejects are this decoder's, by reason)."""
+        self._flush()
         return DecodeStats(
             lines=self._lines,
             time_lines=self._time_lines,
@@ -890,6 +1134,7 @@ class NmeaDecoder:
 
     def take_minute_counts(self) -> dict[int, MinuteCounts]:
         """Counts per UTC minute of report time since the last call, by minute start (unix ms), in time order."""
+        self._flush()
         rows = sorted(self._minutes.items())
         self._minutes = {}
         self._minute_key = None
@@ -924,6 +1169,49 @@ def _dim(value: Any) -> float:
     return _NAN if value is None else float(value)
 
 
+def _float_or_nan(value: Any) -> float:
+    return _NAN if value is None else float(value)
+
+
+_POSITION_TYPE_LIST = sorted(POSITION_TYPES)
+_STATIC_TYPE_LIST = sorted(STATIC_TYPES)
+_CLASS_LETTER = np.array(["A", "B"], dtype=object)
+_REASON_OF_CODE = {
+    1: Reason.BAD_MMSI, 2: Reason.NO_POSITION, 3: Reason.LAT_OUT_OF_RANGE, 4: Reason.LON_OUT_OF_RANGE,
+    5: Reason.SOG_OUT_OF_RANGE,
+}  # fmt: skip
+
+
+def _check_positions(
+    mmsi: np.ndarray, lat: np.ndarray, lon: np.ndarray, sog: np.ndarray, cog: np.ndarray, heading: np.ndarray
+) -> tuple[np.ndarray, ...]:
+    """:func:`ingest.records.check_position` on arrays (None given as NaN, MMSI None as -1).
+
+    Returns ``(reason code, lat, lon, sog, cog, heading, cog warning, heading warning)``: the
+    code is 0 for a valid report, else a key of ``_REASON_OF_CODE`` (the first failing rule, in
+    check_position's order); the values of valid reports have "not available" mapped to NaN.
+    """
+    with np.errstate(invalid="ignore"):
+        code = np.zeros(mmsi.shape, dtype=np.int8)
+
+        def mark(mask: np.ndarray, value: int) -> None:
+            code[(code == 0) & mask] = value
+
+        mark(~((mmsi >= MMSI_MIN) & (mmsi <= MMSI_MAX)), 1)
+        mark(np.isnan(lat) | np.isnan(lon) | (lat == LAT_NOT_AVAILABLE) | (lon == LON_NOT_AVAILABLE), 2)
+        mark(~((lat >= -90.0) & (lat <= 90.0)), 3)
+        mark(~((lon >= -180.0) & (lon <= 180.0)), 4)
+        sog = np.where(sog == SOG_NOT_AVAILABLE, np.nan, sog)
+        mark(~np.isnan(sog) & ~((sog >= 0.0) & (sog < SOG_NOT_AVAILABLE)), 5)
+        cog = np.where(cog == COG_NOT_AVAILABLE, np.nan, cog)
+        cog_warn = ~np.isnan(cog) & ~((cog >= 0.0) & (cog < 360.0))
+        cog = np.where(cog_warn, np.nan, cog)
+        heading = np.where(heading == HEADING_NOT_AVAILABLE, np.nan, heading)
+        hdg_warn = ~np.isnan(heading) & ~((heading >= 0.0) & (heading < 360.0))
+        heading = np.where(hdg_warn, np.nan, heading)
+    return code, lat, lon, sog, cog, heading, cog_warn, hdg_warn
+
+
 def _frame(cols: list[list[Any]], columns: dict[str, str]) -> pd.DataFrame:
     data = {}
     for (name, dtype), values in zip(columns.items(), cols, strict=True):
@@ -933,12 +1221,21 @@ def _frame(cols: list[list[Any]], columns: dict[str, str]) -> pd.DataFrame:
     return pd.DataFrame(data)
 
 
+def _chunk_frame(chunks: list[dict[str, np.ndarray]], columns: dict[str, str]) -> pd.DataFrame:
+    """The fast path's column chunks as one frame of ``columns``."""
+    data: dict[str, Any] = {}
+    for name, dtype in columns.items():
+        values = np.concatenate([c[name] for c in chunks])
+        data[name] = pd.Series(values, dtype=dtype) if dtype == "object" else values.astype(dtype)
+    return pd.DataFrame(data)
+
+
 class _PositionColumns:
     """Buffers of the timed position records, one list per ``POSITION_COLUMNS`` column."""
 
     __slots__ = (
         "time_ms", "mmsi", "msg_type", "lat", "lon", "sog_knots", "cog_deg", "heading_deg",
-        "nav_status", "ship_class",
+        "nav_status", "ship_class", "chunks",
     )  # fmt: skip
     time_ms: list[int]
     mmsi: list[int]
@@ -952,11 +1249,16 @@ class _PositionColumns:
     ship_class: list[str]
 
     def __init__(self) -> None:
-        for name in self.__slots__:
+        for name in self.__slots__[:-1]:
             setattr(self, name, [])
+        self.chunks: list[dict[str, np.ndarray]] = []
 
     def frame(self) -> pd.DataFrame:
-        return _frame([getattr(self, name) for name in POSITION_COLUMNS], POSITION_COLUMNS)
+        lists = _frame([getattr(self, name) for name in POSITION_COLUMNS], POSITION_COLUMNS)
+        if not self.chunks:
+            return lists
+        chunks = _chunk_frame(self.chunks, POSITION_COLUMNS)
+        return chunks if lists.empty else pd.concat([lists, chunks], ignore_index=True)
 
 
 class _StaticColumns:
@@ -964,7 +1266,7 @@ class _StaticColumns:
 
     __slots__ = (
         "time_ms", "mmsi", "msg_type", "ship_class", "name", "ship_type", "to_bow_m", "to_stern_m",
-        "to_port_m", "to_starboard_m", "length_m",
+        "to_port_m", "to_starboard_m", "length_m", "chunks",
     )  # fmt: skip
     time_ms: list[int]
     mmsi: list[int]
@@ -979,11 +1281,16 @@ class _StaticColumns:
     length_m: list[float]
 
     def __init__(self) -> None:
-        for name in self.__slots__:
+        for name in self.__slots__[:-1]:
             setattr(self, name, [])
+        self.chunks: list[dict[str, np.ndarray]] = []
 
     def frame(self) -> pd.DataFrame:
-        return _frame([getattr(self, name) for name in STATIC_COLUMNS], STATIC_COLUMNS)
+        lists = _frame([getattr(self, name) for name in STATIC_COLUMNS], STATIC_COLUMNS)
+        if not self.chunks:
+            return lists
+        chunks = _chunk_frame(self.chunks, STATIC_COLUMNS)
+        return chunks if lists.empty else pd.concat([lists, chunks], ignore_index=True)
 
 
 class _Type24Parts:
