@@ -2,6 +2,8 @@
 
 =============  ================================================================
 ``nmea``       a stream of damaged lines into ``NmeaDecoder.feed``
+``nmea_paths`` the same kind of stream through the fast and the pyais decoder,
+               which must give the same records, counts, frames and rejects
 ``nmea_file``  a damaged log file (line ends, encodings, compression) through
                ``iter_lines`` into the decoder
 ``csv``        a damaged CSV export (every layout, compressed) through ``iter_export``
@@ -46,6 +48,12 @@ def _run_nmea(case: nmea_cases.NmeaCase, ctx: Context) -> Counter[str]:
     return invariants.run_nmea(case, ctx.tap, full=ctx.full)
 
 
+def _run_paths(case: nmea_cases.NmeaCase, ctx: Context) -> Counter[str]:
+    from tests.fuzz.paths import compare_paths
+
+    return compare_paths(case)
+
+
 def _run_file(case: nmea_cases.FileCase, ctx: Context) -> Counter[str]:
     return invariants.run_nmea_file(case, ctx.folder, ctx.tap)
 
@@ -56,6 +64,7 @@ def _run_export(case: export_cases.ExportCase, ctx: Context) -> Counter[str]:
 
 TARGETS: dict[str, Target] = {
     "nmea": Target("nmea", nmea_cases.nmea_case, _run_nmea, nmea_cases.NmeaCase.from_json),
+    "nmea_paths": Target("nmea_paths", nmea_cases.nmea_case, _run_paths, nmea_cases.NmeaCase.from_json),
     "nmea_file": Target("nmea_file", nmea_cases.nmea_file_case, _run_file, nmea_cases.FileCase.from_json),
     "csv": Target("csv", export_cases.export_case, _run_export, export_cases.ExportCase.from_json),
     "parquet": Target("parquet", export_cases.parquet_case, _run_export, export_cases.ExportCase.from_json),
