@@ -1,8 +1,21 @@
 """NMEA 0183 AIVDM/AIVDO lines to position and static records (docs/method.md §5–6).
 
-Framing, time and validation are ours; the bits are pyais's: every payload is
-decoded with ``pyais.messages.MSG_CLASS[type].from_vector`` (the same
-decoder ``pyais.decode`` ends in), never with a bit decoder of our own.
+Framing, time and validation are ours; the bits are pyais's. Two decoders
+(``decoder=``, the ``ingest.decoder`` setting, ``deci decode --decoder``) give
+the same records, counts and rejects:
+
+* ``"pyais"``, the reference: every payload is decoded with
+  ``pyais.messages.MSG_CLASS[type].from_vector`` (the same decoder
+  ``pyais.decode`` ends in), message by message;
+* ``"fast"`` (the default): complete messages are collected (up to
+  :data:`FAST_BATCH`, and before any output is taken) and the types the index
+  uses are bit-sliced as columns by :mod:`ingest.fastdecode` with pyais's
+  scaling; every other type, payloads shorter than their type's layout and
+  type 24 parts of other layouts still go to pyais, one by one, in the same
+  batch. Validation (:func:`ingest.records.check_position`) runs on the
+  columns. Rejects of a batch reach the rejects file when the batch is
+  decoded (in message order, after the framing rejects of the lines read
+  meanwhile), each in the minute it would have had.
 
 One line, in order:
 
@@ -422,7 +435,7 @@ class NmeaDecoder:
         self.dedup_window_ms = int(round(dedup_window_s * 1000))
         self.fragment_expiry_ms = int(round(fragment_expiry_s * 1000))
         self.rejects = rejects if rejects is not None else RejectCounter()
-        self.source = source
+        self._source = source
         self.keep_records = records
         self.trailing_epoch = trailing_epoch
         self.decoder = decoder
@@ -464,6 +477,16 @@ class NmeaDecoder:
         # the records kept for take_records: (maker, its arguments), made into JSON objects on take
         self._records: list[tuple[Callable[..., dict[str, Any]], tuple[Any, ...]]] = []
 
+    @property
+    def source(self) -> str:
+        """Name of the input, written with every kept reject."""
+        return self._source
+
+    @source.setter
+    def source(self, name: str) -> None:
+        self._flush()  # the batch's rejects are the previous input's
+        self._source = name
+
     # ------------------------------------------------------------------ counts
 
     def _minute(self, time_ms: int) -> MinuteCounts:
@@ -481,7 +504,7 @@ class NmeaDecoder:
 
     def _reject_at(self, reason: Reason, raw: Any, when: int | None) -> None:
         """Count a reject in the minute of ``when`` (in no minute when None)."""
-        self.rejects.add(reason, raw, source=self.source)
+        self.rejects.add(reason, raw, source=self._source)
         self._rejected[reason] += 1
         if when is not None:
             row = self._minute(when)
@@ -493,7 +516,7 @@ class NmeaDecoder:
         self._warn_at(reason, raw, time_ms if time_ms is not None else self._latest_ms)
 
     def _warn_at(self, reason: Reason, raw: Any, when: int | None) -> None:
-        self.rejects.warn(reason, raw, source=self.source)
+        self.rejects.warn(reason, raw, source=self._source)
         self._warned[str(reason)] += 1
         if when is not None:
             self._minute(when).warn(str(reason))

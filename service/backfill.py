@@ -189,6 +189,7 @@ def read_nmea_logs(
         dedup_window_s=settings.snapshot.dedup_window_s,
         fragment_expiry_s=settings.ingest.fragment_expiry_s,
         rejects=rejects, source=source, trailing_epoch=settings.ingest.trailing_epoch,
+        decoder=settings.ingest.decoder,
     )
     feed = decoder.feed
     streams = [_timed_lines(i, p) for i, p in enumerate(nmea)]

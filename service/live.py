@@ -130,6 +130,7 @@ class LiveWorker:
             rejects=self.rejects,
             source=source_name,
             trailing_epoch=s.ingest.trailing_epoch,
+            decoder=s.ingest.decoder,
         )
         if publish is None:
             from service.api.feed import publish as feed_publish

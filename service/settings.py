@@ -81,7 +81,19 @@ class IngestSettings(_Section):
     silence_timeout_s: float = Field(60.0, gt=0)
     max_line_bytes: int = Field(65536, ge=128)
     trailing_epoch: bool = False
+    decoder: str = "fast"
     columns: ColumnMapping = ColumnMapping()
+
+    @field_validator("decoder")
+    @classmethod
+    def _known_decoder(cls, value: str) -> str:
+        from ingest.nmea import DECODERS
+
+        if value not in DECODERS:
+            close = difflib.get_close_matches(value, DECODERS, n=1)
+            hint = f"did you mean {close[0]!r}? " if close else ""
+            raise ValueError(f"unknown decoder {value!r}: {hint}use one of {', '.join(DECODERS)}")
+        return value
 
 
 class StoreSettings(_Section):

@@ -65,6 +65,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(also ingest.trailing_epoch) "
         "when the line has no tag block, leading epoch or $PGHP",
     )
+    p.add_argument(
+        "--decoder",
+        choices=("fast", "pyais"),
+        default=None,
+        help="AIS payload decoder: fast (numpy bit slicing, the default) or pyais (the reference); "
+        "both give the same output (default: ingest.decoder)",
+    )
     add_config(p)
     p.set_defaults(func=run)
 
@@ -90,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
             rejects=rejects,
             records=True,
             trailing_epoch=args.trailing_epoch or settings.ingest.trailing_epoch,
+            decoder=args.decoder or settings.ingest.decoder,
         )
         heads: dict[str, str] = {}
         for path in args.paths:

@@ -53,8 +53,8 @@ def compare_paths(case: NmeaCase, *, frames: bool = True) -> Counter[str]:
     require(fast["stats"] == ref["stats"], "the fast decoder's counts differ from pyais's",
             fast=fast["stats"], pyais=ref["stats"])  # fmt: skip
     if fast["records"] != ref["records"]:
-        first = next(i for i, (a, b) in enumerate(zip(fast["records"], ref["records"])) if a != b) \
-            if len(fast["records"]) == len(ref["records"]) else min(len(fast["records"]), len(ref["records"]))
+        a, b = fast["records"], ref["records"]
+        first = next((i for i in range(min(len(a), len(b))) if a[i] != b[i]), min(len(a), len(b)))
         require(False, "the fast decoder's records differ from pyais's", index=first,
                 fast=fast["records"][first : first + 1], pyais=ref["records"][first : first + 1])  # fmt: skip
     if not frames:
