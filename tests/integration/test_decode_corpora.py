@@ -20,7 +20,7 @@ from pathlib import Path
 import pyais
 import pytest
 
-from ingest.nmea import NmeaDecoder, decode_paths
+from ingest.nmea import NmeaDecoder, decode_paths, record_to_json
 from ingest.records import RejectCounter
 from tests.conftest import ais_corpus
 
@@ -464,3 +464,50 @@ def test_simpleais_duplicates_and_ships_per_minute():
     assert ours == {k: len(v) for k, v in ships.items()}
     assert not result.positions.duplicated(["mmsi", "time_ms"]).any()
     assert math.isclose(result.stats.positions, len(result.positions))
+
+
+# ------------------------------------------------------------------ the two decoders
+
+
+def _nmea_files() -> list[Path]:
+    from tests.conftest import SHARED_AIS
+
+    skip = (".md", ".csv", ".gpkg", ".jsonl", ".json", ".chk")
+    if not SHARED_AIS.is_dir():
+        return []
+    return sorted(p for p in SHARED_AIS.rglob("*") if p.is_file() and not p.name.endswith(skip))
+
+
+def test_fast_and_pyais_decoders_give_byte_identical_decode_output_on_every_corpus(tmp_path):
+    """``deci decode --decoder fast`` and ``--decoder pyais`` on every NMEA file of the corpora: the same bytes."""
+    from tests.unit.test_decode_cli import deci
+
+    files = _nmea_files()
+    if not files:
+        pytest.skip("real AIS corpora absent (set DECI_SHARED_AIS)")
+    out = {}
+    for decoder in ("fast", "pyais"):
+        stats = tmp_path / f"{decoder}.json"
+        proc = deci(*map(str, files), "--decoder", decoder, "--stats", str(stats))
+        assert proc.returncode == 0, proc.stderr.decode()
+        out[decoder] = (proc.stdout, stats.read_bytes())
+    assert out["fast"] == out["pyais"]
+    assert out["fast"][0].count(b"\n") > 10_000  # every corpus was read
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("records", [True, False])
+def test_fast_and_pyais_decoders_agree_file_by_file(records):
+    """Each file alone (its own batches): records, counts, frames and per-minute counts."""
+    import pandas as pd
+
+    files = _nmea_files()
+    if not files:
+        pytest.skip("real AIS corpora absent (set DECI_SHARED_AIS)")
+    for path in files:
+        fast = decode_paths([path], records=records, decoder="fast")
+        ref = decode_paths([path], records=records, decoder="pyais")
+        assert [record_to_json(r) for r in fast.records] == [record_to_json(r) for r in ref.records], path
+        assert fast.stats == ref.stats, path
+        for name in ("positions", "statics", "minute_stats"):
+            pd.testing.assert_frame_equal(getattr(fast, name), getattr(ref, name), check_exact=True, obj=str(path))
