@@ -1,19 +1,22 @@
-"""Decode throughput: ``ingest.nmea.NmeaDecoder`` next to pyais's bare decode loop.
+"""Decode throughput: ``ingest.nmea.NmeaDecoder``'s two decoders next to pyais's bare decode loop.
 
 A large NMEA file (tag-blocked sentences from ``ingest.simulate``, or, when
 the simulator is missing or fails, the real corpora's sentences replicated
-with fresh leading epochs) is written to a temporary directory. Both loops
-run over the same lines, in memory:
+with fresh leading epochs) is written to a temporary directory. Three loops
+run over the same lines, in memory, interleaved (best of each):
 
 * baseline: ``pyais.decode(*fragments)`` per message, the fragments grouped
   before timing (pyais checks no checksum and keeps no state);
-* ours: ``NmeaDecoder.feed`` per line (checksums, tag blocks, reassembly,
-  duplicates, validation, per-minute counts, column buffers) and the frames
-  built at ``take_positions()``/``take_statics()``.
+* ``NmeaDecoder(decoder="pyais")`` per line (checksums, tag blocks,
+  reassembly, duplicates, validation, per-minute counts, column buffers,
+  pyais per message) and the frames built at ``take_positions()``/``take_statics()``;
+* ``NmeaDecoder(decoder="fast")``: the same framing, the payloads bit-sliced
+  in batches with numpy (:mod:`ingest.fastdecode`).
 
-The ratio is ours' time over pyais's (target <= 1.3). Also printed: the
-same with 10 % duplicates and 1 % junk lines, and ``decode_paths`` reading
-the file from disk. ``DECI_BENCH_QUICK=1`` makes a quarter of the file.
+Printed: messages/s of each and the speed-ups against the bare loop (goal:
+fast >= 5x), for a clean feed, one with 10 % duplicates and 1 % junk lines,
+the real corpora, and ``decode_paths`` reading the file from disk with each
+decoder. ``DECI_BENCH_QUICK=1`` makes a quarter of the file.
 """
 
 from __future__ import annotations
@@ -100,36 +103,42 @@ def pyais_loop(groups: list[tuple[str, ...]]) -> tuple[float, int]:
     return time.perf_counter() - started, n
 
 
-def ours_loop(lines: list[str], **kw: float) -> tuple[float, NmeaDecoder]:
+def ours_loop(lines: list[str], decoder: str = "fast", **kw: float) -> tuple[float, NmeaDecoder]:
     started = time.perf_counter()
-    decoder = NmeaDecoder(**kw)
-    feed = decoder.feed
+    dec = NmeaDecoder(decoder=decoder, **kw)
+    feed = dec.feed
     for line in lines:
         feed(line)
-    decoder.finish()
-    decoder.take_positions()
-    decoder.take_statics()
-    decoder.take_minute_stats()
-    return time.perf_counter() - started, decoder
+    dec.finish()
+    dec.take_positions()
+    dec.take_statics()
+    dec.take_minute_stats()
+    return time.perf_counter() - started, dec
 
 
 def compare(label: str, lines: list[str], **kw: float) -> float:
     groups = group_messages(lines)
-    base_runs, our_runs = [], []
-    for _ in range(REPEATS):  # interleaved, best of each: a busy machine slows both alike
+    base_runs: list[float] = []
+    runs: dict[str, list[tuple[float, NmeaDecoder]]] = {"pyais": [], "fast": []}
+    for _ in range(REPEATS):  # interleaved, best of each: a busy machine slows all alike
         base_runs.append(pyais_loop(groups)[0])
-        our_runs.append(ours_loop(lines, **kw))
+        for name, out in runs.items():
+            out.append(ours_loop(lines, name, **kw))
     base_s = min(base_runs)
-    ours_s = min(r[0] for r in our_runs)
-    stats = our_runs[0][1].stats
-    ratio = ours_s / base_s
+    best = {name: min(r[0] for r in out) for name, out in runs.items()}
+    stats = runs["fast"][0][1].stats
+    assert stats == runs["pyais"][0][1].stats, "the two decoders counted differently"
     print(f"   {label}: {len(lines):,} lines, {stats.messages:,} messages "
           f"({stats.positions:,} positions, {stats.statics:,} statics, {stats.duplicates:,} duplicates, "
           f"{sum(stats.rejected.values()):,} rejects)")  # fmt: skip
-    print(f"      pyais.decode loop : {len(groups) / base_s:12,.0f} messages/s")
-    print(f"      NmeaDecoder       : {stats.messages / ours_s:12,.0f} messages/s  "
-          f"({len(lines) / ours_s:,.0f} lines/s)")  # fmt: skip
-    print(f"      overhead ratio    : {ratio:.2f}x  (target <= 1.30)")
+    print(f"      pyais.decode loop      : {len(groups) / base_s:12,.0f} messages/s  (1.00x)")
+    for name in ("pyais", "fast"):
+        print(f"      NmeaDecoder({name + ')':6s}   : {stats.messages / best[name]:12,.0f} messages/s  "
+              f"({base_s / best[name] * stats.messages / len(groups):.2f}x the bare loop; "
+              f"{len(lines) / best[name]:,.0f} lines/s)")  # fmt: skip
+    speedup = best["pyais"] / best["fast"]
+    ratio = base_s / best["fast"] * stats.messages / len(groups)
+    print(f"      fast / pyais path      : {speedup:.2f}x;  fast / bare pyais loop {ratio:.2f}x  (goal >= 5)")
     return ratio
 
 
@@ -161,13 +170,13 @@ def main(argv: list[str]) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "feed.nmea"
         path.write_text("\n".join(clean) + "\n")
-        started = time.perf_counter()
-        result = decode_paths([path], records=False)
-        took = time.perf_counter() - started
         size_mb = path.stat().st_size / 1e6
-        print(
-            f"   decode_paths from disk ({size_mb:.0f} MB): {result.stats.messages / took:,.0f} messages/s"
-        )
+        for name in ("pyais", "fast"):
+            started = time.perf_counter()
+            result = decode_paths([path], records=False, decoder=name)
+            took = time.perf_counter() - started
+            print(f"   decode_paths from disk ({size_mb:.0f} MB), {name}: "
+                  f"{result.stats.messages / took:,.0f} messages/s")  # fmt: skip
 
 
 if __name__ == "__main__":
