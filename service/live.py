@@ -57,6 +57,9 @@ log = logging.getLogger("deci.live")
 FUTURE_TOLERANCE_MS = 5 * MINUTE_MS
 """Live reports stamped further than this after the wall clock are rejected as ``future_time``."""
 
+LIVE_DRAIN_MIN_S = 0.25
+"""``deci live``'s :class:`LiveWorker` ``drain_min_s``: a backlog closes its minutes in batches."""
+
 LENGTH_WARMUP_MINUTES = 6
 """Closed minutes left out of the run's length coverage: class A ships send their static (type 5)
 report every 6 minutes, so a fresh feed's first minutes lack lengths that are on their way."""
@@ -105,6 +108,12 @@ class LiveWorker:
         Shared reject counter (kept in ``ingest.rejects_file`` when set).
     drain_every : int
         Lines between two looks at the decoder's output.
+    drain_min_s : float
+        Wall-clock seconds at least between two looks (0: every ``drain_every`` lines). A feed
+        read faster than real time (a backlog, a replay) then closes several minutes per look and
+        writes them in one transaction; a live feed of a few thousand lines a second is looked at
+        every ``drain_every`` lines as before (:meth:`run` also looks after ``idle_flush_s`` of
+        wall time).
     board : StatusBoard, optional
         Health board for the ``store`` component (default: the process's).
     """
@@ -117,6 +126,7 @@ class LiveWorker:
         publish: Callable[[str, dict[str, Any]], None] | None = None,
         rejects: RejectCounter | None = None,
         drain_every: int = 1000,
+        drain_min_s: float = 0.0,
         board: status.StatusBoard | None = None,
     ) -> None:
         s = pipeline.settings
@@ -139,6 +149,8 @@ class LiveWorker:
         self.publish = publish
         self.lateness_ms = int(round(s.ingest.lateness_s * 1000))
         self.drain_every = max(1, int(drain_every))
+        self.drain_min_s = max(0.0, float(drain_min_s))
+        self._last_drain_s = time.monotonic()
         self.history_ms = history_ms(pipeline.params)
         self.status = LiveStatus()
         self._positions: list[pd.DataFrame] = []
@@ -190,13 +202,16 @@ class LiveWorker:
         self.decoder.feed(line, receive_time_ms)
         self.status.lines += 1
         self._since_drain += 1
-        if self._since_drain >= self.drain_every:
+        if self._since_drain >= self.drain_every and (
+            not self.drain_min_s or time.monotonic() - self._last_drain_s >= self.drain_min_s
+        ):
             return self.drain()
         return []
 
     def drain(self, *, final: bool = False) -> list[pd.DataFrame]:
         """Move decoded records into the history and close every minute the feed time allows."""
         self._since_drain = 0
+        self._last_drain_s = time.monotonic()
         if final:
             self.decoder.finish()
         pos = self.decoder.take_positions()
@@ -585,7 +600,7 @@ def run_live(
                 raise InputError(f"sim:{name}: no such configured area", details={"parameter": "source"})
             now = int(time.time() * 1000)
             start = floor_minute_ms(now - warmup_minutes * MINUTE_MS)
-            worker = LiveWorker(pipeline, f"sim:{area.name}", publish=publish)
+            worker = LiveWorker(pipeline, f"sim:{area.name}", publish=publish, drain_min_s=LIVE_DRAIN_MIN_S)
             if worker.next_minute_ms is not None and worker.next_minute_ms > start:
                 start = worker.next_minute_ms  # continue after what is stored: never recompute a closed minute
             lines: Iterable[tuple[str, int]] = simulated_lines(
@@ -600,7 +615,7 @@ def run_live(
                     decoders[0].reject(reason, head)
 
             name, lines = source_lines(spec, settings, stop, speed=speed, on_reject=on_reject, board=board)
-            worker = LiveWorker(pipeline, name, publish=publish)
+            worker = LiveWorker(pipeline, name, publish=publish, drain_min_s=LIVE_DRAIN_MIN_S)
             decoders.append(worker.decoder)
         log.info("live worker %s: writing %s and %s", worker.run_id, redact_url(settings.store.database_url),
                     settings.parquet_dir)

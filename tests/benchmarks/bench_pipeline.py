@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 from ingest.nmea import NmeaDecoder
 from ingest.simulate import simulate
 from service.backfill import backfill
-from service.live import LiveWorker
+from service.live import LIVE_DRAIN_MIN_S, LiveWorker
 from service.pipeline import Pipeline
 from service.settings import load_settings
 from tests.benchmarks.bench_snapshots import MESSINA, synthetic_positions
@@ -102,28 +102,36 @@ def bench_backfill(days: int) -> None:
 def bench_live(minutes: int, ships: int) -> None:
     start_ms = 1_514_764_800_000
     lines = [line for _, line in simulate(MESSINA, ships=ships, seed=3, start_ms=start_ms, duration_s=minutes * 60)]
-    t0 = time.perf_counter()
-    dec = NmeaDecoder()
-    for line in lines:
-        dec.feed(line)
-    dec.finish()
-    bare_s = time.perf_counter() - t0
-    with tempfile.TemporaryDirectory() as d:
-        settings = load_settings(_config(Path(d)))
-        pipeline = Pipeline.open(settings)
-        worker = LiveWorker(pipeline, "bench", publish=lambda area, row: None)
+    bare_s = {}
+    for decoder in ("pyais", "fast"):
         t0 = time.perf_counter()
-        worker.run((line, 0) for line in lines)
-        live_s = time.perf_counter() - t0
-        pipeline.store.close()
-    lat = np.array(worker.status.close_latency_s)
-    rate = len(lines) / live_s
-    print(f"live worker: {len(lines):,} lines ({ships} ships, {minutes} minutes) in {live_s:.1f} s = "
-          f"{rate:,.0f} messages/s sustained (target 5,000); decoder alone {len(lines) / bare_s:,.0f}/s, "
-          f"ratio {live_s / bare_s:.2f}x")
-    print(f"  minute close -> written: p50 {np.percentile(lat, 50) * 1000:.0f} ms, "
-          f"p99 {np.percentile(lat, 99) * 1000:.0f} ms, max {lat.max() * 1000:.0f} ms over {lat.size} closes "
-          f"(target: within 2 s)")
+        dec = NmeaDecoder(decoder=decoder)
+        for line in lines:
+            dec.feed(line)
+        dec.finish()
+        dec.take_positions()
+        dec.take_statics()
+        bare_s[decoder] = time.perf_counter() - t0
+    print(f"decoder alone on the live lines: pyais path {len(lines) / bare_s['pyais']:,.0f}/s, "
+          f"fast {len(lines) / bare_s['fast']:,.0f}/s")
+    for label, drain_min_s in (("a look every 1000 lines", 0.0), (f"deci live's ({LIVE_DRAIN_MIN_S} s between looks)",
+                                                                   LIVE_DRAIN_MIN_S)):
+        with tempfile.TemporaryDirectory() as d:
+            settings = load_settings(_config(Path(d)))
+            pipeline = Pipeline.open(settings)
+            worker = LiveWorker(pipeline, "bench", publish=lambda area, row: None, drain_min_s=drain_min_s)
+            t0 = time.perf_counter()
+            worker.run((line, 0) for line in lines)
+            live_s = time.perf_counter() - t0
+            pipeline.store.close()
+        lat = np.array(worker.status.close_latency_s)
+        rate = len(lines) / live_s
+        print(f"live worker, {label}: {len(lines):,} lines ({ships} ships, {minutes} minutes) in {live_s:.1f} s = "
+              f"{rate:,.0f} messages/s sustained (target 5,000); {bare_s['fast'] / live_s:.0%} of the fast "
+              f"decoder's throughput (goal >= 50 %)")  # fmt: skip
+        print(f"  minute close -> written: p50 {np.percentile(lat, 50) * 1000:.0f} ms, "
+              f"p99 {np.percentile(lat, 99) * 1000:.0f} ms, max {lat.max() * 1000:.0f} ms over {lat.size} closes "
+              f"of {worker.status.minutes_closed} minutes (goal p99 < 100 ms)")  # fmt: skip
 
 
 def main(argv: list[str]) -> None:
