@@ -82,6 +82,7 @@ from __future__ import annotations
 
 import calendar
 import json
+import logging
 import math
 import sys
 from collections import Counter
@@ -119,10 +120,13 @@ from ingest.records import (
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS
 from ingest.units import MINUTE_MS
 
+log = logging.getLogger("deci.nmea")
+
 __all__ = [
     "DecodeResult",
     "DecodeStats",
     "NmeaDecoder",
+    "batches",
     "decode_paths",
     "epoch_to_ms",
     "iter_lines",
@@ -440,13 +444,11 @@ class NmeaDecoder:
         self.trailing_epoch = trailing_epoch
         self.decoder = decoder
         self._fast = decoder == "fast"
-        # the fast path's batch of complete messages, in order: payload, fill, time, reject minute, raw
-        self._q_payload: list[str] = []
-        self._q_fill: list[int] = []
-        self._q_time: list[int | None] = []
-        self._q_when: list[int | None] = []
-        self._q_raw: list[str] = []
+        # the fast path's batch of complete messages, in order: (payload, fill, time, reject minute, raw)
+        self._queue: list[tuple[str, int, int | None, int | None, str]] = []
 
+        self._cx: bytes | None = None  # feed_lines: prefix XOR of the batch's bytes, and the line's offset
+        self._cx_off = 0
         self._pending: dict[tuple, _Pending] = {}
         self._pghp_ms: int | None = None
         self._latest_ms: int | None = None
@@ -537,12 +539,35 @@ class NmeaDecoder:
         except Exception:  # last line of defence: a worker must never die on a line
             self._reject(Reason.MALFORMED_SENTENCE, line, None)
 
+    def feed_lines(self, lines: list[str], receive_times_ms: list[int | None] | None = None) -> None:
+        """Take a batch of lines: :meth:`feed` on each (with its receive time, when given).
+
+        The same results as :meth:`feed` line by line; the checksums of an all-ASCII batch come
+        from one prefix XOR of the batch's bytes (numpy) instead of one reduction per line.
+        """
+        text = "\n".join(lines)
+        if text.isascii() and len(text) < 1 << 26:
+            self._cx = np.bitwise_xor.accumulate(np.frombuffer(text.encode("ascii"), dtype=np.uint8)).tobytes()
+        off = 0
+        try:
+            for i, line in enumerate(lines):
+                self._cx_off = off
+                try:
+                    self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
+                except Exception:  # last line of defence, as in feed
+                    self._reject(Reason.MALFORMED_SENTENCE, line, None)
+                off += len(line) + 1
+        finally:
+            self._cx = None
+
     def _feed(self, line: str, receive_time_ms: int | None) -> None:
         s = line.strip()
         if not s:
             return
         self._lines += 1
         c = s[0]
+        # a line without leading blanks: s stays a suffix of it, at len(line) - len(s) - trailing blanks
+        n_stripped = len(s) if line[0] == c else -1
         epoch_ms = None
         tag_ms = None
         if c != "!":
@@ -610,15 +635,24 @@ class NmeaDecoder:
             self._pghp_ms = None
 
         want = _HEX.get(s[star + 1 : star + 3])
-        try:
-            raw = body.encode("ascii")
-        except UnicodeEncodeError:
-            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
-            return
-        if want is None:
-            self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
-            return
-        if reduce(xor, raw, 0) != want:
+        cx = self._cx
+        if cx is not None and n_stripped >= 0:  # feed_lines of an ASCII batch: the prefix XOR of its bytes
+            if want is None:
+                self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+                return
+            start = self._cx_off + n_stripped - len(s)  # s[0] in the batch
+            got = cx[start + star - 1] ^ cx[start]  # XOR of s[1:star]
+        else:
+            try:
+                raw = body.encode("ascii")
+            except UnicodeEncodeError:
+                self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+                return
+            if want is None:
+                self._reject(Reason.MALFORMED_SENTENCE, line, time_ms)
+                return
+            got = reduce(xor, raw, 0)
+        if got != want:
             self._reject(Reason.BAD_CHECKSUM, line, time_ms)
             return
 
@@ -757,12 +791,9 @@ class NmeaDecoder:
             self._seen[payload] = time_ms
 
         if self._fast:
-            self._q_payload.append(payload)
-            self._q_fill.append(fill)
-            self._q_time.append(time_ms)
-            self._q_when.append(time_ms if time_ms is not None else self._latest_ms)
-            self._q_raw.append(raw)
-            if len(self._q_payload) >= FAST_BATCH:
+            queue = self._queue
+            queue.append((payload, fill, time_ms, time_ms if time_ms is not None else self._latest_ms, raw))
+            if len(queue) >= FAST_BATCH:
                 self._flush()
             return
 
@@ -923,14 +954,17 @@ class NmeaDecoder:
         Rejects, warnings and records come out in message order; a message's
         reject minute is the one :meth:`_reject` would have used when it came.
         """
-        n = len(self._q_payload)
+        n = len(self._queue)
         if not n:
             return
-        payloads, fills, times, whens, raws = (
-            self._q_payload, self._q_fill, self._q_time, self._q_when, self._q_raw,
-        )  # fmt: skip
-        self._q_payload, self._q_fill, self._q_time, self._q_when, self._q_raw = [], [], [], [], []
-        f = slice_batch(payloads, fills)
+        payloads, fills, times, whens, raws = (list(column) for column in zip(*self._queue, strict=True))
+        self._queue = []
+        try:
+            f = slice_batch(payloads, fills)
+        except Exception:  # never expected (ASCII, non-empty payloads); pyais then decodes all of them
+            log.exception("fast decoder: a batch of %d payloads left to pyais", n)
+            f = slice_batch(["0" * 28] * n, [0] * n)
+            f.fast[:] = False
         msg_type = f.msg_type
         # 0: sliced or taken from pyais; 1: decode error; 2: a type the index does not use
         outcome = np.zeros(n, dtype=np.int8)
@@ -1391,6 +1425,27 @@ def iter_lines(path: str | Path) -> Iterator[str]:
         yield from files.iter_text(f)
 
 
+def batches(lines: Iterable[str], size: int = 4096) -> Iterator[list[str]]:
+    """``lines`` in lists of ``size`` (the last one shorter) for :meth:`NmeaDecoder.feed_lines`.
+
+    When reading ``lines`` raises (a damaged file), the lines read before are yielded first and the
+    error is raised at the next step, as a line-by-line reader would have fed them.
+    """
+    batch: list[str] = []
+    try:
+        for line in lines:
+            batch.append(line)
+            if len(batch) >= size:
+                yield batch
+                batch = []
+    except Exception:
+        if batch:
+            yield batch
+        raise
+    if batch:
+        yield batch
+
+
 @dataclass
 class DecodeResult:
     """What :func:`decode_paths` returns."""
@@ -1410,9 +1465,8 @@ def decode_paths(paths: Iterable[str | Path], **kw: Any) -> DecodeResult:
     kw.setdefault("records", True)
     decoder = NmeaDecoder(**kw)
     for path in paths:
-        feed = decoder.feed
-        for line in iter_lines(path):
-            feed(line)
+        for batch in batches(iter_lines(path)):
+            decoder.feed_lines(batch)
     decoder.finish()
     return DecodeResult(
         positions=decoder.take_positions(),

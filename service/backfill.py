@@ -34,7 +34,7 @@ import pandas as pd
 from ingest.errors import InputError, SourceError
 from ingest.exports import iter_export
 from ingest.files import expand_inputs
-from ingest.nmea import NmeaDecoder, iter_lines, line_time_ms
+from ingest.nmea import NmeaDecoder, batches, iter_lines, line_time_ms
 from ingest.records import RejectCounter
 from ingest.schema import POSITION_COLUMNS, STATIC_COLUMNS, empty_frame
 from ingest.snapshots import history_ms
@@ -191,10 +191,10 @@ def read_nmea_logs(
         rejects=rejects, source=source, trailing_epoch=settings.ingest.trailing_epoch,
         decoder=settings.ingest.decoder,
     )
-    feed = decoder.feed
     streams = [_timed_lines(i, p) for i, p in enumerate(nmea)]
-    for _, _, _, line in (heapq.merge(*streams) if len(streams) > 1 else streams[0]):
-        feed(line)
+    merged = heapq.merge(*streams) if len(streams) > 1 else streams[0]
+    for batch in batches(item[3] for item in merged):
+        decoder.feed_lines(batch)
     decoder.finish()
     pos, st = decoder.take_positions(), decoder.take_statics()
     per_minute = decoder.take_minute_counts()

@@ -77,7 +77,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ingest.nmea import NmeaDecoder, iter_lines, record_to_json
+    from ingest.nmea import NmeaDecoder, batches, iter_lines, record_to_json
     from ingest.records import RejectCounter
     from service.commands._common import load
 
@@ -102,12 +102,13 @@ def run(args: argparse.Namespace) -> int:
         heads: dict[str, str] = {}
         for path in args.paths:
             decoder.source = str(path)
-            for n, line in enumerate(iter_lines(path), 1):
-                if str(path) not in heads and line.strip():
-                    heads[str(path)] = line.strip()
-                decoder.feed(line)
-                if n % 4096 == 0:
-                    _write(out, decoder.take_records(), record_to_json)
+            for batch in batches(iter_lines(path)):
+                if str(path) not in heads:
+                    head = next((line.strip() for line in batch if line.strip()), None)
+                    if head is not None:
+                        heads[str(path)] = head
+                decoder.feed_lines(batch)
+                _write(out, decoder.take_records(), record_to_json)
         decoder.finish()
         _write(out, decoder.take_records(), record_to_json)
         out.flush()

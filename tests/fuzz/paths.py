@@ -28,8 +28,12 @@ def _run(
                     trailing_epoch=bool(options.get("trailing_epoch", False)),
                     dedup_window_s=float(options.get("dedup_window_s", 10.0)),
                     fragment_expiry_s=float(options.get("fragment_expiry_s", 10.0)))  # fmt: skip
-    for line, rt in zip(lines, receive_ms, strict=True):
-        d.feed(line, rt)
+    if decoder == "fast":  # in batches, as backfill and deci decode feed it
+        for k in range(0, len(lines), 1000):
+            d.feed_lines(lines[k : k + 1000], receive_ms[k : k + 1000])
+    else:
+        for line, rt in zip(lines, receive_ms, strict=True):
+            d.feed(line, rt)
     d.finish()
     return {
         "records": [record_to_json(r) for r in d.take_records()] if d.keep_records else [],
