@@ -1053,7 +1053,7 @@ class NmeaDecoder:
             ais_id = _TYPE_OF_FIRST.get(payload[0])
             if ais_id is None:
                 ais_id = bv.get(0, 6)
-            msg = MSG_CLASS[ais_id].from_vector(bv)
+            msg: Any = MSG_CLASS[ais_id].from_vector(bv)
         except Exception:  # pyais raises many kinds on corrupt payloads
             outcome[i] = 1
             return

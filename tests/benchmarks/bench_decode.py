@@ -11,7 +11,10 @@ run over the same lines, in memory, interleaved (best of each):
   reassembly, duplicates, validation, per-minute counts, column buffers,
   pyais per message) and the frames built at ``take_positions()``/``take_statics()``;
 * ``NmeaDecoder(decoder="fast")``: the same framing, the payloads bit-sliced
-  in batches with numpy (:mod:`ingest.fastdecode`).
+  in batches with numpy (:mod:`ingest.fastdecode`), fed line by line (as the
+  live worker feeds it) and in batches of 4096 lines with ``feed_lines`` (as
+  ``decode_paths``, backfill and ``deci decode`` do: the checksums of a batch
+  come from one prefix XOR).
 
 Printed: messages/s of each and the speed-ups against the bare loop (goal:
 fast >= 5x), for a clean feed, one with 10 % duplicates and 1 % junk lines,
@@ -103,12 +106,16 @@ def pyais_loop(groups: list[tuple[str, ...]]) -> tuple[float, int]:
     return time.perf_counter() - started, n
 
 
-def ours_loop(lines: list[str], decoder: str = "fast", **kw: float) -> tuple[float, NmeaDecoder]:
+def ours_loop(lines: list[str], decoder: str = "fast", *, batched: bool = False, **kw: float) -> tuple[float, NmeaDecoder]:
     started = time.perf_counter()
     dec = NmeaDecoder(decoder=decoder, **kw)
-    feed = dec.feed
-    for line in lines:
-        feed(line)
+    if batched:  # as decode_paths, backfill and deci decode feed it
+        for k in range(0, len(lines), 4096):
+            dec.feed_lines(lines[k : k + 4096])
+    else:  # line by line, as the live worker
+        feed = dec.feed
+        for line in lines:
+            feed(line)
     dec.finish()
     dec.take_positions()
     dec.take_statics()
@@ -119,11 +126,11 @@ def ours_loop(lines: list[str], decoder: str = "fast", **kw: float) -> tuple[flo
 def compare(label: str, lines: list[str], **kw: float) -> float:
     groups = group_messages(lines)
     base_runs: list[float] = []
-    runs: dict[str, list[tuple[float, NmeaDecoder]]] = {"pyais": [], "fast": []}
+    runs: dict[str, list[tuple[float, NmeaDecoder]]] = {"pyais": [], "fast, by line": [], "fast": []}
     for _ in range(REPEATS):  # interleaved, best of each: a busy machine slows all alike
         base_runs.append(pyais_loop(groups)[0])
         for name, out in runs.items():
-            out.append(ours_loop(lines, name, **kw))
+            out.append(ours_loop(lines, name.split(",")[0], batched=name == "fast", **kw))
     base_s = min(base_runs)
     best = {name: min(r[0] for r in out) for name, out in runs.items()}
     stats = runs["fast"][0][1].stats
@@ -131,14 +138,14 @@ def compare(label: str, lines: list[str], **kw: float) -> float:
     print(f"   {label}: {len(lines):,} lines, {stats.messages:,} messages "
           f"({stats.positions:,} positions, {stats.statics:,} statics, {stats.duplicates:,} duplicates, "
           f"{sum(stats.rejected.values()):,} rejects)")  # fmt: skip
-    print(f"      pyais.decode loop      : {len(groups) / base_s:12,.0f} messages/s  (1.00x)")
-    for name in ("pyais", "fast"):
-        print(f"      NmeaDecoder({name + ')':6s}   : {stats.messages / best[name]:12,.0f} messages/s  "
+    print(f"      pyais.decode loop          : {len(groups) / base_s:12,.0f} messages/s  (1.00x)")
+    for name in runs:
+        print(f"      NmeaDecoder({name + ')':14s}: {stats.messages / best[name]:12,.0f} messages/s  "
               f"({base_s / best[name] * stats.messages / len(groups):.2f}x the bare loop; "
               f"{len(lines) / best[name]:,.0f} lines/s)")  # fmt: skip
     speedup = best["pyais"] / best["fast"]
     ratio = base_s / best["fast"] * stats.messages / len(groups)
-    print(f"      fast / pyais path      : {speedup:.2f}x;  fast / bare pyais loop {ratio:.2f}x  (goal >= 5)")
+    print(f"      fast / pyais path          : {speedup:.2f}x;  fast / bare pyais loop {ratio:.2f}x  (goal >= 5)")
     return ratio
 
 
