@@ -123,3 +123,19 @@ def test_help_names_the_output_keys():
     assert proc.returncode == 0
     for word in ("--stats", "--keep-rejects", "--config", "sog_knots", "length_m", "stdin"):
         assert word in proc.stdout
+
+
+def test_decoder_option_gives_the_same_bytes_with_either_decoder(tmp_path):
+    from ingest.simulate import simulate
+
+    path = tmp_path / "sim.nmea"
+    path.write_text("\n".join(line for _, line in simulate((15.45, 37.9, 15.8, 38.35), ships=20, seed=5,
+                                                           start_ms=1_700_000_000_000, duration_s=600)) + "\n")
+    out = {}
+    for decoder in ("fast", "pyais"):
+        stats = tmp_path / f"{decoder}.json"
+        proc = deci(str(path), "--decoder", decoder, "--stats", str(stats))
+        out[decoder] = (records(proc), proc.stdout, stats.read_text())
+    assert out["fast"][1] == out["pyais"][1] and out["fast"][2] == out["pyais"][2]
+    assert sum(r["kind"] == "static" for r in out["fast"][0]) > 0  # type 5 and 24 went through both
+    assert deci(str(path), "--decoder", "numpy").returncode != 0

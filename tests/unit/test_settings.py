@@ -88,6 +88,15 @@ def test_unknown_keys_are_rejected_with_the_key_and_the_fix(tmp_path, text, key,
     assert "remove or rename it" in message
 
 
+def test_ingest_decoder_takes_fast_or_pyais_and_names_the_closest(tmp_path):
+    assert load_settings(environ={}).ingest.decoder == "fast"
+    assert load_settings(_write(tmp_path, "[ingest]\ndecoder = 'pyais'\n"), environ={}).ingest.decoder == "pyais"
+    with pytest.raises(ConfigError) as info:
+        load_settings(_write(tmp_path, "[ingest]\ndecoder = 'pyas'\n"), environ={})
+    assert "ingest.decoder" in info.value.message
+    assert "did you mean 'pyais'" in info.value.message
+
+
 def test_unknown_key_from_the_environment_is_rejected(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_settings(environ={"DECI_ENGINE__COEF": "5"})
