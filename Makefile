@@ -75,7 +75,8 @@ bench: setup
 load: setup
 	$(BIN)/python -m tests.benchmarks.bench_load --duration 300 --strict
 
-# The long fuzz run of the ingest: FUZZ_COUNT malformed inputs (NMEA streams and files, CSV, Parquet);
+# The long fuzz run of the ingest: FUZZ_COUNT malformed inputs (NMEA streams and files, CSV, Parquet;
+# a fifth of them, about a million lines, through both NMEA decoders, which must agree);
 # the first failing input is written to var/fuzz/crashes (replay: python -m tests.fuzz --replay FILE).
 FUZZ_COUNT ?= 1000000
 FUZZ_JOBS  ?= 2

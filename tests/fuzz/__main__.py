@@ -34,7 +34,7 @@ from tests.fuzz import invariants
 from tests.fuzz.draw import RandomDraw
 from tests.fuzz.targets import TARGETS, Context, dump_case
 
-DEFAULT_SHARES = "nmea=670,nmea_paths=300,nmea_file=15,csv=10,parquet=5"
+DEFAULT_SHARES = "nmea=770,nmea_paths=200,nmea_file=15,csv=10,parquet=5"
 
 
 def parse_shares(text: str) -> dict[str, int]:

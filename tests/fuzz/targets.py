@@ -51,7 +51,7 @@ def _run_nmea(case: nmea_cases.NmeaCase, ctx: Context) -> Counter[str]:
 def _run_paths(case: nmea_cases.NmeaCase, ctx: Context) -> Counter[str]:
     from tests.fuzz.paths import compare_paths
 
-    return compare_paths(case)
+    return compare_paths(case, frames=ctx.full)
 
 
 def _run_file(case: nmea_cases.FileCase, ctx: Context) -> Counter[str]:
