@@ -176,6 +176,7 @@ DECODERS = ("fast", "pyais")
 FAST_BATCH = 4096
 """Complete messages the fast path collects before slicing them (outputs flush earlier)."""
 _VDM = frozenset({"VDM", "VDO"})
+_FILL = {str(i): i for i in range(6)}
 _NAN = math.nan
 
 MINUTE_STATS_COLUMNS = {
@@ -546,19 +547,106 @@ class NmeaDecoder:
         from one prefix XOR of the batch's bytes (numpy) instead of one reduction per line.
         """
         text = "\n".join(lines)
+        cx = None
         if text.isascii() and len(text) < 1 << 26:
-            self._cx = np.bitwise_xor.accumulate(np.frombuffer(text.encode("ascii"), dtype=np.uint8)).tobytes()
+            cx = np.bitwise_xor.accumulate(np.frombuffer(text.encode("ascii"), dtype=np.uint8)).tobytes()
+        self._cx = cx
+        quick = cx is not None and self._fast
         off = 0
         try:
             for i, line in enumerate(lines):
                 self._cx_off = off
                 try:
+                    if quick and self._quick(line, off, cx):
+                        off += len(line) + 1
+                        continue
                     self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
                 except Exception:  # last line of defence, as in feed
                     self._reject(Reason.MALFORMED_SENTENCE, line, None)
                 off += len(line) + 1
         finally:
             self._cx = None
+
+    def _quick(self, line: str, off: int, cx: bytes) -> bool:
+        """:meth:`_feed` and :meth:`_message` of the fast decoder for the common line, in one step.
+
+        The common line: a single-fragment ``!xxVDM``/``!xxVDO`` sentence with a good checksum
+        behind a known tag block with a ``c:`` time, or behind a leading epoch, no ``$PGHP`` time
+        waiting, no blank before it. Anything else returns False before any count changed, and
+        :meth:`_feed` takes the line.
+        """
+        c = line[:1]
+        if c == "\\":
+            end = line.find("\\", 1)
+            if end < 0:
+                return False
+            inside = line[1:end]
+            parsed = _TAG_CACHE.get(inside)
+            if parsed is None:  # as _feed does
+                parsed = _parse_tag_block(inside)
+                if len(_TAG_CACHE) >= _TAG_CACHE_SIZE:
+                    _TAG_CACHE.clear()
+                _TAG_CACHE[inside] = parsed
+            if not parsed[0] or parsed[1] is None:
+                return False
+            time_ms = parsed[1]
+            at = end + 1  # the sentence's "!"
+        elif c.isdigit():
+            space = line.find(" ")
+            if space < 0:
+                return False
+            s = line.strip()
+            time_ms, rest = _split_epoch(s)
+            if time_ms is None or not rest:
+                return False
+            at = len(s) - len(rest)
+        else:
+            return False
+        if line[at : at + 1] != "!" or self._pghp_ms is not None:
+            return False
+        star = line.find("*", at)
+        if star < 0:
+            return False
+        fields = line[at + 1 : star].split(",")
+        if len(fields) != 7:
+            return False
+        head, n_str, i_str, _, _, payload, fill_str = fields
+        fill = _FILL.get(fill_str)
+        if n_str != "1" or i_str != "1" or fill is None or not payload or len(head) != 5 or head[2:] not in _VDM:
+            return False
+        want = _HEX.get(line[star + 1 : star + 3])
+        if want is None or cx[off + star - 1] ^ cx[off + at] != want:
+            return False
+        # from here on, as _feed and _message do for this line
+        self._lines += 1
+        latest = self._latest_ms
+        if latest is None or time_ms > latest:
+            self._latest_ms = time_ms
+            if self._pending and (self._next_expiry_ms is None or time_ms >= self._next_expiry_ms):
+                self._expire(time_ms)
+        self._fragments += 1
+        self._messages += 1
+        row = self._minute_row if time_ms // MINUTE_MS == self._minute_key else self._minute(time_ms)
+        row.messages += 1
+        since = self._seen_since_ms
+        window = self.dedup_window_ms
+        if since is None or abs(time_ms - since) > window:
+            self._seen_old = self._seen
+            self._seen = {}
+            self._seen_since_ms = time_ms
+        first = self._seen.get(payload)
+        if first is None:
+            first = self._seen_old.get(payload)
+        if first is not None and abs(time_ms - first) <= window:
+            self._duplicates += 1
+            row.duplicates += 1
+            return True
+        self._seen[payload] = time_ms
+        queue = self._queue
+        queue.append((payload, fill, time_ms, time_ms, line))
+        if len(queue) >= FAST_BATCH:
+            self._flush()
+        return True
 
     def _feed(self, line: str, receive_time_ms: int | None) -> None:
         s = line.strip()
