@@ -557,7 +557,7 @@ class NmeaDecoder:
             for i, line in enumerate(lines):
                 self._cx_off = off
                 try:
-                    if quick and self._quick(line, off, cx):
+                    if quick and cx is not None and self._quick(line, off, cx):
                         off += len(line) + 1
                         continue
                     self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
@@ -596,9 +596,10 @@ class NmeaDecoder:
             if space < 0:
                 return False
             s = line.strip()
-            time_ms, rest = _split_epoch(s)
-            if time_ms is None or not rest:
+            epoch_ms, rest = _split_epoch(s)
+            if epoch_ms is None or not rest:
                 return False
+            time_ms = epoch_ms
             at = len(s) - len(rest)
         else:
             return False
