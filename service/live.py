@@ -159,6 +159,8 @@ class LiveWorker:
         self._new_statics: list[pd.DataFrame] = []
         self._per_minute: dict[int, MinuteCounts] = {}
         self._since_drain = 0
+        self._lines: list[str] = []  # read, not yet given to the decoder (at the next look)
+        self._receive_ms: list[int | None] = []
         self.feed_time_ms: int | None = None
         self.next_minute_ms: int | None = None
         self._resume_from_ms: int | None = None
@@ -199,7 +201,8 @@ class LiveWorker:
 
     def feed(self, line: str, receive_time_ms: int | None = None) -> list[pd.DataFrame]:
         """Take one line; returns the minute frames closed because of it (usually none)."""
-        self.decoder.feed(line, receive_time_ms)
+        self._lines.append(line)
+        self._receive_ms.append(receive_time_ms)
         self.status.lines += 1
         self._since_drain += 1
         if self._since_drain >= self.drain_every and (
@@ -212,6 +215,7 @@ class LiveWorker:
         """Move decoded records into the history and close every minute the feed time allows."""
         self._since_drain = 0
         self._last_drain_s = time.monotonic()
+        self._decode()
         if final:
             self.decoder.finish()
         pos = self.decoder.take_positions()
@@ -247,6 +251,18 @@ class LiveWorker:
         if not closed and len(self._queue):
             closed = self._flush()
         return closed
+
+    def _decode(self) -> None:
+        """Give the decoder the lines read since the last look (one batch: :meth:`NmeaDecoder.feed_lines`)."""
+        if self._lines:
+            lines, receive = self._lines, self._receive_ms
+            self._lines, self._receive_ms = [], []
+            self.decoder.feed_lines(lines, receive)
+
+    def reject(self, reason: Reason | str, raw: Any = None) -> None:
+        """Count input the source dropped (an over-long line) after the lines read before it."""
+        self._decode()
+        self.decoder.reject(reason, raw)
 
     def _drop_future(self, pos: pd.DataFrame) -> pd.DataFrame:
         """Reject reports stamped more than ``FUTURE_TOLERANCE_MS`` after the wall clock.
@@ -608,7 +624,7 @@ def run_live(
                 speed=settings.simulate.speed if speed is None else speed, stop=stop,
             )
         else:
-            decoders: list[NmeaDecoder] = []  # the worker's, once it exists (the lines start after)
+            decoders: list[LiveWorker] = []  # the worker, once it exists (the lines start after)
 
             def on_reject(reason: str, head: str) -> None:
                 if decoders:
@@ -616,7 +632,7 @@ def run_live(
 
             name, lines = source_lines(spec, settings, stop, speed=speed, on_reject=on_reject, board=board)
             worker = LiveWorker(pipeline, name, publish=publish, drain_min_s=LIVE_DRAIN_MIN_S)
-            decoders.append(worker.decoder)
+            decoders.append(worker)
         log.info("live worker %s: writing %s and %s", worker.run_id, redact_url(settings.store.database_url),
                     settings.parquet_dir)
         reporter = threading.Thread(target=_report_status, args=(worker, stop, status_every_s), daemon=True)

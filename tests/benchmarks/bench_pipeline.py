@@ -8,8 +8,12 @@ the engine alone on the same snapshots (the least any pipeline must do).
 
 Live: simulated NMEA (pyais-encoded) fed to :class:`service.live.LiveWorker`
 as fast as it takes it: sustained input rate in messages/s and the
-minute-close latency (from the line that closes a minute to the minute being
-written), against the bare decode rate of the same lines.
+minute-close latency (from the look at the decoder's output that closes a
+minute to the minute being written), against the bare decode rate of the same
+lines (the fast decoder in batches of 1000 lines), with a look every 1000
+lines and with ``deci live``'s wall-clock spacing of looks
+(:data:`service.live.LIVE_DRAIN_MIN_S`), which closes a backlog's minutes in
+batches.
 
 ``DECI_BENCH_QUICK=1`` runs a month instead of a year.
 """
@@ -106,13 +110,13 @@ def bench_live(minutes: int, ships: int) -> None:
     for decoder in ("pyais", "fast"):
         t0 = time.perf_counter()
         dec = NmeaDecoder(decoder=decoder)
-        for line in lines:
-            dec.feed(line)
+        for k in range(0, len(lines), 1000):  # in batches, as the live worker gives them
+            dec.feed_lines(lines[k : k + 1000])
         dec.finish()
         dec.take_positions()
         dec.take_statics()
         bare_s[decoder] = time.perf_counter() - t0
-    print(f"decoder alone on the live lines: pyais path {len(lines) / bare_s['pyais']:,.0f}/s, "
+    print(f"decoder alone on the live lines (batches of 1000): pyais path {len(lines) / bare_s['pyais']:,.0f}/s, "
           f"fast {len(lines) / bare_s['fast']:,.0f}/s")
     for label, drain_min_s in (("a look every 1000 lines", 0.0), (f"deci live's ({LIVE_DRAIN_MIN_S} s between looks)",
                                                                    LIVE_DRAIN_MIN_S)):
