@@ -127,10 +127,18 @@ def slice_batch(payloads: list[str], fills: list[int]) -> FastFields:
     msg_type = values[starts] if n else np.zeros(0, dtype=np.int64)
     msg_type = np.where(bits >= 6, msg_type, -1)
 
-    width = _MAX_CHARS
-    index = starts[:, None] + np.arange(width)[None, :]
-    inside = np.arange(width)[None, :] < lengths[:, None]
-    chars = np.where(inside, values[np.minimum(index, max(flat.size - 1, 0))], 0) if n else np.zeros((0, width), np.int64)
+    last = max(flat.size - 1, 0)
+
+    def char_matrix(rows: np.ndarray, width: int) -> np.ndarray:
+        """The first ``width`` six-bit values of the payloads ``rows`` (0 past a payload's end)."""
+        column = np.arange(width)[None, :]
+        index = np.minimum(starts[rows, None] + column, last)
+        return np.where(column < lengths[rows, None], values[index], 0)
+
+    # 28 characters (168 bits) hold every field of 1, 2, 3, 18, 24 and 27 and the MMSI and part
+    # number of all; types 5 and 19 are sliced from their own wider rows
+    everyone = np.arange(n)
+    chars = char_matrix(everyone, 28) if n else np.zeros((0, 28), np.int64)
 
     nan = np.full(n, np.nan)
     mmsi = _field(chars, 8, 30)
@@ -173,15 +181,15 @@ def slice_batch(payloads: list[str], fills: list[int]) -> FastFields:
         fields.lat[long_range] = ((10000 * _field(c, 62, 17, True) + 3) // 6) / 1e6
         fields.sog[long_range] = _field(c, 79, 6).astype(np.float64)
         fields.cog[long_range] = _field(c, 85, 9).astype(np.float64)
-    for mask, name_at, ship_at, dims_at in (
-        ((msg_type == 19) & class_b, 143, 263, 271),
-        (type5, 112, 232, 240),
-        (part_b, None, 40, 132),
-        (part_a, 40, None, None),
+    for mask, name_at, ship_at, dims_at, width in (
+        ((msg_type == 19) & class_b, 143, 263, 271, 52),
+        (type5, 112, 232, 240, _MAX_CHARS),
+        (part_b, None, 40, 132, 28),
+        (part_a, 40, None, None, 28),
     ):
         if not mask.any():
             continue
-        c = chars[mask]
+        c = chars[mask] if width == 28 else char_matrix(np.flatnonzero(mask), width)
         if name_at is not None:
             fields.name[mask] = _text(c, name_at, 20)
         if ship_at is not None:
