@@ -17,6 +17,13 @@ the same records, counts and rejects:
   decoded (in message order, after the framing rejects of the lines read
   meanwhile), each in the minute it would have had.
 
+:meth:`NmeaDecoder.feed_lines` takes a batch of lines with the results of
+:meth:`NmeaDecoder.feed` on each: the checksums of an all-ASCII batch come from
+one prefix XOR of its bytes, and with the fast decoder the common line (a
+single-fragment sentence behind a tag block time or a leading epoch) is
+framed, deduplicated and queued in one step. ``decode_paths``, backfill,
+``deci decode`` and the live worker feed batches.
+
 One line, in order:
 
 1. blank lines are skipped and not counted (they carry nothing; ``lines``
