@@ -58,6 +58,9 @@ log = logging.getLogger("deci.live")
 FUTURE_TOLERANCE_MS = 5 * MINUTE_MS
 """Live reports stamped further than this after the wall clock are rejected as ``future_time``."""
 
+LIVE_DRAIN_MIN_S = 0.25
+"""``deci live``'s :class:`LiveWorker` ``drain_min_s``: a backlog closes its minutes in batches."""
+
 LENGTH_WARMUP_MINUTES = 6
 """Closed minutes left out of the run's length coverage: class A ships send their static (type 5)
 report every 6 minutes, so a fresh feed's first minutes lack lengths that are on their way."""
@@ -106,6 +109,12 @@ class LiveWorker:
         Shared reject counter (kept in ``ingest.rejects_file`` when set).
     drain_every : int
         Lines between two looks at the decoder's output.
+    drain_min_s : float
+        Wall-clock seconds at least between two looks (0: every ``drain_every`` lines). A feed
+        read faster than real time (a backlog, a replay) then closes several minutes per look and
+        writes them in one transaction; a live feed of a few thousand lines a second is looked at
+        every ``drain_every`` lines as before (:meth:`run` also looks after ``idle_flush_s`` of
+        wall time).
     board : StatusBoard, optional
         Health board for the ``store`` component (default: the process's).
     """
@@ -118,6 +127,7 @@ class LiveWorker:
         publish: Callable[[str, dict[str, Any]], None] | None = None,
         rejects: RejectCounter | None = None,
         drain_every: int = 1000,
+        drain_min_s: float = 0.0,
         board: status.StatusBoard | None = None,
     ) -> None:
         s = pipeline.settings
@@ -131,6 +141,7 @@ class LiveWorker:
             rejects=self.rejects,
             source=source_name,
             trailing_epoch=s.ingest.trailing_epoch,
+            decoder=s.ingest.decoder,
         )
         if publish is None:
             from service.api.feed import publish as feed_publish
@@ -139,6 +150,8 @@ class LiveWorker:
         self.publish = publish
         self.lateness_ms = int(round(s.ingest.lateness_s * 1000))
         self.drain_every = max(1, int(drain_every))
+        self.drain_min_s = max(0.0, float(drain_min_s))
+        self._last_drain_s = time.monotonic()
         self.history_ms = history_ms(pipeline.params)
         self.status = LiveStatus()
         self._positions: list[pd.DataFrame] = []
@@ -147,6 +160,8 @@ class LiveWorker:
         self._new_statics: list[pd.DataFrame] = []
         self._per_minute: dict[int, MinuteCounts] = {}
         self._since_drain = 0
+        self._lines: list[str] = []  # read, not yet given to the decoder (at the next look)
+        self._receive_ms: list[int | None] = []
         self.feed_time_ms: int | None = None
         self.next_minute_ms: int | None = None
         self._resume_from_ms: int | None = None
@@ -187,16 +202,21 @@ class LiveWorker:
 
     def feed(self, line: str, receive_time_ms: int | None = None) -> list[pd.DataFrame]:
         """Take one line; returns the minute frames closed because of it (usually none)."""
-        self.decoder.feed(line, receive_time_ms)
+        self._lines.append(line)
+        self._receive_ms.append(receive_time_ms)
         self.status.lines += 1
         self._since_drain += 1
-        if self._since_drain >= self.drain_every:
+        if self._since_drain >= self.drain_every and (
+            not self.drain_min_s or time.monotonic() - self._last_drain_s >= self.drain_min_s
+        ):
             return self.drain()
         return []
 
     def drain(self, *, final: bool = False) -> list[pd.DataFrame]:
         """Move decoded records into the history and close every minute the feed time allows."""
         self._since_drain = 0
+        self._last_drain_s = time.monotonic()
+        self._decode()
         if final:
             self.decoder.finish()
         pos = self.decoder.take_positions()
@@ -232,6 +252,18 @@ class LiveWorker:
         if not closed and len(self._queue):
             closed = self._flush()
         return closed
+
+    def _decode(self) -> None:
+        """Give the decoder the lines read since the last look (one batch: :meth:`NmeaDecoder.feed_lines`)."""
+        if self._lines:
+            lines, receive = self._lines, self._receive_ms
+            self._lines, self._receive_ms = [], []
+            self.decoder.feed_lines(lines, receive)
+
+    def reject(self, reason: Reason | str, raw: Any = None) -> None:
+        """Count input the source dropped (an over-long line) after the lines read before it."""
+        self._decode()
+        self.decoder.reject(reason, raw)
 
     def _drop_future(self, pos: pd.DataFrame) -> pd.DataFrame:
         """Reject reports stamped more than ``FUTURE_TOLERANCE_MS`` after the wall clock.
@@ -586,7 +618,7 @@ def run_live(
                 raise InputError(f"sim:{name}: no such configured area", details={"parameter": "source"})
             now = int(time.time() * 1000)
             start = floor_minute_ms(now - warmup_minutes * MINUTE_MS)
-            worker = LiveWorker(pipeline, f"sim:{area.name}", publish=publish)
+            worker = LiveWorker(pipeline, f"sim:{area.name}", publish=publish, drain_min_s=LIVE_DRAIN_MIN_S)
             if worker.next_minute_ms is not None and worker.next_minute_ms > start:
                 start = worker.next_minute_ms  # continue after what is stored: never recompute a closed minute
             lines: Iterable[tuple[str, int]] = simulated_lines(
@@ -594,15 +626,15 @@ def run_live(
                 speed=settings.simulate.speed if speed is None else speed, stop=stop,
             )
         else:
-            decoders: list[NmeaDecoder] = []  # the worker's, once it exists (the lines start after)
+            decoders: list[LiveWorker] = []  # the worker, once it exists (the lines start after)
 
             def on_reject(reason: str, head: str) -> None:
                 if decoders:
                     decoders[0].reject(reason, head)
 
             name, lines = source_lines(spec, settings, stop, speed=speed, on_reject=on_reject, board=board)
-            worker = LiveWorker(pipeline, name, publish=publish)
-            decoders.append(worker.decoder)
+            worker = LiveWorker(pipeline, name, publish=publish, drain_min_s=LIVE_DRAIN_MIN_S)
+            decoders.append(worker)
         log.info("live worker %s: writing %s and %s", worker.run_id, redact_url(settings.store.database_url),
                     settings.parquet_dir)
         reporter = threading.Thread(target=_report_status, args=(worker, stop, status_every_s), daemon=True)
