@@ -378,8 +378,15 @@ class BackfillRun:
         return self.pipeline.store
 
     def months(self, time_ms: np.ndarray) -> list[tuple[int, int]]:
-        """The months this run computes, given its sorted report times (:func:`backfill_months`)."""
-        return backfill_months(time_ms, self.start_ms, self.end_ms)
+        """The months this run computes, given its sorted report times (:func:`backfill_months`).
+
+        The store is told the last minute of the last one (:meth:`service.store.Store.expect_until`):
+        per-ship rows too old for its SQL window by then go to Parquet only, not into SQL and out again.
+        """
+        months = backfill_months(time_ms, self.start_ms, self.end_ms)
+        if months:
+            self.store.expect_until(pd.Timestamp(months[-1][1] - MINUTE_MS, unit="ms", tz="UTC"))
+        return months
 
     def finished(self, m0: int) -> bool:
         """Whether the month starting at ``m0`` is already written and checkpointed."""

@@ -88,6 +88,7 @@ class StoreSettings(_Section):
     data_dir: str = "var"
     database_url: str = "sqlite:///var/deci.sqlite"
     write_ships: bool = True
+    sql_ships_days: float = Field(31.0, ge=0)
     busy_timeout_s: float = Field(60.0, ge=0)
     retry_min_s: float = Field(1.0, gt=0)
     retry_max_s: float = Field(60.0, gt=0)

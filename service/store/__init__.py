@@ -16,6 +16,16 @@ backends. Parquet is written first, then SQL in one transaction, so whatever
 the API reads from SQL is also in Parquet; a crash between the two is
 repaired by writing the same input again.
 
+Per-ship rows are the bulk of the store (tens of millions a year): Parquet
+keeps all of them, SQL only the last ``sql_ships_days`` days of each area
+(``store.sql_ships_days``; older rows are deleted in the write transaction,
+see :mod:`service.store.sql`). :meth:`Store.read_ships` (and the API's
+:class:`~service.store.read.Reader`) read the part of a range older than
+what SQL holds from Parquet, so the answers are the same with any window.
+A Parquet ships day older than the window that cannot be read is rebuilt
+from the new rows only (SQL no longer holds it): write that day again from
+its input (``deci backfill``) to restore it.
+
 Storage faults (disk full, a read-only or unwritable folder, a locked or
 unreachable database, I/O errors) leave every method as one
 :class:`~ingest.errors.StoreError` whose ``kind`` names the fault and whose
@@ -102,6 +112,7 @@ class Store:
         area_timezones: dict[str, str],
         create: bool = True,
         busy_timeout_s: float = 60.0,
+        sql_ships_days: float | None = None,
     ) -> Store:
         """Open (and, with ``create``, make) both backends.
 
@@ -120,6 +131,9 @@ class Store:
             Create a missing dataset or database.
         busy_timeout_s : float
             How long a write waits for another connection's lock (``store.busy_timeout_s``).
+        sql_ships_days : float, optional
+            Days of per-ship rows SQL keeps back from each area's newest (``store.sql_ships_days``;
+            0: none, read from Parquet only); ``None`` (the default here) keeps them all.
 
         Raises
         ------
@@ -140,7 +154,7 @@ class Store:
         with guard("opening the Parquet dataset", root):
             parquet = ParquetStore(root, create=create)
         with guard("opening the database", redact_url(database_url)):  # messages never carry the password
-            sql = SqlStore(database_url, create=create, busy_timeout_s=busy_timeout_s)
+            sql = SqlStore(database_url, create=create, busy_timeout_s=busy_timeout_s, ships_days=sql_ships_days)
         store = cls(parquet, sql, write_ships=write_ships, area_timezones=area_timezones)
         try:
             with store._sql_guard("reading the store's time zones"):
@@ -239,6 +253,12 @@ class Store:
         local = local_time_columns(frame["area"], frame["minute"], self.area_timezones)
         return pd.concat([frame, local], axis=1)
 
+    def expect_until(self, minute: datetime | None) -> None:
+        """Announce the newest minute the coming writes reach (a backfill's last), ``None`` to forget it:
+        per-ship rows older than the SQL window before it are then written to Parquet only
+        (:meth:`service.store.sql.SqlStore.expect_until`)."""
+        self.sql.expect_until(minute)
+
     # ------------------------------------------------------------------ reads
 
     def read_minutes(
@@ -264,7 +284,12 @@ class Store:
         end: datetime | None = None,
         source: Source = "sql",
     ) -> pd.DataFrame:
-        """Per-ship rows of one minute (or of ``start <= minute < end``), sorted by (minute, mmsi)."""
+        """Per-ship rows of one minute (or of ``start <= minute < end``), sorted by (minute, mmsi).
+
+        ``source="sql"`` reads SQL and, for the part of the range older than the oldest ship
+        minute SQL holds of the area (its window, ``sql_ships_days``), Parquet: the same rows
+        as ``source="parquet"`` whatever the window.
+        """
         if minute is not None:
             start = utc_timestamp(minute)
             end = start + pd.Timedelta(microseconds=1)
@@ -272,7 +297,15 @@ class Store:
             with guard("reading ships from Parquet", self.parquet.root):
                 return self.parquet.read("ships", area, start, end)
         with self._sql_guard("reading ships"):
-            return self.sql.read("ships", where={"area": area}, start=start, end=end)
+            first, recent = self.sql.read_recent_ships(area, start, end)
+        if first is not None and start is not None and utc_timestamp(start) >= first:
+            return recent
+        hi = end if first is None or (end is not None and utc_timestamp(end) <= first) else first
+        with guard("reading older ships from Parquet", self.parquet.root):
+            older = self.parquet.read("ships", area, start, hi)
+        if recent.empty:
+            return older
+        return pd.concat([older, recent], ignore_index=True) if not older.empty else recent
 
     def read_stats(
         self,
@@ -389,6 +422,7 @@ def open_store(settings: Settings, *, create: bool = True) -> Store:
         area_timezones={a.name: a.timezone for a in settings.areas},
         create=create,
         busy_timeout_s=settings.store.busy_timeout_s,
+        sql_ships_days=settings.store.sql_ships_days,
     )
 
 

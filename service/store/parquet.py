@@ -53,7 +53,7 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -313,13 +313,15 @@ class ParquetStore:
         area: str,
         start: datetime | None = None,
         end: datetime | None = None,
+        columns: Sequence[str] | None = None,
     ) -> pd.DataFrame:
-        """Rows of one area with ``start <= minute < end`` (either bound optional), sorted by key."""
+        """Rows of one area with ``start <= minute < end`` (either bound optional), sorted by key;
+        only ``columns`` (of the table's) when given."""
         lo, hi = utc_timestamp(start), utc_timestamp(end)
         tables = []
         for path in self._files(table, area, lo, hi):
             try:
-                tables.append(read_day(path, table))
+                tables.append(read_day(path, table, columns))
             except FileNotFoundError:  # never deleted by us; moved aside, or removed by hand
                 continue
             except CorruptFile as exc:
@@ -330,7 +332,8 @@ class ParquetStore:
                     kind="corrupt_parquet", details={"where": str(path)},
                 ) from None
         if not tables:
-            return _to_frame(SCHEMAS[table].empty_table(), table)
+            empty = SCHEMAS[table].empty_table()
+            return _to_frame(empty if columns is None else empty.select(list(columns)), table)
         data = pa.concat_tables(tables)
         minute = data["minute"].cast(pa.int64()).to_numpy()
         keep = np.ones(len(minute), dtype=bool)
@@ -340,6 +343,8 @@ class ParquetStore:
             keep &= minute < hi.value // 1000
         if not keep.all():
             data = data.filter(pa.array(keep))
+        if columns is not None:
+            data = data.select(list(columns))
         return _to_frame(data, table)
 
     def _files(
@@ -363,8 +368,8 @@ class ParquetStore:
         return out
 
 
-def read_day(path: Path, table: str) -> pa.Table:
-    """One day file as ``SCHEMAS[table]``.
+def read_day(path: Path, table: str, columns: Sequence[str] | None = None) -> pa.Table:
+    """One day file as ``SCHEMAS[table]`` (only ``columns`` and ``minute`` of it when given).
 
     Raises
     ------
@@ -375,6 +380,9 @@ def read_day(path: Path, table: str) -> pa.Table:
         The disk or the OS failed (with an ``errno``); not a fault of the file.
     """
     schema = SCHEMAS[table]
+    if columns is not None:
+        wanted = {"minute", *columns}
+        schema = pa.schema([f for f in schema if f.name in wanted])
     try:
         pf = pq.ParquetFile(path)
         found = pf.schema_arrow
@@ -405,8 +413,11 @@ def _first_line(exc: BaseException) -> str:
 
 def _to_frame(data: pa.Table, table: str) -> pd.DataFrame:
     frame = data.to_pandas(types_mapper=None, timestamp_as_object=False)
-    frame["minute"] = frame["minute"].astype("datetime64[ns, UTC]")
+    if "minute" in frame.columns:
+        frame["minute"] = frame["minute"].astype("datetime64[ns, UTC]")
     for name, dtype in DTYPES[table].items():
+        if name not in frame.columns:
+            continue
         if dtype == "object":
             frame[name] = frame[name].astype(object).where(frame[name].notna(), None)
         elif str(frame[name].dtype) != dtype:

@@ -11,6 +11,13 @@ Times are bound as aware UTC datetimes and come back as UTC (SQLite returns
 them naive from aggregate functions, :func:`service.api.params.utc` makes
 them aware).
 
+Per-ship rows: SQL holds each area's recent ones (``store.sql_ships_days``),
+the Parquet dataset all of them. Given the dataset's folder (``parquet_root``;
+:meth:`Reader.from_settings` gives it), :meth:`Reader.minute_ships` and
+:meth:`Reader.ship_counts` read what is older than SQL's oldest ship minute
+from Parquet, so they answer the same whatever the window; without it they
+read SQL only.
+
 Adding a query: a method that opens ``with self.connect() as conn``, runs
 SQLAlchemy Core on :mod:`service.store.schema` and returns plain values.
 """
@@ -18,15 +25,22 @@ SQLAlchemy Core on :mod:`service.store.schema` and returns plain values.
 from __future__ import annotations
 
 import json
+import math
+import os
 import threading
 from collections.abc import Iterator, Sequence
-from datetime import datetime
+from datetime import datetime, timedelta
+from pathlib import Path
 from typing import Any
 
+import numpy as np
+import pandas as pd
 from sqlalchemy import Connection, Engine, distinct, func, inspect, select, text
 
+from ingest.errors import ConfigError
 from service import aggregates
 from service.store.engines import BUSY_TIMEOUT_MS, READ_ONLY, engine_for, release
+from service.store.parquet import ParquetStore
 from service.store.schema import (
     TIMEZONES_KEY,
     WRITES_KEY,
@@ -36,6 +50,7 @@ from service.store.schema import (
     meta,
     minutes,
     ships,
+    utc_timestamp,
     webhook_outbox,
 )
 
@@ -91,10 +106,17 @@ class Reader:
         The engine to read through. :meth:`open` takes the process's shared
         engine of a URL (and gives it back on :meth:`close`); an engine given
         here stays its caller's.
+    parquet_root : path-like, optional
+        The store's Parquet dataset (``<data_dir>/parquet``), where per-ship rows older than
+        SQL's window are read; without it, per-ship reads see SQL only.
     """
 
-    def __init__(self, engine: Engine, *, _shared: bool = False) -> None:
+    def __init__(
+        self, engine: Engine, *, parquet_root: str | os.PathLike[str] | None = None, _shared: bool = False
+    ) -> None:
         self.engine = engine
+        self.parquet_root = None if parquet_root is None else Path(parquet_root)
+        self._parquet: ParquetStore | None = None
         self.dialect = engine.dialect.name
         self._shared = _shared
         self._closed = False
@@ -102,7 +124,10 @@ class Reader:
         self._version_conn: Any = None
 
     @classmethod
-    def open(cls, url: str, *, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> Reader:
+    def open(
+        cls, url: str, *, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000,
+        parquet_root: str | os.PathLike[str] | None = None,
+    ) -> Reader:
         """A reader on the process's engine of ``url`` (the one the writer of the same URL uses).
 
         Raises
@@ -110,12 +135,14 @@ class Reader:
         ConfigError
             The URL is not one the store supports.
         """
-        return cls(engine_for(url, busy_timeout_s=busy_timeout_s), _shared=True)
+        return cls(engine_for(url, busy_timeout_s=busy_timeout_s), parquet_root=parquet_root, _shared=True)
 
     @classmethod
     def from_settings(cls, settings: Any) -> Reader:
-        """:meth:`open` on ``store.database_url`` of a :class:`service.settings.Settings`."""
-        return cls.open(settings.store.database_url, busy_timeout_s=settings.store.busy_timeout_s)
+        """:meth:`open` on ``store.database_url`` of a :class:`service.settings.Settings`, with its
+        Parquet dataset (``<store.data_dir>/parquet``) for the older per-ship rows."""
+        return cls.open(settings.store.database_url, busy_timeout_s=settings.store.busy_timeout_s,
+                        parquet_root=Path(settings.data_dir) / "parquet")
 
     def connect(self) -> Connection:
         """A read-only connection (``query_only`` on SQLite); close it, or use it in a ``with`` block."""
@@ -290,26 +317,88 @@ class Reader:
 
     # ------------------------------------------------------------------ ships
 
+    def _snapshot(self) -> Connection:
+        """A read-only connection whose statements all see one snapshot of the database (PostgreSQL:
+        ``REPEATABLE READ``; SQLite's WAL gives a transaction one snapshot anyway)."""
+        conn = self.connect()
+        if self.dialect == "postgresql":
+            conn = conn.execution_options(isolation_level="REPEATABLE READ")
+        return conn
+
+    @staticmethod
+    def _oldest_ship(conn: Connection, area: str) -> pd.Timestamp | None:
+        """The oldest ship minute SQL holds of ``area`` (a primary-key look-up), None when none."""
+        s = ships.c
+        oldest = conn.execute(select(func.min(s.minute)).where(s.area == area)).scalar()
+        return None if oldest is None else utc_timestamp(oldest)
+
+    def _parquet_ships(
+        self, area: str, start: datetime | None, end: datetime | None, columns: Sequence[str] | None = None
+    ) -> pd.DataFrame | None:
+        """Ship rows from the Parquet dataset (None without one)."""
+        if self.parquet_root is None:
+            return None
+        if self._parquet is None:
+            try:
+                self._parquet = ParquetStore(self.parquet_root, create=False)
+            except ConfigError:  # no dataset (yet): nothing older than SQL's rows
+                return None
+        return self._parquet.read("ships", area, start, end, columns=columns)
+
     def minute_ships(self, area: str, minute: datetime) -> list[dict[str, Any]]:
-        """The per-ship rows of one minute (:data:`SHIP_DETAIL_COLUMNS`), by MMSI."""
+        """The per-ship rows of one minute (:data:`SHIP_DETAIL_COLUMNS`), by MMSI.
+
+        From SQL when the minute is inside its window of ships, else from the Parquet dataset
+        (with the same values: unknown floats as None).
+        """
         s = ships.c
         stmt = (
             select(*(s[k] for k in SHIP_DETAIL_COLUMNS))
             .where(s.area == area, s.minute == minute)
             .order_by(s.mmsi)
         )
-        with self.connect() as conn:
-            return [dict(r) for r in conn.execute(stmt).mappings()]
+        with self._snapshot() as conn, conn.begin():
+            oldest = self._oldest_ship(conn, area) if self.parquet_root is not None else None
+            if self.parquet_root is None or (oldest is not None and utc_timestamp(minute) >= oldest):
+                return [dict(r) for r in conn.execute(stmt).mappings()]
+        at = utc_timestamp(minute)
+        frame = self._parquet_ships(area, at, at + timedelta(microseconds=1), columns=SHIP_DETAIL_COLUMNS)
+        if frame is None or frame.empty:
+            return []
+        values = []
+        for name in SHIP_DETAIL_COLUMNS:
+            col = frame[name].tolist()
+            if frame[name].dtype == np.float64:  # SQL gives NULL (an unknown) as None
+                col = [None if math.isnan(v) else v for v in col]
+            values.append(col)
+        return [dict(zip(SHIP_DETAIL_COLUMNS, row, strict=True)) for row in zip(*values, strict=True)]
 
     def ship_counts(self, area: str, start: datetime, end: datetime) -> tuple[int, int]:
-        """``(distinct MMSIs, ship rows)`` of ``area`` with ``start <= minute < end``, counted in SQL."""
+        """``(distinct MMSIs, ship rows)`` of ``area`` with ``start <= minute < end``: counted in SQL, and
+        over the Parquet dataset for the part older than the oldest ship minute SQL holds."""
         s = ships.c
-        stmt = select(func.count(distinct(s.mmsi)), func.count()).where(
-            s.area == area, s.minute >= start, s.minute < end
-        )
-        with self.connect() as conn:
-            n_distinct, n_rows = conn.execute(stmt).one()
-        return int(n_distinct), int(n_rows)
+        lo, hi = utc_timestamp(start), utc_timestamp(end)
+        with self._snapshot() as conn, conn.begin():
+            oldest = self._oldest_ship(conn, area) if self.parquet_root is not None else None
+            if self.parquet_root is None or (oldest is not None and lo >= oldest):
+                stmt = select(func.count(distinct(s.mmsi)), func.count()).where(
+                    s.area == area, s.minute >= start, s.minute < end
+                )
+                n_distinct, n_rows = conn.execute(stmt).one()
+                return int(n_distinct), int(n_rows)
+            recent = np.empty(0, dtype=np.int64)
+            if oldest is not None and oldest < hi:
+                stmt = select(s.mmsi, func.count()).where(
+                    s.area == area, s.minute >= oldest.to_pydatetime(), s.minute < end
+                ).group_by(s.mmsi)
+                rows = conn.execute(stmt).all()
+                recent = np.array([r[0] for r in rows], dtype=np.int64)
+                n_recent = sum(int(r[1]) for r in rows)
+            else:
+                n_recent = 0
+        older = self._parquet_ships(area, start, hi if oldest is None else min(hi, oldest), columns=("mmsi",))
+        mmsi = recent if older is None else np.concatenate([recent, older["mmsi"].to_numpy(np.int64)])
+        return int(np.unique(mmsi).size), n_recent + (0 if older is None else len(older))
 
     # ------------------------------------------------------------------ aggregates (service.aggregates)
 

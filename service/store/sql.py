@@ -9,10 +9,21 @@ has to upgrade a read snapshot (which the busy timeout cannot help with).
 
 Bulk writes are upserts: the dialect's ``INSERT ... ON CONFLICT (key) DO
 UPDATE`` compiled once per table and run through the driver's
-``executemany`` in batches, all tables of one :meth:`SqlStore.write` in one
-transaction (a reader sees all of a write or none of it). The values are
-converted column by column (times formatted once per distinct minute), not by
-SQLAlchemy's per-row type processing.
+``executemany`` in batches (on PostgreSQL a large frame is ``COPY``-ed into a
+temporary table instead and upserted from it by one ``INSERT ... SELECT``),
+all tables of one :meth:`SqlStore.write` in one transaction (a reader sees all
+of a write or none of it). The values are converted column by column (times
+formatted once per distinct minute, then ``tolist`` per column), never by
+SQLAlchemy's per-row type processing nor a Python loop over rows.
+
+Per-ship rows in SQL are a recent window (``ships_days``, the setting
+``store.sql_ships_days``): a write keeps in ``ships`` only the rows of each
+area whose minute is less than ``ships_days`` days before that area's newest
+ship minute (the newest of the rows written, the rows already stored and the
+end a running backfill announced with :meth:`SqlStore.expect_until`), and
+deletes the older ones in the same transaction. The Parquet dataset keeps
+every row; :class:`service.store.Store` and :class:`service.store.read.Reader`
+read the older ones from there, so the answers do not depend on the window.
 
 Versioned schema: ``deci_meta`` holds ``schema_version``. A fresh database is
 created; a database of another version (or with our tables but no version)
@@ -22,6 +33,7 @@ is refused with a :class:`~ingest.errors.ConfigError` that says what to do.
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from collections.abc import Iterable, Iterator, Sequence
 from datetime import UTC, datetime
@@ -31,6 +43,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import numpy.typing as npt
 import pandas as pd
+import pyarrow as pa
+import pyarrow.csv as pa_csv
 from sqlalchemy import (
     BigInteger,
     Column,
@@ -40,6 +54,8 @@ from sqlalchemy import (
     Text,
     bindparam,
     cast,
+    delete,
+    func,
     inspect,
     select,
 )
@@ -59,6 +75,12 @@ __all__ = ["BATCH_ROWS", "BUSY_TIMEOUT_MS", "WRITES_KEY", "SqlStore", "run_key"]
 
 BATCH_ROWS = 50_000
 """Rows per ``executemany`` call."""
+
+COPY_MIN_ROWS = 2_000
+"""On PostgreSQL, frames of at least this many rows are written by ``COPY`` (smaller ones, such as
+one live minute, by ``executemany``: a temporary table costs more than it saves for them)."""
+
+_DAY_NS = 86_400 * 10**9
 
 _TABLES: dict[str, Table] = {
     "minutes": schema.minutes,
@@ -86,6 +108,9 @@ class SqlStore:
     busy_timeout_s : float
         How long a write waits for another connection's lock before it fails with
         "database is locked" (SQLite ``busy_timeout``; PostgreSQL ``lock_timeout``).
+    ships_days : float, optional
+        Days of per-ship rows kept in ``ships`` back from each area's newest one (see the
+        module docstring); 0 keeps none, ``None`` (or ``inf``) keeps every row.
 
     Raises
     ------
@@ -94,8 +119,15 @@ class SqlStore:
         another schema version.
     """
 
-    def __init__(self, url: str, *, create: bool = True, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000) -> None:
+    def __init__(
+        self, url: str, *, create: bool = True, busy_timeout_s: float = BUSY_TIMEOUT_MS / 1000,
+        ships_days: float | None = None,
+    ) -> None:
         parsed = check_url(url)
+        if ships_days is not None and not ships_days >= 0:
+            raise ConfigError(f"store.sql_ships_days: {ships_days} is not a number of days >= 0")
+        self.ships_days = None if ships_days is None or np.isinf(ships_days) else float(ships_days)
+        self._ships_until_ns: int | None = None
         self.url = url
         self.safe_url = redact_url(url)  # messages never carry the password
         self.dialect = parsed.get_backend_name()
@@ -235,12 +267,85 @@ class SqlStore:
         if not work:
             return
         self.validate(dict(work))
-        prepared = [(self._upserts[name], _TABLES[name], frame) for name, frame in work]
         with self._writer() as conn, conn.begin():
-            for (sql, columns), table, frame in prepared:
-                for rows in self._row_batches(table, frame, columns):
+            for name, frame in work:
+                if name == "ships" and self.ships_days is not None:
+                    frame = self._ships_window(conn, frame)
+                    if frame.empty:
+                        continue
+                if self.dialect == "postgresql" and len(frame) >= COPY_MIN_ROWS:
+                    self._copy_upsert(conn, _TABLES[name], frame)
+                    continue
+                sql, columns = self._upserts[name]
+                for rows in self._row_batches(_TABLES[name], frame, columns):
                     conn.exec_driver_sql(sql, rows)
             conn.execute(self._bump_writes)
+
+    def expect_until(self, minute: datetime | pd.Timestamp | None) -> None:
+        """Announce the newest minute the writes to come will reach (a backfill's last minute), or
+        ``None`` to forget it: ship rows older than ``ships_days`` before it then go to Parquet only,
+        instead of being inserted now and deleted by a later write of the same run."""
+        self._ships_until_ns = None if minute is None else int(utc_timestamp(minute).value)
+
+    def _ships_window(self, conn: Connection, frame: pd.DataFrame) -> pd.DataFrame:
+        """The rows of ``frame`` inside each area's window; older rows of those areas deleted from SQL.
+
+        Runs in the write's transaction. An area's window ends at its newest ship minute: the
+        newest of ``frame``'s, the stored ones' and :meth:`expect_until`'s; it holds the minutes
+        less than ``ships_days`` days before that end (none when ``ships_days`` is 0).
+        """
+        assert self.ships_days is not None
+        t = schema.ships.c
+        minute_ns = pd.DatetimeIndex(frame["minute"]).asi8
+        codes, areas = pd.factorize(frame["area"])
+        keep = np.zeros(len(frame), dtype=bool)
+        days_ns = int(round(self.ships_days * _DAY_NS / 1000)) * 1000  # whole microseconds, as SQL stores times
+        for code, area in enumerate(areas):
+            rows = codes == code
+            newest = int(minute_ns[rows].max())
+            stored = conn.execute(select(func.max(t.minute)).where(t.area == area)).scalar()
+            if stored is not None:
+                newest = max(newest, int(utc_timestamp(stored).value))
+            if self._ships_until_ns is not None:
+                newest = max(newest, self._ships_until_ns)
+            cutoff_ns = newest - days_ns  # kept: minute > cutoff (nothing when ships_days is 0)
+            keep[rows] = minute_ns[rows] > cutoff_ns
+            if stored is not None:
+                cutoff = pd.Timestamp(cutoff_ns, tz="UTC").to_pydatetime()
+                conn.execute(delete(schema.ships).where(t.area == area, t.minute <= cutoff))
+        return frame if keep.all() else frame[keep]
+
+    def _copy_upsert(self, conn: Connection, table: Table, frame: pd.DataFrame) -> None:
+        """PostgreSQL: ``COPY`` the rows into a temporary table, then one ``INSERT ... SELECT ... ON
+        CONFLICT DO UPDATE`` from it (the last of several rows with one key wins, as with executemany)."""
+        names = [c.name for c in table.columns]
+        key = [c.name for c in table.primary_key.columns]
+        stage = f"deci_stage_{table.name}"
+        cols = ", ".join(names)
+        updates = ", ".join(f"{n} = EXCLUDED.{n}" for n in names if n not in key)
+        # Columnar to COPY's CSV by Arrow (NaN -> NULL, floats in shortest round-trip form, inf as inf)
+        data = pa.Table.from_pandas(frame[names], preserve_index=False)
+        data = data.append_column("deci_seq", pa.array(np.arange(len(frame), dtype=np.int64)))
+        dbapi = conn.connection.dbapi_connection
+        assert dbapi is not None  # a checked-out connection has its DB-API connection
+        cursor = dbapi.cursor()
+        try:
+            cursor.execute(f"CREATE TEMP TABLE IF NOT EXISTS {stage} (LIKE {table.name}, deci_seq bigint) "
+                           "ON COMMIT DELETE ROWS")
+            cursor.execute(f"TRUNCATE {stage}")  # rows of a rolled-back write of this connection
+            with cursor.copy(f"COPY {stage} ({cols}, deci_seq) FROM STDIN (FORMAT csv)") as copy:
+                for lo in range(0, len(frame), 4 * BATCH_ROWS):
+                    buf = io.BytesIO()
+                    pa_csv.write_csv(data.slice(lo, 4 * BATCH_ROWS), buf,
+                                     pa_csv.WriteOptions(include_header=False))
+                    copy.write(buf.getbuffer())
+            cursor.execute(
+                f"INSERT INTO {table.name} ({cols}) SELECT DISTINCT ON ({', '.join(key)}) {cols} FROM {stage} "
+                f"ORDER BY {', '.join(key)}, deci_seq DESC "
+                f"ON CONFLICT ({', '.join(key)}) DO UPDATE SET {updates}"
+            )
+        finally:
+            cursor.close()
 
     def validate(self, frames: dict[str, pd.DataFrame | None]) -> None:
         """Refuse frames with a missing column, NaN/null where the table forbids it, or an
@@ -308,6 +413,36 @@ class SqlStore:
     ) -> pd.DataFrame:
         """Rows of ``table`` with ``column == value`` for each of ``where`` and
         ``start <= minute < end``, sorted by key, with the dtypes of ``schema``."""
+        with self.engine.connect() as conn, conn.begin():
+            return self._read_on(conn, table, where=where, start=start, end=end)
+
+    def read_recent_ships(
+        self, area: str, start: datetime | None = None, end: datetime | None = None
+    ) -> tuple[pd.Timestamp | None, pd.DataFrame]:
+        """``(first, rows)`` of one snapshot of the database: the oldest ship minute SQL holds of
+        ``area`` (``None`` when it holds none) and its ship rows with ``max(start, first) <= minute <
+        end``. Rows before ``first`` are not in SQL (the window, ``ships_days``): read them from Parquet."""
+        t = schema.ships.c
+        conn = self.engine.connect()
+        if self.dialect == "postgresql":  # both statements see the same snapshot (a prune may commit between)
+            conn = conn.execution_options(isolation_level="REPEATABLE READ")
+        with conn, conn.begin():
+            oldest = conn.execute(select(func.min(t.minute)).where(t.area == area)).scalar()
+            first = None if oldest is None else utc_timestamp(oldest)
+            if first is None or (end is not None and first >= utc_timestamp(end)):
+                return first, _frame([], _DTYPES["ships"])
+            lo = first if start is None else max(first, utc_timestamp(start))
+            return first, self._read_on(conn, "ships", where={"area": area}, start=lo, end=end)
+
+    def _read_on(
+        self,
+        conn: Connection,
+        table: str,
+        *,
+        where: dict[str, Any] | None = None,
+        start: datetime | None = None,
+        end: datetime | None = None,
+    ) -> pd.DataFrame:
         t = _TABLES[table]
         dtypes = _DTYPES[table]
         conditions, params = [], {}
@@ -325,15 +460,14 @@ class SqlStore:
         compiled = stmt.compile(dialect=self.engine.dialect)
         sql = str(compiled)
         args: Any = [params[n] for n in compiled.positiontup or ()] if compiled.positional else params
-        with self.engine.connect() as conn, conn.begin():
-            dbapi = conn.connection.dbapi_connection
-            assert dbapi is not None  # a checked-out connection has its DB-API connection
-            cursor = dbapi.cursor()
-            try:
-                cursor.execute(sql, args)
-                rows = cursor.fetchall()
-            finally:
-                cursor.close()
+        dbapi = conn.connection.dbapi_connection
+        assert dbapi is not None  # a checked-out connection has its DB-API connection
+        cursor = dbapi.cursor()
+        try:
+            cursor.execute(sql, args)
+            rows = cursor.fetchall()
+        finally:
+            cursor.close()
         return _frame(list(rows), dtypes)
 
     def _time_param(self, value: datetime | pd.Timestamp | str) -> str | datetime:
