@@ -234,7 +234,7 @@ class Store:
                     self.parquet.write(name, frame)
         try:
             with self._sql_guard("writing to the database"):
-                self.sql.write(frames)
+                self.sql.write(frames, checked=True)
                 self._record_timezones(set(minute_rows["area"].unique()))
         except StoreError:
             self.sql.reset()

@@ -60,6 +60,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ingest.errors import ConfigError, StoreError
@@ -112,6 +113,14 @@ SHIPS_SCHEMA = pa.schema(
 """The per-ship file schema (the columns of the SQL ``ships`` table)."""
 
 SCHEMAS: dict[str, pa.Schema] = {"minutes": MINUTES_SCHEMA, "ships": SHIPS_SCHEMA}
+
+DICTIONARY_COLUMNS: dict[str, list[str]] = {
+    "minutes": ["area", "coord_mode", "local_month", "local_date", "local_hour"],
+    "ships": ["area", "ship_class", "mmsi", "k"],
+}
+"""Columns written dictionary-encoded: strings and small integer sets. The measured floats are
+nearly all distinct, so a dictionary for them only costs a failed try per page (files written
+with it were 3x slower to write and a quarter larger)."""
 DTYPES: dict[str, dict[str, str]] = {"minutes": MINUTE_COLUMNS, "ships": SHIP_COLUMNS}
 
 _DAY_NS = 86_400 * 10**9
@@ -244,7 +253,7 @@ class ParquetStore:
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
         try:
             with open(tmp, "wb") as fh:
-                pq.write_table(merged, fh, compression=self.compression)
+                pq.write_table(merged, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table])
                 fh.flush()
                 os.fsync(fh.fileno())
             if broken is not None:
@@ -432,7 +441,11 @@ def _utc_ns(minute: pd.Series) -> np.ndarray:
 
 
 def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:
-    """Row positions that keep the last row of each key, in key order."""
+    """Row positions that keep the last row of each key, in key order.
+
+    Rows already in strictly increasing key order (a new day file, written in key order) are kept
+    as they are without a sort; a key column holding one value (the file's area) is left out.
+    """
     n = data.num_rows
     cols = []
     for name in key:
@@ -441,9 +454,19 @@ def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:
             cols.append(col.cast(pa.int64()).to_numpy())
         elif pa.types.is_integer(col.type):
             cols.append(col.to_numpy())
+        elif n and pc.count_distinct(col).as_py() == 1:
+            continue  # one value: it orders nothing
         else:  # strings: codes in sorted order
             cols.append(pd.factorize(col.to_numpy(zero_copy_only=False), sort=True)[0])
     position = np.arange(n)
+    if n > 1 and cols:
+        ascending = np.zeros(n - 1, dtype=bool)  # row i+1's key > row i's
+        tied = np.ones(n - 1, dtype=bool)  # equal so far
+        for c in cols:
+            ascending |= tied & (c[1:] > c[:-1])
+            tied &= c[1:] == c[:-1]
+        if ascending.all():
+            return position
     order = np.lexsort([position, *reversed(cols)])
     last = np.ones(n, dtype=bool)
     if n > 1:

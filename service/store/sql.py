@@ -250,11 +250,12 @@ class SqlStore:
             compiled = stmt.compile(dialect=self.engine.dialect)
         return str(compiled), list(compiled.positiontup or [])
 
-    def write(self, frames: dict[str, pd.DataFrame]) -> None:
+    def write(self, frames: dict[str, pd.DataFrame], *, checked: bool = False) -> None:
         """Upsert frames (``{"minutes": df, "ships": df, "ingest_stats": df}``) in one transaction.
 
         Each frame has the stored columns of its table (``schema.MINUTE_COLUMNS``
-        etc.); a later row with the same key replaces an earlier one.
+        etc.); a later row with the same key replaces an earlier one. ``checked``: the
+        frames already passed :meth:`validate` (which is then not run again).
 
         Raises
         ------
@@ -266,7 +267,8 @@ class SqlStore:
         ]
         if not work:
             return
-        self.validate(dict(work))
+        if not checked:
+            self.validate(dict(work))
         with self._writer() as conn, conn.begin():
             for name, frame in work:
                 if name == "ships" and self.ships_days is not None:
@@ -277,8 +279,14 @@ class SqlStore:
                     self._copy_upsert(conn, _TABLES[name], frame)
                     continue
                 sql, columns = self._upserts[name]
-                for rows in self._row_batches(_TABLES[name], frame, columns):
-                    conn.exec_driver_sql(sql, rows)
+                dbapi = conn.connection.dbapi_connection
+                assert dbapi is not None  # a checked-out connection has its DB-API connection
+                cursor = dbapi.cursor()  # the driver's prepared executemany, no per-row SQLAlchemy step
+                try:
+                    for rows in self._row_batches(_TABLES[name], frame, columns):
+                        cursor.executemany(sql, rows)
+                finally:
+                    cursor.close()
             conn.execute(self._bump_writes)
 
     def expect_until(self, minute: datetime | pd.Timestamp | None) -> None:

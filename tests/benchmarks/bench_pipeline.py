@@ -4,14 +4,19 @@ Backfill: ~23 million position reports (the thesis's year of the Strait of
 Messina) stored as a Parquet export -> ``deci backfill`` -> SQLite + Parquet.
 Prints reports/s and minutes/s, the time of each stage, and the ratio against
 the baseline of the same run: reading the same Parquet file with pyarrow plus
-the engine alone on the same snapshots (the least any pipeline must do).
+the engine alone on the same snapshots (the least any pipeline must do). The
+same input is run with per-ship rows (``store.write_ships = true``, SQL keeping
+``store.sql_ships_days`` of them, the default 31, Parquet all) and with minutes
+only; the ratio of the two is printed (goal: at most 1.3x).
 
 Live: simulated NMEA (pyais-encoded) fed to :class:`service.live.LiveWorker`
 as fast as it takes it: sustained input rate in messages/s and the
 minute-close latency (from the line that closes a minute to the minute being
 written), against the bare decode rate of the same lines.
 
-``DECI_BENCH_QUICK=1`` runs a month instead of a year.
+``DECI_BENCH_QUICK=1`` runs a month instead of a year, with the SQL window of
+ship rows scaled by the same factor (31 days of 365: 2.6 days), so that the
+share of the ship rows that go to SQL is the year's.
 """
 
 from __future__ import annotations
@@ -35,13 +40,14 @@ from service.settings import load_settings
 from tests.benchmarks.bench_snapshots import MESSINA, synthetic_positions
 
 
-def _config(tmp: Path, *, write_ships: bool = True) -> Path:
+def _config(tmp: Path, *, write_ships: bool = True, sql_ships_days: float = 31.0) -> Path:
     path = tmp / "deci.toml"
     path.write_text(textwrap.dedent(f"""
         [store]
         data_dir = "{tmp / 'var'}"
         database_url = "sqlite:///{tmp / 'var' / 'deci.sqlite'}"
         write_ships = {'true' if write_ships else 'false'}
+        sql_ships_days = {sql_ships_days!r}
         [[areas]]
         name = "messina"
         bbox = {list(MESSINA)}
@@ -69,25 +75,32 @@ def _export(tmp: Path, days: int) -> tuple[Path, int]:
     return path, len(positions)
 
 
-def bench_backfill(days: int) -> None:
+def bench_backfill(days: int, sql_ships_days: float = 31.0) -> None:
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         t0 = time.perf_counter()
         export, n = _export(tmp, days)
         print(f"backfill input: {days} days, {n:,} reports as Parquet ({export.stat().st_size / 1e6:.0f} MB, "
               f"made in {time.perf_counter() - t0:.1f} s)", flush=True)
+        totals, cpu = {}, {}
         for write_ships in (True, False):
             run_dir = tmp / ("ships" if write_ships else "minutes")
             run_dir.mkdir()
-            settings = load_settings(_config(run_dir, write_ships=write_ships))
-            t0 = time.perf_counter()
+            settings = load_settings(_config(run_dir, write_ships=write_ships, sql_ships_days=sql_ships_days))
+            t0, c0 = time.perf_counter(), time.process_time()
             report = backfill(settings, [str(export)], progress=False)
             total = time.perf_counter() - t0
+            cpu[write_ships] = time.process_time() - c0
             t = report.timings
-            label = "minutes + per-ship rows" if write_ships else "minutes only (store.write_ships = false)"
+            totals[write_ships] = total
+            label = (f"minutes + per-ship rows (SQL keeps {sql_ships_days:g} days of them)" if write_ships
+                     else "minutes only (store.write_ships = false)")
             print(f"backfill, {label}: {total:.1f} s = {report.positions / total:,.0f} reports/s, "
                   f"{report.minutes / total:,.0f} minutes/s ({report.minutes:,} minutes)")
             print("  stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in sorted(t.items())))
+        print(f"per-ship rows / minutes only: {totals[True]:.1f} / {totals[False]:.1f} s = "
+              f"{totals[True] / totals[False]:.2f}x (goal <= 1.3x); CPU time of the process "
+              f"{cpu[True]:.1f} / {cpu[False]:.1f} s = {cpu[True] / cpu[False]:.2f}x", flush=True)
 
         # Baseline in the same process: read the file, and the engine alone on the same snapshots.
         t0 = time.perf_counter()
@@ -128,8 +141,11 @@ def bench_live(minutes: int, ships: int) -> None:
 
 def main(argv: list[str]) -> None:
     quick = os.environ.get("DECI_BENCH_QUICK", "") not in ("", "0")
-    bench_live(minutes=10 if quick else 30, ships=150 if quick else 300)
-    bench_backfill(31 if quick else 365)
+    only = set(argv)
+    if not only or "live" in only:
+        bench_live(minutes=10 if quick else 30, ships=150 if quick else 300)
+    if not only or "backfill" in only:
+        bench_backfill(31, sql_ships_days=round(31 * 31 / 365, 2)) if quick else bench_backfill(365)
 
 
 if __name__ == "__main__":
