@@ -121,6 +121,10 @@ DICTIONARY_COLUMNS: dict[str, list[str]] = {
 """Columns written dictionary-encoded: strings and small integer sets. The measured floats are
 nearly all distinct, so a dictionary for them only costs a failed try per page (files written
 with it were 3x slower to write and a quarter larger)."""
+
+STATISTICS_COLUMNS: dict[str, list[str]] = {"minutes": ["area", "minute"], "ships": ["area", "minute", "mmsi"]}
+"""Columns whose min/max statistics the files carry: the key, what a reader filters on (the float
+columns' statistics cost a quarter of the write and no reader of the dataset uses them)."""
 DTYPES: dict[str, dict[str, str]] = {"minutes": MINUTE_COLUMNS, "ships": SHIP_COLUMNS}
 
 _DAY_NS = 86_400 * 10**9
@@ -227,12 +231,14 @@ class ParquetStore:
         for rows in pieces:
             by_area.setdefault(int(area_codes[rows[0]]), []).append(rows)
         data = pa.Table.from_pandas(frame[list(schema.names)], schema=schema, preserve_index=False)
+        in_order = bool((order == np.arange(len(order))).all())  # rows already grouped: slices, no copies
         for code, groups in by_area.items():
             area = str(areas[code])
             with self._lock(table, area):
                 for rows in groups:
                     day_start = pd.Timestamp(int(day[rows[0]]) * _DAY_NS, tz="UTC")
-                    self._merge_day(table, self._day_path(table, area, day_start), data.take(rows))
+                    part = data.slice(int(rows[0]), len(rows)) if in_order else data.take(rows)
+                    self._merge_day(table, self._day_path(table, area, day_start), part)
 
     def _merge_day(self, table: str, path: Path, new: pa.Table) -> None:
         broken: str | None = None
@@ -253,7 +259,8 @@ class ParquetStore:
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
         try:
             with open(tmp, "wb") as fh:
-                pq.write_table(merged, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table])
+                pq.write_table(merged, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table],
+                               write_statistics=STATISTICS_COLUMNS[table])
                 fh.flush()
                 os.fsync(fh.fileno())
             if broken is not None:
