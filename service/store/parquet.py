@@ -54,6 +54,7 @@ import os
 import shutil
 import uuid
 from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -128,6 +129,8 @@ columns' statistics cost a quarter of the write and no reader of the dataset use
 DTYPES: dict[str, dict[str, str]] = {"minutes": MINUTE_COLUMNS, "ships": SHIP_COLUMNS}
 
 _DAY_NS = 86_400 * 10**9
+WRITE_THREADS = 2
+"""Day files of one write written at once (Arrow compresses and the disk flushes without the GIL)."""
 _META = "_deci_meta.json"
 CORRUPT_DIR = "_corrupt"
 """Folder under the dataset root where unreadable day files are moved (never deleted)."""
@@ -234,11 +237,19 @@ class ParquetStore:
         in_order = bool((order == np.arange(len(order))).all())  # rows already grouped: slices, no copies
         for code, groups in by_area.items():
             area = str(areas[code])
+            days = [
+                (self._day_path(table, area, pd.Timestamp(int(day[rows[0]]) * _DAY_NS, tz="UTC")),
+                 data.slice(int(rows[0]), len(rows)) if in_order else data.take(rows))
+                for rows in groups
+            ]
             with self._lock(table, area):
-                for rows in groups:
-                    day_start = pd.Timestamp(int(day[rows[0]]) * _DAY_NS, tz="UTC")
-                    part = data.slice(int(rows[0]), len(rows)) if in_order else data.take(rows)
-                    self._merge_day(table, self._day_path(table, area, day_start), part)
+                if len(days) == 1:
+                    self._merge_day(table, *days[0])
+                    continue
+                # Day files are independent: one is compressed while another waits for its fsync.
+                with ThreadPoolExecutor(max_workers=WRITE_THREADS, thread_name_prefix="deci-parquet") as pool:
+                    for done in [pool.submit(self._merge_day, table, path, part) for path, part in days]:
+                        done.result()  # the first failure is raised (the others finish or fail on their own)
 
     def _merge_day(self, table: str, path: Path, new: pa.Table) -> None:
         broken: str | None = None

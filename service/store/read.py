@@ -25,7 +25,6 @@ SQLAlchemy Core on :mod:`service.store.schema` and returns plain values.
 from __future__ import annotations
 
 import json
-import math
 import os
 import threading
 from collections.abc import Iterator, Sequence
@@ -40,6 +39,7 @@ from sqlalchemy import Connection, Engine, distinct, func, inspect, select, text
 from ingest.errors import ConfigError
 from service import aggregates
 from service.store.engines import BUSY_TIMEOUT_MS, READ_ONLY, engine_for, release
+from service.store.faults import guard
 from service.store.parquet import ParquetStore
 from service.store.schema import (
     TIMEZONES_KEY,
@@ -343,7 +343,8 @@ class Reader:
                 self._parquet = ParquetStore(self.parquet_root, create=False)
             except ConfigError:  # no dataset (yet): nothing older than SQL's rows
                 return None
-        return self._parquet.read("ships", area, start, end, columns=columns)
+        with guard("reading older ships from Parquet", self.parquet_root):  # one StoreError shape, as the store's
+            return self._parquet.read("ships", area, start, end, columns=columns)
 
     def minute_ships(self, area: str, minute: datetime) -> list[dict[str, Any]]:
         """The per-ship rows of one minute (:data:`SHIP_DETAIL_COLUMNS`), by MMSI.
@@ -367,10 +368,10 @@ class Reader:
             return []
         values = []
         for name in SHIP_DETAIL_COLUMNS:
-            col = frame[name].tolist()
-            if frame[name].dtype == np.float64:  # SQL gives NULL (an unknown) as None
-                col = [None if math.isnan(v) else v for v in col]
-            values.append(col)
+            col = frame[name]
+            if col.dtype == np.float64:  # SQL gives NULL (an unknown) as None
+                col = col.astype(object).where(col.notna(), None)
+            values.append(col.tolist())
         return [dict(zip(SHIP_DETAIL_COLUMNS, row, strict=True)) for row in zip(*values, strict=True)]
 
     def ship_counts(self, area: str, start: datetime, end: datetime) -> tuple[int, int]:
