@@ -16,7 +16,9 @@ written), against the bare decode rate of the same lines.
 
 ``DECI_BENCH_QUICK=1`` runs a month instead of a year, with the SQL window of
 ship rows scaled by the same factor (31 days of 365: 2.6 days), so that the
-share of the ship rows that go to SQL is the year's.
+share of the ship rows that go to SQL is the year's, and each variant twice
+(alternating; the best time of each). A month is one write, so unlike the year
+it cannot overlap writing with computing the next month.
 """
 
 from __future__ import annotations
@@ -75,30 +77,38 @@ def _export(tmp: Path, days: int) -> tuple[Path, int]:
     return path, len(positions)
 
 
-def bench_backfill(days: int, sql_ships_days: float = 31.0) -> None:
+def bench_backfill(days: int, sql_ships_days: float = 31.0, rounds: int = 1) -> None:
+    """Backfill ``days`` with and without per-ship rows; with ``rounds`` > 1 the two alternate
+    (ships, minutes, minutes, ships, ...) and the best time of each is compared (a shared machine's
+    load changes within minutes)."""
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         t0 = time.perf_counter()
         export, n = _export(tmp, days)
         print(f"backfill input: {days} days, {n:,} reports as Parquet ({export.stat().st_size / 1e6:.0f} MB, "
               f"made in {time.perf_counter() - t0:.1f} s)", flush=True)
-        totals, cpu = {}, {}
-        for write_ships in (True, False):
-            run_dir = tmp / ("ships" if write_ships else "minutes")
+        totals: dict[bool, float] = {}
+        cpu: dict[bool, float] = {}
+        stages: dict[bool, dict[str, float]] = {}
+        order = [(True, False), (False, True)]
+        for i, write_ships in enumerate(w for r in range(rounds) for w in order[r % 2]):
+            run_dir = tmp / f"{'ships' if write_ships else 'minutes'}-{i}"
             run_dir.mkdir()
             settings = load_settings(_config(run_dir, write_ships=write_ships, sql_ships_days=sql_ships_days))
             t0, c0 = time.perf_counter(), time.process_time()
             report = backfill(settings, [str(export)], progress=False)
             total = time.perf_counter() - t0
-            cpu[write_ships] = time.process_time() - c0
+            if total < totals.get(write_ships, np.inf):
+                totals[write_ships], stages[write_ships] = total, dict(report.timings)
+            cpu[write_ships] = min(cpu.get(write_ships, np.inf), time.process_time() - c0)
             t = report.timings
-            totals[write_ships] = total
             label = (f"minutes + per-ship rows (SQL keeps {sql_ships_days:g} days of them)" if write_ships
                      else "minutes only (store.write_ships = false)")
             print(f"backfill, {label}: {total:.1f} s = {report.positions / total:,.0f} reports/s, "
                   f"{report.minutes / total:,.0f} minutes/s ({report.minutes:,} minutes)")
-            print("  stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in sorted(t.items())))
-        print(f"per-ship rows / minutes only: {totals[True]:.1f} / {totals[False]:.1f} s = "
+            print("  stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in sorted(t.items())), flush=True)
+        best = f"best of {rounds} each, " if rounds > 1 else ""
+        print(f"per-ship rows / minutes only ({best}same run): {totals[True]:.1f} / {totals[False]:.1f} s = "
               f"{totals[True] / totals[False]:.2f}x (goal <= 1.3x); CPU time of the process "
               f"{cpu[True]:.1f} / {cpu[False]:.1f} s = {cpu[True] / cpu[False]:.2f}x", flush=True)
 
@@ -106,10 +116,10 @@ def bench_backfill(days: int, sql_ships_days: float = 31.0) -> None:
         t0 = time.perf_counter()
         pq.read_table(export)
         read_s = time.perf_counter() - t0
-        engine_s = t.get("engine_s", 0.0)
+        engine_s = stages[False].get("engine_s", 0.0)
         floor = read_s + engine_s
         print(f"baseline (pyarrow read {read_s:.1f} s + engine {engine_s:.1f} s) = {floor:.1f} s; "
-              f"ratio backfill/baseline {total / floor:.2f}x (minutes only)")
+              f"ratio backfill/baseline {totals[False] / floor:.2f}x (minutes only)")
 
 
 def bench_live(minutes: int, ships: int) -> None:
@@ -145,7 +155,7 @@ def main(argv: list[str]) -> None:
     if not only or "live" in only:
         bench_live(minutes=10 if quick else 30, ships=150 if quick else 300)
     if not only or "backfill" in only:
-        bench_backfill(31, sql_ships_days=round(31 * 31 / 365, 2)) if quick else bench_backfill(365)
+        bench_backfill(31, sql_ships_days=round(31 * 31 / 365, 2), rounds=2) if quick else bench_backfill(365)
 
 
 if __name__ == "__main__":
