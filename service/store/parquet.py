@@ -53,13 +53,15 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ingest.errors import ConfigError, StoreError
@@ -112,9 +114,23 @@ SHIPS_SCHEMA = pa.schema(
 """The per-ship file schema (the columns of the SQL ``ships`` table)."""
 
 SCHEMAS: dict[str, pa.Schema] = {"minutes": MINUTES_SCHEMA, "ships": SHIPS_SCHEMA}
+
+DICTIONARY_COLUMNS: dict[str, list[str]] = {
+    "minutes": ["area", "coord_mode", "local_month", "local_date", "local_hour"],
+    "ships": ["area", "ship_class", "mmsi", "k"],
+}
+"""Columns written dictionary-encoded: strings and small integer sets. The measured floats are
+nearly all distinct, so a dictionary for them only costs a failed try per page (files written
+with it were 3x slower to write and a quarter larger)."""
+
+STATISTICS_COLUMNS: dict[str, list[str]] = {"minutes": ["area", "minute"], "ships": ["area", "minute", "mmsi"]}
+"""Columns whose min/max statistics the files carry: the key, what a reader filters on (the float
+columns' statistics cost a quarter of the write and no reader of the dataset uses them)."""
 DTYPES: dict[str, dict[str, str]] = {"minutes": MINUTE_COLUMNS, "ships": SHIP_COLUMNS}
 
 _DAY_NS = 86_400 * 10**9
+WRITE_THREADS = 2
+"""Day files of one write written at once (Arrow compresses and the disk flushes without the GIL)."""
 _META = "_deci_meta.json"
 CORRUPT_DIR = "_corrupt"
 """Folder under the dataset root where unreadable day files are moved (never deleted)."""
@@ -218,12 +234,22 @@ class ParquetStore:
         for rows in pieces:
             by_area.setdefault(int(area_codes[rows[0]]), []).append(rows)
         data = pa.Table.from_pandas(frame[list(schema.names)], schema=schema, preserve_index=False)
+        in_order = bool((order == np.arange(len(order))).all())  # rows already grouped: slices, no copies
         for code, groups in by_area.items():
             area = str(areas[code])
+            days = [
+                (self._day_path(table, area, pd.Timestamp(int(day[rows[0]]) * _DAY_NS, tz="UTC")),
+                 data.slice(int(rows[0]), len(rows)) if in_order else data.take(rows))
+                for rows in groups
+            ]
             with self._lock(table, area):
-                for rows in groups:
-                    day_start = pd.Timestamp(int(day[rows[0]]) * _DAY_NS, tz="UTC")
-                    self._merge_day(table, self._day_path(table, area, day_start), data.take(rows))
+                if len(days) == 1:
+                    self._merge_day(table, *days[0])
+                    continue
+                # Day files are independent: one is compressed while another waits for its fsync.
+                with ThreadPoolExecutor(max_workers=WRITE_THREADS, thread_name_prefix="deci-parquet") as pool:
+                    for done in [pool.submit(self._merge_day, table, path, part) for path, part in days]:
+                        done.result()  # the first failure is raised (the others finish or fail on their own)
 
     def _merge_day(self, table: str, path: Path, new: pa.Table) -> None:
         broken: str | None = None
@@ -244,7 +270,8 @@ class ParquetStore:
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
         try:
             with open(tmp, "wb") as fh:
-                pq.write_table(merged, fh, compression=self.compression)
+                pq.write_table(merged, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table],
+                               write_statistics=STATISTICS_COLUMNS[table])
                 fh.flush()
                 os.fsync(fh.fileno())
             if broken is not None:
@@ -313,13 +340,15 @@ class ParquetStore:
         area: str,
         start: datetime | None = None,
         end: datetime | None = None,
+        columns: Sequence[str] | None = None,
     ) -> pd.DataFrame:
-        """Rows of one area with ``start <= minute < end`` (either bound optional), sorted by key."""
+        """Rows of one area with ``start <= minute < end`` (either bound optional), sorted by key;
+        only ``columns`` (of the table's) when given."""
         lo, hi = utc_timestamp(start), utc_timestamp(end)
         tables = []
         for path in self._files(table, area, lo, hi):
             try:
-                tables.append(read_day(path, table))
+                tables.append(read_day(path, table, columns))
             except FileNotFoundError:  # never deleted by us; moved aside, or removed by hand
                 continue
             except CorruptFile as exc:
@@ -330,7 +359,8 @@ class ParquetStore:
                     kind="corrupt_parquet", details={"where": str(path)},
                 ) from None
         if not tables:
-            return _to_frame(SCHEMAS[table].empty_table(), table)
+            empty = SCHEMAS[table].empty_table()
+            return _to_frame(empty if columns is None else empty.select(list(columns)), table)
         data = pa.concat_tables(tables)
         minute = data["minute"].cast(pa.int64()).to_numpy()
         keep = np.ones(len(minute), dtype=bool)
@@ -340,6 +370,8 @@ class ParquetStore:
             keep &= minute < hi.value // 1000
         if not keep.all():
             data = data.filter(pa.array(keep))
+        if columns is not None:
+            data = data.select(list(columns))
         return _to_frame(data, table)
 
     def _files(
@@ -363,8 +395,8 @@ class ParquetStore:
         return out
 
 
-def read_day(path: Path, table: str) -> pa.Table:
-    """One day file as ``SCHEMAS[table]``.
+def read_day(path: Path, table: str, columns: Sequence[str] | None = None) -> pa.Table:
+    """One day file as ``SCHEMAS[table]`` (only ``columns`` and ``minute`` of it when given).
 
     Raises
     ------
@@ -375,6 +407,9 @@ def read_day(path: Path, table: str) -> pa.Table:
         The disk or the OS failed (with an ``errno``); not a fault of the file.
     """
     schema = SCHEMAS[table]
+    if columns is not None:
+        wanted = {"minute", *columns}
+        schema = pa.schema([f for f in schema if f.name in wanted])
     try:
         pf = pq.ParquetFile(path)
         found = pf.schema_arrow
@@ -405,8 +440,11 @@ def _first_line(exc: BaseException) -> str:
 
 def _to_frame(data: pa.Table, table: str) -> pd.DataFrame:
     frame = data.to_pandas(types_mapper=None, timestamp_as_object=False)
-    frame["minute"] = frame["minute"].astype("datetime64[ns, UTC]")
+    if "minute" in frame.columns:
+        frame["minute"] = frame["minute"].astype("datetime64[ns, UTC]")
     for name, dtype in DTYPES[table].items():
+        if name not in frame.columns:
+            continue
         if dtype == "object":
             frame[name] = frame[name].astype(object).where(frame[name].notna(), None)
         elif str(frame[name].dtype) != dtype:
@@ -421,7 +459,11 @@ def _utc_ns(minute: pd.Series) -> np.ndarray:
 
 
 def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:
-    """Row positions that keep the last row of each key, in key order."""
+    """Row positions that keep the last row of each key, in key order.
+
+    Rows already in strictly increasing key order (a new day file, written in key order) are kept
+    as they are without a sort; a key column holding one value (the file's area) is left out.
+    """
     n = data.num_rows
     cols = []
     for name in key:
@@ -430,9 +472,19 @@ def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:
             cols.append(col.cast(pa.int64()).to_numpy())
         elif pa.types.is_integer(col.type):
             cols.append(col.to_numpy())
+        elif n and pc.count_distinct(col).as_py() == 1:
+            continue  # one value: it orders nothing
         else:  # strings: codes in sorted order
             cols.append(pd.factorize(col.to_numpy(zero_copy_only=False), sort=True)[0])
     position = np.arange(n)
+    if n > 1 and cols:
+        ascending = np.zeros(n - 1, dtype=bool)  # row i+1's key > row i's
+        tied = np.ones(n - 1, dtype=bool)  # equal so far
+        for c in cols:
+            ascending |= tied & (c[1:] > c[:-1])
+            tied &= c[1:] == c[:-1]
+        if ascending.all():
+            return position
     order = np.lexsort([position, *reversed(cols)])
     last = np.ones(n, dtype=bool)
     if n > 1:

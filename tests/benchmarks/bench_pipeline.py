@@ -4,7 +4,10 @@ Backfill: ~23 million position reports (the thesis's year of the Strait of
 Messina) stored as a Parquet export -> ``deci backfill`` -> SQLite + Parquet.
 Prints reports/s and minutes/s, the time of each stage, and the ratio against
 the baseline of the same run: reading the same Parquet file with pyarrow plus
-the engine alone on the same snapshots (the least any pipeline must do).
+the engine alone on the same snapshots (the least any pipeline must do). The
+same input is run with per-ship rows (``store.write_ships = true``, SQL keeping
+``store.sql_ships_days`` of them, the default 31, Parquet all) and with minutes
+only; the ratio of the two is printed (goal: at most 1.3x).
 
 Live: simulated NMEA (pyais-encoded) fed to :class:`service.live.LiveWorker`
 as fast as it takes it: sustained input rate in messages/s and the
@@ -15,7 +18,11 @@ lines and with ``deci live``'s wall-clock spacing of looks
 (:data:`service.live.LIVE_DRAIN_MIN_S`), which closes a backlog's minutes in
 batches.
 
-``DECI_BENCH_QUICK=1`` runs a month instead of a year.
+``DECI_BENCH_QUICK=1`` runs a month instead of a year, with the SQL window of
+ship rows scaled by the same factor (31 days of 365: 2.6 days), so that the
+share of the ship rows that go to SQL is the year's, and each variant twice
+(alternating; the best time of each). A month is one write, so unlike the year
+it cannot overlap writing with computing the next month.
 """
 
 from __future__ import annotations
@@ -39,13 +46,14 @@ from service.settings import load_settings
 from tests.benchmarks.bench_snapshots import MESSINA, synthetic_positions
 
 
-def _config(tmp: Path, *, write_ships: bool = True) -> Path:
+def _config(tmp: Path, *, write_ships: bool = True, sql_ships_days: float = 31.0) -> Path:
     path = tmp / "deci.toml"
     path.write_text(textwrap.dedent(f"""
         [store]
         data_dir = "{tmp / 'var'}"
         database_url = "sqlite:///{tmp / 'var' / 'deci.sqlite'}"
         write_ships = {'true' if write_ships else 'false'}
+        sql_ships_days = {sql_ships_days!r}
         [[areas]]
         name = "messina"
         bbox = {list(MESSINA)}
@@ -73,34 +81,49 @@ def _export(tmp: Path, days: int) -> tuple[Path, int]:
     return path, len(positions)
 
 
-def bench_backfill(days: int) -> None:
+def bench_backfill(days: int, sql_ships_days: float = 31.0, rounds: int = 1) -> None:
+    """Backfill ``days`` with and without per-ship rows; with ``rounds`` > 1 the two alternate
+    (ships, minutes, minutes, ships, ...) and the best time of each is compared (a shared machine's
+    load changes within minutes)."""
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         t0 = time.perf_counter()
         export, n = _export(tmp, days)
         print(f"backfill input: {days} days, {n:,} reports as Parquet ({export.stat().st_size / 1e6:.0f} MB, "
               f"made in {time.perf_counter() - t0:.1f} s)", flush=True)
-        for write_ships in (True, False):
-            run_dir = tmp / ("ships" if write_ships else "minutes")
+        totals: dict[bool, float] = {}
+        cpu: dict[bool, float] = {}
+        stages: dict[bool, dict[str, float]] = {}
+        order = [(True, False), (False, True)]
+        for i, write_ships in enumerate(w for r in range(rounds) for w in order[r % 2]):
+            run_dir = tmp / f"{'ships' if write_ships else 'minutes'}-{i}"
             run_dir.mkdir()
-            settings = load_settings(_config(run_dir, write_ships=write_ships))
-            t0 = time.perf_counter()
+            settings = load_settings(_config(run_dir, write_ships=write_ships, sql_ships_days=sql_ships_days))
+            t0, c0 = time.perf_counter(), time.process_time()
             report = backfill(settings, [str(export)], progress=False)
             total = time.perf_counter() - t0
+            if total < totals.get(write_ships, np.inf):
+                totals[write_ships], stages[write_ships] = total, dict(report.timings)
+            cpu[write_ships] = min(cpu.get(write_ships, np.inf), time.process_time() - c0)
             t = report.timings
-            label = "minutes + per-ship rows" if write_ships else "minutes only (store.write_ships = false)"
+            label = (f"minutes + per-ship rows (SQL keeps {sql_ships_days:g} days of them)" if write_ships
+                     else "minutes only (store.write_ships = false)")
             print(f"backfill, {label}: {total:.1f} s = {report.positions / total:,.0f} reports/s, "
                   f"{report.minutes / total:,.0f} minutes/s ({report.minutes:,} minutes)")
-            print("  stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in sorted(t.items())))
+            print("  stages: " + ", ".join(f"{k} {v:.1f} s" for k, v in sorted(t.items())), flush=True)
+        best = f"best of {rounds} each, " if rounds > 1 else ""
+        print(f"per-ship rows / minutes only ({best}same run): {totals[True]:.1f} / {totals[False]:.1f} s = "
+              f"{totals[True] / totals[False]:.2f}x (goal <= 1.3x); CPU time of the process "
+              f"{cpu[True]:.1f} / {cpu[False]:.1f} s = {cpu[True] / cpu[False]:.2f}x", flush=True)
 
         # Baseline in the same process: read the file, and the engine alone on the same snapshots.
         t0 = time.perf_counter()
         pq.read_table(export)
         read_s = time.perf_counter() - t0
-        engine_s = t.get("engine_s", 0.0)
+        engine_s = stages[False].get("engine_s", 0.0)
         floor = read_s + engine_s
         print(f"baseline (pyarrow read {read_s:.1f} s + engine {engine_s:.1f} s) = {floor:.1f} s; "
-              f"ratio backfill/baseline {total / floor:.2f}x (minutes only)")
+              f"ratio backfill/baseline {totals[False] / floor:.2f}x (minutes only)")
 
 
 def bench_live(minutes: int, ships: int) -> None:
@@ -140,8 +163,11 @@ def bench_live(minutes: int, ships: int) -> None:
 
 def main(argv: list[str]) -> None:
     quick = os.environ.get("DECI_BENCH_QUICK", "") not in ("", "0")
-    bench_live(minutes=10 if quick else 30, ships=150 if quick else 300)
-    bench_backfill(31 if quick else 365)
+    only = set(argv)
+    if not only or "live" in only:
+        bench_live(minutes=10 if quick else 30, ships=150 if quick else 300)
+    if not only or "backfill" in only:
+        bench_backfill(31, sql_ships_days=round(31 * 31 / 365, 2), rounds=2) if quick else bench_backfill(365)
 
 
 if __name__ == "__main__":
