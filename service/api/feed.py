@@ -15,9 +15,11 @@ A minute written later than a newer one (a backfill filling an old gap) is not
 sent by the live feed: ``/minutes`` has it.
 
 Alerts: the hub also polls each area's newest ``alert_events.seq`` (written by
-the worker's alert monitor on every open, new peak and close) and wakes the
-area's clients when it moves. Each client keeps the last ``seq`` it was sent
-and receives the events after it in ``seq`` order, each right after the minute
+the worker's alert monitor on every open, new peak and close; in the same
+worker thread as the minutes, one hop per tick) and wakes the area's clients
+when it moves. Each client keeps the last ``seq`` it was sent and reads the
+events after it, only when the hub's newest ``seq`` is above it (so a wake-up
+for a minute costs each client one query, not two), in ``seq`` order, each right after the minute
 that caused it (an event whose minute is not stored, a close after a gap, comes
 after the minutes of its batch). A new client starts after the newest event; a
 client resuming after a minute first gets the events of the minutes after it.
@@ -204,22 +206,26 @@ class FeedHub:
     async def _poll(self) -> None:
         assert self._stop is not None
         while not self._stop.is_set():
-            try:
-                newest = await anyio.to_thread.run_sync(self._newest_minutes)
-            except Exception as exc:  # the store may be briefly unavailable: keep polling
-                log.warning("live feed: store poll failed: %s", exc)
-                newest = {}
+            newest, seqs = await anyio.to_thread.run_sync(self._poll_store)  # one worker thread per tick
             for area, minute in newest.items():
                 if minute is not None and minute != self._newest.get(area):
                     self._newest[area] = minute
                     self._wake(area)
-            seqs = await anyio.to_thread.run_sync(self._alert_seqs)
             for area, seq in seqs.items():
                 if seq != self._alert_seq.get(area, 0):
                     self._alert_seq[area] = seq
                     self._wake(area)
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), timeout=self.poll_s)
+
+    def _poll_store(self) -> tuple[dict[str, datetime | None], dict[str, int]]:
+        """The areas' newest minutes and newest alert ``seq`` (each ``{}`` when unreadable)."""
+        try:
+            newest = self._newest_minutes()
+        except Exception as exc:  # the store may be briefly unavailable: keep polling
+            log.warning("live feed: store poll failed: %s", exc)
+            newest = {}
+        return newest, self._alert_seqs()
 
     def _alert_seqs(self) -> dict[str, int]:
         try:
@@ -277,7 +283,12 @@ class FeedHub:
                 full = len(rows) >= CATCH_UP_BATCH
                 if not full:
                     rows = self._merge_pushed(area, last, rows)
-                events = deque(await anyio.to_thread.run_sync(self._alerts_after, area, alert_seq))
+                # the store holds alert events after this client's only when the hub's poll saw them
+                # (it wakes the area when it does): no query per client and wake-up otherwise
+                if self._alert_seq.get(area, 0) > alert_seq:
+                    events = deque(await anyio.to_thread.run_sync(self._alerts_after, area, alert_seq))
+                else:
+                    events = deque()
                 had_events = bool(events)
                 for row in rows:
                     if stop.is_set():

@@ -9,7 +9,8 @@ with :mod:`service.risk.context` and :mod:`service.risk.explain`:
   ln_deci)``, so ``/live``, ``/overview`` and ``/metrics`` compute it once per
   new minute of an area, not once per request;
 * :meth:`RiskViews.explain` of one minute's stored ships (``top`` and the
-  sentence), memoised the same way;
+  sentence), memoised the same way (those two only: the per-ship
+  explanation is large and is dropped once they are made);
 * :meth:`RiskViews.context_page` of a page of ``/minutes``: one
   :func:`~service.risk.context.context_frame` call over the page and the
   ``baseline_days`` before its first minute.
@@ -166,10 +167,16 @@ class RiskViews:
     # ------------------------------------------------------------------ explanation
 
     def explain(self, area: str, minute: datetime, n_ships: int) -> dict[str, Any]:
-        """``{"top": [...], "explanation": str | None, "ships": Explanation | None}`` of a stored minute.
+        """``{"top": [...], "explanation": str | None}`` of a stored minute.
 
         ``explanation`` is None (and ``top`` empty) when the minute has ships
         but the store keeps no per-ship rows (``store.write_ships = false``).
+
+        Only ``top`` and the sentence are memoised, never the per-ship
+        :class:`~service.risk.explain.Explanation`: its ``neighbours`` hold one
+        Python int per ship pair inside a radius (some 80,000 for a
+        300-ship minute, about 10 MiB resident each), and a memo of
+        :data:`MEMO_SIZE` of them grew the server by that much per new minute.
         """
         at = utc(minute)
         key = (area, at)
@@ -177,7 +184,8 @@ class RiskViews:
         if found is not None:
             return found
         rows = self.reader.minute_ships(area, at)
-        out = explain_rows(rows, n_ships, earth_radius_m=self.earth_radius_m)
+        explained = explain_rows(rows, n_ships, earth_radius_m=self.earth_radius_m)
+        out = {"top": explained["top"], "explanation": explained["explanation"]}
         self._explanations.put(key, out)
         return out
 
