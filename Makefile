@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup promtool run test test-all bench load fuzz lint typecheck check check-long browser clean audit deploy-test
+.PHONY: setup promtool run test test-all bench load soak fuzz lint typecheck check check-long browser clean audit deploy-test
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -74,6 +74,15 @@ bench: setup
 # latency per endpoint; fails when a criterion of tests/load/driver.py is not met.
 load: setup
 	$(BIN)/python -m tests.benchmarks.bench_load --duration 300 --strict
+
+# The soak: the load of `make load` for SOAK_MINUTES (default 30), sampled every SOAK_SAMPLE_S
+# (default 30 s; 10 s under 10 minutes): RSS, fds and threads of the server and the worker, the SQLite
+# WAL's size and p50/p99 per endpoint into var/soak/soak.csv and soak.png. Fails when memory grows
+# (> 1 % per 10 minutes over the second half), fds or threads drift, or a p99 of the last 5 minutes is
+# over 1.5x the first 5's (criteria in tests/load/soak.py).
+SOAK_MINUTES ?= 30
+soak: setup
+	SOAK_MINUTES=$(SOAK_MINUTES) $(BIN)/python -m tests.load.soak
 
 # The long fuzz run of the ingest: FUZZ_COUNT malformed inputs (NMEA streams and files, CSV, Parquet);
 # the first failing input is written to var/fuzz/crashes (replay: python -m tests.fuzz --replay FILE).

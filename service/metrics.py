@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from collections import Counter as _Counter
 from collections.abc import Iterator, Mapping, Sequence
@@ -84,8 +85,10 @@ FEED_LAG = Gauge(
     "Live feed: seconds from the newest minute's close to its delivery by the feed",
     ["area"],
     registry=REGISTRY,
+    multiprocess_mode="livemax",  # deci serve --workers N: the largest of the live workers'
 )
-FEED_CLIENTS = Gauge("deci_feed_clients", "Open SSE / WebSocket feed connections", registry=REGISTRY)
+FEED_CLIENTS = Gauge("deci_feed_clients", "Open SSE / WebSocket feed connections", registry=REGISTRY,
+                     multiprocess_mode="livesum")  # deci serve --workers N: the sum over the live workers
 
 
 def minute_computed(area: str, n: int = 1) -> None:
@@ -337,7 +340,32 @@ def attach_store(reader: Reader, *, areas: Sequence[str] | None = None, risk: An
     return _store_collectors[key]
 
 
+def multiprocess_dir() -> str | None:
+    """``PROMETHEUS_MULTIPROC_DIR`` when this process is one of ``deci serve --workers N``'s, else None."""
+    return os.environ.get("PROMETHEUS_MULTIPROC_DIR") or None
+
+
 def render() -> bytes:
-    """The Prometheus text exposition of :data:`REGISTRY`."""
-    return generate_latest(REGISTRY)
+    """The Prometheus text exposition of :data:`REGISTRY`.
+
+    In a worker of ``deci serve --workers N`` (prometheus_client's multiprocess
+    mode, :func:`multiprocess_dir`), the figures counted in processes are those
+    of every worker, summed by prometheus_client's ``MultiProcessCollector``
+    (gauges: ``deci_feed_clients`` summed over the live workers,
+    ``deci_feed_lag_seconds`` their largest), followed by this process's store
+    and status collectors (the same figures in every worker: they are read
+    from the store and the heartbeat files).
+    """
+    folder = multiprocess_dir()
+    if folder is None:
+        return generate_latest(REGISTRY)
+    from prometheus_client import multiprocess
+
+    counted = CollectorRegistry(auto_describe=False)
+    multiprocess.MultiProcessCollector(counted, path=folder)
+    read = CollectorRegistry(auto_describe=False)
+    for coll in [_status_collector, *_store_collectors.values()]:
+        if coll is not None:
+            read.register(coll)
+    return generate_latest(counted) + generate_latest(read)
 

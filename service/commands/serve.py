@@ -1,11 +1,35 @@
-"""`deci serve`: the REST API and live feed over the store, with uvicorn."""
+"""`deci serve`: the REST API and live feed over the store, with uvicorn.
+
+``--workers N`` (N > 1) forks N worker processes after binding the port; they
+share its listening socket (the kernel hands each new connection to one of
+them). Each worker builds its own app: its own engine and connection pool, its
+own result cache and its own live feed hub, which follows the store (so every
+SSE / WebSocket client sees every minute whichever worker holds it). The
+parent only supervises: it forwards SIGINT / SIGTERM to the workers, starts a
+worker again when one dies unexpectedly (at most ``RESTARTS_MAX`` times a
+minute), and exits when all have stopped.
+
+Metrics with N > 1: prometheus_client's multiprocess mode over a private
+folder (``PROMETHEUS_MULTIPROC_DIR``, made and removed by the parent), so a
+scrape answered by any worker gives the sum over all of them of the figures
+counted in processes (``deci_http_requests_total``, the latency histogram,
+``deci_feed_clients`` of the live workers) and the largest
+``deci_feed_lag_seconds``; the figures read from the store
+(``deci_store_*``, ``deci_area_*``, alerts, webhooks, components) are the
+same whichever worker answers. See :func:`service.metrics.render`.
+"""
 
 from __future__ import annotations
 
 import argparse
 import errno
 import logging
+import os
+import shutil
+import signal
 import socket
+import tempfile
+import time
 from typing import Any
 
 from ingest.errors import InputError
@@ -15,6 +39,10 @@ log = logging.getLogger(__name__)
 
 GRACEFUL_SHUTDOWN_S = 5
 """After a stop signal, open connections get this long before they are cut."""
+
+WORKERS_MAX = 64
+RESTARTS_MAX = 5
+"""A worker that dies unexpectedly is started again, at most this many times a minute (then the server stops)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,6 +57,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default=None, help="bind address (default: api.host, 127.0.0.1)")
     p.add_argument("--port", type=int, default=None,
                    help="TCP port (default: api.port, 8000; also DECI_API__PORT); 0 picks a free one")
+    p.add_argument("--workers", type=int, default=1,
+                   help="worker processes sharing the port (default 1); each follows the store, the feed included")
     p.set_defaults(func=run)
 
 
@@ -69,16 +99,38 @@ def listen(host: str, port: int) -> socket.socket:
 
 
 def run(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from service.api.app import create_app
     from service.settings import redact_url
 
+    workers = int(getattr(args, "workers", 1) or 1)
+    if not 1 <= workers <= WORKERS_MAX:
+        raise InputError(f"--workers {workers}: give 1 to {WORKERS_MAX} worker processes",
+                         details={"parameter": "workers"})
     settings = load(args)
     host = args.host or settings.api.host
     port = settings.api.port if args.port is None else args.port
     sock = listen(host, port)
     port = sock.getsockname()[1]
+    if workers > 1:
+        log.info("serving %s on http://%s:%d with %d worker processes", redact_url(settings.store.database_url),
+                 host, port, workers)
+        try:
+            return _supervise(sock, workers, lambda: _serve_one(settings, host, port, sock, args))
+        finally:
+            sock.close()
+    log.info("serving %s on http://%s:%d", redact_url(settings.store.database_url), host, port)
+    try:
+        _serve_one(settings, host, port, sock, args)
+    finally:
+        sock.close()
+    return 0
+
+
+def _serve_one(settings: Any, host: str, port: int, sock: socket.socket, args: argparse.Namespace) -> None:
+    """One uvicorn server of the app on the bound ``sock`` (the whole server, or one worker process)."""
+    import uvicorn
+
+    from service.api.app import create_app
+
     app = create_app(settings)
     config = uvicorn.Config(
         app,
@@ -90,12 +142,87 @@ def run(args: argparse.Namespace) -> int:
         log_level=uvicorn_log_level(args),
     )
     server = _make_server_class()(config, stop_feed=app.state.deci.hub.stop_threadsafe)
-    log.info("serving %s on http://%s:%d", redact_url(settings.store.database_url), host, port)
+    server.run(sockets=[sock])
+
+
+def _supervise(sock: socket.socket, workers: int, serve: Any) -> int:
+    """Fork ``workers`` processes running ``serve()``; forward stop signals; restart the ones that die.
+
+    Returns the exit status: 0 after a stop signal when every worker stopped cleanly, else 1.
+    """
+    folder = tempfile.mkdtemp(prefix="deci-metrics-")
+    # read when prometheus_client is first imported (below, before any fork): every metric of every worker
+    # then lives in a file of this folder, and a scrape of any worker sums them
+    os.environ["PROMETHEUS_MULTIPROC_DIR"] = folder
+    from prometheus_client import multiprocess
+    children: dict[int, int] = {}  # pid -> worker index
+    stopping = False
+    restarts: list[float] = []
+    failed = False
+
+    def spawn(index: int) -> None:
+        pid = os.fork()
+        if pid == 0:  # the worker
+            code = 0
+            try:
+                signal.signal(signal.SIGINT, signal.default_int_handler)
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                os.environ["DECI_SERVE_WORKER"] = str(index)
+                serve()
+            except KeyboardInterrupt:  # a stop signal before uvicorn took the signals over
+                pass
+            except BaseException:  # reported, then the worker exits non-zero
+                log.exception("serve worker %d failed", index)
+                code = 1
+            finally:
+                logging.shutdown()
+                os._exit(code)
+        children[pid] = index
+
+    def forward(signum: int, _frame: Any) -> None:
+        nonlocal stopping
+        stopping = True
+        for pid in list(children):
+            try:
+                os.kill(pid, signum)
+            except ProcessLookupError:
+                pass
+
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        server.run(sockets=[sock])
+        for i in range(workers):
+            spawn(i)
+        while children:
+            try:
+                pid, wait_status = os.wait()
+            except ChildProcessError:
+                break
+            except InterruptedError:
+                continue
+            index = children.pop(pid, None)
+            if index is None:
+                continue
+            multiprocess.mark_process_dead(pid, folder)
+            code = os.waitstatus_to_exitcode(wait_status)
+            if code not in (0, -signal.SIGINT, -signal.SIGTERM):
+                failed = True
+            if stopping:
+                continue
+            now = time.monotonic()
+            restarts = [t for t in restarts if now - t < 60.0] + [now]
+            if len(restarts) > RESTARTS_MAX:
+                log.error("serve worker %d exited with %s; more than %d restarts in a minute: stopping",
+                          index, code, RESTARTS_MAX)
+                forward(signal.SIGTERM, None)
+                failed = True
+                continue
+            log.warning("serve worker %d (pid %d) exited with %s: starting it again", index, pid, code)
+            spawn(index)
     finally:
-        sock.close()
-    return 0
+        for s, handler in old.items():
+            signal.signal(s, handler)
+        shutil.rmtree(folder, ignore_errors=True)
+    return 1 if failed else 0
 
 
 def _make_server_class() -> Any:

@@ -89,6 +89,8 @@ class MixResult:
     errors: dict[str, list[str]] = field(default_factory=dict)
     """Transport failures (timeouts, broken connections) by endpoint."""
     requests: int = 0
+    done_s: dict[str, list[float]] = field(default_factory=dict)
+    """Monotonic time each answer of ``latencies_s`` came in (same order): latencies per interval."""
 
     def record(self, label: str, status: int | None, elapsed_s: float, error: str | None = None) -> None:
         self.requests += 1
@@ -96,6 +98,7 @@ class MixResult:
             self.errors.setdefault(label, []).append(error or "?")
             return
         self.latencies_s.setdefault(label, []).append(elapsed_s)
+        self.done_s.setdefault(label, []).append(time.monotonic())
         self.statuses.setdefault(label, Counter())[status] += 1
 
 

@@ -92,6 +92,9 @@ class LoadConfig:
     max_requests: int = 0
     """Request budget of the main phase; 0 = 2,000 per second of ``duration_s``."""
     settle_timeout_s: float = 15.0
+    steady_feeds: bool = False
+    """Every SSE subscriber connected for the whole main phase (the soak: descriptors flat by design);
+    False: staggered starts and ends, every other one reconnecting half-way."""
 
     @property
     def request_budget(self) -> int:
@@ -105,6 +108,8 @@ class Sample:
     server: ProcFigures
     worker: ProcFigures | None
     feed_clients: float
+    wal_bytes: int = 0
+    """Size of the SQLite ``-wal`` file."""
 
 
 @dataclass
@@ -140,9 +145,11 @@ class LoadReport:
 class Sampler(threading.Thread):
     """Samples the server (and worker) every ``every_s`` under the driver's current phase name."""
 
-    def __init__(self, base: str, server_pid: int, worker_pid: int, every_s: float) -> None:
+    def __init__(self, base: str, server_pid: int, worker_pid: int, every_s: float, *,
+                 wal: Path | None = None) -> None:
         super().__init__(name="load-sampler", daemon=True)
         self.base, self.server_pid, self.worker_pid, self.every_s = base, server_pid, worker_pid, every_s
+        self.wal = wal
         self.phase = "warmup"
         self.samples: list[Sample] = []
         self.errors: list[str] = []
@@ -157,7 +164,11 @@ class Sampler(threading.Thread):
             worker = process_figures(self.worker_pid)
         except OSError:
             worker = None
-        s = Sample(time.monotonic(), self.phase, server, worker, scrape(self.base).feed_clients)
+        try:
+            wal = self.wal.stat().st_size if self.wal is not None else 0
+        except OSError:  # checkpointed away
+            wal = 0
+        s = Sample(time.monotonic(), self.phase, server, worker, scrape(self.base).feed_clients, wal)
         self.samples.append(s)
         return s
 
@@ -217,7 +228,7 @@ async def _phase(port: int, plan: MixPlan, cfg: LoadConfig, duration_s: float, n
                  max_requests: int) -> tuple[MixResult, list[FeedLog]]:
     t0 = time.monotonic()
     logs = [FeedLog(f"sse-{i}") for i in range(n_sse)] + [FeedLog(f"ws-{i}") for i in range(n_ws)]
-    if n_sse == cfg.sse:
+    if n_sse == cfg.sse and not cfg.steady_feeds:
         segments = _segments(cfg, t0)
     else:
         segments = [[(t0, t0 + duration_s)] for _ in range(n_sse)]
@@ -284,7 +295,7 @@ def run_load(cfg: LoadConfig, *, folder: Path | None = None, log=print) -> LoadR
             if not _wait(lambda: (watcher.newest() or "") >= first_live, 60.0):
                 report.errors.append("the worker wrote no minute within 60 s")
                 return report
-            sampler = Sampler(base, server.pid, worker.pid, cfg.sample_every_s)
+            sampler = Sampler(base, server.pid, worker.pid, cfg.sample_every_s, wal=db.with_name(db.name + "-wal"))
             sampler.start()
             report.warm, _ = asyncio.run(_phase(port, plan, cfg, cfg.warmup_s, 2, 1, cfg.request_budget))
             _wait(lambda: scrape(base).feed_clients == 0, cfg.settle_timeout_s)
@@ -480,6 +491,23 @@ def latency_table(mix: MixResult) -> list[dict]:
     return rows
 
 
+def feed_delays_s(report: LoadReport) -> np.ndarray:
+    """Seconds from a minute's appearance in the SQLite file (the driver's watcher) to its SSE event.
+
+    Live events only: a resumed subscriber's catch-up of older minutes is left out (received
+    more than ``DELIVERY_GRACE_S`` after it appeared while not connected).
+    """
+    out = []
+    for log in report.feeds:
+        if not log.name.startswith("sse"):
+            continue
+        for minute, _, received in log.events:
+            seen = report.appeared_s.get(minute)
+            if seen is not None and any(a <= seen <= b for a, b in log.connections):
+                out.append(received - seen)
+    return np.array(out, dtype=float)
+
+
 def summary(report: LoadReport) -> str:
     """The run's figures as text."""
     cfg = report.config
@@ -529,6 +557,12 @@ def summary(report: LoadReport) -> str:
         lines.append(f"server RSS mean {np.mean(first):.1f} -> {np.mean(second):.1f} MiB (first/second half, "
                      f"{len(main)} samples; growth {100 * (np.mean(second) / np.mean(first) - 1):+.1f} %), "
                      f"fds max {max(f1)} -> {max(f2)}; worker RSS {min(w):.0f}..{max(w):.0f} MiB")
+    delays = feed_delays_s(report)
+    if delays.size:
+        p50, p95 = np.percentile(delays, [50, 95])
+        lines.append(f"SSE delay, minute seen in the SQLite file -> event received: p50 {p50:.2f} s, "
+                     f"p95 {p95:.2f} s, max {delays.max():.2f} s ({delays.size} events; the hub polls every "
+                     f"{POLL_S:g} s)")
     if report.baseline and report.after:
         lines.append(f"baseline (after warm-up, no client): {report.baseline.fds} fds, "
                      f"{report.baseline.rss_kib / 1024:.1f} MiB; after the clients left: {report.after.fds} fds, "

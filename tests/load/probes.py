@@ -29,19 +29,22 @@ class ProcFigures:
     fds: int
     cpu_s: float
     """User + system CPU time so far."""
+    threads: int = 0
+    """``Threads`` of ``/proc/<pid>/status``."""
 
 
 def process_figures(pid: int) -> ProcFigures:
-    """``VmRSS`` (KiB), open file descriptors and CPU seconds of process ``pid`` (Linux ``/proc``)."""
-    rss = 0
+    """``VmRSS`` (KiB), open file descriptors, CPU seconds and threads of process ``pid`` (Linux ``/proc``)."""
+    rss = threads = 0
     for line in Path(f"/proc/{pid}/status").read_text(encoding="ascii").splitlines():
         if line.startswith("VmRSS:"):
             rss = int(line.split()[1])
-            break
+        elif line.startswith("Threads:"):
+            threads = int(line.split()[1])
     stat = Path(f"/proc/{pid}/stat").read_text(encoding="ascii")
     utime, stime = stat[stat.rindex(")") + 2:].split()[11:13]  # fields 14 and 15 of proc(5)
     cpu_s = (int(utime) + int(stime)) / os.sysconf("SC_CLK_TCK")
-    return ProcFigures(rss_kib=rss, fds=len(os.listdir(f"/proc/{pid}/fd")), cpu_s=cpu_s)
+    return ProcFigures(rss_kib=rss, fds=len(os.listdir(f"/proc/{pid}/fd")), cpu_s=cpu_s, threads=threads)
 
 
 def fd_kinds(pid: int) -> Counter[str]:
