@@ -141,8 +141,12 @@ class StoreCollector(Collector):
         window_s: float = 3600.0,
         areas: Sequence[str] | None = None,
         risk: Any = None,
+        facts: Any = None,
     ) -> None:
         self.reader = reader
+        # facts: a service.api.db.StoreFacts; the store is then read at most once per store version and
+        # api.stream_poll_s, however often it is scraped (None: read at every scrape)
+        self.facts = facts
         # risk: a service.api.risk.RiskViews (its context() of an area's minute, memoised); None = no area gauges
         self.risk = risk
         self.window_s = window_s
@@ -156,14 +160,31 @@ class StoreCollector(Collector):
     def collect(self) -> Iterator[Metric]:
         now = datetime.now(UTC)
         try:
-            yield from self._collect(now)
+            if self.facts is not None:
+                families, newest = self.facts.get("metrics", lambda: self._read(datetime.now(UTC)))
+            else:
+                families, newest = self._read(now)
         except Exception as exc:  # a scrape must not fail because the store is down
             log.warning("metrics: store unreadable: %s", exc)
             up = GaugeMetricFamily("deci_store_up", "1 when the store answered the scrape")
             up.add_metric([], 0)
             yield up
+            return
+        yield from families
+        age = GaugeMetricFamily("deci_store_last_minute_age_seconds", "now - close of the newest stored minute",
+                                labels=["area"])
+        for area, minute in newest:  # from the clock of this scrape, whenever the minutes were read
+            t = minute.replace(tzinfo=UTC) if minute.tzinfo is None else minute
+            age.add_metric([area], max(0.0, now.timestamp() - t.timestamp() - 60.0))
+        yield age
 
-    def _collect(self, now: datetime) -> Iterator[Metric]:
+    def _read(self, now: datetime) -> tuple[list[Metric], list[tuple[Any, Any]]]:
+        """Every family read from the store but the minutes' age, and the areas' newest minutes."""
+        newest: list[tuple[Any, Any]] = []
+        families = list(self._collect(now, newest))
+        return families, newest
+
+    def _collect(self, now: datetime, newest_out: list[tuple[Any, Any]]) -> Iterator[Metric]:
         since = now - timedelta(seconds=self.window_s)
         reader = self.reader
         totals = reader.ingest_totals(since)
@@ -201,14 +222,11 @@ class StoreCollector(Collector):
         yield by_reason
         last = GaugeMetricFamily("deci_store_last_minute_timestamp_seconds", "newest stored minute (unix s)",
                                  labels=["area"])
-        age = GaugeMetricFamily("deci_store_last_minute_age_seconds", "now - close of the newest stored minute",
-                                labels=["area"])
         for area, minute in newest:
             t = minute.replace(tzinfo=UTC) if minute.tzinfo is None else minute
             last.add_metric([area], t.timestamp())
-            age.add_metric([area], max(0.0, now.timestamp() - t.timestamp() - 60.0))
         yield last
-        yield age
+        newest_out.extend(newest)
         yield from self._collect_risk(newest)
 
     def _collect_risk(self, newest: list[tuple[Any, Any]]) -> Iterator[Metric]:
@@ -324,19 +342,22 @@ def attach_status(folder: Path | None) -> StatusCollector:
 _store_collectors: dict[int, StoreCollector] = {}
 
 
-def attach_store(reader: Reader, *, areas: Sequence[str] | None = None, risk: Any = None) -> StoreCollector:
-    """Register (once per reader) a :class:`StoreCollector` on :data:`REGISTRY` (``areas``, ``risk``: see it)."""
+def attach_store(reader: Reader, *, areas: Sequence[str] | None = None, risk: Any = None,
+                 facts: Any = None) -> StoreCollector:
+    """Register (once per reader) a :class:`StoreCollector` on :data:`REGISTRY` (``areas``, ``risk``, ``facts``:
+    see it)."""
     key = id(reader)
     if key not in _store_collectors:
         for old in list(_store_collectors.values()):
             REGISTRY.unregister(old)
         _store_collectors.clear()
-        coll = StoreCollector(reader, areas=areas, risk=risk)
+        coll = StoreCollector(reader, areas=areas, risk=risk, facts=facts)
         REGISTRY.register(coll)
         _store_collectors[key] = coll
     else:
         _store_collectors[key].areas = list(areas) if areas is not None else None
         _store_collectors[key].risk = risk
+        _store_collectors[key].facts = facts
     return _store_collectors[key]
 
 

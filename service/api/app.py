@@ -37,7 +37,7 @@ from ingest.errors import ConfigError
 from service import metrics, status
 from service.api.auth import GuardMiddleware, install_log_redaction, log_access_mode
 from service.api.context import ApiContext
-from service.api.db import ResultCache, StoreVersion
+from service.api.db import ResultCache, StoreFacts, StoreVersion
 from service.api.errors import install_error_handlers
 from service.api.feed import KEEPALIVE_S, FeedHub
 from service.api.risk import RiskViews
@@ -190,10 +190,12 @@ def create_app(
     hub = FeedHub(reader, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
                   keepalive_s=keepalive_s)
     risk = RiskViews(reader, settings)
+    # what /readyz and /metrics read from the store: once per store version and api.stream_poll_s at most
+    facts = StoreFacts(version, ttl_s=settings.api.stream_poll_s)
     ctx = ApiContext(settings=settings, reader=reader, version=version, cache=ResultCache(version), hub=hub,
-                     risk=risk)
+                     risk=risk, facts=facts)
     # newest minutes by key, no scan; their context memoised with the API's
-    metrics.attach_store(reader, areas=[a.name for a in settings.areas], risk=risk)
+    metrics.attach_store(reader, areas=[a.name for a in settings.areas], risk=risk, facts=facts)
     metrics.attach_status(status.status_dir(settings))
 
     @asynccontextmanager

@@ -10,7 +10,7 @@ from fastapi import Depends, Path
 from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
-from service.api.db import ResultCache, StoreVersion
+from service.api.db import ResultCache, StoreFacts, StoreVersion
 from service.api.feed import FeedHub
 from service.api.risk import RiskViews
 from service.settings import AreaSettings, Settings
@@ -25,6 +25,8 @@ class ApiContext:
     cache: ResultCache
     hub: FeedHub
     risk: RiskViews
+    facts: StoreFacts | None = None
+    """What /readyz and /metrics read from the store, kept per store version and api.stream_poll_s."""
     _areas: dict[str, AreaSettings] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -6,7 +6,8 @@ aggregate results can be cached until the store changes: on SQLite it is
 another connection commits); elsewhere it is the store's write counter
 (``deci_meta.writes``, bumped in every write transaction), looked up at
 most once per ``refresh_s``. :class:`ResultCache` keeps encoded responses
-for one version.
+for one version. :class:`StoreFacts` keeps what ``/readyz`` and ``/metrics``
+read from the store, for one version and at most ``ttl_s``.
 """
 
 from __future__ import annotations
@@ -121,3 +122,45 @@ class ResultCache:
             self._locks.pop(key, None)  # at worst a later miss computes twice: never a wrong value
         return value
 
+
+
+class StoreFacts:
+    """What ``/readyz`` and ``/metrics`` read from the store, re-read only when it may have changed.
+
+    :meth:`get` returns the value ``compute()`` gave for ``key`` while the
+    store's :class:`StoreVersion` token is the same and it is younger than
+    ``ttl_s`` (``api.stream_poll_s``: the live feed's own freshness; the TTL
+    covers what moves without a write, such as a "last hour" window or a store
+    that stopped answering). Otherwise it computes again, one caller at a time
+    per key (others wait for that value). A failed ``compute()`` is never kept:
+    the error reaches the caller, and the next call reads again. Synchronous
+    (the routes call it from a worker thread) and thread-safe.
+    """
+
+    def __init__(self, version: StoreVersion, *, ttl_s: float) -> None:
+        self._version = version
+        self.ttl_s = float(ttl_s)
+        self._items: dict[str, tuple[object, float, Any]] = {}
+        self._locks: dict[str, threading.Lock] = {}
+        self._guard = threading.Lock()
+        self.reads = 0
+
+    def _token(self) -> object:
+        try:
+            return self._version.current()
+        except Exception:  # the version itself unreadable: treat as changed (compute says why)
+            return object()
+
+    def get(self, key: str, compute: Callable[[], Any]) -> Any:
+        with self._guard:
+            lock = self._locks.setdefault(key, threading.Lock())
+        with lock:
+            token = self._token()
+            item = self._items.get(key)
+            now = time.monotonic()
+            if item is not None and item[0] == token and now - item[1] < self.ttl_s:
+                return item[2]
+            value = compute()
+            self.reads += 1
+            self._items[key] = (token, now, value)
+            return value

@@ -64,8 +64,8 @@ def readyz(ctx: Ctx) -> ReadyOut:
     }
     comp_details = {k: v.model_dump() for k, v in components.items()}
     try:
-        ctx.reader.ping()
-        spans = ctx.reader.stored_span([a.name for a in ctx.settings.areas])
+        spans, quality, webhooks = (ctx.facts.get("readyz", lambda: _store_facts(ctx)) if ctx.facts is not None
+                                    else _store_facts(ctx))
     except Exception as exc:
         first_line = (str(exc).splitlines() or [""])[0][:200]
         raise NotReady(f"store unreachable: {type(exc).__name__}: {first_line}",
@@ -93,8 +93,7 @@ def readyz(ctx: Ctx) -> ReadyOut:
         age = None if last is None else (now - utc(last)).total_seconds() - 60.0
         fresh = age is not None and age <= ctx.settings.api.live_fresh_s
         areas[a.name] = ReadyAreaOut(last_minute=iso(last), age_s=age, fresh=fresh,
-                                     **_quality(ctx, a.name) if last is not None else {})
-    webhooks = webhook_status(ctx)
+                                     **quality.get(a.name, {}) if last is not None else {})
     if not any(r.fresh for r in areas.values()):
         raise NotReady(
             f"live feed stale: no area has a minute closed within api.live_fresh_s = "
@@ -103,6 +102,17 @@ def readyz(ctx: Ctx) -> ReadyOut:
                      "components": comp_details, "webhooks": webhooks.model_dump() if webhooks else None},
         )
     return ReadyOut(areas=areas, components=components, webhooks=webhooks)
+
+
+def _store_facts(ctx: Ctx) -> tuple[dict[str, Any], dict[str, dict[str, Any]], WebhooksOut | None]:
+    """What /readyz reads from the store: ``(spans, quality by area, webhook figures)``; raises when the store
+    does not answer. Key look-ups only (first/last minute and newest row per area, the outbox's counts by
+    its ``(state, seq)`` index), and kept in ``ctx.facts`` per store version and ``api.stream_poll_s``."""
+    ctx.reader.ping()
+    names = [a.name for a in ctx.settings.areas]
+    spans = ctx.reader.stored_span(names)
+    quality = {name: _quality(ctx, name) for name in names if spans.get(name, (None, None))[1] is not None}
+    return spans, quality, webhook_status(ctx)
 
 
 def _quality(ctx: Ctx, area: str) -> dict[str, Any]:
