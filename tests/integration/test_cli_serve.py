@@ -124,3 +124,44 @@ def test_report_from_the_api_prints_no_http_client_lines_without_v(running, tmp_
     verbose = deci(*args, "--out", str(tmp_path / "verbose"), "-v", cwd=tmp_path)
     assert verbose.returncode == 0, verbose.stderr
     assert f"INFO httpx: HTTP Request: GET {base}/api/v1/areas/{AREA}/" in verbose.stderr
+
+
+def _children(pid: int) -> list[int]:
+    return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+
+
+def test_serve_with_two_workers_shares_the_port_sums_the_metrics_and_stops_on_sigint(store_config, tmp_path) -> None:
+    import httpx
+    from prometheus_client.parser import text_string_to_metric_families
+
+    port = free_port()
+    proc, log_path = start_serve(store_config, port, tmp_path, "--workers", "2")
+    base = f"http://127.0.0.1:{port}"
+    try:
+        workers = _children(proc.pid)
+        assert len(workers) == 2
+        sent = 60
+        for _ in range(sent):  # a new connection each: the kernel hands them to either worker
+            assert httpx.get(f"{base}/healthz", headers={"Connection": "close"}, timeout=10).status_code == 200
+        # both workers answered some: each maps the counter file of its own pid (prometheus_client's multiprocess
+        # mode), in one folder
+        mapped = {w: {line.split()[-1] for line in Path(f"/proc/{w}/maps").read_text().splitlines()
+                      if line.endswith(f"counter_{w}.db")} for w in workers}
+        assert all(len(files) == 1 for files in mapped.values()), mapped
+        folders = {Path(next(iter(files))).parent for files in mapped.values()}
+        assert len(folders) == 1
+        folder = folders.pop()
+        with httpx.stream("GET", f"{base}/api/v1/areas/{AREA}/stream", timeout=10) as feed:  # the feed, in a worker
+            lines = feed.iter_lines()
+            assert any(line.startswith("event: minute") for _, line in zip(range(20), lines, strict=False))
+        for _ in range(3):  # whichever worker answers the scrape: the sum over both
+            text = httpx.get(f"{base}/metrics", headers={"Connection": "close"}, timeout=10).text
+            healthz = sum(s.value for f in text_string_to_metric_families(text) for s in f.samples
+                          if s.name == "deci_http_requests_total" and s.labels.get("route") == "/healthz")
+            assert healthz >= sent
+            assert "deci_store_up 1.0" in text
+    finally:
+        code = stop(proc)
+    assert code == 0, log_path.read_text()[-2000:]
+    assert not any(Path(f"/proc/{w}").exists() for w in workers)
+    assert not folder.exists()

@@ -58,3 +58,31 @@ def test_worker_hooks_and_store_figures(tmp_path):
     assert _value(text, "deci_store_ingest_rejects_last_hour", reason="bad_mmsi") == 3
     assert _value(text, "deci_store_up") == 1
     assert text.count('deci_http_requests_total{method="GET",route="/metrics",status="200"}') == 1
+
+
+def test_readyz_and_metrics_read_the_store_once_per_write(tmp_path):
+    url = f"sqlite:///{tmp_path / 'f.sqlite'}"
+    engine = create_store(url)
+    now = datetime.now(UTC).replace(second=0, microsecond=0)
+
+    def stats(messages: int) -> dict:
+        return {"source": "facts-test", "minute": now, "messages": messages, "positions": 1, "statics": 0,
+                "duplicates": 0, "late": 0, "rejected": 0, "rejects_json": "{}"}
+
+    with engine.begin() as conn:
+        conn.execute(schema.ingest_stats.insert(), [stats(5)])
+    # a TTL far longer than the test: only a write makes the figures be read again
+    app = create_app(load_settings().with_overrides(store={"database_url": url}, api={"stream_poll_s": 600.0}))
+    facts = app.state.deci.facts
+    with TestClient(app, client=("127.0.0.1", 1)) as c:
+        texts = [c.get("/metrics").text for _ in range(5)]
+        ready = [c.get("/readyz").status_code for _ in range(5)]
+        assert facts.reads == 2  # one read for /metrics, one for /readyz
+        assert all(_value(t, "deci_store_ingest_messages_last_hour", source="facts-test") == 5 for t in texts)
+        assert set(ready) == {503}  # no minute stored: not ready, every time, from the same facts
+        with engine.begin() as conn:
+            conn.execute(schema.ingest_stats.insert(), [{**stats(7), "minute": now - timedelta(minutes=1)}])
+        text = c.get("/metrics").text
+        assert _value(text, "deci_store_ingest_messages_last_hour", source="facts-test") == 12
+        assert facts.reads == 3
+    engine.dispose()
