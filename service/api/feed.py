@@ -14,6 +14,13 @@ served every stored minute after that one, in batches, then follows live.
 A minute written later than a newer one (a backfill filling an old gap) is not
 sent by the live feed: ``/minutes`` has it.
 
+When an area's newest minute moves, the hub's poll also reads the minutes
+stored after the previous newest, once for all the area's clients, and keeps
+the last ``RECENT_STORED`` of them: a client that is following live takes its
+next minutes from there, without a query and without waiting for a worker
+thread behind the API's requests; a client further behind (a resume, a new
+client) reads the store itself.
+
 Alerts: the hub also polls each area's newest ``alert_events.seq`` (written by
 the worker's alert monitor on every open, new peak and close; in the same
 worker thread as the minutes, one hop per tick) and wakes the area's clients
@@ -54,6 +61,8 @@ log = logging.getLogger(__name__)
 KEEPALIVE_S = 15.0
 CATCH_UP_BATCH = 1000
 RECENT_PUSHED = 256
+RECENT_STORED = 256
+"""Stored minutes per area the hub keeps after reading them once for every client (see :class:`FeedHub`)."""
 STOP_TIMEOUT_S = 5.0
 
 _HUBS: weakref.WeakSet[FeedHub] = weakref.WeakSet()
@@ -138,6 +147,10 @@ class FeedHub:
         self._newest: dict[str, datetime | None] = {}
         self._alert_seq: dict[str, int] = {}
         self._pushed: dict[str, deque[dict[str, Any]]] = {a: deque(maxlen=RECENT_PUSHED) for a in self.areas}
+        # The minutes the poll found after the previous newest, read once for all clients: _recent[area]
+        # holds every stored minute after _recent_from[area] up to _newest[area] (None: nothing held)
+        self._recent: dict[str, deque[dict[str, Any]]] = {a: deque() for a in self.areas}
+        self._recent_from: dict[str, datetime | None] = {a: None for a in self.areas}
         self._stop: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
         self.clients = 0
@@ -206,9 +219,10 @@ class FeedHub:
     async def _poll(self) -> None:
         assert self._stop is not None
         while not self._stop.is_set():
-            newest, seqs = await anyio.to_thread.run_sync(self._poll_store)  # one worker thread per tick
+            newest, seqs, fresh = await anyio.to_thread.run_sync(self._poll_store)  # one worker thread per tick
             for area, minute in newest.items():
                 if minute is not None and minute != self._newest.get(area):
+                    self._keep_recent(area, self._newest.get(area), minute, fresh.get(area))
                     self._newest[area] = minute
                     self._wake(area)
             for area, seq in seqs.items():
@@ -218,14 +232,52 @@ class FeedHub:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(self._stop.wait(), timeout=self.poll_s)
 
-    def _poll_store(self) -> tuple[dict[str, datetime | None], dict[str, int]]:
-        """The areas' newest minutes and newest alert ``seq`` (each ``{}`` when unreadable)."""
+    def _poll_store(
+        self,
+    ) -> tuple[dict[str, datetime | None], dict[str, int], dict[str, list[dict[str, Any]] | None]]:
+        """The areas' newest minutes, newest alert ``seq`` (each ``{}`` when unreadable), and for each area
+        whose newest minute moved, the stored minutes after the previous newest (None when unreadable)."""
         try:
             newest = self._newest_minutes()
         except Exception as exc:  # the store may be briefly unavailable: keep polling
             log.warning("live feed: store poll failed: %s", exc)
             newest = {}
-        return newest, self._alert_seqs()
+        fresh: dict[str, list[dict[str, Any]] | None] = {}
+        for area, minute in newest.items():
+            before = self._newest.get(area)
+            if minute is not None and before is not None and minute > before:
+                try:
+                    fresh[area] = self._after(area, before)
+                except Exception as exc:
+                    log.warning("live feed: new minutes unreadable: %s", exc)
+                    fresh[area] = None
+        return newest, self._alert_seqs(), fresh
+
+    def _keep_recent(self, area: str, before: datetime | None, newest: datetime,
+                     rows: list[dict[str, Any]] | None) -> None:
+        """Keep ``rows`` (every stored minute in ``(before, newest]``) for the clients; on the event loop."""
+        recent = self._recent[area]
+        if rows is not None:  # minutes stored after the poll read ``newest`` come with the next poll
+            rows = [r for r in rows if r["minute"] <= newest]
+        complete = (rows is not None and len(rows) < CATCH_UP_BATCH and before is not None
+                    and all(r["minute"] > before for r in rows))
+        if not complete:  # the first poll, a gap the hub did not read, or the newest minute went back
+            recent.clear()
+            self._recent_from[area] = newest  # from here on the hub holds every minute it sees
+            return
+        assert rows is not None
+        if self._recent_from[area] is None:
+            self._recent_from[area] = before
+        recent.extend(rows)
+        while len(recent) > RECENT_STORED:
+            self._recent_from[area] = recent.popleft()["minute"]
+
+    def _held(self, area: str, last: datetime | None) -> list[dict[str, Any]] | None:
+        """The stored minutes after ``last`` when the hub holds all of them (then no query), else None."""
+        since = self._recent_from[area]
+        if last is None or since is None or last < since:
+            return None
+        return [r for r in self._recent[area] if r["minute"] > last]
 
     def _alert_seqs(self) -> dict[str, int]:
         try:
@@ -279,7 +331,8 @@ class FeedHub:
         try:
             while not stop.is_set():
                 woken = self._events[area]
-                rows = await anyio.to_thread.run_sync(self._after, area, last)
+                held = self._held(area, last)  # a live client: what the hub's poll read for everyone
+                rows = held if held is not None else await anyio.to_thread.run_sync(self._after, area, last)
                 full = len(rows) >= CATCH_UP_BATCH
                 if not full:
                     rows = self._merge_pushed(area, last, rows)

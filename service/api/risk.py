@@ -177,6 +177,7 @@ class RiskViews:
         Python int per ship pair inside a radius (some 80,000 for a
         300-ship minute, about 10 MiB resident each), and a memo of
         :data:`MEMO_SIZE` of them grew the server by that much per new minute.
+        Nor are the neighbours of the other ships looked for (``top_only``).
         """
         at = utc(minute)
         key = (area, at)
@@ -184,14 +185,17 @@ class RiskViews:
         if found is not None:
             return found
         rows = self.reader.minute_ships(area, at)
-        explained = explain_rows(rows, n_ships, earth_radius_m=self.earth_radius_m)
+        explained = explain_rows(rows, n_ships, earth_radius_m=self.earth_radius_m, top_only=True)
         out = {"top": explained["top"], "explanation": explained["explanation"]}
         self._explanations.put(key, out)
         return out
 
 
-def explain_rows(rows: list[dict[str, Any]], n_ships: int, *, earth_radius_m: float = EARTH_RADIUS_M) -> dict[str, Any]:
-    """:func:`RiskViews.explain` of already-read ``ships`` rows (the snapshot route reads them itself)."""
+def explain_rows(rows: list[dict[str, Any]], n_ships: int, *, earth_radius_m: float = EARTH_RADIUS_M,
+                 top_only: bool = False) -> dict[str, Any]:
+    """:func:`RiskViews.explain` of already-read ``ships`` rows (the snapshot route reads them itself), with
+    ``ships``, the :class:`~service.risk.explain.Explanation` (``top_only``: of
+    :func:`~service.risk.explain.explain_snapshot`)."""
     if not rows and n_ships > 0:
         return {"top": [], "explanation": None, "ships": None}
     frame = pd.DataFrame(rows, columns=list(rows[0]) if rows else
@@ -201,5 +205,5 @@ def explain_rows(rows: list[dict[str, Any]], n_ships: int, *, earth_radius_m: fl
             frame[col] = pd.to_numeric(frame[col], errors="coerce").astype("float64")
     if "radius_deg" in frame:
         frame["radius_deg"] = frame["radius_deg"].fillna(float("inf"))  # stored null = infinite radius
-    ex = explain_ships(frame, earth_radius_m=earth_radius_m)
+    ex = explain_ships(frame, earth_radius_m=earth_radius_m, top_only=top_only)
     return {"top": ex.top(), "explanation": ex.sentence(), "ships": ex}

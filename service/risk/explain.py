@@ -64,8 +64,11 @@ def shares(deci: npt.ArrayLike) -> FloatArray:
     return d / total if total > 0 else np.zeros_like(d)
 
 
-def neighbour_indices(x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike) -> list[npt.NDArray[np.int64]]:
-    """For each point, the indices of the other points its ``k`` counts (engine rule, itself excluded).
+def neighbour_indices(
+    x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike, *, rows: Sequence[int] | None = None
+) -> list[npt.NDArray[np.int64]]:
+    """For each point (or each of ``rows``), the indices of the other points its ``k`` counts (engine rule,
+    itself excluded).
 
     Parameters
     ----------
@@ -73,11 +76,13 @@ def neighbour_indices(x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike)
         Engine coordinates (``x_deg``, ``y_deg``).
     radius : array_like, shape (n,)
         Search radii in the same unit (``inf`` allowed).
+    rows : sequence of int, optional
+        Only these points (default: every one), in this order.
 
     Returns
     -------
     list of ndarray
-        Sorted indices ``j != i`` with ``(x_j - x_i)² + (y_j - y_i)² <= r_i²``.
+        Sorted indices ``j != i`` with ``(x_j - x_i)² + (y_j - y_i)² <= r_i²``, one array per point (of ``rows``).
     """
     xs = np.asarray(x, dtype=np.float64)
     ys = np.asarray(y, dtype=np.float64)
@@ -90,7 +95,7 @@ def neighbour_indices(x: npt.ArrayLike, y: npt.ArrayLike, radius: npt.ArrayLike)
         return out
     tree = cKDTree(np.column_stack((xs, ys)))
     everyone = np.arange(n, dtype=np.int64)
-    for i in range(n):
+    for i in range(n) if rows is None else rows:
         if math.isinf(r[i]):
             cand = everyone
         else:
@@ -243,6 +248,7 @@ def explain_snapshot(
     sog_knots: npt.ArrayLike | None = None,
     length_m: npt.ArrayLike | None = None,
     earth_radius_m: float = EARTH_RADIUS_M,
+    top_only: bool = False,
 ) -> Explanation:
     """The explanation of one snapshot (one area and minute) from its per-ship columns.
 
@@ -256,6 +262,11 @@ def explain_snapshot(
         For the ``top`` items (NaN = unknown).
     earth_radius_m : float
         Sphere radius for ``nearest_m``.
+    top_only : bool
+        Find the ``neighbours`` of the ships :meth:`Explanation.top` lists (the
+        :data:`TOP_N` of largest share) only; the others' are left empty. Same
+        ``top()`` and ``sentence()``, without one Python int per pair of ships
+        inside a radius (tens of thousands in a busy minute).
 
     Returns
     -------
@@ -272,11 +283,16 @@ def explain_snapshot(
 
     xs, ys, rs, d, lo, la = (col(v) for v in (x_deg, y_deg, radius_deg, deci, lon, lat))
     kk = np.asarray(k, dtype=np.int64)
-    idx = neighbour_indices(xs, ys, rs)
-    neigh = tuple(tuple(int(ids[j]) for j in js) for js in idx)
+    share = shares(d)
+    if top_only:
+        wanted = [int(i) for i in np.lexsort((ids, -share))[:TOP_N] if share[i] > 0]  # as top_indices()
+        found = dict(zip(wanted, neighbour_indices(xs, ys, rs, rows=wanted), strict=True))
+        neigh = tuple(tuple(int(ids[j]) for j in found[i]) if i in found else () for i in range(n))
+    else:
+        neigh = tuple(tuple(int(ids[j]) for j in js) for js in neighbour_indices(xs, ys, rs))
     return Explanation(
         mmsi=ids,
-        share=shares(d),
+        share=share,
         deci=d,
         k=kk,
         neighbours=neigh,
@@ -289,8 +305,8 @@ def explain_snapshot(
     )
 
 
-def explain_ships(ships: Any, *, earth_radius_m: float = EARTH_RADIUS_M) -> Explanation:
-    """:func:`explain_snapshot` of a frame of one snapshot's stored ``ships`` rows."""
+def explain_ships(ships: Any, *, earth_radius_m: float = EARTH_RADIUS_M, top_only: bool = False) -> Explanation:
+    """:func:`explain_snapshot` of a frame of one snapshot's stored ``ships`` rows (``top_only``: see it)."""
     return explain_snapshot(
         mmsi=ships["mmsi"].to_numpy(),
         x_deg=ships["x_deg"].to_numpy(),
@@ -303,4 +319,5 @@ def explain_ships(ships: Any, *, earth_radius_m: float = EARTH_RADIUS_M) -> Expl
         sog_knots=ships["sog_knots"].to_numpy(dtype=np.float64) if "sog_knots" in ships else None,
         length_m=ships["length_m"].to_numpy(dtype=np.float64) if "length_m" in ships else None,
         earth_radius_m=earth_radius_m,
+        top_only=top_only,
     )

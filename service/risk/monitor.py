@@ -352,7 +352,7 @@ class RiskMonitor:
         if ships is None or ships.empty:
             return []
         try:
-            return explain_ships(ships).top()
+            return explain_ships(ships, top_only=True).top()  # the neighbours of the top ships only
         except Exception as exc:  # a malformed ships frame costs the explanation, never the alert
             self._count_error(f"explaining a minute: {type(exc).__name__}: {exc}")
             return []

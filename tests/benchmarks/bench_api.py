@@ -88,9 +88,10 @@ def build_store(folder: Path, n: int) -> tuple[str, float]:
 
 
 def start_server(config: Path, port: int, *, timeout_s: float = 60.0,
-                 stderr: int | None = subprocess.PIPE) -> subprocess.Popen:
-    """A real ``deci serve`` process on 127.0.0.1:``port``, returned once ``/healthz`` answers 200."""
-    proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(config), "--port", str(port)],
+                 stderr: int | None = subprocess.PIPE, workers: int = 1) -> subprocess.Popen:
+    """A real ``deci serve`` process on 127.0.0.1:``port`` (``--workers``), returned once ``/healthz`` answers 200."""
+    proc = subprocess.Popen([sys.executable, "-m", "service", "serve", "--config", str(config), "--port", str(port),
+                             *(["--workers", str(workers)] if workers != 1 else [])],
                             stdout=subprocess.DEVNULL, stderr=stderr, text=True)
     deadline = time.monotonic() + timeout_s
     while True:

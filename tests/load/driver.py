@@ -60,6 +60,7 @@ from tests.load.probes import (
     process_figures,
     scrape,
     stored_minutes,
+    tree_figures,
 )
 
 BBOX = (15.45, 37.90, 15.80, 38.35)
@@ -76,6 +77,15 @@ FD_SLACK = 3
 WORKER_BEHIND_MAX_MINUTES = 2
 """The worker keeps up: when the main phase ends, its newest stored minute is at most 2 behind the feed's time."""
 RATE_TOLERANCE = 0.05
+FD_SLACK_PER_WORKER = 16
+"""With ``deci serve --workers N``, N - 1 more workers' worth of descriptor slack: each worker's pool opens its
+SQLite connections on demand (two descriptors each, the file and its WAL) and maps the multiprocess metrics'
+files as it first counts (a warm-up does not reach every worker alike)."""
+
+
+def fd_slack(workers: int) -> int:
+    """Descriptor slack of the after-the-clients criterion for a server of ``workers`` processes."""
+    return FD_SLACK + (max(1, workers) - 1) * FD_SLACK_PER_WORKER
 
 
 @dataclass(frozen=True)
@@ -92,6 +102,8 @@ class LoadConfig:
     max_requests: int = 0
     """Request budget of the main phase; 0 = 2,000 per second of ``duration_s``."""
     settle_timeout_s: float = 15.0
+    workers: int = 1
+    """``deci serve --workers``: the server's figures are then those of its workers and supervisor, summed."""
     steady_feeds: bool = False
     """Every SSE subscriber connected for the whole main phase (the soak: descriptors flat by design);
     False: staggered starts and ends, every other one reconnecting half-way."""
@@ -159,7 +171,7 @@ class Sampler(threading.Thread):
         self._halt.set()
 
     def sample(self) -> Sample:
-        server = process_figures(self.server_pid)
+        server = tree_figures(self.server_pid)
         try:
             worker = process_figures(self.worker_pid)
         except OSError:
@@ -288,7 +300,7 @@ def run_load(cfg: LoadConfig, *, folder: Path | None = None, log=print) -> LoadR
         sampler = None
         try:
             port = _free_port()
-            server = start_server(config, port, stderr=serr)
+            server = start_server(config, port, stderr=serr, workers=cfg.workers)
             base = f"http://127.0.0.1:{port}"
             watcher.start()
             first_live = first_minute.isoformat()
@@ -300,7 +312,7 @@ def run_load(cfg: LoadConfig, *, folder: Path | None = None, log=print) -> LoadR
             report.warm, _ = asyncio.run(_phase(port, plan, cfg, cfg.warmup_s, 2, 1, cfg.request_budget))
             _wait(lambda: scrape(base).feed_clients == 0, cfg.settle_timeout_s)
             time.sleep(1.0)
-            report.baseline = process_figures(server.pid)
+            report.baseline = tree_figures(server.pid)
             report.baseline_fds = dict(fd_kinds(server.pid))
             sampler.phase = "main"
             t0 = time.monotonic()
@@ -317,9 +329,10 @@ def run_load(cfg: LoadConfig, *, folder: Path | None = None, log=print) -> LoadR
             settle0 = time.monotonic()
 
             def settled() -> bool:
-                report.after = process_figures(server.pid)
+                report.after = tree_figures(server.pid)
                 report.after_feed_clients = scrape(base).feed_clients
-                return report.after_feed_clients == 0 and report.after.fds <= report.baseline.fds + FD_SLACK
+                return (report.after_feed_clients == 0
+                        and report.after.fds <= report.baseline.fds + fd_slack(cfg.workers))
 
             _wait(settled, cfg.settle_timeout_s, every_s=0.5)
             report.settle_s = time.monotonic() - settle0
@@ -460,7 +473,7 @@ def problems(report: LoadReport) -> list[str]:
         if np.mean(second) > (1 + RSS_GROWTH_MAX) * np.mean(first):
             out.append(f"server RSS grew: mean {np.mean(first) / 1024:.1f} MiB -> {np.mean(second) / 1024:.1f} MiB")
         f1, f2 = _halves([s.server.fds for s in main])
-        if max(f2) > max(f1) + FD_SLACK:
+        if max(f2) > max(f1) + fd_slack(cfg.workers):
             out.append(f"server fds grew: max {max(f1)} in the first half, {max(f2)} in the second")
         if max(s.feed_clients for s in main) != cfg.sse + cfg.ws:
             out.append(f"deci_feed_clients peaked at {max(s.feed_clients for s in main):g}, "
@@ -469,7 +482,7 @@ def problems(report: LoadReport) -> list[str]:
         out.append(f"deci_feed_clients {report.after_feed_clients:g} after every subscriber left")
     if report.baseline is None or report.after is None:
         out.append("no baseline / after figures")
-    elif report.after.fds > report.baseline.fds + FD_SLACK:
+    elif report.after.fds > report.baseline.fds + fd_slack(cfg.workers):
         diff = {k: report.after_fds.get(k, 0) - report.baseline_fds.get(k, 0)
                 for k in sorted(set(report.after_fds) | set(report.baseline_fds))}
         out.append(f"server fds {report.after.fds} after the clients left, baseline {report.baseline.fds}: "

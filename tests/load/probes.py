@@ -47,16 +47,38 @@ def process_figures(pid: int) -> ProcFigures:
     return ProcFigures(rss_kib=rss, fds=len(os.listdir(f"/proc/{pid}/fd")), cpu_s=cpu_s, threads=threads)
 
 
-def fd_kinds(pid: int) -> Counter[str]:
-    """Open file descriptors of ``pid`` by what they point at (``socket``, ``pipe``, a file's name, ...)."""
-    kinds: Counter[str] = Counter()
-    folder = Path(f"/proc/{pid}/fd")
-    for fd in os.listdir(folder):
+def children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (``deci serve --workers N``'s workers)."""
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text(encoding="ascii").split()]
+    except OSError:
+        return []
+
+
+def tree_figures(pid: int) -> ProcFigures:
+    """:func:`process_figures` of ``pid`` and its children, summed (the whole server, with its workers)."""
+    figs = [process_figures(pid)]
+    for child in children(pid):
         try:
-            target = os.readlink(folder / fd)
-        except OSError:  # closed meanwhile
+            figs.append(process_figures(child))
+        except OSError:  # gone meanwhile
             continue
-        kinds[target.split(":")[0] if ":[" in target else Path(target).name] += 1
+    return ProcFigures(rss_kib=sum(f.rss_kib for f in figs), fds=sum(f.fds for f in figs),
+                       cpu_s=sum(f.cpu_s for f in figs), threads=sum(f.threads for f in figs))
+
+
+def fd_kinds(pid: int) -> Counter[str]:
+    """Open file descriptors of ``pid`` and its children by what they point at (``socket``, ``pipe``, a file's
+    name, ...)."""
+    kinds: Counter[str] = Counter()
+    for p in [pid, *children(pid)]:
+        folder = Path(f"/proc/{p}/fd")
+        for fd in os.listdir(folder):
+            try:
+                target = os.readlink(folder / fd)
+            except OSError:  # closed meanwhile
+                continue
+            kinds[target.split(":")[0] if ":[" in target else Path(target).name] += 1
     return kinds
 
 

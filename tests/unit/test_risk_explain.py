@@ -105,3 +105,17 @@ def test_sentence_for_one_dominant_ship_and_for_none():
     assert ex.sentence() == "Over 99 % of this minute's DECI comes from 1 ship (MMSI 7) near 33.70 N 118.20 W"
     none = explain_snapshot(mmsi=[7], x_deg=[0.0], y_deg=[0.0], radius_deg=[0.0], deci=[0.0], k=[1], lon=[0.0], lat=[0.0])
     assert "No ship contributes" in none.sentence()
+
+
+@pytest.mark.parametrize("seed", [1, 7, 42])
+def test_top_only_gives_the_same_top_and_sentence_without_the_other_ships_neighbours(seed):
+    rng = np.random.default_rng(seed)
+    lon, lat, r = snapshot(rng, 300, spread_deg=0.05)
+    res = compute_deci(np.column_stack((lon, lat)), r)
+    mmsi = np.arange(300) + 200_000_000
+    cols = dict(mmsi=mmsi, x_deg=lon, y_deg=lat, radius_deg=r, deci=res.values, k=res.neighbours, lon=lon, lat=lat)
+    full = explain_snapshot(**cols)
+    cheap = explain_snapshot(**cols, top_only=True)
+    assert cheap.top() == full.top() and cheap.sentence() == full.sentence()
+    listed = set(full.top_indices())
+    assert listed and all(cheap.neighbours[i] == (() if i not in listed else full.neighbours[i]) for i in range(300))
