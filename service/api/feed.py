@@ -218,8 +218,13 @@ class FeedHub:
 
     async def _poll(self) -> None:
         assert self._stop is not None
+        # The poll's own thread budget: it never queues behind the API's requests for one of the default
+        # limiter's threads; and a fixed schedule, so a slow poll does not stretch the period.
+        limiter = anyio.CapacityLimiter(1)
+        loop = asyncio.get_running_loop()
+        due = loop.time()
         while not self._stop.is_set():
-            newest, seqs, fresh = await anyio.to_thread.run_sync(self._poll_store)  # one worker thread per tick
+            newest, seqs, fresh = await anyio.to_thread.run_sync(self._poll_store, limiter=limiter)
             for area, minute in newest.items():
                 if minute is not None and minute != self._newest.get(area):
                     self._keep_recent(area, self._newest.get(area), minute, fresh.get(area))
@@ -229,8 +234,9 @@ class FeedHub:
                 if seq != self._alert_seq.get(area, 0):
                     self._alert_seq[area] = seq
                     self._wake(area)
+            due = max(due + self.poll_s, loop.time())
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._stop.wait(), timeout=self.poll_s)
+                await asyncio.wait_for(self._stop.wait(), timeout=max(0.0, due - loop.time()))
 
     def _poll_store(
         self,

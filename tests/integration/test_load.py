@@ -63,14 +63,10 @@ def _check(report: LoadReport, *, judge_rss: bool = True) -> None:
 
 
 def test_load_bounded(tmp_path):
-    """Every criterion of the load run but the server's memory trend, which 20 s cannot judge.
-
-    The server's RSS still rises through a 20-second run (about 270 to 390 MiB since the risk
-    routes came: context and explanation of every new minute); whether it levels off is for the
-    five-minute run (``--run-slow``, ``make load``) and a soak to say.
-    """
-    _check(run_load(LoadConfig(duration_s=20.0, warmup_s=3.0, sample_every_s=1.0), folder=tmp_path),
-           judge_rss=False)
+    """Every criterion of the load run, the server's memory trend included (second half's mean RSS
+    within 10 % of the first's); the five-minute run (``--run-slow``, ``make load``) and the soak
+    (``make soak``) judge it over longer."""
+    _check(run_load(LoadConfig(duration_s=20.0, warmup_s=3.0, sample_every_s=1.0), folder=tmp_path))
 
 
 @pytest.mark.slow
