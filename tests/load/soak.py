@@ -18,10 +18,12 @@ phase, whose *second half* is the samples at or after its middle:
 2. memory: the least-squares slope of RSS over the second half, as a share of
    the second half's mean RSS, is below ``RSS_SLOPE_MAX`` (1 %) per 10
    minutes, for the server and for the worker (:func:`rss_slope_pct_per_10min`);
-3. descriptors and threads flat: over the second half, max - min <=
-   ``FD_FLAT_MAX`` descriptors and <= ``THREADS_FLAT_MAX`` threads, for both
-   processes (:func:`spread`); the server's thread pool starts threads on
-   demand and retires idle ones, hence a few threads of slack;
+3. descriptors and threads flat, for both processes: over the second half,
+   descriptors max - min <= ``FD_FLAT_MAX`` (:func:`spread`); threads never
+   above the first half's peak by more than ``THREADS_FLAT_MAX``
+   (:func:`new_peak`): the server's thread pool (up to 40 threads) starts
+   threads on demand and retires the ones idle for 10 s, so its count moves
+   by tens under a steady load without leaking, while a leak makes new peaks;
 4. latency does not drift: per endpoint, the p99 of the requests of the last
    window is at most ``P99_RATIO_MAX`` (1.5) times that of the first window
    (:func:`p99_ratio`). A window is 5 minutes (a quarter of the main phase
@@ -53,8 +55,8 @@ RSS_SLOPE_MAX = 0.01
 """RSS may grow by at most 1 % of its second-half mean per 10 minutes (least-squares slope)."""
 FD_FLAT_MAX = 4
 """Open descriptors over the second half: max - min at most this."""
-THREADS_FLAT_MAX = 6
-"""Threads over the second half: max - min at most this (idle pool threads come and go)."""
+THREADS_FLAT_MAX = 4
+"""Threads: the second half's peak at most this above the first half's (idle pool threads come and go)."""
 P99_RATIO_MAX = 1.5
 """Per endpoint: p99 of the last window <= 1.5 x p99 of the first."""
 WINDOW_S = 300.0
@@ -91,6 +93,13 @@ def rss_slope_pct_per_10min(t_s: Sequence[float], rss: Sequence[float]) -> float
 def spread(values: Sequence[float]) -> float:
     """``max - min`` (0 for an empty series)."""
     return float(max(values) - min(values)) if len(values) else 0.0
+
+
+def new_peak(first: Sequence[float], second: Sequence[float]) -> float:
+    """How far the second half's maximum exceeds the first half's (negative when below; 0 for an empty half)."""
+    if not len(first) or not len(second):
+        return 0.0
+    return float(max(second) - max(first))
 
 
 def p99_ratio(first_s: Sequence[float], last_s: Sequence[float]) -> float:
@@ -130,17 +139,19 @@ def judge(report: LoadReport) -> list[Verdict]:
     out = []
     t0, t1 = report.main_s
     mid = (t0 + t1) / 2
-    second = [s for s in report.samples if s.phase == "main" and s.t_s >= mid]
+    main = [s for s in report.samples if s.phase == "main"]
+    second = [s for s in main if s.t_s >= mid]
     for who in ("server", "worker"):
         figs = [(s.t_s, getattr(s, who)) for s in second if getattr(s, who) is not None]
+        early = [getattr(s, who).threads for s in main if s.t_s < mid and getattr(s, who) is not None]
         t = [x for x, _ in figs]
         slope = rss_slope_pct_per_10min(t, [f.rss_kib for _, f in figs])
         out.append(Verdict(f"{who} RSS slope over the second half, % per 10 min", slope, 100 * RSS_SLOPE_MAX,
                            bool(slope < 100 * RSS_SLOPE_MAX)))
         fd = spread([f.fds for _, f in figs])
         out.append(Verdict(f"{who} fds max - min over the second half", fd, FD_FLAT_MAX, fd <= FD_FLAT_MAX))
-        th = spread([f.threads for _, f in figs])
-        out.append(Verdict(f"{who} threads max - min over the second half", th, THREADS_FLAT_MAX,
+        th = new_peak(early, [f.threads for _, f in figs])
+        out.append(Verdict(f"{who} threads: second half's peak - first half's", th, THREADS_FLAT_MAX,
                            th <= THREADS_FLAT_MAX))
     (a0, a1), (b0, b1) = windows(report.main_s)
     for label in sorted(report.mix.latencies_s):

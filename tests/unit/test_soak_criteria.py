@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tests.load.soak import p99_ratio, rss_slope_pct_per_10min, spread, windows
+from tests.load.soak import new_peak, p99_ratio, rss_slope_pct_per_10min, spread, windows
 
 
 def test_slope_of_an_exact_line():
@@ -37,6 +37,12 @@ def test_slope_of_flat_or_too_short_series():
 def test_spread():
     assert spread([109, 110, 108, 111]) == 3
     assert spread([]) == 0.0
+
+
+def test_new_peak():
+    assert new_peak([40, 12, 44, 30], [20, 46, 41]) == 2   # 46 against 44
+    assert new_peak([40, 44], [12, 30]) == -14            # the pool shrank
+    assert new_peak([], [5]) == 0.0
 
 
 def test_p99_ratio():
