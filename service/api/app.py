@@ -188,7 +188,7 @@ def create_app(
         raise
     version = StoreVersion(reader, refresh_s=settings.api.stream_poll_s)
     hub = FeedHub(reader, [a.name for a in settings.areas], poll_s=settings.api.stream_poll_s,
-                  keepalive_s=keepalive_s)
+                  keepalive_s=keepalive_s, version=version)
     risk = RiskViews(reader, settings)
     # what /readyz and /metrics read from the store: once per store version and api.stream_poll_s at most
     facts = StoreFacts(version, ttl_s=settings.api.stream_poll_s)

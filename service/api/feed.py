@@ -3,7 +3,9 @@
 The worker may run in another process or on another machine, so the feed's
 source of truth is the ``minutes`` table. A :class:`FeedHub` (one per app)
 polls each area's newest minute every ``api.stream_poll_s`` seconds (an index
-look-up) and wakes the clients of that area when it moves. A worker running in
+look-up), and at once when the store's version token moves (looked at every
+``VERSION_TICK_S``: on SQLite ``PRAGMA data_version``, one statement on a
+connection of its own), and wakes the clients of that area when it moves. A worker running in
 the same process may call :func:`publish` right after it writes a minute: the
 clients wake at once and the pushed row is sent even before the store shows it.
 
@@ -64,6 +66,8 @@ RECENT_PUSHED = 256
 RECENT_STORED = 256
 """Stored minutes per area the hub keeps after reading them once for every client (see :class:`FeedHub`)."""
 STOP_TIMEOUT_S = 5.0
+VERSION_TICK_S = 0.1
+"""With a store version (see :class:`FeedHub`), how often the hub looks at it between full polls."""
 
 _HUBS: weakref.WeakSet[FeedHub] = weakref.WeakSet()
 _HUBS_LOCK = threading.Lock()
@@ -137,8 +141,12 @@ class FeedHub:
         *,
         poll_s: float,
         keepalive_s: float = KEEPALIVE_S,
+        version: Any = None,
     ) -> None:
         self.reader = reader
+        # a service.api.db.StoreVersion: polled every VERSION_TICK_S (on SQLite one PRAGMA on a connection
+        # of its own); a change triggers the full poll at once instead of up to poll_s later
+        self.version = version
         self.areas = list(areas)
         self.poll_s = poll_s
         self.keepalive_s = keepalive_s
@@ -223,7 +231,18 @@ class FeedHub:
         limiter = anyio.CapacityLimiter(1)
         loop = asyncio.get_running_loop()
         due = loop.time()
+        token: object = None
         while not self._stop.is_set():
+            if self.version is not None and loop.time() < due:  # between full polls: has the store changed?
+                now_token = await anyio.to_thread.run_sync(self._version_token, limiter=limiter)
+                if now_token is None or now_token == token:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._stop.wait(),
+                                               timeout=max(0.0, min(VERSION_TICK_S, due - loop.time())))
+                    continue
+                token = now_token
+            elif self.version is not None:
+                token = await anyio.to_thread.run_sync(self._version_token, limiter=limiter)
             newest, seqs, fresh = await anyio.to_thread.run_sync(self._poll_store, limiter=limiter)
             for area, minute in newest.items():
                 if minute is not None and minute != self._newest.get(area):
@@ -235,8 +254,18 @@ class FeedHub:
                     self._alert_seq[area] = seq
                     self._wake(area)
             due = max(due + self.poll_s, loop.time())
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._stop.wait(), timeout=max(0.0, due - loop.time()))
+            if self.version is None:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), timeout=max(0.0, due - loop.time()))
+
+    def _version_token(self) -> object:
+        """The store's version token, or None when unreadable (the full poll then comes at its time)."""
+        try:
+            token: object = self.version.current()
+        except Exception as exc:
+            log.debug("live feed: store version unreadable: %s", exc)
+            return None
+        return token
 
     def _poll_store(
         self,
