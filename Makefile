@@ -75,6 +75,13 @@ bench: setup
 load: setup
 	$(BIN)/python -m tests.benchmarks.bench_load --duration 300 --strict
 
+# The long fuzz run of the ingest: FUZZ_COUNT malformed inputs (NMEA streams and files, CSV, Parquet);
+# the first failing input is written to var/fuzz/crashes (replay: python -m tests.fuzz --replay FILE).
+FUZZ_COUNT ?= 1000000
+FUZZ_JOBS  ?= 2
+fuzz: setup
+	$(BIN)/python -m tests.fuzz --count $(FUZZ_COUNT) --jobs $(FUZZ_JOBS)
+
 # The soak: the load of `make load` for SOAK_MINUTES (default 30), sampled every SOAK_SAMPLE_S
 # (default 30 s; 10 s under 10 minutes): RSS, fds and threads of the server and the worker, the SQLite
 # WAL's size and p50/p99 per endpoint into var/soak/soak.csv and soak.png. Fails when memory grows
@@ -83,13 +90,6 @@ load: setup
 SOAK_MINUTES ?= 30
 soak: setup
 	SOAK_MINUTES=$(SOAK_MINUTES) $(BIN)/python -m tests.load.soak
-
-# The long fuzz run of the ingest: FUZZ_COUNT malformed inputs (NMEA streams and files, CSV, Parquet);
-# the first failing input is written to var/fuzz/crashes (replay: python -m tests.fuzz --replay FILE).
-FUZZ_COUNT ?= 1000000
-FUZZ_JOBS  ?= 2
-fuzz: setup
-	$(BIN)/python -m tests.fuzz --count $(FUZZ_COUNT) --jobs $(FUZZ_JOBS)
 
 lint: setup
 	$(BIN)/ruff check service ingest tests
