@@ -6,7 +6,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 CONFIG ?= config/default.toml
 
-.PHONY: setup promtool run test test-all bench load fuzz lint typecheck check check-long browser clean audit deploy-test
+.PHONY: setup promtool run test test-all bench load soak fuzz lint typecheck check check-long browser clean audit deploy-test
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -82,6 +82,15 @@ FUZZ_COUNT ?= 1000000
 FUZZ_JOBS  ?= 2
 fuzz: setup
 	$(BIN)/python -m tests.fuzz --count $(FUZZ_COUNT) --jobs $(FUZZ_JOBS)
+
+# The soak: the load of `make load` for SOAK_MINUTES (default 30), sampled every SOAK_SAMPLE_S
+# (default 30 s; 10 s under 10 minutes): RSS, fds and threads of the server and the worker, the SQLite
+# WAL's size and p50/p99 per endpoint into var/soak/soak.csv and soak.png. Fails when memory grows
+# (> 1 % per 10 minutes over the second half), fds or threads drift, or a p99 of the last 5 minutes is
+# over 1.5x the first 5's (criteria in tests/load/soak.py).
+SOAK_MINUTES ?= 30
+soak: setup
+	SOAK_MINUTES=$(SOAK_MINUTES) $(BIN)/python -m tests.load.soak
 
 lint: setup
 	$(BIN)/ruff check service ingest tests

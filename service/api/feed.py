@@ -3,7 +3,9 @@
 The worker may run in another process or on another machine, so the feed's
 source of truth is the ``minutes`` table. A :class:`FeedHub` (one per app)
 polls each area's newest minute every ``api.stream_poll_s`` seconds (an index
-look-up) and wakes the clients of that area when it moves. A worker running in
+look-up), and at once when the store's version token moves (looked at every
+``VERSION_TICK_S``: on SQLite ``PRAGMA data_version``, one statement on a
+connection of its own), and wakes the clients of that area when it moves. A worker running in
 the same process may call :func:`publish` right after it writes a minute: the
 clients wake at once and the pushed row is sent even before the store shows it.
 
@@ -14,10 +16,19 @@ served every stored minute after that one, in batches, then follows live.
 A minute written later than a newer one (a backfill filling an old gap) is not
 sent by the live feed: ``/minutes`` has it.
 
+When an area's newest minute moves, the hub's poll also reads the minutes
+stored after the previous newest, once for all the area's clients, and keeps
+the last ``RECENT_STORED`` of them: a client that is following live takes its
+next minutes from there, without a query and without waiting for a worker
+thread behind the API's requests; a client further behind (a resume, a new
+client) reads the store itself.
+
 Alerts: the hub also polls each area's newest ``alert_events.seq`` (written by
-the worker's alert monitor on every open, new peak and close) and wakes the
-area's clients when it moves. Each client keeps the last ``seq`` it was sent
-and receives the events after it in ``seq`` order, each right after the minute
+the worker's alert monitor on every open, new peak and close; in the same
+worker thread as the minutes, one hop per tick) and wakes the area's clients
+when it moves. Each client keeps the last ``seq`` it was sent and reads the
+events after it, only when the hub's newest ``seq`` is above it (so a wake-up
+for a minute costs each client one query, not two), in ``seq`` order, each right after the minute
 that caused it (an event whose minute is not stored, a close after a gap, comes
 after the minutes of its batch). A new client starts after the newest event; a
 client resuming after a minute first gets the events of the minutes after it.
@@ -52,7 +63,11 @@ log = logging.getLogger(__name__)
 KEEPALIVE_S = 15.0
 CATCH_UP_BATCH = 1000
 RECENT_PUSHED = 256
+RECENT_STORED = 256
+"""Stored minutes per area the hub keeps after reading them once for every client (see :class:`FeedHub`)."""
 STOP_TIMEOUT_S = 5.0
+VERSION_TICK_S = 0.1
+"""With a store version (see :class:`FeedHub`), how often the hub looks at it between full polls."""
 
 _HUBS: weakref.WeakSet[FeedHub] = weakref.WeakSet()
 _HUBS_LOCK = threading.Lock()
@@ -126,8 +141,12 @@ class FeedHub:
         *,
         poll_s: float,
         keepalive_s: float = KEEPALIVE_S,
+        version: Any = None,
     ) -> None:
         self.reader = reader
+        # a service.api.db.StoreVersion: polled every VERSION_TICK_S (on SQLite one PRAGMA on a connection
+        # of its own); a change triggers the full poll at once instead of up to poll_s later
+        self.version = version
         self.areas = list(areas)
         self.poll_s = poll_s
         self.keepalive_s = keepalive_s
@@ -136,6 +155,10 @@ class FeedHub:
         self._newest: dict[str, datetime | None] = {}
         self._alert_seq: dict[str, int] = {}
         self._pushed: dict[str, deque[dict[str, Any]]] = {a: deque(maxlen=RECENT_PUSHED) for a in self.areas}
+        # The minutes the poll found after the previous newest, read once for all clients: _recent[area]
+        # holds every stored minute after _recent_from[area] up to _newest[area] (None: nothing held)
+        self._recent: dict[str, deque[dict[str, Any]]] = {a: deque() for a in self.areas}
+        self._recent_from: dict[str, datetime | None] = {a: None for a in self.areas}
         self._stop: asyncio.Event | None = None
         self._task: asyncio.Task[None] | None = None
         self.clients = 0
@@ -203,23 +226,93 @@ class FeedHub:
 
     async def _poll(self) -> None:
         assert self._stop is not None
+        # The poll's own thread budget: it never queues behind the API's requests for one of the default
+        # limiter's threads; and a fixed schedule, so a slow poll does not stretch the period.
+        limiter = anyio.CapacityLimiter(1)
+        loop = asyncio.get_running_loop()
+        due = loop.time()
+        token: object = None
         while not self._stop.is_set():
-            try:
-                newest = await anyio.to_thread.run_sync(self._newest_minutes)
-            except Exception as exc:  # the store may be briefly unavailable: keep polling
-                log.warning("live feed: store poll failed: %s", exc)
-                newest = {}
+            if self.version is not None and loop.time() < due:  # between full polls: has the store changed?
+                now_token = await anyio.to_thread.run_sync(self._version_token, limiter=limiter)
+                if now_token is None or now_token == token:
+                    with contextlib.suppress(TimeoutError):
+                        await asyncio.wait_for(self._stop.wait(),
+                                               timeout=max(0.0, min(VERSION_TICK_S, due - loop.time())))
+                    continue
+                token = now_token
+            elif self.version is not None:
+                token = await anyio.to_thread.run_sync(self._version_token, limiter=limiter)
+            newest, seqs, fresh = await anyio.to_thread.run_sync(self._poll_store, limiter=limiter)
             for area, minute in newest.items():
                 if minute is not None and minute != self._newest.get(area):
+                    self._keep_recent(area, self._newest.get(area), minute, fresh.get(area))
                     self._newest[area] = minute
                     self._wake(area)
-            seqs = await anyio.to_thread.run_sync(self._alert_seqs)
             for area, seq in seqs.items():
                 if seq != self._alert_seq.get(area, 0):
                     self._alert_seq[area] = seq
                     self._wake(area)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._stop.wait(), timeout=self.poll_s)
+            due = max(due + self.poll_s, loop.time())
+            if self.version is None:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._stop.wait(), timeout=max(0.0, due - loop.time()))
+
+    def _version_token(self) -> object:
+        """The store's version token, or None when unreadable (the full poll then comes at its time)."""
+        try:
+            token: object = self.version.current()
+        except Exception as exc:
+            log.debug("live feed: store version unreadable: %s", exc)
+            return None
+        return token
+
+    def _poll_store(
+        self,
+    ) -> tuple[dict[str, datetime | None], dict[str, int], dict[str, list[dict[str, Any]] | None]]:
+        """The areas' newest minutes, newest alert ``seq`` (each ``{}`` when unreadable), and for each area
+        whose newest minute moved, the stored minutes after the previous newest (None when unreadable)."""
+        try:
+            newest = self._newest_minutes()
+        except Exception as exc:  # the store may be briefly unavailable: keep polling
+            log.warning("live feed: store poll failed: %s", exc)
+            newest = {}
+        fresh: dict[str, list[dict[str, Any]] | None] = {}
+        for area, minute in newest.items():
+            before = self._newest.get(area)
+            if minute is not None and before is not None and minute > before:
+                try:
+                    fresh[area] = self._after(area, before)
+                except Exception as exc:
+                    log.warning("live feed: new minutes unreadable: %s", exc)
+                    fresh[area] = None
+        return newest, self._alert_seqs(), fresh
+
+    def _keep_recent(self, area: str, before: datetime | None, newest: datetime,
+                     rows: list[dict[str, Any]] | None) -> None:
+        """Keep ``rows`` (every stored minute in ``(before, newest]``) for the clients; on the event loop."""
+        recent = self._recent[area]
+        if rows is not None:  # minutes stored after the poll read ``newest`` come with the next poll
+            rows = [r for r in rows if r["minute"] <= newest]
+        complete = (rows is not None and len(rows) < CATCH_UP_BATCH and before is not None
+                    and all(r["minute"] > before for r in rows))
+        if not complete:  # the first poll, a gap the hub did not read, or the newest minute went back
+            recent.clear()
+            self._recent_from[area] = newest  # from here on the hub holds every minute it sees
+            return
+        assert rows is not None
+        if self._recent_from[area] is None:
+            self._recent_from[area] = before
+        recent.extend(rows)
+        while len(recent) > RECENT_STORED:
+            self._recent_from[area] = recent.popleft()["minute"]
+
+    def _held(self, area: str, last: datetime | None) -> list[dict[str, Any]] | None:
+        """The stored minutes after ``last`` when the hub holds all of them (then no query), else None."""
+        since = self._recent_from[area]
+        if last is None or since is None or last < since:
+            return None
+        return [r for r in self._recent[area] if r["minute"] > last]
 
     def _alert_seqs(self) -> dict[str, int]:
         try:
@@ -273,11 +366,17 @@ class FeedHub:
         try:
             while not stop.is_set():
                 woken = self._events[area]
-                rows = await anyio.to_thread.run_sync(self._after, area, last)
+                held = self._held(area, last)  # a live client: what the hub's poll read for everyone
+                rows = held if held is not None else await anyio.to_thread.run_sync(self._after, area, last)
                 full = len(rows) >= CATCH_UP_BATCH
                 if not full:
                     rows = self._merge_pushed(area, last, rows)
-                events = deque(await anyio.to_thread.run_sync(self._alerts_after, area, alert_seq))
+                # the store holds alert events after this client's only when the hub's poll saw them
+                # (it wakes the area when it does): no query per client and wake-up otherwise
+                if self._alert_seq.get(area, 0) > alert_seq:
+                    events = deque(await anyio.to_thread.run_sync(self._alerts_after, area, alert_seq))
+                else:
+                    events = deque()
                 had_events = bool(events)
                 for row in rows:
                     if stop.is_set():

@@ -60,6 +60,7 @@ from tests.load.probes import (
     process_figures,
     scrape,
     stored_minutes,
+    tree_figures,
 )
 
 BBOX = (15.45, 37.90, 15.80, 38.35)
@@ -76,6 +77,15 @@ FD_SLACK = 3
 WORKER_BEHIND_MAX_MINUTES = 2
 """The worker keeps up: when the main phase ends, its newest stored minute is at most 2 behind the feed's time."""
 RATE_TOLERANCE = 0.05
+FD_SLACK_PER_WORKER = 16
+"""With ``deci serve --workers N``, N - 1 more workers' worth of descriptor slack: each worker's pool opens its
+SQLite connections on demand (two descriptors each, the file and its WAL) and maps the multiprocess metrics'
+files as it first counts (a warm-up does not reach every worker alike)."""
+
+
+def fd_slack(workers: int) -> int:
+    """Descriptor slack of the after-the-clients criterion for a server of ``workers`` processes."""
+    return FD_SLACK + (max(1, workers) - 1) * FD_SLACK_PER_WORKER
 
 
 @dataclass(frozen=True)
@@ -92,6 +102,11 @@ class LoadConfig:
     max_requests: int = 0
     """Request budget of the main phase; 0 = 2,000 per second of ``duration_s``."""
     settle_timeout_s: float = 15.0
+    workers: int = 1
+    """``deci serve --workers``: the server's figures are then those of its workers and supervisor, summed."""
+    steady_feeds: bool = False
+    """Every SSE subscriber connected for the whole main phase (the soak: descriptors flat by design);
+    False: staggered starts and ends, every other one reconnecting half-way."""
 
     @property
     def request_budget(self) -> int:
@@ -105,6 +120,8 @@ class Sample:
     server: ProcFigures
     worker: ProcFigures | None
     feed_clients: float
+    wal_bytes: int = 0
+    """Size of the SQLite ``-wal`` file."""
 
 
 @dataclass
@@ -140,9 +157,11 @@ class LoadReport:
 class Sampler(threading.Thread):
     """Samples the server (and worker) every ``every_s`` under the driver's current phase name."""
 
-    def __init__(self, base: str, server_pid: int, worker_pid: int, every_s: float) -> None:
+    def __init__(self, base: str, server_pid: int, worker_pid: int, every_s: float, *,
+                 wal: Path | None = None) -> None:
         super().__init__(name="load-sampler", daemon=True)
         self.base, self.server_pid, self.worker_pid, self.every_s = base, server_pid, worker_pid, every_s
+        self.wal = wal
         self.phase = "warmup"
         self.samples: list[Sample] = []
         self.errors: list[str] = []
@@ -152,12 +171,16 @@ class Sampler(threading.Thread):
         self._halt.set()
 
     def sample(self) -> Sample:
-        server = process_figures(self.server_pid)
+        server = tree_figures(self.server_pid)
         try:
             worker = process_figures(self.worker_pid)
         except OSError:
             worker = None
-        s = Sample(time.monotonic(), self.phase, server, worker, scrape(self.base).feed_clients)
+        try:
+            wal = self.wal.stat().st_size if self.wal is not None else 0
+        except OSError:  # checkpointed away
+            wal = 0
+        s = Sample(time.monotonic(), self.phase, server, worker, scrape(self.base).feed_clients, wal)
         self.samples.append(s)
         return s
 
@@ -217,7 +240,7 @@ async def _phase(port: int, plan: MixPlan, cfg: LoadConfig, duration_s: float, n
                  max_requests: int) -> tuple[MixResult, list[FeedLog]]:
     t0 = time.monotonic()
     logs = [FeedLog(f"sse-{i}") for i in range(n_sse)] + [FeedLog(f"ws-{i}") for i in range(n_ws)]
-    if n_sse == cfg.sse:
+    if n_sse == cfg.sse and not cfg.steady_feeds:
         segments = _segments(cfg, t0)
     else:
         segments = [[(t0, t0 + duration_s)] for _ in range(n_sse)]
@@ -277,19 +300,19 @@ def run_load(cfg: LoadConfig, *, folder: Path | None = None, log=print) -> LoadR
         sampler = None
         try:
             port = _free_port()
-            server = start_server(config, port, stderr=serr)
+            server = start_server(config, port, stderr=serr, workers=cfg.workers)
             base = f"http://127.0.0.1:{port}"
             watcher.start()
             first_live = first_minute.isoformat()
             if not _wait(lambda: (watcher.newest() or "") >= first_live, 60.0):
                 report.errors.append("the worker wrote no minute within 60 s")
                 return report
-            sampler = Sampler(base, server.pid, worker.pid, cfg.sample_every_s)
+            sampler = Sampler(base, server.pid, worker.pid, cfg.sample_every_s, wal=db.with_name(db.name + "-wal"))
             sampler.start()
             report.warm, _ = asyncio.run(_phase(port, plan, cfg, cfg.warmup_s, 2, 1, cfg.request_budget))
             _wait(lambda: scrape(base).feed_clients == 0, cfg.settle_timeout_s)
             time.sleep(1.0)
-            report.baseline = process_figures(server.pid)
+            report.baseline = tree_figures(server.pid)
             report.baseline_fds = dict(fd_kinds(server.pid))
             sampler.phase = "main"
             t0 = time.monotonic()
@@ -306,9 +329,10 @@ def run_load(cfg: LoadConfig, *, folder: Path | None = None, log=print) -> LoadR
             settle0 = time.monotonic()
 
             def settled() -> bool:
-                report.after = process_figures(server.pid)
+                report.after = tree_figures(server.pid)
                 report.after_feed_clients = scrape(base).feed_clients
-                return report.after_feed_clients == 0 and report.after.fds <= report.baseline.fds + FD_SLACK
+                return (report.after_feed_clients == 0
+                        and report.after.fds <= report.baseline.fds + fd_slack(cfg.workers))
 
             _wait(settled, cfg.settle_timeout_s, every_s=0.5)
             report.settle_s = time.monotonic() - settle0
@@ -449,7 +473,7 @@ def problems(report: LoadReport) -> list[str]:
         if np.mean(second) > (1 + RSS_GROWTH_MAX) * np.mean(first):
             out.append(f"server RSS grew: mean {np.mean(first) / 1024:.1f} MiB -> {np.mean(second) / 1024:.1f} MiB")
         f1, f2 = _halves([s.server.fds for s in main])
-        if max(f2) > max(f1) + FD_SLACK:
+        if max(f2) > max(f1) + fd_slack(cfg.workers):
             out.append(f"server fds grew: max {max(f1)} in the first half, {max(f2)} in the second")
         if max(s.feed_clients for s in main) != cfg.sse + cfg.ws:
             out.append(f"deci_feed_clients peaked at {max(s.feed_clients for s in main):g}, "
@@ -458,7 +482,7 @@ def problems(report: LoadReport) -> list[str]:
         out.append(f"deci_feed_clients {report.after_feed_clients:g} after every subscriber left")
     if report.baseline is None or report.after is None:
         out.append("no baseline / after figures")
-    elif report.after.fds > report.baseline.fds + FD_SLACK:
+    elif report.after.fds > report.baseline.fds + fd_slack(cfg.workers):
         diff = {k: report.after_fds.get(k, 0) - report.baseline_fds.get(k, 0)
                 for k in sorted(set(report.after_fds) | set(report.baseline_fds))}
         out.append(f"server fds {report.after.fds} after the clients left, baseline {report.baseline.fds}: "
@@ -478,6 +502,23 @@ def latency_table(mix: MixResult) -> list[dict]:
         rows.append({"endpoint": label, "n": len(lat), "p50_ms": float(p50), "p95_ms": float(p95),
                      "p99_ms": float(p99), "max_ms": float(lat.max())})
     return rows
+
+
+def feed_delays_s(report: LoadReport) -> np.ndarray:
+    """Seconds from a minute's appearance in the SQLite file (the driver's watcher) to its SSE event.
+
+    Live events only: a resumed subscriber's catch-up of older minutes is left out (received
+    more than ``DELIVERY_GRACE_S`` after it appeared while not connected).
+    """
+    out = []
+    for log in report.feeds:
+        if not log.name.startswith("sse"):
+            continue
+        for minute, _, received in log.events:
+            seen = report.appeared_s.get(minute)
+            if seen is not None and any(a <= seen <= b for a, b in log.connections):
+                out.append(received - seen)
+    return np.array(out, dtype=float)
 
 
 def summary(report: LoadReport) -> str:
@@ -529,6 +570,12 @@ def summary(report: LoadReport) -> str:
         lines.append(f"server RSS mean {np.mean(first):.1f} -> {np.mean(second):.1f} MiB (first/second half, "
                      f"{len(main)} samples; growth {100 * (np.mean(second) / np.mean(first) - 1):+.1f} %), "
                      f"fds max {max(f1)} -> {max(f2)}; worker RSS {min(w):.0f}..{max(w):.0f} MiB")
+    delays = feed_delays_s(report)
+    if delays.size:
+        p50, p95 = np.percentile(delays, [50, 95])
+        lines.append(f"SSE delay, minute seen in the SQLite file -> event received: p50 {p50:.2f} s, "
+                     f"p95 {p95:.2f} s, max {delays.max():.2f} s ({delays.size} events; the hub polls every "
+                     f"{POLL_S:g} s)")
     if report.baseline and report.after:
         lines.append(f"baseline (after warm-up, no client): {report.baseline.fds} fds, "
                      f"{report.baseline.rss_kib / 1024:.1f} MiB; after the clients left: {report.after.fds} fds, "

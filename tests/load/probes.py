@@ -29,31 +29,56 @@ class ProcFigures:
     fds: int
     cpu_s: float
     """User + system CPU time so far."""
+    threads: int = 0
+    """``Threads`` of ``/proc/<pid>/status``."""
 
 
 def process_figures(pid: int) -> ProcFigures:
-    """``VmRSS`` (KiB), open file descriptors and CPU seconds of process ``pid`` (Linux ``/proc``)."""
-    rss = 0
+    """``VmRSS`` (KiB), open file descriptors, CPU seconds and threads of process ``pid`` (Linux ``/proc``)."""
+    rss = threads = 0
     for line in Path(f"/proc/{pid}/status").read_text(encoding="ascii").splitlines():
         if line.startswith("VmRSS:"):
             rss = int(line.split()[1])
-            break
+        elif line.startswith("Threads:"):
+            threads = int(line.split()[1])
     stat = Path(f"/proc/{pid}/stat").read_text(encoding="ascii")
     utime, stime = stat[stat.rindex(")") + 2:].split()[11:13]  # fields 14 and 15 of proc(5)
     cpu_s = (int(utime) + int(stime)) / os.sysconf("SC_CLK_TCK")
-    return ProcFigures(rss_kib=rss, fds=len(os.listdir(f"/proc/{pid}/fd")), cpu_s=cpu_s)
+    return ProcFigures(rss_kib=rss, fds=len(os.listdir(f"/proc/{pid}/fd")), cpu_s=cpu_s, threads=threads)
+
+
+def children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (``deci serve --workers N``'s workers)."""
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text(encoding="ascii").split()]
+    except OSError:
+        return []
+
+
+def tree_figures(pid: int) -> ProcFigures:
+    """:func:`process_figures` of ``pid`` and its children, summed (the whole server, with its workers)."""
+    figs = [process_figures(pid)]
+    for child in children(pid):
+        try:
+            figs.append(process_figures(child))
+        except OSError:  # gone meanwhile
+            continue
+    return ProcFigures(rss_kib=sum(f.rss_kib for f in figs), fds=sum(f.fds for f in figs),
+                       cpu_s=sum(f.cpu_s for f in figs), threads=sum(f.threads for f in figs))
 
 
 def fd_kinds(pid: int) -> Counter[str]:
-    """Open file descriptors of ``pid`` by what they point at (``socket``, ``pipe``, a file's name, ...)."""
+    """Open file descriptors of ``pid`` and its children by what they point at (``socket``, ``pipe``, a file's
+    name, ...)."""
     kinds: Counter[str] = Counter()
-    folder = Path(f"/proc/{pid}/fd")
-    for fd in os.listdir(folder):
-        try:
-            target = os.readlink(folder / fd)
-        except OSError:  # closed meanwhile
-            continue
-        kinds[target.split(":")[0] if ":[" in target else Path(target).name] += 1
+    for p in [pid, *children(pid)]:
+        folder = Path(f"/proc/{p}/fd")
+        for fd in os.listdir(folder):
+            try:
+                target = os.readlink(folder / fd)
+            except OSError:  # closed meanwhile
+                continue
+            kinds[target.split(":")[0] if ":[" in target else Path(target).name] += 1
     return kinds
 
 
