@@ -25,7 +25,7 @@ import numpy as np
 import pandas as pd
 import sqlalchemy as sa
 
-from service.store import schema
+from service.store import schema, summary
 from service.store.sql import WRITES_KEY
 
 with warnings.catch_warnings():
@@ -173,7 +173,8 @@ def bump_writes(conn: sa.Connection) -> None:
 
 
 def insert_minutes(engine: sa.Engine, frame: pd.DataFrame, timezones: dict[str, str]) -> None:
-    """Append per-minute rows (SQLAlchemy Core), with local columns from :func:`local_columns`,
+    """Append per-minute rows (SQLAlchemy Core), with local columns from :func:`local_columns` and their
+    hour summary (``hour_stats``, :mod:`service.store.summary`),
     counted as a store write."""
     if frame.empty:
         return
@@ -185,8 +186,12 @@ def insert_minutes(engine: sa.Engine, frame: pd.DataFrame, timezones: dict[str, 
             rec = {k: _py(v) for k, v in rec.items()}
             rec.update(local_month=months[i], local_date=dates[i], local_hour=hours[i])
             rows.append(rec)
+    written = pd.DataFrame(rows)
+    written["minute"] = pd.to_datetime(written["minute"], utc=True)
     with engine.begin() as conn:
+        hours = summary.plan(conn, written)  # the hour summary, kept as Store.write keeps it
         conn.execute(schema.minutes.insert(), rows)
+        summary.apply(conn, hours)
         bump_writes(conn)
 
 

@@ -51,7 +51,7 @@ from sqlalchemy.engine import Dialect
 
 from ingest.schema import RESULT_COLUMNS, SNAPSHOT_COLUMNS
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 """Bumped on every change of the tables below; a store of another version is refused.
 
 History: 1 first tables; 2 ``minutes`` is a SQLite ``WITHOUT ROWID`` table; 3 a covering index for
@@ -59,7 +59,9 @@ the aggregates, and ``ships`` is ``WITHOUT ROWID`` too; 4 the ``alerts``, ``aler
 ``webhook_outbox`` tables, the data-quality counts ``minutes.n_no_length`` and
 ``minutes.n_no_interval`` and the field warnings ``ingest_stats.warnings_json`` (a version-3 store is
 migrated on open: the new tables are created and the new columns added, old rows getting 0 and ``{}``,
-which means "not counted"; nothing else changes; see ``MIGRATIONS``).
+which means "not counted"; nothing else changes; see ``MIGRATIONS``); 5 the hour summary
+``hour_stats``, kept by every write of ``minutes`` (a version-3 or 4 store is migrated on open: the
+table is created and filled from the stored minutes).
 """
 
 
@@ -74,6 +76,9 @@ class Migration:
 
     tables: tuple[str, ...] = ()
     columns: tuple[tuple[str, str, str], ...] = ()
+    rebuilds: tuple[str, ...] = ()
+    """Tables derived from others, filled from them after the tables and columns above
+    (``hour_stats``: :func:`service.store.summary.rebuild`)."""
 
 
 MIGRATIONS: dict[int, Migration] = {
@@ -86,8 +91,10 @@ MIGRATIONS: dict[int, Migration] = {
              "ALTER TABLE ingest_stats ADD COLUMN warnings_json TEXT NOT NULL DEFAULT '{}'"),
         ),
     ),
+    4: Migration(tables=("hour_stats",), rebuilds=("hour_stats",)),
 }
-"""Versions the store upgrades in place on open: ``{old version: Migration}``."""
+"""Versions the store upgrades in place on open: ``{old version: Migration}``; a store of version
+``v`` runs the steps ``v``, ``v + 1``, ... up to :data:`SCHEMA_VERSION`, in one transaction."""
 
 
 class UTCDateTime(TypeDecorator[datetime]):
@@ -150,6 +157,36 @@ minutes = Table(
     Index("ix_minutes_area_month", "area", "local_month", "local_hour", "ln_deci", "deci"),
     Index("ix_minutes_area_date", "area", "local_date"),
     sqlite_with_rowid=False,  # clustered on (area, minute): faster range reads and upserts
+)
+
+hour_stats = Table(
+    "hour_stats",
+    metadata,
+    # One row per (area, local date, local hour) with at least one stored minute: the minutes of that
+    # hour of the area's wall clock (the night clocks go back, its repeated hour holds both passes).
+    # Kept by every write of ``minutes`` in the same transaction (service.store.summary); read by the
+    # monthly, hour-of-day and daily aggregates (service.aggregates).
+    Column("area", String(64), primary_key=True),
+    Column("local_date", String(10), primary_key=True),  # YYYY-MM-DD in the area's time zone
+    Column("local_hour", SmallInteger, primary_key=True),  # 0-23 in the area's time zone
+    Column("local_month", String(7), nullable=False),  # YYYY-MM, the first 7 characters of local_date
+    Column("minutes", Integer, nullable=False),  # stored minutes in the hour
+    Column("sum_ln_deci", Float, nullable=False),
+    Column("min_ln_deci", Float, nullable=False),
+    Column("max_ln_deci", Float, nullable=False),
+    Column("sum_deci", Float, nullable=False),
+    Column("min_deci", Float, nullable=False),
+    Column("max_deci", Float, nullable=False),
+    Column("sum_n_ships", BigInteger, nullable=False),
+    Column("sum_n_moving", BigInteger, nullable=False),
+    # the hour's first stored minute and its values (Figure 22)
+    Column("first_minute", UTCDateTime(), nullable=False),
+    Column("first_ln_deci", Float, nullable=False),
+    Column("first_deci", Float, nullable=False),
+    Column("first_n_ships", Integer, nullable=False),
+    Column("first_n_moving", Integer, nullable=False),
+    Index("ix_hour_stats_area_month", "area", "local_month", "local_hour"),
+    sqlite_with_rowid=False,
 )
 
 ships = Table(

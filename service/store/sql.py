@@ -12,7 +12,8 @@ UPDATE`` compiled once per table and run through the driver's
 ``executemany`` in batches (on PostgreSQL a large frame is ``COPY``-ed into a
 temporary table instead and upserted from it by one ``INSERT ... SELECT``),
 all tables of one :meth:`SqlStore.write` in one transaction (a reader sees all
-of a write or none of it). The values are converted column by column (times
+of a write or none of it), with the hour summary ``hour_stats`` that a write of
+minutes keeps (:mod:`service.store.summary`). The values are converted column by column (times
 formatted once per distinct minute, then ``tolist`` per column), never by
 SQLAlchemy's per-row type processing nor a Python loop over rows.
 
@@ -64,7 +65,7 @@ from sqlalchemy.engine import Connection
 
 from ingest.errors import ConfigError, InputError
 from service.settings import redact_url
-from service.store import schema
+from service.store import schema, summary
 from service.store.engines import BUSY_TIMEOUT_MS, check_url, engine_for, release
 from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, WRITES_KEY, utc_timestamp
 
@@ -198,17 +199,22 @@ class SqlStore:
             )
 
     def _migrate(self, conn: Connection, found: int) -> None:
-        """Upgrade a store of version ``found`` in place (same transaction): create the tables added
-        since, and add the new columns to the old tables (``ALTER TABLE ... ADD COLUMN``, with their
-        default for the rows already there); a column already there is left as it is."""
-        step = schema.MIGRATIONS[found]
-        tables = [t for t in schema.metadata.sorted_tables if t.name in step.tables]
-        schema.metadata.create_all(conn, tables=tables)
-        insp = inspect(conn)
-        for table, column, statement in step.columns:
-            if column in {c["name"] for c in insp.get_columns(table)}:
-                continue
-            conn.exec_driver_sql(statement)
+        """Upgrade a store of version ``found`` in place (same transaction), one step of
+        ``schema.MIGRATIONS`` per version up to the current one: create the tables added since, add the
+        new columns to the old tables (``ALTER TABLE ... ADD COLUMN``, with their default for the rows
+        already there; a column already there is left as it is), and fill the derived tables from the
+        stored rows (``hour_stats`` from ``minutes``)."""
+        for version in range(found, SCHEMA_VERSION):
+            step = schema.MIGRATIONS[version]
+            tables = [t for t in schema.metadata.sorted_tables if t.name in step.tables]
+            schema.metadata.create_all(conn, tables=tables)
+            insp = inspect(conn)
+            for table, column, statement in step.columns:
+                if column in {c["name"] for c in insp.get_columns(table)}:
+                    continue
+                conn.exec_driver_sql(statement)
+            if "hour_stats" in step.rebuilds:
+                summary.rebuild(conn)
         conn.execute(
             schema.meta.update()
             .where(schema.meta.c.key == "schema_version")
@@ -269,7 +275,11 @@ class SqlStore:
             return
         if not checked:
             self.validate(dict(work))
+        minute_rows = dict(work).get("minutes")
         with self._writer() as conn, conn.begin():
+            # the hour summary (service.store.summary): which written minutes are stored already, before
+            # their upsert; the hours added or recomputed after it, in the same transaction
+            hours = summary.plan(conn, minute_rows) if minute_rows is not None else None
             for name, frame in work:
                 if name == "ships" and self.ships_days is not None:
                     frame = self._ships_window(conn, frame)
@@ -287,6 +297,8 @@ class SqlStore:
                         cursor.executemany(sql, rows)
                 finally:
                     cursor.close()
+            if hours is not None:
+                summary.apply(conn, hours)
             conn.execute(self._bump_writes)
 
     def expect_until(self, minute: datetime | pd.Timestamp | None) -> None:

@@ -139,7 +139,7 @@ def test_a_version_3_store_is_migrated_keeping_its_rows_with_0_data_quality_coun
     with open_store(tmp_path, pg_url) as s:
         s.write(minutes_frame("messina", datetime(2026, 1, 1, tzinfo=UTC), 4),
                 stats=stats_frame("file:a.nmea", pd.date_range("2026-01-01", periods=2, freq="min", tz="UTC")))
-    for name in ("alerts", "alert_events", "webhook_outbox"):  # what a version-3 program left
+    for name in ("alerts", "alert_events", "webhook_outbox", "hour_stats"):  # what a version-3 program left
         _psql(pg_url, f"DROP TABLE {name}")
     for column in ("n_no_length", "n_no_interval"):
         _psql(pg_url, f"ALTER TABLE minutes DROP COLUMN {column}")
@@ -153,7 +153,7 @@ def test_a_version_3_store_is_migrated_keeping_its_rows_with_0_data_quality_coun
     assert _psql(pg_url, "SELECT DISTINCT warnings_json FROM ingest_stats") == [("{}",)]
     assert _psql(pg_url, "SELECT value FROM deci_meta WHERE key = 'schema_version'") == [(str(SCHEMA_VERSION),)]
     names = {r[0] for r in _psql(pg_url, "SELECT tablename FROM pg_tables WHERE schemaname = 'public'")}
-    assert {"alerts", "alert_events", "webhook_outbox"} <= names
+    assert {"alerts", "alert_events", "webhook_outbox", "hour_stats"} <= names
 
 
 def test_checkpoints(store):

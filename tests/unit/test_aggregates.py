@@ -76,8 +76,15 @@ def test_aggregates_run_in_sql(tmp_path):
         aggregates.monthly(conn, "messina")
         aggregates.hourly(conn, "messina")
         aggregates.daily(conn, "messina", "2026-01-02")
+        summary_statements = list(statements)
+        statements.clear()
+        aggregates.monthly(conn, "messina", source="minutes")
+        aggregates.hourly(conn, "messina", source="minutes")
+        aggregates.daily(conn, "messina", "2026-01-02", source="minutes")
     engine.dispose()
-    assert len(statements) == 3 and all("GROUP BY" in s for s in statements)
+    assert len(summary_statements) == 3 and all("FROM hour_stats" in s for s in summary_statements)
+    assert all("minutes" not in s.replace("hour_stats.minutes", "") for s in summary_statements)
+    assert len(statements) == 3 and all("GROUP BY" in s and "FROM minutes" in s for s in statements)
 
 
 def test_rows_written_by_the_store_aggregate_the_same(tmp_path):

@@ -174,7 +174,7 @@ def test_a_version_3_store_is_migrated_in_place_keeping_its_rows(tmp_path, db):
     with open_test_store(tmp_path) as s:
         s.write(minutes_frame("messina", datetime(2026, 1, 1, tzinfo=UTC), 5))
     raw = sqlite3.connect(db)  # make it what a version-3 program left: no alert tables, version 3
-    for name in ("alerts", "alert_events", "webhook_outbox"):
+    for name in ("alerts", "alert_events", "webhook_outbox", "hour_stats"):
         raw.execute(f"DROP TABLE {name}")
     raw.execute("UPDATE deci_meta SET value = '3' WHERE key = 'schema_version'")
     raw.commit()
@@ -186,15 +186,15 @@ def test_a_version_3_store_is_migrated_in_place_keeping_its_rows(tmp_path, db):
     version = raw.execute("SELECT value FROM deci_meta WHERE key = 'schema_version'").fetchone()[0]
     after = raw.execute("SELECT * FROM minutes ORDER BY area, minute").fetchall()
     raw.close()
-    assert {"alerts", "alert_events", "webhook_outbox"} <= names
-    assert version == "4" and before == after and len(after) > 0
+    assert {"alerts", "alert_events", "webhook_outbox", "hour_stats"} <= names
+    assert version == str(SCHEMA_VERSION) and before == after and len(after) > 0
 
 
 def test_a_version_3_store_gets_the_data_quality_columns_with_0_for_its_old_rows(tmp_path, db):
     with open_test_store(tmp_path) as s:
         s.write(minutes_frame("messina", datetime(2026, 1, 1, tzinfo=UTC), 5))
     raw = sqlite3.connect(db)  # what a version-3 program left: no alert tables, no quality columns
-    for name in ("alerts", "alert_events", "webhook_outbox"):
+    for name in ("alerts", "alert_events", "webhook_outbox", "hour_stats"):
         raw.execute(f"DROP TABLE {name}")
     for column in ("n_no_length", "n_no_interval"):
         raw.execute(f"ALTER TABLE minutes DROP COLUMN {column}")
