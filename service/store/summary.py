@@ -36,11 +36,13 @@ A store of an older version is filled from its minutes when it is migrated
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pandas as pd
 from sqlalchemy import Connection, case, select
 from sqlalchemy.dialects import postgresql, sqlite
@@ -61,6 +63,17 @@ _MINUTE_SOURCE = ("area", "minute", "local_month", "local_date", "local_hour", "
 """The columns of ``minutes`` the summary is computed from."""
 
 
+def _latest_sorted(frame: pd.DataFrame) -> pd.DataFrame:
+    """The rows of ``frame`` sorted by (area, minute), of each repeated (area, minute) the last one."""
+    area_codes, _ = pd.factorize(frame["area"].to_numpy(dtype=object), sort=True)
+    ns = pd.DatetimeIndex(frame["minute"]).as_unit("ns").asi8
+    order = np.lexsort((np.arange(len(frame)), ns, area_codes))
+    a, t = area_codes[order], ns[order]
+    last = np.ones(len(order), dtype=bool)
+    last[:-1] = (a[1:] != a[:-1]) | (t[1:] != t[:-1])
+    return frame.iloc[order[last]]
+
+
 def hour_rows(frame: pd.DataFrame) -> pd.DataFrame:
     """The ``hour_stats`` rows of some stored minutes, one per (area, local date, local hour).
 
@@ -74,52 +87,72 @@ def hour_rows(frame: pd.DataFrame) -> pd.DataFrame:
     Returns
     -------
     DataFrame
-        The columns of ``hour_stats``; sums over the hour's minutes in time
-        order.
+        The columns of ``hour_stats`` (``first_minute`` in UTC), ordered by
+        area and first minute; sums over the hour's minutes in time order.
+
+    Notes
+    -----
+    Sorted by (area, minute), the minutes of one local hour are contiguous
+    (the repeated hour's two passes follow each other), so each hour is a
+    segment and every column one ``ufunc.reduceat`` over the segments' starts.
     """
-    f = frame.loc[:, list(_MINUTE_SOURCE)].drop_duplicates(["area", "minute"], keep="last")
-    f = f.sort_values(["area", "minute"], kind="stable")
-    g = f.groupby(list(HOUR_KEY), sort=True)
-    out = g.agg(
-        local_month=("local_month", "first"),
-        minutes=("minute", "size"),
-        sum_ln_deci=("ln_deci", "sum"),
-        min_ln_deci=("ln_deci", "min"),
-        max_ln_deci=("ln_deci", "max"),
-        sum_deci=("deci", "sum"),
-        min_deci=("deci", "min"),
-        max_deci=("deci", "max"),
-        sum_n_ships=("n_ships", "sum"),
-        sum_n_moving=("n_moving", "sum"),
-        first_minute=("minute", "first"),
-        first_ln_deci=("ln_deci", "first"),
-        first_deci=("deci", "first"),
-        first_n_ships=("n_ships", "first"),
-        first_n_moving=("n_moving", "first"),
-    ).reset_index()
-    return out[[c.name for c in hour_stats.columns]]
+    rows = pd.DataFrame(_hour_arrays(_latest_sorted(frame.loc[:, list(_MINUTE_SOURCE)])))
+    rows["first_minute"] = pd.to_datetime(rows["first_minute"], utc=True)
+    return rows
 
 
-def _records(rows: pd.DataFrame) -> list[dict[str, Any]]:
-    """Rows as Core parameters (Python ints, floats, strs and UTC datetimes)."""
-    out: list[dict[str, Any]] = []
-    if rows.empty:
-        return out
+def _hour_arrays(f: pd.DataFrame) -> dict[str, npt.NDArray[Any]]:
+    """:func:`hour_rows` of minutes already sorted by (area, minute) with unique keys, as arrays."""
+    n = len(f)
+    area = f["area"].to_numpy(dtype=object)
+    date = f["local_date"].to_numpy(dtype=object)
+    hour = f["local_hour"].to_numpy(dtype=np.int64)
+    new = np.ones(n, dtype=bool)
+    if n:
+        new[1:] = (area[1:] != area[:-1]) | (date[1:] != date[:-1]) | (hour[1:] != hour[:-1])
+    starts = np.flatnonzero(new)
+    ln = f["ln_deci"].to_numpy(dtype=np.float64)
+    deci = f["deci"].to_numpy(dtype=np.float64)
+    ships = f["n_ships"].to_numpy(dtype=np.int64)
+    moving = f["n_moving"].to_numpy(dtype=np.int64)
+    if not n:
+        return {c.name: np.zeros(0, dtype=object) for c in hour_stats.columns}
+
+    def seg(ufunc: np.ufunc, values: npt.NDArray[Any]) -> npt.NDArray[Any]:
+        return ufunc.reduceat(values, starts)  # type: ignore[no-any-return]
+
+    return {
+        "area": area[starts],
+        "local_date": date[starts],
+        "local_hour": hour[starts],
+        "local_month": f["local_month"].to_numpy(dtype=object)[starts],
+        "minutes": np.diff(np.append(starts, n)),
+        "sum_ln_deci": seg(np.add, ln),
+        "min_ln_deci": seg(np.minimum, ln),
+        "max_ln_deci": seg(np.maximum, ln),
+        "sum_deci": seg(np.add, deci),
+        "min_deci": seg(np.minimum, deci),
+        "max_deci": seg(np.maximum, deci),
+        "sum_n_ships": seg(np.add, ships),
+        "sum_n_moving": seg(np.add, moving),
+        "first_minute": pd.DatetimeIndex(f["minute"]).tz_convert("UTC").tz_localize(None).to_numpy()[starts],
+        "first_ln_deci": ln[starts],
+        "first_deci": deci[starts],
+        "first_n_ships": ships[starts],
+        "first_n_moving": moving[starts],
+    }
+
+
+def _records(rows: dict[str, npt.NDArray[Any]]) -> list[dict[str, Any]]:
+    """:func:`_hour_arrays` as Core parameters (Python ints, floats, strs and UTC datetimes)."""
     cols: dict[str, list[Any]] = {}
-    for name in rows.columns:
-        series = rows[name]
-        if isinstance(series.dtype, pd.DatetimeTZDtype):
-            cols[name] = list(pd.DatetimeIndex(series).to_pydatetime())
-        elif series.dtype.kind in "iu":
-            cols[name] = [int(v) for v in series.to_numpy(dtype=np.int64)]
-        elif series.dtype.kind == "f":
-            cols[name] = [float(v) for v in series.to_numpy(dtype=np.float64)]
+    for name, values in rows.items():
+        if values.dtype.kind == "M":
+            cols[name] = list(pd.DatetimeIndex(values, tz="UTC").to_pydatetime())
         else:
-            cols[name] = [str(v) for v in series.tolist()]
+            cols[name] = values.tolist()  # numpy scalars to int, float, str
     names = list(cols)
-    for values in zip(*(cols[n] for n in names), strict=True):
-        out.append(dict(zip(names, values, strict=True)))
-    return out
+    return [dict(zip(names, values, strict=True)) for values in zip(*(cols[n] for n in names), strict=True)]
 
 
 def _insert(conn: Connection) -> Any:
@@ -132,6 +165,17 @@ def _lesser(new: Any, old: Any) -> Any:
 
 def _greater(new: Any, old: Any) -> Any:
     return case((new > old, new), else_=old)
+
+
+_STATEMENTS: dict[tuple[str, str], Any] = {}
+
+
+def _statement(conn: Connection, kind: str) -> Any:
+    """The ``add`` or ``replace`` upsert for the connection's dialect, built once."""
+    key = (conn.dialect.name, kind)
+    if key not in _STATEMENTS:
+        _STATEMENTS[key] = _add_statement(conn) if kind == "add" else _replace_statement(conn)
+    return _STATEMENTS[key]
 
 
 def _add_statement(conn: Connection) -> Any:
@@ -168,8 +212,8 @@ def _replace_statement(conn: Connection) -> Any:
 class Plan:
     """What one write does to ``hour_stats`` (see the module docstring)."""
 
-    add: pd.DataFrame
-    """``hour_stats`` rows of the hours none of whose written minutes was stored before."""
+    add: dict[str, npt.NDArray[Any]]
+    """``hour_stats`` rows (as columns) of the hours none of whose written minutes was stored before."""
     again: pd.DataFrame
     """``(area, minute, local_date, local_hour)`` of the written minutes of the other hours."""
 
@@ -181,31 +225,36 @@ def plan(conn: Connection, frame: pd.DataFrame) -> Plan:
     looks up which of the written minutes are already stored (a key range
     read per area, of the written span).
     """
-    f = frame.loc[:, list(_MINUTE_SOURCE)].drop_duplicates(["area", "minute"], keep="last")
-    f = f.assign(minute=f["minute"].astype("datetime64[ns, UTC]"))
+    f = _latest_sorted(frame.loc[:, list(_MINUTE_SOURCE)].assign(
+        minute=frame["minute"].astype("datetime64[ns, UTC]")))
+    area = f["area"].to_numpy(dtype=object)
+    ns = pd.DatetimeIndex(f["minute"]).as_unit("ns").asi8
     stored = np.zeros(len(f), dtype=bool)
     c = minutes.c
-    for area, rows in f.groupby("area", sort=False).groups.items():
-        part = f.loc[rows, "minute"]
-        lo, hi = part.min(), part.max()
+    bounds = np.flatnonzero(np.append(True, area[1:] != area[:-1])).tolist() + [len(f)]
+    for lo, hi in itertools.pairwise(bounds):  # f is sorted by area, then minute
         found = conn.execute(
-            select(c.minute).where(c.area == area, c.minute >= lo.to_pydatetime(), c.minute <= hi.to_pydatetime())
+            select(c.minute).where(
+                c.area == area[lo],
+                c.minute >= pd.Timestamp(ns[lo], tz="UTC").to_pydatetime(),
+                c.minute <= pd.Timestamp(ns[hi - 1], tz="UTC").to_pydatetime(),
+            )
         ).scalars().all()
         if found:
             have = pd.DatetimeIndex(found).tz_convert("UTC").as_unit("ns").asi8
-            mask = np.isin(pd.DatetimeIndex(part).as_unit("ns").asi8, have)
-            stored[f.index.get_indexer(rows)] = mask
+            stored[lo:hi] = np.isin(ns[lo:hi], have)
+    again_columns = ["area", "minute", "local_date", "local_hour"]
     if not stored.any():
-        return Plan(add=hour_rows(f), again=f.iloc[:0][["area", "minute", "local_date", "local_hour"]])
+        return Plan(add=_hour_arrays(f), again=f.iloc[:0][again_columns])
     key = pd.MultiIndex.from_frame(f[list(HOUR_KEY)])
     dirty = key.isin(key[stored])
-    return Plan(add=hour_rows(f[~dirty]), again=f.loc[dirty, ["area", "minute", "local_date", "local_hour"]])
+    return Plan(add=_hour_arrays(f[~dirty]), again=f.loc[dirty, again_columns])
 
 
 def apply(conn: Connection, step: Plan) -> None:
     """Add and recompute the hours of a :func:`plan`, *after* the minutes' upsert (same transaction)."""
-    if not step.add.empty:
-        conn.execute(_add_statement(conn), _records(step.add))
+    if len(step.add["area"]):
+        conn.execute(_statement(conn, "add"), _records(step.add))
     if not step.again.empty:
         recompute(conn, step.again)
 
@@ -260,10 +309,10 @@ def recompute(conn: Connection, written: pd.DataFrame) -> int:
             ))
         source = pd.concat(frames, ignore_index=True)
         keep = [(d, int(h)) in wanted for d, h in zip(source["local_date"], source["local_hour"], strict=True)]
-        rows = hour_rows(source[keep])
-        if not rows.empty:
-            conn.execute(_replace_statement(conn), _records(rows))
-        replaced += len(rows)
+        rows = _hour_arrays(_latest_sorted(source[keep]))
+        if len(rows["area"]):
+            conn.execute(_statement(conn, "replace"), _records(rows))
+        replaced += len(rows["area"])
     return replaced
 
 
@@ -284,9 +333,9 @@ def rebuild(conn: Connection, areas: Iterable[str] | None = None) -> int:
     for area in areas:
         months = [m for (m,) in conn.execute(select(c.local_month).where(c.area == area).distinct())]
         for month in sorted(months):
-            rows = hour_rows(_read_source(conn, c.area == area, c.local_month == month))
-            if not rows.empty:
-                conn.execute(_replace_statement(conn), _records(rows))
-            written += len(rows)
+            rows = _hour_arrays(_latest_sorted(_read_source(conn, c.area == area, c.local_month == month)))
+            if len(rows["area"]):
+                conn.execute(_statement(conn, "replace"), _records(rows))
+            written += len(rows["area"])
     return written
 
