@@ -119,7 +119,7 @@ def _hour_arrays(f: pd.DataFrame) -> dict[str, npt.NDArray[Any]]:
         return {c.name: np.zeros(0, dtype=object) for c in hour_stats.columns}
 
     def seg(ufunc: np.ufunc, values: npt.NDArray[Any]) -> npt.NDArray[Any]:
-        return ufunc.reduceat(values, starts)  # type: ignore[no-any-return]
+        return ufunc.reduceat(values, starts)
 
     return {
         "area": area[starts],
