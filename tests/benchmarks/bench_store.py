@@ -1,4 +1,4 @@
-"""Store write throughput: a year of minute rows, a day and a month of ship rows.
+"""Store write throughput: a year of minute rows, a day and a month of ship rows; aggregates while written.
 
 For each, the rows/s of the store's SQLite upsert and Parquet day-file writes,
 and the ratio against a baseline measured in the same run on the same data:
@@ -7,16 +7,28 @@ no upsert, values already Python tuples), and one ``pyarrow.parquet.write_table`
 of the whole table. Also the rewrite of the same rows (the upsert/merge path)
 and the read-back of the year.
 
+Aggregates while the store is written: a year of minutes stored, a writer
+thread storing one new minute every 20 ms (each write invalidates the API's
+result cache, so every ``/monthly``, ``/hourly`` or ``/daily`` request after it
+computes anew), and the same queries timed from the hour summary
+(``source="summary"``, what the API reads) and recomputed from the minutes
+(``source="minutes"``, what it read before), interleaved in the same run; the
+ratio is recompute / summary. Also the cost of a one-minute write with and
+without keeping the summary.
+
 ``python -m tests.benchmarks store``; ``DECI_BENCH_QUICK=1`` runs a tenth of
-the sizes.
+the sizes (two months of minutes for the aggregates).
 """
 
 from __future__ import annotations
 
+import math
 import os
 import sqlite3
 import tempfile
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,8 +36,11 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from service import aggregates
 from service.store import Store
+from service.store import sql as sql_module
 from service.store.parquet import MINUTES_SCHEMA, SHIPS_SCHEMA
+from service.store.read import Reader
 
 SHIPS_PER_MINUTE = 30  # ~16 million ship rows a year
 START = pd.Timestamp("2018-01-01", tz="UTC")
@@ -167,6 +182,124 @@ def _case(label: str, kind: str, frame: pd.DataFrame, tmp: Path) -> None:
     )
 
 
+def _percentile_ms(times_s: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(times_s) * 1000, q))
+
+
+def _aggregates_while_written(tmp: Path, n_minutes: int, rounds: int, rng: np.random.Generator) -> None:
+    """/monthly, /hourly and /daily computations from the summary and from the minutes, under writes."""
+    url = f"sqlite:///{tmp}/aggregates/deci.sqlite"
+    frame = _minutes(n_minutes, rng)
+    with Store.open(data_dir=tmp / "aggregates", database_url=url, area_timezones={"messina": "Europe/Rome"}) as store:
+        month = 30 * 1440
+        for lo in range(0, n_minutes, month):
+            store.sql.write({"minutes": store._prepare_minutes(frame.iloc[lo:lo + month])})
+        later = _minutes(n_minutes + 200_000, rng).iloc[n_minutes:].reset_index(drop=True)
+        one = [store._prepare_minutes(later.iloc[i:i + 1]) for i in range(3000)]
+        _one_minute_writes(tmp, frame.iloc[:month], later.iloc[:600])
+
+        stop = threading.Event()
+        written = [0]
+
+        def writer() -> None:
+            for f in one:
+                if stop.is_set():
+                    return
+                store.sql.write({"minutes": f})
+                written[0] += 1
+                time.sleep(0.02)
+
+        last = frame["minute"].iloc[-1].tz_convert("Europe/Rome")
+        d1 = last.strftime("%Y-%m-%d")
+        d0 = (last - pd.Timedelta(days=30)).strftime("%Y-%m-%d")
+        queries: dict[str, Callable[[Reader, str], object]] = {
+            "/monthly (all months)": lambda r, src: _with_conn(
+                r, lambda c: aggregates.monthly(c, "messina", source=src)),
+            "/hourly (all months)": lambda r, src: _with_conn(
+                r, lambda c: aggregates.hourly(c, "messina", source=src)),
+            "/daily (31 days, first)": lambda r, src: _with_conn(
+                r, lambda c: aggregates.daily_range(c, "messina", d0, d1, "first", source=src)),
+        }
+        reader = Reader.open(url)
+        times: dict[tuple[str, str], list[float]] = {(q, s): [] for q in queries for s in aggregates.SOURCES}
+        for run in queries.values():  # warm: the first read of each table fills the page cache
+            for src in aggregates.SOURCES:
+                run(reader, src)
+        thread = threading.Thread(target=writer, daemon=True)
+        started = time.perf_counter()
+        thread.start()
+        try:
+            for _ in range(rounds):
+                for name, run in queries.items():
+                    for src in aggregates.SOURCES:
+                        times[(name, src)].append(_timed(lambda run=run, src=src: run(reader, src)))
+        finally:
+            stop.set()
+            thread.join()
+            elapsed = time.perf_counter() - started
+        same = _summary_equals_recomputation(reader)
+        reader.close()
+    print(f"-- aggregates while written: {n_minutes:,} minutes stored, {written[0]} one-minute writes in "
+          f"{elapsed:.1f} s meanwhile, {rounds} rounds; summary equals recomputation: {same}")
+    for name in queries:
+        old, new = times[(name, "minutes")], times[(name, "summary")]
+        print(f"   {name:25} recompute p50 {_percentile_ms(old, 50):7.1f} ms p99 {_percentile_ms(old, 99):7.1f} ms"
+              f" | summary p50 {_percentile_ms(new, 50):6.2f} ms p99 {_percentile_ms(new, 99):6.2f} ms"
+              f" | x{_percentile_ms(old, 50) / _percentile_ms(new, 50):6.1f} (p50)"
+              f" x{_percentile_ms(old, 99) / _percentile_ms(new, 99):6.1f} (p99)", flush=True)
+
+
+def _one_minute_writes(tmp: Path, month: pd.DataFrame, later: pd.DataFrame) -> None:
+    """A one-minute write (the live worker's) keeping the hour summary, and without it (its two calls
+    skipped: a separate store, whose summary is then left behind), after a month of minutes."""
+    url = f"sqlite:///{tmp}/one-minute/deci.sqlite"
+    with Store.open(data_dir=tmp / "one-minute", database_url=url, area_timezones={"messina": "Europe/Rome"}) as st:
+        st.sql.write({"minutes": st._prepare_minutes(month)})
+        frames = [st._prepare_minutes(later.iloc[i:i + 1]) for i in range(len(later))]
+
+        def writes(part: list[pd.DataFrame]) -> float:
+            return _timed(lambda: [st.sql.write({"minutes": f}) for f in part]) / len(part)
+
+        third = len(frames) // 3
+        with_s = writes(frames[:third])
+        real_plan = sql_module.summary.plan
+        sql_module.summary.plan = lambda conn, f: None  # type: ignore[assignment,return-value]
+        try:
+            without_s = writes(frames[third:2 * third])
+        finally:
+            sql_module.summary.plan = real_plan
+        with_again_s = writes(frames[2 * third:])
+    with_ms = 1000 * min(with_s, with_again_s)  # the two halves around the baseline: the steadier one
+    print(f"-- one-minute write, SQLite: {with_ms:.2f} ms keeping the hour summary, {1000 * without_s:.2f} ms "
+          f"without it (x{with_ms / (1000 * without_s):.2f})")
+
+
+def _summary_equals_recomputation(reader: Reader) -> bool:
+    """Monthly and hourly on both scales: the same cells and counts, means to 1e-12, extremes exact."""
+    with reader.connect() as conn:
+        for scale in aggregates.SCALES:
+            for fn in (aggregates.monthly, aggregates.hourly):
+                got = [r.as_dict() for r in fn(conn, "messina", scale=scale)]
+                want = [r.as_dict() for r in fn(conn, "messina", scale=scale, source="minutes")]
+                if len(got) != len(want):
+                    return False
+                for g, w in zip(got, want, strict=True):
+                    for key, value in g.items():
+                        if isinstance(value, float):
+                            if not math.isclose(value, w[key], rel_tol=1e-12, abs_tol=1e-12):
+                                print(f"   differs: {fn.__name__} {scale} {key}: {g} != {w}")
+                                return False
+                        elif value != w[key]:
+                            print(f"   differs: {fn.__name__} {scale} {key}: {g} != {w}")
+                            return False
+    return True
+
+
+def _with_conn(reader: Reader, fn: Callable[..., object]) -> object:
+    with reader.connect() as conn:
+        return fn(conn)
+
+
 def main(argv: list[str]) -> None:
     quick = os.environ.get("DECI_BENCH_QUICK", "") not in ("", "0")
     scale = 10 if quick else 1
@@ -196,6 +329,7 @@ def main(argv: list[str]) -> None:
             f"= {(len(mins) + len(ships)) / secs:,.0f} rows/s",
             flush=True,
         )
+        _aggregates_while_written(tmp, 60 * 1440 if quick else 525_600, 20 if quick else 60, rng)
 
 
 if __name__ == "__main__":
