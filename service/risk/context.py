@@ -20,6 +20,14 @@ For area ``A`` and minute ``m`` (epoch milliseconds, UTC start of the minute):
   (Minutes with no ships are not stored, so in a quiet stretch fewer than 15
   minutes enter the mean; a stored minute an hour old never does.)
 
+What the store's hour summary (``hour_stats``, :mod:`service.store.summary`) cannot give: the
+percentile is a rank among the baseline's values, which no count, sum or extreme of an hour
+determines, and the baseline window ``[m - baseline_days, m)`` starts and ends in the middle of
+an hour; the trend's 15 minutes are not an hour either. So the context reads the stored minutes
+(the baseline by key range, :meth:`service.store.read.Reader.baseline_values`) or, live, keeps
+them in memory (:class:`ContextWindow`); only the aggregates of :mod:`service.aggregates` read
+the summary.
+
 Three forms give the same numbers: :func:`minute_context` (direct, over
 arrays of the area's stored minutes), :class:`ContextWindow` (in memory, fed
 each new stored minute, for ``/live`` and the live worker) and
