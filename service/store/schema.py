@@ -4,7 +4,9 @@ SQL (SQLAlchemy Core; SQLite by default, PostgreSQL at scale) and the Parquet
 dataset share these columns. Times are timezone-aware UTC; a minute is named
 by its start. ``local_month``, ``local_date`` and ``local_hour`` are the
 minute in its area's time zone, stored so that monthly, hour-of-day and daily
-aggregates group in plain SQL on any database.
+aggregates group in plain SQL on any database. ``hour_stats`` summarises the
+minutes of each area's local hour (kept by every write of minutes,
+:mod:`service.store.summary`); the aggregates read it.
 
 Times in SQL: every time column is :class:`UTCDateTime`. On PostgreSQL that is
 ``timestamptz``; on SQLite it is the text ``YYYY-MM-DD HH:MM:SS.ffffff`` in UTC

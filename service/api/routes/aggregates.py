@@ -1,8 +1,8 @@
 """Aggregates of docs/method.md §8: ``/monthly`` (Table 10), ``/hourly`` (Figure 20), ``/daily`` (Figure 22).
 
 Computed in SQL by :mod:`service.aggregates` (through the store's
-:class:`~service.store.read.Reader`) and cached until the store is
-written again (:class:`service.api.db.ResultCache`).
+:class:`~service.store.read.Reader`) from the hour summary ``hour_stats``, O(hours)
+rows, and cached until the store is written again (:class:`service.api.db.ResultCache`).
 """
 
 from __future__ import annotations
