@@ -24,6 +24,8 @@ both on the write transaction's connection):
 * an hour none of whose written minutes was stored before is *added*: one
   ``INSERT ... ON CONFLICT DO UPDATE`` that combines the stored row with the
   new minutes (count + count, min of mins, ...): ``O(hours written)``;
+* on PostgreSQL the write holds a transaction lock per area it writes (writers of
+  one area take turns, so a minute two of them write is found by the second);
 * an hour with a minute stored again (a replay, a backfill run twice) is
   *recomputed* from its stored minutes after the upsert, because a replaced
   value cannot be taken out of a min or a max: the minutes within two hours
@@ -36,6 +38,7 @@ A store of an older version is filled from its minutes when it is migrated
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -44,7 +47,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pandas as pd
-from sqlalchemy import Connection, case, select
+from sqlalchemy import Connection, case, select, text
 from sqlalchemy.dialects import postgresql, sqlite
 
 from service.store.schema import hour_stats, minutes
@@ -228,6 +231,8 @@ def plan(conn: Connection, frame: pd.DataFrame) -> Plan:
     f = _latest_sorted(frame.loc[:, list(_MINUTE_SOURCE)].assign(
         minute=frame["minute"].astype("datetime64[ns, UTC]")))
     area = f["area"].to_numpy(dtype=object)
+    if conn.dialect.name == "postgresql":
+        _lock_areas(conn, sorted(set(area.tolist())))
     ns = pd.DatetimeIndex(f["minute"]).as_unit("ns").asi8
     stored = np.zeros(len(f), dtype=bool)
     c = minutes.c
@@ -249,6 +254,22 @@ def plan(conn: Connection, frame: pd.DataFrame) -> Plan:
     key = pd.MultiIndex.from_frame(f[list(HOUR_KEY)])
     dirty = key.isin(key[stored])
     return Plan(add=_hour_arrays(f[~dirty]), again=f.loc[dirty, again_columns])
+
+
+_PG_LOCK_SPACE = 0x0DEC2
+"""The first key of the (int, int) advisory locks serialising writers of one area on PostgreSQL."""
+
+
+def _lock_areas(conn: Connection, areas: Sequence[str]) -> None:
+    """Serialise writers of the same areas until the transaction ends (PostgreSQL).
+
+    Under READ COMMITTED two transactions writing the same new minute would both find it absent
+    and both add it to its hour; holding the area's lock from before that look-up until the
+    commit makes the second one see the first one's minutes. Taken in name order (no deadlock).
+    """
+    for name in areas:
+        key = int.from_bytes(hashlib.sha256(name.encode("utf-8")).digest()[:4], "big", signed=True)
+        conn.execute(text("SELECT pg_advisory_xact_lock(:space, :key)"), {"space": _PG_LOCK_SPACE, "key": key})
 
 
 def apply(conn: Connection, step: Plan) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import sqlite3
 import tempfile
+import threading
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -276,3 +277,67 @@ def test_times_read_back_utc(tmp_path):
         (first,) = aggregates.daily(conn, "messina", "2026-10-25")
     engine.dispose()
     assert first.minute == datetime(2026, 10, 25, tzinfo=UTC)
+
+
+def test_two_writers_of_the_same_minutes_at_once_count_each_minute_once(tmp_path, new_store_url):  # noqa: F811
+    url = new_store_url(tmp_path)
+    rows = [("messina", ANCHORS[0] + pd.Timedelta(minutes=k), DECIS[k % len(DECIS)], 2) for k in range(90)]
+    with Store.open(data_dir=tmp_path, database_url=url, area_timezones=TIMEZONES) as store:
+        frames = [store._prepare_minutes(_frame([row])) for row in rows]
+        errors: list[BaseException] = []
+
+        def writer(part: list[pd.DataFrame]) -> None:
+            try:
+                for f in part:
+                    store.sql.write({"minutes": f})
+            except BaseException as exc:  # reported below
+                errors.append(exc)
+
+        threads = [threading.Thread(target=writer, args=(frames,)) for _ in range(2)]
+        threads += [threading.Thread(target=writer, args=(frames[::-1],))]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=120)
+        assert not errors and not any(t.is_alive() for t in threads)
+    assert check_summary(url) == 1  # 00:00-01:30 UTC: Rome's 02:00-03:00 CEST, then 02:00-02:30 CET
+    engine = sa.create_engine(url)
+    with engine.connect() as conn:
+        (cell,) = aggregates.hourly(conn, "messina")
+    engine.dispose()
+    assert cell.minutes == 90
+
+
+@pytest.mark.postgres
+def test_a_second_writer_of_the_same_new_minute_waits_for_the_first(tmp_path, postgres_url):  # noqa: F811
+    """The race READ COMMITTED allows: B writes a minute while A, which found it new, has not committed."""
+    from tests.pgserver import create_database
+
+    url = create_database(postgres_url)
+    row = ("messina", ANCHORS[0], 1.0, 2)
+    with Store.open(data_dir=tmp_path, database_url=url, area_timezones=TIMEZONES) as store:
+        a_frame = store._prepare_minutes(_frame([row]))
+        b_frame = store._prepare_minutes(_frame([(*row[:2], 3.0, 5)]))
+        sql, columns = store.sql._upserts["minutes"]
+        done = threading.Event()
+
+        def second() -> None:
+            store.sql.write({"minutes": b_frame})
+            done.set()
+
+        with store.sql._writer() as conn, conn.begin():  # writer A, step by step as SqlStore.write does
+            hours = summary.plan(conn, a_frame)
+            b = threading.Thread(target=second)
+            b.start()
+            waited = not done.wait(1.0)  # B must wait for A's lock on the area
+            for rows in store.sql._row_batches(schema.minutes, a_frame, columns):
+                conn.exec_driver_sql(sql, rows)
+            summary.apply(conn, hours)
+        b.join(timeout=60)
+        assert waited and done.is_set()
+    assert check_summary(url) == 1
+    engine = sa.create_engine(url)
+    with engine.connect() as conn:
+        (cell,) = aggregates.hourly(conn, "messina", scale="linear")
+    engine.dispose()
+    assert cell.minutes == 1 and cell.mean_deci == 3.0  # B's value, written last
