@@ -187,7 +187,8 @@ hour_stats = Table(
     Column("first_deci", Float, nullable=False),
     Column("first_n_ships", Integer, nullable=False),
     Column("first_n_moving", Integer, nullable=False),
-    Index("ix_hour_stats_area_month", "area", "local_month", "local_hour"),
+    # no index on local_month: the aggregates read an area's rows in key order (by date, a month's
+    # rows together), faster than an index that sends each row to a look-up of the table
     sqlite_with_rowid=False,
 )
 
