@@ -42,6 +42,7 @@ import hashlib
 import itertools
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
@@ -66,15 +67,41 @@ _MINUTE_SOURCE = ("area", "minute", "local_month", "local_date", "local_hour", "
 """The columns of ``minutes`` the summary is computed from."""
 
 
-def _latest_sorted(frame: pd.DataFrame) -> pd.DataFrame:
-    """The rows of ``frame`` sorted by (area, minute), of each repeated (area, minute) the last one."""
-    area_codes, _ = pd.factorize(frame["area"].to_numpy(dtype=object), sort=True)
-    ns = pd.DatetimeIndex(frame["minute"]).as_unit("ns").asi8
-    order = np.lexsort((np.arange(len(frame)), ns, area_codes))
+Columns = dict[str, npt.NDArray[Any]]
+"""Named columns of equal length (``minute``: int64 epoch nanoseconds, UTC)."""
+
+
+def _columns(frame: pd.DataFrame) -> Columns:
+    """The ``_MINUTE_SOURCE`` columns of a frame of minutes as plain arrays."""
+    return {
+        "area": frame["area"].to_numpy(dtype=object),
+        "minute": pd.DatetimeIndex(frame["minute"]).tz_convert("UTC").as_unit("ns").asi8,
+        "local_month": frame["local_month"].to_numpy(dtype=object),
+        "local_date": frame["local_date"].to_numpy(dtype=object),
+        "local_hour": frame["local_hour"].to_numpy(dtype=np.int64),
+        "ln_deci": frame["ln_deci"].to_numpy(dtype=np.float64),
+        "deci": frame["deci"].to_numpy(dtype=np.float64),
+        "n_ships": frame["n_ships"].to_numpy(dtype=np.int64),
+        "n_moving": frame["n_moving"].to_numpy(dtype=np.int64),
+    }
+
+
+def _take(cols: Columns, rows: npt.NDArray[Any]) -> Columns:
+    return {name: values[rows] for name, values in cols.items()}
+
+
+def _latest_sorted(cols: Columns) -> Columns:
+    """The rows sorted by (area, minute), of each repeated (area, minute) the last one."""
+    area, ns = cols["area"], cols["minute"]
+    n = len(ns)
+    if n <= 1:
+        return cols
+    area_codes = np.unique(area, return_inverse=True)[1] if len(set(area.tolist())) > 1 else np.zeros(n, np.int64)
+    order = np.lexsort((np.arange(n), ns, area_codes))
     a, t = area_codes[order], ns[order]
-    last = np.ones(len(order), dtype=bool)
+    last = np.ones(n, dtype=bool)
     last[:-1] = (a[1:] != a[:-1]) | (t[1:] != t[:-1])
-    return frame.iloc[order[last]]
+    return _take(cols, order[last])
 
 
 def hour_rows(frame: pd.DataFrame) -> pd.DataFrame:
@@ -99,27 +126,21 @@ def hour_rows(frame: pd.DataFrame) -> pd.DataFrame:
     (the repeated hour's two passes follow each other), so each hour is a
     segment and every column one ``ufunc.reduceat`` over the segments' starts.
     """
-    rows = pd.DataFrame(_hour_arrays(_latest_sorted(frame.loc[:, list(_MINUTE_SOURCE)])))
-    rows["first_minute"] = pd.to_datetime(rows["first_minute"], utc=True)
+    rows = pd.DataFrame(_hour_arrays(_latest_sorted(_columns(frame))))
+    rows["first_minute"] = pd.to_datetime(rows["first_minute"].astype(np.int64), utc=True)
     return rows
 
 
-def _hour_arrays(f: pd.DataFrame) -> dict[str, npt.NDArray[Any]]:
+def _hour_arrays(f: Columns) -> Columns:
     """:func:`hour_rows` of minutes already sorted by (area, minute) with unique keys, as arrays."""
-    n = len(f)
-    area = f["area"].to_numpy(dtype=object)
-    date = f["local_date"].to_numpy(dtype=object)
-    hour = f["local_hour"].to_numpy(dtype=np.int64)
-    new = np.ones(n, dtype=bool)
-    if n:
-        new[1:] = (area[1:] != area[:-1]) | (date[1:] != date[:-1]) | (hour[1:] != hour[:-1])
-    starts = np.flatnonzero(new)
-    ln = f["ln_deci"].to_numpy(dtype=np.float64)
-    deci = f["deci"].to_numpy(dtype=np.float64)
-    ships = f["n_ships"].to_numpy(dtype=np.int64)
-    moving = f["n_moving"].to_numpy(dtype=np.int64)
+    area, date, hour = f["area"], f["local_date"], f["local_hour"]
+    n = len(area)
     if not n:
         return {c.name: np.zeros(0, dtype=object) for c in hour_stats.columns}
+    new = np.ones(n, dtype=bool)
+    new[1:] = (area[1:] != area[:-1]) | (date[1:] != date[:-1]) | (hour[1:] != hour[:-1])
+    starts = np.flatnonzero(new)
+    ln, deci, ships, moving = f["ln_deci"], f["deci"], f["n_ships"], f["n_moving"]
 
     def seg(ufunc: np.ufunc, values: npt.NDArray[Any]) -> npt.NDArray[Any]:
         return ufunc.reduceat(values, starts)
@@ -128,7 +149,7 @@ def _hour_arrays(f: pd.DataFrame) -> dict[str, npt.NDArray[Any]]:
         "area": area[starts],
         "local_date": date[starts],
         "local_hour": hour[starts],
-        "local_month": f["local_month"].to_numpy(dtype=object)[starts],
+        "local_month": f["local_month"][starts],
         "minutes": np.diff(np.append(starts, n)),
         "sum_ln_deci": seg(np.add, ln),
         "min_ln_deci": seg(np.minimum, ln),
@@ -138,7 +159,7 @@ def _hour_arrays(f: pd.DataFrame) -> dict[str, npt.NDArray[Any]]:
         "max_deci": seg(np.maximum, deci),
         "sum_n_ships": seg(np.add, ships),
         "sum_n_moving": seg(np.add, moving),
-        "first_minute": pd.DatetimeIndex(f["minute"]).tz_convert("UTC").tz_localize(None).to_numpy()[starts],
+        "first_minute": f["minute"][starts],
         "first_ln_deci": ln[starts],
         "first_deci": deci[starts],
         "first_n_ships": ships[starts],
@@ -146,14 +167,17 @@ def _hour_arrays(f: pd.DataFrame) -> dict[str, npt.NDArray[Any]]:
     }
 
 
-def _records(rows: dict[str, npt.NDArray[Any]]) -> list[dict[str, Any]]:
+def _utc(ns: int) -> datetime:
+    return (_EPOCH + timedelta(microseconds=ns // 1000)).replace(tzinfo=UTC)
+
+
+_EPOCH = datetime(1970, 1, 1)
+
+
+def _records(rows: Columns) -> list[dict[str, Any]]:
     """:func:`_hour_arrays` as Core parameters (Python ints, floats, strs and UTC datetimes)."""
-    cols: dict[str, list[Any]] = {}
-    for name, values in rows.items():
-        if values.dtype.kind == "M":
-            cols[name] = list(pd.DatetimeIndex(values, tz="UTC").to_pydatetime())
-        else:
-            cols[name] = values.tolist()  # numpy scalars to int, float, str
+    cols = {name: values.tolist() for name, values in rows.items()}  # numpy scalars to int, float, str
+    cols["first_minute"] = [_utc(t) for t in cols["first_minute"]]
     names = list(cols)
     return [dict(zip(names, values, strict=True)) for values in zip(*(cols[n] for n in names), strict=True)]
 
@@ -215,10 +239,10 @@ def _replace_statement(conn: Connection) -> Any:
 class Plan:
     """What one write does to ``hour_stats`` (see the module docstring)."""
 
-    add: dict[str, npt.NDArray[Any]]
+    add: Columns
     """``hour_stats`` rows (as columns) of the hours none of whose written minutes was stored before."""
-    again: pd.DataFrame
-    """``(area, minute, local_date, local_hour)`` of the written minutes of the other hours."""
+    again: Columns
+    """The written minutes (``_MINUTE_SOURCE`` columns) of the other hours."""
 
 
 def plan(conn: Connection, frame: pd.DataFrame) -> Plan:
@@ -228,32 +252,26 @@ def plan(conn: Connection, frame: pd.DataFrame) -> Plan:
     looks up which of the written minutes are already stored (a key range
     read per area, of the written span).
     """
-    f = _latest_sorted(frame.loc[:, list(_MINUTE_SOURCE)].assign(
-        minute=frame["minute"].astype("datetime64[ns, UTC]")))
-    area = f["area"].to_numpy(dtype=object)
+    f = _latest_sorted(_columns(frame))
+    area, ns = f["area"], f["minute"]
+    n = len(ns)
     if conn.dialect.name == "postgresql":
         _lock_areas(conn, sorted(set(area.tolist())))
-    ns = pd.DatetimeIndex(f["minute"]).as_unit("ns").asi8
-    stored = np.zeros(len(f), dtype=bool)
+    stored = np.zeros(n, dtype=bool)
     c = minutes.c
-    bounds = np.flatnonzero(np.append(True, area[1:] != area[:-1])).tolist() + [len(f)]
+    bounds = np.flatnonzero(np.append(True, area[1:] != area[:-1])).tolist() + [n]
     for lo, hi in itertools.pairwise(bounds):  # f is sorted by area, then minute
         found = conn.execute(
-            select(c.minute).where(
-                c.area == area[lo],
-                c.minute >= pd.Timestamp(ns[lo], tz="UTC").to_pydatetime(),
-                c.minute <= pd.Timestamp(ns[hi - 1], tz="UTC").to_pydatetime(),
-            )
+            select(c.minute).where(c.area == area[lo], c.minute >= _utc(int(ns[lo])), c.minute <= _utc(int(ns[hi - 1])))
         ).scalars().all()
         if found:
             have = pd.DatetimeIndex(found).tz_convert("UTC").as_unit("ns").asi8
             stored[lo:hi] = np.isin(ns[lo:hi], have)
-    again_columns = ["area", "minute", "local_date", "local_hour"]
     if not stored.any():
-        return Plan(add=_hour_arrays(f), again=f.iloc[:0][again_columns])
-    key = pd.MultiIndex.from_frame(f[list(HOUR_KEY)])
-    dirty = key.isin(key[stored])
-    return Plan(add=_hour_arrays(f[~dirty]), again=f.loc[dirty, again_columns])
+        return Plan(add=_hour_arrays(f), again=_take(f, np.zeros(0, dtype=np.int64)))
+    key = pd.MultiIndex.from_arrays([f[k] for k in HOUR_KEY])
+    dirty = np.asarray(key.isin(key[stored]))
+    return Plan(add=_hour_arrays(_take(f, np.flatnonzero(~dirty))), again=_take(f, np.flatnonzero(dirty)))
 
 
 _PG_LOCK_SPACE = 0x0DEC2
@@ -276,7 +294,7 @@ def apply(conn: Connection, step: Plan) -> None:
     """Add and recompute the hours of a :func:`plan`, *after* the minutes' upsert (same transaction)."""
     if len(step.add["area"]):
         conn.execute(_statement(conn, "add"), _records(step.add))
-    if not step.again.empty:
+    if len(step.again["area"]):
         recompute(conn, step.again)
 
 
@@ -292,23 +310,23 @@ def _ranges(times: Sequence[int], pad_ns: int) -> list[tuple[int, int]]:
     return out
 
 
-def _read_source(conn: Connection, *conditions: Any) -> pd.DataFrame:
+def _read_source(conn: Connection, *conditions: Any) -> Columns:
     c = minutes.c
     rows = conn.execute(select(*(c[n] for n in _MINUTE_SOURCE)).where(*conditions)).all()
     frame = pd.DataFrame(rows, columns=list(_MINUTE_SOURCE))
-    frame["minute"] = pd.to_datetime(frame["minute"], utc=True).astype("datetime64[ns, UTC]")
-    return frame
+    frame["minute"] = pd.to_datetime(frame["minute"], utc=True)
+    return _columns(frame)
 
 
-def recompute(conn: Connection, written: pd.DataFrame) -> int:
+def recompute(conn: Connection, written: Columns) -> int:
     """Recompute from ``minutes`` the hours holding the given minutes and replace their rows.
 
     Parameters
     ----------
     conn : sqlalchemy.Connection
-    written : DataFrame
-        ``area``, ``minute`` (UTC), ``local_date``, ``local_hour`` of minutes
-        that are stored.
+    written : dict of arrays
+        ``area``, ``minute`` (int64 epoch ns, UTC), ``local_date``,
+        ``local_hour`` of minutes that are stored.
 
     Returns
     -------
@@ -318,19 +336,20 @@ def recompute(conn: Connection, written: pd.DataFrame) -> int:
     c = minutes.c
     pad = int(SPAN.value)
     replaced = 0
-    for area, part in written.groupby("area", sort=False):
-        wanted = set(zip(part["local_date"], part["local_hour"].astype(int), strict=True))
-        times = np.unique(pd.DatetimeIndex(part["minute"]).as_unit("ns").asi8).tolist()
-        frames = []
-        for lo, hi in _ranges(times, pad):
-            frames.append(_read_source(
-                conn, c.area == area,
-                c.minute >= pd.Timestamp(lo, tz="UTC").to_pydatetime(),
-                c.minute <= pd.Timestamp(hi, tz="UTC").to_pydatetime(),
-            ))
-        source = pd.concat(frames, ignore_index=True)
-        keep = [(d, int(h)) in wanted for d, h in zip(source["local_date"], source["local_hour"], strict=True)]
-        rows = _hour_arrays(_latest_sorted(source[keep]))
+    for area in sorted(set(written["area"].tolist())):
+        mine = written["area"] == area
+        wanted = set(zip(written["local_date"][mine].tolist(), written["local_hour"][mine].tolist(), strict=True))
+        times = np.unique(written["minute"][mine]).tolist()
+        parts = [
+            _read_source(conn, c.area == area, c.minute >= _utc(lo), c.minute <= _utc(hi))
+            for lo, hi in _ranges(times, pad)
+        ]
+        source = {name: np.concatenate([p[name] for p in parts]) for name in _MINUTE_SOURCE}
+        keep = np.fromiter(
+            ((d, h) in wanted for d, h in zip(source["local_date"].tolist(), source["local_hour"].tolist(), strict=True)),
+            dtype=bool, count=len(source["area"]),
+        )
+        rows = _hour_arrays(_latest_sorted(_take(source, np.flatnonzero(keep))))
         if len(rows["area"]):
             conn.execute(_statement(conn, "replace"), _records(rows))
         replaced += len(rows["area"])
