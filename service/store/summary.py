@@ -28,9 +28,9 @@ both on the write transaction's connection):
   one area take turns, so a minute two of them write is found by the second);
 * an hour with a minute stored again (a replay, a backfill run twice) is
   *recomputed* from its stored minutes after the upsert, because a replaced
-  value cannot be taken out of a min or a max: the minutes within two hours
-  of the written ones are read (every minute of a local hour is), grouped, and
-  the rows replaced.
+  value cannot be taken out of a min or a max: the minutes within three hours
+  of the written ones are read (every minute of a local hour is, :data:`SPAN`),
+  grouped, and the rows replaced.
 
 A store of an older version is filled from its minutes when it is migrated
 (:func:`rebuild`, one local month of one area at a time).
@@ -58,8 +58,10 @@ __all__ = ["HOUR_KEY", "Plan", "apply", "hour_rows", "plan", "rebuild", "recompu
 HOUR_KEY = ("area", "local_date", "local_hour")
 """The key of ``hour_stats``."""
 
-SPAN = pd.Timedelta(hours=2)
-"""Every minute of a local hour lies within this of every other (a repeated hour spans two UTC hours)."""
+SPAN = pd.Timedelta(hours=3)
+"""Every minute of a local hour lies within this of every other: an hour lasts one hour, and when clocks
+go back it happens again at most two hours later (the largest shift in the time zone database,
+Antarctica/Troll's; an hour repeated by the usual one-hour shift spans two UTC hours)."""
 
 _VALUE_COLUMNS = [c.name for c in hour_stats.columns if c.name not in HOUR_KEY]
 _MINUTE_SOURCE = ("area", "minute", "local_month", "local_date", "local_hour", "ln_deci", "deci", "n_ships",
@@ -96,7 +98,7 @@ def _latest_sorted(cols: Columns) -> Columns:
     n = len(ns)
     if n <= 1:
         return cols
-    area_codes = np.unique(area, return_inverse=True)[1] if len(set(area.tolist())) > 1 else np.zeros(n, np.int64)
+    area_codes = _codes(area)
     order = np.lexsort((np.arange(n), ns, area_codes))
     a, t = area_codes[order], ns[order]
     last = np.ones(n, dtype=bool)
@@ -118,25 +120,36 @@ def hour_rows(frame: pd.DataFrame) -> pd.DataFrame:
     -------
     DataFrame
         The columns of ``hour_stats`` (``first_minute`` in UTC), ordered by
-        area and first minute; sums over the hour's minutes in time order.
+        its key; sums over each hour's minutes in time order.
 
     Notes
     -----
-    Sorted by (area, minute), the minutes of one local hour are contiguous
-    (the repeated hour's two passes follow each other), so each hour is a
-    segment and every column one ``ufunc.reduceat`` over the segments' starts.
+    Sorted by (area, local date, local hour, minute), each hour's minutes are
+    one segment, in time order (the passes of a repeated hour need not follow
+    each other: after a two-hour shift back, hours 1, 2, 1, 2 come in turn),
+    and every column is one ``ufunc.reduceat`` over the segments' starts.
     """
     rows = pd.DataFrame(_hour_arrays(_latest_sorted(_columns(frame))))
     rows["first_minute"] = pd.to_datetime(rows["first_minute"].astype(np.int64), utc=True)
     return rows
 
 
+def _codes(values: npt.NDArray[Any]) -> npt.NDArray[np.int64]:
+    """Integer codes of ``values`` in their sort order (one code when they are all equal)."""
+    if len(set(values.tolist())) <= 1:
+        return np.zeros(len(values), dtype=np.int64)
+    codes: npt.NDArray[np.int64] = np.unique(values, return_inverse=True)[1].astype(np.int64)
+    return codes
+
+
 def _hour_arrays(f: Columns) -> Columns:
-    """:func:`hour_rows` of minutes already sorted by (area, minute) with unique keys, as arrays."""
-    area, date, hour = f["area"], f["local_date"], f["local_hour"]
-    n = len(area)
+    """:func:`hour_rows` of minutes with unique (area, minute) keys, as arrays."""
+    n = len(f["area"])
     if not n:
         return {c.name: np.zeros(0, dtype=object) for c in hour_stats.columns}
+    if n > 1:
+        f = _take(f, np.lexsort((f["minute"], f["local_hour"], _codes(f["local_date"]), _codes(f["area"]))))
+    area, date, hour = f["area"], f["local_date"], f["local_hour"]
     new = np.ones(n, dtype=bool)
     new[1:] = (area[1:] != area[:-1]) | (date[1:] != date[:-1]) | (hour[1:] != hour[:-1])
     starts = np.flatnonzero(new)

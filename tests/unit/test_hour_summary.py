@@ -28,7 +28,12 @@ from service.store import Store, schema, summary
 from service.store.schema import SCHEMA_VERSION
 from tests.pgserver import new_store_url, postgres_url  # noqa: F401 - fixtures
 
-TIMEZONES = {"messina": "Europe/Rome", "socal": "America/Los_Angeles", "plain": "UTC"}
+TIMEZONES = {
+    "messina": "Europe/Rome",
+    "socal": "America/Los_Angeles",
+    "plain": "UTC",
+    "troll": "Antarctica/Troll",  # back from +02 to +00 at 01:00 UTC on 2026-10-25: local 01:00-03:00 twice
+}
 ANCHORS = [
     pd.Timestamp("2026-10-25T00:00Z"),  # Rome falls back at 01:00 UTC: local 02:00-03:00 twice
     pd.Timestamp("2026-03-29T00:00Z"),  # Rome springs forward at 01:00 UTC: local 02:00-03:00 skipped
@@ -250,6 +255,20 @@ def test_a_failed_write_leaves_the_summary_as_it_was(tmp_path):
         (month,) = aggregates.monthly(conn, "plain", scale="linear")
     engine.dispose()
     assert month.minutes == 10 and _close(month.mean_deci, 2.0)
+
+
+def test_a_two_hour_clock_change_recomputes_both_passes_of_an_hour(tmp_path):
+    url = f"sqlite:///{tmp_path / 'deci.sqlite'}"
+    start = ANCHORS[0] - pd.Timedelta(hours=1)  # Troll: 01:00 (+02) at 23:00 UTC; 01:00 (+00) again at 01:00 UTC
+    rows = [("troll", start + pd.Timedelta(minutes=k), 1.0 + k % 5, 2) for k in range(180)]
+    _store_writes(url, tmp_path, start, [[("troll", k, 1.0 + k % 5, 2) for k in range(180)],
+                                         [("troll", 0, 40.0, 9)]])  # the first pass's first minute again
+    assert check_summary(url) == 2  # local hours 1 and 2, each of two passes
+    engine = sa.create_engine(url)
+    with engine.connect() as conn:
+        cells = {h.hour: h.minutes for h in aggregates.hourly(conn, "troll")}
+    engine.dispose()
+    assert cells == {1: 120, 2: 60} and len(rows) == 180
 
 
 def test_rebuild_matches_what_the_writes_kept(tmp_path):
