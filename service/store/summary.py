@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pandas as pd
-from sqlalchemy import Connection, case, select, text
+from sqlalchemy import Connection, String, case, select, text, type_coerce
 from sqlalchemy.dialects import postgresql, sqlite
 
 from service.store.schema import hour_stats, minutes
@@ -275,11 +275,11 @@ def plan(conn: Connection, frame: pd.DataFrame) -> Plan:
     bounds = np.flatnonzero(np.append(True, area[1:] != area[:-1])).tolist() + [n]
     for lo, hi in itertools.pairwise(bounds):  # f is sorted by area, then minute
         found = conn.execute(
-            select(c.minute).where(c.area == area[lo], c.minute >= _utc(int(ns[lo])), c.minute <= _utc(int(ns[hi - 1])))
+            select(_raw_minute()).where(c.area == area[lo], c.minute >= _utc(int(ns[lo])),
+                                        c.minute <= _utc(int(ns[hi - 1])))
         ).scalars().all()
         if found:
-            have = pd.DatetimeIndex(found).tz_convert("UTC").as_unit("ns").asi8
-            stored[lo:hi] = np.isin(ns[lo:hi], have)
+            stored[lo:hi] = np.isin(ns[lo:hi], _epoch_ns(found))
     if not stored.any():
         return Plan(add=_hour_arrays(f), again=_take(f, np.zeros(0, dtype=np.int64)))
     key = pd.MultiIndex.from_arrays([f[k] for k in HOUR_KEY])
@@ -323,12 +323,31 @@ def _ranges(times: Sequence[int], pad_ns: int) -> list[tuple[int, int]]:
     return out
 
 
+def _raw_minute() -> Any:
+    """``minutes.minute`` as the driver gives it (SQLite's text, PostgreSQL's datetime), parsed in bulk."""
+    return type_coerce(minutes.c.minute, String()).label("minute")
+
+
+def _epoch_ns(values: Sequence[Any]) -> npt.NDArray[np.int64]:
+    """Driver values of ``minutes.minute`` as int64 epoch nanoseconds (UTC)."""
+    if not len(values):
+        return np.zeros(0, dtype=np.int64)
+    ns: npt.NDArray[np.int64] = pd.DatetimeIndex(
+        pd.to_datetime(list(values), utc=True, format="ISO8601")).as_unit("ns").asi8
+    return ns
+
+
 def _read_source(conn: Connection, *conditions: Any) -> Columns:
     c = minutes.c
-    rows = conn.execute(select(*(c[n] for n in _MINUTE_SOURCE)).where(*conditions)).all()
-    frame = pd.DataFrame(rows, columns=list(_MINUTE_SOURCE))
-    frame["minute"] = pd.to_datetime(frame["minute"], utc=True)
-    return _columns(frame)
+    picked = [_raw_minute() if n == "minute" else c[n] for n in _MINUTE_SOURCE]
+    rows = conn.execute(select(*picked).where(*conditions)).all()
+    cols = list(zip(*rows, strict=True)) if rows else [() for _ in _MINUTE_SOURCE]
+    kinds = {"area": object, "local_month": object, "local_date": object, "local_hour": np.int64,
+             "ln_deci": np.float64, "deci": np.float64, "n_ships": np.int64, "n_moving": np.int64}
+    out: Columns = {}
+    for name, values in zip(_MINUTE_SOURCE, cols, strict=True):
+        out[name] = _epoch_ns(values) if name == "minute" else np.asarray(values, dtype=kinds[name])
+    return out
 
 
 def recompute(conn: Connection, written: Columns) -> int:
