@@ -135,10 +135,8 @@ def hour_rows(frame: pd.DataFrame) -> pd.DataFrame:
 
 
 def _codes(values: npt.NDArray[Any]) -> npt.NDArray[np.int64]:
-    """Integer codes of ``values`` in their sort order (one code when they are all equal)."""
-    if len(set(values.tolist())) <= 1:
-        return np.zeros(len(values), dtype=np.int64)
-    codes: npt.NDArray[np.int64] = np.unique(values, return_inverse=True)[1].astype(np.int64)
+    """Integer codes of ``values`` in their sort order."""
+    codes: npt.NDArray[np.int64] = pd.factorize(values, sort=True)[0].astype(np.int64)
     return codes
 
 
