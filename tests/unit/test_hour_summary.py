@@ -202,7 +202,7 @@ def test_a_version_4_store_is_migrated_with_its_summary_filled_from_its_minutes(
     url = new_store_url(tmp_path)
     anchor = ANCHORS[0]
     rows = [(area, anchor + pd.Timedelta(minutes=k), DECIS[k % len(DECIS)], 1 + k % 11)
-            for area in ("messina", "socal") for k in range(-300, 2000, 3)]
+            for area in ("messina", "socal") for k in range(-300, 3300, 3)]  # 2,400 rows: COPY on PostgreSQL
     with Store.open(data_dir=tmp_path, database_url=url, area_timezones=TIMEZONES) as store:
         store.write(_frame(rows))
     before = check_summary(url)
@@ -217,11 +217,14 @@ def test_a_version_4_store_is_migrated_with_its_summary_filled_from_its_minutes(
         assert check_summary(url) == before > 40
         store.write(_frame(rows[:50]))  # and the migrated summary is kept by later writes
         assert check_summary(url) == before
+        store.write(_frame([(a, m, d + 1.0, n) for a, m, d, n in rows]))  # all again, other values (COPY)
+        assert check_summary(url) == before
     engine = sa.create_engine(url)
     with engine.connect() as conn:
         for scale, rows_want in want.items():
-            _same([m.as_dict() for m in aggregates.monthly(conn, "messina", scale=scale)], rows_want,
-                  ("month", "minutes"))
+            got = [m.as_dict() for m in aggregates.monthly(conn, "messina", scale=scale)]
+            assert [g["minutes"] for g in got] == [w["minutes"] for w in rows_want]
+            assert all(g["mean_deci"] > w["mean_deci"] for g, w in zip(got, rows_want, strict=True))
     engine.dispose()
 
 
