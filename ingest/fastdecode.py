@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FULL_BITS", "FastFields", "armour_table", "slice_batch"]
+__all__ = ["FULL_BITS", "FastFields", "armour_table", "slice_batch", "slice_flat"]
 
 FULL_BITS = {1: 168, 2: 168, 3: 168, 18: 168, 19: 312, 27: 96, 5: 424}
 """Bits of the full layout of each type sliced here (type 24: 160 for part A, 168 for part B)."""
@@ -119,10 +119,31 @@ def slice_batch(payloads: list[str], fills: list[int]) -> FastFields:
     n = len(payloads)
     lengths = np.fromiter((len(p) for p in payloads), dtype=np.int64, count=n)
     flat = np.frombuffer("".join(payloads).encode("ascii"), dtype=np.uint8)
+    return slice_flat(flat, lengths, np.asarray(fills, dtype=np.int64))
+
+
+def slice_flat(flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray) -> FastFields:
+    """:func:`slice_batch` of payloads given as one buffer: their bytes end to end and their lengths.
+
+    Parameters
+    ----------
+    flat : numpy.ndarray
+        uint8, the ASCII bytes of every payload, one after the other.
+    lengths : numpy.ndarray
+        int64, characters of each payload (at least one).
+    fills : numpy.ndarray
+        int64, fill bits of each payload (0-5).
+
+    Returns
+    -------
+    FastFields
+        One entry per payload; ``fast`` is False for the payloads left to pyais.
+    """
+    n = lengths.size
     starts = np.zeros(n, dtype=np.int64)
     if n > 1:
         np.cumsum(lengths[:-1], out=starts[1:])
-    bits = 6 * lengths - np.asarray(fills, dtype=np.int64)
+    bits = 6 * lengths - fills
     values = _ARMOUR[flat]
     msg_type = values[starts] if n else np.zeros(0, dtype=np.int64)
     msg_type = np.where(bits >= 6, msg_type, -1)

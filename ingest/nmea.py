@@ -110,7 +110,7 @@ from ingest import files
 from ingest.counts import MinuteCounts
 from ingest.errors import InputError
 from ingest.fastdecode import names as six_bit_names
-from ingest.fastdecode import slice_batch
+from ingest.fastdecode import slice_batch, slice_flat
 from ingest.records import (
     COG_NOT_AVAILABLE,
     HEADING_NOT_AVAILABLE,
@@ -395,6 +395,118 @@ class _Pending:
         self.seen_ms = seen_ms
 
 
+class _Chunk:
+    """Simple lines of one :meth:`NmeaDecoder.feed_lines` batch waiting for the fast decoder, as columns.
+
+    The payload of message ``k`` is ``buf[pay_start[k] : pay_start[k] + pay_len[k]]`` of the batch's
+    bytes; its time (also its reject minute) is ``time_ms[k]``, its raw line ``lines[line_idx[k]]``.
+    """
+
+    __slots__ = ("buf", "fill", "line_idx", "lines", "pay_len", "pay_start", "text", "time_ms")
+
+    def __init__(
+        self, text: str, buf: np.ndarray, lines: list[str], pay_start: np.ndarray, pay_len: np.ndarray,
+        fill: np.ndarray, time_ms: np.ndarray, line_idx: np.ndarray,
+    ) -> None:  # fmt: skip
+        self.text = text
+        self.buf = buf
+        self.lines = lines
+        self.pay_start = pay_start
+        self.pay_len = pay_len
+        self.fill = fill
+        self.time_ms = time_ms
+        self.line_idx = line_idx
+
+    def __len__(self) -> int:
+        return int(self.pay_len.size)
+
+    def part(self, a: int, b: int) -> _Chunk:
+        """Messages ``a`` to ``b`` (excluded)."""
+        return _Chunk(self.text, self.buf, self.lines, self.pay_start[a:b], self.pay_len[a:b],
+                      self.fill[a:b], self.time_ms[a:b], self.line_idx[a:b])  # fmt: skip
+
+
+class _QueuedBatch:
+    """The fast path's queue (single messages and chunks, in order) as the columns :meth:`NmeaDecoder._flush` reads."""
+
+    def __init__(self, items: list[tuple[str, int, int | None, int | None, str] | _Chunk]) -> None:
+        # consecutive single messages make one segment (a list of tuples), each chunk another
+        segments: list[list[tuple[str, int, int | None, int | None, str]] | _Chunk] = []
+        for item in items:
+            if isinstance(item, _Chunk):
+                segments.append(item)
+            elif segments and isinstance(segments[-1], list):
+                segments[-1].append(item)
+            else:
+                segments.append([item])
+        self._segments = segments
+        sizes = np.array([len(seg) for seg in segments], dtype=np.int64)
+        self._offsets = np.concatenate(([0], np.cumsum(sizes)))
+        lengths, fills, times, timed, whens, has_when = [], [], [], [], [], []
+        for seg in segments:
+            if isinstance(seg, _Chunk):
+                lengths.append(seg.pay_len)
+                fills.append(seg.fill)
+                times.append(seg.time_ms)
+                timed.append(np.ones(len(seg), dtype=bool))
+                whens.append(seg.time_ms)
+                has_when.append(timed[-1])
+            else:
+                m = len(seg)
+                lengths.append(np.fromiter((len(t[0]) for t in seg), dtype=np.int64, count=m))
+                fills.append(np.fromiter((t[1] for t in seg), dtype=np.int64, count=m))
+                times.append(np.fromiter((-1 if t[2] is None else t[2] for t in seg), dtype=np.int64, count=m))
+                timed.append(np.fromiter((t[2] is not None for t in seg), dtype=bool, count=m))
+                whens.append(np.fromiter((-1 if t[3] is None else t[3] for t in seg), dtype=np.int64, count=m))
+                has_when.append(np.fromiter((t[3] is not None for t in seg), dtype=bool, count=m))
+        self.lengths = np.concatenate(lengths).astype(np.int64, copy=False)
+        self.fills = np.concatenate(fills).astype(np.int64, copy=False)
+        self.time_ms = np.concatenate(times).astype(np.int64, copy=False)
+        self.timed = np.concatenate(timed)
+        self._whens = np.concatenate(whens).astype(np.int64, copy=False)
+        self._has_when = np.concatenate(has_when)
+
+    def flat(self) -> np.ndarray:
+        """The bytes of every payload, end to end (uint8)."""
+        parts = []
+        for seg in self._segments:
+            if isinstance(seg, _Chunk):
+                out_start = np.cumsum(seg.pay_len) - seg.pay_len
+                total = int(seg.pay_len.sum())
+                index = np.arange(total, dtype=np.int64) + np.repeat(seg.pay_start - out_start, seg.pay_len)
+                parts.append(seg.buf[index])
+            else:
+                parts.append(np.frombuffer("".join(t[0] for t in seg).encode("ascii"), dtype=np.uint8))
+        return np.concatenate(parts)
+
+    def _locate(self, i: int) -> tuple[list[tuple[str, int, int | None, int | None, str]] | _Chunk, int]:
+        k = int(np.searchsorted(self._offsets, i, side="right")) - 1
+        return self._segments[k], i - int(self._offsets[k])
+
+    def payload(self, i: int) -> str:
+        """Payload of message ``i``."""
+        seg, j = self._locate(i)
+        if isinstance(seg, _Chunk):
+            a = int(seg.pay_start[j])
+            return seg.text[a : a + int(seg.pay_len[j])]
+        return seg[j][0]
+
+    def raw(self, i: int) -> str:
+        """Raw line(s) of message ``i``."""
+        seg, j = self._locate(i)
+        if isinstance(seg, _Chunk):
+            return seg.lines[int(seg.line_idx[j])]
+        return seg[j][4]
+
+    def times(self, i: int) -> int | None:
+        """Time of message ``i`` (None when it has none)."""
+        return int(self.time_ms[i]) if self.timed[i] else None
+
+    def whens(self, i: int) -> int | None:
+        """Reject minute's time of message ``i`` (None: in no minute)."""
+        return int(self._whens[i]) if self._has_when[i] else None
+
+
 class NmeaDecoder:
     """Streaming decoder of NMEA AIS lines into position and static records.
 
@@ -452,8 +564,10 @@ class NmeaDecoder:
         self.trailing_epoch = trailing_epoch
         self.decoder = decoder
         self._fast = decoder == "fast"
-        # the fast path's batch of complete messages, in order: (payload, fill, time, reject minute, raw)
-        self._queue: list[tuple[str, int, int | None, int | None, str]] = []
+        # the fast path's batch of complete messages, in order: single messages as (payload, fill, time,
+        # reject minute, raw), and the simple lines of a feed_lines batch as one _Chunk each
+        self._queue: list[tuple[str, int, int | None, int | None, str] | _Chunk] = []
+        self._queued = 0  # messages in the queue
 
         self._cx: bytes | None = None  # feed_lines: prefix XOR of the batch's bytes, and the line's offset
         self._cx_off = 0
@@ -650,9 +764,9 @@ class NmeaDecoder:
             row.duplicates += 1
             return True
         self._seen[payload] = time_ms
-        queue = self._queue
-        queue.append((payload, fill, time_ms, time_ms, line))
-        if len(queue) >= FAST_BATCH:
+        self._queue.append((payload, fill, time_ms, time_ms, line))
+        self._queued += 1
+        if self._queued >= FAST_BATCH:
             self._flush()
         return True
 
@@ -887,9 +1001,9 @@ class NmeaDecoder:
             self._seen[payload] = time_ms
 
         if self._fast:
-            queue = self._queue
-            queue.append((payload, fill, time_ms, time_ms if time_ms is not None else self._latest_ms, raw))
-            if len(queue) >= FAST_BATCH:
+            self._queue.append((payload, fill, time_ms, time_ms if time_ms is not None else self._latest_ms, raw))
+            self._queued += 1
+            if self._queued >= FAST_BATCH:
                 self._flush()
             return
 
@@ -1050,13 +1164,15 @@ class NmeaDecoder:
         Rejects, warnings and records come out in message order; a message's
         reject minute is the one :meth:`_reject` would have used when it came.
         """
-        n = len(self._queue)
+        n = self._queued
         if not n:
             return
-        payloads, fills, times, whens, raws = (list(column) for column in zip(*self._queue, strict=True))
+        batch = _QueuedBatch(self._queue)
         self._queue = []
+        self._queued = 0
+        payload_of, raw_of, fills = batch.payload, batch.raw, batch.fills
         try:
-            f = slice_batch(payloads, fills)
+            f = slice_flat(batch.flat(), batch.lengths, fills)
         except Exception:  # never expected (ASCII, non-empty payloads); pyais then decodes all of them
             log.exception("fast decoder: a batch of %d payloads left to pyais", n)
             f = slice_batch(["0" * 28] * n, [0] * n)
@@ -1067,7 +1183,7 @@ class NmeaDecoder:
         slow_names: dict[int, str | None] = {}
         has_dims = np.ones(n, dtype=bool)
         for i in np.flatnonzero(~f.fast).tolist():
-            self._slow_fields(i, payloads[i], fills[i], f, outcome, slow_names, has_dims)
+            self._slow_fields(i, payload_of(i), int(fills[i]), f, outcome, slow_names, has_dims)
 
         ok = outcome == 0
         is_pos = ok & np.isin(msg_type, _POSITION_TYPE_LIST)
@@ -1083,8 +1199,9 @@ class NmeaDecoder:
         good = is_pos & (reason == 0)
         cog_warn &= good
         hdg_warn &= good
-        timed = np.fromiter((t is not None for t in times), dtype=bool, count=n)
-        time_ms = np.fromiter((-1 if t is None else t for t in times), dtype=np.int64, count=n)
+        timed = batch.timed
+        time_ms = batch.time_ms
+        times, whens = batch.times, batch.whens
         nav = np.where(np.isin(msg_type, (18, 19)), -1, f.status)
 
         # the timed positions, as columns
@@ -1110,10 +1227,10 @@ class NmeaDecoder:
             events[:] = True
         mmsi_l = f.mmsi
         for i in np.flatnonzero(events).tolist():
-            when = whens[i]
+            when = whens(i)
             out = outcome[i]
             if out == 1:
-                self._reject_at(Reason.DECODE_ERROR, raws[i], when)
+                self._reject_at(Reason.DECODE_ERROR, raw_of(i), when)
                 continue
             ais_id = int(msg_type[i])
             if out == 2:
@@ -1123,21 +1240,21 @@ class NmeaDecoder:
             if is_pos[i]:
                 why = int(reason[i])
                 if why:
-                    self._reject_at(_REASON_OF_CODE[why], raws[i], when)
+                    self._reject_at(_REASON_OF_CODE[why], raw_of(i), when)
                 else:
                     if cog_warn[i]:
-                        self._warn_at(Reason.COG_OUT_OF_RANGE, raws[i], when)
+                        self._warn_at(Reason.COG_OUT_OF_RANGE, raw_of(i), when)
                     if hdg_warn[i]:
-                        self._warn_at(Reason.HEADING_OUT_OF_RANGE, raws[i], when)
+                        self._warn_at(Reason.HEADING_OUT_OF_RANGE, raw_of(i), when)
                     if self.keep_records:
                         self._records.append((_position_record, (
-                            times[i], mmsi, ais_id, float(lat[i]), float(lon[i]), float(sog[i]),
+                            times(i), mmsi, ais_id, float(lat[i]), float(lon[i]), float(sog[i]),
                             float(cog[i]), float(heading[i]), int(nav[i]), CLASS_OF_TYPE[ais_id],
                         )))  # fmt: skip
                     if not timed[i] and not self.keep_records:
-                        self._reject_at(Reason.NO_TIME, raws[i], when)
+                        self._reject_at(Reason.NO_TIME, raw_of(i), when)
             if is_static[i]:
-                self._fast_static(i, ais_id, mmsi, times[i], when, raws[i], f, slow_names, has_dims)
+                self._fast_static(i, ais_id, mmsi, times(i), when, raw_of(i), f, slow_names, has_dims)
 
     def _slow_fields(
         self, i: int, payload: str, fill: int, f: Any, outcome: np.ndarray,
