@@ -395,35 +395,190 @@ class _Pending:
         self.seen_ms = seen_ms
 
 
-class _Chunk:
-    """Simple lines of one :meth:`NmeaDecoder.feed_lines` batch waiting for the fast decoder, as columns.
+_HEX_UPPER = np.full(256, -1, dtype=np.int64)
+_HEX_LOWER = np.full(256, -1, dtype=np.int64)
+for _c in range(10):
+    _HEX_UPPER[48 + _c] = _HEX_LOWER[48 + _c] = _c
+for _c in range(6):
+    _HEX_UPPER[65 + _c] = _HEX_LOWER[97 + _c] = 10 + _c
+_EPOCH_MAX_CHARS = 16  # 15 digits (exact in a double) and a point
+_POW10 = np.array([float(10**k) for k in range(_EPOCH_MAX_CHARS)])
 
-    The payload of message ``k`` is ``buf[pay_start[k] : pay_start[k] + pay_len[k]]`` of the batch's
-    bytes; its time (also its reject minute) is ``time_ms[k]``, its raw line ``lines[line_idx[k]]``.
+
+@dataclass
+class _SimpleLines:
+    """What :func:`_simple_lines` found in a batch: a mask and, for its lines, the fields."""
+
+    simple: np.ndarray  # bool per line
+    time_ms: np.ndarray  # int64
+    pay_start: np.ndarray  # int64, offset of the payload in the batch's bytes
+    pay_len: np.ndarray  # int64
+    fill: np.ndarray  # int64
+
+
+def _next_at(positions: np.ndarray, at: np.ndarray, size: int) -> np.ndarray:
+    """The first of the sorted ``positions`` at or after each of ``at`` (``size`` when none)."""
+    if not positions.size:
+        return np.full(at.shape, size, dtype=np.int64)
+    k = np.searchsorted(positions, at)
+    return np.where(k < positions.size, positions[np.minimum(k, positions.size - 1)], size)
+
+
+def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> _SimpleLines:
+    """The common lines of an ASCII batch, found and cut into fields with array operations.
+
+    A simple line is what :meth:`NmeaDecoder._quick` takes: no blank before it, a tag block with a
+    ``c:`` time (parsed by :func:`_parse_tag_block`) or a leading epoch of digits and at most one
+    point (15 digits at most, one space after it), then a single-fragment ``!xxVDM``/``!xxVDO``
+    sentence of seven fields with a non-empty payload, a fill of 0-5 and a good checksum. Every
+    other line is left to the per-line path.
+
+    Parameters
+    ----------
+    text : str
+        The batch's lines joined by newlines (ASCII).
+    buf : numpy.ndarray
+        uint8, ``text``'s bytes.
+    cx : numpy.ndarray
+        uint8, the prefix XOR of ``buf``.
+    starts, ends : numpy.ndarray
+        int64, offset of each line in ``buf`` and of its end (excluded).
     """
+    n = starts.size
+    size = buf.size
+    last = max(size - 1, 0)
 
-    __slots__ = ("buf", "fill", "line_idx", "lines", "pay_len", "pay_start", "text", "time_ms")
+    def at(index: np.ndarray) -> np.ndarray:
+        return buf[np.minimum(index, last)] if size else np.zeros(index.shape, dtype=np.uint8)
 
-    def __init__(
-        self, text: str, buf: np.ndarray, lines: list[str], pay_start: np.ndarray, pay_len: np.ndarray,
-        fill: np.ndarray, time_ms: np.ndarray, line_idx: np.ndarray,
-    ) -> None:  # fmt: skip
+    nonempty = ends > starts
+    first = at(starts)
+    time_ms = np.full(n, -1, dtype=np.int64)
+    sentence = np.full(n, size, dtype=np.int64)  # offset of the sentence's "!"
+
+    # tag blocks: the time of each distinct block, parsed once
+    tag = nonempty & (first == 92)
+    rows = np.flatnonzero(tag)
+    if rows.size:
+        close = _next_at(np.flatnonzero(buf == 92), starts[rows] + 1, size)
+        inside_ok = close < ends[rows]
+        rows, close = rows[inside_ok], close[inside_ok]
+        insides = list(map(text.__getitem__, map(slice, (starts[rows] + 1).tolist(), close.tolist())))
+        parsed_ms: dict[str, int] = {}
+        for inside in set(insides):
+            parsed = _TAG_CACHE.get(inside)
+            if parsed is None:  # as _feed does
+                parsed = _parse_tag_block(inside)
+                if len(_TAG_CACHE) >= _TAG_CACHE_SIZE:
+                    _TAG_CACHE.clear()
+                _TAG_CACHE[inside] = parsed
+            if parsed[0] and parsed[1] is not None:
+                parsed_ms[inside] = parsed[1]
+        block_ms = np.fromiter(map(parsed_ms.get, insides, [-1] * len(insides)), dtype=np.int64, count=len(insides))
+        good = block_ms >= 0
+        time_ms[rows[good]] = block_ms[good]
+        sentence[rows[good]] = close[good] + 1
+
+    # leading epochs: digits and at most one point, then one space; the value is float(token) exactly
+    # (an integer below 2**53 divided by a power of ten is one correctly rounded division)
+    epoch = nonempty & (first >= 48) & (first <= 57)
+    rows = np.flatnonzero(epoch)
+    if rows.size:
+        other = np.flatnonzero(~(((buf >= 48) & (buf <= 57)) | (buf == 46)))
+        stop = _next_at(other, starts[rows], size)
+        width = stop - starts[rows]
+        ok = (stop < ends[rows]) & (at(stop) == 32) & (width <= _EPOCH_MAX_CHARS)
+        rows, stop, width = rows[ok], stop[ok], width[ok]
+        column = np.arange(_EPOCH_MAX_CHARS)[None, :]
+        inside = column < width[:, None]
+        chars = np.where(inside, at(starts[rows, None] + column), 48).astype(np.int64)
+        point = chars == 46
+        n_points = point.sum(axis=1)
+        digits = inside & ~point
+        value = np.zeros(rows.size, dtype=np.int64)
+        for k in range(_EPOCH_MAX_CHARS):
+            d = digits[:, k]
+            value = np.where(d, value * 10 + (chars[:, k] - 48), value)
+        n_digits = digits.sum(axis=1)
+        decimals = np.where(n_points == 1, width - 1 - np.argmax(point, axis=1), 0)
+        ok = (n_points <= 1) & (n_digits >= 1) & (n_digits <= 15)
+        seconds = value / _POW10[np.minimum(decimals, _EPOCH_MAX_CHARS - 1)]
+        ms = np.where(seconds >= EPOCH_MS_THRESHOLD, np.rint(seconds), np.rint(seconds * 1000.0))
+        ok &= ms <= MAX_TIME_MS
+        rows, stop, ms = rows[ok], stop[ok], ms[ok]
+        time_ms[rows] = ms.astype(np.int64)
+        sentence[rows] = stop + 1
+
+    simple = (sentence < ends) & (at(sentence) == 33)
+    rows = np.flatnonzero(simple)
+    s0 = sentence[rows]
+    e0 = ends[rows]
+    star = _next_at(np.flatnonzero(buf == 42), s0, size)
+    commas = np.flatnonzero(buf == 44)
+    k0 = np.searchsorted(commas, s0)
+    ok = (star + 2 < e0) & (np.searchsorted(commas, star) - k0 == 6)
+    c = [commas[np.minimum(k0 + j, max(commas.size - 1, 0))] if commas.size else s0 for j in range(6)]
+    ok &= c[0] == s0 + 6
+    ok &= (at(s0 + 3) == 86) & (at(s0 + 4) == 68) & ((at(s0 + 5) == 77) | (at(s0 + 5) == 79))  # VDM, VDO
+    ok &= (c[1] == c[0] + 2) & (at(c[0] + 1) == 49) & (c[2] == c[1] + 2) & (at(c[1] + 1) == 49)  # 1 of 1
+    ok &= c[5] > c[4] + 1  # a payload
+    fill = at(c[5] + 1).astype(np.int64) - 48
+    ok &= (star == c[5] + 2) & (fill >= 0) & (fill <= 5)
+    h1, h2 = at(star + 1), at(star + 2)
+    up1, up2, lo1, lo2 = _HEX_UPPER[h1], _HEX_UPPER[h2], _HEX_LOWER[h1], _HEX_LOWER[h2]
+    want = np.where((up1 >= 0) & (up2 >= 0), up1 * 16 + up2, np.where((lo1 >= 0) & (lo2 >= 0), lo1 * 16 + lo2, -1))
+    got = (cx[np.maximum(star - 1, 0)] ^ cx[np.minimum(s0, last)]).astype(np.int64)
+    ok &= want == got
+    simple[rows[~ok]] = False
+    out_rows = rows[ok]
+    return _SimpleLines(
+        simple=simple,
+        time_ms=time_ms,
+        pay_start=_scatter(n, out_rows, c[4][ok] + 1),
+        pay_len=_scatter(n, out_rows, c[5][ok] - c[4][ok] - 1),
+        fill=_scatter(n, out_rows, fill[ok]),
+    )
+
+
+def _scatter(n: int, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
+    out = np.zeros(n, dtype=np.int64)
+    out[rows] = values
+    return out
+
+
+class _Batch:
+    """One :meth:`NmeaDecoder.feed_lines` batch: its text, bytes, lines and the fields of its simple lines."""
+
+    __slots__ = ("buf", "found", "lines", "text")
+
+    def __init__(self, text: str, buf: np.ndarray, lines: list[str], found: _SimpleLines) -> None:
         self.text = text
         self.buf = buf
         self.lines = lines
-        self.pay_start = pay_start
-        self.pay_len = pay_len
-        self.fill = fill
-        self.time_ms = time_ms
-        self.line_idx = line_idx
+        self.found = found
+
+
+class _Chunk:
+    """Simple lines of one batch waiting for the fast decoder: their line numbers in the batch, in order.
+
+    The payload of line ``i`` is ``buf[pay_start[i] : pay_start[i] + pay_len[i]]`` of the batch's
+    bytes; its time (also its reject minute) is ``time_ms[i]``.
+    """
+
+    __slots__ = ("batch", "fill", "line_idx", "pay_len", "pay_start", "time_ms")
+
+    def __init__(self, batch: _Batch, line_idx: list[int]) -> None:
+        idx = np.asarray(line_idx, dtype=np.int64)
+        f = batch.found
+        self.batch = batch
+        self.line_idx = idx
+        self.pay_start = f.pay_start[idx]
+        self.pay_len = f.pay_len[idx]
+        self.fill = f.fill[idx]
+        self.time_ms = f.time_ms[idx]
 
     def __len__(self) -> int:
-        return int(self.pay_len.size)
-
-    def part(self, a: int, b: int) -> _Chunk:
-        """Messages ``a`` to ``b`` (excluded)."""
-        return _Chunk(self.text, self.buf, self.lines, self.pay_start[a:b], self.pay_len[a:b],
-                      self.fill[a:b], self.time_ms[a:b], self.line_idx[a:b])  # fmt: skip
+        return int(self.line_idx.size)
 
 
 class _QueuedBatch:
@@ -474,7 +629,7 @@ class _QueuedBatch:
                 out_start = np.cumsum(seg.pay_len) - seg.pay_len
                 total = int(seg.pay_len.sum())
                 index = np.arange(total, dtype=np.int64) + np.repeat(seg.pay_start - out_start, seg.pay_len)
-                parts.append(seg.buf[index])
+                parts.append(seg.batch.buf[index])
             else:
                 parts.append(np.frombuffer("".join(t[0] for t in seg).encode("ascii"), dtype=np.uint8))
         return np.concatenate(parts)
@@ -488,14 +643,14 @@ class _QueuedBatch:
         seg, j = self._locate(i)
         if isinstance(seg, _Chunk):
             a = int(seg.pay_start[j])
-            return seg.text[a : a + int(seg.pay_len[j])]
+            return seg.batch.text[a : a + int(seg.pay_len[j])]
         return seg[j][0]
 
     def raw(self, i: int) -> str:
         """Raw line(s) of message ``i``."""
         seg, j = self._locate(i)
         if isinstance(seg, _Chunk):
-            return seg.lines[int(seg.line_idx[j])]
+            return seg.batch.lines[int(seg.line_idx[j])]
         return seg[j][4]
 
     def times(self, i: int) -> int | None:
@@ -568,6 +723,8 @@ class NmeaDecoder:
         # reject minute, raw), and the simple lines of a feed_lines batch as one _Chunk each
         self._queue: list[tuple[str, int, int | None, int | None, str] | _Chunk] = []
         self._queued = 0  # messages in the queue
+        self._pend: list[int] = []  # simple lines of the current feed_lines batch to queue next, in order
+        self._pend_batch: _Batch | None = None
 
         self._cx: bytes | None = None  # feed_lines: prefix XOR of the batch's bytes, and the line's offset
         self._cx_off = 0
@@ -665,28 +822,133 @@ class NmeaDecoder:
         """Take a batch of lines: :meth:`feed` on each (with its receive time, when given).
 
         The same results as :meth:`feed` line by line; the checksums of an all-ASCII batch come
-        from one prefix XOR of the batch's bytes (numpy) instead of one reduction per line.
+        from one prefix XOR of the batch's bytes (numpy) instead of one reduction per line, and with
+        the fast decoder its simple lines (:func:`_simple_lines`) are found and cut into fields with
+        array operations, their payloads go to the decoder as offsets into the batch's bytes.
         """
         text = "\n".join(lines)
         cx = None
         if text.isascii() and len(text) < 1 << 26:
-            cx = np.bitwise_xor.accumulate(np.frombuffer(text.encode("ascii"), dtype=np.uint8)).tobytes()
+            buf = np.frombuffer(text.encode("ascii"), dtype=np.uint8)
+            cx_arr = np.bitwise_xor.accumulate(buf)
+            cx = cx_arr.tobytes()
+            if self._fast and lines:
+                self._cx = cx
+                try:
+                    self._feed_batch(text, buf, cx_arr, lines, receive_times_ms)
+                finally:
+                    self._cx = None
+                return
         self._cx = cx
-        quick = cx is not None and self._fast
         off = 0
         try:
             for i, line in enumerate(lines):
                 self._cx_off = off
                 try:
-                    if quick and cx is not None and self._quick(line, off, cx):
-                        off += len(line) + 1
-                        continue
                     self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
                 except Exception:  # last line of defence, as in feed
                     self._reject(Reason.MALFORMED_SENTENCE, line, None)
                 off += len(line) + 1
         finally:
             self._cx = None
+
+    def _feed_batch(
+        self, text: str, buf: np.ndarray, cx: np.ndarray, lines: list[str], receive_times_ms: list[int | None] | None
+    ) -> None:  # fmt: skip
+        """:meth:`feed_lines` of an ASCII batch with the fast decoder.
+
+        The simple lines take :meth:`_quick`'s step with their fields already cut (time, payload
+        offsets, fill): the feed time, the duplicate memo and the queue, in line order; their line,
+        message and per-minute counts are added for the whole batch. The other lines go to
+        :meth:`_feed` where they are.
+        """
+        n = len(lines)
+        lengths = np.fromiter(map(len, lines), dtype=np.int64, count=n)
+        starts = np.zeros(n, dtype=np.int64)
+        np.cumsum(lengths[:-1] + 1, out=starts[1:])
+        found = _simple_lines(text, buf, cx, starts, starts + lengths)
+        batch = _Batch(text, buf, lines, found)
+        simple_l = found.simple.tolist()
+        time_l = found.time_ms.tolist()
+        start_l = found.pay_start.tolist()
+        end_l = (found.pay_start + found.pay_len).tolist()
+        window = self.dedup_window_ms
+        seen, old, since = self._seen, self._seen_old, self._seen_since_ms
+        latest = self._latest_ms
+        pend = self._pend = []
+        self._pend_batch = batch
+        room = FAST_BATCH - self._queued
+        dups: list[int] = []
+        starts_l = starts.tolist()
+        for i in range(n):
+            if simple_l[i]:
+                t = time_l[i]
+                if latest is None or t > latest:
+                    self._latest_ms = latest = t
+                    if self._pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
+                        self._expire(t)
+                if self._pghp_ms is not None:
+                    self._pghp_ms = None
+                if since is None or abs(t - since) > window:
+                    old = seen
+                    seen = {}
+                    since = t
+                payload = text[start_l[i] : end_l[i]]
+                first = seen.get(payload)
+                if first is None:
+                    first = old.get(payload)
+                if first is not None and abs(t - first) <= window:
+                    dups.append(i)
+                    continue
+                seen[payload] = t
+                pend.append(i)
+                if len(pend) >= room:
+                    self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+                    self._flush()
+                    pend = self._pend = []
+                    self._pend_batch = batch
+                    room = FAST_BATCH
+                continue
+            self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+            self._cx_off = starts_l[i]
+            line = lines[i]
+            try:
+                self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
+            except Exception:  # last line of defence, as in feed
+                self._reject(Reason.MALFORMED_SENTENCE, line, None)
+            seen, old, since = self._seen, self._seen_old, self._seen_since_ms
+            latest = self._latest_ms
+            pend = self._pend
+            if not pend:
+                self._pend = pend = []
+                self._pend_batch = batch
+            room = FAST_BATCH - self._queued
+        self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+        if pend:
+            self._close_pend()
+        self._pend_batch = None
+        # the counts of the simple lines, for the whole batch
+        simple = found.simple
+        n_simple = int(simple.sum())
+        self._lines += n_simple
+        self._fragments += n_simple
+        self._messages += n_simple
+        self._duplicates += len(dups)
+        if n_simple:
+            minutes, counts = np.unique(found.time_ms[simple] // MINUTE_MS, return_counts=True)
+            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
+                self._minute(key * MINUTE_MS).messages += count
+        if dups:
+            minutes, counts = np.unique(found.time_ms[dups] // MINUTE_MS, return_counts=True)
+            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
+                self._minute(key * MINUTE_MS).duplicates += count
+
+    def _close_pend(self) -> None:
+        """Move the simple lines waiting in ``_pend`` to the queue as one chunk."""
+        assert self._pend_batch is not None
+        self._queue.append(_Chunk(self._pend_batch, self._pend))
+        self._queued += len(self._pend)
+        self._pend = []
 
     def _quick(self, line: str, off: int, cx: bytes) -> bool:
         """:meth:`_feed` and :meth:`_message` of the fast decoder for the common line, in one step.
@@ -1001,6 +1263,8 @@ class NmeaDecoder:
             self._seen[payload] = time_ms
 
         if self._fast:
+            if self._pend:
+                self._close_pend()
             self._queue.append((payload, fill, time_ms, time_ms if time_ms is not None else self._latest_ms, raw))
             self._queued += 1
             if self._queued >= FAST_BATCH:
@@ -1164,6 +1428,8 @@ class NmeaDecoder:
         Rejects, warnings and records come out in message order; a message's
         reject minute is the one :meth:`_reject` would have used when it came.
         """
+        if self._pend:
+            self._close_pend()
         n = self._queued
         if not n:
             return
