@@ -87,7 +87,9 @@ MMSI: each part gives a static record with what is known so far.
 
 from __future__ import annotations
 
+import bisect
 import calendar
+import itertools
 import json
 import logging
 import math
@@ -595,31 +597,34 @@ class _QueuedBatch:
             else:
                 segments.append([item])
         self._segments = segments
-        sizes = np.array([len(seg) for seg in segments], dtype=np.int64)
-        self._offsets = np.concatenate(([0], np.cumsum(sizes)))
-        lengths, fills, times, timed, whens, has_when = [], [], [], [], [], []
-        for seg in segments:
+        sizes = [len(seg) for seg in segments]
+        self._offsets = [0, *itertools.accumulate(sizes)]
+        n = self._offsets[-1]
+        self.lengths = np.empty(n, dtype=np.int64)
+        self.fills = np.empty(n, dtype=np.int64)
+        self.time_ms = np.empty(n, dtype=np.int64)
+        self.timed = np.ones(n, dtype=bool)
+        self._whens = np.empty(n, dtype=np.int64)
+        self._has_when = np.ones(n, dtype=bool)
+        singles: list[tuple[str, int, int | None, int | None, str]] = []
+        at: list[int] = []
+        for seg, a, b in zip(segments, self._offsets[:-1], self._offsets[1:], strict=True):
             if isinstance(seg, _Chunk):
-                lengths.append(seg.pay_len)
-                fills.append(seg.fill)
-                times.append(seg.time_ms)
-                timed.append(np.ones(len(seg), dtype=bool))
-                whens.append(seg.time_ms)
-                has_when.append(timed[-1])
+                self.lengths[a:b] = seg.pay_len
+                self.fills[a:b] = seg.fill
+                self.time_ms[a:b] = seg.time_ms
+                self._whens[a:b] = seg.time_ms
             else:
-                m = len(seg)
-                lengths.append(np.fromiter((len(t[0]) for t in seg), dtype=np.int64, count=m))
-                fills.append(np.fromiter((t[1] for t in seg), dtype=np.int64, count=m))
-                times.append(np.fromiter((-1 if t[2] is None else t[2] for t in seg), dtype=np.int64, count=m))
-                timed.append(np.fromiter((t[2] is not None for t in seg), dtype=bool, count=m))
-                whens.append(np.fromiter((-1 if t[3] is None else t[3] for t in seg), dtype=np.int64, count=m))
-                has_when.append(np.fromiter((t[3] is not None for t in seg), dtype=bool, count=m))
-        self.lengths = np.concatenate(lengths).astype(np.int64, copy=False)
-        self.fills = np.concatenate(fills).astype(np.int64, copy=False)
-        self.time_ms = np.concatenate(times).astype(np.int64, copy=False)
-        self.timed = np.concatenate(timed)
-        self._whens = np.concatenate(whens).astype(np.int64, copy=False)
-        self._has_when = np.concatenate(has_when)
+                singles.extend(seg)
+                at.extend(range(a, b))
+        if singles:  # the single messages, all at once
+            payload, fill, time_ms, when, _ = zip(*singles, strict=True)
+            self.lengths[at] = list(map(len, payload))
+            self.fills[at] = fill
+            self.time_ms[at] = [-1 if t is None else t for t in time_ms]
+            self.timed[at] = [t is not None for t in time_ms]
+            self._whens[at] = [-1 if t is None else t for t in when]
+            self._has_when[at] = [t is not None for t in when]
 
     def flat(self) -> np.ndarray:
         """The bytes of every payload, end to end (uint8)."""
@@ -635,8 +640,8 @@ class _QueuedBatch:
         return np.concatenate(parts)
 
     def _locate(self, i: int) -> tuple[list[tuple[str, int, int | None, int | None, str]] | _Chunk, int]:
-        k = int(np.searchsorted(self._offsets, i, side="right")) - 1
-        return self._segments[k], i - int(self._offsets[k])
+        k = bisect.bisect_right(self._offsets, i) - 1
+        return self._segments[k], i - self._offsets[k]
 
     def payload(self, i: int) -> str:
         """Payload of message ``i``."""
@@ -870,30 +875,26 @@ class NmeaDecoder:
         batch = _Batch(text, buf, lines, found)
         simple_l = found.simple.tolist()
         time_l = found.time_ms.tolist()
-        start_l = found.pay_start.tolist()
-        end_l = (found.pay_start + found.pay_len).tolist()
+        pay_end = found.pay_start + found.pay_len
+        payloads = list(map(text.__getitem__, map(slice, found.pay_start.tolist(), pay_end.tolist())))
         window = self.dedup_window_ms
         seen, old, since = self._seen, self._seen_old, self._seen_since_ms
-        latest = self._latest_ms
+        latest = -1 if self._latest_ms is None else self._latest_ms
         pend = self._pend = []
         self._pend_batch = batch
         room = FAST_BATCH - self._queued
         dups: list[int] = []
         starts_l = starts.tolist()
-        for i in range(n):
-            if simple_l[i]:
-                t = time_l[i]
-                if latest is None or t > latest:
+        for i, (is_simple, t, payload) in enumerate(zip(simple_l, time_l, payloads, strict=True)):
+            if is_simple:
+                if t > latest:
                     self._latest_ms = latest = t
                     if self._pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
                         self._expire(t)
-                if self._pghp_ms is not None:
-                    self._pghp_ms = None
                 if since is None or abs(t - since) > window:
                     old = seen
                     seen = {}
                     since = t
-                payload = text[start_l[i] : end_l[i]]
                 first = seen.get(payload)
                 if first is None:
                     first = old.get(payload)
@@ -910,6 +911,8 @@ class NmeaDecoder:
                     room = FAST_BATCH
                 continue
             self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+            if i and simple_l[i - 1]:  # a simple line since the last other line used any $PGHP time
+                self._pghp_ms = None
             self._cx_off = starts_l[i]
             line = lines[i]
             try:
@@ -917,13 +920,15 @@ class NmeaDecoder:
             except Exception:  # last line of defence, as in feed
                 self._reject(Reason.MALFORMED_SENTENCE, line, None)
             seen, old, since = self._seen, self._seen_old, self._seen_since_ms
-            latest = self._latest_ms
+            latest = -1 if self._latest_ms is None else self._latest_ms
             pend = self._pend
             if not pend:
                 self._pend = pend = []
                 self._pend_batch = batch
             room = FAST_BATCH - self._queued
         self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+        if simple_l[-1]:
+            self._pghp_ms = None
         if pend:
             self._close_pend()
         self._pend_batch = None
