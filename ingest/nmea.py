@@ -19,10 +19,15 @@ the same records, counts and rejects:
 
 :meth:`NmeaDecoder.feed_lines` takes a batch of lines with the results of
 :meth:`NmeaDecoder.feed` on each: the checksums of an all-ASCII batch come from
-one prefix XOR of its bytes, and with the fast decoder the common line (a
-single-fragment sentence behind a tag block time or a leading epoch) is
-framed, deduplicated and queued in one step. ``decode_paths``, backfill,
-``deci decode`` and the live worker feed batches.
+one prefix XOR of its bytes, and with the fast decoder the common lines (a
+single-fragment sentence behind a tag block time or a leading epoch) are found
+and cut into fields with array operations on the batch's bytes (delimiter
+positions, the tag blocks' times parsed once per distinct block, epochs read
+exactly as ``float`` reads them); only their duplicate memo and queue steps
+stay per line, and their payloads reach :mod:`ingest.fastdecode` as offsets
+into the batch's bytes. Every other line takes the per-line framing in its
+place. ``decode_paths``, backfill, ``deci decode`` and the live worker feed
+batches.
 
 One line, in order:
 
@@ -429,11 +434,12 @@ def _next_at(positions: np.ndarray, at: np.ndarray, size: int) -> np.ndarray:
 def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> _SimpleLines:
     """The common lines of an ASCII batch, found and cut into fields with array operations.
 
-    A simple line is what :meth:`NmeaDecoder._quick` takes: no blank before it, a tag block with a
-    ``c:`` time (parsed by :func:`_parse_tag_block`) or a leading epoch of digits and at most one
-    point (15 digits at most, one space after it), then a single-fragment ``!xxVDM``/``!xxVDO``
-    sentence of seven fields with a non-empty payload, a fill of 0-5 and a good checksum. Every
-    other line is left to the per-line path.
+    A simple line: no blank before it, a tag block with a ``c:`` time (parsed by
+    :func:`_parse_tag_block`) or a leading epoch of digits and at most one point (15 digits at
+    most, one space after it), then a single-fragment ``!xxVDM``/``!xxVDO`` sentence of seven
+    fields with a non-empty payload, a fill of 0-5 and a good checksum (any talker, any channel).
+    :meth:`NmeaDecoder._feed` gives such a line the same time, payload and fill; every other line
+    is left to it.
 
     Parameters
     ----------
@@ -564,23 +570,17 @@ class _Chunk:
     """Simple lines of one batch waiting for the fast decoder: their line numbers in the batch, in order.
 
     The payload of line ``i`` is ``buf[pay_start[i] : pay_start[i] + pay_len[i]]`` of the batch's
-    bytes; its time (also its reject minute) is ``time_ms[i]``.
+    bytes (``batch.found``); its time (also its reject minute) is ``time_ms[i]``.
     """
 
-    __slots__ = ("batch", "fill", "line_idx", "pay_len", "pay_start", "time_ms")
+    __slots__ = ("batch", "line_idx")
 
     def __init__(self, batch: _Batch, line_idx: list[int]) -> None:
-        idx = np.asarray(line_idx, dtype=np.int64)
-        f = batch.found
         self.batch = batch
-        self.line_idx = idx
-        self.pay_start = f.pay_start[idx]
-        self.pay_len = f.pay_len[idx]
-        self.fill = f.fill[idx]
-        self.time_ms = f.time_ms[idx]
+        self.line_idx = line_idx
 
     def __len__(self) -> int:
-        return int(self.line_idx.size)
+        return len(self.line_idx)
 
 
 class _QueuedBatch:
@@ -606,38 +606,51 @@ class _QueuedBatch:
         self.timed = np.ones(n, dtype=bool)
         self._whens = np.empty(n, dtype=np.int64)
         self._has_when = np.ones(n, dtype=bool)
+        # where each message's payload starts in self._buffer (the batches' bytes and the singles', end to end)
+        self._src = np.empty(n, dtype=np.int64)
         singles: list[tuple[str, int, int | None, int | None, str]] = []
         at: list[int] = []
+        by_batch: dict[int, tuple[_Batch, list[int], list[int]]] = {}
         for seg, a, b in zip(segments, self._offsets[:-1], self._offsets[1:], strict=True):
             if isinstance(seg, _Chunk):
-                self.lengths[a:b] = seg.pay_len
-                self.fills[a:b] = seg.fill
-                self.time_ms[a:b] = seg.time_ms
-                self._whens[a:b] = seg.time_ms
+                entry = by_batch.get(id(seg.batch))
+                if entry is None:
+                    entry = by_batch[id(seg.batch)] = (seg.batch, [], [])
+                entry[1].extend(seg.line_idx)
+                entry[2].extend(range(a, b))
             else:
                 singles.extend(seg)
                 at.extend(range(a, b))
+        buffers: list[np.ndarray] = []
+        base = 0
+        for batch, line_idx, where in by_batch.values():
+            f = batch.found
+            idx = np.asarray(line_idx, dtype=np.int64)
+            pos = np.asarray(where, dtype=np.int64)
+            self.lengths[pos] = f.pay_len[idx]
+            self.fills[pos] = f.fill[idx]
+            self.time_ms[pos] = self._whens[pos] = f.time_ms[idx]
+            self._src[pos] = f.pay_start[idx] + base
+            buffers.append(batch.buf)
+            base += batch.buf.size
         if singles:  # the single messages, all at once
             payload, fill, time_ms, when, _ = zip(*singles, strict=True)
-            self.lengths[at] = list(map(len, payload))
+            lengths = np.fromiter(map(len, payload), dtype=np.int64, count=len(payload))
+            self.lengths[at] = lengths
             self.fills[at] = fill
             self.time_ms[at] = [-1 if t is None else t for t in time_ms]
             self.timed[at] = [t is not None for t in time_ms]
             self._whens[at] = [-1 if t is None else t for t in when]
             self._has_when[at] = [t is not None for t in when]
+            self._src[at] = base + np.cumsum(lengths) - lengths
+            buffers.append(np.frombuffer("".join(payload).encode("ascii"), dtype=np.uint8))
+        self._buffer = buffers[0] if len(buffers) == 1 else np.concatenate(buffers)
 
     def flat(self) -> np.ndarray:
         """The bytes of every payload, end to end (uint8)."""
-        parts = []
-        for seg in self._segments:
-            if isinstance(seg, _Chunk):
-                out_start = np.cumsum(seg.pay_len) - seg.pay_len
-                total = int(seg.pay_len.sum())
-                index = np.arange(total, dtype=np.int64) + np.repeat(seg.pay_start - out_start, seg.pay_len)
-                parts.append(seg.batch.buf[index])
-            else:
-                parts.append(np.frombuffer("".join(t[0] for t in seg).encode("ascii"), dtype=np.uint8))
-        return np.concatenate(parts)
+        out_start = np.cumsum(self.lengths) - self.lengths
+        total = int(self.lengths.sum())
+        return self._buffer[np.arange(total, dtype=np.int64) + np.repeat(self._src - out_start, self.lengths)]
 
     def _locate(self, i: int) -> tuple[list[tuple[str, int, int | None, int | None, str]] | _Chunk, int]:
         k = bisect.bisect_right(self._offsets, i) - 1
@@ -647,15 +660,16 @@ class _QueuedBatch:
         """Payload of message ``i``."""
         seg, j = self._locate(i)
         if isinstance(seg, _Chunk):
-            a = int(seg.pay_start[j])
-            return seg.batch.text[a : a + int(seg.pay_len[j])]
+            f, k = seg.batch.found, seg.line_idx[j]
+            a = int(f.pay_start[k])
+            return seg.batch.text[a : a + int(f.pay_len[k])]
         return seg[j][0]
 
     def raw(self, i: int) -> str:
         """Raw line(s) of message ``i``."""
         seg, j = self._locate(i)
         if isinstance(seg, _Chunk):
-            return seg.batch.lines[int(seg.line_idx[j])]
+            return seg.batch.lines[seg.line_idx[j]]
         return seg[j][4]
 
     def times(self, i: int) -> int | None:
@@ -862,10 +876,11 @@ class NmeaDecoder:
     ) -> None:  # fmt: skip
         """:meth:`feed_lines` of an ASCII batch with the fast decoder.
 
-        The simple lines take :meth:`_quick`'s step with their fields already cut (time, payload
-        offsets, fill): the feed time, the duplicate memo and the queue, in line order; their line,
-        message and per-minute counts are added for the whole batch. The other lines go to
-        :meth:`_feed` where they are.
+        The simple lines take what :meth:`_feed` and :meth:`_message` do to them with their fields
+        already cut (time, payload offsets, fill): the feed time (and the expiry of pending
+        fragments), the ``$PGHP`` time they make unused, the duplicate memo and the queue, in line
+        order; their line, message, duplicate and per-minute counts are added for the whole batch.
+        The other lines go to :meth:`_feed` where they are, so every reject keeps its place.
         """
         n = len(lines)
         lengths = np.fromiter(map(len, lines), dtype=np.int64, count=n)
@@ -954,88 +969,6 @@ class NmeaDecoder:
         self._queue.append(_Chunk(self._pend_batch, self._pend))
         self._queued += len(self._pend)
         self._pend = []
-
-    def _quick(self, line: str, off: int, cx: bytes) -> bool:
-        """:meth:`_feed` and :meth:`_message` of the fast decoder for the common line, in one step.
-
-        The common line: a single-fragment ``!xxVDM``/``!xxVDO`` sentence with a good checksum
-        behind a known tag block with a ``c:`` time, or behind a leading epoch, no ``$PGHP`` time
-        waiting, no blank before it. Anything else returns False before any count changed, and
-        :meth:`_feed` takes the line.
-        """
-        c = line[:1]
-        if c == "\\":
-            end = line.find("\\", 1)
-            if end < 0:
-                return False
-            inside = line[1:end]
-            parsed = _TAG_CACHE.get(inside)
-            if parsed is None:  # as _feed does
-                parsed = _parse_tag_block(inside)
-                if len(_TAG_CACHE) >= _TAG_CACHE_SIZE:
-                    _TAG_CACHE.clear()
-                _TAG_CACHE[inside] = parsed
-            if not parsed[0] or parsed[1] is None:
-                return False
-            time_ms = parsed[1]
-            at = end + 1  # the sentence's "!"
-        elif c.isdigit():
-            space = line.find(" ")
-            if space < 0:
-                return False
-            s = line.strip()
-            epoch_ms, rest = _split_epoch(s)
-            if epoch_ms is None or not rest:
-                return False
-            time_ms = epoch_ms
-            at = len(s) - len(rest)
-        else:
-            return False
-        if line[at : at + 1] != "!" or self._pghp_ms is not None:
-            return False
-        star = line.find("*", at)
-        if star < 0:
-            return False
-        fields = line[at + 1 : star].split(",")
-        if len(fields) != 7:
-            return False
-        head, n_str, i_str, _, _, payload, fill_str = fields
-        fill = _FILL.get(fill_str)
-        if n_str != "1" or i_str != "1" or fill is None or not payload or len(head) != 5 or head[2:] not in _VDM:
-            return False
-        want = _HEX.get(line[star + 1 : star + 3])
-        if want is None or cx[off + star - 1] ^ cx[off + at] != want:
-            return False
-        # from here on, as _feed and _message do for this line
-        self._lines += 1
-        latest = self._latest_ms
-        if latest is None or time_ms > latest:
-            self._latest_ms = time_ms
-            if self._pending and (self._next_expiry_ms is None or time_ms >= self._next_expiry_ms):
-                self._expire(time_ms)
-        self._fragments += 1
-        self._messages += 1
-        row = self._minute_row if time_ms // MINUTE_MS == self._minute_key else self._minute(time_ms)
-        row.messages += 1
-        since = self._seen_since_ms
-        window = self.dedup_window_ms
-        if since is None or abs(time_ms - since) > window:
-            self._seen_old = self._seen
-            self._seen = {}
-            self._seen_since_ms = time_ms
-        first = self._seen.get(payload)
-        if first is None:
-            first = self._seen_old.get(payload)
-        if first is not None and abs(time_ms - first) <= window:
-            self._duplicates += 1
-            row.duplicates += 1
-            return True
-        self._seen[payload] = time_ms
-        self._queue.append((payload, fill, time_ms, time_ms, line))
-        self._queued += 1
-        if self._queued >= FAST_BATCH:
-            self._flush()
-        return True
 
     def _feed(self, line: str, receive_time_ms: int | None) -> None:
         s = line.strip()
