@@ -894,38 +894,48 @@ class NmeaDecoder:
         payloads = list(map(text.__getitem__, map(slice, found.pay_start.tolist(), pay_end.tolist())))
         window = self.dedup_window_ms
         seen, old, since = self._seen, self._seen_old, self._seen_since_ms
-        latest = -1 if self._latest_ms is None else self._latest_ms
+        # since - window <= t <= since + window: the current generation of the memo (none yet: empty)
+        low, high = (1, 0) if since is None else (since - window, since + window)
+        latest = -1 if self._latest_ms is None else self._latest_ms  # report times are >= 0
+        pending = self._pending  # changed in place only
         pend = self._pend = []
         self._pend_batch = batch
-        room = FAST_BATCH - self._queued
+        left = FAST_BATCH - self._queued  # messages the queue takes before it is decoded
         dups: list[int] = []
         starts_l = starts.tolist()
         for i, (is_simple, t, payload) in enumerate(zip(simple_l, time_l, payloads, strict=True)):
             if is_simple:
                 if t > latest:
-                    self._latest_ms = latest = t
-                    if self._pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
+                    latest = t
+                    if pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
+                        self._latest_ms = t
                         self._expire(t)
-                if since is None or abs(t - since) > window:
+                if not low <= t <= high:
                     old = seen
                     seen = {}
                     since = t
+                    low, high = t - window, t + window
                 first = seen.get(payload)
                 if first is None:
                     first = old.get(payload)
-                if first is not None and abs(t - first) <= window:
+                if first is not None and first - window <= t <= first + window:
                     dups.append(i)
                     continue
                 seen[payload] = t
                 pend.append(i)
-                if len(pend) >= room:
+                left -= 1
+                if not left:
                     self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+                    if latest >= 0:
+                        self._latest_ms = latest
                     self._flush()
                     pend = self._pend = []
                     self._pend_batch = batch
-                    room = FAST_BATCH
+                    left = FAST_BATCH
                 continue
             self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+            if latest >= 0:
+                self._latest_ms = latest
             if i and simple_l[i - 1]:  # a simple line since the last other line used any $PGHP time
                 self._pghp_ms = None
             self._cx_off = starts_l[i]
@@ -935,13 +945,16 @@ class NmeaDecoder:
             except Exception:  # last line of defence, as in feed
                 self._reject(Reason.MALFORMED_SENTENCE, line, None)
             seen, old, since = self._seen, self._seen_old, self._seen_since_ms
+            low, high = (1, 0) if since is None else (since - window, since + window)
             latest = -1 if self._latest_ms is None else self._latest_ms
             pend = self._pend
             if not pend:
                 self._pend = pend = []
                 self._pend_batch = batch
-            room = FAST_BATCH - self._queued
+            left = FAST_BATCH - self._queued - len(pend)
         self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+        if latest >= 0:
+            self._latest_ms = latest
         if simple_l[-1]:
             self._pghp_ms = None
         if pend:
