@@ -50,6 +50,7 @@ def armour_table() -> np.ndarray:
 
 
 _ARMOUR = armour_table()
+_ARMOUR_U8 = _ARMOUR.astype(np.uint8)
 _SIXBIT_CHAR = np.array([v + 64 if v < 32 else v for v in range(64)], dtype=np.uint8)
 
 
@@ -144,8 +145,8 @@ def slice_flat(flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray) -> Fast
     if n > 1:
         np.cumsum(lengths[:-1], out=starts[1:])
     bits = 6 * lengths - fills
-    values = _ARMOUR[flat]
-    msg_type = values[starts] if n else np.zeros(0, dtype=np.int64)
+    values = _ARMOUR_U8[flat]  # six-bit values in bytes: the character matrices stay small
+    msg_type = values[starts].astype(np.int64) if n else np.zeros(0, dtype=np.int64)
     msg_type = np.where(bits >= 6, msg_type, -1)
 
     last = max(flat.size - 1, 0)
@@ -159,7 +160,7 @@ def slice_flat(flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray) -> Fast
     # 28 characters (168 bits) hold every field of 1, 2, 3, 18, 24 and 27 and the MMSI and part
     # number of all; types 5 and 19 are sliced from their own wider rows
     everyone = np.arange(n)
-    chars = char_matrix(everyone, 28) if n else np.zeros((0, 28), np.int64)
+    chars = char_matrix(everyone, 28) if n else np.zeros((0, 28), np.uint8)
 
     nan = np.full(n, np.nan)
     mmsi = _field(chars, 8, 30)
