@@ -123,17 +123,21 @@ def slice_batch(payloads: list[str], fills: list[int]) -> FastFields:
     return slice_flat(flat, lengths, np.asarray(fills, dtype=np.int64))
 
 
-def slice_flat(flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray) -> FastFields:
-    """:func:`slice_batch` of payloads given as one buffer: their bytes end to end and their lengths.
+def slice_flat(
+    flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray, starts: np.ndarray | None = None
+) -> FastFields:
+    """:func:`slice_batch` of payloads given as offsets into one buffer.
 
     Parameters
     ----------
     flat : numpy.ndarray
-        uint8, the ASCII bytes of every payload, one after the other.
+        uint8, ASCII bytes holding every payload (end to end when ``starts`` is None).
     lengths : numpy.ndarray
         int64, characters of each payload (at least one).
     fills : numpy.ndarray
         int64, fill bits of each payload (0-5).
+    starts : numpy.ndarray, optional
+        int64, offset of each payload in ``flat``; by default the payloads follow each other.
 
     Returns
     -------
@@ -141,21 +145,21 @@ def slice_flat(flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray) -> Fast
         One entry per payload; ``fast`` is False for the payloads left to pyais.
     """
     n = lengths.size
-    starts = np.zeros(n, dtype=np.int64)
-    if n > 1:
-        np.cumsum(lengths[:-1], out=starts[1:])
+    if starts is None:
+        starts = np.zeros(n, dtype=np.int64)
+        if n > 1:
+            np.cumsum(lengths[:-1], out=starts[1:])
     bits = 6 * lengths - fills
-    values = _ARMOUR_U8[flat]  # six-bit values in bytes: the character matrices stay small
-    msg_type = values[starts].astype(np.int64) if n else np.zeros(0, dtype=np.int64)
-    msg_type = np.where(bits >= 6, msg_type, -1)
-
     last = max(flat.size - 1, 0)
+    # six-bit values in bytes (the character matrices stay small), de-armoured after the gather
+    msg_type = _ARMOUR_U8[flat[starts]].astype(np.int64) if n else np.zeros(0, dtype=np.int64)
+    msg_type = np.where(bits >= 6, msg_type, -1)
 
     def char_matrix(rows: np.ndarray, width: int) -> np.ndarray:
         """The first ``width`` six-bit values of the payloads ``rows`` (0 past a payload's end)."""
         column = np.arange(width)[None, :]
         index = np.minimum(starts[rows, None] + column, last)
-        return np.where(column < lengths[rows, None], values[index], 0)
+        return np.where(column < lengths[rows, None], _ARMOUR_U8[flat[index]], 0)
 
     # 28 characters (168 bits) hold every field of 1, 2, 3, 18, 24 and 27 and the MMSI and part
     # number of all; types 5 and 19 are sliced from their own wider rows

@@ -606,7 +606,7 @@ class _QueuedBatch:
         self.timed = np.ones(n, dtype=bool)
         self._whens = np.empty(n, dtype=np.int64)
         self._has_when = np.ones(n, dtype=bool)
-        # where each message's payload starts in self._buffer (the batches' bytes and the singles', end to end)
+        # where each message's payload starts in self.buffer (the batches' bytes and the singles', end to end)
         self._src = np.empty(n, dtype=np.int64)
         singles: list[tuple[str, int, int | None, int | None, str]] = []
         at: list[int] = []
@@ -644,13 +644,9 @@ class _QueuedBatch:
             self._has_when[at] = [t is not None for t in when]
             self._src[at] = base + np.cumsum(lengths) - lengths
             buffers.append(np.frombuffer("".join(payload).encode("ascii"), dtype=np.uint8))
-        self._buffer = buffers[0] if len(buffers) == 1 else np.concatenate(buffers)
-
-    def flat(self) -> np.ndarray:
-        """The bytes of every payload, end to end (uint8)."""
-        out_start = np.cumsum(self.lengths) - self.lengths
-        total = int(self.lengths.sum())
-        return self._buffer[np.arange(total, dtype=np.int64) + np.repeat(self._src - out_start, self.lengths)]
+        self.buffer = buffers[0] if len(buffers) == 1 else np.concatenate(buffers)
+        """uint8, the bytes of the batches and single payloads of the queue; payload ``i`` at ``starts[i]``."""
+        self.starts = self._src
 
     def _locate(self, i: int) -> tuple[list[tuple[str, int, int | None, int | None, str]] | _Chunk, int]:
         k = bisect.bisect_right(self._offsets, i) - 1
@@ -1389,7 +1385,7 @@ class NmeaDecoder:
         self._queued = 0
         payload_of, raw_of, fills = batch.payload, batch.raw, batch.fills
         try:
-            f = slice_flat(batch.flat(), batch.lengths, fills)
+            f = slice_flat(batch.buffer, batch.lengths, fills, batch.starts)
         except Exception:  # never expected (ASCII, non-empty payloads); pyais then decodes all of them
             log.exception("fast decoder: a batch of %d payloads left to pyais", n)
             f = slice_batch(["0" * 28] * n, [0] * n)
