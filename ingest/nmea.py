@@ -586,9 +586,12 @@ class _Chunk:
 class _QueuedBatch:
     """The fast path's queue (single messages and chunks, in order) as the columns :meth:`NmeaDecoder._flush` reads."""
 
-    def __init__(self, items: list[tuple[str, int, int | None, int | None, str] | _Chunk]) -> None:
+    def __init__(self, items: list[tuple[str, int, int | None, int | None, str] | _Chunk], chunks: int) -> None:
         # consecutive single messages make one segment (a list of tuples), each chunk another
         segments: list[list[tuple[str, int, int | None, int | None, str]] | _Chunk] = []
+        if chunks == 0:  # single messages only (fed line by line)
+            segments.append(items)  # type: ignore[arg-type]
+            items = []
         for item in items:
             if isinstance(item, _Chunk):
                 segments.append(item)
@@ -738,6 +741,7 @@ class NmeaDecoder:
         # reject minute, raw), and the simple lines of a feed_lines batch as one _Chunk each
         self._queue: list[tuple[str, int, int | None, int | None, str] | _Chunk] = []
         self._queued = 0  # messages in the queue
+        self._chunks = 0  # chunks in the queue
         self._pend: list[int] = []  # simple lines of the current feed_lines batch to queue next, in order
         self._pend_batch: _Batch | None = None
 
@@ -977,6 +981,7 @@ class NmeaDecoder:
         assert self._pend_batch is not None
         self._queue.append(_Chunk(self._pend_batch, self._pend))
         self._queued += len(self._pend)
+        self._chunks += 1
         self._pend = []
 
     def _feed(self, line: str, receive_time_ms: int | None) -> None:
@@ -1380,9 +1385,10 @@ class NmeaDecoder:
         n = self._queued
         if not n:
             return
-        batch = _QueuedBatch(self._queue)
+        batch = _QueuedBatch(self._queue, self._chunks)
         self._queue = []
         self._queued = 0
+        self._chunks = 0
         payload_of, raw_of, fills = batch.payload, batch.raw, batch.fills
         try:
             f = slice_flat(batch.buffer, batch.lengths, fills, batch.starts)
