@@ -886,7 +886,12 @@ class NmeaDecoder:
         lengths = np.fromiter(map(len, lines), dtype=np.int64, count=n)
         starts = np.zeros(n, dtype=np.int64)
         np.cumsum(lengths[:-1] + 1, out=starts[1:])
-        found = _simple_lines(text, buf, cx, starts, starts + lengths)
+        try:
+            found = _simple_lines(text, buf, cx, starts, starts + lengths)
+        except Exception:  # never expected; every line then takes the per-line framing
+            log.exception("feed_lines: a batch of %d lines left to the per-line framing", n)
+            zeros = np.zeros(n, dtype=np.int64)
+            found = _SimpleLines(np.zeros(n, dtype=bool), zeros - 1, zeros, zeros, zeros)
         batch = _Batch(text, buf, lines, found)
         simple_l = found.simple.tolist()
         time_l = found.time_ms.tolist()
