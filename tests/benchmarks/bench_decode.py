@@ -14,7 +14,8 @@ run over the same lines, in memory, interleaved (best of each):
   in batches with numpy (:mod:`ingest.fastdecode`), fed line by line (as the
   live worker feeds it) and in batches of 4096 lines with ``feed_lines`` (as
   ``decode_paths``, backfill and ``deci decode`` do: the checksums of a batch
-  come from one prefix XOR).
+  come from one prefix XOR, its simple lines are framed with array operations
+  and their payloads sliced where they lie in the batch's bytes).
 
 Printed: messages/s of each and the speed-ups against the bare loop (goal:
 fast >= 5x), for a clean feed, one with 10 % duplicates and 1 % junk lines,
