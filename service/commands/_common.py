@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import re
 import sys
 from datetime import UTC, datetime, timedelta
@@ -177,3 +178,36 @@ def parse_time(text: str, *, option: str, now: datetime | None = None) -> dateti
         raise InputError(f"{option}: {text!r} is not a time; use {TIME_FORMS}",
                          details={"parameter": option}) from None
     return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
+
+
+MALLOC_ARENAS = 2
+"""glibc malloc arenas of a server process (unless ``MALLOC_ARENA_MAX`` is set): see :func:`limit_malloc_arenas`."""
+
+
+def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` (``mallopt(M_ARENA_MAX)``) before any thread starts.
+
+    Called by ``deci serve``, ``deci ingest`` and ``deci run``. glibc gives each
+    thread that allocates an arena of its own, up to 8 per core; the API's worker threads build large transient objects (a snapshot's
+    explanation: tens of thousands of Python ints) and every arena then keeps
+    its peak, so the server's resident memory climbed for minutes after start
+    (about +10 % in the 20-second load run, half of that with 2 arenas, which
+    costs no measurable latency: the GIL serialises those allocations anyway). The live worker's reader, writer and alert threads did the same
+    with a minute's frames (its resident memory rose by about 12 % per 10
+    minutes in the 30-minute soak). Nothing is done when ``MALLOC_ARENA_MAX`` is set (glibc read it) or off glibc.
+
+    Returns
+    -------
+    bool
+        Whether the cap was set.
+    """
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_arena_max = -8  # from glibc's malloc.h
+        return bool(libc.mallopt(m_arena_max, int(n)))
+    except (OSError, AttributeError):
+        return False

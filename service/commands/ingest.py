@@ -8,7 +8,13 @@ import signal
 import sys
 import threading
 
-from service.commands._common import add_config, check_live_options, load, positive_seconds
+from service.commands._common import (
+    add_config,
+    check_live_options,
+    limit_malloc_arenas,
+    load,
+    positive_seconds,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -36,6 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from service.live import run_live
 
+    limit_malloc_arenas()  # before the worker's threads start
     settings = load(args)
     check_live_options(args, settings)
     stop = threading.Event()

@@ -33,15 +33,13 @@ import time
 from typing import Any
 
 from ingest.errors import InputError
-from service.commands._common import add_config, load, uvicorn_log_level
+from service.commands._common import add_config, limit_malloc_arenas, load, uvicorn_log_level
 
 log = logging.getLogger(__name__)
 
 GRACEFUL_SHUTDOWN_S = 5
 """After a stop signal, open connections get this long before they are cut."""
 
-MALLOC_ARENAS = 2
-"""glibc malloc arenas of a server process (unless ``MALLOC_ARENA_MAX`` is set): see :func:`limit_malloc_arenas`."""
 
 WORKERS_MAX = 64
 RESTARTS_MAX = 5
@@ -99,34 +97,6 @@ def listen(host: str, port: int) -> socket.socket:
         ) from None
     sock.set_inheritable(True)
     return sock
-
-
-def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
-    """Cap glibc's malloc arenas at ``n`` (``mallopt(M_ARENA_MAX)``) before any thread starts.
-
-    glibc gives each thread that allocates an arena of its own, up to 8 per
-    core; the API's worker threads build large transient objects (a snapshot's
-    explanation: tens of thousands of Python ints) and every arena then keeps
-    its peak, so the server's resident memory climbed for minutes after start
-    (about +10 % in the 20-second load run, half of that with 2 arenas, which
-    costs no measurable latency: the GIL serialises those allocations anyway).
-    Nothing is done when ``MALLOC_ARENA_MAX`` is set (glibc read it) or off glibc.
-
-    Returns
-    -------
-    bool
-        Whether the cap was set.
-    """
-    if os.environ.get("MALLOC_ARENA_MAX"):
-        return False
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL("libc.so.6")
-        m_arena_max = -8  # from glibc's malloc.h
-        return bool(libc.mallopt(m_arena_max, int(n)))
-    except (OSError, AttributeError):
-        return False
 
 
 def run(args: argparse.Namespace) -> int:
