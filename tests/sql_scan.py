@@ -6,7 +6,9 @@ A call is a SQL call when it is ``text(...)`` (SQLAlchemy) or a method named
 assigned from (``=`` or ``+=``, anywhere in the enclosing function):
 
 * an f-string with a non-constant part,
-* a ``%`` format or a ``.format(...)`` call,
+* a ``%`` format or a ``.format(...)`` call (but psycopg's composition
+  ``sql.SQL("... {} ...").format(sql.Identifier(name), ...)`` of a literal,
+  which quotes every identifier and value it puts in),
 * a ``+`` concatenation or a ``"sep".join(...)`` with a non-constant part.
 
 Constant parts are literals, module-level names bound to a literal
@@ -101,7 +103,7 @@ class _Checker:
                     return why
             return None if all(self._safe_operand(s, scope, seen) for s in sides) else "a concatenation"
         if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute):
-            if node.func.attr == "format":
+            if node.func.attr == "format" and not _psycopg_composition(node.func.value):
                 return "a .format() call"
             if node.func.attr == "join" and isinstance(node.func.value, ast.Constant):
                 items = node.args[0] if node.args else None
@@ -148,3 +150,10 @@ def scan_tree(root: Path, packages: tuple[str, ...] = ("service", "ingest")) -> 
             files += 1
             findings += scan_source(path.read_text(encoding="utf-8"), str(path.relative_to(root)))
     return findings, files
+
+
+def _psycopg_composition(receiver: ast.expr) -> bool:
+    """Whether ``receiver`` is ``<module>.SQL("literal")``: psycopg's ``sql.SQL``, whose ``format`` quotes its parts."""
+    return (isinstance(receiver, ast.Call) and isinstance(receiver.func, ast.Attribute) and receiver.func.attr == "SQL"
+            and len(receiver.args) == 1 and isinstance(receiver.args[0], ast.Constant)
+            and isinstance(receiver.args[0].value, str))

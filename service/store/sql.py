@@ -340,30 +340,38 @@ class SqlStore:
         CONFLICT DO UPDATE`` from it (the last of several rows with one key wins, as with executemany)."""
         names = [c.name for c in table.columns]
         key = [c.name for c in table.primary_key.columns]
-        stage = f"deci_stage_{table.name}"
-        cols = ", ".join(names)
-        updates = ", ".join(f"{n} = EXCLUDED.{n}" for n in names if n not in key)
+        from psycopg import sql as psql  # only on PostgreSQL
+
+        stage = psql.Identifier(f"deci_stage_{table.name}")
+        target = psql.Identifier(table.name)
+        cols = psql.SQL(", ").join(map(psql.Identifier, names))
+        keys = psql.SQL(", ").join(map(psql.Identifier, key))
+        updates = psql.SQL(", ").join(
+            psql.SQL("{} = EXCLUDED.{}").format(psql.Identifier(n), psql.Identifier(n)) for n in names if n not in key)
         # Columnar to COPY's CSV by Arrow (NaN -> NULL, floats in shortest round-trip form, inf as inf)
         data = pa.Table.from_pandas(frame[names], preserve_index=False)
         data = data.append_column("deci_seq", pa.array(np.arange(len(frame), dtype=np.int64)))
         dbapi = conn.connection.dbapi_connection
         assert dbapi is not None  # a checked-out connection has its DB-API connection
         cursor = dbapi.cursor()
+        # identifiers quoted by psycopg's sql composition (Identifier): no SQL text assembled from strings
+        create = psql.SQL("CREATE TEMP TABLE IF NOT EXISTS {} (LIKE {}, deci_seq bigint) "
+                          "ON COMMIT DELETE ROWS").format(stage, target)
+        truncate = psql.SQL("TRUNCATE {}").format(stage)  # rows of a rolled-back write of this connection
+        copy_in = psql.SQL("COPY {} ({}, deci_seq) FROM STDIN (FORMAT csv)").format(stage, cols)
+        upsert = psql.SQL("INSERT INTO {target} ({cols}) SELECT DISTINCT ON ({keys}) {cols} FROM {stage} "
+                          "ORDER BY {keys}, deci_seq DESC ON CONFLICT ({keys}) DO UPDATE SET {updates}").format(
+            target=target, cols=cols, keys=keys, stage=stage, updates=updates)
         try:
-            cursor.execute(f"CREATE TEMP TABLE IF NOT EXISTS {stage} (LIKE {table.name}, deci_seq bigint) "
-                           "ON COMMIT DELETE ROWS")
-            cursor.execute(f"TRUNCATE {stage}")  # rows of a rolled-back write of this connection
-            with cursor.copy(f"COPY {stage} ({cols}, deci_seq) FROM STDIN (FORMAT csv)") as copy:
+            cursor.execute(create)
+            cursor.execute(truncate)
+            with cursor.copy(copy_in) as copy:
                 for lo in range(0, len(frame), 4 * BATCH_ROWS):
                     buf = io.BytesIO()
                     pa_csv.write_csv(data.slice(lo, 4 * BATCH_ROWS), buf,
                                      pa_csv.WriteOptions(include_header=False))
                     copy.write(buf.getbuffer())
-            cursor.execute(
-                f"INSERT INTO {table.name} ({cols}) SELECT DISTINCT ON ({', '.join(key)}) {cols} FROM {stage} "
-                f"ORDER BY {', '.join(key)}, deci_seq DESC "
-                f"ON CONFLICT ({', '.join(key)}) DO UPDATE SET {updates}"
-            )
+            cursor.execute(upsert)
         finally:
             cursor.close()
 

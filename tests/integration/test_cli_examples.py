@@ -157,6 +157,7 @@ EXAMPLES: dict[str, Example] = {
     "deci backfill 'exports/AIS_2018_*.csv.gz' --area messina": Example(prepare=["exports"], check=_backfilled),
     "deci ingest --source tcp://127.0.0.1:10110": Example(prepare=["feed:10110"], up=": connected"),
     "deci serve --port 8000": Example(up="healthz"),
+    "deci serve --port 8000 --workers 2": Example(up="healthz"),
     "deci report --area messina --month previous --out 'reports/{area}/{period}'": Example(
         prepare=["previous month"], check=_report_written),
     "deci backfill 'exports/AIS_2018_*.csv.gz' --workers 2": Example(prepare=["exports"], check=_backfilled),
