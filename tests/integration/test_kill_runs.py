@@ -62,9 +62,12 @@ SQL_QUERIES = {
 
 
 def write_config(folder: Path) -> Path:
-    """Two overlapping areas, so that a kill can fall between their checkpoints."""
+    """Two overlapping areas, so that a kill can fall between their checkpoints.
+
+    Every ship row stays in SQL (the runs are compared table by table), not only the last
+    ``store.sql_ships_days``."""
     north = {"name": "messina-north", "bbox": config_files.MESSINA_NORTH_BBOX, "timezone": "Europe/Rome"}
-    return config_files.write_config(folder, [config_files.MESSINA, north])
+    return config_files.write_config(folder, [config_files.MESSINA, north], store={"sql_ships_days": 36500})
 
 
 def env() -> dict[str, str]:
@@ -72,7 +75,9 @@ def env() -> dict[str, str]:
 
 
 def ingest_cmd(cfg: Path, feed: Path) -> list[str]:
-    return [sys.executable, "-m", "service", "ingest", "--config", str(cfg), "--source", str(feed),
+    # replayed at 1,800x real time (the 120 minutes in 4 s): the worker closes minutes in several writes
+    # (as fast as it can go, the whole backlog is one write and a kill cannot land mid-run)
+    return [sys.executable, "-m", "service", "ingest", "--config", str(cfg), "--source", f"replay:{feed}?speed=1800",
             "--status-every", "3600"]
 
 
