@@ -58,8 +58,13 @@ log = logging.getLogger("deci.live")
 FUTURE_TOLERANCE_MS = 5 * MINUTE_MS
 """Live reports stamped further than this after the wall clock are rejected as ``future_time``."""
 
-LIVE_DRAIN_MIN_S = 0.25
-"""``deci live``'s :class:`LiveWorker` ``drain_min_s``: a backlog closes its minutes in batches."""
+LIVE_DRAIN_MIN_S = 0.0
+"""``deci ingest`` / ``deci run``'s :class:`LiveWorker` ``drain_min_s``: 0, a look every ``drain_every`` lines.
+
+A gap of 0.25 s closes a backlog's minutes in a few large writes (63 % of the decoder's
+throughput instead of 7 % in the pipeline benchmark), but a feed that goes quiet right after a
+burst then leaves its last minutes unclosed until the next line arrives: it waits for a timer
+that drains an idle worker."""
 
 LENGTH_WARMUP_MINUTES = 6
 """Closed minutes left out of the run's length coverage: class A ships send their static (type 5)
