@@ -1364,18 +1364,7 @@ class NmeaDecoder:
             return
         assert row is not None  # a timed report has its minute's row
         row.statics += 1
-        cols = self._s_cols
-        cols.time_ms.append(time_ms)
-        cols.mmsi.append(mmsi)
-        cols.msg_type.append(ais_id)
-        cols.ship_class.append(ship_class)
-        cols.name.append(name)
-        cols.ship_type.append(ship_type)
-        cols.to_bow_m.append(bow)
-        cols.to_stern_m.append(stern)
-        cols.to_port_m.append(port)
-        cols.to_starboard_m.append(stbd)
-        cols.length_m.append(length)
+        self._s_cols.append(time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length)
 
     # ------------------------------------------------------------------ fast path
 
@@ -1568,18 +1557,7 @@ class NmeaDecoder:
                 self._reject_at(Reason.NO_TIME, raw, when)
             return
         self._minute(time_ms).statics += 1
-        cols = self._s_cols
-        cols.time_ms.append(time_ms)
-        cols.mmsi.append(mmsi)
-        cols.msg_type.append(ais_id)
-        cols.ship_class.append(ship_class)
-        cols.name.append(name)
-        cols.ship_type.append(ship_type)
-        cols.to_bow_m.append(bow)
-        cols.to_stern_m.append(stern)
-        cols.to_port_m.append(port)
-        cols.to_starboard_m.append(stbd)
-        cols.length_m.append(length)
+        self._s_cols.append(time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length)
 
     # ------------------------------------------------------------------ output
 
@@ -1778,6 +1756,21 @@ class _StaticColumns:
         for name in self.__slots__[:-1]:
             setattr(self, name, [])
         self.chunks: list[dict[str, np.ndarray]] = []
+
+    def append(self, time_ms: int, mmsi: int, msg_type: int, ship_class: str, name: str | None, ship_type: float,
+               to_bow_m: float, to_stern_m: float, to_port_m: float, to_starboard_m: float, length_m: float) -> None:
+        """One timed static record (the pyais path and the fast path's per-message statics)."""
+        self.time_ms.append(time_ms)
+        self.mmsi.append(mmsi)
+        self.msg_type.append(msg_type)
+        self.ship_class.append(ship_class)
+        self.name.append(name)
+        self.ship_type.append(ship_type)
+        self.to_bow_m.append(to_bow_m)
+        self.to_stern_m.append(to_stern_m)
+        self.to_port_m.append(to_port_m)
+        self.to_starboard_m.append(to_starboard_m)
+        self.length_m.append(length_m)
 
     def frame(self) -> pd.DataFrame:
         lists = _frame([getattr(self, name) for name in STATIC_COLUMNS], STATIC_COLUMNS)
