@@ -58,13 +58,13 @@ log = logging.getLogger("deci.live")
 FUTURE_TOLERANCE_MS = 5 * MINUTE_MS
 """Live reports stamped further than this after the wall clock are rejected as ``future_time``."""
 
-LIVE_DRAIN_MIN_S = 0.0
-"""``deci ingest`` / ``deci run``'s :class:`LiveWorker` ``drain_min_s``: 0, a look every ``drain_every`` lines.
+LIVE_DRAIN_MIN_S = 0.25
+"""``deci ingest`` / ``deci run``'s :class:`LiveWorker` ``drain_min_s``: at most four looks a second.
 
-A gap of 0.25 s closes a backlog's minutes in a few large writes (63 % of the decoder's
-throughput instead of 7 % in the pipeline benchmark), but a feed that goes quiet right after a
-burst then leaves its last minutes unclosed until the next line arrives: it waits for a timer
-that drains an idle worker."""
+A live feed of a few thousand lines a second is looked at every quarter second (a minute closes
+at most 0.25 s after the line that closes it); a backlog or a replay read faster than real time
+closes several minutes per look and writes them in one transaction. A feed that goes quiet
+right after a burst is looked at by :meth:`LiveWorker.run`'s idle thread."""
 
 LENGTH_WARMUP_MINUTES = 6
 """Closed minutes left out of the run's length coverage: class A ships send their static (type 5)
@@ -465,27 +465,60 @@ class LiveWorker:
             idle_flush_s: float = 1.0) -> LiveStatus:
         """Consume ``(line, receive_time_ms)`` pairs until they end or ``stop`` is set.
 
+        The worker looks at the decoder's output every ``drain_every`` lines (at most once per
+        ``drain_min_s``) and at least every ``idle_flush_s`` of wall time. When the source goes
+        quiet, a thread of the worker's own looks at what was read once ``drain_min_s`` (at least
+        0.1 s) has passed, so the last minutes of a burst close without a next line, and retries a
+        waiting store write every ``idle_flush_s``; it and the reading loop take turns under one lock.
+
         At the end, closed minutes still waiting for the store (a storage fault) are retried
         until they are written or ``stop`` is set; then the ones left are logged as not stored
         (the checkpoint is before them: a restart on the same input computes them again).
         """
         self._stop = stop
         warm_up()  # the engine's compiled kernel is ready before the first minute closes
-        last_drain = time.monotonic()
-        for line, received in lines:
-            self.feed(line, received)
-            now = time.monotonic()
-            if now - last_drain >= idle_flush_s:
-                self.drain()
-                last_drain = now
-            if stop is not None and stop.is_set():
-                break
+        lock = threading.Lock()
+        done = threading.Event()
+        idle = threading.Thread(target=self._idle_drains, args=(lock, done, idle_flush_s),
+                                name="deci-live-idle", daemon=True)
+        idle.start()
+        try:
+            for line, received in lines:
+                with lock:
+                    self.feed(line, received)
+                    if time.monotonic() - self._last_drain_s >= idle_flush_s:
+                        self.drain()
+                if stop is not None and stop.is_set():
+                    break
+        finally:
+            done.set()
+            idle.join()
         self.drain(final=stop is None or not stop.is_set())
         self.finish_writes()
         self.monitor.stop()
         self.rejects.flush()
         self.status.rejected = self.rejects.as_dict()
         return self.status
+
+    def _idle_drains(self, lock: threading.Lock, done: threading.Event, idle_flush_s: float) -> None:
+        """While :meth:`run` reads: a look when lines or closed minutes wait and the last look is old.
+
+        Old: ``drain_min_s`` (at least 0.1 s) for lines read and not looked at, ``idle_flush_s`` for
+        closed minutes waiting for a store retry.
+        """
+        quiet_s = min(idle_flush_s, max(self.drain_min_s, 0.1))
+        while not done.wait(quiet_s / 2):
+            age_s = time.monotonic() - self._last_drain_s
+            if not ((self._lines and age_s >= quiet_s) or (len(self._queue) and age_s >= idle_flush_s)):
+                continue
+            with lock:
+                if done.is_set() or time.monotonic() - self._last_drain_s < quiet_s:
+                    continue
+                try:
+                    self.drain()
+                except Exception:  # the reading loop's next look meets the same fault  # noqa: BLE001
+                    log.exception("live worker %s: a look while the source was quiet failed", self.run_id)
+                    self._last_drain_s = time.monotonic()
 
 
 def _concat(frames: list[pd.DataFrame]) -> pd.DataFrame | None:

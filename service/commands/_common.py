@@ -181,27 +181,46 @@ def parse_time(text: str, *, option: str, now: datetime | None = None) -> dateti
 
 
 MALLOC_ARENAS = 2
-"""glibc malloc arenas of a server process (unless ``MALLOC_ARENA_MAX`` is set): see :func:`limit_malloc_arenas`."""
+"""glibc malloc arenas of a server process (unless ``MALLOC_ARENA_MAX`` is set): see :func:`limit_memory_growth`."""
 
 
-def limit_malloc_arenas(n: int = MALLOC_ARENAS) -> bool:
-    """Cap glibc's malloc arenas at ``n`` (``mallopt(M_ARENA_MAX)``) before any thread starts.
+def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` and take Arrow's buffers from the same allocator.
 
-    Called by ``deci serve``, ``deci ingest`` and ``deci run``. glibc gives each
-    thread that allocates an arena of its own, up to 8 per core; the API's worker threads build large transient objects (a snapshot's
-    explanation: tens of thousands of Python ints) and every arena then keeps
-    its peak, so the server's resident memory climbed for minutes after start
-    (about +10 % in the 20-second load run, half of that with 2 arenas, which
-    costs no measurable latency: the GIL serialises those allocations anyway). The live worker's reader, writer and alert threads did the same
-    with a minute's frames (its resident memory rose by about 12 % per 10
-    minutes in the 30-minute soak). Nothing is done when ``MALLOC_ARENA_MAX`` is set (glibc read it) or off glibc.
+    Called by ``deci serve``, ``deci ingest`` and ``deci run`` before any thread starts.
+
+    * glibc gives each thread that allocates an arena of its own, up to 8 per core; the
+      API's worker threads build large transient objects (a snapshot's explanation: tens of
+      thousands of Python ints) and every arena then keeps its peak, so the server's resident
+      memory climbed for minutes after start (about +10 % in the 20-second load run, half of
+      that with 2 arenas, which costs no measurable latency: the GIL serialises those
+      allocations anyway). ``mallopt(M_ARENA_MAX)``; nothing is done when ``MALLOC_ARENA_MAX``
+      is set (glibc read it) or off glibc.
+    * Arrow's default pool (mimalloc in the wheels) keeps the pages of freed buffers: the live
+      worker converts every stored minute's ships to Arrow for its Parquet file, and its resident
+      memory rose by 50-70 MiB within an hour of a 500-ship feed (and kept rising in the
+      30-minute soak), against a flat line with the system allocator, at no measurable cost in
+      throughput. ``pyarrow.set_memory_pool(system_memory_pool())``; nothing is done when
+      ``ARROW_DEFAULT_MEMORY_POOL`` is set (Arrow read it).
 
     Returns
     -------
     bool
-        Whether the cap was set.
+        Whether the arena cap was set.
     """
+    if not os.environ.get("ARROW_DEFAULT_MEMORY_POOL"):
+        import pyarrow as pa
+
+        pa.set_memory_pool(pa.system_memory_pool())
     if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        m_arena_max = -8  # from glibc's malloc.h
+        return bool(libc.mallopt(m_arena_max, int(n)))
+    except (OSError, AttributeError):
         return False
     try:
         import ctypes

@@ -11,7 +11,7 @@ import threading
 from service.commands._common import (
     add_config,
     check_live_options,
-    limit_malloc_arenas,
+    limit_memory_growth,
     load,
     positive_seconds,
 )
@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from service.live import run_live
 
-    limit_malloc_arenas()  # before the worker's threads start
+    limit_memory_growth()  # before the worker's threads start
     settings = load(args)
     check_live_options(args, settings)
     stop = threading.Event()

@@ -8,7 +8,7 @@ import threading
 from typing import Any
 
 from ingest.errors import DeciError
-from service.commands._common import add_config, check_live_options, limit_malloc_arenas, load
+from service.commands._common import add_config, check_live_options, limit_memory_growth, load
 
 log = logging.getLogger("deci.run")
 
@@ -40,7 +40,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from service.live import run_live
 
-    limit_malloc_arenas()  # before the worker's threads start
+    limit_memory_growth()  # before the worker's threads start
     settings = load(args)
     check_live_options(args, settings)
     sock = None

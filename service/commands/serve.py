@@ -33,7 +33,7 @@ import time
 from typing import Any
 
 from ingest.errors import InputError
-from service.commands._common import add_config, limit_malloc_arenas, load, uvicorn_log_level
+from service.commands._common import add_config, limit_memory_growth, load, uvicorn_log_level
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--workers {workers}: give 1 to {WORKERS_MAX} worker processes",
                          details={"parameter": "workers"})
     settings = load(args)
-    limit_malloc_arenas()  # inherited by forked workers
+    limit_memory_growth()  # inherited by forked workers
     host = args.host or settings.api.host
     port = settings.api.port if args.port is None else args.port
     sock = listen(host, port)

@@ -15,11 +15,26 @@ Writes are atomic and idempotent: the rows for a day are merged with the
 day's file by key (a new row replaces an old one with the same key), written
 to a hidden temporary file in the same folder, flushed to disk and moved over
 the old file with :func:`os.replace`. A reader opens either the old or the new
-file, never a partial one, and files are never deleted, so a listed file can
-always be opened. Writers of one (table, area) are serialised by an advisory
-file lock, so two processes never lose each other's rows. A temporary file
-left by a writer killed before its rename (hidden, so no reader lists it) is
-removed by the next write of its day.
+file, never a partial one, and day files are never deleted, so a listed day
+file can always be opened. Writers of one (table, area) are serialised by an
+advisory file lock, so two processes never lose each other's rows. A
+temporary file left by a writer killed before its rename (hidden, so no reader
+lists it) is removed by the next write of its day.
+
+A day written a few minutes at a time (the live worker) would be read and
+rewritten whole by every write: the time and the memory of each write would
+grow with the day (a day of a busy strait's ships is 700,000 rows). So once a
+day file holds ``part_after_rows`` rows, a write adds its rows as a part file
+beside it, ``<YYYY-MM-DD>.part-<seq>.parquet`` (its own rows only, sorted by
+key), and every ``max_parts`` parts are folded into the day file: streamed a
+row group at a time when the files hold ascending, disjoint minutes (the live
+worker's case; memory stays at a row group), else merged in memory by key;
+the new day file replaces the old one before the parts are deleted. A reader
+reads a day file and its parts in that order and keeps the last row of each
+key; a part that vanished while it read (folded meanwhile) makes it read the
+day again. A reader of the dataset as a whole (``pyarrow.dataset``) sees the
+parts as more rows of the day; a key is in two files only when a minute was
+written twice (a restart computing it again), and the part holds the newer row.
 
 A day file that cannot be read back as this schema (truncated, random bytes,
 another program's file, a foreign schema) is never deleted and never merged:
@@ -129,6 +144,14 @@ columns' statistics cost a quarter of the write and no reader of the dataset use
 DTYPES: dict[str, dict[str, str]] = {"minutes": MINUTE_COLUMNS, "ships": SHIP_COLUMNS}
 
 _DAY_NS = 86_400 * 10**9
+PART_AFTER_ROWS = 20_000
+"""Rows a day file holds before writes to its day become part files (see the module docstring)."""
+MAX_PARTS = 16
+"""Part files of a day that are folded into its day file (see the module docstring)."""
+FOLD_ROW_GROUP_ROWS = 131_072
+"""Rows per row group of a day file written by a streamed fold (the memory a fold holds)."""
+READ_ATTEMPTS = 3
+"""Reads of a day whose part files keep vanishing under the reader (folded by a writer each time)."""
 WRITE_THREADS = 2
 """Day files of one write written at once (Arrow compresses and the disk flushes without the GIL)."""
 _META = "_deci_meta.json"
@@ -159,6 +182,9 @@ class ParquetStore:
     recover : callable, optional
         Rows of a day whose file is unreadable (see :data:`Recover`); without it such a
         day is rebuilt from the new rows only (the broken file is still kept aside).
+    part_after_rows, max_parts : int
+        Rows of a day file from which a write of its day adds a part file, and the number of
+        parts folded into the day file (see the module docstring).
 
     Raises
     ------
@@ -169,11 +195,13 @@ class ParquetStore:
 
     def __init__(
         self, root: str | os.PathLike[str], *, create: bool = True, compression: str = "zstd",
-        recover: Recover | None = None,
+        recover: Recover | None = None, part_after_rows: int = PART_AFTER_ROWS, max_parts: int = MAX_PARTS,
     ) -> None:
         self.root = Path(root)
         self.compression = compression
         self.recover = recover
+        self.part_after_rows = int(part_after_rows)
+        self.max_parts = max(1, int(max_parts))
         self.quarantined: list[tuple[Path, Path]] = []
         """``(original, moved to)`` of every unreadable file this store moved aside."""
         self._check_version(create)
@@ -252,45 +280,132 @@ class ParquetStore:
                         done.result()  # the first failure is raised (the others finish or fail on their own)
 
     def _merge_day(self, table: str, path: Path, new: pa.Table) -> None:
-        broken: str | None = None
-        if path.exists():
+        parts = _parts_of(path)
+        if parts or (self.part_after_rows > 0 and (_num_rows(path) or 0) >= self.part_after_rows):
+            self._remove_stale(path)
+            self._write_file(path.with_name(_part_name(path, parts)), new.take(_last_per_key(new, KEYS[table])),
+                             table)
+            parts = _parts_of(path)
+            if len(parts) >= self.max_parts:
+                self._fold(table, path, parts)
+            return
+        self._rebuild(table, path, [], new)
+
+    def _rebuild(self, table: str, path: Path, parts: list[Path], new: pa.Table | None) -> None:
+        """The day file ``path`` as its merge with ``parts`` and ``new`` by key, in memory; then the parts go.
+
+        An unreadable day file (or part) is kept aside and its rows come from ``recover``.
+        """
+        broken: list[tuple[Path, str]] = []
+        tables = []
+        for f in [path, *parts]:
+            if not f.exists():
+                continue
             try:
-                old = read_day(path, table)
+                tables.append(read_day(f, table))
             except CorruptFile as exc:
-                broken = str(exc)
-                old = self._recovered_rows(table, new)
-            new = pa.concat_tables([old, new])
-        merged = new.take(_last_per_key(new, KEYS[table]))
+                broken.append((f, str(exc)))
+        if new is not None:
+            tables.append(new)
+        if broken:
+            tables.insert(0, self._recovered_rows(table, path))
+        data = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
+        merged = data.take(_last_per_key(data, KEYS[table]))
         path.parent.mkdir(parents=True, exist_ok=True)
-        # Writers of this (table, area) hold its lock, so a temporary file of this day found now
-        # was left by a writer that was killed (SIGKILL, power loss) before its rename: remove it.
-        for stale in path.parent.glob(f".{path.name}.*.tmp"):
+        self._remove_stale(path)
+
+        def aside() -> None:
+            # Kept under a second name before the new file takes the day's name: at every
+            # moment the unreadable bytes exist somewhere, and a failure before this point
+            # leaves the file in place for the next try.
+            for f, why in broken:
+                self._set_aside(table, f, why, merged.num_rows)
+
+        self._write_file(path, merged, table, before_replace=aside)
+        for f in parts:
             with contextlib.suppress(FileNotFoundError):
-                stale.unlink()
+                f.unlink()
+
+    def _fold(self, table: str, path: Path, parts: list[Path]) -> None:
+        """Fold ``parts`` into the day file ``path``: streamed when the files hold ascending, disjoint
+        minutes, else :meth:`_rebuild`. The new day file replaces the old one before the parts go."""
+        files = [f for f in [path, *parts] if f.exists()]
+        try:
+            ranges = [_minute_range(f) for f in files]
+            with_rows = [r for r in ranges if r is not None]
+            disjoint = all(a[1] < b[0] for a, b in zip(with_rows, with_rows[1:], strict=False))
+            if disjoint:
+                self._write_streamed(path, files, table)
+                for f in parts:
+                    with contextlib.suppress(FileNotFoundError):
+                        f.unlink()
+                return
+        except CorruptFile:
+            pass  # the in-memory rebuild keeps the unreadable file aside and recovers its rows
+        self._rebuild(table, path, parts, None)
+
+    def _write_streamed(self, path: Path, files: list[Path], table: str) -> None:
+        """``files`` (whose rows are in key order one after the other) as one day file, a row group at a time."""
+        schema = SCHEMAS[table]
         tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
         try:
             with open(tmp, "wb") as fh:
-                pq.write_table(merged, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table],
-                               write_statistics=STATISTICS_COLUMNS[table])
+                with pq.ParquetWriter(fh, schema, compression=self.compression,
+                                      use_dictionary=DICTIONARY_COLUMNS[table],
+                                      write_statistics=STATISTICS_COLUMNS[table]) as writer:
+                    waiting: list[pa.Table] = []
+                    rows = 0
+                    for f in files:
+                        for piece in _row_groups(f, table):
+                            waiting.append(piece)
+                            rows += piece.num_rows
+                            if rows >= FOLD_ROW_GROUP_ROWS:
+                                writer.write_table(pa.concat_tables(waiting), row_group_size=FOLD_ROW_GROUP_ROWS)
+                                waiting, rows = [], 0
+                    if waiting:
+                        writer.write_table(pa.concat_tables(waiting), row_group_size=FOLD_ROW_GROUP_ROWS)
                 fh.flush()
                 os.fsync(fh.fileno())
-            if broken is not None:
-                # Kept under a second name before the new file takes the day's name: at every
-                # moment the unreadable bytes exist somewhere, and a failure before this point
-                # leaves the file in place for the next try.
-                self._set_aside(table, path, broken, merged.num_rows)
             os.replace(tmp, path)
         finally:
             with contextlib.suppress(FileNotFoundError):
                 tmp.unlink()
 
-    def _recovered_rows(self, table: str, new: pa.Table) -> pa.Table:
-        """The rows of an unreadable file's day from ``recover`` (none without it)."""
+    def _write_file(self, path: Path, data: pa.Table, table: str,
+                    before_replace: Callable[[], None] | None = None) -> None:
+        """``data`` as the file ``path``: a hidden temporary file, flushed, then renamed over it."""
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
+        try:
+            with open(tmp, "wb") as fh:
+                pq.write_table(data, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table],
+                               write_statistics=STATISTICS_COLUMNS[table])
+                fh.flush()
+                os.fsync(fh.fileno())
+            if before_replace is not None:
+                before_replace()
+            os.replace(tmp, path)
+        finally:
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+
+    @staticmethod
+    def _remove_stale(path: Path) -> None:
+        # Writers of this (table, area) hold its lock, so a temporary file of this day found now
+        # was left by a writer that was killed (SIGKILL, power loss) before its rename: remove it.
+        if not path.parent.is_dir():
+            return
+        for stale in path.parent.glob(f".{path.stem}.*.tmp"):
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
+
+    def _recovered_rows(self, table: str, path: Path) -> pa.Table:
+        """The rows of an unreadable file's day (``path``'s) from ``recover`` (none without it)."""
         if self.recover is None:
             return SCHEMAS[table].empty_table()
-        minute = new["minute"].cast(pa.int64()).to_numpy()
-        day_start = pd.Timestamp(int(minute[0]) * 1000 // _DAY_NS * _DAY_NS, tz="UTC")
-        frame = self.recover(table, str(new["area"][0]), day_start, day_start + pd.Timedelta(days=1))
+        day_start = pd.Timestamp(path.name[:10], tz="UTC")
+        area = path.parent.parent.name.removeprefix("area=")
+        frame = self.recover(table, area, day_start, day_start + pd.Timedelta(days=1))
         return pa.Table.from_pandas(frame[list(SCHEMAS[table].names)], schema=SCHEMAS[table],
                                     preserve_index=False)
 
@@ -346,18 +461,10 @@ class ParquetStore:
         only ``columns`` (of the table's) when given."""
         lo, hi = utc_timestamp(start), utc_timestamp(end)
         tables = []
-        for path in self._files(table, area, lo, hi):
-            try:
-                tables.append(read_day(path, table, columns))
-            except FileNotFoundError:  # never deleted by us; moved aside, or removed by hand
-                continue
-            except CorruptFile as exc:
-                raise StoreError(
-                    f"Parquet file {path} is not a readable DECI {table} file ({exc}); move it out of "
-                    f"the dataset (to {self.root / CORRUPT_DIR}) and rerun deci backfill for that day, or "
-                    "let the next live write of that day move it aside and rebuild it from SQL",
-                    kind="corrupt_parquet", details={"where": str(path)},
-                ) from None
+        for day in self._files(table, area, lo, hi):
+            data = self._read_day_files(table, day, columns)
+            if data is not None:
+                tables.append(data)
         if not tables:
             empty = SCHEMAS[table].empty_table()
             return _to_frame(empty if columns is None else empty.select(list(columns)), table)
@@ -374,25 +481,151 @@ class ParquetStore:
             data = data.select(list(columns))
         return _to_frame(data, table)
 
+    def _read_day_files(self, table: str, files: list[Path], columns: Sequence[str] | None) -> pa.Table | None:
+        """A day's file and parts (``files``, in that order) as one table, the last row of each key kept."""
+        keyed = None if columns is None else list(dict.fromkeys([*KEYS[table], *columns]))
+        for attempt in range(READ_ATTEMPTS):
+            tables = []
+            vanished = False
+            for i, path in enumerate(files):
+                try:
+                    tables.append(read_day(path, table, keyed))
+                except FileNotFoundError:  # never deleted by us; moved aside, or removed by hand
+                    vanished = vanished or i > 0  # a part: folded into the day file meanwhile
+                    continue
+                except CorruptFile as exc:
+                    raise StoreError(
+                        f"Parquet file {path} is not a readable DECI {table} file ({exc}); move it out of "
+                        f"the dataset (to {self.root / CORRUPT_DIR}) and rerun deci backfill for that day, or "
+                        "let the next live write of that day move it aside and rebuild it from SQL",
+                        kind="corrupt_parquet", details={"where": str(path)},
+                    ) from None
+            if vanished and attempt + 1 < READ_ATTEMPTS:
+                files = _day_files(files[0])
+                continue
+            if not tables:
+                return None
+            if len(tables) == 1:
+                return tables[0] if columns is None else tables[0].select([c for c in tables[0].column_names
+                                                                             if c in {"minute", *columns}])
+            data = pa.concat_tables(tables)
+            data = data.take(_last_per_key(data, KEYS[table]))
+            return data if columns is None else data.select([c for c in data.column_names if c in {"minute", *columns}])
+        return None  # not reached: the last attempt returns
+
     def _files(
         self, table: str, area: str, lo: pd.Timestamp | None, hi: pd.Timestamp | None
-    ) -> list[Path]:
+    ) -> list[list[Path]]:
+        """Each day's file and part files (in that order) of ``area`` between ``lo`` and ``hi``."""
         base = self.root / table / f"area={area}"
         if not base.is_dir():
             return []
         lo_day = None if lo is None else f"{lo:%Y-%m-%d}"
         hi_day = None if hi is None else f"{hi:%Y-%m-%d}"
-        out = []
+        out: dict[str, list[Path]] = {}
         for month_dir in sorted(base.glob("month=*")):
             month = month_dir.name.removeprefix("month=")
             if (lo_day and month < lo_day[:7]) or (hi_day and month > hi_day[:7]):
                 continue
             for path in sorted(month_dir.glob("[0-9]*.parquet")):
-                name = path.stem
+                name = path.name[:10]
                 if (lo_day and name < lo_day) or (hi_day and name > hi_day):
                     continue
-                out.append(path)
-        return out
+                out.setdefault(name, [month_dir / f"{name}.parquet"])
+                if path.name != f"{name}.parquet":
+                    out[name].append(path)
+        return list(out.values())
+
+
+def _day_files(path: Path) -> list[Path]:
+    """The day file ``path`` and its part files, in that order."""
+    return [path, *_parts_of(path)]
+
+
+def _parts_of(path: Path) -> list[Path]:
+    """The part files of the day file ``path``, oldest first."""
+    if not path.parent.is_dir():
+        return []
+    return sorted(path.parent.glob(f"{path.stem}.part-*.parquet"))
+
+
+def _part_name(path: Path, parts: list[Path]) -> str:
+    """The name of the next part file of the day file ``path`` (after ``parts``)."""
+    seq = int(parts[-1].name[len(path.stem) + len(".part-"):].split(".")[0]) + 1 if parts else 1
+    return f"{path.stem}.part-{seq:06d}.parquet"
+
+
+def _num_rows(path: Path) -> int | None:
+    """Rows of a Parquet file from its footer; None when it is missing or unreadable."""
+    try:
+        return int(pq.read_metadata(path).num_rows)
+    except (OSError, pa.ArrowException, ValueError):
+        return None
+
+
+def _minute_range(path: Path) -> tuple[int, int] | None:
+    """``(min, max)`` of the ``minute`` column from the file's statistics (None: no rows).
+
+    Raises
+    ------
+    CorruptFile
+        The footer is unreadable or carries no statistics for ``minute``.
+    """
+    try:
+        meta = pq.read_metadata(path)
+        col = meta.schema.to_arrow_schema().get_field_index("minute")
+        lows, highs = [], []
+        for i in range(meta.num_row_groups):
+            group = meta.row_group(i)
+            if group.num_rows == 0:
+                continue
+            stats = group.column(col).statistics
+            if stats is None or not stats.has_min_max:
+                raise CorruptFile("no statistics for minute")
+            lows.append(pd.Timestamp(stats.min).value)
+            highs.append(pd.Timestamp(stats.max).value)
+    except CorruptFile:
+        raise
+    except (OSError, pa.ArrowException, ValueError) as exc:
+        raise CorruptFile(_first_line(exc)) from exc
+    return (min(lows), max(highs)) if lows else None
+
+
+def _row_groups(path: Path, table: str) -> Iterator[pa.Table]:
+    """The row groups of a day or part file, each as ``SCHEMAS[table]`` (see :func:`read_day`)."""
+    try:
+        pf = pq.ParquetFile(path)
+        for i in range(pf.num_row_groups):
+            yield _conform(pf.read_row_group(i, columns=_present(pf, SCHEMAS[table], table)), SCHEMAS[table], table)
+    except CorruptFile:
+        raise
+    except (OSError, pa.ArrowException, ValueError, TypeError) as exc:
+        if isinstance(exc, OSError) and exc.errno is not None:
+            raise
+        raise CorruptFile(_first_line(exc)) from exc
+
+
+def _present(pf: pq.ParquetFile, schema: pa.Schema, table: str) -> list[str]:
+    """The columns of ``schema`` the file holds; missing ones must be ``ADDED_COLUMNS`` of ``table``."""
+    found = pf.schema_arrow
+    added = ADDED_COLUMNS.get(table, {})
+    missing = [name for name in schema.names if found.get_field_index(name) < 0]
+    if [name for name in missing if name not in added]:
+        raise CorruptFile(f"foreign schema: no column {', '.join(missing)}")
+    return [name for name in schema.names if name not in missing]
+
+
+def _conform(data: pa.Table, schema: pa.Schema, table: str) -> pa.Table:
+    """``data`` as ``schema``: missing ``ADDED_COLUMNS`` filled, cast; nulls where forbidden are corrupt."""
+    added = ADDED_COLUMNS.get(table, {})
+    for name in schema.names:
+        if data.schema.get_field_index(name) < 0:  # written before the column existed: its ADDED_COLUMNS value
+            data = data.append_column(name, pa.array(np.full(data.num_rows, added[name]),
+                                                     type=schema.field(name).type))
+    nulls = [f.name for f in schema if not f.nullable and data[f.name].null_count]
+    if nulls:
+        raise CorruptFile(f"nulls in column {', '.join(nulls)}")
+    return data.select(schema.names).cast(schema)
 
 
 def read_day(path: Path, table: str, columns: Sequence[str] | None = None) -> pa.Table:
@@ -412,18 +645,7 @@ def read_day(path: Path, table: str, columns: Sequence[str] | None = None) -> pa
         schema = pa.schema([f for f in schema if f.name in wanted])
     try:
         pf = pq.ParquetFile(path)
-        found = pf.schema_arrow
-        added = ADDED_COLUMNS.get(table, {})
-        missing = [name for name in schema.names if found.get_field_index(name) < 0]
-        if [name for name in missing if name not in added]:
-            raise CorruptFile(f"foreign schema: no column {', '.join(missing)}")
-        data = pf.read(columns=[name for name in schema.names if name not in missing])
-        for name in missing:  # written before the column existed: its ADDED_COLUMNS value
-            data = data.append_column(name, pa.array(np.full(data.num_rows, added[name]), type=schema.field(name).type))
-        nulls = [f.name for f in schema if not f.nullable and data[f.name].null_count]
-        if nulls:
-            raise CorruptFile(f"nulls in column {', '.join(nulls)}")
-        return data.select(schema.names).cast(schema)
+        return _conform(pf.read(columns=_present(pf, schema, table)), schema, table)
     except CorruptFile:
         raise
     except OSError as exc:

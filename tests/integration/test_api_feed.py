@@ -94,8 +94,10 @@ class Served:
 
 
 def read_events(url: str, *, until: str | None = None, count: int | None = None, headers=None,
-                comments: list[str] | None = None) -> list[tuple[str, dict]]:
-    """SSE events (id, data) until the event with id ``until`` or ``count`` events; bounded by TIMEOUT_S."""
+                comments: list[str] | None = None, first: threading.Event | None = None) -> list[tuple[str, dict]]:
+    """SSE events (id, data) until the event with id ``until`` or ``count`` events; bounded by TIMEOUT_S.
+
+    ``first`` is set when the first minute event arrives (the client is connected and followed)."""
     events: list[tuple[str, dict]] = []
     deadline = time.monotonic() + TIMEOUT_S
     with httpx.Client(timeout=httpx.Timeout(5.0)) as client, client.stream("GET", url, headers=headers) as resp:
@@ -115,6 +117,8 @@ def read_events(url: str, *, until: str | None = None, count: int | None = None,
                 continue
             if fields.get("event") == "minute":
                 events.append((fields["id"], json.loads(fields["data"])))
+                if first is not None:
+                    first.set()
                 if fields["id"] == until or (count is not None and len(events) >= count):
                     return events
             fields = {}
@@ -146,10 +150,11 @@ def test_sse_sees_each_minute_once_in_order(store):
         writer = Writer(engine, T0 + timedelta(minutes=5), n_new)
         last_id = _iso(T0 + timedelta(minutes=4 + n_new))
         got: list = []
+        connected = threading.Event()
         reader = threading.Thread(target=lambda: got.extend(
-            read_events(served.url(f"/api/v1/areas/{AREA}/stream"), until=last_id)))
+            read_events(served.url(f"/api/v1/areas/{AREA}/stream"), until=last_id, first=connected)))
         reader.start()
-        time.sleep(0.3)  # the client is connected and has had the newest stored minute
+        assert connected.wait(TIMEOUT_S)  # the client is connected and has had the newest stored minute
         writer.start()
         writer.join(TIMEOUT_S)
         reader.join(TIMEOUT_S)
@@ -187,10 +192,11 @@ def test_in_process_publish_reaches_clients_before_the_store_poll(store):
     app = create_app(_settings(url, poll_s=60.0))  # the poll would be far too slow: only the push can deliver
     with Served(app) as served:
         got: list = []
+        connected = threading.Event()
         reader = threading.Thread(target=lambda: got.extend(
-            read_events(served.url(f"/api/v1/areas/{AREA}/stream"), count=3)))
+            read_events(served.url(f"/api/v1/areas/{AREA}/stream"), count=3, first=connected)))
         reader.start()
-        time.sleep(0.3)
+        assert connected.wait(TIMEOUT_S)  # the newest stored minute came: the client follows
         pushed = [{"minute": T0 + timedelta(minutes=5 + k), "deci": 0.5 + k, "ln_deci": -0.5 + k, "n_ships": 3,
                    "n_moving": 2, "n_no_length": 1, "n_no_interval": 0, "coord_mode": "degrees"} for k in range(2)]
         sent_at = time.monotonic()

@@ -91,6 +91,12 @@ def test_feed_check_accepts_a_complete_feed():
     assert feed_problems(_log(STORED[1:]), STORED, APPEARED, DECI) == []
 
 
+def test_feed_check_accepts_a_first_event_stored_soon_after_connecting():
+    # the request reached the server's handler at 103.2 (under load): 12:03 was the newest then, so 12:02
+    # (stored 0.5 s after the connection opened) is rightly never sent
+    assert feed_problems(_log(STORED[3:]), STORED, APPEARED, DECI) == []
+
+
 @pytest.mark.parametrize(
     ("ids", "what"),
     [
@@ -98,7 +104,7 @@ def test_feed_check_accepts_a_complete_feed():
         (STORED[1:5] + STORED[4:], "out of order or repeated"),  # a duplicate
         (STORED[1:3] + STORED[4:2:-1] + STORED[5:], "out of order"),
         (STORED, "older than the newest"),                       # 12:00 first, though 12:01 was stored when it connected
-        (STORED[3:], "never received"),                          # 12:02 was stored after it connected
+        (STORED[6:], "never received"),                          # 12:02-12:05 stored after it connected, long before 12:06
         (STORED[1:6], "never received"),                         # left at 12:07 + grace, saw up to 12:05
     ],
 )

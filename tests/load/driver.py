@@ -381,7 +381,9 @@ def feed_problems(log: FeedLog, stored: list[str], appeared_s: dict[str, float],
     * the ids are strictly increasing (in order, no duplicate);
     * they are exactly the stored minutes from the first to the last id (no gap, also across a reconnect);
     * the first is at least the newest minute stored before it connected;
-    * every minute stored while it was connected, up to ``DELIVERY_GRACE_S`` before it left, is among them;
+    * every minute stored while it was connected, up to ``DELIVERY_GRACE_S`` before it left, is among them
+      (but for those older than its first event when that one was stored within ``DELIVERY_GRACE_S`` of
+      connecting: the server starts from the newest minute when the request reaches it);
     * each event's deci is the stored one.
     """
     out = []
@@ -404,6 +406,12 @@ def feed_problems(log: FeedLog, stored: list[str], appeared_s: dict[str, float],
     if before and ids[0] < max(before):
         out.append(f"{name}: first event {ids[0]} older than the newest stored when it connected ({max(before)})")
     due = sorted(m for m, t in appeared_s.items() if opened <= t <= closed - DELIVERY_GRACE_S)
+    first_seen = appeared_s.get(ids[0])
+    if first_seen is not None and first_seen <= opened + DELIVERY_GRACE_S:
+        # the server starts with the newest minute stored when its handler runs, which under load can be
+        # a while after the connection opened; the worker also stores several minutes in one write: the
+        # older minutes stored in that window are rightly never sent (the first event was stored in time)
+        due = [m for m in due if m >= ids[0]]
     missed = sorted(set(due) - set(ids))
     if missed:
         out.append(f"{name}: {len(missed)} minutes stored while connected never received: {missed[:3]}")

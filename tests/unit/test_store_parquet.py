@@ -147,3 +147,85 @@ def test_a_day_file_written_before_the_data_quality_columns_reads_them_as_0(tmp_
     store.write("minutes", new)
     assert pq.ParquetFile(path).schema_arrow.get_field_index("n_no_length") >= 0
     assert store.read("minutes", "solent")["n_no_length"].tolist() == [0, 0, 0, 4]
+
+
+def _minute_by_minute(store: ParquetStore, minutes: pd.DatetimeIndex, per_minute: int) -> list[pd.DataFrame]:
+    """Write ships one minute at a time (the live worker's writes); every frame written, in order."""
+    written = []
+    for k, minute in enumerate(minutes):
+        frame = ships_frame("messina", pd.Series([minute]), per_minute, seed=k)
+        store.write("ships", frame)
+        written.append(frame)
+    return written
+
+
+def _expected(frames: list[pd.DataFrame]) -> pd.DataFrame:
+    """The rows of ``frames`` with the last of each key kept, in key order: computed with pandas alone."""
+    rows = pd.concat(frames, ignore_index=True).drop_duplicates(["area", "minute", "mmsi"], keep="last")
+    return rows.sort_values(["minute", "mmsi"], kind="stable").reset_index(drop=True)
+
+
+def _assert_same_rows(got: pd.DataFrame, want: pd.DataFrame) -> None:
+    assert len(got) == len(want)
+    for name in ("minute", "mmsi", "lon", "lat", "radius_deg", "deci", "k"):
+        assert got[name].tolist() == want[name].tolist(), name
+
+
+def test_a_day_written_minute_by_minute_grows_by_parts_folded_into_the_day_file(tmp_path):
+    store = ParquetStore(tmp_path / "pq", part_after_rows=12, max_parts=4)
+    day = tmp_path / "pq" / "ships" / "area=messina" / "month=2018-01"
+    minutes = pd.date_range("2018-01-01 10:00", periods=23, freq="min", tz="UTC")
+    frames = []
+    most = 0
+    for minute in minutes:
+        frames += _minute_by_minute(store, pd.DatetimeIndex([minute]), 3)
+        files = sorted(p.name for p in day.glob("*.parquet"))
+        most = max(most, len(files))
+        _assert_same_rows(store.read("ships", "messina"), _expected(frames))
+    # 4 minutes of 3 ships make the day file (12 rows); then parts, folded into it by the 4th
+    assert most == 1 + 3  # the day file and at most 3 parts between two writes
+    assert len(list(day.glob("2018-01-01.part-*.parquet"))) == (23 - 4) % 4
+    assert pq.read_metadata(day / "2018-01-01.parquet").num_rows + sum(
+        pq.read_metadata(p).num_rows for p in day.glob("2018-01-01.part-*.parquet")) == 23 * 3
+    hive = ds.dataset(tmp_path / "pq" / "ships", partitioning="hive").to_table()
+    assert hive.num_rows == 23 * 3  # a dataset reader sees each row once: no minute was written twice
+
+
+def test_a_minute_written_again_after_parts_reads_as_its_newer_rows(tmp_path):
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3)
+    minutes = pd.date_range("2018-01-01 10:00", periods=7, freq="min", tz="UTC")
+    frames = _minute_by_minute(store, minutes, 3)
+    again = ships_frame("messina", pd.Series([minutes[1]]), 3, seed=99)  # a restart computing 10:01 again
+    store.write("ships", again)
+    frames.append(again)
+    _assert_same_rows(store.read("ships", "messina"), _expected(frames))
+    more = _minute_by_minute(store, pd.date_range("2018-01-01 10:07", periods=4, freq="min", tz="UTC"), 3)
+    _assert_same_rows(store.read("ships", "messina"), _expected(frames + more))  # folded in memory by key
+    sub = store.read("ships", "messina", columns=["deci"])
+    assert list(sub.columns) == ["deci"]
+    assert sub["deci"].tolist() == _expected(frames + more)["deci"].tolist()
+
+
+def test_a_reader_whose_parts_were_folded_meanwhile_reads_the_day_again(tmp_path):
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3)
+    minutes = pd.date_range("2018-01-01 10:00", periods=4, freq="min", tz="UTC")
+    frames = _minute_by_minute(store, minutes, 3)  # the day file (2 minutes) and two parts
+    listed = store._files("ships", "messina", None, None)
+    assert [len(day) for day in listed] == [3]
+    frames += _minute_by_minute(store, minutes[-1:] + pd.Timedelta(minutes=1), 3)  # the third part: a fold
+    assert not list((tmp_path / "pq").rglob("*.part-*.parquet"))
+    got = store._read_day_files("ships", listed[0], None)  # the list the reader made before the fold
+    assert got is not None and got.num_rows == len(_expected(frames))
+
+
+def test_a_streamed_fold_writes_bounded_row_groups(tmp_path, monkeypatch):
+    import service.store.parquet as parquet_module
+
+    monkeypatch.setattr(parquet_module, "FOLD_ROW_GROUP_ROWS", 8)
+    store = ParquetStore(tmp_path / "pq", part_after_rows=3, max_parts=5)
+    frames = _minute_by_minute(store, pd.date_range("2018-01-01 10:00", periods=11, freq="min", tz="UTC"), 3)
+    day = tmp_path / "pq" / "ships" / "area=messina" / "month=2018-01" / "2018-01-01.parquet"
+    meta = pq.read_metadata(day)
+    assert meta.num_rows == 33 and meta.num_row_groups > 1
+    assert max(meta.row_group(i).num_rows for i in range(meta.num_row_groups)) <= 8 + 3
+    _assert_same_rows(store.read("ships", "messina"), _expected(frames))
