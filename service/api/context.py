@@ -10,7 +10,7 @@ from fastapi import Depends, Path
 from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
-from service.api.db import ResultCache, StoreFacts, StoreVersion
+from service.api.db import ResultCache, StoreFacts, StoreVersion, Unversioned
 from service.api.feed import FeedHub
 from service.api.risk import RiskViews
 from service.settings import AreaSettings, Settings
@@ -27,6 +27,8 @@ class ApiContext:
     risk: RiskViews
     facts: StoreFacts | None = None
     """What /readyz and /metrics read from the store, kept per store version and api.stream_poll_s."""
+    snapshots: ResultCache = field(default_factory=lambda: ResultCache(Unversioned(), size=64, max_bytes=32 << 20))
+    """Snapshot bodies keyed by their minute's stored row: a write of other minutes keeps them."""
     _areas: dict[str, AreaSettings] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

@@ -6,7 +6,7 @@ aggregate results can be cached until the store changes: on SQLite it is
 another connection commits); elsewhere it is the store's write counter
 (``deci_meta.writes``, bumped in every write transaction), looked up at
 most once per ``refresh_s``. :class:`ResultCache` keeps encoded responses
-for one version. :class:`StoreFacts` keeps what ``/readyz`` and ``/metrics``
+for one version (or, over :class:`Unversioned`, for a key that names its content). :class:`StoreFacts` keeps what ``/readyz`` and ``/metrics``
 read from the store, for one version and at most ``ttl_s``.
 """
 
@@ -49,6 +49,13 @@ class StoreVersion:
         self._reader.close_data_version()
 
 
+class Unversioned:
+    """A :class:`StoreVersion` that never moves: a :class:`ResultCache` over it keys on content alone."""
+
+    def current(self) -> object:
+        return 0
+
+
 class ResultCache:
     """A small LRU of encoded responses, each valid for one :class:`StoreVersion` token.
 
@@ -60,7 +67,7 @@ class ResultCache:
     e.g. each new minute's snapshot, and stale entries would fill the bounds).
     """
 
-    def __init__(self, version: StoreVersion, *, size: int = 256, max_bytes: int = 64 << 20) -> None:
+    def __init__(self, version: StoreVersion | Unversioned, *, size: int = 256, max_bytes: int = 64 << 20) -> None:
         self._version = version
         self._size = size
         self._max_bytes = max_bytes

@@ -110,3 +110,55 @@ def test_the_cache_keeps_only_entries_of_the_current_store_version(tmp_path):
         version.close()
         reader.close()
         writer.dispose()
+
+
+def test_a_snapshot_is_built_once_across_writes_of_other_minutes_and_again_when_its_minute_changes(
+        tmp_path, monkeypatch):
+    import sqlalchemy as sa
+
+    import service.api.routes.minutes as minutes_route
+    from service.store import schema
+    from tests.api_helpers import insert_ships, simulated_ships
+
+    url = f"sqlite:///{tmp_path / 's.sqlite'}"
+    engine = create_store(url)
+    frame = simulated_minutes(AREA, T0, T0 + timedelta(minutes=3), keep_fraction=1.0)
+    frame["n_ships"] = [4, 4, 6]  # the first two minutes have every ship stored, the third only 4 of 6
+    insert_minutes(engine, frame, TZ)
+    for i, n in enumerate((4, 4, 4)):
+        insert_ships(engine, simulated_ships(AREA, frame["minute"].iloc[i], n, seed=i))
+    builds: list[tuple] = []
+    real = minutes_route._snapshot_body
+
+    def counted(ctx, area, at, **kw):
+        builds.append((at, kw.get("complete_only", False)))
+        return real(ctx, area, at, **kw)
+
+    monkeypatch.setattr(minutes_route, "_snapshot_body", counted)
+    settings = load_settings().with_overrides(store={"database_url": url})
+    path = f"/api/v1/areas/{AREA}/minutes/" + T0.strftime("%Y-%m-%dT%H:%M:%SZ")
+    partial = f"/api/v1/areas/{AREA}/minutes/" + (T0 + timedelta(minutes=2)).strftime("%Y-%m-%dT%H:%M:%SZ")
+    with TestClient(create_app(settings), client=("127.0.0.1", 1)) as client:
+        first = client.get(path).json()
+        assert len(first["ships"]["features"]) == 4 and len(builds) == 1
+        assert len(client.get(partial).json()["ships"]["features"]) == 4
+        n_partial = len(builds)
+        later = simulated_minutes(AREA, T0 + timedelta(hours=1), T0 + timedelta(hours=1, minutes=1),
+                                  keep_fraction=1.0, seed=5)
+        insert_minutes(engine, later, TZ)  # another minute: the store's version moves
+        assert client.get(path).json() == first
+        assert [b for b in builds if b[0] == T0] == [(T0, True)]  # not built again
+        client.get(partial)
+        assert len(builds) > n_partial  # a minute with ships missing is built again after a write
+        with engine.begin() as conn:  # the minute itself written again, with other values and ships
+            conn.execute(sa.delete(schema.ships).where(schema.ships.c.minute == T0))
+            conn.execute(sa.delete(schema.minutes).where(schema.minutes.c.minute == T0))
+        again = frame.iloc[:1].assign(deci=7.5, ln_deci=2.0149030205422647)
+        insert_minutes(engine, again, TZ)
+        insert_ships(engine, simulated_ships(AREA, T0, 4, seed=42))
+        changed = client.get(path).json()
+        assert changed["deci"] == 7.5
+        want = simulated_ships(AREA, T0, 4, seed=42).sort_values("mmsi")
+        assert [f["geometry"]["coordinates"] for f in changed["ships"]["features"]] == \
+            want[["lon", "lat"]].to_numpy().tolist()
+    engine.dispose()

@@ -7,7 +7,7 @@ import io
 import json
 import math
 from collections.abc import Iterator
-from datetime import timedelta
+from datetime import datetime, timedelta
 from typing import Literal
 
 import anyio
@@ -170,6 +170,40 @@ async def list_minutes(
     return JSONBytes(await ctx.cache.get(("minutes", area, t0, t1, after, size, context), page))
 
 
+def _snapshot_body(ctx: Ctx, area: str, at: datetime, *, complete_only: bool = False) -> bytes:
+    """The encoded ``SnapshotOut`` of a stored minute; empty when it is not stored, or (``complete_only``)
+    when not every ship of it is (``store.write_ships`` off, or its Parquet half not yet written)."""
+    row = ctx.reader.minute(area, at)
+    if row is None:
+        return b""
+    ship_rows = ctx.reader.minute_ships(area, at)
+    if complete_only and len(ship_rows) != int(row["n_ships"]):
+        return b""
+    explained = explain_rows(ship_rows, int(row["n_ships"]), earth_radius_m=ctx.risk.earth_radius_m)
+    ex = explained["ships"]
+    features = []
+    for i, raw in enumerate(ship_rows):
+        s = _ship(raw)
+        props = {k: v for k, v in s.items() if k not in ("lon", "lat")}
+        props.update(ex.ship_properties(i))
+        features.append(ShipFeature(geometry={"type": "Point", "coordinates": [s["lon"], s["lat"]]}, properties=props))
+    live_row = live_dict(area, row)
+    return encode(SnapshotOut(
+        area=area,
+        minute=live_row["minute"],
+        deci=live_row["deci"],
+        ln_deci=live_row["ln_deci"],
+        n_ships=live_row["n_ships"],
+        n_moving=live_row["n_moving"],
+        n_no_length=live_row["n_no_length"],
+        n_no_interval=live_row["n_no_interval"],
+        coord_mode=live_row["coord_mode"],
+        ships=ShipCollection(features=features),
+        top=explained["top"],
+        explanation=explained["explanation"],
+    ))
+
+
 def next_link(request: Request, cursor: str) -> str:
     """An RFC 8288 ``Link`` header value: this request's URL with ``cursor`` set, ``rel="next"``.
 
@@ -220,39 +254,22 @@ async def snapshot(
     ctx.area(area)
     at = parse_minute("minute", minute)
 
-    def compute() -> bytes:
+    def fingerprint() -> bytes:
         row = ctx.reader.minute(area, at)
         if row is None:
             return b""  # cached too: the next write may store it
-        features = []
-        ship_rows = ctx.reader.minute_ships(area, at)
-        explained = explain_rows(ship_rows, int(row["n_ships"]), earth_radius_m=ctx.risk.earth_radius_m)
-        ex = explained["ships"]
-        for i, raw in enumerate(ship_rows):
-            s = _ship(raw)
-            props = {k: v for k, v in s.items() if k not in ("lon", "lat")}
-            props.update(ex.ship_properties(i))
-            features.append(
-                ShipFeature(geometry={"type": "Point", "coordinates": [s["lon"], s["lat"]]}, properties=props)
-            )
-        live_row = live_dict(area, row)
-        return encode(SnapshotOut(
-            area=area,
-            minute=live_row["minute"],
-            deci=live_row["deci"],
-            ln_deci=live_row["ln_deci"],
-            n_ships=live_row["n_ships"],
-            n_moving=live_row["n_moving"],
-            n_no_length=live_row["n_no_length"],
-            n_no_interval=live_row["n_no_interval"],
-            coord_mode=live_row["coord_mode"],
-            ships=ShipCollection(features=features),
-            top=explained["top"],
-            explanation=explained["explanation"],
-        ))
+        return json.dumps({k: v for k, v in live_dict(area, row).items() if k != "age_s"}).encode()
 
-    # Every client of the live dashboard asks for the newest minute: built once per store version.
-    body = await ctx.cache.get(("snapshot", area, at), compute)
+    # Every client of the live dashboard asks for the newest minute. A stored minute rarely changes, so its
+    # body is kept by its stored row (one index look-up per store version), across writes of other minutes;
+    # a minute whose ships are not all stored is built once per store version.
+    found = await ctx.cache.get(("snapshot-row", area, at), fingerprint)
+    body = b""
+    if found:
+        body = await ctx.snapshots.get(("snapshot", area, at, found),
+                                       lambda: _snapshot_body(ctx, area, at, complete_only=True))
+        if not body:
+            body = await ctx.cache.get(("snapshot", area, at), lambda: _snapshot_body(ctx, area, at))
     if not body:
         raise NotFound(f"area {area!r} has no stored minute {at.isoformat()}", details={"area": area,
                                                                                      "minute": at.isoformat()})
