@@ -371,9 +371,11 @@ class FeedHub:
                 full = len(rows) >= CATCH_UP_BATCH
                 if not full:
                     rows = self._merge_pushed(area, last, rows)
-                # the store holds alert events after this client's only when the hub's poll saw them
-                # (it wakes the area when it does): no query per client and wake-up otherwise
-                if self._alert_seq.get(area, 0) > alert_seq:
+                # a client following live (rows the hub held) reads alert events only when the hub's poll
+                # saw newer ones (it wakes the area then): no query per client and wake-up otherwise; one
+                # that read the store itself (a new client, a resume, behind) reads the events beside them,
+                # so each comes right after its minute even before the hub's first poll
+                if held is None or self._alert_seq.get(area, 0) > alert_seq:
                     events = deque(await anyio.to_thread.run_sync(self._alerts_after, area, alert_seq))
                 else:
                     events = deque()

@@ -715,7 +715,8 @@ def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:
             sc = c[order]
             same_as_next &= sc[1:] == sc[:-1]
         last[:-1] = ~same_as_next
-    return order[last]
+    kept: np.ndarray = order[last]
+    return kept
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:

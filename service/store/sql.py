@@ -62,6 +62,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.engine import Connection
+from sqlalchemy.exc import DBAPIError
 
 from ingest.errors import ConfigError, InputError
 from service.settings import redact_url
@@ -292,9 +293,13 @@ class SqlStore:
                 dbapi = conn.connection.dbapi_connection
                 assert dbapi is not None  # a checked-out connection has its DB-API connection
                 cursor = dbapi.cursor()  # the driver's prepared executemany, no per-row SQLAlchemy step
+                driver_error = conn.dialect.loaded_dbapi.Error
                 try:
                     for rows in self._row_batches(_TABLES[name], frame, columns):
                         cursor.executemany(sql, rows)
+                except driver_error as exc:  # as SQLAlchemy raises it, so the store's guard names the fault
+                    raise DBAPIError.instance(sql, None, exc, driver_error, hide_parameters=True,
+                                              dialect=conn.dialect) from exc
                 finally:
                     cursor.close()
             if hours is not None:

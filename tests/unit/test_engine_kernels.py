@@ -132,8 +132,13 @@ def test_degree_scale_close_pairs_in_partial_neighbourhoods():
 
 @needs_numba
 @pytest.mark.parametrize("noisy", [False, True], ids=["thesis", "noise"])
-def test_compiled_formula_is_entropy_from_moments_bit_for_bit(noisy):
-    """The same moments give the same h and deci in the compiled kernel and in numpy."""
+def test_compiled_formula_is_entropy_from_moments_to_the_last_bit_or_two(noisy):
+    """The same moments give the same h and deci in the compiled kernel and in numpy, to 2 ulp.
+
+    Equal bits where numpy's ``log`` and ``exp`` are the C library's; on a CPU with AVX-512
+    numpy uses its own vectorised ones, which differ from the C library's (the compiled kernel's)
+    by at most one unit in the last place.
+    """
     from service import engine_numba
 
     assert engine_numba.ENTROPY_CONSTANT == engine.ENTROPY_CONSTANT
@@ -153,8 +158,9 @@ def test_compiled_formula_is_entropy_from_moments_bit_for_bit(noisy):
     engine_numba.dense_deci(x, y, r, r * r, s, starts, sizes, everything, k, h, v)
     want_h = engine.entropy_from_moments(*moments, r, s if noisy else None)
     np.testing.assert_array_equal(k, moments[0])
-    np.testing.assert_array_equal(h, want_h)
-    np.testing.assert_array_equal(v, engine.deci_from_entropy(want_h))
+    np.testing.assert_array_max_ulp(h, want_h, maxulp=2)
+    np.testing.assert_array_max_ulp(v, engine.deci_from_entropy(want_h), maxulp=2)
+    assert np.array_equal(h == 0, want_h == 0)  # the empty and single-ship cases exactly
 
 
 @pytest.mark.parametrize("kernel", ["numpy", pytest.param("numba", marks=needs_numba)])

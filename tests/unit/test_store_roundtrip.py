@@ -363,3 +363,29 @@ def test_property_any_ship_rows_round_trip_identically_through_both_backends(row
             for source in SOURCES:
                 got = s.read_ships(area, start=pd.Timestamp("2017-01-01", tz="UTC"), source=source)
                 assert_same_rows(got, want, SHIP_COLUMNS, ["minute", "mmsi"])
+
+
+def test_a_driver_error_in_the_bulk_insert_is_a_store_error_and_the_next_write_works(tmp_path):
+    """The bulk path runs the driver's executemany: its errors reach the caller as the store's own."""
+    import sqlite3
+
+    import sqlalchemy as sa
+
+    from ingest.errors import StoreError
+
+    frame = minutes_frame("messina", "2018-01-01", 3)
+    with open_store(tmp_path) as s:
+        s.write(frame.iloc[:1], ships_frame("messina", frame["minute"].iloc[:1], 2))
+        engine = sa.create_engine(f"sqlite:///{tmp_path}/deci.sqlite")
+        with engine.begin() as conn:  # SQLite fails the next ship insert (an operational error, as a fault)
+            conn.exec_driver_sql("CREATE TRIGGER refuse BEFORE INSERT ON ships BEGIN "
+                                 "SELECT deci_no_such_function(); END")
+        with pytest.raises(StoreError) as caught:
+            s.write(frame.iloc[1:2], ships_frame("messina", frame["minute"].iloc[1:2], 2))
+        assert not isinstance(caught.value, sqlite3.Error) and "deci_no_such_function" in str(caught.value)
+        assert len(s.read_minutes("messina")) == 1  # the transaction left nothing behind
+        with engine.begin() as conn:
+            conn.exec_driver_sql("DROP TRIGGER refuse")
+        engine.dispose()
+        s.write(frame.iloc[1:], ships_frame("messina", frame["minute"].iloc[1:], 2))
+        assert len(s.read_minutes("messina")) == 3 and len(s.read_ships("messina")) == 6
