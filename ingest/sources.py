@@ -859,6 +859,36 @@ def open_source(spec: str, **options: Any) -> Source:
     SourceError
         When a file cannot be opened or a UDP port cannot be bound.
     """
+    kind, target, merged = _parse(spec, options)
+    if kind == "file":
+        return FileSource(target, **merged)
+    if kind == "stdin":
+        return StdinSource(**merged)
+    if kind == "tail":
+        return TailSource(target, **merged)
+    if kind == "replay":
+        return ReplaySource(target, **merged)
+    host, port = _host_port(target, what=f"source {spec!r}")
+    if kind == "tcp":
+        return TcpSource(host, port, **merged)
+    return UdpSource(host, port, **merged)
+
+
+def check_spec(spec: str) -> None:
+    """Refuse a spec :func:`open_source` would refuse for its form, without opening anything.
+
+    Raises
+    ------
+    InputError
+        For a spec of unknown form, an unknown option, a bad value or a bad host:port.
+    """
+    kind, target, _ = _parse(spec, {})
+    if kind in ("tcp", "udp"):
+        _host_port(target, what=f"source {spec.strip()!r}")
+
+
+def _parse(spec: str, options: dict[str, Any]) -> tuple[str, str, dict[str, Any]]:
+    """``(kind, target, options)`` of a spec (see :func:`open_source`)."""
     if not isinstance(spec, str) or not spec.strip():
         raise InputError(f"source spec must be a non-empty string ({SPEC_FORMS}); got {spec!r}")
     spec = spec.strip()
@@ -886,18 +916,7 @@ def open_source(spec: str, **options: Any) -> Source:
             merged[k] = _OPTIONS[k](v)
         except ValueError:
             raise InputError(f"source {spec!r}: option {k}={v!r} is not a number") from None
-    if kind == "file":
-        return FileSource(target, **merged)
-    if kind == "stdin":
-        return StdinSource(**merged)
-    if kind == "tail":
-        return TailSource(target, **merged)
-    if kind == "replay":
-        return ReplaySource(target, **merged)
-    host, port = _host_port(target, what=f"source {spec!r}")
-    if kind == "tcp":
-        return TcpSource(host, port, **merged)
-    return UdpSource(host, port, **merged)
+    return kind, target, merged
 
 
 def _kind_of(spec: str) -> tuple[str, str]:

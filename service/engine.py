@@ -77,7 +77,9 @@ form gives bit-identical results for either.
 * ``numba`` (:mod:`service.engine_numba`, used when numba is installed and
   ``auto`` is asked for): one compiled pass per snapshot, a row at a time in
   registers, with ``h`` and ``deci`` formed by the same operations as
-  :func:`entropy_from_moments` (the same moments give the same bits). Work the
+  :func:`entropy_from_moments` (the same moments give the same bits where numpy's
+  ``log`` and ``exp`` are the C library's, and within 2 ulp on a CPU with AVX-512,
+  where numpy takes its own vectorised ones). Work the
   method does not need is skipped: a row with ``r = 0`` only counts its
   neighbours (``h = 0``), and a row whose radius reaches the farthest corner of
   the snapshot's bounding box takes the whole-snapshot moments above. That

@@ -40,17 +40,24 @@ def load(args: argparse.Namespace):
 
 
 def check_live_options(args: argparse.Namespace, settings: Any) -> None:
-    """Refuse wrong --area, --speed (and --warmup) values before anything starts.
+    """Refuse wrong --area, --source, --speed (and --warmup) values before anything starts.
+
+    Called before the worker's modules are imported: a wrong value is reported at once.
 
     Raises
     ------
     ConfigError
         An --area that is not configured (the message lists the configured ones).
     InputError
-        A negative --speed or --warmup.
+        A --source of unknown form or with a bad option or host:port; a negative --speed or --warmup.
     """
     for name in args.area or ():
         settings.area(name)
+    source = getattr(args, "source", None)
+    if source is not None and source != "sim" and not source.startswith("sim:"):
+        from ingest.sources import check_spec
+
+        check_spec(source)
     if args.speed is not None and not args.speed >= 0:
         raise InputError(f"--speed must be >= 0 (0 = as fast as possible, 1 = real time); got {args.speed:g}",
                          details={"parameter": "speed"})

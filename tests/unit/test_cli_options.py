@@ -1,13 +1,16 @@
 """Every option of every ``deci`` subcommand given a wrong value: exit status 2, one error line, no traceback.
 
-Each command runs as a real process (``python -m service``) over a config in tmp_path (SQLite and
-Parquet there), on loopback, with a time limit; the table below holds one wrong value for every
-option that takes one, and a test checks that the table covers every such option of the parser.
+The first case of each command runs as a real process (``python -m service``), the others through
+the same ``service.cli.main`` in this process (the same parser, the same error handling, no
+interpreter start), over a config in tmp_path (SQLite and Parquet there), on loopback, with a
+time limit; the table below holds one wrong value for every option that takes one, and a test
+checks that the table covers every such option of the parser.
 """
 
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import socket
 import subprocess
@@ -169,10 +172,40 @@ def assert_one_line_error(proc: subprocess.CompletedProcess[str], command: str) 
     return errors[0]
 
 
-@pytest.mark.parametrize(("command", "option", "argv"), CASES, ids=[f"{c} {o}" for c, o, _ in CASES])
-def test_a_wrong_value_is_one_error_line_and_exit_2(files, command, option, argv) -> None:
+def deci_in_process(argv: list[str], cwd: str, capfd, monkeypatch) -> subprocess.CompletedProcess[str]:
+    """``service.cli.main(argv)`` here, as the process would run it: its exit status and output."""
+    from service.cli import main
+
+    monkeypatch.chdir(cwd)
+    monkeypatch.delenv("DECI_CONFIG", raising=False)
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    root = logging.getLogger()
+    handlers, level = list(root.handlers), root.level
+    capfd.readouterr()
+    try:
+        code = main(argv)
+    except SystemExit as exc:  # argparse's errors
+        code = exc.code if isinstance(exc.code, int) else 2
+    finally:
+        root.handlers[:] = handlers
+        root.setLevel(level)
+    out, err = capfd.readouterr()
+    return subprocess.CompletedProcess(argv, code, out, err)
+
+
+FIRST_OF_EACH = {next(i for i, (c, _, _) in enumerate(CASES) if c == cmd) for cmd, _, _ in CASES}
+"""The cases run as a real process: the first of each command."""
+
+
+@pytest.mark.parametrize(("case", "command", "option", "argv"), [(i, *c) for i, c in enumerate(CASES)],
+                         ids=[f"{c} {o}" for c, o, _ in CASES])
+def test_a_wrong_value_is_one_error_line_and_exit_2(files, case, command, option, argv, capfd, monkeypatch) -> None:
     values = {**files, "port": str(free_port())}
-    proc = deci([a.format(**values) for a in argv], cwd=files["tmp"])
+    formatted = [a.format(**values) for a in argv]
+    if case in FIRST_OF_EACH:
+        proc = deci(formatted, cwd=files["tmp"])
+    else:
+        proc = deci_in_process(formatted, files["tmp"], capfd, monkeypatch)
     line = assert_one_line_error(proc, command)
     # The line names the option or repeats the wrong value (a positional argument: the path).
     wrong = argv[argv.index(option) + 1] if option.startswith("-") else next(a for a in argv if "missing" in a)
