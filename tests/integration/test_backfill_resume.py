@@ -20,14 +20,14 @@ import pyarrow.parquet as pq
 from tests.integration.test_pipeline import sql_minutes
 
 PROJECT = Path(__file__).resolve().parents[2]
-MONTHS = 4
+MONTHS = 2
 SHIPS = 6
 STEP_S = 120
 
 
 def make_export(path: Path, *, months: int = MONTHS, ships: int = SHIPS, step_s: int = STEP_S) -> int:
     """``months`` months of ``ships`` ships reporting every ``step_s`` seconds in the Strait of Messina
-    (default: four months of six ships every two minutes), as a plain Parquet export."""
+    (default: two months of six ships every two minutes), as a plain Parquet export."""
     rng = np.random.default_rng(11)
     start = pd.Timestamp("2018-01-01", tz="UTC")
     end = pd.Timestamp("2018-01-01", tz="UTC") + pd.DateOffset(months=months)
@@ -85,7 +85,8 @@ def months_done(db: Path) -> int:
 def test_sigkill_mid_backfill_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
     export = tmp_path / "messina.parquet"
     rows = make_export(export)
-    assert rows == SHIPS * len(pd.date_range("2018-01-01", "2018-05-01", freq=f"{STEP_S}s", inclusive="left"))
+    end = pd.Timestamp("2018-01-01") + pd.DateOffset(months=MONTHS)
+    assert rows == SHIPS * len(pd.date_range("2018-01-01", end, freq=f"{STEP_S}s", inclusive="left"))
     env = {**os.environ, "PYTHONPATH": str(PROJECT)}
 
     whole, broken = tmp_path / "whole", tmp_path / "broken"

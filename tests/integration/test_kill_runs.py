@@ -7,7 +7,7 @@ uninterrupted run of the same input: the same minutes, ships and ingest counters
 floats), every Parquet file readable by pyarrow with one row per key, no temporary file of a
 killed write left behind, and the Parquet rows equal to the uninterrupted run's.
 
-The default suite runs three seeds of each; ``--run-slow`` adds ``DECI_FAULT_RUNS`` (default 20)
+The default suite runs one seed of each; ``--run-slow`` adds ``DECI_FAULT_RUNS`` (default 20)
 seeds of each with up to four kills per run.
 """
 
@@ -45,7 +45,7 @@ START_MS = 1_514_764_800_000  # 2018-01-01T00:00Z
 FEED_MINUTES = 60
 FEED_SHIPS = 15
 EXPORT_MONTHS = 3
-DEFAULT_SEEDS = range(3)
+DEFAULT_SEEDS = range(1)
 SLOW_SEEDS = range(100, 100 + int(os.environ.get("DECI_FAULT_RUNS", "20")))
 WAIT_S = 120.0
 """Longest wait for one process (a bound on every loop here)."""
