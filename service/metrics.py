@@ -43,6 +43,9 @@ log = logging.getLogger(__name__)
 
 REGISTRY = CollectorRegistry(auto_describe=True)
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+FUTURE_S = 300.0
+"""Seconds ahead of the wall clock a minute may be and still count in the store's "last hour" gauges
+(the live worker's own future tolerance: it rejects reports further ahead as ``future_time``)."""
 
 HTTP_REQUESTS = Counter(
     "deci_http_requests",
@@ -185,11 +188,14 @@ class StoreCollector(Collector):
         return families, newest
 
     def _collect(self, now: datetime, newest_out: list[tuple[Any, Any]]) -> Iterator[Metric]:
-        since = now - timedelta(seconds=self.window_s)
+        # the last hour of the wall clock: minutes up to FUTURE_S ahead of it count (a live feed's clock
+        # runs a little ahead), the minutes of a replay or a simulation run far ahead do not (a soak's
+        # feed at 70x real time would otherwise make every scrape sum its whole run)
+        since, until = now - timedelta(seconds=self.window_s), now + timedelta(seconds=FUTURE_S)
         reader = self.reader
-        totals = reader.ingest_totals(since)
+        totals = reader.ingest_totals(since, until)
         reasons: _Counter[str] = _Counter()
-        for text in reader.rejects_since(since):
+        for text in reader.rejects_since(since, until):
             try:
                 reasons.update({str(k): int(v) for k, v in json.loads(text).items()})
             except (ValueError, TypeError, AttributeError):

@@ -429,22 +429,25 @@ class Reader:
 
     # ------------------------------------------------------------------ ingest counters
 
-    def ingest_totals(self, since: datetime) -> list[tuple[str, int, int, int]]:
-        """``(source, messages, positions, rejected)`` summed over the minutes from ``since``, by source."""
+    def ingest_totals(self, since: datetime, until: datetime | None = None) -> list[tuple[str, int, int, int]]:
+        """``(source, messages, positions, rejected)`` summed over the minutes from ``since`` (to before
+        ``until`` when given), by source."""
         s = ingest_stats.c
+        where = [s.minute >= since] if until is None else [s.minute >= since, s.minute < until]
         stmt = (
             select(s.source, func.sum(s.messages), func.sum(s.positions), func.sum(s.rejected))
-            .where(s.minute >= since)
+            .where(*where)
             .group_by(s.source)
         )
         with self.connect() as conn:
             return [(str(src), int(m or 0), int(p or 0), int(r or 0)) for src, m, p, r in conn.execute(stmt)]
 
-    def rejects_since(self, since: datetime) -> list[str]:
-        """The ``rejects_json`` texts of the minutes from ``since`` that rejected anything."""
+    def rejects_since(self, since: datetime, until: datetime | None = None) -> list[str]:
+        """The ``rejects_json`` texts of the minutes from ``since`` (to before ``until``) that rejected anything."""
         s = ingest_stats.c
+        where = [s.minute >= since, s.rejected > 0] + ([] if until is None else [s.minute < until])
         with self.connect() as conn:
-            return list(conn.execute(select(s.rejects_json).where(s.minute >= since, s.rejected > 0)).scalars())
+            return list(conn.execute(select(s.rejects_json).where(*where)).scalars())
 
     # ------------------------------------------------------------------ context of minutes (service.risk.context)
 

@@ -32,9 +32,10 @@ def test_worker_hooks_and_store_figures(tmp_path):
         {"source": "live:tcp://127.0.0.1:1", "minute": now - timedelta(minutes=k), "messages": 100 + k, "positions": 90,
          "statics": 5, "duplicates": 1, "late": 0, "rejected": 3, "rejects_json": json.dumps({"bad_checksum": 2, "bad_mmsi": 1})}
         for k in range(3)
-    ] + [  # older than the window: not counted
-        {"source": "live:tcp://127.0.0.1:1", "minute": now - timedelta(hours=3), "messages": 10_000, "positions": 1,
+    ] + [  # older than the window, or a replay's minutes hours ahead of the clock: not counted
+        {"source": "live:tcp://127.0.0.1:1", "minute": now + offset, "messages": 10_000, "positions": 1,
          "statics": 0, "duplicates": 0, "late": 0, "rejected": 500, "rejects_json": json.dumps({"bad_checksum": 500})}
+        for offset in (-timedelta(hours=3), timedelta(hours=5))
     ]
     with engine.begin() as conn:
         conn.execute(schema.ingest_stats.insert(), rows)
