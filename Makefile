@@ -44,8 +44,11 @@ $(VENV)/bin/promtool: | $(STAMP)
 run: setup
 	$(BIN)/deci run --config $(CONFIG)
 
-# ruff and mypy first (about 25 s), then the suite.
+# ruff and mypy first (about 25 s), then the suite. The project's modules are compiled first: the
+# suite starts many `deci` processes, and an environment with PYTHONDONTWRITEBYTECODE would
+# otherwise compile them again in each one.
 test: setup browser promtool lint typecheck
+	@$(BIN)/python -m compileall -q service ingest tests >/dev/null
 	$(BIN)/python -m pytest
 
 # Long runs (a simulated year, large corpora) as well, and the container deployment (deploy-test).

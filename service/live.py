@@ -165,6 +165,7 @@ class LiveWorker:
         self._new_statics: list[pd.DataFrame] = []
         self._per_minute: dict[int, MinuteCounts] = {}
         self._since_drain = 0
+        self._lock = threading.RLock()  # :meth:`run`'s reading loop, its idle thread and :meth:`reject` take turns
         self._lines: list[str] = []  # read, not yet given to the decoder (at the next look)
         self._receive_ms: list[int | None] = []
         self.feed_time_ms: int | None = None
@@ -266,9 +267,13 @@ class LiveWorker:
             self.decoder.feed_lines(lines, receive)
 
     def reject(self, reason: Reason | str, raw: Any = None) -> None:
-        """Count input the source dropped (an over-long line) after the lines read before it."""
-        self._decode()
-        self.decoder.reject(reason, raw)
+        """Count input the source dropped (an over-long line) after the lines read before it.
+
+        Called by the source while :meth:`run` waits for its next line: under the worker's lock, as
+        the idle thread may be looking at the decoder then."""
+        with self._lock:
+            self._decode()
+            self.decoder.reject(reason, raw)
 
     def _drop_future(self, pos: pd.DataFrame) -> pd.DataFrame:
         """Reject reports stamped more than ``FUTURE_TOLERANCE_MS`` after the wall clock.
@@ -477,7 +482,7 @@ class LiveWorker:
         """
         self._stop = stop
         warm_up()  # the engine's compiled kernel is ready before the first minute closes
-        lock = threading.Lock()
+        lock = self._lock
         done = threading.Event()
         idle = threading.Thread(target=self._idle_drains, args=(lock, done, idle_flush_s),
                                 name="deci-live-idle", daemon=True)
@@ -500,7 +505,7 @@ class LiveWorker:
         self.status.rejected = self.rejects.as_dict()
         return self.status
 
-    def _idle_drains(self, lock: threading.Lock, done: threading.Event, idle_flush_s: float) -> None:
+    def _idle_drains(self, lock: threading.RLock, done: threading.Event, idle_flush_s: float) -> None:
         """While :meth:`run` reads: a look when lines or closed minutes wait and the last look is old.
 
         Old: ``drain_min_s`` (at least 0.1 s) for lines read and not looked at, ``idle_flush_s`` for

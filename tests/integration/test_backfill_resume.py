@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
+import pytest
 
 from tests.integration.test_pipeline import sql_minutes
 
@@ -82,6 +83,7 @@ def months_done(db: Path) -> int:
     return 0 if row is None else len(json.loads(row[0]).get("months", []))
 
 
+@pytest.mark.slow  # the default suite kills a backfill at a random point in test_kill_runs
 def test_sigkill_mid_backfill_then_resume_equals_uninterrupted(tmp_path: Path) -> None:
     export = tmp_path / "messina.parquet"
     rows = make_export(export)

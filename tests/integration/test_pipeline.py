@@ -16,6 +16,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -422,3 +423,43 @@ def utc(value) -> pd.Timestamp:
     """A stored time (SQLite text or a PostgreSQL datetime) as a UTC Timestamp."""
     t = pd.Timestamp(value)
     return t.tz_localize("UTC") if t.tzinfo is None else t.tz_convert("UTC")
+
+
+def test_a_feed_that_goes_quiet_after_a_burst_has_its_minutes_closed_without_a_next_line(tmp_path: Path) -> None:
+    """deci ingest's worker (a look at most every 0.25 s) closes what a burst allows while the source is silent."""
+    from service.live import LIVE_DRAIN_MIN_S
+
+    start_ms = 1_514_764_800_000  # 2018-01-01T00:00Z
+    timed = list(simulate(MESSINA_BBOX, ships=25, seed=7, start_ms=start_ms, duration_s=8 * 60))
+    lines = [line for _, line in timed]
+    # a minute closes once the feed's newest report is 5 s (ingest.lateness_s) past its end
+    horizon_ms = (max(t for t, _ in timed) - 5_000) // 60_000 * 60_000
+    first_ms = min(t for t, _ in timed) // 60_000 * 60_000
+    expected = [pd.Timestamp(m, unit="ms", tz="UTC") for m in range(first_ms, horizon_ms, 60_000)]
+    assert len(expected) >= 6
+    settings = load_settings(write_config(tmp_path))
+    pipeline = Pipeline.open(settings, area_names=["messina"])
+    published: list[pd.Timestamp] = []
+    worker = LiveWorker(pipeline, "quiet-feed", publish=lambda a, row: published.append(pd.Timestamp(row["minute"])),
+                        drain_min_s=LIVE_DRAIN_MIN_S)
+    quiet, release = threading.Event(), threading.Event()
+
+    def source():
+        yield from ((line, None) for line in lines)  # fewer than drain_every lines after the last look
+        quiet.set()
+        release.wait(30.0)  # silent, as a feed between two bursts: bounded
+
+    runner = threading.Thread(target=worker.run, args=(source(),), kwargs={"idle_flush_s": 1.0})
+    runner.start()
+    try:
+        assert quiet.wait(60.0)
+        deadline = time.monotonic() + 10.0
+        while len(published) < len(expected) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert published == expected  # closed, stored and published while no line came
+        assert len(sql_minutes(tmp_path / "var" / "deci.sqlite")) == len(expected)
+    finally:
+        release.set()
+        runner.join(60.0)
+        pipeline.store.close()
+    assert not runner.is_alive()
