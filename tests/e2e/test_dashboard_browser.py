@@ -283,9 +283,17 @@ def test_dashboard_draws_ships_and_follows_the_live_feed(served, browser):
     assert set(page.eval_on_selector_all("#map [data-mmsi]", "els => els.map(e => +e.dataset.mmsi)")) == set(
         ships["mmsi"].astype(int))
     page.check("#all-radii")
-    moving = np.isfinite(ships["radius_deg"]) & (ships["radius_deg"] > 0)
-    page.wait_for_function("n => document.querySelectorAll('#map .leaflet-rings-pane path').length === n",
-                           arg=int(moving.sum()), timeout=5_000)
+    # one ring per moving ship of the minute the map shows (the live feed may move it on meanwhile)
+    deadline = time.monotonic() + 15.0
+    while True:
+        shown = page.get_attribute("#map", "data-minute")
+        _, shown_ships = stored_minute(settings, shown)
+        moving = int((np.isfinite(shown_ships["radius_deg"]) & (shown_ships["radius_deg"] > 0)).sum())
+        rings = page.evaluate("() => document.querySelectorAll('#map .leaflet-rings-pane path').length")
+        if rings == moving and page.get_attribute("#map", "data-minute") == shown:
+            break
+        assert time.monotonic() < deadline, f"{rings} rings drawn for {moving} moving ships of {shown}"
+        page.wait_for_timeout(100)
     page.uncheck("#all-radii")
 
     # The live value follows a new minute from the SSE feed, and the map follows it too.
