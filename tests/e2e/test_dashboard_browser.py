@@ -275,13 +275,14 @@ def test_dashboard_draws_ships_and_follows_the_live_feed(served, browser):
     page.wait_for_function("() => document.getElementById('feed').dataset.state === 'live'", timeout=15_000)
     assert page.is_hidden("[data-testid=stale-banner]")
 
-    # One marker per stored ship of the minute shown; no ring until asked for.
-    state = page.evaluate(MAP_STATE)
+    # One marker per stored ship of the minute shown; no ring until asked for. Read at once in the page
+    # (the live feed may move the map on between two reads).
+    state = page.evaluate(f"""() => ({{...({MAP_STATE})(),
+        mmsi: Array.from(document.querySelectorAll('#map [data-mmsi]'), e => +e.dataset.mmsi)}})""")
     row, ships = stored_minute(settings, state["minute"])
     assert state["ships"] == len(ships) == row["n_ships"] > 0
     assert state["rings"] == 0
-    assert set(page.eval_on_selector_all("#map [data-mmsi]", "els => els.map(e => +e.dataset.mmsi)")) == set(
-        ships["mmsi"].astype(int))
+    assert set(state["mmsi"]) == set(ships["mmsi"].astype(int))
     page.check("#all-radii")
     # one ring per moving ship of the minute the map shows (the live feed may move it on meanwhile)
     deadline = time.monotonic() + 15.0
