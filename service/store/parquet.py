@@ -72,6 +72,7 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import IO
 
 import numpy as np
 import pandas as pd
@@ -347,47 +348,28 @@ class ParquetStore:
     def _write_streamed(self, path: Path, files: list[Path], table: str) -> None:
         """``files`` (whose rows are in key order one after the other) as one day file, a row group at a time."""
         schema = SCHEMAS[table]
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-        try:
-            with open(tmp, "wb") as fh:
-                with pq.ParquetWriter(fh, schema, compression=self.compression,
-                                      use_dictionary=DICTIONARY_COLUMNS[table],
-                                      write_statistics=STATISTICS_COLUMNS[table]) as writer:
-                    waiting: list[pa.Table] = []
-                    rows = 0
-                    for f in files:
-                        for piece in _row_groups(f, table):
-                            waiting.append(piece)
-                            rows += piece.num_rows
-                            if rows >= FOLD_ROW_GROUP_ROWS:
-                                writer.write_table(pa.concat_tables(waiting), row_group_size=FOLD_ROW_GROUP_ROWS)
-                                waiting, rows = [], 0
-                    if waiting:
+        with _atomic_file(path) as fh, pq.ParquetWriter(fh, schema, compression=self.compression,
+                                                        use_dictionary=DICTIONARY_COLUMNS[table],
+                                                        write_statistics=STATISTICS_COLUMNS[table]) as writer:
+            waiting: list[pa.Table] = []
+            rows = 0
+            for f in files:
+                for piece in _row_groups(f, table):
+                    waiting.append(piece)
+                    rows += piece.num_rows
+                    if rows >= FOLD_ROW_GROUP_ROWS:
                         writer.write_table(pa.concat_tables(waiting), row_group_size=FOLD_ROW_GROUP_ROWS)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
+                        waiting, rows = [], 0
+            if waiting:
+                writer.write_table(pa.concat_tables(waiting), row_group_size=FOLD_ROW_GROUP_ROWS)
 
     def _write_file(self, path: Path, data: pa.Table, table: str,
                     before_replace: Callable[[], None] | None = None) -> None:
         """``data`` as the file ``path``: a hidden temporary file, flushed, then renamed over it."""
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
-        try:
-            with open(tmp, "wb") as fh:
-                pq.write_table(data, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table],
-                               write_statistics=STATISTICS_COLUMNS[table])
-                fh.flush()
-                os.fsync(fh.fileno())
-            if before_replace is not None:
-                before_replace()
-            os.replace(tmp, path)
-        finally:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
+        with _atomic_file(path, before_replace=before_replace) as fh:
+            pq.write_table(data, fh, compression=self.compression, use_dictionary=DICTIONARY_COLUMNS[table],
+                           write_statistics=STATISTICS_COLUMNS[table])
 
     @staticmethod
     def _remove_stale(path: Path) -> None:
@@ -719,14 +701,24 @@ def _last_per_key(data: pa.Table, key: tuple[str, ...]) -> np.ndarray:
     return kept
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
+@contextlib.contextmanager
+def _atomic_file(path: Path, *, before_replace: Callable[[], None] | None = None) -> Iterator[IO[bytes]]:
+    """A hidden temporary file beside ``path`` to write; flushed to disk and renamed over ``path`` when
+    the block ends without an error (``before_replace`` runs just before the rename), removed otherwise."""
     tmp = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex}.tmp")
     try:
         with open(tmp, "wb") as fh:
-            fh.write(data)
+            yield fh
             fh.flush()
             os.fsync(fh.fileno())
+        if before_replace is not None:
+            before_replace()
         os.replace(tmp, path)
     finally:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    with _atomic_file(path) as fh:
+        fh.write(data)
