@@ -487,11 +487,10 @@ class ParquetStore:
                 continue
             if not tables:
                 return None
-            if len(tables) == 1:
-                return tables[0] if columns is None else tables[0].select([c for c in tables[0].column_names
-                                                                             if c in {"minute", *columns}])
-            data = pa.concat_tables(tables)
-            data = data.take(_last_per_key(data, KEYS[table]))
+            data = tables[0]
+            if len(tables) > 1:  # a day file and its parts: the last row of each key
+                data = pa.concat_tables(tables)
+                data = data.take(_last_per_key(data, KEYS[table]))
             return data if columns is None else data.select([c for c in data.column_names if c in {"minute", *columns}])
         return None  # not reached: the last attempt returns
 
