@@ -2,8 +2,10 @@
 
 A batch of armoured payloads (the complete messages of a feed chunk, after
 framing, reassembly and duplicates) is de-armoured with one table lookup and
-cut into fields with integer shifts on numpy arrays, for the message types
-the index uses: positions 1, 2, 3, 18, 19, 27 and statics 5, 19, 24. The
+cut into fields with integer shifts, for the message types the index uses:
+positions 1, 2, 3, 18, 19, 27 and statics 5, 19, 24; in one compiled pass per
+payload (:mod:`ingest.fastdecode_numba`) when numba is installed, else with
+numpy arrays (:func:`slice_flat_numpy`, the reference; both the same bits). The
 values are those of pyais (the reference path, ``ingest.decoder = "pyais"``),
 scaled with pyais's own integer formulas:
 
@@ -32,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FULL_BITS", "FastFields", "armour_table", "slice_batch", "slice_flat"]
+__all__ = ["FULL_BITS", "FastFields", "armour_table", "slice_batch", "slice_flat", "slice_flat_numpy"]
 
 FULL_BITS = {1: 168, 2: 168, 3: 168, 18: 168, 19: 312, 27: 96, 5: 424}
 """Bits of the full layout of each type sliced here (type 24: 160 for part A, 168 for part B)."""
@@ -48,6 +50,11 @@ def armour_table() -> np.ndarray:
         table[c] = c - 48 - 8 if c - 48 > 40 else c - 48
     return table
 
+
+try:  # the compiled slicer is optional: without numba the numpy one does the work
+    from ingest import fastdecode_numba as compiled
+except ImportError:  # pragma: no cover - numba is a dependency; a broken install falls back
+    compiled = None  # type: ignore[assignment]
 
 _ARMOUR = armour_table()
 _ARMOUR_U8 = _ARMOUR.astype(np.uint8)
@@ -124,9 +131,49 @@ def slice_batch(payloads: list[str], fills: list[int]) -> FastFields:
 
 
 def slice_flat(
+    flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray, starts: np.ndarray | None = None,
+    *, kernel: str = "auto",
+) -> FastFields:  # fmt: skip
+    """:func:`slice_batch` of payloads given as offsets into one buffer.
+
+    With numba installed (``kernel="auto"``) the compiled slicer of
+    :mod:`ingest.fastdecode_numba` does it in one pass; ``kernel="numpy"`` (and
+    a missing numba) takes :func:`slice_flat_numpy`, the reference. Both give
+    the same fields, bit for bit.
+    """
+    if kernel not in ("auto", "numpy"):
+        raise ValueError(f"kernel must be 'auto' or 'numpy', got {kernel!r}")
+    if compiled is None or kernel == "numpy":
+        return slice_flat_numpy(flat, lengths, fills, starts)
+    n = lengths.size
+    lengths = np.ascontiguousarray(lengths, dtype=np.int64)
+    if starts is None:
+        starts = np.zeros(n, dtype=np.int64)
+        if n > 1:
+            np.cumsum(lengths[:-1], out=starts[1:])
+    nan = np.full(n, np.nan)
+    fields = FastFields(
+        msg_type=np.empty(n, dtype=np.int64), fast=np.zeros(n, dtype=bool), mmsi=np.empty(n, dtype=np.int64),
+        status=np.full(n, -1, dtype=np.int64), lat=nan, lon=nan.copy(), sog=nan.copy(), cog=nan.copy(),
+        heading=nan.copy(), partno=np.empty(n, dtype=np.int64), ship_code=np.zeros(n, dtype=np.int64),
+        to_bow=nan.copy(), to_stern=nan.copy(), to_port=nan.copy(), to_starboard=nan.copy(),
+        name=np.zeros((n, 20), dtype=np.uint8),
+    )  # fmt: skip
+    if n:
+        compiled.slice_into(
+            np.ascontiguousarray(flat, dtype=np.uint8), np.ascontiguousarray(starts, dtype=np.int64), lengths,
+            np.ascontiguousarray(fills, dtype=np.int64), _ARMOUR_U8, _SIXBIT_CHAR, fields.msg_type, fields.fast,
+            fields.mmsi, fields.status, fields.lat, fields.lon, fields.sog, fields.cog, fields.heading,
+            fields.partno, fields.ship_code, fields.to_bow, fields.to_stern, fields.to_port,
+            fields.to_starboard, fields.name,
+        )  # fmt: skip
+    return fields
+
+
+def slice_flat_numpy(
     flat: np.ndarray, lengths: np.ndarray, fills: np.ndarray, starts: np.ndarray | None = None
 ) -> FastFields:
-    """:func:`slice_batch` of payloads given as offsets into one buffer.
+    """:func:`slice_flat` with numpy array operations: the reference.
 
     Parameters
     ----------

@@ -116,8 +116,9 @@ from pyais.messages import MSG_CLASS, MessageType5, MessageType19, MessageType24
 from ingest import files
 from ingest.counts import MinuteCounts
 from ingest.errors import InputError
+from ingest.fastdecode import FastFields, slice_batch, slice_flat
+from ingest.fastdecode import compiled as _compiled
 from ingest.fastdecode import names as six_bit_names
-from ingest.fastdecode import slice_batch, slice_flat
 from ingest.records import (
     COG_NOT_AVAILABLE,
     HEADING_NOT_AVAILABLE,
@@ -188,6 +189,9 @@ _SMALL = {str(i): i for i in range(10)}
 DECODERS = ("fast", "pyais")
 """The values of ``NmeaDecoder(decoder=...)`` and of the ``ingest.decoder`` setting."""
 FAST_BATCH = 4096
+_NOT_SEEN_MS = -(1 << 62)  # the memo's time of a payload it does not hold (out of any window)
+_MAX_GENERATIONS = 64  # memo generations in one run scanned with arrays; past them, message by message
+_PAIR_KEY_MAX_CHARS = 12  # ",seq,channel" of a two-part message compared as bytes (longer: left to _feed)
 """Complete messages the fast path collects before slicing them (outputs flush earlier)."""
 _VDM = frozenset({"VDM", "VDO"})
 _FILL = {str(i): i for i in range(6)}
@@ -421,6 +425,7 @@ class _SimpleLines:
     pay_start: np.ndarray  # int64, offset of the payload in the batch's bytes
     pay_len: np.ndarray  # int64
     fill: np.ndarray  # int64
+    pair: np.ndarray | None = None  # bool per line: the first of two lines that make one two-part message
 
 
 def _next_at(positions: np.ndarray, at: np.ndarray, size: int) -> np.ndarray:
@@ -431,7 +436,9 @@ def _next_at(positions: np.ndarray, at: np.ndarray, size: int) -> np.ndarray:
     return np.where(k < positions.size, positions[np.minimum(k, positions.size - 1)], size)
 
 
-def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray) -> _SimpleLines:
+def _simple_lines(
+    text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray, ends: np.ndarray, compiled: bool = True
+) -> _SimpleLines:  # fmt: skip
     """The common lines of an ASCII batch, found and cut into fields with array operations.
 
     A simple line: no blank before it, a tag block with a ``c:`` time (parsed by
@@ -468,10 +475,18 @@ def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray
     tag = nonempty & (first == 92)
     rows = np.flatnonzero(tag)
     if rows.size:
-        close = _next_at(np.flatnonzero(buf == 92), starts[rows] + 1, size)
+        repeat = None  # a block with the bytes of the one before: its time is that one's
+        if _compiled is not None and compiled:
+            close = np.empty(rows.size, dtype=np.int64)
+            repeat = np.empty(rows.size, dtype=bool)
+            _compiled.tag_blocks(buf, starts, ends, rows, close, repeat)
+        else:
+            close = _next_at(np.flatnonzero(buf == 92), starts[rows] + 1, size)
         inside_ok = close < ends[rows]
         rows, close = rows[inside_ok], close[inside_ok]
-        insides = list(map(text.__getitem__, map(slice, (starts[rows] + 1).tolist(), close.tolist())))
+        fresh = rows if repeat is None else rows[~repeat[inside_ok]]
+        fresh_close = close if repeat is None else close[~repeat[inside_ok]]
+        insides = list(map(text.__getitem__, map(slice, (starts[fresh] + 1).tolist(), fresh_close.tolist())))
         parsed_ms: dict[str, int] = {}
         for inside in set(insides):
             parsed = _TAG_CACHE.get(inside)
@@ -483,6 +498,8 @@ def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray
             if parsed[0] and parsed[1] is not None:
                 parsed_ms[inside] = parsed[1]
         block_ms = np.fromiter(map(parsed_ms.get, insides, [-1] * len(insides)), dtype=np.int64, count=len(insides))
+        if repeat is not None and block_ms.size < rows.size:  # each repeated block takes its first's time
+            block_ms = block_ms[np.cumsum(~repeat[inside_ok]) - 1]
         good = block_ms >= 0
         time_ms[rows[good]] = block_ms[good]
         sentence[rows[good]] = close[good] + 1
@@ -517,8 +534,55 @@ def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray
         time_ms[rows] = ms.astype(np.int64)
         sentence[rows] = stop + 1
 
-    simple = (sentence < ends) & (at(sentence) == 33)
-    rows = np.flatnonzero(simple)
+    if _compiled is not None and compiled:
+        ok_line = np.empty(n, dtype=bool)
+        fields = np.zeros((n, 7), dtype=np.int64)
+        _compiled.frame_sentences(buf, cx, sentence, ends, _HEX_UPPER, _HEX_LOWER, ok_line, fields)
+        rows = np.flatnonzero(ok_line)
+        s0 = sentence[rows]
+        c = [fields[rows, j] for j in range(6)]
+        fill = fields[rows, 6]
+    else:
+        rows, s0, c, fill = _sentence_fields(buf, cx, sentence, ends, at)
+    count_ch, number_ch = at(c[0] + 1), at(c[1] + 1)
+    single = (count_ch == 49) & (number_ch == 49)  # 1 of 1
+    # two-part messages: a "2 of 2" line right after its "1 of 2" of the same talker, sequence id and
+    # channel (the same bytes from the fragment number's comma to the payload's)
+    first_part = (count_ch == 50) & (number_ch == 49)
+    second_part = (count_ch == 50) & (number_ch == 50)
+    pair = np.zeros(n, dtype=bool)
+    first_at = np.flatnonzero(first_part[:-1] & second_part[1:] & (rows[1:] == rows[:-1] + 1))
+    if first_at.size:
+        a, b = first_at, first_at + 1  # indices into rows
+        key_len = c[4][a] - c[2][a]
+        same = (key_len == c[4][b] - c[2][b]) & (key_len <= _PAIR_KEY_MAX_CHARS)
+        same &= (at(s0[a] + 1) == at(s0[b] + 1)) & (at(s0[a] + 2) == at(s0[b] + 2))  # talker
+        column = np.arange(_PAIR_KEY_MAX_CHARS)[None, :]
+        in_key = column < key_len[:, None]
+        same &= (~in_key | (at(c[2][a][:, None] + column) == at(c[2][b][:, None] + column))).all(axis=1)
+        pair[rows[a[same]]] = True
+    simple = np.zeros(n, dtype=bool)
+    simple[rows[single]] = True
+    return _SimpleLines(
+        simple=simple,
+        time_ms=time_ms,
+        pay_start=_scatter(n, rows, c[4] + 1),
+        pay_len=_scatter(n, rows, c[5] - c[4] - 1),
+        fill=_scatter(n, rows, fill),
+        pair=pair,
+    )
+
+
+def _sentence_fields(
+    buf: np.ndarray, cx: np.ndarray, sentence: np.ndarray, ends: np.ndarray, at: Callable[[np.ndarray], np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, list[np.ndarray], np.ndarray]:  # fmt: skip
+    """The sentence checks of :func:`_simple_lines` with numpy (the reference of ``frame_sentences``).
+
+    Returns the lines that pass, their sentences' offsets, the offsets of their six commas and their fills.
+    """
+    size = buf.size
+    last = max(size - 1, 0)
+    rows = np.flatnonzero((sentence < ends) & (at(sentence) == 33))
     s0 = sentence[rows]
     e0 = ends[rows]
     star = _next_at(np.flatnonzero(buf == 42), s0, size)
@@ -528,7 +592,7 @@ def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray
     c = [commas[np.minimum(k0 + j, max(commas.size - 1, 0))] if commas.size else s0 for j in range(6)]
     ok &= c[0] == s0 + 6
     ok &= (at(s0 + 3) == 86) & (at(s0 + 4) == 68) & ((at(s0 + 5) == 77) | (at(s0 + 5) == 79))  # VDM, VDO
-    ok &= (c[1] == c[0] + 2) & (at(c[0] + 1) == 49) & (c[2] == c[1] + 2) & (at(c[1] + 1) == 49)  # 1 of 1
+    ok &= (c[1] == c[0] + 2) & (c[2] == c[1] + 2)  # one-character fragment count and number
     ok &= c[5] > c[4] + 1  # a payload
     fill = at(c[5] + 1).astype(np.int64) - 48
     ok &= (star == c[5] + 2) & (fill >= 0) & (fill <= 5)
@@ -537,15 +601,7 @@ def _simple_lines(text: str, buf: np.ndarray, cx: np.ndarray, starts: np.ndarray
     want = np.where((up1 >= 0) & (up2 >= 0), up1 * 16 + up2, np.where((lo1 >= 0) & (lo2 >= 0), lo1 * 16 + lo2, -1))
     got = (cx[np.maximum(star - 1, 0)] ^ cx[np.minimum(s0, last)]).astype(np.int64)
     ok &= want == got
-    simple[rows[~ok]] = False
-    out_rows = rows[ok]
-    return _SimpleLines(
-        simple=simple,
-        time_ms=time_ms,
-        pay_start=_scatter(n, out_rows, c[4][ok] + 1),
-        pay_len=_scatter(n, out_rows, c[5][ok] - c[4][ok] - 1),
-        fill=_scatter(n, out_rows, fill[ok]),
-    )
+    return rows[ok], s0[ok], [column[ok] for column in c], fill[ok]
 
 
 def _scatter(n: int, rows: np.ndarray, values: np.ndarray) -> np.ndarray:
@@ -668,7 +724,9 @@ class _QueuedBatch:
         """Raw line(s) of message ``i``."""
         seg, j = self._locate(i)
         if isinstance(seg, _Chunk):
-            return seg.batch.lines[seg.line_idx[j]]
+            k = seg.line_idx[j]
+            lines, pair = seg.batch.lines, seg.batch.found.pair
+            return lines[k] + "\n" + lines[k + 1] if pair is not None and pair[k] else lines[k]
         return seg[j][4]
 
     def times(self, i: int) -> int | None:
@@ -876,11 +934,13 @@ class NmeaDecoder:
     ) -> None:  # fmt: skip
         """:meth:`feed_lines` of an ASCII batch with the fast decoder.
 
-        The simple lines take what :meth:`_feed` and :meth:`_message` do to them with their fields
-        already cut (time, payload offsets, fill): the feed time (and the expiry of pending
-        fragments), the ``$PGHP`` time they make unused, the duplicate memo and the queue, in line
-        order; their line, message, duplicate and per-minute counts are added for the whole batch.
-        The other lines go to :meth:`_feed` where they are, so every reject keeps its place.
+        The simple lines and the two-line messages (a "1 of 2" line right after which comes its
+        "2 of 2", within the fragment expiry) take what :meth:`_feed` and :meth:`_message` do to
+        them with their fields already cut (time, payload offsets, fill): the feed time, the
+        fragment bookkeeping, the duplicate memo and the queue, in line order; their line, message,
+        duplicate and per-minute counts are added for the whole batch. Between two other lines
+        (which go to :meth:`_feed` where they are, so every reject keeps its place) they are taken
+        as one run (:meth:`_run`) with no pending fragment, or one by one (:meth:`_by_line`).
         """
         n = len(lines)
         lengths = np.fromiter(map(len, lines), dtype=np.int64, count=n)
@@ -892,23 +952,95 @@ class NmeaDecoder:
             log.exception("feed_lines: a batch of %d lines left to the per-line framing", n)
             zeros = np.zeros(n, dtype=np.int64)
             found = _SimpleLines(np.zeros(n, dtype=bool), zeros - 1, zeros, zeros, zeros)
+        pair = found.pair if found.pair is not None else np.zeros(n, dtype=bool)
+        if pair.any():  # the second part must come before the first's fragment expiry
+            k = np.flatnonzero(pair)
+            pair[k[found.time_ms[k + 1] > found.time_ms[k] + self.fragment_expiry_ms]] = False
+        found.pair = pair
+        second = np.zeros(n, dtype=bool)
+        second[1:] = pair[:-1]
+        quick = found.simple | pair | second
+        if pair.any():  # a pair's payload (both parts, end to end) after the batch's text, at its first line
+            k = np.flatnonzero(pair)
+            joined = [
+                text[a1 : a1 + n1] + text[a2 : a2 + n2]
+                for a1, n1, a2, n2 in zip(
+                    found.pay_start[k].tolist(), found.pay_len[k].tolist(),
+                    found.pay_start[k + 1].tolist(), found.pay_len[k + 1].tolist(), strict=True,
+                )
+            ]  # fmt: skip
+            sizes = found.pay_len[k] + found.pay_len[k + 1]
+            found.pay_start[k] = len(text) + np.cumsum(sizes) - sizes
+            found.pay_len[k] = sizes
+            found.fill[k] = found.fill[k + 1]  # the last fragment's fill
+            text += "".join(joined)
+            buf = np.frombuffer(text.encode("ascii"), dtype=np.uint8)
         batch = _Batch(text, buf, lines, found)
-        simple_l = found.simple.tolist()
-        time_l = found.time_ms.tolist()
         pay_end = found.pay_start + found.pay_len
         payloads = list(map(text.__getitem__, map(slice, found.pay_start.tolist(), pay_end.tolist())))
+        quick_l = quick.tolist()
+        starts_l = starts.tolist()
+        self._pend = []
+        self._pend_batch = batch
+        dups: list[int] = []
+        pairs_done: list[int] = []
+        start = 0
+        for other in [*np.flatnonzero(~quick).tolist(), n]:
+            if other > start:
+                if self._pending:
+                    self._by_line(batch, start, other, payloads, quick_l, starts_l, receive_times_ms, dups)
+                else:
+                    self._run(batch, start, other, payloads, dups, pairs_done)
+            if other == n:
+                break
+            if other and quick_l[other - 1]:  # a line with its own time since the last other line used any $PGHP time
+                self._pghp_ms = None
+            self._cx_off = starts_l[other]
+            line = lines[other]
+            try:
+                self._feed(line, None if receive_times_ms is None else receive_times_ms[other])
+            except Exception:  # last line of defence, as in feed
+                self._reject(Reason.MALFORMED_SENTENCE, line, None)
+            start = other + 1
+        if quick_l[-1]:
+            self._pghp_ms = None
+        if self._pend:
+            self._close_pend()
+        self._pend_batch = None
+        # the counts of the simple lines and of the pairs taken by _run, for the whole batch
+        simple = found.simple
+        n_simple = int(simple.sum())
+        self._lines += n_simple + 2 * len(pairs_done)
+        self._fragments += n_simple + 2 * len(pairs_done)
+        self._messages += n_simple + len(pairs_done)
+        self._duplicates += len(dups)
+        if n_simple or pairs_done:
+            at = np.concatenate([found.time_ms[simple], found.time_ms[pairs_done]])
+            minutes, counts = np.unique(at // MINUTE_MS, return_counts=True)
+            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
+                self._minute(key * MINUTE_MS).messages += count
+        if dups:
+            minutes, counts = np.unique(found.time_ms[dups] // MINUTE_MS, return_counts=True)
+            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
+                self._minute(key * MINUTE_MS).duplicates += count
+
+    def _by_line(
+        self, batch: _Batch, a: int, b: int, payloads: list[str], quick_l: list[bool], starts_l: list[int],
+        receive_times_ms: list[int | None] | None, dups: list[int],
+    ) -> None:  # fmt: skip
+        """Lines ``a`` to ``b`` of a batch one by one: the simple ones here, the pairs' lines by :meth:`_feed`."""
+        found = batch.found
+        simple_l = found.simple[a:b].tolist()
+        time_l = found.time_ms[a:b].tolist()
         window = self.dedup_window_ms
         seen, old, since = self._seen, self._seen_old, self._seen_since_ms
         # since - window <= t <= since + window: the current generation of the memo (none yet: empty)
         low, high = (1, 0) if since is None else (since - window, since + window)
         latest = -1 if self._latest_ms is None else self._latest_ms  # report times are >= 0
         pending = self._pending  # changed in place only
-        pend = self._pend = []
-        self._pend_batch = batch
-        left = FAST_BATCH - self._queued  # messages the queue takes before it is decoded
-        dups: list[int] = []
-        starts_l = starts.tolist()
-        for i, (is_simple, t, payload) in enumerate(zip(simple_l, time_l, payloads, strict=True)):
+        pend = self._pend
+        left = FAST_BATCH - self._queued - len(pend)  # messages the queue takes before it is decoded
+        for i, is_simple, t in zip(range(a, b), simple_l, time_l, strict=True):
             if is_simple:
                 if t > latest:
                     latest = t
@@ -920,6 +1052,7 @@ class NmeaDecoder:
                     seen = {}
                     since = t
                     low, high = t - window, t + window
+                payload = payloads[i]
                 first = seen.get(payload)
                 if first is None:
                     first = old.get(payload)
@@ -935,16 +1068,16 @@ class NmeaDecoder:
                         self._latest_ms = latest
                     self._flush()
                     pend = self._pend = []
-                    self._pend_batch = batch
                     left = FAST_BATCH
                 continue
+            # a line of a two-part message, as any other line
             self._seen, self._seen_old, self._seen_since_ms = seen, old, since
             if latest >= 0:
                 self._latest_ms = latest
-            if i and simple_l[i - 1]:  # a simple line since the last other line used any $PGHP time
+            if i and quick_l[i - 1]:
                 self._pghp_ms = None
             self._cx_off = starts_l[i]
-            line = lines[i]
+            line = batch.lines[i]
             try:
                 self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
             except Exception:  # last line of defence, as in feed
@@ -953,33 +1086,131 @@ class NmeaDecoder:
             low, high = (1, 0) if since is None else (since - window, since + window)
             latest = -1 if self._latest_ms is None else self._latest_ms
             pend = self._pend
-            if not pend:
-                self._pend = pend = []
-                self._pend_batch = batch
             left = FAST_BATCH - self._queued - len(pend)
         self._seen, self._seen_old, self._seen_since_ms = seen, old, since
         if latest >= 0:
             self._latest_ms = latest
-        if simple_l[-1]:
-            self._pghp_ms = None
-        if pend:
-            self._close_pend()
-        self._pend_batch = None
-        # the counts of the simple lines, for the whole batch
-        simple = found.simple
-        n_simple = int(simple.sum())
-        self._lines += n_simple
-        self._fragments += n_simple
-        self._messages += n_simple
-        self._duplicates += len(dups)
-        if n_simple:
-            minutes, counts = np.unique(found.time_ms[simple] // MINUTE_MS, return_counts=True)
-            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
-                self._minute(key * MINUTE_MS).messages += count
-        if dups:
-            minutes, counts = np.unique(found.time_ms[dups] // MINUTE_MS, return_counts=True)
-            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
-                self._minute(key * MINUTE_MS).duplicates += count
+
+    def _run(
+        self, batch: _Batch, a: int, b: int, payloads: list[str], dups: list[int], pairs_done: list[int]
+    ) -> None:  # fmt: skip
+        """Lines ``a`` to ``b`` of a batch, simple lines and pairs only, with no fragment pending: with arrays.
+
+        The same as :meth:`_by_line` (and :meth:`_feed` on the pairs' lines) step by step:
+
+        * feed time: the latest line time; no fragment is pending between two pairs, so none
+          expires, and what :meth:`_feed` leaves of a pair is the next expiry time, followed pair by pair;
+        * duplicates: the memo's generations start at the same messages (a scan over the times);
+          within one generation a run of distinct payloads is looked up at once, one holding a
+          payload twice goes message by message;
+        * queue: the messages as chunks of the batch's bytes (a pair's payload is after the
+          batch's text, :meth:`_feed_batch`), decoded every :data:`FAST_BATCH` messages.
+        """
+        found = batch.found
+        pair = found.pair
+        assert pair is not None
+        line_t = found.time_ms[a:b]
+        item = np.flatnonzero(found.simple[a:b] | pair[a:b]) + a  # a message's (first) line
+        item_pair = pair[item]
+        times = found.time_ms[item]  # a pair's time is its first part's
+        latest0 = -1 if self._latest_ms is None else self._latest_ms
+        expiry = self.fragment_expiry_ms
+        if item_pair.any():  # the fragment bookkeeping of _feed, pair by pair
+            before = np.maximum.accumulate(np.concatenate([[latest0], line_t]))  # latest before each line
+            next_ms = self._next_expiry_ms
+            for i in item[item_pair].tolist():
+                t1, t2 = int(found.time_ms[i]), int(found.time_ms[i + 1])
+                after_first = max(int(before[i - a]), t1)
+                if next_ms is None:
+                    next_ms = after_first + expiry
+                if t2 > after_first and t2 >= next_ms:  # _expire(t2) keeps the pair's first part
+                    next_ms = t1 + expiry + 1
+            self._next_expiry_ms = next_ms
+            pairs_done.extend(item[item_pair].tolist())
+        top = int(line_t.max())
+        if top > latest0:
+            self._latest_ms = top
+
+        item_l = item.tolist()
+        dup = self._duplicates_of(list(map(payloads.__getitem__, item_l)), times)
+        if dup.any():
+            dups.extend(item[dup].tolist())
+            kept_lines = item[~dup].tolist()
+        else:
+            kept_lines = item_l
+        s = 0
+        end = len(kept_lines)
+        while s < end:  # one chunk of the batch's bytes, decoded whenever the queue is full
+            take = min(end - s, FAST_BATCH - self._queued - len(self._pend))
+            self._pend.extend(kept_lines[s : s + take])
+            s += take
+            if self._queued + len(self._pend) >= FAST_BATCH:
+                self._flush()
+
+    def _duplicates_of(self, messages: list[str], times: np.ndarray) -> np.ndarray:
+        """Which of ``messages`` (payloads, timed, in order) are duplicates; the memo updated as :meth:`_message` does."""
+        m = len(messages)
+        dup = np.zeros(m, dtype=bool)
+        window = self.dedup_window_ms
+        seen, old, since = self._seen, self._seen_old, self._seen_since_ms
+        time_l = times.tolist()
+
+        def one_by_one(lo: int, hi: int) -> None:
+            nonlocal seen, old, since
+            low, high = (1, 0) if since is None else (since - window, since + window)
+            for k in range(lo, hi):
+                t = time_l[k]
+                if not low <= t <= high:
+                    old = seen
+                    seen = {}
+                    since = t
+                    low, high = t - window, t + window
+                payload = messages[k]
+                first = seen.get(payload)
+                if first is None:
+                    first = old.get(payload)
+                if first is not None and first - window <= t <= first + window:
+                    dup[k] = True
+                else:
+                    seen[payload] = t
+
+        pos = 0
+        generations = 0
+        while pos < m:
+            if window >= _NOT_SEEN_MS // -2 or generations > _MAX_GENERATIONS:
+                one_by_one(pos, m)  # many generations in one run: a scan per generation would cost more
+                break
+            if since is None:
+                stop = pos
+            else:
+                rest = times[pos:]
+                out = np.flatnonzero((rest < since - window) | (rest > since + window))
+                stop = pos + int(out[0]) if out.size else m
+            if stop > pos:  # one generation of the memo
+                part = messages[pos:stop]
+                if len(set(part)) < len(part):
+                    one_by_one(pos, stop)
+                else:
+                    first = np.fromiter(
+                        map(seen.get, part, map(old.get, part, itertools.repeat(_NOT_SEEN_MS))),
+                        dtype=np.int64, count=stop - pos,
+                    )  # fmt: skip
+                    t = times[pos:stop]
+                    d = np.abs(t - first) <= window
+                    dup[pos:stop] = d
+                    if d.any():
+                        keep = np.flatnonzero(~d).tolist()
+                        seen.update(zip(map(part.__getitem__, keep), map(time_l[pos:stop].__getitem__, keep), strict=True))
+                    else:
+                        seen.update(zip(part, time_l[pos:stop], strict=True))
+            if stop < m:
+                old = seen
+                seen = {}
+                since = time_l[stop]
+                generations += 1
+            pos = stop  # the next scan starts at the new generation's first message
+        self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+        return dup
 
     def _close_pend(self) -> None:
         """Move the simple lines waiting in ``_pend`` to the queue as one chunk."""
@@ -1435,9 +1666,13 @@ class NmeaDecoder:
 
         # everything else goes message by message, in order: it is rare (rejects, warnings, statics,
         # untimed reports, other types) or asked for (records)
-        events = ~good | cog_warn | hdg_warn | is_static | ~timed
+        # the plain statics (types 5 and 19 sliced here, a good MMSI, timed, no records asked for) go as columns
+        plain = is_static & f.fast & (msg_type != 24) & (f.mmsi >= MMSI_MIN) & (f.mmsi <= MMSI_MAX) & timed
+        events = ~good | cog_warn | hdg_warn | (is_static & ~plain) | ~timed
         if self.keep_records:
             events[:] = True
+            plain[:] = False
+        static_rows: list[tuple[int, tuple[Any, ...]]] = []
         mmsi_l = f.mmsi
         for i in np.flatnonzero(events).tolist():
             when = whens(i)
@@ -1466,8 +1701,47 @@ class NmeaDecoder:
                         )))  # fmt: skip
                     if not timed[i] and not self.keep_records:
                         self._reject_at(Reason.NO_TIME, raw_of(i), when)
-            if is_static[i]:
-                self._fast_static(i, ais_id, mmsi, times(i), when, raw_of(i), f, slow_names, has_dims)
+            if is_static[i] and not plain[i]:
+                row = self._fast_static(i, ais_id, mmsi, times(i), when, raw_of(i), f, slow_names, has_dims)
+                if row is not None:
+                    static_rows.append((i, row))
+        if plain.any() or static_rows:
+            self._static_chunk(np.flatnonzero(plain), static_rows, f, time_ms)
+
+    def _static_chunk(
+        self, plain: np.ndarray, rows: list[tuple[int, tuple[Any, ...]]], f: FastFields, time_ms: np.ndarray
+    ) -> None:  # fmt: skip
+        """The timed statics of a decoded batch as one column chunk, in message order.
+
+        ``plain`` are the messages whose record comes from the sliced fields alone (what
+        :meth:`_fast_static` gives them, counted here); ``rows`` the records :meth:`_fast_static` made
+        of the others, with their message numbers.
+        """
+        msg_type = f.msg_type[plain]
+        code = f.ship_code[plain]
+        bow, stern = f.to_bow[plain], f.to_stern[plain]
+        length = bow + stern
+        columns: dict[str, np.ndarray] = {
+            "time_ms": time_ms[plain], "mmsi": f.mmsi[plain], "msg_type": msg_type,
+            "ship_class": _CLASS_LETTER[(msg_type == 19).astype(np.int8)],
+            "name": np.array([*six_bit_names(f.name[plain]), None], dtype=object)[:-1],
+            "ship_type": np.where(code == 0, _NAN, code.astype(np.float64)), "to_bow_m": bow, "to_stern_m": stern,
+            "to_port_m": f.to_port[plain], "to_starboard_m": f.to_starboard[plain],
+            "length_m": np.where(length > 0, length, _NAN),
+        }  # fmt: skip
+        if plain.size:
+            self._statics += plain.size
+            minutes, counts = np.unique(columns["time_ms"] // MINUTE_MS, return_counts=True)
+            for key, count in zip(minutes.tolist(), counts.tolist(), strict=True):
+                self._minute(key * MINUTE_MS).statics += count
+        if rows:
+            where = np.concatenate([plain, np.fromiter((i for i, _ in rows), dtype=np.int64, count=len(rows))])
+            order = np.argsort(where, kind="stable")
+            values = list(zip(*(row for _, row in rows), strict=True))
+            for (name, dtype), extra in zip(STATIC_COLUMNS.items(), values, strict=True):
+                more = np.array([*extra, None], dtype=object)[:-1] if dtype == "object" else np.asarray(extra)
+                columns[name] = np.concatenate([columns[name].astype(more.dtype), more])[order]
+        self._s_cols.chunks.append(columns)
 
     def _slow_fields(
         self, i: int, payload: str, fill: int, f: Any, outcome: np.ndarray,
@@ -1515,12 +1789,12 @@ class NmeaDecoder:
     def _fast_static(
         self, i: int, ais_id: int, mmsi: int, time_ms: int | None, when: int | None, raw: str, f: Any,
         slow_names: dict[int, str | None], has_dims: np.ndarray,
-    ) -> None:  # fmt: skip
-        """:meth:`_static` on message ``i`` of a sliced batch."""
+    ) -> tuple[Any, ...] | None:  # fmt: skip
+        """:meth:`_static` on message ``i`` of a sliced batch: its timed record, for :meth:`_static_chunk`."""
         if not MMSI_MIN <= mmsi <= MMSI_MAX:
             if ais_id != 19:  # a type 19 with a bad MMSI was counted once, as a position
                 self._reject_at(Reason.BAD_MMSI, raw, when)
-            return
+            return None
         name = slow_names[i] if i in slow_names else six_bit_names(f.name[i : i + 1])[0]
         code = int(f.ship_code[i])
         ship_type = _NAN if code == 0 else float(code)
@@ -1555,9 +1829,9 @@ class NmeaDecoder:
             self._untimed += 1
             if not self.keep_records:
                 self._reject_at(Reason.NO_TIME, raw, when)
-            return
+            return None
         self._minute(time_ms).statics += 1
-        self._s_cols.append(time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length)
+        return (time_ms, mmsi, ais_id, ship_class, name, ship_type, bow, stern, port, stbd, length)
 
     # ------------------------------------------------------------------ output
 

@@ -11,11 +11,13 @@ run over the same lines, in memory, interleaved (best of each):
   reassembly, duplicates, validation, per-minute counts, column buffers,
   pyais per message) and the frames built at ``take_positions()``/``take_statics()``;
 * ``NmeaDecoder(decoder="fast")``: the same framing, the payloads bit-sliced
-  in batches with numpy (:mod:`ingest.fastdecode`), fed line by line (as the
-  live worker feeds it) and in batches of 4096 lines with ``feed_lines`` (as
-  ``decode_paths``, backfill and ``deci decode`` do: the checksums of a batch
-  come from one prefix XOR, its simple lines are framed with array operations
-  and their payloads sliced where they lie in the batch's bytes).
+  in batches (:mod:`ingest.fastdecode`: compiled with numba when installed,
+  else numpy), fed line by line (as the live worker feeds it) and in batches
+  of 4096 lines with ``feed_lines`` (as ``decode_paths``, backfill and
+  ``deci decode`` do: the checksums of a batch come from one prefix XOR, its
+  simple lines and two-line messages are framed with array operations (the
+  sentence checks compiled), their duplicates looked up a generation of the
+  memo at a time, and their payloads sliced where they lie in the batch's bytes).
 
 Printed: messages/s of each and the speed-ups against the bare loop (goal:
 fast >= 5x), for a clean feed, one with 10 % duplicates and 1 % junk lines,
@@ -164,7 +166,10 @@ def main(argv: list[str]) -> None:
         dirty = clean
         origin = "real corpora replicated with fresh times (0 s dedup window)"
         clean_kw = {"dedup_window_s": 0.0}
-    print(f"   input: {origin}")
+    from ingest import fastdecode
+
+    kernel = "numpy" if fastdecode.compiled is None else "numba"
+    print(f"   input: {origin}; the fast path's kernels: {kernel}")
     compare("clean feed", clean, **clean_kw)
     if dirty is not clean:
         compare("10% duplicates, 1% junk", dirty)

@@ -1,20 +1,23 @@
 """NmeaDecoder.feed_lines: batches give what line-by-line feeding gives, the kept rejects in the same order.
 
 The fast decoder frames the simple lines of a batch (single-fragment sentences behind a tag block time
-or a leading epoch) with array operations and feeds the others one by one; the streams here mix both
-kinds where their state meets: ``$PGHP`` times, fragments pending across simple lines until they expire,
-duplicates across a single sentence and a multipart one, untimed lines, epochs in every spelling,
-checksums in both cases, and more than one decode batch of messages.
+or a leading epoch, and two-line messages) with array operations and feeds the others one by one; the
+streams here mix both kinds where their state meets: ``$PGHP`` times, fragments pending across simple
+lines until they expire, duplicates across a single sentence and a multipart one, two-part messages
+taken whole or not, untimed lines, epochs in every spelling, checksums in both cases, and more than
+one decode batch of messages.
 """
 
 from __future__ import annotations
 
 import random
 
+import numpy as np
 import pandas as pd
 import pytest
 
-from ingest.nmea import NmeaDecoder, record_to_json
+from ingest import fastdecode
+from ingest.nmea import NmeaDecoder, _simple_lines, record_to_json
 from ingest.records import RejectCounter
 from ingest.simulate import simulate
 
@@ -57,7 +60,7 @@ def mixed_stream(seed: int) -> list[str]:
         if rng.random() > 0.08:
             continue
         t_s += rng.random() * 3
-        kind = rng.randrange(14)
+        kind = rng.randrange(15)
         if kind == 0:  # a $PGHP time, then a simple line (which uses its own time), then an untimed sentence
             body = "PGHP,1,2023,11,14,22,13,25,123,,,,"
             out += [f"${body}*{xor(body):02X}", f"{t_s:.3f} {sentence(single)}", sentence(single)]
@@ -97,14 +100,22 @@ def mixed_stream(seed: int) -> list[str]:
         elif kind == 12:  # a payload that pyais cannot decode, a short one, a type the index does not use
             out += [tag(t_s) + sentence("AIVDM,1,1,,A,w,0"), tag(t_s) + sentence("AIVDM,1,1,,A,1,0"),
                     tag(t_s) + sentence("AIVDM,1,1,,A,D02;ePQ1F@N?nP00000,2")]  # fmt: skip
+        elif kind == 13:  # two-part messages: repeated, parts far apart, of two channels, an untimed second part
+            other = frag2.replace(",B,", ",A,")
+            out += [tag(t_s) + sentence(frag1), tag(t_s) + sentence(frag2),
+                    tag(t_s + 1) + sentence(frag1), tag(t_s + 1) + sentence(frag2),
+                    tag(t_s + 2) + sentence(frag1), tag(t_s + 14) + sentence(frag2),
+                    tag(t_s + 15) + sentence(frag1), tag(t_s + 15) + sentence(other),
+                    tag(t_s + 16) + sentence(frag1), sentence(frag2)]  # fmt: skip
+            t_s += 16
         else:  # a far-future epoch and a zero one
             out += [f"99999999999999 {sentence(single)}", f"0 {sentence(single)}"]
     return out
 
 
-def run(lines: list[str], decoder: str, batch: int | None, path, **kw) -> dict:
+def run(lines: list[str], decoder: str, batch: int | None, path, records: bool = True, **kw) -> dict:
     rejects = RejectCounter(path)
-    d = NmeaDecoder(decoder=decoder, records=True, rejects=rejects, source="t", **kw)
+    d = NmeaDecoder(decoder=decoder, records=records, rejects=rejects, source="t", **kw)
     receive = [T0_MS + 7 * i if i % 3 else None for i in range(len(lines))]
     if batch is None:
         for line, rt in zip(lines, receive, strict=True):
@@ -114,7 +125,7 @@ def run(lines: list[str], decoder: str, batch: int | None, path, **kw) -> dict:
             d.feed_lines(lines[k : k + batch], receive[k : k + batch])
     d.finish()
     out = {
-        "records": [record_to_json(r) for r in d.take_records()],
+        "records": [record_to_json(r) for r in d.take_records()] if records else [],
         "stats": d.stats.as_dict(),
         "positions": d.take_positions(),
         "statics": d.take_statics(),
@@ -156,3 +167,34 @@ def test_short_windows_and_expiry(tmp_path) -> None:
     by_line = run(lines, "fast", None, tmp_path / "a.jsonl", **kw)
     same(run(lines, "fast", 4096, tmp_path / "b.jsonl", **kw), by_line, order=True)
     same(run(lines, "pyais", 500, tmp_path / "c.jsonl", **kw), by_line, order=False)
+
+
+def test_without_records_the_batches_give_the_frames_of_the_pyais_path(tmp_path) -> None:
+    # without records the fast path keeps the common statics (types 5 and 19) as columns
+    lines = mixed_stream(4)
+    reference = run(lines, "pyais", None, tmp_path / "a.jsonl", records=False)
+    assert reference["records"] == [] and len(reference["statics"]) > 100
+    assert set(reference["statics"]["msg_type"]) >= {5, 24}
+    by_line = run(lines, "fast", None, tmp_path / "b.jsonl", records=False)
+    same(by_line, reference, order=False)
+    for size in (4096, 37):
+        same(run(lines, "fast", size, tmp_path / f"c{size}.jsonl", records=False), by_line, order=True)
+
+
+@pytest.mark.skipif(fastdecode.compiled is None, reason="numba is not installed: the numpy framing is the only one")
+def test_the_compiled_framing_finds_what_the_numpy_framing_finds() -> None:
+    lines = mixed_stream(5) + [line[: len(line) // 2] for line in mixed_stream(6)[:3000]]
+    lines = [line for line in lines if line.isascii() and "\n" not in line]
+    simple = pairs = 0
+    for k in range(0, len(lines), 1500):
+        text = "\n".join(lines[k : k + 1500])
+        buf = np.frombuffer(text.encode("ascii"), dtype=np.uint8)
+        lengths = np.array([len(line) for line in lines[k : k + 1500]], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(lengths[:-1] + 1)]).astype(np.int64)
+        args = (text, buf, np.bitwise_xor.accumulate(buf), starts, starts + lengths)
+        compiled, reference = _simple_lines(*args, compiled=True), _simple_lines(*args, compiled=False)
+        for name in ("simple", "time_ms", "pay_start", "pay_len", "fill", "pair"):
+            np.testing.assert_array_equal(getattr(compiled, name), getattr(reference, name), err_msg=name)
+        simple += int(reference.simple.sum())
+        pairs += int(reference.pair.sum()) if reference.pair is not None else 0
+    assert simple > 5_000 and pairs > 100
