@@ -336,8 +336,11 @@ def test_head_answers_as_get_without_a_body(client, path):
     assert got.status_code == 200
     assert head.status_code == 200 and head.content == b""
     assert head.headers["content-type"] == got.headers["content-type"]
-    if "content-length" in got.headers and path != "/metrics":  # /metrics counts the requests themselves
+    # /metrics counts the requests themselves, /overview gives each area's age in seconds
+    if "content-length" in got.headers and path not in ("/metrics", "/api/v1/overview"):
         assert head.headers["content-length"] == str(len(got.content))
+    elif path == "/api/v1/overview":  # a body of its own moment, of about the same size
+        assert abs(int(head.headers["content-length"]) - len(got.content)) <= 16
 
 
 def test_head_of_an_error_and_of_the_live_feed(client):
