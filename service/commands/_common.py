@@ -189,13 +189,10 @@ def parse_time(text: str, *, option: str, now: datetime | None = None) -> dateti
 
 MALLOC_ARENAS = 2
 """glibc malloc arenas of a server process (unless ``MALLOC_ARENA_MAX`` is set): see :func:`limit_memory_growth`."""
-MMAP_THRESHOLD_BYTES = 1 << 20
-"""glibc's fixed mmap threshold in a server process (unless ``MALLOC_MMAP_THRESHOLD_`` is set): blocks of
-1 MiB or more are mapped and unmapped on their own, so freeing them lowers the RSS."""
 
 
-def limit_memory_growth(n: int = MALLOC_ARENAS, mmap_threshold: int = MMAP_THRESHOLD_BYTES) -> bool:
-    """Cap glibc's malloc arenas at ``n``, fix its mmap threshold and take Arrow's buffers from it.
+def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
+    """Cap glibc's malloc arenas at ``n`` and take Arrow's buffers from the same allocator.
 
     Called by ``deci serve``, ``deci ingest`` and ``deci run`` before any thread starts.
 
@@ -212,12 +209,6 @@ def limit_memory_growth(n: int = MALLOC_ARENAS, mmap_threshold: int = MMAP_THRES
       30-minute soak), against a flat line with the system allocator, at no measurable cost in
       throughput. ``pyarrow.set_memory_pool(system_memory_pool())``; nothing is done when
       ``ARROW_DEFAULT_MEMORY_POOL`` is set (Arrow read it).
-    * glibc serves a large request with its own mapping, returned at ``free``, but raises that
-      threshold to the size of every such block freed (up to 32 MiB): after the first fold of a
-      Parquet day (row groups of tens of MiB) the next ones come from the heap, whose freed
-      pages mostly stay resident, and the worker's RSS crept up with the day file's size in the
-      soak. ``mallopt(M_MMAP_THRESHOLD, mmap_threshold)`` fixes it (and stops the sliding);
-      nothing is done when ``MALLOC_MMAP_THRESHOLD_`` is set or ``mmap_threshold`` is 0.
 
     Returns
     -------
@@ -228,18 +219,13 @@ def limit_memory_growth(n: int = MALLOC_ARENAS, mmap_threshold: int = MMAP_THRES
         import pyarrow as pa
 
         pa.set_memory_pool(pa.system_memory_pool())
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
     try:
         import ctypes
 
         libc = ctypes.CDLL("libc.so.6")
-    except OSError:
-        return False
-    m_arena_max, m_mmap_threshold = -8, -3  # from glibc's malloc.h
-    try:
-        if mmap_threshold > 0 and not os.environ.get("MALLOC_MMAP_THRESHOLD_"):
-            libc.mallopt(m_mmap_threshold, int(mmap_threshold))
-        if os.environ.get("MALLOC_ARENA_MAX"):
-            return False
+        m_arena_max = -8  # from glibc's malloc.h
         return bool(libc.mallopt(m_arena_max, int(n)))
-    except AttributeError:
+    except (OSError, AttributeError):
         return False

@@ -8,9 +8,8 @@ fresh process for each case, and prints its RSS every 100,000 lines:
 * minutes only (``store.write_ships = false``), with what ``deci ingest``, ``deci run`` and
   ``deci serve`` set (:func:`service.commands._common.limit_memory_growth`): the baseline;
 * with per-ship rows and Arrow's default pool (mimalloc in the wheels), glibc as it comes;
-* with per-ship rows, Arrow's buffers from the system allocator and glibc's sliding mmap
-  threshold (what the commands set before they fixed the threshold);
-* with per-ship rows and what the commands set (the mmap threshold fixed at 1 MiB as well).
+* with per-ship rows and what the commands set (Arrow's buffers from the system allocator,
+  glibc's arenas capped).
 
 The figure is the spread of RSS after the first 100,000 lines against the baseline's.
 """
@@ -29,7 +28,6 @@ START_MS = 1_514_764_800_000 + 20 * 3_600_000  # 2018-01-01T20:00Z: the day roll
 CASES = (
     ("minutes only", {"ships": "0", "pool": "commands"}),
     ("per-ship rows, Arrow's default pool", {"ships": "1", "pool": "default"}),
-    ("per-ship rows, system allocator, sliding mmap threshold", {"ships": "1", "pool": "sliding"}),
     ("per-ship rows, as the commands set", {"ships": "1", "pool": "commands"}),
 )
 
@@ -46,9 +44,7 @@ def _child(minutes: int, ships: bool, pool: str) -> None:
     """One case, in this (fresh) process: prints one RSS figure (MiB) per sample."""
     from service.commands._common import limit_memory_growth
 
-    if pool == "sliding":
-        limit_memory_growth(mmap_threshold=0)
-    elif pool == "commands":
+    if pool == "commands":
         limit_memory_growth()
     from ingest.simulate import simulate
     from service.live import LiveWorker
