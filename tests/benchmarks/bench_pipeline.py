@@ -27,6 +27,7 @@ it cannot overlap writing with computing the next month.
 
 from __future__ import annotations
 
+import math
 import os
 import tempfile
 import textwrap
@@ -129,16 +130,18 @@ def bench_backfill(days: int, sql_ships_days: float = 31.0, rounds: int = 1) -> 
 def bench_live(minutes: int, ships: int) -> None:
     start_ms = 1_514_764_800_000
     lines = [line for _, line in simulate(MESSINA, ships=ships, seed=3, start_ms=start_ms, duration_s=minutes * 60)]
-    bare_s = {}
-    for decoder in ("pyais", "fast"):
-        t0 = time.perf_counter()
-        dec = NmeaDecoder(decoder=decoder)
-        for k in range(0, len(lines), 1000):  # in batches, as the live worker gives them
-            dec.feed_lines(lines[k : k + 1000])
-        dec.finish()
-        dec.take_positions()
-        dec.take_statics()
-        bare_s[decoder] = time.perf_counter() - t0
+    bare_s: dict[str, float] = {}
+    NmeaDecoder().feed_lines(lines[:2000])  # the compiled kernels loaded (or compiled) before any timing
+    for _ in range(3):  # best of three
+        for decoder in ("pyais", "fast"):
+            t0 = time.perf_counter()
+            dec = NmeaDecoder(decoder=decoder)
+            for k in range(0, len(lines), 1000):  # in batches, as the live worker gives them
+                dec.feed_lines(lines[k : k + 1000])
+            dec.finish()
+            dec.take_positions()
+            dec.take_statics()
+            bare_s[decoder] = min(bare_s.get(decoder, math.inf), time.perf_counter() - t0)
     print(f"decoder alone on the live lines (batches of 1000): pyais path {len(lines) / bare_s['pyais']:,.0f}/s, "
           f"fast {len(lines) / bare_s['fast']:,.0f}/s")
     for label, drain_min_s in (("a look every 1000 lines", 0.0), (f"deci live's ({LIVE_DRAIN_MIN_S} s between looks)",
@@ -165,7 +168,7 @@ def main(argv: list[str]) -> None:
     quick = os.environ.get("DECI_BENCH_QUICK", "") not in ("", "0")
     only = set(argv)
     if not only or "live" in only:
-        bench_live(minutes=10 if quick else 30, ships=150 if quick else 300)
+        bench_live(minutes=10 if quick else 120, ships=150 if quick else 300)
     if not only or "backfill" in only:
         bench_backfill(31, sql_ships_days=round(31 * 31 / 365, 2), rounds=2) if quick else bench_backfill(365)
 
