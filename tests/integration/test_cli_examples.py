@@ -85,6 +85,8 @@ class Example:
     prepare: list[str] = field(default_factory=list)   # names of PREPARE steps, in order
     up: str | None = None                               # long-running: "healthz" or a text in its output
     check: Callable[[Path, subprocess.CompletedProcess[str]], None] | None = None
+    slow: bool = False                                  # only with --run-slow (tests/integration/test_backfill_dask.py
+                                                        # runs Dask in the default suite)
 
 
 def _stored_minutes(folder: Path, area: str = "messina") -> int:
@@ -160,9 +162,10 @@ EXAMPLES: dict[str, Example] = {
     "deci serve --port 8000 --workers 2": Example(up="healthz"),
     "deci report --area messina --month previous --out 'reports/{area}/{period}'": Example(
         prepare=["previous month"], check=_report_written),
-    "deci backfill 'exports/AIS_2018_*.csv.gz' --workers 2": Example(prepare=["exports"], check=_backfilled),
+    "deci backfill 'exports/AIS_2018_*.csv.gz' --workers 2": Example(prepare=["exports"], check=_backfilled,
+                                                                     slow=True),
     "deci backfill 'exports/AIS_2018_*.csv.gz' --scheduler tcp://10.0.0.5:8786 --connect-timeout 30": Example(
-        prepare=["exports", "scheduler:8786"], check=_backfilled),
+        prepare=["exports", "scheduler:8786"], check=_backfilled, slow=True),
     "deci deda model.ply scan.ply --radius 1.5,2,2.5,3,3.5 --per-point q.ply --png q.png": Example(
         prepare=["scans"], check=_deda_written),
     # deci simulate --help
@@ -312,7 +315,11 @@ def localise(example: str, ports: dict[str, int]) -> str:
     return text
 
 
-@pytest.mark.parametrize("example", list(EXAMPLES), ids=[e[:60] for e in EXAMPLES])
+@pytest.mark.parametrize(
+    "example",
+    [pytest.param(e, marks=[pytest.mark.slow] if spec.slow else []) for e, spec in EXAMPLES.items()],
+    ids=[e[:60] for e in EXAMPLES],
+)
 def test_the_example_runs(example: str, tmp_path: Path) -> None:
     spec = EXAMPLES[example]
     (tmp_path / "config").symlink_to(PROJECT_ROOT / "config", target_is_directory=True)

@@ -62,6 +62,7 @@ def _check(report: LoadReport, *, judge_rss: bool = True) -> None:
     assert report.after_feed_clients == 0
 
 
+@pytest.mark.slow  # 20 s of load and its set-up: with the five-minute run in make load and make test-all
 def test_load_bounded(tmp_path):
     """Every criterion of the load run, the server's memory trend included (second half's mean RSS
     within 10 % of the first's); the five-minute run (``--run-slow``, ``make load``) and the soak
