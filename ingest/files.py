@@ -199,6 +199,9 @@ def iter_members(path: Path, *, accept: Callable[[str], bool] | None = None,
     except READ_ERRORS as exc:
         raise SourceError(f"cannot read {path}: {exc}; the archive is damaged", details={"path": str(path)}) from exc
     with archive:
+        if any(not i.filename for i in archive.infolist()):  # zipfile cannot tell it from a folder, nor open it
+            raise SourceError(f"cannot read {path}: a member has no name; the archive is damaged",
+                              details={"path": str(path)})
         names = sorted(i.filename for i in archive.infolist() if not i.is_dir())
         for member in names:
             if not (accept(member) if accept is not None else not is_hidden(PurePosixPath(member))):
