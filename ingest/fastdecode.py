@@ -148,17 +148,8 @@ def slice_flat(
     n = lengths.size
     lengths = np.ascontiguousarray(lengths, dtype=np.int64)
     if starts is None:
-        starts = np.zeros(n, dtype=np.int64)
-        if n > 1:
-            np.cumsum(lengths[:-1], out=starts[1:])
-    nan = np.full(n, np.nan)
-    fields = FastFields(
-        msg_type=np.empty(n, dtype=np.int64), fast=np.zeros(n, dtype=bool), mmsi=np.empty(n, dtype=np.int64),
-        status=np.full(n, -1, dtype=np.int64), lat=nan, lon=nan.copy(), sog=nan.copy(), cog=nan.copy(),
-        heading=nan.copy(), partno=np.empty(n, dtype=np.int64), ship_code=np.zeros(n, dtype=np.int64),
-        to_bow=nan.copy(), to_stern=nan.copy(), to_port=nan.copy(), to_starboard=nan.copy(),
-        name=np.zeros((n, 20), dtype=np.uint8),
-    )  # fmt: skip
+        starts = _end_to_end(lengths)
+    fields = _defaults(n)
     if n:
         compiled.slice_into(
             np.ascontiguousarray(flat, dtype=np.uint8), np.ascontiguousarray(starts, dtype=np.int64), lengths,
@@ -168,6 +159,29 @@ def slice_flat(
             fields.to_starboard, fields.name,
         )  # fmt: skip
     return fields
+
+
+def _end_to_end(lengths: np.ndarray) -> np.ndarray:
+    """Offsets of payloads of ``lengths`` that follow each other in one buffer."""
+    starts = np.zeros(lengths.size, dtype=np.int64)
+    if lengths.size > 1:
+        np.cumsum(lengths[:-1], out=starts[1:])
+    return starts
+
+
+def _defaults(n: int) -> FastFields:
+    """Fields of ``n`` payloads before slicing: NaN, ``status`` -1, no ship type, blank names, none sliced.
+
+    ``msg_type``, ``mmsi`` and ``partno`` are left for the slicer (every payload has them).
+    """
+    nan = np.full(n, np.nan)
+    return FastFields(
+        msg_type=np.empty(n, dtype=np.int64), fast=np.zeros(n, dtype=bool), mmsi=np.empty(n, dtype=np.int64),
+        status=np.full(n, -1, dtype=np.int64), lat=nan, lon=nan.copy(), sog=nan.copy(), cog=nan.copy(),
+        heading=nan.copy(), partno=np.empty(n, dtype=np.int64), ship_code=np.zeros(n, dtype=np.int64),
+        to_bow=nan.copy(), to_stern=nan.copy(), to_port=nan.copy(), to_starboard=nan.copy(),
+        name=np.zeros((n, 20), dtype=np.uint8),
+    )  # fmt: skip
 
 
 def slice_flat_numpy(
@@ -193,9 +207,7 @@ def slice_flat_numpy(
     """
     n = lengths.size
     if starts is None:
-        starts = np.zeros(n, dtype=np.int64)
-        if n > 1:
-            np.cumsum(lengths[:-1], out=starts[1:])
+        starts = _end_to_end(lengths)
     bits = 6 * lengths - fills
     last = max(flat.size - 1, 0)
     # six-bit values in bytes (the character matrices stay small), de-armoured after the gather
@@ -213,15 +225,9 @@ def slice_flat_numpy(
     everyone = np.arange(n)
     chars = char_matrix(everyone, 28) if n else np.zeros((0, 28), np.uint8)
 
-    nan = np.full(n, np.nan)
     mmsi = _field(chars, 8, 30)
-    fields = FastFields(
-        msg_type=msg_type, fast=np.zeros(n, dtype=bool), mmsi=mmsi, status=np.full(n, -1, dtype=np.int64),
-        lat=nan.copy(), lon=nan.copy(), sog=nan.copy(), cog=nan.copy(), heading=nan.copy(),
-        partno=_field(chars, 38, 2), ship_code=np.zeros(n, dtype=np.int64), to_bow=nan.copy(),
-        to_stern=nan.copy(), to_port=nan.copy(), to_starboard=nan.copy(),
-        name=np.zeros((n, 20), dtype=np.uint8),
-    )  # fmt: skip
+    fields = _defaults(n)
+    fields.msg_type, fields.mmsi, fields.partno = msg_type, mmsi, _field(chars, 38, 2)
 
     class_a = np.isin(msg_type, (1, 2, 3)) & (bits >= 168)
     class_b = ((msg_type == 18) & (bits >= 168)) | ((msg_type == 19) & (bits >= 312))

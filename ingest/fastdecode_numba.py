@@ -33,6 +33,26 @@ def _signed(value: int, width: int) -> int:
     return value - ((value >> (width - 1)) << width)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")  # type: ignore[untyped-decorator,unused-ignore]
+def _name_into(values: np.ndarray, offset: int, sixbit: np.ndarray, name: np.ndarray, i: int) -> None:
+    """Twenty six-bit characters at ``offset`` as ASCII into ``name[i]``."""
+    for k in range(20):
+        name[i, k] = sixbit[_bits(values, offset + 6 * k, 6)]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")  # type: ignore[untyped-decorator,unused-ignore]
+def _ship_into(
+    values: np.ndarray, ship_at: int, dims_at: int, i: int, ship_code: np.ndarray, to_bow: np.ndarray,
+    to_stern: np.ndarray, to_port: np.ndarray, to_starboard: np.ndarray,
+) -> None:  # fmt: skip
+    """The ship type at ``ship_at`` and the four dimensions (9, 9, 6, 6 bits) at ``dims_at`` of row ``i``."""
+    ship_code[i] = _bits(values, ship_at, 8)
+    to_bow[i] = _bits(values, dims_at, 9)
+    to_stern[i] = _bits(values, dims_at + 9, 9)
+    to_port[i] = _bits(values, dims_at + 18, 6)
+    to_starboard[i] = _bits(values, dims_at + 24, 6)
+
+
 @numba.njit(cache=True, nogil=True)  # type: ignore[untyped-decorator,unused-ignore]
 def slice_into(
     flat: np.ndarray, starts: np.ndarray, lengths: np.ndarray, fills: np.ndarray, armour: np.ndarray,
@@ -79,13 +99,8 @@ def slice_into(
             cog[i] = _bits(values, 112, 12) / 10.0
             heading[i] = float(_bits(values, 124, 9))
             if kind == 19:
-                for k in range(20):
-                    name[i, k] = sixbit[_bits(values, 143 + 6 * k, 6)]
-                ship_code[i] = _bits(values, 263, 8)
-                to_bow[i] = _bits(values, 271, 9)
-                to_stern[i] = _bits(values, 280, 9)
-                to_port[i] = _bits(values, 289, 6)
-                to_starboard[i] = _bits(values, 295, 6)
+                _name_into(values, 143, sixbit, name, i)
+                _ship_into(values, 263, 271, i, ship_code, to_bow, to_stern, to_port, to_starboard)
         elif kind == 27 and bits >= 96:
             fast[i] = True
             status[i] = _bits(values, 40, 4)
@@ -95,24 +110,14 @@ def slice_into(
             cog[i] = float(_bits(values, 85, 9))
         elif kind == 5 and bits >= 424:
             fast[i] = True
-            for k in range(20):
-                name[i, k] = sixbit[_bits(values, 112 + 6 * k, 6)]
-            ship_code[i] = _bits(values, 232, 8)
-            to_bow[i] = _bits(values, 240, 9)
-            to_stern[i] = _bits(values, 249, 9)
-            to_port[i] = _bits(values, 258, 6)
-            to_starboard[i] = _bits(values, 264, 6)
+            _name_into(values, 112, sixbit, name, i)
+            _ship_into(values, 232, 240, i, ship_code, to_bow, to_stern, to_port, to_starboard)
         elif kind == 24 and part == 0 and bits >= 160:
             fast[i] = True
-            for k in range(20):
-                name[i, k] = sixbit[_bits(values, 40 + 6 * k, 6)]
+            _name_into(values, 40, sixbit, name, i)
         elif kind == 24 and part == 1 and bits >= 168 and not (980_000_000 <= who <= 989_999_999):
             fast[i] = True
-            ship_code[i] = _bits(values, 40, 8)
-            to_bow[i] = _bits(values, 132, 9)
-            to_stern[i] = _bits(values, 141, 9)
-            to_port[i] = _bits(values, 150, 6)
-            to_starboard[i] = _bits(values, 156, 6)
+            _ship_into(values, 40, 132, i, ship_code, to_bow, to_stern, to_port, to_starboard)
 
 
 @numba.njit(cache=True, nogil=True)  # type: ignore[untyped-decorator,unused-ignore]

@@ -189,10 +189,10 @@ _SMALL = {str(i): i for i in range(10)}
 DECODERS = ("fast", "pyais")
 """The values of ``NmeaDecoder(decoder=...)`` and of the ``ingest.decoder`` setting."""
 FAST_BATCH = 4096
+"""Complete messages the fast path collects before slicing them (outputs flush earlier)."""
 _NOT_SEEN_MS = -(1 << 62)  # the memo's time of a payload it does not hold (out of any window)
 _MAX_GENERATIONS = 64  # memo generations in one run scanned with arrays; past them, message by message
 _PAIR_KEY_MAX_CHARS = 12  # ",seq,channel" of a two-part message compared as bytes (longer: left to _feed)
-"""Complete messages the fast path collects before slicing them (outputs flush earlier)."""
 _VDM = frozenset({"VDM", "VDO"})
 _FILL = {str(i): i for i in range(6)}
 _NAN = math.nan
