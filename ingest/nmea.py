@@ -425,7 +425,7 @@ class _SimpleLines:
     pay_start: np.ndarray  # int64, offset of the payload in the batch's bytes
     pay_len: np.ndarray  # int64
     fill: np.ndarray  # int64
-    pair: np.ndarray | None = None  # bool per line: the first of two lines that make one two-part message
+    pair: np.ndarray  # bool per line: the first of two lines that make one two-part message
 
 
 def _next_at(positions: np.ndarray, at: np.ndarray, size: int) -> np.ndarray:
@@ -474,9 +474,10 @@ def _simple_lines(
     # tag blocks: the time of each distinct block, parsed once
     tag = nonempty & (first == 92)
     rows = np.flatnonzero(tag)
+    compiled = compiled and _compiled is not None
     if rows.size:
         repeat = None  # a block with the bytes of the one before: its time is that one's
-        if _compiled is not None and compiled:
+        if compiled:
             close = np.empty(rows.size, dtype=np.int64)
             repeat = np.empty(rows.size, dtype=bool)
             _compiled.tag_blocks(buf, starts, ends, rows, close, repeat)
@@ -534,7 +535,7 @@ def _simple_lines(
         time_ms[rows] = ms.astype(np.int64)
         sentence[rows] = stop + 1
 
-    if _compiled is not None and compiled:
+    if compiled:
         ok_line = np.empty(n, dtype=bool)
         fields = np.zeros((n, 7), dtype=np.int64)
         _compiled.frame_sentences(buf, cx, sentence, ends, _HEX_UPPER, _HEX_LOWER, ok_line, fields)
@@ -725,8 +726,8 @@ class _QueuedBatch:
         seg, j = self._locate(i)
         if isinstance(seg, _Chunk):
             k = seg.line_idx[j]
-            lines, pair = seg.batch.lines, seg.batch.found.pair
-            return lines[k] + "\n" + lines[k + 1] if pair is not None and pair[k] else lines[k]
+            lines = seg.batch.lines
+            return lines[k] + "\n" + lines[k + 1] if seg.batch.found.pair[k] else lines[k]
         return seg[j][4]
 
     def times(self, i: int) -> int | None:
@@ -951,17 +952,16 @@ class NmeaDecoder:
         except Exception:  # never expected; every line then takes the per-line framing
             log.exception("feed_lines: a batch of %d lines left to the per-line framing", n)
             zeros = np.zeros(n, dtype=np.int64)
-            found = _SimpleLines(np.zeros(n, dtype=bool), zeros - 1, zeros, zeros, zeros)
-        pair = found.pair if found.pair is not None else np.zeros(n, dtype=bool)
-        if pair.any():  # the second part must come before the first's fragment expiry
-            k = np.flatnonzero(pair)
+            found = _SimpleLines(np.zeros(n, dtype=bool), zeros - 1, zeros, zeros, zeros, np.zeros(n, dtype=bool))
+        pair = found.pair
+        k = np.flatnonzero(pair)
+        if k.size:  # the second part must come before the first's fragment expiry
             pair[k[found.time_ms[k + 1] > found.time_ms[k] + self.fragment_expiry_ms]] = False
-        found.pair = pair
+            k = np.flatnonzero(pair)
         second = np.zeros(n, dtype=bool)
         second[1:] = pair[:-1]
         quick = found.simple | pair | second
-        if pair.any():  # a pair's payload (both parts, end to end) after the batch's text, at its first line
-            k = np.flatnonzero(pair)
+        if k.size:  # a pair's payload (both parts, end to end) after the batch's text, at its first line
             joined = [
                 text[a1 : a1 + n1] + text[a2 : a2 + n2]
                 for a1, n1, a2, n2 in zip(
@@ -1028,52 +1028,24 @@ class NmeaDecoder:
         self, batch: _Batch, a: int, b: int, payloads: list[str], quick_l: list[bool], starts_l: list[int],
         receive_times_ms: list[int | None] | None, dups: list[int],
     ) -> None:  # fmt: skip
-        """Lines ``a`` to ``b`` of a batch one by one: the simple ones here, the pairs' lines by :meth:`_feed`."""
+        """Lines ``a`` to ``b`` of a batch one by one: the simple ones here, the pairs' lines by :meth:`_feed`.
+
+        A run of simple lines takes its duplicates from :meth:`_duplicates_of` (the memo is all
+        they change in it, and neither an expiry nor a decode reads it), then, line by line, the
+        feed time with the expiry of pending fragments and the queue.
+        """
         found = batch.found
         simple_l = found.simple[a:b].tolist()
-        time_l = found.time_ms[a:b].tolist()
-        window = self.dedup_window_ms
-        seen, old, since = self._seen, self._seen_old, self._seen_since_ms
-        # since - window <= t <= since + window: the current generation of the memo (none yet: empty)
-        low, high = (1, 0) if since is None else (since - window, since + window)
-        latest = -1 if self._latest_ms is None else self._latest_ms  # report times are >= 0
-        pending = self._pending  # changed in place only
-        pend = self._pend
-        left = FAST_BATCH - self._queued - len(pend)  # messages the queue takes before it is decoded
-        for i, is_simple, t in zip(range(a, b), simple_l, time_l, strict=True):
-            if is_simple:
-                if t > latest:
-                    latest = t
-                    if pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
-                        self._latest_ms = t
-                        self._expire(t)
-                if not low <= t <= high:
-                    old = seen
-                    seen = {}
-                    since = t
-                    low, high = t - window, t + window
-                payload = payloads[i]
-                first = seen.get(payload)
-                if first is None:
-                    first = old.get(payload)
-                if first is not None and first - window <= t <= first + window:
-                    dups.append(i)
-                    continue
-                seen[payload] = t
-                pend.append(i)
-                left -= 1
-                if not left:
-                    self._seen, self._seen_old, self._seen_since_ms = seen, old, since
-                    if latest >= 0:
-                        self._latest_ms = latest
-                    self._flush()
-                    pend = self._pend = []
-                    left = FAST_BATCH
+        i = a
+        while i < b:
+            if simple_l[i - a]:
+                j = i + 1
+                while j < b and simple_l[j - a]:
+                    j += 1
+                self._simple_by_line(found, i, j, payloads, dups)
+                i = j
                 continue
             # a line of a two-part message, as any other line
-            self._seen, self._seen_old, self._seen_since_ms = seen, old, since
-            if latest >= 0:
-                self._latest_ms = latest
             if i and quick_l[i - 1]:
                 self._pghp_ms = None
             self._cx_off = starts_l[i]
@@ -1082,12 +1054,27 @@ class NmeaDecoder:
                 self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
             except Exception:  # last line of defence, as in feed
                 self._reject(Reason.MALFORMED_SENTENCE, line, None)
-            seen, old, since = self._seen, self._seen_old, self._seen_since_ms
-            low, high = (1, 0) if since is None else (since - window, since + window)
-            latest = -1 if self._latest_ms is None else self._latest_ms
-            pend = self._pend
-            left = FAST_BATCH - self._queued - len(pend)
-        self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+            i += 1
+
+    def _simple_by_line(self, found: _SimpleLines, a: int, b: int, payloads: list[str], dups: list[int]) -> None:
+        """The simple lines ``a`` to ``b`` (consecutive), a fragment pending: :meth:`_by_line`'s runs."""
+        times = found.time_ms[a:b]
+        dup_l = self._duplicates_of(payloads[a:b], times).tolist()
+        latest = -1 if self._latest_ms is None else self._latest_ms  # report times are >= 0
+        pending = self._pending  # changed in place only
+        for i, t, is_dup in zip(range(a, b), times.tolist(), dup_l, strict=True):
+            if t > latest:
+                latest = t
+                if pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
+                    self._latest_ms = t
+                    self._expire(t)
+            if is_dup:
+                dups.append(i)
+                continue
+            self._pend.append(i)
+            if self._queued + len(self._pend) >= FAST_BATCH:
+                self._latest_ms = latest
+                self._flush()
         if latest >= 0:
             self._latest_ms = latest
 
@@ -1108,7 +1095,6 @@ class NmeaDecoder:
         """
         found = batch.found
         pair = found.pair
-        assert pair is not None
         line_t = found.time_ms[a:b]
         item = np.flatnonzero(found.simple[a:b] | pair[a:b]) + a  # a message's (first) line
         item_pair = pair[item]
@@ -1118,7 +1104,8 @@ class NmeaDecoder:
         if item_pair.any():  # the fragment bookkeeping of _feed, pair by pair
             before = np.maximum.accumulate(np.concatenate([[latest0], line_t]))  # latest before each line
             next_ms = self._next_expiry_ms
-            for i in item[item_pair].tolist():
+            first_lines = item[item_pair].tolist()
+            for i in first_lines:
                 t1, t2 = int(found.time_ms[i]), int(found.time_ms[i + 1])
                 after_first = max(int(before[i - a]), t1)
                 if next_ms is None:
@@ -1126,7 +1113,7 @@ class NmeaDecoder:
                 if t2 > after_first and t2 >= next_ms:  # _expire(t2) keeps the pair's first part
                     next_ms = t1 + expiry + 1
             self._next_expiry_ms = next_ms
-            pairs_done.extend(item[item_pair].tolist())
+            pairs_done.extend(first_lines)
         top = int(line_t.max())
         if top > latest0:
             self._latest_ms = top
