@@ -192,6 +192,7 @@ FAST_BATCH = 4096
 """Complete messages the fast path collects before slicing them (outputs flush earlier)."""
 _NOT_SEEN_MS = -(1 << 62)  # the memo's time of a payload it does not hold (out of any window)
 _MAX_GENERATIONS = 64  # memo generations in one run scanned with arrays; past them, message by message
+_FEW_MESSAGES = 16  # fewer messages (left, or in a generation) than this go message by message
 _PAIR_KEY_MAX_CHARS = 12  # ",seq,channel" of a two-part message compared as bytes (longer: left to _feed)
 _VDM = frozenset({"VDM", "VDO"})
 _FILL = {str(i): i for i in range(6)}
@@ -1028,24 +1029,52 @@ class NmeaDecoder:
         self, batch: _Batch, a: int, b: int, payloads: list[str], quick_l: list[bool], starts_l: list[int],
         receive_times_ms: list[int | None] | None, dups: list[int],
     ) -> None:  # fmt: skip
-        """Lines ``a`` to ``b`` of a batch one by one: the simple ones here, the pairs' lines by :meth:`_feed`.
-
-        A run of simple lines takes its duplicates from :meth:`_duplicates_of` (the memo is all
-        they change in it, and neither an expiry nor a decode reads it), then, line by line, the
-        feed time with the expiry of pending fragments and the queue.
-        """
+        """Lines ``a`` to ``b`` of a batch one by one: the simple ones here, the pairs' lines by :meth:`_feed`."""
         found = batch.found
         simple_l = found.simple[a:b].tolist()
-        i = a
-        while i < b:
-            if simple_l[i - a]:
-                j = i + 1
-                while j < b and simple_l[j - a]:
-                    j += 1
-                self._simple_by_line(found, i, j, payloads, dups)
-                i = j
+        time_l = found.time_ms[a:b].tolist()
+        window = self.dedup_window_ms
+        seen, old, since = self._seen, self._seen_old, self._seen_since_ms
+        # since - window <= t <= since + window: the current generation of the memo (none yet: empty)
+        low, high = (1, 0) if since is None else (since - window, since + window)
+        latest = -1 if self._latest_ms is None else self._latest_ms  # report times are >= 0
+        pending = self._pending  # changed in place only
+        pend = self._pend
+        left = FAST_BATCH - self._queued - len(pend)  # messages the queue takes before it is decoded
+        for i, is_simple, t in zip(range(a, b), simple_l, time_l, strict=True):
+            if is_simple:
+                if t > latest:
+                    latest = t
+                    if pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
+                        self._latest_ms = t
+                        self._expire(t)
+                if not low <= t <= high:
+                    old = seen
+                    seen = {}
+                    since = t
+                    low, high = t - window, t + window
+                payload = payloads[i]
+                first = seen.get(payload)
+                if first is None:
+                    first = old.get(payload)
+                if first is not None and first - window <= t <= first + window:
+                    dups.append(i)
+                    continue
+                seen[payload] = t
+                pend.append(i)
+                left -= 1
+                if not left:
+                    self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+                    if latest >= 0:
+                        self._latest_ms = latest
+                    self._flush()
+                    pend = self._pend = []
+                    left = FAST_BATCH
                 continue
             # a line of a two-part message, as any other line
+            self._seen, self._seen_old, self._seen_since_ms = seen, old, since
+            if latest >= 0:
+                self._latest_ms = latest
             if i and quick_l[i - 1]:
                 self._pghp_ms = None
             self._cx_off = starts_l[i]
@@ -1054,27 +1083,12 @@ class NmeaDecoder:
                 self._feed(line, None if receive_times_ms is None else receive_times_ms[i])
             except Exception:  # last line of defence, as in feed
                 self._reject(Reason.MALFORMED_SENTENCE, line, None)
-            i += 1
-
-    def _simple_by_line(self, found: _SimpleLines, a: int, b: int, payloads: list[str], dups: list[int]) -> None:
-        """The simple lines ``a`` to ``b`` (consecutive), a fragment pending: :meth:`_by_line`'s runs."""
-        times = found.time_ms[a:b]
-        dup_l = self._duplicates_of(payloads[a:b], times).tolist()
-        latest = -1 if self._latest_ms is None else self._latest_ms  # report times are >= 0
-        pending = self._pending  # changed in place only
-        for i, t, is_dup in zip(range(a, b), times.tolist(), dup_l, strict=True):
-            if t > latest:
-                latest = t
-                if pending and (self._next_expiry_ms is None or t >= self._next_expiry_ms):
-                    self._latest_ms = t
-                    self._expire(t)
-            if is_dup:
-                dups.append(i)
-                continue
-            self._pend.append(i)
-            if self._queued + len(self._pend) >= FAST_BATCH:
-                self._latest_ms = latest
-                self._flush()
+            seen, old, since = self._seen, self._seen_old, self._seen_since_ms
+            low, high = (1, 0) if since is None else (since - window, since + window)
+            latest = -1 if self._latest_ms is None else self._latest_ms
+            pend = self._pend
+            left = FAST_BATCH - self._queued - len(pend)
+        self._seen, self._seen_old, self._seen_since_ms = seen, old, since
         if latest >= 0:
             self._latest_ms = latest
 
@@ -1164,8 +1178,8 @@ class NmeaDecoder:
         pos = 0
         generations = 0
         while pos < m:
-            if window >= _NOT_SEEN_MS // -2 or generations > _MAX_GENERATIONS:
-                one_by_one(pos, m)  # many generations in one run: a scan per generation would cost more
+            if window >= _NOT_SEEN_MS // -2 or generations > _MAX_GENERATIONS or m - pos < _FEW_MESSAGES:
+                one_by_one(pos, m)  # many generations or few messages: array operations would cost more
                 break
             if since is None:
                 stop = pos
@@ -1173,6 +1187,9 @@ class NmeaDecoder:
                 rest = times[pos:]
                 out = np.flatnonzero((rest < since - window) | (rest > since + window))
                 stop = pos + int(out[0]) if out.size else m
+                if stop - pos < _FEW_MESSAGES and stop < m:  # short generations: message by message from here
+                    one_by_one(pos, m)
+                    break
             if stop > pos:  # one generation of the memo
                 part = messages[pos:stop]
                 if len(set(part)) < len(part):
