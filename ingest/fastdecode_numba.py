@@ -130,9 +130,9 @@ def frame_sentences(
     A line whose ``sentence`` offset (its ``!``) lies before its end is a candidate:
     ``!xxVDM``/``!xxVDO``, six commas before the first ``*`` of the line, a
     one-character fragment count and number, a non-empty payload, a fill of 0-5
-    right before the ``*``, two hex digits of one case after it (with at least
-    one more byte... as the reference: ``star + 2 < end``) and the XOR of the
-    bytes between ``!`` and ``*`` equal to them. ``ok[i]`` says whether line
+    right before the ``*``, two hex digits of one case after it and at least one
+    byte after those (the reference's ``star + 2 < end``), and the XOR of the
+    bytes between ``!`` and ``*`` equal to the two digits. ``ok[i]`` says whether line
     ``i`` passed; ``fields[i]`` holds the offsets of its six commas (``c0``
     to ``c5``) and its fill. Bytes are read as the reference reads them, past
     the buffer's end as its last byte.
