@@ -192,9 +192,10 @@ MALLOC_ARENAS = 2
 
 
 def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
-    """Cap glibc's malloc arenas at ``n`` and take Arrow's buffers from the same allocator.
+    """Cap glibc's malloc arenas at ``n`` and take every Arrow buffer from the system allocator.
 
-    Called by ``deci serve``, ``deci ingest`` and ``deci run`` before any thread starts.
+    Called by ``deci serve``, ``deci ingest`` and ``deci run`` first, before pyarrow is imported
+    and before any thread starts.
 
     * glibc gives each thread that allocates an arena of its own, up to 8 per core; the
       API's worker threads build large transient objects (a snapshot's explanation: tens of
@@ -204,11 +205,16 @@ def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
       allocations anyway). ``mallopt(M_ARENA_MAX)``; nothing is done when ``MALLOC_ARENA_MAX``
       is set (glibc read it) or off glibc.
     * Arrow's default pool (mimalloc in the wheels) keeps the pages of freed buffers: the live
-      worker converts every stored minute's ships to Arrow for its Parquet file, and its resident
-      memory rose by 50-70 MiB within an hour of a 500-ship feed (and kept rising in the
-      30-minute soak), against a flat line with the system allocator, at no measurable cost in
-      throughput. ``pyarrow.set_memory_pool(system_memory_pool())``; nothing is done when
-      ``ARROW_DEFAULT_MEMORY_POOL`` is set (Arrow read it).
+      worker writes every stored minute's ships to Parquet, and its resident memory rose by
+      50-70 MiB within an hour of a 500-ship feed, against a flat line with the system allocator,
+      at no measurable cost in throughput. ``pyarrow.set_memory_pool`` alone is not enough: it
+      changes the pool of pyarrow's Python calls, while the Parquet writer and reader allocate
+      from Arrow's C++ default pool, which Arrow picks once, from ``ARROW_DEFAULT_MEMORY_POOL``,
+      when pyarrow loads (with only the Python pool switched, the worker's RSS still rose about
+      2 % per 10 minutes in the 30-minute soak: mimalloc's 1 GiB arena growing by some 25 MiB in
+      2,000 simulated minutes). So the variable is set to ``system`` for this process and its
+      children when pyarrow has not been imported yet, and the Python pool is switched in any
+      case; nothing is done when ``ARROW_DEFAULT_MEMORY_POOL`` is set (Arrow reads it).
 
     Returns
     -------
@@ -216,6 +222,8 @@ def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
         Whether the arena cap was set.
     """
     if not os.environ.get("ARROW_DEFAULT_MEMORY_POOL"):
+        if "pyarrow" not in sys.modules:
+            os.environ["ARROW_DEFAULT_MEMORY_POOL"] = "system"
         import pyarrow as pa
 
         pa.set_memory_pool(pa.system_memory_pool())

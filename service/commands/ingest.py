@@ -40,11 +40,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    limit_memory_growth()  # before pyarrow loads and the worker's threads start
     settings = load(args)
     check_live_options(args, settings)  # a wrong value is reported before the worker's modules load
     from service.live import run_live
 
-    limit_memory_growth()  # before the worker's threads start
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())

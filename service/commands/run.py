@@ -38,11 +38,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    limit_memory_growth()  # before pyarrow loads and the worker's threads start
     settings = load(args)
     check_live_options(args, settings)  # a wrong value is reported before the worker's modules load
     from service.live import run_live
 
-    limit_memory_growth()  # before the worker's threads start
     sock = None
     if not args.no_api:  # a busy port is an error before the worker starts or anything is printed
         from service.commands.serve import listen

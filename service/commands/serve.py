@@ -106,8 +106,8 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= workers <= WORKERS_MAX:
         raise InputError(f"--workers {workers}: give 1 to {WORKERS_MAX} worker processes",
                          details={"parameter": "workers"})
+    limit_memory_growth()  # before pyarrow loads; inherited by forked workers
     settings = load(args)
-    limit_memory_growth()  # inherited by forked workers
     host = args.host or settings.api.host
     port = settings.api.port if args.port is None else args.port
     sock = listen(host, port)
