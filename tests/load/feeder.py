@@ -43,17 +43,19 @@ def make_traffic(bbox: tuple[float, float, float, float], *, n_lines: int, ships
 
     The first pass starts ``n_lines / (5 lines per ship-minute)`` minutes
     (plus ten) before now; when the lines span more than that, the traffic is
-    regenerated from earlier on, now that the span is known.
+    regenerated from earlier on, with a third more than the span the lines took
+    (the simulator's traffic follows the hour of day, so the same lines span
+    more or less time from another start).
     """
     now_ms = int(time.time() * 1000) if now_ms is None else now_ms
     span_ms = int(n_lines / (5.0 * ships) * MINUTE_MS) + 10 * MINUTE_MS
-    for _ in range(3):  # bounded: the second pass knows the span
+    for _ in range(6):  # bounded: each pass starts earlier than the last one's lines reached
         start_ms = (now_ms - span_ms) // MINUTE_MS * MINUTE_MS
         pairs = list(itertools.islice(simulate(bbox, ships=ships, seed=seed, start_ms=start_ms), n_lines))
         traffic = Traffic([(line + "\r\n").encode() for _, line in pairs], [t for t, _ in pairs])
         if traffic.times_ms[-1] <= now_ms - 5 * MINUTE_MS:
             return traffic
-        span_ms = traffic.times_ms[-1] - start_ms + 20 * MINUTE_MS
+        span_ms = max(span_ms, int((traffic.times_ms[-1] - start_ms) * 4 / 3)) + 20 * MINUTE_MS
     raise RuntimeError("the simulated traffic does not fit before the wall clock")
 
 
