@@ -26,6 +26,7 @@ import pandas as pd
 import sqlalchemy as sa
 
 from service.store import schema, summary
+from service.store.schema import EDITS_KEY
 from service.store.sql import WRITES_KEY
 
 with warnings.catch_warnings():
@@ -162,14 +163,26 @@ def create_store(database_url: str) -> sa.Engine:
     return engine
 
 
-def bump_writes(conn: sa.Connection) -> None:
-    """Count a write in ``deci_meta.writes``, as ``Store.write`` does in its transaction."""
+def bump_writes(conn: sa.Connection, key: str = WRITES_KEY) -> None:
+    """Count a write in ``deci_meta.writes`` (or the counter ``key``), as ``Store.write`` does in its
+    transaction."""
     updated = conn.execute(
-        schema.meta.update().where(schema.meta.c.key == WRITES_KEY)
+        schema.meta.update().where(schema.meta.c.key == key)
         .values(value=sa.cast(sa.cast(schema.meta.c.value, sa.BigInteger) + 1, sa.Text))
     ).rowcount
     if not updated:
-        conn.execute(schema.meta.insert().values(key=WRITES_KEY, value="1"))
+        conn.execute(schema.meta.insert().values(key=key, value="1"))
+
+
+def _before_newest(conn: sa.Connection, written: pd.DataFrame) -> bool:
+    """Whether ``written`` holds a minute at or before its area's newest stored one (a write that
+    ``Store.write`` counts in ``deci_meta.edits``)."""
+    c = schema.minutes.c
+    for area, part in written.groupby("area"):
+        newest = conn.execute(sa.select(sa.func.max(c.minute)).where(c.area == str(area))).scalar()
+        if newest is not None and part["minute"].min() <= pd.Timestamp(newest).tz_localize(None).tz_localize("UTC"):
+            return True
+    return False
 
 
 def insert_minutes(engine: sa.Engine, frame: pd.DataFrame, timezones: dict[str, str]) -> None:
@@ -190,8 +203,11 @@ def insert_minutes(engine: sa.Engine, frame: pd.DataFrame, timezones: dict[str, 
     written["minute"] = pd.to_datetime(written["minute"], utc=True)
     with engine.begin() as conn:
         hours = summary.plan(conn, written)  # the hour summary, kept as Store.write keeps it
+        edits = _before_newest(conn, written)
         conn.execute(schema.minutes.insert(), rows)
         summary.apply(conn, hours)
+        if edits:
+            bump_writes(conn, EDITS_KEY)
         bump_writes(conn)
 
 

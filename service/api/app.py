@@ -37,7 +37,7 @@ from ingest.errors import ConfigError
 from service import metrics, status
 from service.api.auth import GuardMiddleware, install_log_redaction, log_access_mode
 from service.api.context import ApiContext
-from service.api.db import ResultCache, StoreFacts, StoreVersion
+from service.api.db import ResultCache, SettledCache, StoreFacts, StoreVersion
 from service.api.errors import install_error_handlers
 from service.api.feed import KEEPALIVE_S, FeedHub
 from service.api.risk import RiskViews
@@ -193,7 +193,7 @@ def create_app(
     # what /readyz and /metrics read from the store: once per store version and api.stream_poll_s at most
     facts = StoreFacts(version, ttl_s=settings.api.stream_poll_s)
     ctx = ApiContext(settings=settings, reader=reader, version=version, cache=ResultCache(version), hub=hub,
-                     risk=risk, facts=facts)
+                     risk=risk, facts=facts, settled=SettledCache(reader, version))
     # newest minutes by key, no scan; their context memoised with the API's
     metrics.attach_store(reader, areas=[a.name for a in settings.areas], risk=risk, facts=facts)
     metrics.attach_status(status.status_dir(settings))

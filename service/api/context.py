@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from typing import Annotated, Any
@@ -10,7 +11,7 @@ from fastapi import Depends, Path
 from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
-from service.api.db import ResultCache, StoreFacts, StoreVersion, Unversioned
+from service.api.db import ResultCache, SettledCache, StoreFacts, StoreVersion, Unversioned
 from service.api.feed import FeedHub
 from service.api.risk import RiskViews
 from service.settings import AreaSettings, Settings
@@ -29,6 +30,8 @@ class ApiContext:
     """What /readyz and /metrics read from the store, kept per store version and api.stream_poll_s."""
     snapshots: ResultCache = field(default_factory=lambda: ResultCache(Unversioned(), size=64, max_bytes=32 << 20))
     """Snapshot bodies keyed by their minute's stored row: a write of other minutes keeps them."""
+    settled: SettledCache | None = None
+    """Answers about ranges ending at or before the newest stored minute, kept until a write edits the past."""
     _areas: dict[str, AreaSettings] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -41,6 +44,18 @@ class ApiContext:
             known = ", ".join(self._areas) or "(none configured)"
             raise NotFound(f"unknown area {name!r}; configured areas: {known}", details={"area": name})
         return found
+
+    async def settled_or_cached(self, key: tuple, area: str, end: Any, compute: Callable[[], Any]) -> Any:
+        """The answer ``compute()`` gives about ``area``'s range ending at ``end`` (exclusive): from
+        :attr:`settled` when the range is settled (kept across writes), else from :attr:`cache` (one
+        store version); computed once (single-flight) in a worker thread on a miss."""
+        if self.settled is None:
+            return await self.cache.get(key, compute)
+        found = await self.settled.lookup(key)
+        if found is not None:
+            return found
+        settled = self.settled
+        return await self.cache.get(key, lambda: settled.compute(key, area, end, compute))
 
     async def stored_span(self, area: str) -> tuple[Any, Any]:
         """First and last stored minute of ``area`` (``(None, None)`` when none), cached per store version."""

@@ -6,7 +6,10 @@ aggregate results can be cached until the store changes: on SQLite it is
 another connection commits); elsewhere it is the store's write counter
 (``deci_meta.writes``, bumped in every write transaction), looked up at
 most once per ``refresh_s``. :class:`ResultCache` keeps encoded responses
-for one version (or, over :class:`Unversioned`, for a key that names its content). :class:`StoreFacts` keeps what ``/readyz`` and ``/metrics``
+for one version (or, over :class:`Unversioned`, for a key that names its content).
+:class:`SettledCache` keeps answers about ranges that end at or before the
+newest stored minute across writes, until a write edits the past
+(``deci_meta.edits``). :class:`StoreFacts` keeps what ``/readyz`` and ``/metrics``
 read from the store, for one version and at most ``ttl_s``.
 """
 
@@ -17,6 +20,7 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import anyio
@@ -80,7 +84,11 @@ class ResultCache:
 
     @staticmethod
     def _cost(value: Any) -> int:
-        return len(value) if isinstance(value, (bytes, str)) else 1024
+        if isinstance(value, (bytes, str)):
+            return len(value)
+        if isinstance(value, tuple):
+            return sum(len(v) if isinstance(v, (bytes, str)) else 64 for v in value)
+        return 1024
 
     def _lookup(self, key: tuple, token: object) -> Any:
         item = self._items.get(key)
@@ -129,6 +137,106 @@ class ResultCache:
             self._locks.pop(key, None)  # at worst a later miss computes twice: never a wrong value
         return value
 
+
+
+class SettledCache:
+    """Answers about settled ranges, kept across writes until a write edits the past.
+
+    Stored minutes change in two ways: a write adds minutes after its area's
+    newest (the live worker, a backfill of new days), or it stores a minute at
+    or before the newest (a replay, a backfill of old days, a gap filled); the
+    second kind moves the store's edit count (``deci_meta.edits``, bumped in
+    that write's transaction). A range ``[start, end)`` of an area is
+    *settled* when ``end`` is at most one minute after the area's newest stored
+    minute: adding minutes at the end leaves its rows as they are, so an answer
+    computed from them holds until the edit count moves. A day of minutes as
+    CSV or a page of a past range then costs a dictionary look-up while the
+    live worker writes a minute every few seconds, where a
+    :class:`ResultCache` entry lasts one write.
+
+    :meth:`compute` (in a worker thread) reads the edit count and the newest
+    minute, then the answer, then the edit count again, and keeps the answer
+    only when the count did not move and the range is settled. :meth:`lookup`
+    (on the event loop) reads the edit count once per :class:`StoreVersion`
+    token, in a worker thread; entries of an older count are dropped. Bounded by
+    entries and bytes; thread-safe.
+    """
+
+    def __init__(self, reader: Reader, version: StoreVersion | Unversioned, *, size: int = 256,
+                 max_bytes: int = 32 << 20) -> None:
+        self._reader = reader
+        self._version = version
+        self._size = size
+        self._max_bytes = max_bytes
+        self._bytes = 0
+        self._items: OrderedDict[tuple, tuple[str | None, Any]] = OrderedDict()
+        self._guard = threading.Lock()
+        self._seen: tuple[object, str | None] | None = None
+        """(version token, edit count read at it)."""
+        self._reading: asyncio.Lock | None = None
+        self.hits = 0
+
+    async def _edits(self) -> str | None:
+        token = self._version.current()
+        seen = self._seen
+        if seen is not None and seen[0] == token:
+            return seen[1]
+        if self._reading is None:
+            self._reading = asyncio.Lock()
+        async with self._reading:
+            seen = self._seen
+            if seen is not None and seen[0] == token:
+                return seen[1]
+            edits = await anyio.to_thread.run_sync(self._reader.edit_count)
+            self._seen = (token, edits)
+            return edits
+
+    async def lookup(self, key: tuple) -> Any:
+        """The kept answer of ``key`` while the edit count is the one it was computed at, else None."""
+        edits = await self._edits()
+        with self._guard:
+            item = self._items.get(key)
+            if item is None:
+                return None
+            if item[0] != edits:
+                self._drop(key)
+                return None
+            self._items.move_to_end(key)
+            self.hits += 1
+            return item[1]
+
+    def compute(self, key: tuple, area: str, end: datetime | None, compute: Callable[[], Any]) -> Any:
+        """``compute()``, kept under ``key`` when the range ending at ``end`` (exclusive) is settled."""
+        if end is None:
+            return compute()
+        edits, newest = self._reader.settled_marks(area)
+        value = compute()
+        if newest is not None and end <= _aware(newest) + _MINUTE and self._reader.edit_count() == edits:
+            self._put(key, edits, value)
+        return value
+
+    def _put(self, key: tuple, edits: str | None, value: Any) -> None:
+        cost = ResultCache._cost(value)
+        with self._guard:
+            if key in self._items:
+                self._drop(key)
+            self._items[key] = (edits, value)
+            self._bytes += cost
+            while self._items and (len(self._items) > self._size or self._bytes > self._max_bytes):
+                self._drop(next(iter(self._items)))
+
+    def _drop(self, key: tuple) -> None:
+        self._bytes -= ResultCache._cost(self._items.pop(key)[1])
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+
+_MINUTE = timedelta(minutes=1)
+
+
+def _aware(at: datetime) -> datetime:
+    return at if at.tzinfo is not None else at.replace(tzinfo=UTC)
 
 
 class StoreFacts:

@@ -42,6 +42,7 @@ from service.store.engines import BUSY_TIMEOUT_MS, READ_ONLY, engine_for, releas
 from service.store.faults import guard
 from service.store.parquet import ParquetStore
 from service.store.schema import (
+    EDITS_KEY,
     TIMEZONES_KEY,
     WRITES_KEY,
     alert_events,
@@ -187,6 +188,20 @@ class Reader:
     def write_count(self) -> str | None:
         """The store's write counter (``deci_meta.writes``): it moves on every committed write."""
         return self.meta(WRITES_KEY)
+
+    def edit_count(self) -> str | None:
+        """The store's count of writes that stored a minute at or before its area's newest one
+        (``deci_meta.edits``; None before the first): while it stays, minutes are only added at the end."""
+        return self.meta(EDITS_KEY)
+
+    def settled_marks(self, area: str) -> tuple[str | None, datetime | None]:
+        """``(edit_count(), newest stored minute of area)``, read in that order: a range of ``area``
+        ending at or before that minute keeps its rows until the edit count moves."""
+        c = minutes.c
+        with self.connect() as conn:
+            edits = conn.execute(select(meta.c.value).where(meta.c.key == EDITS_KEY)).scalar_one_or_none()
+            newest = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
+        return edits, newest
 
     def data_version(self) -> int:
         """SQLite's ``PRAGMA data_version`` of one long-lived connection: it changes whenever another

@@ -306,6 +306,12 @@ meta = Table(
 WRITES_KEY = "writes"
 """The ``deci_meta`` key counting committed writes (readers watch it to see that the store changed)."""
 
+EDITS_KEY = "edits"
+"""The ``deci_meta`` key counting writes that stored a minute at or before its area's newest stored
+minute (a replay, a backfill, a gap filled), bumped in their transaction: while it stays, stored
+minutes only ever grow at the end, so a range ending at or before the newest minute is settled
+(the API keeps such answers across writes; :class:`service.api.db.SettledCache`)."""
+
 TIMEZONES_KEY = "area_timezones"
 """The ``deci_meta`` key recording the time zone each area's minutes were binned in (JSON object)."""
 

@@ -68,7 +68,14 @@ from ingest.errors import ConfigError, InputError
 from service.settings import redact_url
 from service.store import schema, summary
 from service.store.engines import BUSY_TIMEOUT_MS, check_url, engine_for, release
-from service.store.schema import KEYS, SCHEMA_VERSION, SQLITE_TIME_FORMAT, WRITES_KEY, utc_timestamp
+from service.store.schema import (
+    EDITS_KEY,
+    KEYS,
+    SCHEMA_VERSION,
+    SQLITE_TIME_FORMAT,
+    WRITES_KEY,
+    utc_timestamp,
+)
 
 if TYPE_CHECKING:
     from service.store.alerts import AlertStore, SqlOutbox
@@ -144,16 +151,21 @@ class SqlStore:
         self._upserts = {name: self._compile_upsert(table) for name, table in _TABLES.items()}
         # ``deci_meta.writes`` counts committed writes: readers (the API's cache) watch one row
         # instead of scanning tables, and an upsert that rewrites existing rows still moves it.
-        ins = self._insert(schema.meta).values(key=WRITES_KEY, value="1")
-        self._bump_writes = ins.on_conflict_do_update(
-            index_elements=["key"],
-            set_={"value": cast(cast(schema.meta.c.value, BigInteger) + 1, Text)},
-        )
+        self._bump_writes = self._bump(WRITES_KEY)
+        self._bump_edits = self._bump(EDITS_KEY)  # a write that did not only add minutes at the end
         try:
             self._check_schema(create)
         except BaseException:
             self.close()
             raise
+
+    def _bump(self, key: str) -> Any:
+        """The statement adding 1 to the ``deci_meta`` counter ``key`` (created at 1)."""
+        ins = self._insert(schema.meta).values(key=key, value="1")
+        return ins.on_conflict_do_update(
+            index_elements=["key"],
+            set_={"value": cast(cast(schema.meta.c.value, BigInteger) + 1, Text)},
+        )
 
     # ------------------------------------------------------------------ schema
 
@@ -281,6 +293,7 @@ class SqlStore:
             # the hour summary (service.store.summary): which written minutes are stored already, before
             # their upsert; the hours added or recomputed after it, in the same transaction
             hours = summary.plan(conn, minute_rows) if minute_rows is not None else None
+            edits = minute_rows is not None and self._edits_history(conn, minute_rows)
             for name, frame in work:
                 if name == "ships" and self.ships_days is not None:
                     frame = self._ships_window(conn, frame)
@@ -304,7 +317,22 @@ class SqlStore:
                     cursor.close()
             if hours is not None:
                 summary.apply(conn, hours)
+            if edits:
+                conn.execute(self._bump_edits)
             conn.execute(self._bump_writes)
+
+    @staticmethod
+    def _edits_history(conn: Connection, minute_rows: pd.DataFrame) -> bool:
+        """Whether the write stores a minute at or before its area's newest stored minute (read before
+        the upsert, in its transaction: one primary-key look-up per area), i.e. whether it can change
+        a range that ended there (see ``schema.EDITS_KEY``)."""
+        c = schema.minutes.c
+        first = minute_rows.groupby("area", sort=False)["minute"].min()
+        for area, minute in first.items():
+            newest = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
+            if newest is not None and utc_timestamp(minute) <= utc_timestamp(newest):
+                return True
+        return False
 
     def expect_until(self, minute: datetime | pd.Timestamp | None) -> None:
         """Announce the newest minute the writes to come will reach (a backfill's last minute), or

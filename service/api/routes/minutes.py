@@ -12,7 +12,7 @@ from typing import Literal
 
 import anyio
 from fastapi import Path, Query, Request
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 
 from ingest.errors import NotFound
 from service.api.context import AREA_PATH, Ctx
@@ -47,6 +47,9 @@ START_Q = Query(None, description="first minute, inclusive: ISO 8601 (no offset 
 END_Q = Query(None, description="end, exclusive: ISO 8601 (no offset = UTC); end - start at most "
               "api.max_range_days days (GET /api/v1/config)")
 MINUTE = timedelta(minutes=1)
+CSV_BODY_RANGE = timedelta(days=7)
+"""A CSV range up to this long (some 10,000 minutes, under 1 MB) is built at once and kept; longer ones stream."""
+CSV_TYPE = "text/csv; charset=utf-8"
 
 
 def _clean(value: object) -> object:
@@ -138,18 +141,27 @@ async def list_minutes(
             check_range("start", t0 or (utc(lo) if lo else None), "end",
                         t1 or (utc(hi) + MINUTE if hi else None), api.max_range_days, stored=True)
         headers = {"Content-Disposition": f'attachment; filename="{area}-minutes.csv"'}
-        rows: Iterator[tuple]
-        if limit is None:  # the whole range, streamed
-            rows = ctx.reader.iter_minutes(area, start=t0, end=t1, after=after, chunk=api.max_page_size)
-        else:  # one page of at most api.max_page_size rows; the next page's URL in the Link header
-            page_rows = await anyio.to_thread.run_sync(
-                lambda: ctx.reader.minutes_page(area, start=t0, end=t1, after=after, limit=limit + 1))
-            if len(page_rows) > limit:
-                page_rows = page_rows[:limit]
-                headers["Link"] = next_link(request, encode_cursor(page_rows[-1][0]))
-            rows = iter(page_rows)
-        return StreamingResponse(_csv(rows, every=api.max_page_size), media_type="text/csv; charset=utf-8",
-                                 headers=headers)
+        every = api.max_page_size
+        if limit is None and (t0 is None or t1 is None or t1 - t0 > CSV_BODY_RANGE):  # streamed
+            rows = ctx.reader.iter_minutes(area, start=t0, end=t1, after=after, chunk=every)
+            return StreamingResponse(_csv(rows, every=every), media_type=CSV_TYPE, headers=headers)
+
+        def body() -> tuple[bytes, str | None]:
+            """The CSV text of the range (or of one page of ``limit`` rows) and the next page's cursor."""
+            if limit is None:
+                rows = ctx.reader.iter_minutes(area, start=t0, end=t1, after=after, chunk=every)
+                return "".join(_csv(rows, every=every)).encode(), None
+            page_rows = ctx.reader.minutes_page(area, start=t0, end=t1, after=after, limit=limit + 1)
+            more = len(page_rows) > limit
+            page_rows = page_rows[:limit]
+            return ("".join(_csv(iter(page_rows), every=every)).encode(),
+                    encode_cursor(page_rows[-1][0]) if more else None)
+
+        # a day of minutes (or one page) is built at once and kept: while the range is settled, across writes
+        text, next_cursor = await ctx.settled_or_cached(("minutes csv", area, t0, t1, after, limit), area, t1, body)
+        if next_cursor is not None:
+            headers["Link"] = next_link(request, next_cursor)
+        return Response(text, media_type=CSV_TYPE, headers=headers)
     size = limit or api.default_page_size
 
     def page() -> bytes:
@@ -167,7 +179,7 @@ async def list_minutes(
         body = {"area": area, "items": items, "next_cursor": encode_cursor(rows[-1][0]) if more else None}
         return json.dumps(body, separators=(",", ":")).encode()
 
-    return JSONBytes(await ctx.cache.get(("minutes", area, t0, t1, after, size, context), page))
+    return JSONBytes(await ctx.settled_or_cached(("minutes", area, t0, t1, after, size, context), area, t1, page))
 
 
 def _snapshot_body(ctx: Ctx, area: str, at: datetime, *, complete_only: bool = False) -> bytes:
