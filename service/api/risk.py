@@ -76,6 +76,17 @@ class _Memo:
                 self._items.popitem(last=False)
 
 
+def local_months(start: datetime, end: datetime, tz: ZoneInfo) -> list[str]:
+    """Every local month (YYYY-MM, as the stored ``local_month``) from ``start`` to ``end`` in ``tz``."""
+    first, last = start.astimezone(tz), end.astimezone(tz)
+    year, month = first.year, first.month
+    out = []
+    while (year, month) <= (last.year, last.month):
+        out.append(f"{year:04d}-{month:02d}")
+        year, month = (year + 1, 1) if month == 12 else (year, month + 1)
+    return out
+
+
 class RiskViews:
     """Context and explanation of stored minutes, per area (see the module docstring)."""
 
@@ -117,7 +128,8 @@ class RiskViews:
         start = at - timedelta(milliseconds=params.baseline_ms)
         trend_start = at - timedelta(milliseconds=TREND_MS)
         hour = local_hour(minute_ms(at), ZoneInfo(tz))
-        times, values = self.reader.baseline_values(area, at, start=start, local_hour=hour, trend_start=trend_start)
+        times, values = self.reader.baseline_values(area, at, start=start, local_hour=hour, trend_start=trend_start,
+                                                    local_months=local_months(start, at, ZoneInfo(tz)))
         ctx = minute_context(minute_ms(at), float(ln_deci), [minute_ms(t) for t in times], values, tz, params)
         self._contexts.put(key, ctx)
         return ctx

@@ -28,7 +28,7 @@ import json
 import os
 import threading
 from collections.abc import Iterator, Sequence
-from datetime import datetime, timedelta
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -480,7 +480,8 @@ class Reader:
         return [r[0] for r in rows], [float(r[1]) for r in rows]
 
     def baseline_values(
-        self, area: str, minute: datetime, *, start: datetime, local_hour: int, trend_start: datetime
+        self, area: str, minute: datetime, *, start: datetime, local_hour: int, trend_start: datetime,
+        local_months: Sequence[str] | None = None,
     ) -> tuple[list[datetime], list[float]]:
         """The history one minute's context needs: ``(minutes, ln_deci)`` of ``area`` before ``minute``
         that are either in ``[start, minute)`` with the stored ``local_hour`` (the baseline) or in
@@ -488,22 +489,37 @@ class Reader:
 
         The stored ``local_hour`` is the wall-clock hour in the area's time zone (the same one
         :mod:`service.risk.context` uses), so the baseline is read by the ``(area, minute)`` key
-        without sending the other 23 hours over the connection.
+        without sending the other 23 hours over the connection. With ``local_months`` (every
+        ``local_month``, YYYY-MM, that ``[start, minute)`` touches in the area's time zone) the
+        baseline is read by the ``(area, local_month, local_hour)`` index instead, an hour of each
+        day, not the whole window (40,000 rows scanned for a 28-day baseline), and the trend window
+        by the key; the rows are the same.
         """
         c = minutes.c
-        stmt = (
-            select(c.minute, c.ln_deci)
-            .where(
-                c.area == area,
-                c.minute < minute,
-                c.minute >= min(start, trend_start),  # a key range: the OR below alone would scan every older row
-                ((c.minute >= start) & (c.local_hour == local_hour)) | (c.minute >= trend_start),
+        if local_months is None:
+            stmt = (
+                select(c.minute, c.ln_deci)
+                .where(
+                    c.area == area,
+                    c.minute < minute,
+                    c.minute >= min(start, trend_start),  # a key range: the OR below alone would scan every older row
+                    ((c.minute >= start) & (c.local_hour == local_hour)) | (c.minute >= trend_start),
+                )
+                .order_by(c.minute)
             )
-            .order_by(c.minute)
-        )
+            with self.connect() as conn:
+                rows = conn.execute(stmt).all()
+            return [r[0] for r in rows], [float(r[1]) for r in rows]
+        # no bound on minute here: SQLite would take the key's range for it (every minute of the window)
+        base = select(c.minute, c.ln_deci).where(
+            c.area == area, c.local_month.in_(list(local_months)), c.local_hour == local_hour)
+        trend = select(c.minute, c.ln_deci).where(c.area == area, c.minute >= trend_start, c.minute < minute)
+        lo, hi = _aware(start), _aware(minute)  # stored times come back aware (UTCDateTime)
         with self.connect() as conn:
-            rows = conn.execute(stmt).all()
-        return [r[0] for r in rows], [float(r[1]) for r in rows]
+            found = {r[0]: float(r[1]) for r in conn.execute(base) if lo <= r[0] < hi}
+            found.update((r[0], float(r[1])) for r in conn.execute(trend))
+        times = sorted(found)
+        return times, [found[t] for t in times]
 
     # ------------------------------------------------------------------ alerts
 
@@ -641,3 +657,8 @@ class Reader:
         if row is None:
             return None
         return {"url": row[0], "state": row[1], "attempts": int(row[2]), "error": row[3], "created_at": row[4]}
+
+
+def _aware(at: datetime) -> datetime:
+    """``at`` as an aware time (naive times are taken as UTC)."""
+    return at if at.tzinfo is not None else at.replace(tzinfo=UTC)

@@ -27,7 +27,7 @@ PAGE = 60
 """Rows per ``/minutes`` page: a six-hour range is walked in six pages, five of them by cursor."""
 KINDS = (
     "areas", "live", "minutes", "config", "snapshot", "monthly", "minutes", "hourly", "minutes csv",
-    "daily", "healthz", "live", "minutes", "readyz", "metrics", "openapi.json",
+    "daily", "healthz", "live", "overview", "minutes", "readyz", "metrics", "openapi.json",
 )
 """One turn of a client; ``minutes`` is ``minutes (range)`` or, with a cursor in hand, ``minutes (cursor)``."""
 TRANSPORT_ERRORS = (TimeoutError, OSError, asyncio.IncompleteReadError, asyncio.LimitOverrunError, ValueError)
@@ -67,6 +67,7 @@ class MixPlan:
             "hourly": f"{a}/hourly?start={self.month_start}&end={self.month_end}",
             "daily": f"{a}/daily?date={day}",
             "healthz": "/healthz",
+            "overview": "/api/v1/overview",
             "readyz": "/readyz",
             "metrics": "/metrics",
             "openapi.json": "/openapi.json",
