@@ -266,6 +266,14 @@ class StoreFacts:
         except Exception:  # the version itself unreadable: treat as changed (compute says why)
             return object()
 
+    def peek(self, key: str) -> Any:
+        """The kept value of ``key`` while it is valid (as :meth:`get` would return it), else None;
+        never reads the store but for the version token (safe on the event loop)."""
+        item = self._items.get(key)
+        if item is None or time.monotonic() - item[1] >= self.ttl_s or item[0] != self._token():
+            return None
+        return item[2]
+
     def get(self, key: str, compute: Callable[[], Any]) -> Any:
         with self._guard:
             lock = self._locks.setdefault(key, threading.Lock())

@@ -6,6 +6,7 @@ from datetime import UTC, datetime
 from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
+import anyio
 from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 
@@ -55,7 +56,16 @@ async def healthz() -> JSONBytes:
     "neither fails readiness.",
     responses={503: {"model": ErrorOut, "description": "store unreachable, not writable or down, or no area fresh"}},
 )
-def readyz(ctx: Ctx) -> ReadyOut:
+async def readyz(ctx: Ctx) -> ReadyOut:
+    # on the event loop while the store's facts are kept (a few file and statvfs look-ups), else in a thread
+    kept = ctx.facts.peek("readyz") if ctx.facts is not None else None
+    if kept is None:
+        return await anyio.to_thread.run_sync(_readyz, ctx, None)
+    return _readyz(ctx, kept)
+
+
+def _readyz(ctx: Ctx, kept: Any) -> ReadyOut:
+    """``/readyz``'s answer; ``kept``: the store's facts when already read (else read here)."""
     reported = status.read_status(status.status_dir(ctx.settings), status.board())
     components = {
         name: ComponentOut(state=c.state, message=c.message, process=c.process,
@@ -64,8 +74,8 @@ def readyz(ctx: Ctx) -> ReadyOut:
     }
     comp_details = {k: v.model_dump() for k, v in components.items()}
     try:
-        spans, quality, webhooks = (ctx.facts.get("readyz", lambda: _store_facts(ctx)) if ctx.facts is not None
-                                    else _store_facts(ctx))
+        spans, quality, webhooks = kept if kept is not None else (
+            ctx.facts.get("readyz", lambda: _store_facts(ctx)) if ctx.facts is not None else _store_facts(ctx))
     except Exception as exc:
         first_line = (str(exc).splitlines() or [""])[0][:200]
         raise NotReady(f"store unreachable: {type(exc).__name__}: {first_line}",
