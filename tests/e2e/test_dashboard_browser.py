@@ -343,15 +343,25 @@ def test_tap_on_a_ship_opens_its_panel_with_the_stored_values(served, browser):
     page, problems = open_page(browser, base + "/", {"width": 1400, "height": 900})
     page.wait_for_selector("#map[data-minute] [data-mmsi]", timeout=15_000)
     wait_live(page)
-    minute = page.get_attribute("#map", "data-minute")
-    snap = api(base, f"/api/v1/areas/{AREA}/minutes/{minute}")
-    props = {f["properties"]["mmsi"]: f["properties"] for f in snap["ships"]["features"]}
-    # the ship with the largest radius: its panel has every value, and its ring is drawn alone
-    mmsi = max(props, key=lambda m: props[m].get("radius_deg") or 0)
-    page.evaluate("m => document.querySelector(`#map [data-mmsi='${m}']`).dispatchEvent("
-                  "new MouseEvent('click', {bubbles: true}))", mmsi)
+    from playwright.sync_api import TimeoutError as PlaywrightTimeout
+
     panel = page.locator("[data-testid=ship-panel]")
-    panel.wait_for(state="visible", timeout=5_000)
+    for attempt in range(3):  # bounded: a new minute without that ship may come between the read and the tap
+        minute = page.get_attribute("#map", "data-minute")
+        snap = api(base, f"/api/v1/areas/{AREA}/minutes/{minute}")
+        props = {f["properties"]["mmsi"]: f["properties"] for f in snap["ships"]["features"]}
+        # the ship with the largest radius: its panel has every value, and its ring is drawn alone
+        mmsi = max(props, key=lambda m: props[m].get("radius_deg") or 0)
+        tapped = page.evaluate("m => { const e = document.querySelector(`#map [data-mmsi='${m}']`); if (!e) "
+                               "return false; e.dispatchEvent(new MouseEvent('click', {bubbles: true})); return true; }",
+                               mmsi)
+        try:
+            assert tapped, f"ship {mmsi} of minute {minute} is not on the map"
+            panel.wait_for(state="visible", timeout=5_000)
+            break
+        except (AssertionError, PlaywrightTimeout):
+            if attempt == 2:
+                raise
     # the panel follows each new minute: its fields and the map's minute are read at once
     shown = page.evaluate("""() => ({minute: document.getElementById('map').getAttribute('data-minute'),
       top: [...document.querySelectorAll('#map .ship-icon.top[data-mmsi]')].map(e => +e.dataset.mmsi),
