@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import re
@@ -187,11 +188,14 @@ def parse_time(text: str, *, option: str, now: datetime | None = None) -> dateti
     return dt.replace(tzinfo=UTC) if dt.tzinfo is None else dt.astimezone(UTC)
 
 
+SERVER_MMAP_THRESHOLD = 128 << 10
+"""glibc's mmap threshold in ``deci serve`` (bytes): see :func:`limit_memory_growth`."""
+
 MALLOC_ARENAS = 2
 """glibc malloc arenas of a server process (unless ``MALLOC_ARENA_MAX`` is set): see :func:`limit_memory_growth`."""
 
 
-def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
+def limit_memory_growth(n: int = MALLOC_ARENAS, *, mmap_threshold_bytes: int | None = None) -> bool:
     """Cap glibc's malloc arenas at ``n`` and take every Arrow buffer from the system allocator.
 
     Called by ``deci serve``, ``deci ingest`` and ``deci run`` first, before pyarrow is imported
@@ -215,6 +219,13 @@ def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
       2,000 simulated minutes). So the variable is set to ``system`` for this process and its
       children when pyarrow has not been imported yet, and the Python pool is switched in any
       case; nothing is done when ``ARROW_DEFAULT_MEMORY_POOL`` is set (Arrow reads it).
+    * ``mmap_threshold_bytes`` (``deci serve``: :data:`SERVER_MMAP_THRESHOLD`) fixes glibc's mmap
+      threshold. By default glibc raises it to the size of each large block freed, so the API's
+      large short-lived bodies (a snapshot, a day of CSV: 100-500 KB) then come from the heap, whose
+      high-water mark climbed in steps through the soak; with it fixed they are mapped and given back
+      when freed (a 2-minute load: server RSS 357 -> 333 MiB at the end, growth over the run +9.7 % ->
+      +4.5 %, the same throughput). ``mallopt(M_MMAP_THRESHOLD)``; nothing is done when
+      ``MALLOC_MMAP_THRESHOLD_`` is set.
 
     Returns
     -------
@@ -227,13 +238,20 @@ def limit_memory_growth(n: int = MALLOC_ARENAS) -> bool:
         import pyarrow as pa
 
         pa.set_memory_pool(pa.system_memory_pool())
-    if os.environ.get("MALLOC_ARENA_MAX"):
-        return False
     try:
         import ctypes
 
         libc = ctypes.CDLL("libc.so.6")
+    except OSError:
+        return False
+    if mmap_threshold_bytes is not None and not os.environ.get("MALLOC_MMAP_THRESHOLD_"):
+        m_mmap_threshold = -3  # from glibc's malloc.h
+        with contextlib.suppress(AttributeError):
+            libc.mallopt(m_mmap_threshold, int(mmap_threshold_bytes))
+    if os.environ.get("MALLOC_ARENA_MAX"):
+        return False
+    try:
         m_arena_max = -8  # from glibc's malloc.h
         return bool(libc.mallopt(m_arena_max, int(n)))
-    except (OSError, AttributeError):
+    except AttributeError:
         return False

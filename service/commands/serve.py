@@ -33,7 +33,13 @@ import time
 from typing import Any
 
 from ingest.errors import InputError
-from service.commands._common import add_config, limit_memory_growth, load, uvicorn_log_level
+from service.commands._common import (
+    SERVER_MMAP_THRESHOLD,
+    add_config,
+    limit_memory_growth,
+    load,
+    uvicorn_log_level,
+)
 
 log = logging.getLogger(__name__)
 
@@ -106,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
     if not 1 <= workers <= WORKERS_MAX:
         raise InputError(f"--workers {workers}: give 1 to {WORKERS_MAX} worker processes",
                          details={"parameter": "workers"})
-    limit_memory_growth()  # before pyarrow loads; inherited by forked workers
+    limit_memory_growth(mmap_threshold_bytes=SERVER_MMAP_THRESHOLD)  # before pyarrow loads; inherited by forked workers
     settings = load(args)
     host = args.host or settings.api.host
     port = settings.api.port if args.port is None else args.port
