@@ -20,11 +20,12 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 from typing import Any
 
 import anyio
 
+from service.api.params import utc
 from service.store.read import Reader
 
 
@@ -211,7 +212,7 @@ class SettledCache:
             return compute()
         edits, newest = self._reader.settled_marks(area)
         value = compute()
-        if newest is not None and end <= _aware(newest) + _MINUTE and self._reader.edit_count() == edits:
+        if newest is not None and end <= utc(newest) + _MINUTE and self._reader.edit_count() == edits:
             self._put(key, edits, value)
         return value
 
@@ -233,10 +234,6 @@ class SettledCache:
 
 
 _MINUTE = timedelta(minutes=1)
-
-
-def _aware(at: datetime) -> datetime:
-    return at if at.tzinfo is not None else at.replace(tzinfo=UTC)
 
 
 class StoreFacts:

@@ -197,11 +197,8 @@ class Reader:
     def settled_marks(self, area: str) -> tuple[str | None, datetime | None]:
         """``(edit_count(), newest stored minute of area)``, read in that order: a range of ``area``
         ending at or before that minute keeps its rows until the edit count moves."""
-        c = minutes.c
-        with self.connect() as conn:
-            edits = conn.execute(select(meta.c.value).where(meta.c.key == EDITS_KEY)).scalar_one_or_none()
-            newest = conn.execute(select(func.max(c.minute)).where(c.area == area)).scalar()
-        return edits, newest
+        edits = self.edit_count()
+        return edits, self.newest_minutes([area])[area]
 
     def data_version(self) -> int:
         """SQLite's ``PRAGMA data_version`` of one long-lived connection: it changes whenever another
@@ -481,35 +478,19 @@ class Reader:
 
     def baseline_values(
         self, area: str, minute: datetime, *, start: datetime, local_hour: int, trend_start: datetime,
-        local_months: Sequence[str] | None = None,
+        local_months: Sequence[str],
     ) -> tuple[list[datetime], list[float]]:
         """The history one minute's context needs: ``(minutes, ln_deci)`` of ``area`` before ``minute``
         that are either in ``[start, minute)`` with the stored ``local_hour`` (the baseline) or in
         ``[trend_start, minute)`` (the trend window); in time order.
 
         The stored ``local_hour`` is the wall-clock hour in the area's time zone (the same one
-        :mod:`service.risk.context` uses), so the baseline is read by the ``(area, minute)`` key
-        without sending the other 23 hours over the connection. With ``local_months`` (every
-        ``local_month``, YYYY-MM, that ``[start, minute)`` touches in the area's time zone) the
-        baseline is read by the ``(area, local_month, local_hour)`` index instead, an hour of each
-        day, not the whole window (40,000 rows scanned for a 28-day baseline), and the trend window
-        by the key; the rows are the same.
+        :mod:`service.risk.context` uses). ``local_months`` are every ``local_month`` (YYYY-MM) that
+        ``[start, minute)`` touches in that time zone, so the baseline is read by the
+        ``(area, local_month, local_hour)`` index, an hour of each day rather than every minute of
+        the window (40,000 rows for a 28-day baseline), and the trend window by the key.
         """
         c = minutes.c
-        if local_months is None:
-            stmt = (
-                select(c.minute, c.ln_deci)
-                .where(
-                    c.area == area,
-                    c.minute < minute,
-                    c.minute >= min(start, trend_start),  # a key range: the OR below alone would scan every older row
-                    ((c.minute >= start) & (c.local_hour == local_hour)) | (c.minute >= trend_start),
-                )
-                .order_by(c.minute)
-            )
-            with self.connect() as conn:
-                rows = conn.execute(stmt).all()
-            return [r[0] for r in rows], [float(r[1]) for r in rows]
         # no bound on minute here: SQLite would take the key's range for it (every minute of the window)
         base = select(c.minute, c.ln_deci).where(
             c.area == area, c.local_month.in_(list(local_months)), c.local_hour == local_hour)
