@@ -17,6 +17,7 @@ request body limit), then :class:`HeadMiddleware` (``HEAD`` answered as
 
 from __future__ import annotations
 
+import json
 import logging
 import socket
 import time
@@ -222,6 +223,7 @@ def create_app(
         lifespan=lifespan,
         docs_url=None,
         redoc_url=None,
+        openapi_url=None,  # served encoded once by _install_docs (FastAPI's route encodes it per request)
     )
     _install_docs(app)
     app.state.deci = ctx
@@ -252,6 +254,9 @@ def create_app(
     return app
 
 
+OPENAPI_URL = "/openapi.json"
+"""The OpenAPI document: encoded once (it is some 60 kB of JSON), not at every request as FastAPI's own route does."""
+
 DOCS_ASSETS = DASHBOARD_DIR / "vendor"
 """Swagger UI and ReDoc, vendored from their npm packages (with licences), so /docs works offline."""
 
@@ -263,11 +268,18 @@ def _install_docs(app: FastAPI) -> None:
         get_swagger_ui_html,
         get_swagger_ui_oauth2_redirect_html,
     )
-    from fastapi.responses import HTMLResponse
+    from fastapi.responses import HTMLResponse, Response
     from starlette.requests import Request
 
     assets = "/docs/assets"
-    openapi_url = app.openapi_url or "/openapi.json"
+    openapi_url = OPENAPI_URL
+    encoded: list[bytes] = []  # the document's JSON, made at the first request (every route is added by then)
+
+    async def openapi_json(_: Request) -> Response:
+        if not encoded:
+            encoded.append(json.dumps(app.openapi(), ensure_ascii=False, allow_nan=False,
+                                      separators=(",", ":")).encode())
+        return Response(encoded[0], media_type="application/json")
 
     # add_route as FastAPI's own docs routes (GET and HEAD)
     async def swagger_ui(_: Request) -> HTMLResponse:
@@ -290,6 +302,7 @@ def _install_docs(app: FastAPI) -> None:
             with_google_fonts=False,
         )
 
+    app.add_route(openapi_url, openapi_json, include_in_schema=False)
     app.add_route("/docs", swagger_ui, include_in_schema=False)
     app.add_route("/docs/oauth2-redirect", swagger_ui_redirect, include_in_schema=False)
     app.add_route("/redoc", redoc, include_in_schema=False)

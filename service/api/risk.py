@@ -87,6 +87,52 @@ def local_months(start: datetime, end: datetime, tz: ZoneInfo) -> list[str]:
     return out
 
 
+class HourHistory:
+    """The stored ``ln_deci`` of an area's local hour over some local months, kept across new minutes.
+
+    The baseline of a minute's context is the minutes of the same local hour over the
+    ``baseline_days`` before it (:mod:`service.risk.context`): some 1,700 rows for 28 days, and
+    the next minute of that hour needs the same rows plus one. Each ``(area, local_hour,
+    local_months)`` is read whole once (:meth:`Reader.hour_values`, by its index); then, while
+    the store's edit count stays (``deci_meta.edits``: every write since stored only minutes
+    after its area's newest, see :meth:`Reader.edit_count`), no kept row can have changed, and
+    only the minutes stored after the newest kept one are read. When the count moves, the next
+    read is whole again. The count is read before the rows, so rows newer than it only make a
+    later read whole once more.
+
+    Thread-safe: one lock around each read (after the first, a read is a key look-up of the
+    minutes since the newest kept one). At most ``size`` keys are kept, the least recently used go.
+    """
+
+    def __init__(self, reader: Reader, size: int = 256) -> None:
+        self.reader = reader
+        self._size = size
+        self._items: OrderedDict[tuple, tuple[str | None, datetime | None, dict[int, float]]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def values(self, area: str, hour: int, months: Sequence[str], start_ms: int, end_ms: int) -> dict[int, float]:
+        """``{minute ms: ln_deci}`` of the stored minutes of ``area`` at local ``hour`` in
+        ``[start_ms, end_ms)``; ``months`` are every local month that range touches."""
+        key = (area, int(hour), tuple(months))
+        with self._lock:
+            edits = self.reader.edit_count()
+            kept = self._items.get(key)
+            if kept is not None and kept[0] == edits and kept[1] is not None:
+                rows = self.reader.hour_values(area, hour, months, after=kept[1])
+                data, newest = kept[2], kept[1]
+            else:
+                rows = self.reader.hour_values(area, hour, months)
+                data, newest = {}, None
+            for t, _ in rows:
+                newest = t if newest is None or t > newest else newest
+            data.update((minute_ms(t), v) for t, v in rows)
+            self._items[key] = (edits, newest, data)
+            self._items.move_to_end(key)
+            while len(self._items) > self._size:
+                self._items.popitem(last=False)
+            return {t: v for t, v in data.items() if start_ms <= t < end_ms}
+
+
 class RiskViews:
     """Context and explanation of stored minutes, per area (see the module docstring)."""
 
@@ -98,6 +144,7 @@ class RiskViews:
         self._contexts = _Memo()
         self._explanations = _Memo()
         self._summaries = _Memo()
+        self._hours = HourHistory(reader)
 
     # ------------------------------------------------------------------ /live
 
@@ -128,9 +175,10 @@ class RiskViews:
         start = at - timedelta(milliseconds=params.baseline_ms)
         trend_start = at - timedelta(milliseconds=TREND_MS)
         hour = local_hour(minute_ms(at), ZoneInfo(tz))
-        times, values = self.reader.baseline_values(area, at, start=start, local_hour=hour, trend_start=trend_start,
-                                                    local_months=local_months(start, at, ZoneInfo(tz)))
-        ctx = minute_context(minute_ms(at), float(ln_deci), [minute_ms(t) for t in times], values, tz, params)
+        found = self._hours.values(area, hour, local_months(start, at, ZoneInfo(tz)), minute_ms(start), minute_ms(at))
+        found.update((minute_ms(t), v) for t, v in self.reader.trend_values(area, at, trend_start=trend_start))
+        times = sorted(found)
+        ctx = minute_context(minute_ms(at), float(ln_deci), times, [found[t] for t in times], tz, params)
         self._contexts.put(key, ctx)
         return ctx
 

@@ -490,17 +490,38 @@ class Reader:
         ``(area, local_month, local_hour)`` index, an hour of each day rather than every minute of
         the window (40,000 rows for a 28-day baseline), and the trend window by the key.
         """
-        c = minutes.c
-        # no bound on minute here: SQLite would take the key's range for it (every minute of the window)
-        base = select(c.minute, c.ln_deci).where(
-            c.area == area, c.local_month.in_(list(local_months)), c.local_hour == local_hour)
-        trend = select(c.minute, c.ln_deci).where(c.area == area, c.minute >= trend_start, c.minute < minute)
         lo, hi = _aware(start), _aware(minute)  # stored times come back aware (UTCDateTime)
-        with self.connect() as conn:
-            found = {r[0]: float(r[1]) for r in conn.execute(base) if lo <= r[0] < hi}
-            found.update((r[0], float(r[1])) for r in conn.execute(trend))
+        found = {t: v for t, v in self.hour_values(area, local_hour, local_months) if lo <= t < hi}
+        found.update(self.trend_values(area, minute, trend_start=trend_start))
         times = sorted(found)
         return times, [found[t] for t in times]
+
+    def hour_values(
+        self, area: str, local_hour: int, local_months: Sequence[str], *, after: datetime | None = None,
+    ) -> list[tuple[datetime, float]]:
+        """``(minute, ln_deci)`` of every stored minute of ``area`` with the stored ``local_hour`` in
+        ``local_months`` (YYYY-MM), read by the ``(area, local_month, local_hour)`` index; with
+        ``after``, only the minutes after it (the newest ones, whatever their month). Not in order.
+
+        The baseline half of :meth:`baseline_values`, for a caller that keeps it across new
+        minutes (:class:`service.api.risk.RiskViews`) and then reads only what was added.
+        """
+        c = minutes.c
+        # no bound on minute with the months: SQLite would take the key's range for it (every minute of the window)
+        stmt = select(c.minute, c.ln_deci).where(c.area == area, c.local_hour == local_hour)
+        if after is None:
+            stmt = stmt.where(c.local_month.in_(list(local_months)))
+        else:
+            stmt = stmt.where(c.minute > after)
+        with self.connect() as conn:
+            return [(r[0], float(r[1])) for r in conn.execute(stmt)]
+
+    def trend_values(self, area: str, minute: datetime, *, trend_start: datetime) -> list[tuple[datetime, float]]:
+        """``(minute, ln_deci)`` of the stored minutes of ``area`` in ``[trend_start, minute)``, by the key."""
+        c = minutes.c
+        stmt = select(c.minute, c.ln_deci).where(c.area == area, c.minute >= trend_start, c.minute < minute)
+        with self.connect() as conn:
+            return [(r[0], float(r[1])) for r in conn.execute(stmt)]
 
     # ------------------------------------------------------------------ alerts
 

@@ -144,24 +144,36 @@ def bench_live(minutes: int, ships: int) -> None:
             bare_s[decoder] = min(bare_s.get(decoder, math.inf), time.perf_counter() - t0)
     print(f"decoder alone on the live lines (batches of 1000): pyais path {len(lines) / bare_s['pyais']:,.0f}/s, "
           f"fast {len(lines) / bare_s['fast']:,.0f}/s")
-    for label, drain_min_s in (("a look every 1000 lines", 0.0), (f"deci live's ({LIVE_DRAIN_MIN_S} s between looks)",
-                                                                   LIVE_DRAIN_MIN_S)):
-        with tempfile.TemporaryDirectory() as d:
-            settings = load_settings(_config(Path(d)))
-            pipeline = Pipeline.open(settings)
-            worker = LiveWorker(pipeline, "bench", publish=lambda area, row: None, drain_min_s=drain_min_s)
-            t0 = time.perf_counter()
-            worker.run((line, 0) for line in lines)
-            live_s = time.perf_counter() - t0
-            pipeline.store.close()
+    runs = [("a look every 1000 lines", 0.0), (f"deci live's ({LIVE_DRAIN_MIN_S} s between looks)", LIVE_DRAIN_MIN_S)]
+    # The decoder's kernels are loaded before its timing; so are the worker's: the first worker of a
+    # process also loads the engine's compiled kernel and the modules of its first write and alert
+    # evaluation, a cost paid once per process that the cold figure below shows.
+    cold_s = _live_run(lines, LIVE_DRAIN_MIN_S)[0]
+    for label, drain_min_s in runs:
+        live_s, worker = _live_run(lines, drain_min_s)
         lat = np.array(worker.status.close_latency_s)
         rate = len(lines) / live_s
-        print(f"live worker, {label}: {len(lines):,} lines ({ships} ships, {minutes} minutes) in {live_s:.1f} s = "
+        print(f"live worker, {label}: {len(lines):,} lines ({ships} ships, {minutes} minutes) in {live_s:.2f} s = "
               f"{rate:,.0f} messages/s sustained (target 5,000); {bare_s['fast'] / live_s:.0%} of the fast "
               f"decoder's throughput (goal >= 50 %)")  # fmt: skip
         print(f"  minute close -> written: p50 {np.percentile(lat, 50) * 1000:.0f} ms, "
               f"p99 {np.percentile(lat, 99) * 1000:.0f} ms, max {lat.max() * 1000:.0f} ms over {lat.size} closes "
               f"of {worker.status.minutes_closed} minutes (goal p99 < 100 ms)")  # fmt: skip
+    print(f"  the first worker of the process (cold), {runs[1][0]}: {cold_s:.2f} s = "
+          f"{len(lines) / cold_s:,.0f} messages/s, {bare_s['fast'] / cold_s:.0%} of the fast decoder's")
+
+
+def _live_run(lines: list[str], drain_min_s: float) -> tuple[float, LiveWorker]:
+    """Seconds of one :meth:`LiveWorker.run` over ``lines`` into a new store, and the worker."""
+    with tempfile.TemporaryDirectory() as d:
+        settings = load_settings(_config(Path(d)))
+        pipeline = Pipeline.open(settings)
+        worker = LiveWorker(pipeline, "bench", publish=lambda area, row: None, drain_min_s=drain_min_s)
+        t0 = time.perf_counter()
+        worker.run((line, 0) for line in lines)
+        live_s = time.perf_counter() - t0
+        pipeline.store.close()
+    return live_s, worker
 
 
 def main(argv: list[str]) -> None:
