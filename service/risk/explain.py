@@ -287,9 +287,9 @@ def explain_snapshot(
     if top_only:
         wanted = [int(i) for i in np.lexsort((ids, -share))[:TOP_N] if share[i] > 0]  # as top_indices()
         found = dict(zip(wanted, neighbour_indices(xs, ys, rs, rows=wanted), strict=True))
-        neigh = tuple(tuple(int(ids[j]) for j in found[i]) if i in found else () for i in range(n))
+        neigh = tuple(tuple(ids[found[i]].tolist()) if i in found else () for i in range(n))
     else:
-        neigh = tuple(tuple(int(ids[j]) for j in js) for js in neighbour_indices(xs, ys, rs))
+        neigh = tuple(tuple(ids[js].tolist()) for js in neighbour_indices(xs, ys, rs))
     return Explanation(
         mmsi=ids,
         share=share,
