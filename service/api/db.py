@@ -140,6 +140,14 @@ class ResultCache:
 
 
 
+SETTLED_ENTRIES = 4096
+"""Answers a :class:`SettledCache` keeps at most (besides its bytes). The answers are small (a page
+of /minutes some 15 kB, a day of CSV some 90 kB), and clients read history in turn: a dashboard
+walking a month in pages asks for some 750 of them, one after another. An LRU holding fewer
+answers than such a walk keeps none of them by the time they are asked again; the 32 MiB bound
+is the one that holds memory."""
+
+
 class SettledCache:
     """Answers about settled ranges, kept across writes until a write edits the past.
 
@@ -160,14 +168,14 @@ class SettledCache:
     only when the count did not move and the range is settled. :meth:`lookup`
     (on the event loop) reads the edit count once per :class:`StoreVersion`
     token, in a worker thread; entries of an older count are dropped. Bounded by
-    entries and bytes; thread-safe.
+    bytes (32 MiB) and entries (:data:`SETTLED_ENTRIES`); thread-safe.
     """
 
-    def __init__(self, reader: Reader, version: StoreVersion | Unversioned, *, size: int = 256,
+    def __init__(self, reader: Reader, version: StoreVersion | Unversioned, *, size: int | None = None,
                  max_bytes: int = 32 << 20) -> None:
         self._reader = reader
         self._version = version
-        self._size = size
+        self._size = SETTLED_ENTRIES if size is None else size
         self._max_bytes = max_bytes
         self._bytes = 0
         self._items: OrderedDict[tuple, tuple[str | None, Any]] = OrderedDict()
