@@ -8,7 +8,13 @@ import threading
 from typing import Any
 
 from ingest.errors import DeciError
-from service.commands._common import add_config, check_live_options, limit_memory_growth, load
+from service.commands._common import (
+    add_config,
+    check_live_options,
+    freeze_startup_objects,
+    limit_memory_growth,
+    load,
+)
 
 log = logging.getLogger("deci.run")
 
@@ -86,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
         worker = threading.Thread(target=work, name="deci-live-worker", daemon=True)
         worker.start()
         app = create_app(settings)
+        freeze_startup_objects()  # full collections then skip the start-up's objects
         host = args.host or settings.api.host
         port = sock.getsockname()[1]
         config = uvicorn.Config(app, host=host, port=port, lifespan="on", access_log=False,

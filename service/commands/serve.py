@@ -36,6 +36,7 @@ from ingest.errors import InputError
 from service.commands._common import (
     SERVER_MMAP_THRESHOLD,
     add_config,
+    freeze_startup_objects,
     limit_memory_growth,
     load,
     uvicorn_log_level,
@@ -140,6 +141,7 @@ def _serve_one(settings: Any, host: str, port: int, sock: socket.socket, args: a
     from service.api.app import create_app
 
     app = create_app(settings)
+    freeze_startup_objects()  # full collections then skip the start-up's objects
     config = uvicorn.Config(
         app,
         host=host,
