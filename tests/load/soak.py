@@ -19,11 +19,14 @@ phase, whose *second half* is the samples at or after its middle:
    the second half's mean RSS, is below ``RSS_SLOPE_MAX`` (1 %) per 10
    minutes, for the server and for the worker (:func:`rss_slope_pct_per_10min`);
 3. descriptors and threads flat, for both processes: over the second half,
-   descriptors max - min <= ``FD_FLAT_MAX`` (:func:`spread`); threads never
-   above the first half's peak by more than ``THREADS_FLAT_MAX``
-   (:func:`new_peak`): the server's thread pool (up to 40 threads) starts
+   descriptors max - min <= ``FD_FLAT_MAX`` (:func:`spread`); threads: the
+   second half's median at most ``THREADS_FLAT_MAX`` above the first half's
+   (:func:`median_rise`). The server's thread pool (up to 40 threads) starts
    threads on demand and retires the ones idle for 10 s, so its count moves
-   by tens under a steady load without leaking, while a leak makes new peaks;
+   by tens from one sample to the next under a steady load without leaking,
+   and a single busy moment sets a new peak (in one soak one sample of 45
+   against a first-half peak of 37, back to 28-36 at once); a leak lifts the
+   count for good, its median with it;
 4. latency does not drift: per endpoint, the p99 of the requests of the last
    window is at most ``P99_RATIO_MAX`` (1.5) times that of the first window
    (:func:`p99_ratio`). A window is 5 minutes (a quarter of the main phase
@@ -56,7 +59,7 @@ RSS_SLOPE_MAX = 0.01
 FD_FLAT_MAX = 4
 """Open descriptors over the second half: max - min at most this."""
 THREADS_FLAT_MAX = 4
-"""Threads: the second half's peak at most this above the first half's (idle pool threads come and go)."""
+"""Threads: the second half's median at most this above the first half's (idle pool threads come and go)."""
 P99_RATIO_MAX = 1.5
 """Per endpoint: p99 of the last window <= 1.5 x p99 of the first."""
 WINDOW_S = 300.0
@@ -95,11 +98,11 @@ def spread(values: Sequence[float]) -> float:
     return float(max(values) - min(values)) if len(values) else 0.0
 
 
-def new_peak(first: Sequence[float], second: Sequence[float]) -> float:
-    """How far the second half's maximum exceeds the first half's (negative when below; 0 for an empty half)."""
+def median_rise(first: Sequence[float], second: Sequence[float]) -> float:
+    """How far the second half's median exceeds the first half's (negative when below; 0 for an empty half)."""
     if not len(first) or not len(second):
         return 0.0
-    return float(max(second) - max(first))
+    return float(np.median(second) - np.median(first))
 
 
 def p99_ratio(first_s: Sequence[float], last_s: Sequence[float]) -> float:
@@ -150,8 +153,8 @@ def judge(report: LoadReport) -> list[Verdict]:
                            bool(slope < 100 * RSS_SLOPE_MAX)))
         fd = spread([f.fds for _, f in figs])
         out.append(Verdict(f"{who} fds max - min over the second half", fd, FD_FLAT_MAX, fd <= FD_FLAT_MAX))
-        th = new_peak(early, [f.threads for _, f in figs])
-        out.append(Verdict(f"{who} threads: second half's peak - first half's", th, THREADS_FLAT_MAX,
+        th = median_rise(early, [f.threads for _, f in figs])
+        out.append(Verdict(f"{who} threads: second half's median - first half's", th, THREADS_FLAT_MAX,
                            th <= THREADS_FLAT_MAX))
     (a0, a1), (b0, b1) = windows(report.main_s)
     for label in sorted(report.mix.latencies_s):

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from tests.load.soak import new_peak, p99_ratio, rss_slope_pct_per_10min, spread, windows
+from tests.load.soak import median_rise, p99_ratio, rss_slope_pct_per_10min, spread, windows
 
 
 def test_slope_of_an_exact_line():
@@ -39,10 +39,11 @@ def test_spread():
     assert spread([]) == 0.0
 
 
-def test_new_peak():
-    assert new_peak([40, 12, 44, 30], [20, 46, 41]) == 2   # 46 against 44
-    assert new_peak([40, 44], [12, 30]) == -14            # the pool shrank
-    assert new_peak([], [5]) == 0.0
+def test_median_rise():
+    assert median_rise([30, 32, 37, 28, 33], [29, 45, 31, 28, 36]) == -1  # one sample at the pool's bound
+    assert median_rise([30, 32, 31], [36, 38, 37]) == 6                   # a lasting rise
+    assert median_rise([40, 44], [12, 30]) == -21                         # the pool shrank
+    assert median_rise([], [5]) == 0.0
 
 
 def test_p99_ratio():
