@@ -491,7 +491,8 @@ class LiveWorker:
             for line, received in lines:
                 with lock:
                     self.feed(line, received)
-                    if time.monotonic() - self._last_drain_s >= idle_flush_s:
+                    # the clock read every 64 lines (a trickle between is the idle thread's)
+                    if not self._since_drain & 63 and time.monotonic() - self._last_drain_s >= idle_flush_s:
                         self.drain()
                 if stop is not None and stop.is_set():
                     break
