@@ -150,7 +150,9 @@ def bench_live(minutes: int, ships: int) -> None:
     # evaluation, a cost paid once per process that the cold figure below shows.
     cold_s = _live_run(lines, LIVE_DRAIN_MIN_S)[0]
     for label, drain_min_s in runs:
-        live_s, worker = _live_run(lines, drain_min_s)
+        # best of three where a run is short (a backlog in a few looks), as for the decoder above
+        live_s, worker = min((_live_run(lines, drain_min_s) for _ in range(3 if drain_min_s else 1)),
+                             key=lambda run: run[0])
         lat = np.array(worker.status.close_latency_s)
         rate = len(lines) / live_s
         print(f"live worker, {label}: {len(lines):,} lines ({ships} ships, {minutes} minutes) in {live_s:.2f} s = "
