@@ -143,7 +143,7 @@ class ResultCache:
 SETTLED_ENTRIES = 4096
 """Answers a :class:`SettledCache` keeps at most (besides its bytes). The answers are small (a page
 of /minutes some 15 kB, a day of CSV some 90 kB), and clients read history in turn: a dashboard
-walking a month in pages asks for some 750 of them, one after another. An LRU holding fewer
+walking a month in pages asks for hundreds of them, one after another. An LRU holding fewer
 answers than such a walk keeps none of them by the time they are asked again; the 32 MiB bound
 is the one that holds memory."""
 

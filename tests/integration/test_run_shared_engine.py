@@ -26,7 +26,11 @@ from tests.config_files import write_config
 
 
 def _engines_on(url: str) -> list[Engine]:
-    """Every SQLAlchemy engine alive in the process whose URL is ``url`` (found by the garbage collector)."""
+    """Every SQLAlchemy engine alive in the process whose URL is ``url`` (found by the garbage collector).
+
+    ``deci run`` freezes the objects alive when it starts serving (``gc.freeze``), and the collector's
+    list leaves frozen objects out: they are unfrozen first (back into its oldest generation)."""
+    gc.unfreeze()
     gc.collect()
     return [o for o in gc.get_objects() if isinstance(o, Engine) and str(o.url) == url]
 
