@@ -171,11 +171,11 @@ class SettledCache:
     bytes (32 MiB) and entries (:data:`SETTLED_ENTRIES`); thread-safe.
     """
 
-    def __init__(self, reader: Reader, version: StoreVersion | Unversioned, *, size: int | None = None,
+    def __init__(self, reader: Reader, version: StoreVersion | Unversioned, *, size: int = SETTLED_ENTRIES,
                  max_bytes: int = 32 << 20) -> None:
         self._reader = reader
         self._version = version
-        self._size = SETTLED_ENTRIES if size is None else size
+        self._size = size
         self._max_bytes = max_bytes
         self._bytes = 0
         self._items: OrderedDict[tuple, tuple[str | None, Any]] = OrderedDict()

@@ -101,13 +101,12 @@ class HourHistory:
     later read whole once more.
 
     Thread-safe: one lock around each read (after the first, a read is a key look-up of the
-    minutes since the newest kept one). At most ``size`` keys are kept, the least recently used go.
+    minutes since the newest kept one). At most ``size`` keys are kept (a :class:`_Memo`).
     """
 
     def __init__(self, reader: Reader, size: int = 256) -> None:
         self.reader = reader
-        self._size = size
-        self._items: OrderedDict[tuple, tuple[str | None, datetime | None, dict[int, float]]] = OrderedDict()
+        self._kept = _Memo(size)  # key -> (edit count, newest minute read, {minute ms: ln_deci})
         self._lock = threading.Lock()
 
     def values(self, area: str, hour: int, months: Sequence[str], start_ms: int, end_ms: int) -> dict[int, float]:
@@ -116,7 +115,7 @@ class HourHistory:
         key = (area, int(hour), tuple(months))
         with self._lock:
             edits = self.reader.edit_count()
-            kept = self._items.get(key)
+            kept = self._kept.get(key)
             if kept is not None and kept[0] == edits and kept[1] is not None:
                 rows = self.reader.hour_values(area, hour, months, after=kept[1])
                 data, newest = kept[2], kept[1]
@@ -126,10 +125,7 @@ class HourHistory:
             for t, _ in rows:
                 newest = t if newest is None or t > newest else newest
             data.update((minute_ms(t), v) for t, v in rows)
-            self._items[key] = (edits, newest, data)
-            self._items.move_to_end(key)
-            while len(self._items) > self._size:
-                self._items.popitem(last=False)
+            self._kept.put(key, (edits, newest, data))
             return {t: v for t, v in data.items() if start_ms <= t < end_ms}
 
 

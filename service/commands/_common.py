@@ -197,7 +197,7 @@ def freeze_startup_objects() -> int:
     process starts with some 170,000 objects tracked by the cyclic garbage collector (numpy,
     pandas, pyarrow, scipy, numba, FastAPI and pydantic's modules and types), and every full
     collection walks all of them while it holds the GIL: 178 ms each here, a stall of every
-    request and of the live feed, more often once the answer caches are full and churn.
+    request and of the live feed.
     Frozen objects are never walked again (nor collected: they live as long as the process
     anyway), so a full collection looks only at what was made since (:func:`gc.freeze`).
     """

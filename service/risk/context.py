@@ -24,7 +24,7 @@ What the store's hour summary (``hour_stats``, :mod:`service.store.summary`) can
 percentile is a rank among the baseline's values, which no count, sum or extreme of an hour
 determines, and the baseline window ``[m - baseline_days, m)`` starts and ends in the middle of
 an hour; the trend's 15 minutes are not an hour either. So the context reads the stored minutes
-(the baseline by key range, :meth:`service.store.read.Reader.baseline_values`) or, live, keeps
+(the baseline by its local hour, :class:`service.api.risk.HourHistory`) or, live, keeps
 them in memory (:class:`ContextWindow`); only the aggregates of :mod:`service.aggregates` read
 the summary.
 

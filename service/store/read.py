@@ -28,7 +28,7 @@ import json
 import os
 import threading
 from collections.abc import Iterator, Sequence
-from datetime import UTC, datetime, timedelta
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any
 
@@ -476,26 +476,6 @@ class Reader:
             rows = conn.execute(stmt).all()
         return [r[0] for r in rows], [float(r[1]) for r in rows]
 
-    def baseline_values(
-        self, area: str, minute: datetime, *, start: datetime, local_hour: int, trend_start: datetime,
-        local_months: Sequence[str],
-    ) -> tuple[list[datetime], list[float]]:
-        """The history one minute's context needs: ``(minutes, ln_deci)`` of ``area`` before ``minute``
-        that are either in ``[start, minute)`` with the stored ``local_hour`` (the baseline) or in
-        ``[trend_start, minute)`` (the trend window); in time order.
-
-        The stored ``local_hour`` is the wall-clock hour in the area's time zone (the same one
-        :mod:`service.risk.context` uses). ``local_months`` are every ``local_month`` (YYYY-MM) that
-        ``[start, minute)`` touches in that time zone, so the baseline is read by the
-        ``(area, local_month, local_hour)`` index, an hour of each day rather than every minute of
-        the window (40,000 rows for a 28-day baseline), and the trend window by the key.
-        """
-        lo, hi = _aware(start), _aware(minute)  # stored times come back aware (UTCDateTime)
-        found = {t: v for t, v in self.hour_values(area, local_hour, local_months) if lo <= t < hi}
-        found.update(self.trend_values(area, minute, trend_start=trend_start))
-        times = sorted(found)
-        return times, [found[t] for t in times]
-
     def hour_values(
         self, area: str, local_hour: int, local_months: Sequence[str], *, after: datetime | None = None,
     ) -> list[tuple[datetime, float]]:
@@ -503,8 +483,10 @@ class Reader:
         ``local_months`` (YYYY-MM), read by the ``(area, local_month, local_hour)`` index; with
         ``after``, only the minutes after it (the newest ones, whatever their month). Not in order.
 
-        The baseline half of :meth:`baseline_values`, for a caller that keeps it across new
-        minutes (:class:`service.api.risk.RiskViews`) and then reads only what was added.
+        The stored ``local_hour`` is the wall-clock hour in the area's time zone (the one
+        :mod:`service.risk.context` uses); by the index, a 28-day baseline reads an hour of each day
+        rather than every minute of the window (40,000 rows). For a caller that keeps the rows
+        across new minutes and then reads only what was added (:class:`service.api.risk.HourHistory`).
         """
         c = minutes.c
         # no bound on minute with the months: SQLite would take the key's range for it (every minute of the window)
@@ -659,8 +641,3 @@ class Reader:
         if row is None:
             return None
         return {"url": row[0], "state": row[1], "attempts": int(row[2]), "error": row[3], "created_at": row[4]}
-
-
-def _aware(at: datetime) -> datetime:
-    """``at`` as an aware time (naive times are taken as UTC)."""
-    return at if at.tzinfo is not None else at.replace(tzinfo=UTC)

@@ -186,12 +186,13 @@ def test_a_forked_child_makes_its_own_engine_and_leaves_the_parents_connections_
 
 def test_the_baseline_read_by_local_month_holds_the_same_minutes_across_clock_changes(tmp_path):
     """The context's history (same local hour over the baseline, plus the trend window) read by the
-    (area, local_month, local_hour) index equals a pandas selection by the zoneinfo hour, on days
-    around the October clock change and a month boundary."""
+    (area, local_month, local_hour) index (Reader.hour_values, kept by HourHistory) and the key
+    (Reader.trend_values) equals a pandas selection by the zoneinfo hour, on days around the
+    October clock change and a month boundary."""
     from datetime import UTC, datetime, timedelta
     from zoneinfo import ZoneInfo
 
-    from service.api.risk import local_months
+    from service.api.risk import HourHistory, local_months, minute_ms
     from service.store import Store
     from tests.api_helpers import simulated_minutes
 
@@ -202,20 +203,21 @@ def test_the_baseline_read_by_local_month_holds_the_same_minutes_across_clock_ch
     with Store.open(data_dir=tmp_path / "var", database_url=url, area_timezones={"messina": tz}) as store:
         store.write(frame)
         reader = Reader(store.sql.engine)
+        history = HourHistory(reader)
         local = frame["minute"].dt.tz_convert(tz)
         checked = 0
         for at in [datetime(2026, 10, 25, 2, 30, tzinfo=UTC), datetime(2026, 10, 26, 0, 5, tzinfo=UTC),
                    datetime(2026, 11, 1, 0, 10, tzinfo=UTC), datetime(2026, 11, 9, 13, 0, tzinfo=UTC)]:
             start, trend_start = at - timedelta(days=28), at - timedelta(minutes=15)
             hour = at.astimezone(ZoneInfo(tz)).hour
-            times, values = reader.baseline_values("messina", at, start=start, local_hour=hour,
-                                                   trend_start=trend_start,
-                                                   local_months=local_months(start, at, ZoneInfo(tz)))
+            found = history.values("messina", hour, local_months(start, at, ZoneInfo(tz)), minute_ms(start),
+                                   minute_ms(at))
+            found.update((minute_ms(t), v) for t, v in reader.trend_values("messina", at, trend_start=trend_start))
+            times = sorted(found)
             pick = (frame["minute"] < at) & (
                 ((frame["minute"] >= start) & (local.dt.hour == hour)) | (frame["minute"] >= trend_start))
             expected = frame[pick].sort_values("minute")
-            assert [pd.Timestamp(t).tz_localize(None) if pd.Timestamp(t).tzinfo is None else
-                    pd.Timestamp(t).tz_convert(None) for t in times] == list(expected["minute"].dt.tz_convert(None))
-            assert values == [float(v) for v in expected["ln_deci"]]
+            assert times == pd.DatetimeIndex(expected["minute"]).as_unit("ms").asi8.tolist()
+            assert [found[t] for t in times] == [float(v) for v in expected["ln_deci"]]
             checked += len(times)
     assert checked > 4 * 27 * 50
