@@ -28,6 +28,7 @@ import logging
 import os
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -66,6 +67,10 @@ at most 0.25 s after the line that closes it); a backlog or a replay read faster
 closes several minutes per look and writes them in one transaction. A feed that goes quiet
 right after a burst is looked at by :meth:`LiveWorker.run`'s idle thread."""
 
+READ_CHECK_LINES = 64
+"""Lines :meth:`LiveWorker.run`'s reading loop reads between two looks at the clock (a trickle between
+is the idle thread's to look at)."""
+
 LENGTH_WARMUP_MINUTES = 6
 """Closed minutes left out of the run's length coverage: class A ships send their static (type 5)
 report every 6 minutes, so a fresh feed's first minutes lack lengths that are on their way."""
@@ -82,6 +87,7 @@ class LiveStatus:
     """What the live worker has done so far (for logs, tests and /metrics)."""
 
     lines: int = 0
+    """Lines given to the decoder (a line read joins them at the next look, at most ``drain_min_s`` later)."""
     positions: int = 0
     minutes_closed: int = 0
     late: int = 0
@@ -166,8 +172,11 @@ class LiveWorker:
         self._per_minute: dict[int, MinuteCounts] = {}
         self._since_drain = 0
         self._lock = threading.RLock()  # :meth:`run`'s reading loop, its idle thread and :meth:`reject` take turns
-        self._lines: list[str] = []  # read, not yet given to the decoder (at the next look)
-        self._receive_ms: list[int | None] = []
+        # Lines read and their receive times, not yet given to the decoder (at the next look). The
+        # reading loop appends a line, then its time, without the lock; a look (under it, from either
+        # thread) takes as many of each as there are times, so a line and its time go together.
+        self._read: deque[str] = deque()
+        self._read_ms: deque[int | None] = deque()
         self.feed_time_ms: int | None = None
         self.next_minute_ms: int | None = None
         self._resume_from_ms: int | None = None
@@ -208,9 +217,8 @@ class LiveWorker:
 
     def feed(self, line: str, receive_time_ms: int | None = None) -> list[pd.DataFrame]:
         """Take one line; returns the minute frames closed because of it (usually none)."""
-        self._lines.append(line)
-        self._receive_ms.append(receive_time_ms)
-        self.status.lines += 1
+        self._read.append(line)
+        self._read_ms.append(receive_time_ms)
         self._since_drain += 1
         if self._since_drain >= self.drain_every and (
             not self.drain_min_s or time.monotonic() - self._last_drain_s >= self.drain_min_s
@@ -260,10 +268,15 @@ class LiveWorker:
         return closed
 
     def _decode(self) -> None:
-        """Give the decoder the lines read since the last look (one batch: :meth:`NmeaDecoder.feed_lines`)."""
-        if self._lines:
-            lines, receive = self._lines, self._receive_ms
-            self._lines, self._receive_ms = [], []
+        """Give the decoder the lines read since the last look (one batch: :meth:`NmeaDecoder.feed_lines`).
+
+        Takes exactly the lines there at its start (the reading loop may append meanwhile), in order."""
+        n = len(self._read_ms)  # times are appended after their lines
+        if n:
+            line, ms = self._read.popleft, self._read_ms.popleft
+            lines = [line() for _ in range(n)]
+            receive = [ms() for _ in range(n)]
+            self.status.lines += n
             self.decoder.feed_lines(lines, receive)
 
     def reject(self, reason: Reason | str, raw: Any = None) -> None:
@@ -487,13 +500,24 @@ class LiveWorker:
         idle = threading.Thread(target=self._idle_drains, args=(lock, done, idle_flush_s),
                                 name="deci-live-idle", daemon=True)
         idle.start()
+        append, append_ms = self._read.append, self._read_ms.append
+        every = self.drain_every
+        step = min(every, READ_CHECK_LINES)
+        n = since = 0  # lines since the last check of the clock; since this loop's last look
         try:
             for line, received in lines:
-                with lock:
-                    self.feed(line, received)
-                    # the clock read every 64 lines (a trickle between is the idle thread's)
-                    if not self._since_drain & 63 and time.monotonic() - self._last_drain_s >= idle_flush_s:
-                        self.drain()
+                append(line)  # no lock: see __init__
+                append_ms(received)
+                n += 1
+                if n >= step:
+                    since += n
+                    n = 0
+                    age_s = time.monotonic() - self._last_drain_s
+                    if (since >= every and age_s >= self.drain_min_s) or age_s >= idle_flush_s:
+                        with lock:
+                            self.drain()
+                        since = 0
+                    step = min(every - since, READ_CHECK_LINES) if since < every else READ_CHECK_LINES
                 if stop is not None and stop.is_set():
                     break
         finally:
@@ -515,7 +539,7 @@ class LiveWorker:
         quiet_s = min(idle_flush_s, max(self.drain_min_s, 0.1))
         while not done.wait(quiet_s / 2):
             age_s = time.monotonic() - self._last_drain_s
-            if not ((self._lines and age_s >= quiet_s) or (len(self._queue) and age_s >= idle_flush_s)):
+            if not ((self._read_ms and age_s >= quiet_s) or (len(self._queue) and age_s >= idle_flush_s)):
                 continue
             with lock:
                 if done.is_set() or time.monotonic() - self._last_drain_s < quiet_s:
