@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -30,7 +31,7 @@ def bare_line(mmsi: int) -> str:
 
 
 @pytest.fixture
-def worker(tmp_path: Path) -> LiveWorker:
+def worker(tmp_path: Path) -> Iterator[LiveWorker]:
     settings = load_settings(config_files.write_config(tmp_path))
     w = LiveWorker(Pipeline.open(settings), "reading", publish=lambda area, row: None)
     yield w
