@@ -33,9 +33,12 @@ is refused with a :class:`~ingest.errors.ConfigError` that says what to do.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import io
 import json
+import re
+import sqlite3
 from collections.abc import Iterable, Iterator, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
@@ -84,6 +87,12 @@ __all__ = ["BATCH_ROWS", "BUSY_TIMEOUT_MS", "WRITES_KEY", "SqlStore", "run_key"]
 
 BATCH_ROWS = 50_000
 """Rows per ``executemany`` call."""
+
+SQLITE_ROWS_PER_INSERT = 200
+"""Rows per multi-row ``INSERT ... VALUES (...), (...)`` on SQLite (fewer when the build's
+bound-parameter limit is lower): one statement step per 200 rows instead of one per row. For a
+backlog's ship rows (16 columns) it took a third less time than ``executemany`` of one row each,
+and the row tuples are not built (the values are cut from one array per batch)."""
 
 COPY_MIN_ROWS = 2_000
 """On PostgreSQL, frames of at least this many rows are written by ``COPY`` (smaller ones, such as
@@ -305,11 +314,17 @@ class SqlStore:
                 sql, columns = self._upserts[name]
                 dbapi = conn.connection.dbapi_connection
                 assert dbapi is not None  # a checked-out connection has its DB-API connection
-                cursor = dbapi.cursor()  # the driver's prepared executemany, no per-row SQLAlchemy step
+                cursor = dbapi.cursor()  # the driver's prepared statements, no per-row SQLAlchemy step
                 driver_error = conn.dialect.loaded_dbapi.Error
                 try:
-                    for rows in self._row_batches(_TABLES[name], frame, columns):
-                        cursor.executemany(sql, rows)
+                    if self.dialect == "sqlite":
+                        limit = dbapi.getlimit(sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER)
+                        per = max(1, min(SQLITE_ROWS_PER_INSERT, limit // len(columns)))
+                        for values in self._value_batches(_TABLES[name], frame, columns, per):
+                            cursor.execute(_multirow(sql, len(values) // len(columns)), values)
+                    else:
+                        for rows in self._row_batches(_TABLES[name], frame, columns):
+                            cursor.executemany(sql, rows)
                 except driver_error as exc:  # as SQLAlchemy raises it, so the store's guard names the fault
                     raise DBAPIError.instance(sql, None, exc, driver_error, hide_parameters=True,
                                               dialect=conn.dialect) from exc
@@ -429,6 +444,19 @@ class SqlStore:
         for lo in range(0, n, BATCH_ROWS):
             hi = min(lo + BATCH_ROWS, n)
             yield list(zip(*(col[lo:hi].tolist() for col in converted), strict=True))
+
+    def _value_batches(
+        self, table: Table, frame: pd.DataFrame, columns: Sequence[str], rows_per_batch: int
+    ) -> Iterator[list[Any]]:
+        """The values of ``rows_per_batch`` rows at a time, row after row, as one flat list."""
+        converted = [self._column_values(table.c[name], frame[name]) for name in columns]
+        n = len(frame)
+        for lo in range(0, n, BATCH_ROWS):  # at most BATCH_ROWS rows as Python values at a time
+            block = np.empty((min(lo + BATCH_ROWS, n) - lo, len(columns)), dtype=object)
+            for j, col in enumerate(converted):
+                block[:, j] = col[lo : lo + len(block)]  # numpy integers and floats become Python ones
+            for a in range(0, len(block), rows_per_batch):
+                yield block[a : a + rows_per_batch].ravel().tolist()
 
     def _column_values(self, column: Column[Any], series: pd.Series) -> npt.NDArray[Any]:
         """One column as an array of driver values (None for SQL NULL)."""
@@ -682,3 +710,15 @@ def _frame(rows: list[Any], dtypes: dict[str, str]) -> pd.DataFrame:
         else:
             data[name] = pd.Series(values, dtype=object)
     return pd.DataFrame(data, columns=names)
+
+
+_VALUES = re.compile(r"^(?P<head>INSERT INTO .+?) VALUES (?P<row>\([?, ]+\))(?P<tail> ON CONFLICT .+)$", re.DOTALL)
+
+
+@functools.lru_cache(maxsize=64)
+def _multirow(upsert: str, n_rows: int) -> str:
+    """The SQLite upsert ``upsert`` (one row of ``?``) for ``n_rows`` rows: ``VALUES (...), (...)``."""
+    m = _VALUES.match(upsert)
+    if m is None:
+        raise AssertionError(f"not a one-row upsert: {upsert[:80]}")
+    return f"{m['head']} VALUES {', '.join([m['row']] * n_rows)}{m['tail']}"

@@ -322,3 +322,33 @@ def test_the_api_refuses_a_store_binned_in_another_time_zone(tmp_path):
     settings = load_settings().with_overrides(store={"database_url": url})  # messina is Europe/Rome there
     with pytest.raises(ConfigError, match="binned in time zone 'UTC', the config now says 'Europe/Rome'"):
         create_app(settings)
+
+
+@pytest.mark.parametrize("parameter_limit", [None, 40])  # 40: two ship rows per INSERT (16 columns)
+def test_multi_row_inserts_store_every_row_once_the_last_of_a_key_winning(tmp_path, db, parameter_limit):
+    """SQLite takes rows in multi-row INSERTs (``SQLITE_ROWS_PER_INSERT`` or what the build's bound-parameter
+    limit allows): a frame of several batches, with a partial last one and a key repeated inside one
+    batch and across batches, stores what a row-by-row replay of the frame leaves."""
+    from sqlalchemy import event
+
+    mins = minutes_frame("messina", "2018-01-01", 7)
+    ships = ships_frame("messina", mins["minute"], 73, seed=5)  # 511 rows: 200 + 200 + 111 by default
+    again = ships.iloc[[0, 1, 150, 300, 510]].copy()
+    again["deci"] = [1.0, 2.0, 3.0, 4.0, 5.0]
+    frame = pd.concat([ships.iloc[:2], ships.iloc[:2].assign(deci=-1.0), ships.iloc[2:], again],
+                      ignore_index=True)  # a repeat right after its first row, and again at the end
+    with open_test_store(tmp_path) as s:
+        if parameter_limit is not None:
+            s.sql.engine.dispose()
+            event.listen(s.sql.engine, "connect", lambda dbapi, record: dbapi.setlimit(
+                sqlite3.SQLITE_LIMIT_VARIABLE_NUMBER, parameter_limit))
+        s.write(mins, frame)
+    raw = sqlite3.connect(db)
+    stored = {(m, k): (d, c) for m, k, d, c in raw.execute("SELECT minute, mmsi, deci, ship_class FROM ships")}
+    raw.close()
+    want: dict[tuple[str, int], tuple[float, str | None]] = {}
+    for row in frame.itertuples(index=False):  # the replay: later rows replace earlier ones
+        want[(row.minute.strftime("%Y-%m-%d %H:%M:%S.%f"), int(row.mmsi))] = (float(row.deci),
+                                                                              None if pd.isna(row.ship_class) else row.ship_class)
+    assert len(stored) == len(ships) == 511
+    assert stored == want
