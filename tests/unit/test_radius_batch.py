@@ -65,3 +65,21 @@ def test_batch_validates_shapes() -> None:
 def test_empty_batch() -> None:
     got = radius_terms_batch([], [], [], [], [], [])
     assert got.radius_deg.shape == (0,)
+
+
+def test_row_sums_add_left_to_right_as_a_plain_loop_does() -> None:
+    """``lambda_max``'s sums keep one order whatever the stack: each row's sum is what adding its
+    values one after the other in Python floats gives (numpy's ``sum`` adds pairwise, and differs)."""
+    from ingest.radius import _row_sums
+
+    rng = np.random.default_rng(7)
+    a = rng.normal(size=(4, 300)) * 10.0 ** rng.uniform(-9, 9, size=(4, 300))  # magnitudes apart: order shows
+    want = []
+    for row in a.tolist():
+        acc = row[0]
+        for v in row[1:]:
+            acc += v
+        want.append(acc)
+    assert _row_sums(a).tolist() == want
+    assert _row_sums(a[1:3]).tolist() == want[1:3]  # a row's sum does not depend on the rows stacked with it
+    assert np.sum(a, axis=1).tolist() != want  # the check can fail: pairwise sums differ here
