@@ -18,7 +18,10 @@ Two kinds of figures:
   of every component (feed sources, the store writer) of :mod:`service.status`.
 
 Everything is registered on :data:`REGISTRY` (not the process-global default
-registry), exposed by :func:`render`.
+registry), exposed by :func:`render`. Counters and histograms carry no
+``*_created`` series (prometheus_client's ``disable_created_metrics``): Prometheus
+takes them as series of their own, nothing here reads them, and they were a
+fifth of a scrape's lines and of its time.
 """
 
 from __future__ import annotations
@@ -33,7 +36,14 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client import (
+    CollectorRegistry,
+    Counter,
+    Gauge,
+    Histogram,
+    disable_created_metrics,
+    generate_latest,
+)
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.registry import Collector
 
@@ -41,6 +51,7 @@ from service.store.read import Reader
 
 log = logging.getLogger(__name__)
 
+disable_created_metrics()  # see the module docstring
 REGISTRY = CollectorRegistry(auto_describe=True)
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 FUTURE_S = 300.0

@@ -59,6 +59,8 @@ def test_worker_hooks_and_store_figures(tmp_path):
     assert _value(text, "deci_store_ingest_rejects_last_hour", reason="bad_mmsi") == 3
     assert _value(text, "deci_store_up") == 1
     assert text.count('deci_http_requests_total{method="GET",route="/metrics",status="200"}') == 1
+    assert 'deci_http_request_duration_seconds_count{method="GET",route="/metrics"}' in text
+    assert "_created" not in text  # no *_created series (see service.metrics)
 
 
 def test_readyz_and_metrics_read_the_store_once_per_write(tmp_path):
