@@ -26,10 +26,16 @@ rewritten whole by every write: the time and the memory of each write would
 grow with the day (a day of a busy strait's ships is 700,000 rows). So once a
 day file holds ``part_after_rows`` rows, a write adds its rows as a part file
 beside it, ``<YYYY-MM-DD>.part-<seq>.parquet`` (its own rows only, sorted by
-key), and every ``max_parts`` parts are folded into the day file: streamed a
-row group at a time when the files hold ascending, disjoint minutes (the live
-worker's case; memory stays at a row group), else merged in memory by key;
-the new day file replaces the old one before the parts are deleted. A reader
+key). Parts are merged in levels, so that no write pays for the whole day:
+the newest ``max_parts`` parts of one write each become one part of level 1,
+``<YYYY-MM-DD>.part-<seq>.l1.parquet`` (the newest one's ``seq``), and once
+``max_parts`` parts of the top level (``part_levels - 1``) have gathered, the
+day file and every part are folded into a new day file (with the defaults,
+one write in 256 rewrites the day; it used to be one in 16, which at the end
+of a live day took 170-250 ms of that minute's close). Merges and folds are
+streamed a row group at a time when the files hold ascending, disjoint minutes
+(the live worker's case; memory stays at a row group), else merged in memory
+by key; the new file is in place before the files it replaces are deleted. A reader
 reads a day file and its parts in that order and keeps the last row of each
 key; a part that vanished while it read (folded meanwhile) makes it read the
 day again. A reader of the dataset as a whole (``pyarrow.dataset``) sees the
@@ -148,7 +154,10 @@ _DAY_NS = 86_400 * 10**9
 PART_AFTER_ROWS = 20_000
 """Rows a day file holds before writes to its day become part files (see the module docstring)."""
 MAX_PARTS = 16
-"""Part files of a day that are folded into its day file (see the module docstring)."""
+"""Part files of one level that are merged into one of the next level (see the module docstring)."""
+PART_LEVELS = 2
+"""Levels of part files: ``MAX_PARTS`` parts of one write each make one part of level 1, and
+``MAX_PARTS`` of those are folded into the day file (see the module docstring)."""
 FOLD_ROW_GROUP_ROWS = 131_072
 """Rows per row group of a day file written by a streamed fold (the memory a fold holds)."""
 READ_ATTEMPTS = 3
@@ -197,12 +206,14 @@ class ParquetStore:
     def __init__(
         self, root: str | os.PathLike[str], *, create: bool = True, compression: str = "zstd",
         recover: Recover | None = None, part_after_rows: int = PART_AFTER_ROWS, max_parts: int = MAX_PARTS,
+        part_levels: int = PART_LEVELS,
     ) -> None:
         self.root = Path(root)
         self.compression = compression
         self.recover = recover
         self.part_after_rows = int(part_after_rows)
         self.max_parts = max(1, int(max_parts))
+        self.part_levels = max(1, int(part_levels))
         self.quarantined: list[tuple[Path, Path]] = []
         """``(original, moved to)`` of every unreadable file this store moved aside."""
         self._check_version(create)
@@ -286,11 +297,49 @@ class ParquetStore:
             self._remove_stale(path)
             self._write_file(path.with_name(_part_name(path, parts)), new.take(_last_per_key(new, KEYS[table])),
                              table)
-            parts = _parts_of(path)
-            if len(parts) >= self.max_parts:
-                self._fold(table, path, parts)
+            self._compact(table, path)
             return
         self._rebuild(table, path, [], new)
+
+    def _compact(self, table: str, path: Path) -> None:
+        """Merge the newest ``max_parts`` parts of one level into a part of the next; fold the top level's.
+
+        Each merge reads and writes only the parts it merges (a write's rows times ``max_parts`` to
+        the level), so a write stays cheap however large the day file has grown; the day file is
+        rewritten once per ``max_parts ** part_levels`` writes.
+        """
+        for level in range(self.part_levels):
+            parts = _parts_of(path)
+            run = _newest_run(parts, level)
+            if len(run) < self.max_parts:
+                return
+            if level + 1 == self.part_levels:
+                self._fold(table, path, parts)
+                return
+            try:
+                self._merge_parts(table, path, run, level + 1)
+            except CorruptFile:  # the in-memory rebuild keeps the unreadable file aside and recovers its rows
+                self._rebuild(table, path, parts, None)
+                return
+
+    def _merge_parts(self, table: str, path: Path, run: list[Path], level: int) -> None:
+        """``run`` (parts, oldest first) as one part of ``level`` that takes the newest one's place.
+
+        It is named with the newest one's sequence number, so it sorts after every older part and
+        before the next write's; until ``run`` is deleted a reader sees its rows twice, the same
+        rows, and keeps one of each key either way.
+        """
+        merged = path.with_name(_part_name(path, [], level=level, seq=_seq(path, run[-1])))
+        ranges = [_minute_range(f) for f in run]
+        with_rows = [r for r in ranges if r is not None]
+        if all(a[1] < b[0] for a, b in zip(with_rows, with_rows[1:], strict=False)):
+            self._write_streamed(merged, run, table)
+        else:  # a minute written again (a restart): merged by key, the newest row of each
+            data = pa.concat_tables([read_day(f, table) for f in run])
+            self._write_file(merged, data.take(_last_per_key(data, KEYS[table])), table)
+        for f in run:
+            with contextlib.suppress(FileNotFoundError):
+                f.unlink()
 
     def _rebuild(self, table: str, path: Path, parts: list[Path], new: pa.Table | None) -> None:
         """The day file ``path`` as its merge with ``parts`` and ``new`` by key, in memory; then the parts go.
@@ -530,10 +579,31 @@ def _parts_of(path: Path) -> list[Path]:
     return sorted(path.parent.glob(f"{path.stem}.part-*.parquet"))
 
 
-def _part_name(path: Path, parts: list[Path]) -> str:
-    """The name of the next part file of the day file ``path`` (after ``parts``)."""
-    seq = int(parts[-1].name[len(path.stem) + len(".part-"):].split(".")[0]) + 1 if parts else 1
-    return f"{path.stem}.part-{seq:06d}.parquet"
+def _seq(path: Path, part: Path) -> int:
+    """The sequence number of a part file of the day file ``path``."""
+    return int(part.name[len(path.stem) + len(".part-"):].split(".")[0])
+
+
+def _level(part: Path) -> int:
+    """The level of a part file: 0 for one write's rows (``.part-<seq>.parquet``), ``N`` for
+    ``.part-<seq>.l<N>.parquet`` (see :meth:`ParquetStore._compact`)."""
+    middle = part.name.split(".")[-2]
+    return int(middle[1:]) if middle[:1] == "l" and middle[1:].isdigit() else 0
+
+
+def _newest_run(parts: list[Path], level: int) -> list[Path]:
+    """The newest parts of ``parts`` (oldest first) that are all of ``level``, oldest first."""
+    n = 0
+    while n < len(parts) and _level(parts[-1 - n]) == level:
+        n += 1
+    return parts[len(parts) - n:]
+
+
+def _part_name(path: Path, parts: list[Path], *, level: int = 0, seq: int | None = None) -> str:
+    """The name of the next part file of the day file ``path`` (after ``parts``), or of sequence ``seq``."""
+    if seq is None:
+        seq = _seq(path, parts[-1]) + 1 if parts else 1
+    return f"{path.stem}.part-{seq:06d}{f'.l{level}' if level else ''}.parquet"
 
 
 def _num_rows(path: Path) -> int | None:

@@ -39,10 +39,12 @@ import pyarrow.parquet as pq
 from service import aggregates
 from service.store import Store
 from service.store import sql as sql_module
-from service.store.parquet import MINUTES_SCHEMA, SHIPS_SCHEMA
+from service.store.parquet import MINUTES_SCHEMA, PART_LEVELS, SHIPS_SCHEMA, ParquetStore
 from service.store.read import Reader
 
 SHIPS_PER_MINUTE = 30  # ~16 million ship rows a year
+LIVE_SHIPS = 175
+"""Ships per minute of the day written minute by minute (the live benchmark's strait at its busiest)."""
 START = pd.Timestamp("2018-01-01", tz="UTC")
 
 
@@ -64,16 +66,16 @@ def _minutes(n: int, rng: np.random.Generator) -> pd.DataFrame:
     )
 
 
-def _ships(n_minutes: int, rng: np.random.Generator) -> pd.DataFrame:
-    n = n_minutes * SHIPS_PER_MINUTE
-    minute = START + pd.to_timedelta(np.repeat(np.arange(n_minutes), SHIPS_PER_MINUTE), unit="min")
+def _ships(n_minutes: int, rng: np.random.Generator, per_minute: int = SHIPS_PER_MINUTE) -> pd.DataFrame:
+    n = n_minutes * per_minute
+    minute = START + pd.to_timedelta(np.repeat(np.arange(n_minutes), per_minute), unit="min")
     sog = rng.uniform(0, 25, n)
     sog[::9] = np.nan
     return pd.DataFrame(
         {
             "area": "messina",
             "minute": minute,
-            "mmsi": np.tile(np.arange(SHIPS_PER_MINUTE, dtype=np.int64) + 247_000_000, n_minutes),
+            "mmsi": np.tile(np.arange(per_minute, dtype=np.int64) + 247_000_000, n_minutes),
             "lon": rng.uniform(15.45, 15.8, n),
             "lat": rng.uniform(37.9, 38.35, n),
             "x_deg": rng.uniform(15.45, 15.8, n),
@@ -180,6 +182,28 @@ def _case(label: str, kind: str, frame: pd.DataFrame, tmp: Path) -> None:
         f"   read back: SQL {n / read_sql_s:,.0f} rows/s, Parquet {n / read_pq_s:,.0f} rows/s",
         flush=True,
     )
+
+
+def _day_by_minute(tmp: Path, minutes: int, rng: np.random.Generator) -> None:
+    """A day of ships written one minute at a time (the live worker's writes) to Parquet: each write's
+    time, with the parts folded straight into the day file (``part_levels=1``, as before) and merged in
+    levels first (the default), on the same rows."""
+    frame = _ships(minutes, rng, per_minute=LIVE_SHIPS)
+    bounds = np.flatnonzero(np.diff(pd.DatetimeIndex(frame["minute"]).asi8)) + 1
+    pieces = np.split(np.arange(len(frame)), bounds)
+    print(f"-- a day written minute by minute: {minutes:,} writes of {LIVE_SHIPS} ships to Parquet")
+    for label, levels in (("parts folded into the day file every 16 writes", 1),
+                          (f"parts merged in levels ({PART_LEVELS}), the day file every 256 writes", PART_LEVELS)):
+        store = ParquetStore(tmp / f"parts-{levels}", part_levels=levels)
+        times = []
+        for rows in pieces:
+            t0 = time.perf_counter()
+            store.write("ships", frame.iloc[rows])
+            times.append(time.perf_counter() - t0)
+        last = times[-len(times) // 6:]  # the last sixth of the day, the day file at its largest
+        print(f"   {label}: {sum(times):.1f} s; per write p50 {_percentile_ms(times, 50):.1f} ms, "
+              f"p99 {_percentile_ms(times, 99):.1f} ms, max {max(times) * 1000:.0f} ms; last sixth of the day "
+              f"p99 {_percentile_ms(last, 99):.1f} ms", flush=True)
 
 
 def _percentile_ms(times_s: list[float], q: float) -> float:
@@ -307,6 +331,10 @@ def main(argv: list[str]) -> None:
     year = 525_600 // scale
     day = 1440 // scale
     month = 30 * 1440 // scale
+    if argv == ["parts"]:
+        with tempfile.TemporaryDirectory(prefix="bench-store-") as tmp_name:
+            _day_by_minute(Path(tmp_name), day if quick else 1440, rng)
+        return
     print(
         f"store write throughput{' (quick: a tenth of the sizes)' if quick else ''}; "
         f"baseline = plain sqlite3 executemany into a bare table / one pq.write_table"
@@ -330,6 +358,7 @@ def main(argv: list[str]) -> None:
             flush=True,
         )
         _aggregates_while_written(tmp, 60 * 1440 if quick else 525_600, 20 if quick else 60, rng)
+        _day_by_minute(tmp, day, rng)
 
 
 if __name__ == "__main__":

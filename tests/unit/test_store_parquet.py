@@ -172,7 +172,7 @@ def _assert_same_rows(got: pd.DataFrame, want: pd.DataFrame) -> None:
 
 
 def test_a_day_written_minute_by_minute_grows_by_parts_folded_into_the_day_file(tmp_path):
-    store = ParquetStore(tmp_path / "pq", part_after_rows=12, max_parts=4)
+    store = ParquetStore(tmp_path / "pq", part_after_rows=12, max_parts=4, part_levels=1)
     day = tmp_path / "pq" / "ships" / "area=messina" / "month=2018-01"
     minutes = pd.date_range("2018-01-01 10:00", periods=23, freq="min", tz="UTC")
     frames = []
@@ -192,7 +192,7 @@ def test_a_day_written_minute_by_minute_grows_by_parts_folded_into_the_day_file(
 
 
 def test_a_minute_written_again_after_parts_reads_as_its_newer_rows(tmp_path):
-    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3)
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3, part_levels=1)
     minutes = pd.date_range("2018-01-01 10:00", periods=7, freq="min", tz="UTC")
     frames = _minute_by_minute(store, minutes, 3)
     again = ships_frame("messina", pd.Series([minutes[1]]), 3, seed=99)  # a restart computing 10:01 again
@@ -207,7 +207,7 @@ def test_a_minute_written_again_after_parts_reads_as_its_newer_rows(tmp_path):
 
 
 def test_a_reader_whose_parts_were_folded_meanwhile_reads_the_day_again(tmp_path):
-    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3)
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3, part_levels=1)
     minutes = pd.date_range("2018-01-01 10:00", periods=4, freq="min", tz="UTC")
     frames = _minute_by_minute(store, minutes, 3)  # the day file (2 minutes) and two parts
     listed = store._files("ships", "messina", None, None)
@@ -222,10 +222,103 @@ def test_a_streamed_fold_writes_bounded_row_groups(tmp_path, monkeypatch):
     import service.store.parquet as parquet_module
 
     monkeypatch.setattr(parquet_module, "FOLD_ROW_GROUP_ROWS", 8)
-    store = ParquetStore(tmp_path / "pq", part_after_rows=3, max_parts=5)
+    store = ParquetStore(tmp_path / "pq", part_after_rows=3, max_parts=5, part_levels=1)
     frames = _minute_by_minute(store, pd.date_range("2018-01-01 10:00", periods=11, freq="min", tz="UTC"), 3)
     day = tmp_path / "pq" / "ships" / "area=messina" / "month=2018-01" / "2018-01-01.parquet"
     meta = pq.read_metadata(day)
     assert meta.num_rows == 33 and meta.num_row_groups > 1
     assert max(meta.row_group(i).num_rows for i in range(meta.num_row_groups)) <= 8 + 3
     _assert_same_rows(store.read("ships", "messina"), _expected(frames))
+
+
+def _day_state(day) -> tuple[int, list[int]]:
+    """The day file's rows and the rows of each part (oldest first) of 2018-01-01."""
+    parts = sorted(day.glob("2018-01-01.part-*.parquet"))
+    return pq.read_metadata(day / "2018-01-01.parquet").num_rows, [pq.read_metadata(p).num_rows for p in parts]
+
+
+def test_parts_merge_in_levels_and_the_day_file_is_rewritten_once_per_max_parts_squared_writes(tmp_path):
+    """With 2 levels and max_parts 3: three one-write parts become one level-1 part, three level-1
+    parts fold into the day file. No write but a fold reads the day file, and every read is the
+    rows written (the last of each key)."""
+    import service.store.parquet as parquet_module
+
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3, part_levels=2)
+    day = tmp_path / "pq" / "ships" / "area=messina" / "month=2018-01"
+    rewrites: list[str] = []
+    rebuild, fold = store._rebuild, store._fold
+
+    def counted(name, method):
+        def call(*args, **kwargs):
+            rewrites.append(name)
+            return method(*args, **kwargs)
+        return call
+
+    store._rebuild = counted("rebuild", rebuild)  # type: ignore[method-assign]
+    store._fold = counted("fold", fold)  # type: ignore[method-assign]
+    frames = _minute_by_minute(store, pd.date_range("2018-01-01 10:00", periods=2, freq="min", tz="UTC"), 3)
+    assert _day_state(day) == (6, [])  # two writes rebuild the day file to part_after_rows
+    states, names = [], []
+    for k in range(2, 2 + 10):
+        frames += _minute_by_minute(store, pd.date_range("2018-01-01 10:00", periods=k + 1, freq="min",
+                                                         tz="UTC")[-1:], 3)
+        states.append(_day_state(day))
+        names.append([p.name.removeprefix("2018-01-01.") for p in sorted(day.glob("2018-01-01.part-*"))])
+        _assert_same_rows(store.read("ships", "messina"), _expected(frames))
+    assert states == [
+        (6, [3]), (6, [3, 3]), (6, [9]),  # the third one-write part: the three merged into one of level 1
+        (6, [9, 3]), (6, [9, 3, 3]), (6, [9, 9]),
+        (6, [9, 9, 3]), (6, [9, 9, 3, 3]), (33, []),  # the third level-1 part: everything into the day file
+        (33, [3]),
+    ]
+    assert rewrites == ["rebuild", "rebuild", "fold"]
+    assert names[2] == ["part-000003.l1.parquet"]  # the newest merged one's sequence number
+    assert names[4] == ["part-000003.l1.parquet", "part-000004.parquet", "part-000005.parquet"]
+    assert names[7] == ["part-000003.l1.parquet", "part-000006.l1.parquet", "part-000007.parquet",
+                        "part-000008.parquet"]
+    assert names[9] == ["part-000001.parquet"]  # after a fold the day has no part: numbering starts again
+    assert [parquet_module._level(day / f"2018-01-01.{n}") for n in names[7]] == [1, 1, 0, 0]
+    hive = ds.dataset(tmp_path / "pq" / "ships", partitioning="hive").to_table()
+    assert hive.num_rows == len(_expected(frames))  # a dataset reader sees each row once
+
+
+def test_a_level_merge_keeps_the_newest_row_of_a_minute_written_again(tmp_path):
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3, part_levels=2)
+    minutes = pd.date_range("2018-01-01 10:00", periods=4, freq="min", tz="UTC")
+    frames = _minute_by_minute(store, minutes, 3)  # the day file (2 minutes) and two parts
+    again = ships_frame("messina", pd.Series([minutes[2]]), 3, seed=99)  # a restart computing 10:02 again
+    store.write("ships", again)  # the third part: overlapping minutes, merged in memory by key
+    frames.append(again)
+    day = tmp_path / "pq" / "ships" / "area=messina" / "month=2018-01"
+    assert _day_state(day) == (6, [6])
+    _assert_same_rows(store.read("ships", "messina"), _expected(frames))
+
+
+def test_a_reader_that_listed_the_parts_before_a_level_merge_reads_the_same_rows(tmp_path):
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3, part_levels=2)
+    minutes = pd.date_range("2018-01-01 10:00", periods=4, freq="min", tz="UTC")
+    frames = _minute_by_minute(store, minutes, 3)
+    listed = store._files("ships", "messina", None, None)
+    frames += _minute_by_minute(store, minutes[-1:] + pd.Timedelta(minutes=1), 3)  # a level merge
+    got = store._read_day_files("ships", listed[0], None)  # its parts are gone: it reads the day again
+    assert got is not None and got.num_rows == len(_expected(frames))
+
+
+def test_an_unreadable_part_met_by_a_level_merge_is_kept_aside_and_its_rows_recovered(tmp_path):
+    written: list[pd.DataFrame] = []
+
+    def recover(table, area, start, end):  # what SQL holds: every row written so far
+        rows = _expected(written)
+        return rows[(rows["minute"] >= start) & (rows["minute"] < end)]
+
+    store = ParquetStore(tmp_path / "pq", part_after_rows=6, max_parts=3, part_levels=2, recover=recover)
+    minutes = pd.date_range("2018-01-01 10:00", periods=4, freq="min", tz="UTC")
+    written += _minute_by_minute(store, minutes, 3)  # the day file (2 minutes) and two parts
+    day = tmp_path / "pq" / "ships" / "area=messina" / "month=2018-01"
+    broken = sorted(day.glob("2018-01-01.part-*.parquet"))[0]
+    garbage = np.random.default_rng(3).bytes(3000)
+    broken.write_bytes(garbage)
+    written += _minute_by_minute(store, minutes[-1:] + pd.Timedelta(minutes=1), 3)  # the third part: a merge
+    assert [orig for orig, _ in store.quarantined] == [broken]
+    assert store.quarantined[0][1].read_bytes() == garbage  # kept, byte for byte
+    _assert_same_rows(store.read("ships", "messina"), _expected(written))
