@@ -505,6 +505,10 @@ def _conform(frame: pd.DataFrame, columns: dict[str, str], name: str) -> pd.Data
     out = {}
     for col, dtype in columns.items():
         values = frame[col]
+        if str(values.dtype) == dtype:  # already as stored (the pipeline's frames): nothing to check or cast
+            if dtype != "object" or not values.isna().any():
+                out[col] = values
+                continue
         try:
             if dtype.startswith("datetime64"):
                 if not isinstance(values.dtype, pd.DatetimeTZDtype):

@@ -658,11 +658,17 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
         )
     for name in columns:
         col = table.c[name]
+        series = frame[name]
+        kind = series.dtype.kind if isinstance(series.dtype, np.dtype) else ""
         bounds = _int_bounds(col.type)
         if bounds is not None and len(frame):
-            values = frame[name].dropna()
             lo, hi = bounds
-            outside = int(((values < lo) | (values > hi)).sum()) if len(values) else 0
+            if kind and kind in "iu":  # numpy integers: no nulls, and the extremes say it
+                ints = series.to_numpy()
+                outside = 0 if lo <= ints.min() and ints.max() <= hi else int(((ints < lo) | (ints > hi)).sum())
+            else:
+                values = series.dropna()
+                outside = int(((values < lo) | (values > hi)).sum()) if len(values) else 0
             if outside:
                 raise InputError(
                     f"{table.name}.{name}: {outside} row(s) outside the column's integer range "
@@ -671,7 +677,12 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
                 )
         if col.nullable:
             continue
-        bad = int(frame[name].isna().sum())
+        if kind and kind in "iub":
+            bad = 0
+        elif kind == "f":
+            bad = int(np.isnan(series.to_numpy()).sum())
+        else:
+            bad = int(series.isna().sum())
         if bad:
             raise InputError(
                 f"{table.name}.{name}: {bad} row(s) hold NaN or null, which this column does not allow; "
