@@ -64,6 +64,13 @@ SNAPSHOT_COLUMNS: dict[str, str] = {
 RESULT_COLUMNS: dict[str, str] = {"k": "int64", "entropy": "float64", "deci": "float64"}
 
 
+def with_dtypes(frame: pd.DataFrame, columns: dict[str, str]) -> pd.DataFrame:
+    """``frame.astype(columns)`` casting only the columns not of their dtype yet: ``frame`` itself
+    when every one is (pandas' ``astype`` copies and reassembles every column either way)."""
+    differ = {name: dtype for name, dtype in columns.items() if str(frame[name].dtype) != dtype}
+    return frame.astype(differ) if differ else frame
+
+
 def empty_frame(columns: dict[str, str]) -> pd.DataFrame:
     """An empty frame with the given columns and dtypes."""
     return pd.DataFrame({name: pd.Series(dtype=dtype) for name, dtype in columns.items()})

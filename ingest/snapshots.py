@@ -51,7 +51,7 @@ from ingest import defaults
 from ingest.areas import Area
 from ingest.errors import InputError
 from ingest.radius import radius_terms_batch
-from ingest.schema import SNAPSHOT_COLUMNS, empty_frame
+from ingest.schema import SNAPSHOT_COLUMNS, empty_frame, with_dtypes
 from ingest.units import DAY_MS, EARTH_RADIUS_M, MINUTE_MS, floor_minute_ms
 from ingest.vessels import PositionHistory, StaticHistory
 
@@ -196,9 +196,8 @@ def build_snapshots(
     params = params or SnapshotParams()
     start = _check_minute("start_ms", start_ms)
     end = _check_minute("end_ms", end_ms)
-    out = empty_frame(SNAPSHOT_COLUMNS)
     if positions.empty or not areas:
-        return out
+        return empty_frame(SNAPSHOT_COLUMNS)
     hist = PositionHistory(positions)
     idx = hist.index
     order = idx.order
@@ -208,14 +207,14 @@ def build_snapshots(
     if end is None:
         end = floor_minute_ms(int(t.max())) + MINUTE_MS
     if end <= start:
-        return out
+        return empty_frame(SNAPSHOT_COLUMNS)
     hold_ms = int(round(params.hold_s * 1000.0))
     minute = floor_minute_ms(t)
 
     # reports that can make a row: in a minute of the range, or held into it
     cand = np.flatnonzero((t >= start - hold_ms) & (t < end))
     if cand.size == 0:
-        return out
+        return empty_frame(SNAPSHOT_COLUMNS)
     c_codes = idx.codes[cand]
     c_minute = minute[cand]
     c_rows = order[cand]
@@ -248,7 +247,7 @@ def build_snapshots(
             parts_minute.append(h_minutes[keep])
             parts_cand.append(h_cand[keep])
     if not parts_cand:
-        return out
+        return empty_frame(SNAPSHOT_COLUMNS)
     r_area = np.concatenate(parts_area)
     r_minute = np.concatenate(parts_minute)
     r_cand = np.concatenate(parts_cand)
@@ -291,7 +290,7 @@ def build_snapshots(
         "d_min_deg": terms.d_min_deg,
         "radius_deg": terms.radius_deg,
     })
-    return frame.astype(SNAPSHOT_COLUMNS)
+    return with_dtypes(frame, SNAPSHOT_COLUMNS)
 
 
 def build_snapshots_chunked(

@@ -35,7 +35,7 @@ import numpy as np
 import pandas as pd
 
 from ingest.groups import group_by_key
-from ingest.schema import empty_frame
+from ingest.schema import empty_frame, with_dtypes
 from ingest.units import MINUTE_MS, metres_to_degrees
 from service.engine import compute_deci_batch, ln_deci_array
 from service.store.schema import MINUTE_INPUT_COLUMNS as MINUTE_COLUMNS
@@ -220,7 +220,7 @@ def compute_minutes(
         }
     )
     minutes = minutes.sort_values(["area", "minute"], kind="stable").reset_index(drop=True)
-    return minutes.astype(MINUTE_COLUMNS), ships.astype(SHIP_RESULT_COLUMNS)
+    return with_dtypes(minutes, MINUTE_COLUMNS), with_dtypes(ships, SHIP_RESULT_COLUMNS)
 
 
 def _per_row(area_names: np.ndarray, area_code: np.ndarray, sigma: Mapping[str, float]) -> np.ndarray:
