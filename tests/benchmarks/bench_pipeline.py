@@ -16,7 +16,8 @@ minute to the minute being written), against the bare decode rate of the same
 lines (the fast decoder in batches of 1000 lines), with a look every 1000
 lines and with ``deci live``'s wall-clock spacing of looks
 (:data:`service.live.LIVE_DRAIN_MIN_S`), which closes a backlog's minutes in
-batches.
+batches; the latter also without per-ship rows (``store.write_ships = false``).
+The decoder's and the backlog's runs take turns, best of three each.
 
 ``DECI_BENCH_QUICK=1`` runs a month instead of a year, with the SQL window of
 ship rows scaled by the same factor (31 days of 365: 2.6 days), so that the
@@ -130,9 +131,16 @@ def bench_backfill(days: int, sql_ships_days: float = 31.0, rounds: int = 1) -> 
 def bench_live(minutes: int, ships: int) -> None:
     start_ms = 1_514_764_800_000
     lines = [line for _, line in simulate(MESSINA, ships=ships, seed=3, start_ms=start_ms, duration_s=minutes * 60)]
-    bare_s: dict[str, float] = {}
     NmeaDecoder().feed_lines(lines[:2000])  # the compiled kernels loaded (or compiled) before any timing
-    for _ in range(3):  # best of three
+    # The decoder's kernels are loaded before its timing; so are the worker's: the first worker of a
+    # process also loads the engine's compiled kernel and the modules of its first write and alert
+    # evaluation, a cost paid once per process that the cold figure below shows.
+    cold_s = _live_run(lines, LIVE_DRAIN_MIN_S)[0]
+    # Best of three, the decoders and the backlog runs taking turns: this machine's speed drifts within
+    # a minute, and a ratio of two bests taken at different moments would carry the drift.
+    bare_s: dict[str, float] = {}
+    best: dict[bool, tuple[float, LiveWorker | None]] = {True: (math.inf, None), False: (math.inf, None)}
+    for _ in range(3):
         for decoder in ("pyais", "fast"):
             t0 = time.perf_counter()
             dec = NmeaDecoder(decoder=decoder)
@@ -142,17 +150,16 @@ def bench_live(minutes: int, ships: int) -> None:
             dec.take_positions()
             dec.take_statics()
             bare_s[decoder] = min(bare_s.get(decoder, math.inf), time.perf_counter() - t0)
+        for write_ships in (True, False):
+            run = _live_run(lines, LIVE_DRAIN_MIN_S, write_ships=write_ships)
+            best[write_ships] = min(best[write_ships], run, key=lambda r: r[0])
     print(f"decoder alone on the live lines (batches of 1000): pyais path {len(lines) / bare_s['pyais']:,.0f}/s, "
           f"fast {len(lines) / bare_s['fast']:,.0f}/s")
-    runs = [("a look every 1000 lines", 0.0), (f"deci live's ({LIVE_DRAIN_MIN_S} s between looks)", LIVE_DRAIN_MIN_S)]
-    # The decoder's kernels are loaded before its timing; so are the worker's: the first worker of a
-    # process also loads the engine's compiled kernel and the modules of its first write and alert
-    # evaluation, a cost paid once per process that the cold figure below shows.
-    cold_s = _live_run(lines, LIVE_DRAIN_MIN_S)[0]
-    for label, drain_min_s in runs:
-        # best of three where a run is short (a backlog in a few looks), as for the decoder above
-        live_s, worker = min((_live_run(lines, drain_min_s) for _ in range(3 if drain_min_s else 1)),
-                             key=lambda run: run[0])
+    every_s, every_worker = _live_run(lines, 0.0)  # each minute closed and stored on its own: ~100 closes
+    runs = [("a look every 1000 lines", every_s, every_worker),
+            (f"deci live's ({LIVE_DRAIN_MIN_S} s between looks)", *best[True])]
+    for label, live_s, worker in runs:
+        assert worker is not None
         lat = np.array(worker.status.close_latency_s)
         rate = len(lines) / live_s
         print(f"live worker, {label}: {len(lines):,} lines ({ships} ships, {minutes} minutes) in {live_s:.2f} s = "
@@ -163,12 +170,16 @@ def bench_live(minutes: int, ships: int) -> None:
               f"of {worker.status.minutes_closed} minutes (goal p99 < 100 ms)")  # fmt: skip
     print(f"  the first worker of the process (cold), {runs[1][0]}: {cold_s:.2f} s = "
           f"{len(lines) / cold_s:,.0f} messages/s, {bare_s['fast'] / cold_s:.0%} of the fast decoder's")
+    minutes_only_s = best[False][0]
+    print(f"  with store.write_ships = false (minutes only), {runs[1][0]}: {minutes_only_s:.2f} s = "
+          f"{len(lines) / minutes_only_s:,.0f} messages/s, {bare_s['fast'] / minutes_only_s:.0%} of the fast "
+          "decoder's")
 
 
-def _live_run(lines: list[str], drain_min_s: float) -> tuple[float, LiveWorker]:
+def _live_run(lines: list[str], drain_min_s: float, *, write_ships: bool = True) -> tuple[float, LiveWorker]:
     """Seconds of one :meth:`LiveWorker.run` over ``lines`` into a new store, and the worker."""
     with tempfile.TemporaryDirectory() as d:
-        settings = load_settings(_config(Path(d)))
+        settings = load_settings(_config(Path(d), write_ships=write_ships))
         pipeline = Pipeline.open(settings)
         worker = LiveWorker(pipeline, "bench", publish=lambda area, row: None, drain_min_s=drain_min_s)
         t0 = time.perf_counter()
