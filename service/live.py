@@ -672,8 +672,12 @@ def run_live(
     warmup_minutes: int = 0,
     publish: Callable[[str, dict[str, Any]], None] | None = None,
     status_every_s: float = 60.0,
+    on_ready: Callable[[], None] | None = None,
 ) -> LiveStatus:
-    """Run a live worker on a source spec (or ``sim`` / ``sim:AREA``, the built-in simulator)."""
+    """Run a live worker on a source spec (or ``sim`` / ``sim:AREA``, the built-in simulator).
+
+    ``on_ready`` is called once the worker is built, before it reads its first line (``deci ingest``
+    freezes the start-up's objects then)."""
     stop = stop or threading.Event()
     board = status.board(status.status_dir(settings), process=f"worker-{os.getpid()}")
     board.flush()
@@ -707,6 +711,8 @@ def run_live(
                     settings.parquet_dir)
         reporter = threading.Thread(target=_report_status, args=(worker, stop, status_every_s), daemon=True)
         reporter.start()
+        if on_ready is not None:
+            on_ready()
         return worker.run(lines, stop=stop)
     finally:
         pipeline.store.close()

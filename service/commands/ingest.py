@@ -11,6 +11,7 @@ import threading
 from service.commands._common import (
     add_config,
     check_live_options,
+    freeze_startup_objects,
     limit_memory_growth,
     load,
     positive_seconds,
@@ -43,13 +44,21 @@ def run(args: argparse.Namespace) -> int:
     limit_memory_growth()  # before pyarrow loads and the worker's threads start
     settings = load(args)
     check_live_options(args, settings)  # a wrong value is reported before the worker's modules load
+    from service.engine import warm_up
     from service.live import run_live
+
+    def ready() -> None:
+        # The engine's kernel loaded first (its compiled code brings numba's objects), then the
+        # start-up's objects frozen: a full collection walked some 200,000 of them in 140 ms, a
+        # stall of the minute close it fell on (freeze_startup_objects).
+        warm_up()
+        freeze_startup_objects()
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
     status = run_live(settings, args.source, area_names=args.area, stop=stop, speed=args.speed,
-                      status_every_s=args.status_every)
+                      status_every_s=args.status_every, on_ready=ready)
     print(json.dumps({
         "lines": status.lines, "positions": status.positions, "minutes_closed": status.minutes_closed,
         "late": status.late, "before_checkpoint": status.before_checkpoint, "rejected": status.rejected,

@@ -1,6 +1,7 @@
 """`deci serve` and `deci run` move the start-up's objects out of the garbage collector's reach before
-serving (service.commands._common.freeze_startup_objects): a full collection then walks only what was
-made since. Each case runs in a process of its own (the freeze is for the life of a process)."""
+serving, `deci ingest` before its worker reads (service.commands._common.freeze_startup_objects): a
+full collection then walks only what was made since. Each case runs in a process of its own (the
+freeze is for the life of a process)."""
 
 from __future__ import annotations
 
@@ -62,5 +63,34 @@ def test_the_server_starts_serving_with_the_start_ups_objects_frozen(command, tm
         print(json.dumps({{"status": status, **seen}}))
     """)
     seen = _run(code)
+    assert seen["frozen"] > 50_000
+    assert seen["tracked"] < seen["frozen"]
+
+
+def test_the_live_worker_reads_its_first_line_with_the_start_ups_objects_frozen(tmp_path):
+    """`deci ingest` on a small file: LiveWorker.run records the collector's state when it starts."""
+    from ingest.simulate import simulate
+
+    cfg = config_files.write_config(tmp_path, [{"name": "messina", "bbox": config_files.MESSINA_BBOX,
+                                                "timezone": "Europe/Rome"}])
+    feed = tmp_path / "feed.nmea"
+    feed.write_text("\n".join(line for _, line in simulate(config_files.MESSINA_BBOX, ships=5, seed=1,
+                                                           start_ms=1_514_764_800_000, duration_s=180)) + "\n")
+    code = textwrap.dedent(f"""
+        import gc, json
+        import service.live as live
+        seen = {{}}
+        run = live.LiveWorker.run
+        def recording(self, *args, **kwargs):
+            seen["frozen"] = gc.get_freeze_count()
+            seen["tracked"] = len(gc.get_objects())
+            return run(self, *args, **kwargs)
+        live.LiveWorker.run = recording
+        from service.cli import main
+        status = main(["ingest", "--config", {str(cfg)!r}, "--source", {str(feed)!r}, "-q"])
+        print(json.dumps({{"status": status, **seen}}))
+    """)
+    seen = _run(code)
+    assert seen["status"] == 0
     assert seen["frozen"] > 50_000
     assert seen["tracked"] < seen["frozen"]
