@@ -295,8 +295,8 @@ class ParquetStore:
         parts = _parts_of(path)
         if parts or (self.part_after_rows > 0 and (_num_rows(path) or 0) >= self.part_after_rows):
             self._remove_stale(path)
-            self._write_file(path.with_name(_part_name(path, parts)), new.take(_last_per_key(new, KEYS[table])),
-                             table)
+            seq = _seq(path, parts[-1]) + 1 if parts else 1
+            self._write_file(path.with_name(_part_name(path, seq)), new.take(_last_per_key(new, KEYS[table])), table)
             self._compact(table, path)
             return
         self._rebuild(table, path, [], new)
@@ -329,10 +329,8 @@ class ParquetStore:
         before the next write's; until ``run`` is deleted a reader sees its rows twice, the same
         rows, and keeps one of each key either way.
         """
-        merged = path.with_name(_part_name(path, [], level=level, seq=_seq(path, run[-1])))
-        ranges = [_minute_range(f) for f in run]
-        with_rows = [r for r in ranges if r is not None]
-        if all(a[1] < b[0] for a, b in zip(with_rows, with_rows[1:], strict=False)):
+        merged = path.with_name(_part_name(path, _seq(path, run[-1]), level=level))
+        if _ascending_disjoint(run):
             self._write_streamed(merged, run, table)
         else:  # a minute written again (a restart): merged by key, the newest row of each
             data = pa.concat_tables([read_day(f, table) for f in run])
@@ -381,10 +379,7 @@ class ParquetStore:
         minutes, else :meth:`_rebuild`. The new day file replaces the old one before the parts go."""
         files = [f for f in [path, *parts] if f.exists()]
         try:
-            ranges = [_minute_range(f) for f in files]
-            with_rows = [r for r in ranges if r is not None]
-            disjoint = all(a[1] < b[0] for a, b in zip(with_rows, with_rows[1:], strict=False))
-            if disjoint:
+            if _ascending_disjoint(files):
                 self._write_streamed(path, files, table)
                 for f in parts:
                     with contextlib.suppress(FileNotFoundError):
@@ -599,11 +594,22 @@ def _newest_run(parts: list[Path], level: int) -> list[Path]:
     return parts[len(parts) - n:]
 
 
-def _part_name(path: Path, parts: list[Path], *, level: int = 0, seq: int | None = None) -> str:
-    """The name of the next part file of the day file ``path`` (after ``parts``), or of sequence ``seq``."""
-    if seq is None:
-        seq = _seq(path, parts[-1]) + 1 if parts else 1
+def _part_name(path: Path, seq: int, *, level: int = 0) -> str:
+    """The name of the part file of sequence ``seq`` and ``level`` of the day file ``path``."""
     return f"{path.stem}.part-{seq:06d}{f'.l{level}' if level else ''}.parquet"
+
+
+def _ascending_disjoint(files: list[Path]) -> bool:
+    """Whether ``files`` hold ascending, disjoint minutes one after the other (by their statistics):
+    they can then be streamed into one file a row group at a time.
+
+    Raises
+    ------
+    CorruptFile
+        A footer is unreadable (see :func:`_minute_range`).
+    """
+    ranges = [r for r in (_minute_range(f) for f in files) if r is not None]
+    return all(a[1] < b[0] for a, b in zip(ranges, ranges[1:], strict=False))
 
 
 def _num_rows(path: Path) -> int | None:

@@ -663,7 +663,7 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
         bounds = _int_bounds(col.type)
         if bounds is not None and len(frame):
             lo, hi = bounds
-            if kind and kind in "iu":  # numpy integers: no nulls, and the extremes say it
+            if kind in ("i", "u"):  # numpy integers: no nulls, and the extremes say it
                 ints = series.to_numpy()
                 outside = 0 if lo <= ints.min() and ints.max() <= hi else int(((ints < lo) | (ints > hi)).sum())
             else:
@@ -677,7 +677,7 @@ def _check_not_null(table: Table, frame: pd.DataFrame, columns: Iterable[str]) -
                 )
         if col.nullable:
             continue
-        if kind and kind in "iub":
+        if kind in ("i", "u", "b"):
             bad = 0
         elif kind == "f":
             bad = int(np.isnan(series.to_numpy()).sum())
