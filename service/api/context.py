@@ -32,6 +32,8 @@ class ApiContext:
     """Snapshot bodies keyed by their minute's stored row: a write of other minutes keeps them."""
     settled: SettledCache | None = None
     """Answers about ranges ending at or before the newest stored minute, kept until a write edits the past."""
+    live_bodies: dict[str, tuple] = field(default_factory=dict)
+    """Per area, ``/live``'s body encoded once per newest row and its risk, all but ``age_s``."""
     _areas: dict[str, AreaSettings] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

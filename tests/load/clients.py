@@ -5,13 +5,17 @@ HTTP goes through the bare asyncio client of :mod:`tests.benchmarks.bench_api`
 client). Each HTTP client walks :data:`KINDS` in turn from its own offset, so
 every endpoint is hit by every client; it follows ``next_cursor`` through the
 pages of a ``/minutes`` range, and asks for the snapshot of the newest minute
-its last ``/live`` gave. Every request and every read is bounded by a timeout;
-a client stops at its deadline or when the shared request budget is spent.
+its last ``/live`` gave. Like a browser, every request says
+``Accept-Encoding: gzip, deflate, br, zstd`` (the server compresses large
+cached bodies, the snapshots, once each). Every request and every read is
+bounded by a timeout; a client stops at its deadline or when the shared
+request budget is spent.
 """
 
 from __future__ import annotations
 
 import asyncio
+import gzip
 import json
 import time
 from collections import Counter
@@ -75,12 +79,21 @@ class MixPlan:
         return kind, paths[kind]
 
 
+ACCEPT_ENCODING = "Accept-Encoding: gzip, deflate, br, zstd\r\n"
+"""What a browser sends (the dashboard's requests)."""
+
+
+def json_body(body: bytes) -> dict:
+    """A JSON body, gzip-compressed or not (JSON never starts with gzip's magic bytes)."""
+    return json.loads(gzip.decompress(body) if body[:2] == b"\x1f\x8b" else body)
+
+
 def observe(label: str, body: bytes, state: dict) -> None:
     """Keep what a later request needs: the newest minute (/live), the next page's cursor."""
     if label == "live":
-        state["live"] = json.loads(body)["minute"]
+        state["live"] = json_body(body)["minute"]
     elif label.startswith("minutes ("):
-        state["cursor"] = json.loads(body)["next_cursor"]
+        state["cursor"] = json_body(body)["next_cursor"]
 
 
 @dataclass
@@ -107,7 +120,7 @@ async def run_mix(port: int, plan: MixPlan, *, clients: int, duration_s: float, 
     """``clients`` keep-alive connections cycling through :data:`KINDS` for ``duration_s`` or ``max_requests``."""
     result = MixResult()
     stop_at = time.monotonic() + duration_s
-    host = f"Host: 127.0.0.1:{port}\r\n\r\n"
+    host = f"Host: 127.0.0.1:{port}\r\n{ACCEPT_ENCODING}\r\n"
 
     async def client(index: int) -> None:
         reader, writer = await asyncio.open_connection("127.0.0.1", port)

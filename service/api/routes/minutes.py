@@ -16,6 +16,7 @@ from fastapi.responses import Response, StreamingResponse
 
 from ingest.errors import NotFound
 from service.api.context import AREA_PATH, Ctx
+from service.api.encoding import Variants, variant_response, with_gzip
 from service.api.errors import invalid_parameter
 from service.api.feed import live_dict
 from service.api.params import (
@@ -88,14 +89,36 @@ async def live(
         risk = await ctx.cache.get(("risk", area, row["minute"], float(row["ln_deci"])),
                                    lambda: ctx.risk.summary(area, row["minute"], float(row["ln_deci"]),
                                                             int(row["n_ships"])))
+    if not ships:
+        return JSONBytes(_live_body(ctx.live_bodies, area, row, risk, out))
     out.update(risk)
-    if ships:
-        rows = await anyio.to_thread.run_sync(ctx.reader.minute_ships, area, row["minute"])
-        out["ships"] = [_ship(s) for s in rows]
+    rows = await anyio.to_thread.run_sync(ctx.reader.minute_ships, area, row["minute"])
+    out["ships"] = [_ship(s) for s in rows]
     return JSONBytes(json.dumps(out, separators=(",", ":")).encode())
 
 
 _NO_MINUTE: dict = {}
+_AGE_MARK = "\x00age_s\x00"
+"""Stands for ``age_s`` in a kept ``/live`` body; JSON writes it as ``"\\u0000age_s\\u0000"``."""
+
+
+def _live_body(kept: dict[str, tuple], area: str, row: dict, risk: dict, out: dict) -> bytes:
+    """``/live``'s JSON: ``out`` (:func:`~service.api.feed.live_dict`) with ``risk``'s keys after it.
+
+    Everything but ``age_s`` is the same for every request between two store
+    versions: the body is encoded once per ``row`` and ``risk`` (the cached
+    objects themselves, compared by identity, and held so that they are not
+    reused) and each request writes only its own ``age_s`` into it. The bytes
+    are those ``json.dumps`` gives the whole object.
+    """
+    found = kept.get(area)
+    if found is None or found[0] is not row or found[1] is not risk:
+        whole = json.dumps({**out, "age_s": _AGE_MARK, **risk}, separators=(",", ":")).encode()
+        parts = whole.split(json.dumps(_AGE_MARK).encode())
+        found = kept[area] = (row, risk, *parts) if len(parts) == 2 else (row, risk)
+    if len(found) != 4:  # the mark is also in a value: encode the whole object
+        return json.dumps({**out, **risk}, separators=(",", ":")).encode()
+    return found[2] + json.dumps(out["age_s"]).encode() + found[3]
 
 
 
@@ -260,6 +283,7 @@ def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:
 )
 async def snapshot(
     ctx: Ctx,
+    request: Request,
     area: str = AREA_PATH,
     minute: str = Path(description="the minute's start, ISO 8601, e.g. 2026-03-01T12:00:00Z", examples=["2026-03-01T12:00:00Z"]),
 ) -> JSONBytes:
@@ -275,14 +299,15 @@ async def snapshot(
     # Every client of the live dashboard asks for the newest minute. A stored minute rarely changes, so its
     # body is kept by its stored row (one index look-up per store version), across writes of other minutes;
     # a minute whose ships are not all stored is built once per store version.
+    # Its body is gzip-compressed once, kept with it (service.api.encoding).
     found = await ctx.cache.get(("snapshot-row", area, at), fingerprint)
-    body = b""
+    variants: Variants = (b"", b"")
     if found:
-        body = await ctx.snapshots.get(("snapshot", area, at, found),
-                                       lambda: _snapshot_body(ctx, area, at, complete_only=True))
-        if not body:
-            body = await ctx.cache.get(("snapshot", area, at), lambda: _snapshot_body(ctx, area, at))
-    if not body:
+        variants = await ctx.snapshots.get(
+            ("snapshot", area, at, found), lambda: with_gzip(_snapshot_body(ctx, area, at, complete_only=True)))
+        if not variants[0]:
+            variants = await ctx.cache.get(("snapshot", area, at), lambda: with_gzip(_snapshot_body(ctx, area, at)))
+    if not variants[0]:
         raise NotFound(f"area {area!r} has no stored minute {at.isoformat()}", details={"area": area,
                                                                                      "minute": at.isoformat()})
-    return JSONBytes(body)
+    return variant_response(variants, request.headers.get("accept-encoding"))
