@@ -57,3 +57,68 @@ def test_a_value_holding_the_mark_falls_back_to_the_whole_encoding():
     risk = {**RISK, "explanation": "\x00age_s\x00"}
     for age in (1.0, 2.0):
         assert _live_body(kept, "messina", {"minute": "m"}, risk, _out(age)) == whole(_out(age), risk)
+
+
+# --------------------------------------------------------------------------- while a new minute is read
+
+
+def test_while_one_request_reads_a_new_minute_the_others_get_the_minute_before(tmp_path):
+    """A real server: minute 12:00 is served, 12:01 is stored; the first request after it waits for
+    12:01's risk (held here), a request meanwhile answers 12:00 at once with its age brought up to date,
+    and once the first is done every request answers 12:01."""
+    import threading
+    import time
+    from datetime import UTC, datetime
+
+    import httpx
+    import pandas as pd
+
+    from service.api.app import create_app
+    from service.settings import load_settings
+    from service.store import Store
+    from tests.api_helpers import Served, simulated_minutes
+    from tests.config_files import MESSINA_BBOX
+
+    url = f"sqlite:///{tmp_path / 'deci.sqlite'}"
+    rows = simulated_minutes("messina", datetime(2026, 3, 1, 11, 0, tzinfo=UTC), datetime(2026, 3, 1, 12, 2,
+                             tzinfo=UTC), keep_fraction=1.0, zero_fraction=0.0)
+    first, second = rows.iloc[:-1], rows.iloc[-1:]
+    assert second["minute"].iloc[0] == pd.Timestamp("2026-03-01T12:01:00Z")
+    store = Store.open(data_dir=tmp_path, database_url=url, area_timezones={"messina": "Europe/Rome"})
+    store.write(first)
+    settings = load_settings().with_overrides(
+        store={"database_url": url, "data_dir": str(tmp_path)}, api={"stream_poll_s": 0.01},
+        areas=[{"name": "messina", "bbox": MESSINA_BBOX, "timezone": "Europe/Rome"}])
+    app = create_app(settings)
+    views = app.state.deci.risk
+    entered, release = threading.Event(), threading.Event()
+    real_summary = views.summary
+
+    def held_summary(area, minute, ln_deci, n_ships):
+        if minute == pd.Timestamp("2026-03-01T12:01:00Z"):
+            entered.set()
+            assert release.wait(20)
+        return real_summary(area, minute, ln_deci, n_ships)
+
+    views.summary = held_summary
+    answers: list[dict] = []
+    with Served(app) as served, httpx.Client(base_url=served.base, timeout=20) as client:
+        before = client.get("/api/v1/areas/messina/live").json()
+        assert before["minute"] == "2026-03-01T12:00:00+00:00"
+        store.write(second)
+        store.close()
+        time.sleep(0.05)  # past api.stream_poll_s: the server sees the new version
+        waiting = threading.Thread(target=lambda: answers.append(client.get("/api/v1/areas/messina/live").json()))
+        waiting.start()
+        assert entered.wait(20)
+        with httpx.Client(base_url=served.base, timeout=20) as other:
+            meanwhile = other.get("/api/v1/areas/messina/live").json()
+        assert not answers  # the first is still held
+        release.set()
+        waiting.join(20)
+        after = client.get("/api/v1/areas/messina/live").json()
+    assert meanwhile["minute"] == before["minute"]
+    assert {k: v for k, v in meanwhile.items() if k != "age_s"} == {k: v for k, v in before.items() if k != "age_s"}
+    assert meanwhile["age_s"] > before["age_s"]
+    assert answers[0]["minute"] == after["minute"] == "2026-03-01T12:01:00+00:00"
+    assert answers[0]["deci"] == float(second["deci"].iloc[0])
