@@ -8,11 +8,14 @@ cannot send headers) is accepted everywhere.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Coroutine
 from typing import Any
 from weakref import WeakKeyDictionary
 
-from fastapi import APIRouter, Depends
-from starlette.requests import HTTPConnection
+from fastapi import APIRouter
+from fastapi.routing import APIRoute
+from starlette.requests import HTTPConnection, Request
+from starlette.responses import Response
 
 from service.api.errors import unknown_parameters
 from service.api.schemas import ErrorOut
@@ -45,10 +48,11 @@ def route_query_parameters(route: Any) -> tuple[str, ...]:
     return found
 
 
-def check_query(conn: HTTPConnection) -> None:
-    """Raise :class:`~service.api.errors.InvalidParameter` when the request has a query parameter its route lacks."""
-    route = conn.scope.get("route")
-    if route is None or not hasattr(route, "dependant"):
+def check_query(conn: HTTPConnection, route: Any = None) -> None:
+    """Raise :class:`~service.api.errors.InvalidParameter` when the request has a query parameter its route
+    (``route``, by default the one the request was routed to) lacks."""
+    route = route if route is not None else conn.scope.get("route")
+    if route is None or not hasattr(route, "dependant") or not conn.scope.get("query_string"):
         return
     known = route_query_parameters(route)
     unknown = [k for k in dict.fromkeys(conn.query_params.keys()) if k not in known and k not in ANY_ROUTE_PARAMETERS]
@@ -56,11 +60,26 @@ def check_query(conn: HTTPConnection) -> None:
         raise unknown_parameters(unknown, known)
 
 
-async def reject_unknown_query(conn: HTTPConnection) -> None:
-    """Router dependency: :func:`check_query` on HTTP requests (WebSocket routes call it themselves)."""
-    if conn.scope["type"] == "http":
-        check_query(conn)
+class CheckedRoute(APIRoute):
+    """An HTTP route that first refuses the query parameters it does not take (:func:`check_query`).
+
+    The check runs in the route's handler, before FastAPI reads the parameters,
+    rather than as a router dependency: FastAPI solves every dependency per
+    request (a cache key and a nested solve), and under ``make load`` that was
+    some 3 % of the server's CPU. WebSocket routes call :func:`check_query`
+    themselves.
+    """
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+
+        async def checked(request: Request) -> Response:
+            check_query(request, self)
+            return await handler(request)
+
+        return checked
 
 
 def api_router(**kwargs: Any) -> APIRouter:
-    return APIRouter(responses=ERRORS, dependencies=[Depends(reject_unknown_query)], **kwargs)
+    """The ``APIRouter`` of a resource: :class:`CheckedRoute` routes, the error responses in the OpenAPI."""
+    return APIRouter(responses=ERRORS, route_class=CheckedRoute, **kwargs)

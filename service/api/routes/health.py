@@ -7,14 +7,14 @@ from typing import Any
 from urllib.parse import urlsplit, urlunsplit
 
 import anyio
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter
 from fastapi.responses import Response
 
 from service import metrics, status
 from service.api.context import Ctx
 from service.api.errors import NotReady
 from service.api.params import iso, utc
-from service.api.routes import reject_unknown_query
+from service.api.routes import CheckedRoute
 from service.api.schemas import (
     ComponentOut,
     ErrorOut,
@@ -28,7 +28,7 @@ from service.compute import NO_LENGTH_WARN_SHARE
 from service.store.faults import check_store_folders
 from service.store.queue import COMPONENT as STORE_COMPONENT
 
-router = APIRouter(tags=["operations"], dependencies=[Depends(reject_unknown_query)])
+router = APIRouter(tags=["operations"], route_class=CheckedRoute)
 
 
 _HEALTHY = HealthOut().model_dump_json().encode()
