@@ -6,9 +6,11 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
+from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import Depends, Path
+from fastapi import Depends
+from fastapi import Path as PathParam
 from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
@@ -16,7 +18,17 @@ from service.api.db import ResultCache, SettledCache, StoreFacts, StoreVersion, 
 from service.api.feed import FeedHub
 from service.api.risk import RiskViews
 from service.settings import AreaSettings, Settings
+from service.status import status_dir
+from service.store.faults import store_folders
 from service.store.read import Reader
+
+
+@dataclass(frozen=True)
+class Folders:
+    status: Path
+    """``<store.data_dir>/status``: the workers' heartbeat files."""
+    store: list[Path]
+    """The folders the store writes to (:func:`service.store.faults.store_folders`)."""
 
 
 @dataclass
@@ -69,6 +81,11 @@ class ApiContext:
         return span.get(area, (None, None))
 
     @cached_property
+    def folders(self) -> Folders:
+        """The status folder and the store's folders, resolved once (``/readyz`` looks at them per request)."""
+        return Folders(status=status_dir(self.settings), store=store_folders(self.settings))
+
+    @cached_property
     def geometries(self) -> dict[str, dict[str, Any]]:
         return {a.name: area_geometry(self.settings, a) for a in self.settings.areas}
 
@@ -90,7 +107,7 @@ async def get_context(conn: HTTPConnection) -> ApiContext:
     return conn.app.state.deci
 
 
-AREA_PATH = Path(description="area name, as configured (GET /api/v1/areas lists them)", examples=["messina"])
+AREA_PATH = PathParam(description="area name, as configured (GET /api/v1/areas lists them)", examples=["messina"])
 
 Ctx = Annotated[ApiContext, Depends(get_context)]
 """The route parameter that receives the app's :class:`ApiContext` (async: no worker thread)."""

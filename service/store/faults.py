@@ -184,12 +184,13 @@ def store_folders(settings: Any) -> list[Path]:
     return folders
 
 
-def check_store_folders(settings: Any) -> list[dict[str, str]]:
-    """:func:`check_folders` of :func:`store_folders` with ``store.min_free_mb`` (none when
-    ``store.check_data_dir`` is false)."""
+def check_store_folders(settings: Any, folders: list[Path] | None = None) -> list[dict[str, str]]:
+    """:func:`check_folders` of :func:`store_folders` (or ``folders``, when the caller keeps them) with
+    ``store.min_free_mb`` (none when ``store.check_data_dir`` is false)."""
     if not settings.store.check_data_dir:
         return []
-    return check_folders(store_folders(settings), min_free_bytes=int(settings.store.min_free_mb * 2**20))
+    return check_folders(store_folders(settings) if folders is None else folders,
+                         min_free_bytes=int(settings.store.min_free_mb * 2**20))
 
 
 def _chain(exc: BaseException) -> Iterator[BaseException]:

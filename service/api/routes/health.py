@@ -66,7 +66,7 @@ async def readyz(ctx: Ctx) -> ReadyOut:
 
 def _readyz(ctx: Ctx, kept: Any) -> ReadyOut:
     """``/readyz``'s answer; ``kept``: the store's facts when already read (else read here)."""
-    reported = status.read_status(status.status_dir(ctx.settings), status.board())
+    reported = status.read_status(ctx.folders.status, status.board())
     components = {
         name: ComponentOut(state=c.state, message=c.message, process=c.process,
                            since=iso(datetime.fromtimestamp(c.since_s, UTC)) or "")
@@ -82,7 +82,7 @@ def _readyz(ctx: Ctx, kept: Any) -> ReadyOut:
                        details={"store": "error", "components": comp_details}) from None
     # The API's own look at the data folder: a worker's heartbeat file lives in it, so when it is
     # read-only or full the worker's report of the fault cannot reach this process.
-    folder_faults = check_store_folders(ctx.settings)
+    folder_faults = check_store_folders(ctx.settings, ctx.folders.store)
     if folder_faults:
         raise NotReady("store not writable: " + "; ".join(f["message"] for f in folder_faults),
                        details={"store": folder_faults[0]["kind"], "data_dir": folder_faults,
