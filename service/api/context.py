@@ -14,7 +14,15 @@ from fastapi import Path as PathParam
 from starlette.requests import HTTPConnection
 
 from ingest.errors import NotFound
-from service.api.db import ResultCache, SettledCache, StoreFacts, StoreVersion, Unversioned
+from service import metrics
+from service.api.db import (
+    Coalesced,
+    ResultCache,
+    SettledCache,
+    StoreFacts,
+    StoreVersion,
+    Unversioned,
+)
 from service.api.feed import FeedHub
 from service.api.risk import RiskViews
 from service.settings import AreaSettings, Settings
@@ -45,6 +53,8 @@ class ApiContext:
     """Snapshot bodies keyed by their minute's stored row: a write of other minutes keeps them."""
     settled: SettledCache | None = None
     """Answers about ranges ending at or before the newest stored minute, kept until a write edits the past."""
+    scrapes: Coalesced = field(default_factory=lambda: Coalesced(metrics.render))
+    """``/metrics``'s rendering: scrapes that come while one renders share it."""
     live_bodies: dict[str, tuple] = field(default_factory=dict)
     """Per area, ``/live``'s body encoded once per newest row and its risk, all but ``age_s``."""
     live_refreshing: Counter[str] = field(default_factory=Counter)

@@ -61,6 +61,32 @@ class Unversioned:
         return 0
 
 
+class Coalesced:
+    """``fn()`` in a worker thread, shared by the callers that arrive while it runs.
+
+    A caller that comes while a call is running waits for that call's result
+    instead of starting another; one that comes after it returned starts a new
+    one. So every answer was computed during its caller's wait, never before
+    it (``/metrics``: concurrent scrapes share one rendering of the counters;
+    nothing is kept between scrapes).
+    """
+
+    def __init__(self, fn: Callable[[], Any]) -> None:
+        self._fn = fn
+        self._running: asyncio.Future[Any] | None = None
+
+    async def _run(self) -> Any:
+        try:
+            return await anyio.to_thread.run_sync(self._fn)
+        finally:
+            self._running = None  # before the result is handed out: a later caller starts anew
+
+    async def __call__(self) -> Any:
+        if self._running is None:
+            self._running = asyncio.ensure_future(self._run())
+        return await asyncio.shield(self._running)  # a caller that goes away leaves the call to the others
+
+
 class ResultCache:
     """A small LRU of encoded responses, each valid for one :class:`StoreVersion` token.
 

@@ -176,5 +176,5 @@ def webhook_status(ctx: Ctx) -> WebhooksOut | None:
     response_class=Response,
     responses={200: {"content": {"text/plain": {}}}},
 )
-def prometheus() -> Response:
-    return Response(metrics.render(), media_type=metrics.CONTENT_TYPE)
+async def prometheus(ctx: Ctx) -> Response:
+    return Response(await ctx.scrapes(), media_type=metrics.CONTENT_TYPE)
