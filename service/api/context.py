@@ -87,7 +87,7 @@ class ApiContext:
 
     async def stored_span(self, area: str) -> tuple[Any, Any]:
         """First and last stored minute of ``area`` (``(None, None)`` when none), cached per store version."""
-        span = await self.cache.get(("span", area), lambda: self.reader.stored_span([area]))
+        span = await self.cache.get(("span", area), lambda: self.reader.stored_span([area]), stale_ok=True)
         return span.get(area, (None, None))
 
     @cached_property

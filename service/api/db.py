@@ -16,6 +16,7 @@ read from the store, for one version and at most ``ttl_s``.
 from __future__ import annotations
 
 import asyncio
+import math
 import threading
 import time
 from collections import OrderedDict
@@ -87,6 +88,11 @@ class Coalesced:
         return await asyncio.shield(self._running)  # a caller that goes away leaves the call to the others
 
 
+STALE_WITHIN_S = 2.0
+"""A ``stale_ok`` caller of :meth:`ResultCache.get` gets the version before's value only when that version
+was seen current this recently (seconds)."""
+
+
 class ResultCache:
     """A small LRU of encoded responses, each valid for one :class:`StoreVersion` token.
 
@@ -96,6 +102,15 @@ class ResultCache:
     the newest token: the token never comes back, so when it moves the
     entries of older ones are dropped (under a live worker the keys move too,
     e.g. each new minute's snapshot, and stale entries would fill the bounds).
+
+    A caller that passes ``stale_ok`` and misses a key while another request
+    computes it for the new version gets the key's value of the version
+    before, instead of queueing behind the computation, when that version was
+    still the current one :data:`STALE_WITHIN_S` ago or less (the answer of a
+    moment ago; the store version itself is looked at only once per
+    ``refresh_s``). The request that computes, and every request once it is
+    done, gets the new value, so a client that asks one request at a time
+    always gets the newest answer.
     """
 
     def __init__(self, version: StoreVersion | Unversioned, *, size: int = 256, max_bytes: int = 64 << 20) -> None:
@@ -105,9 +120,15 @@ class ResultCache:
         self._bytes = 0
         self._items: OrderedDict[tuple, tuple[object, Any]] = OrderedDict()
         self._locks: dict[tuple, asyncio.Lock] = {}
+        self._older: dict[tuple, Any] = {}
+        """The values the last move of the token dropped, for ``stale_ok`` callers (until recomputed)."""
+        self._seen_s = 0.0
+        """When a lookup last found the token unchanged (monotonic): the values of ``_older`` were current then."""
+        self._older_seen_s = -math.inf
         self._token: object = None
         self.hits = 0
         self.misses = 0
+        self.stale_hits = 0
 
     @staticmethod
     def _cost(value: Any) -> int:
@@ -126,10 +147,13 @@ class ResultCache:
         return None
 
     def _drop_stale(self, token: object) -> None:
-        """Forget the entries of every token but ``token`` (the current one)."""
+        """Forget the entries of every token but ``token`` (the current one), keeping them in ``_older``."""
         self._token = token
+        self._older = {}
+        self._older_seen_s, self._seen_s = self._seen_s, time.monotonic()
         for key in [k for k, (t, _) in self._items.items() if t != token]:
-            self._bytes -= self._cost(self._items.pop(key)[1])
+            value = self._older[key] = self._items.pop(key)[1]
+            self._bytes -= self._cost(value)
 
     def __len__(self) -> int:
         return len(self._items)
@@ -138,12 +162,21 @@ class ResultCache:
         """The cached value of ``key`` for the store's current version, else None (never computes)."""
         return self._lookup(key, self._version.current())
 
-    async def get(self, key: tuple, compute: Callable[[], Any]) -> Any:
-        """The cached value of ``key`` for the store's current version, else ``compute()`` (never None)."""
+    async def get(self, key: tuple, compute: Callable[[], Any], *, stale_ok: bool = False) -> Any:
+        """The cached value of ``key`` for the store's current version, else ``compute()`` (never None);
+        ``stale_ok``: the version before's value while another request computes it (see the class)."""
         token = self._version.current()
+        if token != self._token:
+            self._drop_stale(token)
+        else:
+            self._seen_s = time.monotonic()
         found = self._lookup(key, token)
         if found is not None:
             return found
+        if (stale_ok and (running := self._locks.get(key)) is not None and running.locked()
+                and key in self._older and time.monotonic() - self._older_seen_s <= STALE_WITHIN_S):
+            self.stale_hits += 1
+            return self._older[key]
         lock = self._locks.setdefault(key, asyncio.Lock())
         async with lock:
             token = self._version.current()
@@ -161,6 +194,7 @@ class ResultCache:
             if latest == token:  # a value computed across a write is served once, never cached
                 self._items[key] = (token, value)
                 self._bytes += self._cost(value)
+                self._older.pop(key, None)
             while self._items and (len(self._items) > self._size or self._bytes > self._max_bytes):
                 _, (_, dropped) = self._items.popitem(last=False)
                 self._bytes -= self._cost(dropped)

@@ -27,7 +27,15 @@ import sys
 
 import numpy as np
 
-from tests.load.driver import LoadConfig, feed_delays_s, latency_table, problems, run_load, summary
+from tests.load.driver import (
+    LoadConfig,
+    feed_delays_s,
+    latency_table,
+    problems,
+    request_rate,
+    run_load,
+    summary,
+)
 
 
 def main(argv: list[str]) -> None:
@@ -50,9 +58,8 @@ def main(argv: list[str]) -> None:
         print(summary(report))
         rows = {r["endpoint"]: r for r in latency_table(report.mix)}
         tables[n] = rows
-        span = max(1e-9, report.main_s[1] - report.main_s[0])
         delays = feed_delays_s(report)
-        extra[n] = (f"{report.mix.requests / span:.0f} req/s, SSE delay p50 "
+        extra[n] = (f"{request_rate(report)[0]:.0f} req/s, SSE delay p50 "
                     f"{np.median(delays) if delays.size else float('nan'):.2f} s")
         base = rows.get("healthz")
         if base:

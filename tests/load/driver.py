@@ -100,7 +100,8 @@ class LoadConfig:
     history_days: int = 30
     sample_every_s: float = 2.0
     max_requests: int = 0
-    """Request budget of the main phase; 0 = 2,000 per second of ``duration_s``."""
+    """Request budget of the main phase (a bound on the loop, not a target); 0 = 6,000 per second of
+    ``duration_s``, three times what one server process answered in the fastest run so far."""
     settle_timeout_s: float = 15.0
     workers: int = 1
     """``deci serve --workers``: the server's figures are then those of its workers and supervisor, summed."""
@@ -110,7 +111,7 @@ class LoadConfig:
 
     @property
     def request_budget(self) -> int:
-        return self.max_requests or int(2000 * self.duration_s)
+        return self.max_requests or int(6000 * self.duration_s)
 
 
 @dataclass(frozen=True)
@@ -529,14 +530,26 @@ def feed_delays_s(report: LoadReport) -> np.ndarray:
     return np.array(out, dtype=float)
 
 
+def request_rate(report: LoadReport) -> tuple[float, float, bool]:
+    """``(requests a second, seconds, budget spent)`` of the main phase's HTTP clients: over the time from
+    the phase's start to its last answer (a spent budget stops the clients before the phase ends)."""
+    t0, t1 = report.main_s
+    done = [t for times in report.mix.done_s.values() for t in times]
+    span = max(1e-9, (max(done) if done else t1) - t0)
+    return report.mix.requests / span, span, report.mix.requests >= report.config.request_budget
+
+
 def summary(report: LoadReport) -> str:
     """The run's figures as text."""
     cfg = report.config
     t0, t1 = report.main_s
     span = max(1e-9, t1 - t0)
+    rate, busy_s, spent = request_rate(report)
     lines = [
         f"main phase {span:.1f} s: {cfg.clients} HTTP clients, {cfg.sse} SSE + {cfg.ws} WebSocket subscribers; "
-        f"{report.mix.requests} requests ({report.mix.requests / span:.0f} req/s)",
+        f"{report.mix.requests} requests ({rate:.0f} req/s over {busy_s:.1f} s"
+        + (f"; the budget of {cfg.request_budget} requests was spent: raise LoadConfig.max_requests)" if spent
+           else ")"),
         f"feed: {report.lines_sent} lines sent, {report.rate_main:.0f} lines/s over the main phase "
         f"({report.rate_all:.0f} over the whole feed; target {cfg.rate_per_s:.0f}); worker read "
         f"{report.worker.get('lines')} lines, {report.worker.get('positions')} positions, closed "

@@ -83,7 +83,7 @@ async def monthly(
         return encode(MonthlyOut(area=area, timezone=a.timezone, scale=scale,
                                  items=[MonthOut(**r.as_dict()) for r in rows]))
 
-    return JSONBytes(await ctx.cache.get(("monthly", area, m0, m1, scale), compute))
+    return JSONBytes(await ctx.cache.get(("monthly", area, m0, m1, scale), compute, stale_ok=True))
 
 
 @router.get(
@@ -117,7 +117,7 @@ async def hourly(
         return encode(HourlyOut(area=area, timezone=a.timezone, scale=scale,
                                 items=[HourOut(**r.as_dict()) for r in rows]))
 
-    return JSONBytes(await ctx.cache.get(("hourly", area, m0, m1, scale), compute))
+    return JSONBytes(await ctx.cache.get(("hourly", area, m0, m1, scale), compute, stale_ok=True))
 
 
 DATE_START_Q = Query(None, description="first date YYYY-MM-DD, inclusive, in the area's time zone (not with date)")
@@ -180,4 +180,4 @@ async def daily(
         return encode(DailyOut(area=area, timezone=a.timezone, date=first if first == last else None, start=first,
                                end=last, point=point, items=items))
 
-    return JSONBytes(await ctx.cache.get(("daily", area, first, last, point), compute))
+    return JSONBytes(await ctx.cache.get(("daily", area, first, last, point), compute, stale_ok=True))

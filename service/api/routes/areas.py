@@ -39,4 +39,4 @@ async def list_areas(ctx: Ctx) -> JSONBytes:
             )
         return json.dumps(out, separators=(",", ":")).encode()
 
-    return JSONBytes(await ctx.cache.get(("areas",), compute))
+    return JSONBytes(await ctx.cache.get(("areas",), compute, stale_ok=True))

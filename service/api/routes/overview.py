@@ -5,8 +5,6 @@ from __future__ import annotations
 import json
 from typing import Any
 
-import anyio
-
 from service.api.context import Ctx
 from service.api.feed import live_dict
 from service.api.routes import api_router
@@ -43,8 +41,9 @@ async def overview(ctx: Ctx) -> JSONBytes:
         rows = {name: ctx.reader.latest_minute(name) for name in names}
         return rows, ctx.reader.open_alert_counts()
 
-    # one read of every area's newest minute per store version; the contexts are memoised per minute
-    rows, open_counts = await ctx.cache.get(("overview",), latest)
+    # one read of every area's newest minute per store version (while it is read, the other requests answer
+    # with the version before's); the contexts are memoised per minute
+    rows, open_counts = await ctx.cache.get(("overview",), latest, stale_ok=True)
 
     def contexts() -> dict[str, dict[str, Any]]:
         return {
@@ -58,7 +57,8 @@ async def overview(ctx: Ctx) -> JSONBytes:
     if all(c is not None for c in cached.values()):
         found = {name: c.as_dict() for name, c in cached.items() if c is not None}
     else:
-        found = await anyio.to_thread.run_sync(contexts)
+        key = ("overview-contexts", *((name, row["minute"], float(row["ln_deci"])) for name, row in rows.items() if row))
+        found = await ctx.cache.get(key, contexts)
     items = []
     for name in names:
         row = rows.get(name)

@@ -1,0 +1,101 @@
+"""ResultCache's ``stale_ok``: while one request computes a key for a new store version, the others get
+the version before's value (when it was current a moment ago); everyone else waits or gets the new value."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+from service.api import db
+from service.api.db import ResultCache
+
+
+class Version:
+    """A store version moved by hand."""
+
+    def __init__(self) -> None:
+        self.token = 1
+
+    def current(self) -> int:
+        return self.token
+
+
+def held(value: str, entered: threading.Event, release: threading.Event):
+    def compute() -> str:
+        entered.set()
+        assert release.wait(10)
+        return value
+    return compute
+
+
+async def until(event: threading.Event) -> None:
+    for _ in range(1000):
+        if event.is_set():
+            return
+        await asyncio.sleep(0.005)
+    raise AssertionError("the computation did not start")
+
+
+def test_while_one_computes_the_new_version_stale_ok_callers_get_the_one_before():
+    async def main() -> None:
+        version = Version()
+        cache = ResultCache(version)
+        assert await cache.get(("k",), lambda: "v1") == "v1"
+        version.token = 2
+        entered, release = threading.Event(), threading.Event()
+        computing = asyncio.ensure_future(cache.get(("k",), held("v2", entered, release), stale_ok=True))
+        await until(entered)
+        assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v1"  # at once, the answer before
+        waiting = asyncio.ensure_future(cache.get(("k",), lambda: "never"))  # not stale_ok: waits for v2
+        await asyncio.sleep(0.02)
+        assert not waiting.done()
+        release.set()
+        assert await computing == "v2" and await waiting == "v2"
+        assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v2"
+        assert cache.stale_hits == 1
+
+    asyncio.run(main())
+
+
+def test_a_sequential_caller_always_gets_the_new_value():
+    async def main() -> None:
+        version = Version()
+        cache = ResultCache(version)
+        for token in range(1, 6):
+            version.token = token
+            assert await cache.get(("k",), lambda t=token: f"v{t}", stale_ok=True) == f"v{token}"
+        assert cache.stale_hits == 0
+
+    asyncio.run(main())
+
+
+def test_no_stale_value_for_another_key_nor_one_of_long_ago(monkeypatch):
+    async def main() -> None:
+        version = Version()
+        cache = ResultCache(version)
+        await cache.get(("k",), lambda: "v1")
+        version.token = 2
+        entered, release = threading.Event(), threading.Event()
+        computing = asyncio.ensure_future(cache.get(("other",), held("o2", entered, release), stale_ok=True))
+        await until(entered)
+        # ("other",) had no value before: its second caller waits for the computation
+        second = asyncio.ensure_future(cache.get(("other",), lambda: "never", stale_ok=True))
+        await asyncio.sleep(0.02)
+        assert not second.done()
+        release.set()
+        assert await computing == "o2" and await second == "o2"
+
+        # a version seen current longer ago than STALE_WITHIN_S: the caller waits for the new value
+        monkeypatch.setattr(db, "STALE_WITHIN_S", 0.0)
+        version.token = 3
+        entered, release = threading.Event(), threading.Event()
+        computing = asyncio.ensure_future(cache.get(("other",), held("o3", entered, release), stale_ok=True))
+        await until(entered)
+        late = asyncio.ensure_future(cache.get(("other",), lambda: "never", stale_ok=True))
+        await asyncio.sleep(0.02)
+        assert not late.done()
+        release.set()
+        assert await computing == "o3" and await late == "o3"
+        assert cache.stale_hits == 0
+
+    asyncio.run(main())
