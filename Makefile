@@ -73,10 +73,12 @@ deploy-test: setup
 bench: setup
 	$(BIN)/python -m tests.benchmarks
 
-# Five minutes of load on loopback (deci serve + deci ingest at 2,000 lines/s, 50 clients, 20 SSE):
-# latency per endpoint; fails when a criterion of tests/load/driver.py is not met.
+# Five minutes of load on loopback (deci serve + deci ingest at 2,000 lines/s, 50 clients, 20 SSE),
+# once with deci serve --workers 1 and once with --workers 2 (LOAD_WORKERS): latency per endpoint
+# side by side; fails when a criterion of tests/load/driver.py is not met.
+LOAD_WORKERS ?= 1,2
 load: setup
-	$(BIN)/python -m tests.benchmarks.bench_load --duration 300 --strict
+	$(BIN)/python -m tests.benchmarks.bench_load --duration 300 --workers $(LOAD_WORKERS) --strict
 
 # The long fuzz run of the ingest: FUZZ_COUNT malformed inputs (NMEA streams and files, CSV, Parquet;
 # a fifth of them, about a million lines, through both NMEA decoders, which must agree);
