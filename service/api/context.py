@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -57,9 +56,6 @@ class ApiContext:
     """``/metrics``'s rendering: scrapes that come while one renders share it."""
     live_bodies: dict[str, tuple] = field(default_factory=dict)
     """Per area, ``/live``'s body encoded once per newest row and its risk, all but ``age_s``."""
-    live_refreshing: Counter[str] = field(default_factory=Counter)
-    """Per area, the ``/live`` requests reading a new store version's newest minute and its risk now; while
-    there are any, the others answer with :attr:`live_bodies` (the minute before, its age brought up to date)."""
     _areas: dict[str, AreaSettings] = field(default_factory=dict)
 
     def __post_init__(self) -> None:

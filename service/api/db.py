@@ -158,10 +158,6 @@ class ResultCache:
     def __len__(self) -> int:
         return len(self._items)
 
-    def peek(self, key: tuple) -> Any:
-        """The cached value of ``key`` for the store's current version, else None (never computes)."""
-        return self._lookup(key, self._version.current())
-
     async def get(self, key: tuple, compute: Callable[[], Any], *, stale_ok: bool = False) -> Any:
         """The cached value of ``key`` for the store's current version, else ``compute()`` (never None);
         ``stale_ok``: the version before's value while another request computes it (see the class)."""

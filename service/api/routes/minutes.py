@@ -80,18 +80,10 @@ async def live(
     ships: bool = Query(False, description="add the per-ship rows of the minute"),
 ) -> JSONBytes:
     ctx.area(area)
-    row = ctx.cache.peek(("latest", area))
-    risk = None if not row else ctx.risk.summary_cached(area, row["minute"], float(row["ln_deci"]))
-    if risk is None:  # a new store version: its newest minute and that minute's risk are read once
-        kept = ctx.live_bodies.get(area)
-        if kept is not None and ctx.live_refreshing[area] and not ships:
-            # Another request is reading them: answer as it was answered before that began (with today's age).
-            return JSONBytes(_live_body(ctx.live_bodies, area, kept[0], kept[1], live_dict(area, kept[0])))
-        ctx.live_refreshing[area] += 1
-        try:
-            row, risk = await _live_row_and_risk(ctx, area)
-        finally:
-            ctx.live_refreshing[area] -= 1
+    # Once per store version (while it is read, the other requests answer with the version before's).
+    row, risk = await ctx.cache.get(("live", area), lambda: _newest_and_risk(ctx, area), stale_ok=True)
+    if row is _NO_MINUTE:
+        raise NotFound(f"area {area!r} has no stored minute yet", details={"area": area})
     out = live_dict(area, row)
     if not ships:
         return JSONBytes(_live_body(ctx.live_bodies, area, row, risk, out))
@@ -104,18 +96,15 @@ async def live(
 _NO_MINUTE: dict = {}
 
 
-async def _live_row_and_risk(ctx: Ctx, area: str) -> tuple[dict, dict]:
-    """The newest stored minute of ``area`` (404 when none) and its risk summary, each computed once per
-    store version (single-flight) and memoised."""
-    row = await ctx.cache.get(("latest", area), lambda: ctx.reader.latest_minute(area) or _NO_MINUTE)
-    if row is _NO_MINUTE:
-        raise NotFound(f"area {area!r} has no stored minute yet", details={"area": area})
-    risk = ctx.risk.summary_cached(area, row["minute"], float(row["ln_deci"]))
-    if risk is None:
-        risk = await ctx.cache.get(("risk", area, row["minute"], float(row["ln_deci"])),
-                                   lambda: ctx.risk.summary(area, row["minute"], float(row["ln_deci"]),
-                                                            int(row["n_ships"])))
-    return row, risk
+def _newest_and_risk(ctx: Ctx, area: str) -> tuple[dict, dict]:
+    """The newest stored minute of ``area`` (:data:`_NO_MINUTE` when none) and its risk summary (memoised
+    per minute by :class:`~service.api.risk.RiskViews`)."""
+    row = ctx.reader.latest_minute(area)
+    if not row:
+        return _NO_MINUTE, {}
+    return row, ctx.risk.summary(area, row["minute"], float(row["ln_deci"]), int(row["n_ships"]))
+
+
 _AGE_MARK = "\x00age_s\x00"
 """Stands for ``age_s`` in a kept ``/live`` body; JSON writes it as ``"\\u0000age_s\\u0000"``."""
 
