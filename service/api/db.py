@@ -158,6 +158,29 @@ class ResultCache:
     def __len__(self) -> int:
         return len(self._items)
 
+    def _keep(self, key: tuple, token: object, value: Any) -> None:
+        self._items[key] = (token, value)
+        self._bytes += self._cost(value)
+        self._older.pop(key, None)
+        while self._items and (len(self._items) > self._size or self._bytes > self._max_bytes):
+            _, (_, dropped) = self._items.popitem(last=False)
+            self._bytes -= self._cost(dropped)
+
+    def holds(self, key: tuple) -> bool:
+        """Whether ``key`` has a value of the store's current version (a look only: safe from a worker thread)."""
+        item = self._items.get(key)
+        return item is not None and item[0] == self._token
+
+    def put_absent(self, key: tuple, value: Any) -> None:
+        """Keep ``value`` for ``key`` under the current version unless it has one (a value computed
+        elsewhere; called on the event loop)."""
+        token = self._version.current()
+        if token != self._token:
+            self._drop_stale(token)
+        item = self._items.get(key)
+        if item is None or item[0] != token:
+            self._keep(key, token, value)
+
     async def get(self, key: tuple, compute: Callable[[], Any], *, stale_ok: bool = False) -> Any:
         """The cached value of ``key`` for the store's current version, else ``compute()`` (never None);
         ``stale_ok``: the version before's value while another request computes it (see the class)."""
@@ -188,12 +211,7 @@ class ResultCache:
             if old is not None:
                 self._bytes -= self._cost(old[1])
             if latest == token:  # a value computed across a write is served once, never cached
-                self._items[key] = (token, value)
-                self._bytes += self._cost(value)
-                self._older.pop(key, None)
-            while self._items and (len(self._items) > self._size or self._bytes > self._max_bytes):
-                _, (_, dropped) = self._items.popitem(last=False)
-                self._bytes -= self._cost(dropped)
+                self._keep(key, token, value)
         if not lock.locked():
             self._locks.pop(key, None)  # at worst a later miss computes twice: never a wrong value
         return value

@@ -162,3 +162,47 @@ def test_a_snapshot_is_built_once_across_writes_of_other_minutes_and_again_when_
         assert [f["geometry"]["coordinates"] for f in changed["ships"]["features"]] == \
             want[["lon", "lat"]].to_numpy().tolist()
     engine.dispose()
+
+
+def test_live_builds_the_newest_minutes_snapshot_before_it_answers_with_it(tmp_path, monkeypatch):
+    """A dashboard asks for the snapshot of the minute /live gave: that body is built once, by /live,
+    and the snapshot request (gzip or not) is served it; a minute with ships missing is left to the route."""
+    import service.api.routes.minutes as minutes_route
+    from tests.api_helpers import insert_ships, simulated_ships
+
+    url = f"sqlite:///{tmp_path / 'w.sqlite'}"
+    engine = create_store(url)
+    frame = simulated_minutes(AREA, T0, T0 + timedelta(minutes=2), keep_fraction=1.0)
+    frame["n_ships"] = [300, 5]
+    insert_minutes(engine, frame.iloc[:1], TZ)
+    insert_ships(engine, simulated_ships(AREA, frame["minute"].iloc[0], 300, seed=1))
+    builds: list[tuple] = []
+    real = minutes_route._snapshot_body
+
+    def counted(ctx, area, at, **kw):
+        builds.append((at, kw.get("complete_only", False)))
+        return real(ctx, area, at, **kw)
+
+    monkeypatch.setattr(minutes_route, "_snapshot_body", counted)
+    settings = load_settings().with_overrides(store={"database_url": url})
+    with TestClient(create_app(settings), client=("127.0.0.1", 1)) as client:
+        live = client.get(f"/api/v1/areas/{AREA}/live").json()
+        assert builds == [(T0, True)]  # built by /live
+        path = f"/api/v1/areas/{AREA}/minutes/{live['minute'].replace('+00:00', 'Z')}"
+        zipped = client.get(path, headers={"Accept-Encoding": "gzip"})
+        plain = client.get(path, headers={"Accept-Encoding": "identity"})
+        assert builds == [(T0, True)]  # not built again
+        assert zipped.headers["content-encoding"] == "gzip" and "content-encoding" not in plain.headers
+        assert zipped.json() == plain.json() and len(plain.json()["ships"]["features"]) == 300
+        client.get(f"/api/v1/areas/{AREA}/live")
+        assert builds == [(T0, True)]  # /live of the same version builds nothing
+        # a newest minute whose ships are not all stored: /live does not build it, the route does on request
+        insert_minutes(engine, frame.iloc[1:], TZ)
+        insert_ships(engine, simulated_ships(AREA, frame["minute"].iloc[1], 4, seed=2))
+        newest = client.get(f"/api/v1/areas/{AREA}/live").json()
+        assert newest["minute"] == (T0 + timedelta(minutes=1)).isoformat()
+        assert builds == [(T0, True), (T0 + timedelta(minutes=1), True)]
+        partial = client.get(f"/api/v1/areas/{AREA}/minutes/{newest['minute'].replace('+00:00', 'Z')}").json()
+        assert len(partial["ships"]["features"]) == 4
+        assert builds[-1] == (T0 + timedelta(minutes=1), False)
+    engine.dispose()

@@ -81,9 +81,12 @@ async def live(
 ) -> JSONBytes:
     ctx.area(area)
     # Once per store version (while it is read, the other requests answer with the version before's).
-    row, risk = await ctx.cache.get(("live", area), lambda: _newest_and_risk(ctx, area), stale_ok=True)
+    row, risk, snapshot_body = await ctx.cache.get(("live", area), lambda: _newest_and_risk(ctx, area),
+                                                   stale_ok=True)
     if row is _NO_MINUTE:
         raise NotFound(f"area {area!r} has no stored minute yet", details={"area": area})
+    if snapshot_body is not None:
+        ctx.snapshots.put_absent(*snapshot_body)
     out = live_dict(area, row)
     if not ships:
         return JSONBytes(_live_body(ctx.live_bodies, area, row, risk, out))
@@ -96,13 +99,31 @@ async def live(
 _NO_MINUTE: dict = {}
 
 
-def _newest_and_risk(ctx: Ctx, area: str) -> tuple[dict, dict]:
-    """The newest stored minute of ``area`` (:data:`_NO_MINUTE` when none) and its risk summary (memoised
-    per minute by :class:`~service.api.risk.RiskViews`)."""
+def _newest_and_risk(ctx: Ctx, area: str) -> tuple[dict, dict, tuple[tuple, Variants] | None]:
+    """The newest stored minute of ``area`` (:data:`_NO_MINUTE` when none), its risk summary (memoised
+    per minute by :class:`~service.api.risk.RiskViews`) and its snapshot's body with the key it is kept by.
+
+    A dashboard asks for the snapshot of the minute ``/live`` gives it. That
+    body is built here, before ``/live`` answers with the minute (the others
+    answer with the minute before meanwhile), so no client waits for it. It
+    is None when the minute's body is kept already, or when not all its
+    ships are stored (that body is built once per store version on request).
+    """
     row = ctx.reader.latest_minute(area)
     if not row:
-        return _NO_MINUTE, {}
-    return row, ctx.risk.summary(area, row["minute"], float(row["ln_deci"]), int(row["n_ships"]))
+        return _NO_MINUTE, {}, None
+    risk = ctx.risk.summary(area, row["minute"], float(row["ln_deci"]), int(row["n_ships"]))
+    at = utc(row["minute"])
+    key = ("snapshot", area, at, _row_key(area, row))
+    if ctx.snapshots.holds(key):
+        return row, risk, None
+    variants = with_gzip(_snapshot_body(ctx, area, at, complete_only=True))
+    return row, risk, ((key, variants) if variants[0] else None)
+
+
+def _row_key(area: str, row: dict) -> bytes:
+    """A stored minute's row as the key its snapshot's body is kept by (its ``/live`` JSON but the age)."""
+    return json.dumps({k: v for k, v in live_dict(area, row).items() if k != "age_s"}).encode()
 
 
 _AGE_MARK = "\x00age_s\x00"
@@ -299,14 +320,12 @@ async def snapshot(
 
     def fingerprint() -> bytes:
         row = ctx.reader.minute(area, at)
-        if row is None:
-            return b""  # cached too: the next write may store it
-        return json.dumps({k: v for k, v in live_dict(area, row).items() if k != "age_s"}).encode()
+        return b"" if row is None else _row_key(area, row)  # b"" is cached too: the next write may store it
 
     # Every client of the live dashboard asks for the newest minute. A stored minute rarely changes, so its
     # body is kept by its stored row (one index look-up per store version), across writes of other minutes;
-    # a minute whose ships are not all stored is built once per store version.
-    # Its body is gzip-compressed once, kept with it (service.api.encoding).
+    # a minute whose ships are not all stored is built once per store version. The newest minute's body is
+    # built by /live (_newest_and_risk). Each body is gzip-compressed once, kept with it (service.api.encoding).
     found = await ctx.cache.get(("snapshot-row", area, at), fingerprint)
     variants: Variants = (b"", b"")
     if found:
