@@ -16,7 +16,6 @@ read from the store, for one version and at most ``ttl_s``.
 from __future__ import annotations
 
 import asyncio
-import math
 import threading
 import time
 from collections import OrderedDict
@@ -120,11 +119,11 @@ class ResultCache:
         self._bytes = 0
         self._items: OrderedDict[tuple, tuple[object, Any]] = OrderedDict()
         self._locks: dict[tuple, asyncio.Lock] = {}
-        self._older: dict[tuple, Any] = {}
-        """The values the last move of the token dropped, for ``stale_ok`` callers (until recomputed)."""
+        self._older: dict[tuple, tuple[Any, float]] = {}
+        """For ``stale_ok`` callers: each key's newest value of an older version, with the (monotonic) time
+        that version was last seen current; kept until recomputed or :data:`STALE_WITHIN_S` old."""
         self._seen_s = 0.0
-        """When a lookup last found the token unchanged (monotonic): the values of ``_older`` were current then."""
-        self._older_seen_s = -math.inf
+        """When a lookup last found the token unchanged (monotonic)."""
         self._token: object = None
         self.hits = 0
         self.misses = 0
@@ -149,11 +148,13 @@ class ResultCache:
     def _drop_stale(self, token: object) -> None:
         """Forget the entries of every token but ``token`` (the current one), keeping them in ``_older``."""
         self._token = token
-        self._older = {}
-        self._older_seen_s, self._seen_s = self._seen_s, time.monotonic()
+        now = time.monotonic()
+        self._older = {k: v for k, v in self._older.items() if now - v[1] <= STALE_WITHIN_S}
         for key in [k for k, (t, _) in self._items.items() if t != token]:
-            value = self._older[key] = self._items.pop(key)[1]
+            value = self._items.pop(key)[1]
+            self._older[key] = (value, self._seen_s)
             self._bytes -= self._cost(value)
+        self._seen_s = now
 
     def __len__(self) -> int:
         return len(self._items)
@@ -192,10 +193,11 @@ class ResultCache:
         found = self._lookup(key, token)
         if found is not None:
             return found
-        if (stale_ok and (running := self._locks.get(key)) is not None and running.locked()
-                and key in self._older and time.monotonic() - self._older_seen_s <= STALE_WITHIN_S):
-            self.stale_hits += 1
-            return self._older[key]
+        if stale_ok and (running := self._locks.get(key)) is not None and running.locked():
+            older = self._older.get(key)
+            if older is not None and time.monotonic() - older[1] <= STALE_WITHIN_S:
+                self.stale_hits += 1
+                return older[0]
         lock = self._locks.setdefault(key, asyncio.Lock())
         async with lock:
             token = self._version.current()
@@ -210,8 +212,10 @@ class ResultCache:
             old = self._items.pop(key, None)
             if old is not None:
                 self._bytes -= self._cost(old[1])
-            if latest == token:  # a value computed across a write is served once, never cached
+            if latest == token:
                 self._keep(key, token, value)
+            else:  # computed across a write: served once, never cached; the answer of a moment ago
+                self._older[key] = (value, time.monotonic())
         if not lock.locked():
             self._locks.pop(key, None)  # at worst a later miss computes twice: never a wrong value
         return value

@@ -99,3 +99,28 @@ def test_no_stale_value_for_another_key_nor_one_of_long_ago(monkeypatch):
         assert cache.stale_hits == 0
 
     asyncio.run(main())
+
+
+def test_a_value_computed_across_a_write_is_the_answer_before_for_the_next_round():
+    """A computation that a write overtakes is served once and not kept as current, but it is still the
+    newest answer of a moment ago: while the next version's is computed, stale_ok callers get it."""
+    async def main() -> None:
+        version = Version()
+        cache = ResultCache(version)
+        await cache.get(("k",), lambda: "v1")
+        version.token = 2
+        entered, release = threading.Event(), threading.Event()
+        computing = asyncio.ensure_future(cache.get(("k",), held("v2", entered, release), stale_ok=True))
+        await until(entered)
+        version.token = 3  # a write lands while v2 is computed
+        release.set()
+        assert await computing == "v2"
+        entered, release = threading.Event(), threading.Event()
+        computing = asyncio.ensure_future(cache.get(("k",), held("v3", entered, release), stale_ok=True))
+        await until(entered)
+        assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v2"
+        release.set()
+        assert await computing == "v3"
+        assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v3"
+
+    asyncio.run(main())
