@@ -249,8 +249,11 @@ class SettledCache:
     minute, then the answer, then the edit count again, and keeps the answer
     only when the count did not move and the range is settled. :meth:`lookup`
     (on the event loop) reads the edit count once per :class:`StoreVersion`
-    token, in a worker thread; entries of an older count are dropped. Bounded by
-    bytes (32 MiB) and entries (:data:`SETTLED_ENTRIES`); thread-safe.
+    token, in a worker thread; entries of an older count are dropped. While that
+    read runs, the other look-ups use the count read at the token before (seen
+    current within :data:`STALE_WITHIN_S`), as :class:`ResultCache`'s
+    ``stale_ok`` callers do. Bounded by bytes (32 MiB) and entries
+    (:data:`SETTLED_ENTRIES`); thread-safe.
     """
 
     def __init__(self, reader: Reader, version: StoreVersion | Unversioned, *, size: int = SETTLED_ENTRIES,
@@ -265,21 +268,26 @@ class SettledCache:
         self._seen: tuple[object, str | None] | None = None
         """(version token, edit count read at it)."""
         self._reading: asyncio.Lock | None = None
+        self._seen_s = 0.0
+        """When the token of ``_seen`` was last found current (monotonic)."""
         self.hits = 0
 
     async def _edits(self) -> str | None:
         token = self._version.current()
         seen = self._seen
         if seen is not None and seen[0] == token:
+            self._seen_s = time.monotonic()
             return seen[1]
         if self._reading is None:
             self._reading = asyncio.Lock()
+        if seen is not None and self._reading.locked() and time.monotonic() - self._seen_s <= STALE_WITHIN_S:
+            return seen[1]  # being read for the new version: the count of a moment ago (as ResultCache's stale_ok)
         async with self._reading:
             seen = self._seen
             if seen is not None and seen[0] == token:
                 return seen[1]
             edits = await anyio.to_thread.run_sync(self._reader.edit_count)
-            self._seen = (token, edits)
+            self._seen, self._seen_s = (token, edits), time.monotonic()
             return edits
 
     async def lookup(self, key: tuple) -> Any:

@@ -124,3 +124,54 @@ def test_a_value_computed_across_a_write_is_the_answer_before_for_the_next_round
         assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v3"
 
     asyncio.run(main())
+
+
+class Marks:
+    """A reader's edit count, its read held by the test."""
+
+    def __init__(self) -> None:
+        self.count = "0"
+        self.reads = 0
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self.release.set()
+
+    def edit_count(self) -> str:
+        self.reads += 1
+        self.entered.set()
+        assert self.release.wait(10)
+        return self.count
+
+
+def test_settled_lookups_use_the_edit_count_before_while_the_new_one_is_read(monkeypatch):
+    async def main() -> None:
+        version, marks = Version(), Marks()
+        settled = db.SettledCache(marks, version)  # type: ignore[arg-type]
+        settled._put(("day",), "0", "answer at 0")
+        assert await settled.lookup(("day",)) == "answer at 0"
+        version.token, marks.count = 2, "1"  # a write that edits the past
+        marks.entered.clear()
+        marks.release.clear()
+        reading = asyncio.ensure_future(settled.lookup(("day",)))
+        await until(marks.entered)
+        assert await settled.lookup(("day",)) == "answer at 0"  # the count of a moment ago, at once
+        marks.release.set()
+        assert await reading is None  # the new count drops the answer
+        assert await settled.lookup(("day",)) is None
+        assert marks.reads == 2
+
+        # a count seen current longer ago than STALE_WITHIN_S: the look-up waits for the read
+        monkeypatch.setattr(db, "STALE_WITHIN_S", 0.0)
+        settled._put(("day",), "1", "answer at 1")
+        version.token, marks.count = 3, "2"
+        marks.entered.clear()
+        marks.release.clear()
+        reading = asyncio.ensure_future(settled.lookup(("day",)))
+        await until(marks.entered)
+        waiting = asyncio.ensure_future(settled.lookup(("day",)))
+        await asyncio.sleep(0.02)
+        assert not waiting.done()
+        marks.release.set()
+        assert await reading is None and await waiting is None
+
+    asyncio.run(main())
