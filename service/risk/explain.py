@@ -93,6 +93,8 @@ def neighbour_indices(
     out: list[npt.NDArray[np.int64]] = []
     if n == 0:
         return out
+    if rows is None and n <= DENSE_MAX_POINTS:
+        return _dense_neighbours(xs, ys, r)
     tree = cKDTree(np.column_stack((xs, ys)))
     everyone = np.arange(n, dtype=np.int64)
     for i in range(n) if rows is None else rows:
@@ -107,6 +109,36 @@ def neighbour_indices(
         d2 += dy * dy
         hit = cand[(d2 <= r[i] * r[i]) & (cand != i)]
         out.append(np.sort(hit))
+    return out
+
+
+DENSE_MAX_POINTS = 1024
+"""Up to this many points, :func:`neighbour_indices` of every point tests every pair in blocks of rows
+(the same arithmetic, so the same answer, without a tree query and a few array operations per point)."""
+_DENSE_BLOCK_PAIRS = 1 << 20
+
+
+def _dense_neighbours(xs: FloatArray, ys: FloatArray, r: FloatArray) -> list[npt.NDArray[np.int64]]:
+    """:func:`neighbour_indices` of every point by the engine's test on every pair, a block of rows at a time.
+
+    ``dx = x_j - x_i``, ``d2 = dx * dx + dy * dy`` and ``d2 <= r_i * r_i``,
+    element by element as the per-point path computes them, so the hits are
+    the same bits' answers (an infinite radius takes every point).
+    """
+    n = xs.shape[0]
+    out: list[npt.NDArray[np.int64]] = []
+    step = max(1, _DENSE_BLOCK_PAIRS // n)
+    for lo in range(0, n, step):
+        hi = min(n, lo + step)
+        dx = xs[None, :] - xs[lo:hi, None]
+        dy = ys[None, :] - ys[lo:hi, None]
+        d2 = dx * dx
+        d2 += dy * dy
+        rb = r[lo:hi]
+        hit = d2 <= (rb * rb)[:, None]
+        hit[np.arange(hi - lo), np.arange(lo, hi)] = False
+        i, j = np.nonzero(hit)  # row by row, columns ascending
+        out.extend(np.split(j.astype(np.int64, copy=False), np.searchsorted(i, np.arange(1, hi - lo))))
     return out
 
 

@@ -119,3 +119,21 @@ def test_top_only_gives_the_same_top_and_sentence_without_the_other_ships_neighb
     assert cheap.top() == full.top() and cheap.sentence() == full.sentence()
     listed = set(full.top_indices())
     assert listed and all(cheap.neighbours[i] == (() if i not in listed else full.neighbours[i]) for i in range(300))
+
+
+@pytest.mark.parametrize("block_pairs", [1000, 1 << 20])
+def test_every_pair_in_blocks_gives_the_tree_paths_answer(monkeypatch, block_pairs):
+    """Up to DENSE_MAX_POINTS points every pair is tested in blocks of rows; asked for given rows, the
+    tree path answers. Both apply the same test to the same numbers: the same indices, in order."""
+    import service.risk.explain as explain
+
+    monkeypatch.setattr(explain, "_DENSE_BLOCK_PAIRS", block_pairs)  # 1000: a block of 3 rows of 300
+    rng = np.random.default_rng(11)
+    lon, lat, r = snapshot(rng, 300, spread_deg=0.05, dup=5)
+    lon[7], lat[7] = lon[6] + 1e-13, lat[6]  # a degree-scale close pair
+    dense = neighbour_indices(lon, lat, r)
+    tree = neighbour_indices(lon, lat, r, rows=range(300))
+    assert len(dense) == len(tree) == 300
+    for a, b in zip(dense, tree, strict=True):
+        assert a.dtype == b.dtype == np.int64 and np.array_equal(a, b)
+    assert any(len(a) > 0 for a in dense) and any(len(a) == 0 for a in dense)
