@@ -369,6 +369,14 @@ class StoreFacts:
             return None
         return item[2]
 
+    def while_read(self, key: str) -> Any:
+        """While ``key`` is being read again, its value before, when that was valid :data:`STALE_WITHIN_S`
+        ago or less (as :class:`ResultCache`'s ``stale_ok``), else None; safe on the event loop."""
+        item, lock = self._items.get(key), self._locks.get(key)
+        if item is None or lock is None or not lock.locked() or time.monotonic() - item[1] > self.ttl_s + STALE_WITHIN_S:
+            return None
+        return item[2]
+
     def get(self, key: str, compute: Callable[[], Any]) -> Any:
         with self._guard:
             lock = self._locks.setdefault(key, threading.Lock())

@@ -175,3 +175,22 @@ def test_settled_lookups_use_the_edit_count_before_while_the_new_one_is_read(mon
         assert await reading is None and await waiting is None
 
     asyncio.run(main())
+
+
+def test_store_facts_while_read_gives_the_facts_before_only_during_a_read(monkeypatch):
+    version = Version()
+    facts = db.StoreFacts(version, ttl_s=0.0)  # type: ignore[arg-type]
+    assert facts.get("readyz", lambda: "facts 1") == "facts 1"
+    assert facts.while_read("readyz") is None  # no read running
+    version.token = 2
+    entered, release = threading.Event(), threading.Event()
+    reader = threading.Thread(target=lambda: facts.get("readyz", held("facts 2", entered, release)))
+    reader.start()
+    assert entered.wait(10)
+    assert facts.peek("readyz") is None and facts.while_read("readyz") == "facts 1"
+    monkeypatch.setattr(db, "STALE_WITHIN_S", -1.0)  # facts from longer ago than the bound: none
+    assert facts.while_read("readyz") is None
+    release.set()
+    reader.join(10)
+    assert facts.get("readyz", lambda: "facts 3") == "facts 3"  # ttl 0: every get reads again
+    assert facts.while_read("readyz") is None

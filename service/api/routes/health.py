@@ -57,8 +57,9 @@ async def healthz() -> JSONBytes:
     responses={503: {"model": ErrorOut, "description": "store unreachable, not writable or down, or no area fresh"}},
 )
 async def readyz(ctx: Ctx) -> ReadyOut:
-    # on the event loop while the store's facts are kept (a few file and statvfs look-ups), else in a thread
-    kept = ctx.facts.peek("readyz") if ctx.facts is not None else None
+    # on the event loop while the store's facts are kept (a few file and statvfs look-ups) or being read again
+    # (the facts of a moment ago meanwhile), else in a thread
+    kept = (ctx.facts.peek("readyz") or ctx.facts.while_read("readyz")) if ctx.facts is not None else None
     if kept is None:
         return await anyio.to_thread.run_sync(_readyz, ctx, None)
     return _readyz(ctx, kept)

@@ -326,13 +326,14 @@ async def snapshot(
     # body is kept by its stored row (one index look-up per store version), across writes of other minutes;
     # a minute whose ships are not all stored is built once per store version. The newest minute's body is
     # built by /live (_newest_and_risk). Each body is gzip-compressed once, kept with it (service.api.encoding).
-    found = await ctx.cache.get(("snapshot-row", area, at), fingerprint)
+    found = await ctx.cache.get(("snapshot-row", area, at), fingerprint, stale_ok=True)
     variants: Variants = (b"", b"")
     if found:
         variants = await ctx.snapshots.get(
             ("snapshot", area, at, found), lambda: with_gzip(_snapshot_body(ctx, area, at, complete_only=True)))
         if not variants[0]:
-            variants = await ctx.cache.get(("snapshot", area, at), lambda: with_gzip(_snapshot_body(ctx, area, at)))
+            variants = await ctx.cache.get(("snapshot", area, at), lambda: with_gzip(_snapshot_body(ctx, area, at)),
+                                           stale_ok=True)
     if not variants[0]:
         raise NotFound(f"area {area!r} has no stored minute {at.isoformat()}", details={"area": area,
                                                                                      "minute": at.isoformat()})
