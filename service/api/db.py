@@ -18,8 +18,9 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
-from collections import OrderedDict
-from collections.abc import Callable
+from collections import Counter, OrderedDict
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -353,6 +354,7 @@ class StoreFacts:
         self._items: dict[str, tuple[object, float, Any]] = {}
         self._locks: dict[str, threading.Lock] = {}
         self._guard = threading.Lock()
+        self._reading: Counter[str] = Counter()
         self.reads = 0
 
     def _token(self) -> object:
@@ -369,13 +371,24 @@ class StoreFacts:
             return None
         return item[2]
 
+    @contextmanager
+    def reading(self, key: str) -> Iterator[None]:
+        """Marks ``key`` as being read again from the event loop, before the read reaches a worker thread
+        (and :meth:`get`'s lock), for :meth:`while_read`."""
+        self._reading[key] += 1
+        try:
+            yield
+        finally:
+            self._reading[key] -= 1
+
     def while_read(self, key: str) -> Any:
-        """While ``key`` is being read again, its value before, when that was valid :data:`STALE_WITHIN_S`
-        ago or less (as :class:`ResultCache`'s ``stale_ok``), else None; safe on the event loop."""
+        """While ``key`` is being read again (:meth:`reading`, or :meth:`get` computing it), its value
+        before, when that was valid :data:`STALE_WITHIN_S` ago or less (as :class:`ResultCache`'s
+        ``stale_ok``), else None; safe on the event loop."""
         item, lock = self._items.get(key), self._locks.get(key)
-        if item is None or lock is None or not lock.locked() or time.monotonic() - item[1] > self.ttl_s + STALE_WITHIN_S:
+        if item is None or not (self._reading[key] or (lock is not None and lock.locked())):
             return None
-        return item[2]
+        return item[2] if time.monotonic() - item[1] <= self.ttl_s + STALE_WITHIN_S else None
 
     def get(self, key: str, compute: Callable[[], Any]) -> Any:
         with self._guard:

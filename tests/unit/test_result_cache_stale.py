@@ -194,3 +194,15 @@ def test_store_facts_while_read_gives_the_facts_before_only_during_a_read(monkey
     reader.join(10)
     assert facts.get("readyz", lambda: "facts 3") == "facts 3"  # ttl 0: every get reads again
     assert facts.while_read("readyz") is None
+
+
+def test_store_facts_marked_as_read_from_the_event_loop_give_the_facts_before():
+    """The route marks the read before its thread takes get()'s lock: no gap where others queue too."""
+    version = Version()
+    facts = db.StoreFacts(version, ttl_s=60.0)  # type: ignore[arg-type]
+    facts.get("readyz", lambda: "facts 1")
+    version.token = 2
+    assert facts.peek("readyz") is None and facts.while_read("readyz") is None
+    with facts.reading("readyz"):
+        assert facts.while_read("readyz") == "facts 1"
+    assert facts.while_read("readyz") is None

@@ -59,9 +59,12 @@ async def healthz() -> JSONBytes:
 async def readyz(ctx: Ctx) -> ReadyOut:
     # on the event loop while the store's facts are kept (a few file and statvfs look-ups) or being read again
     # (the facts of a moment ago meanwhile), else in a thread
-    kept = (ctx.facts.peek("readyz") or ctx.facts.while_read("readyz")) if ctx.facts is not None else None
-    if kept is None:
+    if ctx.facts is None:
         return await anyio.to_thread.run_sync(_readyz, ctx, None)
+    kept = ctx.facts.peek("readyz") or ctx.facts.while_read("readyz")
+    if kept is None:
+        with ctx.facts.reading("readyz"):  # from now: the others answer with the facts before
+            return await anyio.to_thread.run_sync(_readyz, ctx, None)
     return _readyz(ctx, kept)
 
 
