@@ -28,6 +28,7 @@ import os
 import shutil
 import signal
 import socket
+import sys
 import tempfile
 import time
 from typing import Any
@@ -134,6 +135,19 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
+SWITCH_INTERVAL_S = 0.001
+"""The interpreter's thread switch interval in a server process (Python's default: 5 ms).
+
+A computation in a worker thread (a new store version's answers) gives up the
+GIL at each SQLite call and waits to take it back while the event loop runs,
+up to the switch interval each time: at 5 ms, a few milliseconds of work took
+a hundred or more under load, and the requests waiting for it with it. Two
+back-to-back pairs of 45-s ``bench_load`` runs, 5 ms then 1 ms: 1,916 -> 2,025
+and 2,240 -> 2,433 req/s (+6 %, +9 %), the p99 of most routes lower (of
+``/monthly`` 122 -> 120 and 115 -> 88 ms), of a few within the runs' noise.
+"""
+
+
 def _serve_one(settings: Any, host: str, port: int, sock: socket.socket, args: argparse.Namespace) -> None:
     """One uvicorn server of the app on the bound ``sock`` (the whole server, or one worker process)."""
     import uvicorn
@@ -142,6 +156,7 @@ def _serve_one(settings: Any, host: str, port: int, sock: socket.socket, args: a
 
     app = create_app(settings)
     freeze_startup_objects()  # full collections then skip the start-up's objects
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
     config = uvicorn.Config(
         app,
         host=host,
