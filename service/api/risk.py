@@ -152,11 +152,6 @@ class RiskViews:
         self._summaries.put((area, utc(minute), float(ln_deci)), out)
         return out
 
-    def summary_cached(self, area: str, minute: datetime, ln_deci: float) -> dict[str, Any] | None:
-        """:meth:`summary` when already computed, else None (no store read: safe on the event loop)."""
-        found: dict[str, Any] | None = self._summaries.get((area, utc(minute), float(ln_deci)))
-        return found
-
     # ------------------------------------------------------------------ context
 
     def context(self, area: str, minute: datetime, ln_deci: float) -> MinuteContext:
