@@ -101,7 +101,9 @@ class ResultCache:
     cache is bounded by entries and by total bytes, and holds only values of
     the newest token: the token never comes back, so when it moves the
     entries of older ones are dropped (under a live worker the keys move too,
-    e.g. each new minute's snapshot, and stale entries would fill the bounds).
+    e.g. each new minute's snapshot, and stale entries would fill the bounds),
+    each key's newest old value aside for ``stale_ok`` callers (below), until
+    the key is computed again or the value is :data:`STALE_WITHIN_S` old.
 
     A caller that passes ``stale_ok`` and misses a key while another request
     computes it for the new version gets the key's value of the version
