@@ -306,7 +306,8 @@ def _csv(rows: Iterator[tuple], *, every: int) -> Iterator[str]:
     "length, interval, d_min, radius, k, entropy h, deci; share of the minute's DECI, neighbours inside its "
     "search radius, nearest_m): the thesis's Figure 21, with the up-to-5 ships of largest share (top) and one "
     "sentence on them (explanation). `minute` is the minute's start in ISO 8601 (no offset = UTC; URL-encode "
-    "'+' as %2B).",
+    "'+' as %2B). A large body (the neighbour lists grow as the square of the ships) is sent gzip-compressed "
+    "(Content-Encoding: gzip) to a client whose Accept-Encoding takes gzip.",
     tags=["minutes"],
 )
 async def snapshot(
