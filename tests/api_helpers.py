@@ -6,6 +6,8 @@
   per-ship rows; :func:`fill_store` writes them to a real SQLite file with
   SQLAlchemy Core, computing ``local_month``/``local_date``/``local_hour``
   with :mod:`zoneinfo` (independently of the store's own code).
+* :class:`Held` and :func:`until_set` hold a computation in a worker thread
+  while a test looks at what the other callers get meanwhile;
 * ``pandas_monthly`` / ``pandas_hourly`` / ``pandas_daily`` restate
   docs/method.md §8 in pandas from the UTC minute and the area's time zone;
   :func:`compare_aggregates` checks :mod:`service.aggregates` against them
@@ -14,7 +16,9 @@
 
 from __future__ import annotations
 
+import asyncio
 import math
+import threading
 import warnings
 from collections.abc import Iterable
 from datetime import UTC, datetime, timedelta
@@ -413,3 +417,36 @@ class Served:
             self.server.handle_exit(2, None)
             self.thread.join(self.timeout_s)
         assert not self.thread.is_alive(), "uvicorn did not stop"
+
+
+# --------------------------------------------------------------------------- held computations
+
+
+class Held:
+    """A function a test lets return: sets ``entered`` when called, waits for ``release``, then returns
+    ``value`` (by default its call number; ``calls`` counts them), or raises when ``fail`` is set."""
+
+    def __init__(self, value: Any = None) -> None:
+        self.value = value
+        self.calls = 0
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self.fail = False
+
+    def __call__(self) -> Any:
+        self.calls += 1
+        n = self.calls
+        self.entered.set()
+        assert self.release.wait(10)
+        if self.fail:
+            raise RuntimeError(f"call {n} failed")
+        return n if self.value is None else self.value
+
+
+async def until_set(event: threading.Event) -> None:
+    """Wait (on the event loop, at most 5 s) until ``event`` is set: a held computation has started."""
+    for _ in range(1000):
+        if event.is_set():
+            return
+        await asyncio.sleep(0.005)
+    raise AssertionError("the computation did not start")

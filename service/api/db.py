@@ -162,6 +162,15 @@ class ResultCache:
     def __len__(self) -> int:
         return len(self._items)
 
+    def _current(self) -> object:
+        """The store's current version token; when it moved, the entries of the one before go aside."""
+        token = self._version.current()
+        if token != self._token:
+            self._drop_stale(token)
+        else:
+            self._seen_s = time.monotonic()
+        return token
+
     def _keep(self, key: tuple, token: object, value: Any) -> None:
         self._items[key] = (token, value)
         self._bytes += self._cost(value)
@@ -178,9 +187,7 @@ class ResultCache:
     def put_absent(self, key: tuple, value: Any) -> None:
         """Keep ``value`` for ``key`` under the current version unless it has one (a value computed
         elsewhere; called on the event loop)."""
-        token = self._version.current()
-        if token != self._token:
-            self._drop_stale(token)
+        token = self._current()
         item = self._items.get(key)
         if item is None or item[0] != token:
             self._keep(key, token, value)
@@ -188,11 +195,7 @@ class ResultCache:
     async def get(self, key: tuple, compute: Callable[[], Any], *, stale_ok: bool = False) -> Any:
         """The cached value of ``key`` for the store's current version, else ``compute()`` (never None);
         ``stale_ok``: the version before's value while another request computes it (see the class)."""
-        token = self._version.current()
-        if token != self._token:
-            self._drop_stale(token)
-        else:
-            self._seen_s = time.monotonic()
+        token = self._current()
         found = self._lookup(key, token)
         if found is not None:
             return found

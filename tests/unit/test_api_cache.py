@@ -112,11 +112,26 @@ def test_the_cache_keeps_only_entries_of_the_current_store_version(tmp_path):
         writer.dispose()
 
 
+@pytest.fixture
+def builds(monkeypatch) -> list[tuple]:
+    """``(minute, complete_only)`` of every snapshot body built from now on (the real builder, counted)."""
+    import service.api.routes.minutes as minutes_route
+
+    built: list[tuple] = []
+    real = minutes_route._snapshot_body
+
+    def counted(ctx, area, at, **kw):
+        built.append((at, kw.get("complete_only", False)))
+        return real(ctx, area, at, **kw)
+
+    monkeypatch.setattr(minutes_route, "_snapshot_body", counted)
+    return built
+
+
 def test_a_snapshot_is_built_once_across_writes_of_other_minutes_and_again_when_its_minute_changes(
-        tmp_path, monkeypatch):
+        tmp_path, builds):
     import sqlalchemy as sa
 
-    import service.api.routes.minutes as minutes_route
     from service.store import schema
     from tests.api_helpers import insert_ships, simulated_ships
 
@@ -127,14 +142,6 @@ def test_a_snapshot_is_built_once_across_writes_of_other_minutes_and_again_when_
     insert_minutes(engine, frame, TZ)
     for i, n in enumerate((4, 4, 4)):
         insert_ships(engine, simulated_ships(AREA, frame["minute"].iloc[i], n, seed=i))
-    builds: list[tuple] = []
-    real = minutes_route._snapshot_body
-
-    def counted(ctx, area, at, **kw):
-        builds.append((at, kw.get("complete_only", False)))
-        return real(ctx, area, at, **kw)
-
-    monkeypatch.setattr(minutes_route, "_snapshot_body", counted)
     settings = load_settings().with_overrides(store={"database_url": url})
     path = f"/api/v1/areas/{AREA}/minutes/" + T0.strftime("%Y-%m-%dT%H:%M:%SZ")
     partial = f"/api/v1/areas/{AREA}/minutes/" + (T0 + timedelta(minutes=2)).strftime("%Y-%m-%dT%H:%M:%SZ")
@@ -164,10 +171,9 @@ def test_a_snapshot_is_built_once_across_writes_of_other_minutes_and_again_when_
     engine.dispose()
 
 
-def test_live_builds_the_newest_minutes_snapshot_before_it_answers_with_it(tmp_path, monkeypatch):
+def test_live_builds_the_newest_minutes_snapshot_before_it_answers_with_it(tmp_path, builds):
     """A dashboard asks for the snapshot of the minute /live gave: that body is built once, by /live,
     and the snapshot request (gzip or not) is served it; a minute with ships missing is left to the route."""
-    import service.api.routes.minutes as minutes_route
     from tests.api_helpers import insert_ships, simulated_ships
 
     url = f"sqlite:///{tmp_path / 'w.sqlite'}"
@@ -176,14 +182,6 @@ def test_live_builds_the_newest_minutes_snapshot_before_it_answers_with_it(tmp_p
     frame["n_ships"] = [300, 5]
     insert_minutes(engine, frame.iloc[:1], TZ)
     insert_ships(engine, simulated_ships(AREA, frame["minute"].iloc[0], 300, seed=1))
-    builds: list[tuple] = []
-    real = minutes_route._snapshot_body
-
-    def counted(ctx, area, at, **kw):
-        builds.append((at, kw.get("complete_only", False)))
-        return real(ctx, area, at, **kw)
-
-    monkeypatch.setattr(minutes_route, "_snapshot_body", counted)
     settings = load_settings().with_overrides(store={"database_url": url})
     with TestClient(create_app(settings), client=("127.0.0.1", 1)) as client:
         live = client.get(f"/api/v1/areas/{AREA}/live").json()

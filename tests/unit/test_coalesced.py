@@ -3,38 +3,11 @@
 from __future__ import annotations
 
 import asyncio
-import threading
 
 import pytest
 
 from service.api.db import Coalesced
-
-
-class Held:
-    """A function a test lets return: counts its calls, each returning its call number."""
-
-    def __init__(self) -> None:
-        self.calls = 0
-        self.entered = threading.Event()
-        self.release = threading.Event()
-        self.fail = False
-
-    def __call__(self) -> int:
-        self.calls += 1
-        n = self.calls
-        self.entered.set()
-        assert self.release.wait(10)
-        if self.fail:
-            raise RuntimeError(f"call {n} failed")
-        return n
-
-
-async def _entered(held: Held) -> None:
-    for _ in range(1000):
-        if held.entered.is_set():
-            return
-        await asyncio.sleep(0.005)
-    raise AssertionError("the call did not start")
+from tests.api_helpers import Held, until_set
 
 
 def test_callers_during_a_call_share_it_and_later_ones_start_a_new_one():
@@ -42,7 +15,7 @@ def test_callers_during_a_call_share_it_and_later_ones_start_a_new_one():
         held = Held()
         shared = Coalesced(held)
         first = asyncio.ensure_future(shared())
-        await _entered(held)
+        await until_set(held.entered)
         joined = [asyncio.ensure_future(shared()) for _ in range(5)]
         await asyncio.sleep(0.02)
         held.release.set()
@@ -59,7 +32,7 @@ def test_a_caller_that_goes_away_leaves_the_call_to_the_others():
         held = Held()
         shared = Coalesced(held)
         leaver = asyncio.ensure_future(shared())
-        await _entered(held)
+        await until_set(held.entered)
         stayer = asyncio.ensure_future(shared())
         await asyncio.sleep(0.01)
         leaver.cancel()
@@ -77,7 +50,7 @@ def test_a_failed_call_fails_its_callers_and_the_next_caller_tries_again():
         held.fail = True
         shared = Coalesced(held)
         callers = [asyncio.ensure_future(shared())]
-        await _entered(held)
+        await until_set(held.entered)
         callers.append(asyncio.ensure_future(shared()))
         await asyncio.sleep(0.01)
         held.release.set()

@@ -8,6 +8,7 @@ import threading
 
 from service.api import db
 from service.api.db import ResultCache
+from tests.api_helpers import Held, until_set
 
 
 class Version:
@@ -20,20 +21,17 @@ class Version:
         return self.token
 
 
-def held(value: str, entered: threading.Event, release: threading.Event):
-    def compute() -> str:
-        entered.set()
-        assert release.wait(10)
-        return value
-    return compute
-
-
-async def until(event: threading.Event) -> None:
-    for _ in range(1000):
-        if event.is_set():
-            return
-        await asyncio.sleep(0.005)
-    raise AssertionError("the computation did not start")
+async def second_caller_waits(cache: ResultCache, key: tuple, value: str) -> None:
+    """While ``key`` is computed (held) to ``value``, a second ``stale_ok`` caller waits for it: no answer
+    before is given to it."""
+    call = Held(value)
+    computing = asyncio.ensure_future(cache.get(key, call, stale_ok=True))
+    await until_set(call.entered)
+    second = asyncio.ensure_future(cache.get(key, lambda: "never", stale_ok=True))
+    await asyncio.sleep(0.02)
+    assert not second.done()
+    call.release.set()
+    assert await computing == value and await second == value
 
 
 def test_while_one_computes_the_new_version_stale_ok_callers_get_the_one_before():
@@ -42,14 +40,14 @@ def test_while_one_computes_the_new_version_stale_ok_callers_get_the_one_before(
         cache = ResultCache(version)
         assert await cache.get(("k",), lambda: "v1") == "v1"
         version.token = 2
-        entered, release = threading.Event(), threading.Event()
-        computing = asyncio.ensure_future(cache.get(("k",), held("v2", entered, release), stale_ok=True))
-        await until(entered)
+        call = Held("v2")
+        computing = asyncio.ensure_future(cache.get(("k",), call, stale_ok=True))
+        await until_set(call.entered)
         assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v1"  # at once, the answer before
         waiting = asyncio.ensure_future(cache.get(("k",), lambda: "never"))  # not stale_ok: waits for v2
         await asyncio.sleep(0.02)
         assert not waiting.done()
-        release.set()
+        call.release.set()
         assert await computing == "v2" and await waiting == "v2"
         assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v2"
         assert cache.stale_hits == 1
@@ -75,27 +73,11 @@ def test_no_stale_value_for_another_key_nor_one_of_long_ago(monkeypatch):
         cache = ResultCache(version)
         await cache.get(("k",), lambda: "v1")
         version.token = 2
-        entered, release = threading.Event(), threading.Event()
-        computing = asyncio.ensure_future(cache.get(("other",), held("o2", entered, release), stale_ok=True))
-        await until(entered)
-        # ("other",) had no value before: its second caller waits for the computation
-        second = asyncio.ensure_future(cache.get(("other",), lambda: "never", stale_ok=True))
-        await asyncio.sleep(0.02)
-        assert not second.done()
-        release.set()
-        assert await computing == "o2" and await second == "o2"
-
+        await second_caller_waits(cache, ("other",), "o2")  # ("other",) had no value before
         # a version seen current longer ago than STALE_WITHIN_S: the caller waits for the new value
         monkeypatch.setattr(db, "STALE_WITHIN_S", 0.0)
         version.token = 3
-        entered, release = threading.Event(), threading.Event()
-        computing = asyncio.ensure_future(cache.get(("other",), held("o3", entered, release), stale_ok=True))
-        await until(entered)
-        late = asyncio.ensure_future(cache.get(("other",), lambda: "never", stale_ok=True))
-        await asyncio.sleep(0.02)
-        assert not late.done()
-        release.set()
-        assert await computing == "o3" and await late == "o3"
+        await second_caller_waits(cache, ("other",), "o3")
         assert cache.stale_hits == 0
 
     asyncio.run(main())
@@ -109,17 +91,17 @@ def test_a_value_computed_across_a_write_is_the_answer_before_for_the_next_round
         cache = ResultCache(version)
         await cache.get(("k",), lambda: "v1")
         version.token = 2
-        entered, release = threading.Event(), threading.Event()
-        computing = asyncio.ensure_future(cache.get(("k",), held("v2", entered, release), stale_ok=True))
-        await until(entered)
+        call = Held("v2")
+        computing = asyncio.ensure_future(cache.get(("k",), call, stale_ok=True))
+        await until_set(call.entered)
         version.token = 3  # a write lands while v2 is computed
-        release.set()
+        call.release.set()
         assert await computing == "v2"
-        entered, release = threading.Event(), threading.Event()
-        computing = asyncio.ensure_future(cache.get(("k",), held("v3", entered, release), stale_ok=True))
-        await until(entered)
+        call = Held("v3")
+        computing = asyncio.ensure_future(cache.get(("k",), call, stale_ok=True))
+        await until_set(call.entered)
         assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v2"
-        release.set()
+        call.release.set()
         assert await computing == "v3"
         assert await cache.get(("k",), lambda: "never", stale_ok=True) == "v3"
 
@@ -153,7 +135,7 @@ def test_settled_lookups_use_the_edit_count_before_while_the_new_one_is_read(mon
         marks.entered.clear()
         marks.release.clear()
         reading = asyncio.ensure_future(settled.lookup(("day",)))
-        await until(marks.entered)
+        await until_set(marks.entered)
         assert await settled.lookup(("day",)) == "answer at 0"  # the count of a moment ago, at once
         marks.release.set()
         assert await reading is None  # the new count drops the answer
@@ -167,7 +149,7 @@ def test_settled_lookups_use_the_edit_count_before_while_the_new_one_is_read(mon
         marks.entered.clear()
         marks.release.clear()
         reading = asyncio.ensure_future(settled.lookup(("day",)))
-        await until(marks.entered)
+        await until_set(marks.entered)
         waiting = asyncio.ensure_future(settled.lookup(("day",)))
         await asyncio.sleep(0.02)
         assert not waiting.done()
@@ -183,14 +165,14 @@ def test_store_facts_while_read_gives_the_facts_before_only_during_a_read(monkey
     assert facts.get("readyz", lambda: "facts 1") == "facts 1"
     assert facts.while_read("readyz") is None  # no read running
     version.token = 2
-    entered, release = threading.Event(), threading.Event()
-    reader = threading.Thread(target=lambda: facts.get("readyz", held("facts 2", entered, release)))
+    call = Held("facts 2")
+    reader = threading.Thread(target=lambda: facts.get("readyz", call))
     reader.start()
-    assert entered.wait(10)
+    assert call.entered.wait(10)
     assert facts.peek("readyz") is None and facts.while_read("readyz") == "facts 1"
     monkeypatch.setattr(db, "STALE_WITHIN_S", -1.0)  # facts from longer ago than the bound: none
     assert facts.while_read("readyz") is None
-    release.set()
+    call.release.set()
     reader.join(10)
     assert facts.get("readyz", lambda: "facts 3") == "facts 3"  # ttl 0: every get reads again
     assert facts.while_read("readyz") is None
